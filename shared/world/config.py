@@ -1,0 +1,114 @@
+"""Typed settings of the exploration world.
+
+The defaults reproduce the MARVEL evaluation protocol (marvel-reference.md §0, §7, §11). Every field is a value
+passed in; nothing in the world reads a global.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Literal
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Protocol and algorithm constants of one exploration episode."""
+
+    cell_size_m: float = 0.4
+    """Side of one belief cell [m]. A reference PNG pixel is half of it (2x2 min-pool)."""
+    fov_deg: float = 120.0
+    """Horizontal field of view of the sector sensor [deg], 1..360."""
+    range_m: float = 10.0
+    """Sensor range [m]. The ray end point is `range_m / cell_size_m` cells away (25 cells at 10 m)."""
+    ray_step_deg: float = 0.5
+    """Angular spacing of the sensor rays [deg]."""
+    initial_scan_fov_deg: float = 360.0
+    """Field of view of the scan from the start cell before the agents are placed [deg]."""
+    utility_range_factor: float = 0.9
+    """A frontier counts toward a node's utility within `factor * range_m` (9 m at 10 m), strictly."""
+    min_utility: int = 1
+    """Utilities at or below this count are zeroed (a node needs at least 2 observable frontiers)."""
+    node_resolution_m: float = 4.0
+    """Spacing of the viewpoint lattice [m]; must be a whole number of cells."""
+    neighbour_span: int = 2
+    """Edges reach +-span lattice steps in x and y (the 5x5 neighbourhood of the reference)."""
+    frontier_cell_m: float = 0.8
+    """Frontier downsampling voxel [m]; must be a whole number of cells."""
+    sticky_frontier_passes: int = 12
+    """A frontier cell is retired after this many sensor scans passed a ray through it (with the ray going on
+    for at least two more cells) while its unknown neighbourhood stayed the same (§12.24). 0 disables it."""
+    velocity_m_s: float = 1.0
+    """Flight speed [m/s]; with `yaw_rate_deg_s` it sets the yaw limit per metre travelled."""
+    yaw_rate_deg_s: float = 35.0
+    """Yaw rate [deg/s]: an agent turns at most `yaw_rate_deg_s / velocity_m_s` degrees per metre."""
+    n_substeps: int = 6
+    """Sensing sub-poses per move (the start pose of a move is not sensed)."""
+    max_steps: int = 128
+    """Decision steps before an episode is cut."""
+    done_explored: float = 0.99
+    """An episode succeeds once the explored rate is strictly above this."""
+    coverage_mark: float = 0.90
+    """Explored rate at which the "distance to 90 %" metric is read."""
+    initial_heading: Literal["fixed", "random"] = "fixed"
+    """Start headings: all `initial_heading_deg` (evaluation) or uniform in [0, 360) (training)."""
+    initial_heading_deg: float = 270.0
+    """Start heading for `initial_heading="fixed"` [deg; 0 = +x = image right, 90 = +y = image down]."""
+    n_heading_candidates: int = 3
+    """Heading candidates per neighbouring node in the pruned action space."""
+    heading_min_separation_deg: float = 30.0
+    """Heading candidates of one node are at least this far apart (non-maximum suppression, §12.2)."""
+    feature_window_m: float = 56.0
+    """Relative node positions are divided by twice this in the observation (the reference's 56 m window)."""
+    node_padding: int = 360
+    """Padded node count of observations."""
+    k_size: int = 25
+    """Padded neighbour slots of observations (24 neighbours plus the node itself)."""
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.fov_deg <= 360.0:
+            raise ValueError(f"fov_deg must be within 1..360, got {self.fov_deg}")
+        if self.range_m <= 0:
+            raise ValueError(f"range_m must be positive, got {self.range_m}")
+        for name in ("node_resolution_m", "frontier_cell_m"):
+            cells = getattr(self, name) / self.cell_size_m
+            if abs(cells - round(cells)) > 1e-9 or round(cells) < 1:
+                raise ValueError(f"{name} must be a whole number of cells, got {getattr(self, name)}")
+
+    @property
+    def range_cells(self) -> float:
+        """Sensor range in cells (float; the reference uses 10 / 0.4 = 25.0)."""
+        return self.range_m / self.cell_size_m
+
+    @property
+    def utility_range_cells(self) -> float:
+        """Radius for observable frontiers in cells (9 m -> 22.5 cells)."""
+        return self.utility_range_factor * self.range_m / self.cell_size_m
+
+    @property
+    def node_cells(self) -> int:
+        """Lattice spacing in cells (4 m -> 10)."""
+        return int(round(self.node_resolution_m / self.cell_size_m))
+
+    @property
+    def frontier_voxel_cells(self) -> int:
+        """Frontier downsampling voxel in cells (0.8 m -> 2)."""
+        return int(round(self.frontier_cell_m / self.cell_size_m))
+
+    @property
+    def yaw_per_m_deg(self) -> float:
+        """Largest heading change per metre travelled [deg/m] (35 by default)."""
+        return self.yaw_rate_deg_s / self.velocity_m_s
+
+    @property
+    def utility_norm(self) -> float:
+        """The reference's utility normaliser `2 * R * 3.14 // 0.8` (78 at 10 m)."""
+        return float((2 * self.range_m * 3.14) // self.frontier_cell_m)
+
+    @property
+    def team_reward_norm(self) -> float:
+        """The reference's team-reward normaliser `R * 3.14 // 0.8` (39 at 10 m)."""
+        return float((self.range_m * 3.14) // self.frontier_cell_m)
+
+    def with_(self, **changes: object) -> WorldConfig:
+        """A copy with some fields replaced."""
+        return replace(self, **changes)  # type: ignore[arg-type]
