@@ -270,6 +270,16 @@ class ViewpointGraph:
         self.heading_visited[node] |= wedge_bins(heading_deg, self.cfg.fov_deg)
 
 
+def nearest_utility_node(graph: ViewpointGraph, node: int, dist_m: np.ndarray) -> int:
+    """The node with utility nearest to `node` by graph distance, itself excluded (lowest index on ties), or -1."""
+    n = graph.n_nodes
+    ok = (graph.utility[:n] > 0) & np.isfinite(dist_m[:n]) & (np.arange(n) != node)
+    if not ok.any():
+        return -1
+    idx = np.flatnonzero(ok)
+    return int(idx[np.argmin(dist_m[idx])])
+
+
 def path_to(pred_row: np.ndarray, source: int, target: int) -> list[int]:
     """Nodes after `source` up to and including `target` along a predecessor row ([] if unreachable or equal)."""
     if source == target:

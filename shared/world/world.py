@@ -32,6 +32,8 @@ from shared.world.frontiers import FrontierSet, FrontierTracker
 from shared.world.graph import EIGHT, ViewpointGraph
 from shared.world.headings import in_wedge
 from shared.world.maps import GridMap
+from shared.world.actions import ActionSet
+from shared.world.observation import GroundTruthGraph, policy_observation, privileged_observation
 from shared.world.metrics import EpisodeMetrics, overlap_ratio, polygon_cells, sector_polygon
 from shared.world.motion import allowable_heading, sub_poses
 
@@ -73,9 +75,12 @@ class ExplorationWorld:
         n_agents: Team size (>= 1).
         cfg: Protocol settings.
         seed: Seeds the start draw (and the start headings when they are random). Same seed, same episode.
+        start_cells: Optional fixed start cells (x, y), one per agent, instead of the random draw; each must be a
+            node of the initially known start component (for scenarios, tests and real take-off positions).
     """
 
-    def __init__(self, grid: GridMap, n_agents: int, cfg: WorldConfig | None = None, seed: int = 0) -> None:
+    def __init__(self, grid: GridMap, n_agents: int, cfg: WorldConfig | None = None, seed: int = 0,
+                 start_cells: list[tuple[int, int]] | None = None) -> None:
         if n_agents < 1:
             raise WorldError(f"need at least one agent, got {n_agents}")
         self.grid = grid
@@ -94,10 +99,13 @@ class ExplorationWorld:
         self.metrics = EpisodeMetrics(map_name=grid.name, n_agents=self.n_agents, seed=self.seed,
                                       fov_deg=c.fov_deg, range_m=c.range_m)
         self._t0 = time.perf_counter()
-        self._init_episode()
+        self._gt_graph: GroundTruthGraph | None = None
+        self._started = False
+        self._init_episode(start_cells)
+        self._started = True
 
     # ------------------------------------------------------------------ setup
-    def _init_episode(self) -> None:
+    def _init_episode(self, start_cells: list[tuple[int, int]] | None) -> None:
         c, g = self.cfg, self.graph
         sx, sy = self.grid.start_cell
         if self.grid.gt[sy, sx] != FREE:
@@ -106,7 +114,14 @@ class ExplorationWorld:
         self._refresh()
         if g.n_nodes < self.n_agents:
             raise WorldError(f"{self.grid.name}: {g.n_nodes} start nodes for {self.n_agents} agents")
-        self.nodes = self.rng.choice(g.n_nodes, size=self.n_agents, replace=False).astype(np.int64)
+        if start_cells is None:
+            self.nodes = self.rng.choice(g.n_nodes, size=self.n_agents, replace=False).astype(np.int64)
+        else:
+            if len(start_cells) != self.n_agents:
+                raise WorldError(f"{len(start_cells)} start cells for {self.n_agents} agents")
+            self.nodes = np.array([g.node_at(c) for c in start_cells], dtype=np.int64)
+            if (self.nodes < 0).any():
+                raise WorldError(f"start cells {start_cells} are not all nodes of the known start component")
         if c.initial_heading == "random":
             self.headings = self.rng.uniform(0.0, 360.0, size=self.n_agents)
         else:
@@ -118,6 +133,8 @@ class ExplorationWorld:
         for i in range(self.n_agents):
             g.set_visited(int(self.nodes[i]), float(self.headings[i]))
         self.lengths_m = np.zeros(self.n_agents)
+        self.track: list[np.ndarray] = [self.nodes.copy()]
+        """Node of every agent after init and after each step."""
         m = self.metrics
         m.explored_rate = self.belief.explored_rate()
         m.explored_history.append(m.explored_rate)
@@ -132,7 +149,7 @@ class ExplorationWorld:
         self.free_labels, _ = ndimage.label(self.belief.belief == FREE, structure=EIGHT)
         self.graph.update(self.frontiers, self.free_labels)
         self._dist: tuple[np.ndarray, np.ndarray] | None = None
-        if hasattr(self, "metrics") and hasattr(self, "nodes"):
+        if self._started:
             self.metrics.world_update_ms.append((time.perf_counter() - t0) * 1e3)
 
     # ------------------------------------------------------------------ views
@@ -151,6 +168,18 @@ class ExplorationWorld:
             dist_m=d[agent_id], pred=p[agent_id], graph=self.graph, belief=self.belief, frontiers=self.frontiers,
             cfg=self.cfg, step=self.step_count, team_lengths_m=self.lengths_m,
         )
+
+    def observe(self, agent_id: int, pad: bool = True) -> tuple[dict[str, np.ndarray], ActionSet]:
+        """Policy observation and action set of one agent (see `shared.world.observation`)."""
+        d, p = self.team_distances()
+        return policy_observation(self.graph, agent_id, self.nodes, d[agent_id], p[agent_id], pad,
+                                  self.cfg.node_padding, self.cfg.k_size)
+
+    def observe_privileged(self, agent_id: int, policy_obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The critic's ground-truth view of one agent, aligned with its policy observation."""
+        if self._gt_graph is None:
+            self._gt_graph = GroundTruthGraph(self.graph)
+        return privileged_observation(self._gt_graph, agent_id, self.nodes, policy_obs, self.cfg.node_padding)
 
     def allowed_targets(self, agent_id: int) -> np.ndarray:
         """Nodes agent `agent_id` may choose: its graph neighbours, or its own node if it has none."""
@@ -232,6 +261,7 @@ class ExplorationWorld:
         self.nodes = targets
         self.headings = final_h
         self.lengths_m = self.lengths_m + moved
+        self.track.append(targets.copy())
         for i in range(self.n_agents):
             g.set_visited(int(targets[i]), float(final_h[i]))
         prev_keys = self.frontiers.voxel_keys

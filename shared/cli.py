@@ -1,0 +1,185 @@
+"""The `marvel` command line: one entry point, one subcommand per job.
+
+    marvel sim      a simulated team exploration of one map (the embedded default job), summary + picture
+    marvel bench    the lockstep benchmark over many maps, team sizes and seeds
+    marvel perf     speed and memory figures of the exploration core
+    marvel maps     generate reference-format maps, or check map files
+    marvel planners list the registered planners
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # one core per process; parallelism comes from worker processes
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    return tuple(int(v) for v in text.split(",") if v.strip())
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    return tuple(float(v) for v in text.split(",") if v.strip())
+
+
+def _strs(text: str) -> tuple[str, ...]:
+    return tuple(v.strip() for v in text.split(",") if v.strip())
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    """Run one episode, print a summary, write episode.json and run.png."""
+    from pathlib import Path
+
+    from shared.eval.episode import run_episode
+    from shared.eval.picture import draw_world
+    from shared.planning.registry import make_planner
+    from shared.world.config import WorldConfig
+    from shared.world.maps import resolve_maps
+
+    source = resolve_maps(args.map)[0]
+    grid = source.load()
+    cfg = WorldConfig(fov_deg=args.fov, range_m=args.range)
+    metrics, world = run_episode(grid, make_planner(args.planner), args.agents, cfg, args.seed, keep_world=True)
+    assert world is not None
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "episode.json").write_text(json.dumps(metrics.to_dict(), indent=1))
+    pic = draw_world(world, out / "run.png")
+    m = metrics
+    print(f"map {m.map_name} ({grid.n_free} free cells), {m.n_agents} agents, planner {m.planner}, "
+          f"FoV {m.fov_deg:g} deg, range {m.range_m:g} m, seed {m.seed}")
+    print(f"explored {100 * m.explored_rate:.1f} % in {m.steps} steps ({m.end_reason}); success: {m.success}")
+    print(f"longest path {m.trajectory_length_m:.1f} m, sum of paths {m.sum_length_m:.1f} m, "
+          f"90 % coverage at {m.dist_to_90_m if m.dist_to_90_m is None else round(m.dist_to_90_m, 1)} m")
+    print("per agent: " + ", ".join(f"{v:.1f} m" for v in m.agent_lengths_m))
+    print(f"mean overlap ratio {m.mean_overlap:.3f}; wall time {m.wall_time_s:.2f} s")
+    print(f"wrote {out / 'episode.json'} and {pic}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    """Run the benchmark and print the report table."""
+    from shared.eval.bench import BenchSettings, run_bench
+    from shared.eval.report import markdown_table
+
+    s = BenchSettings(planners=_strs(args.planner), maps=args.maps, agents=_ints(args.agents),
+                      fov_deg=_floats(args.fov), range_m=_floats(args.range), seeds=args.seeds,
+                      workers=args.workers, out=args.out, limit=args.limit,
+                      sticky_frontier_passes=args.sticky_passes)
+    summary = run_bench(s, progress=not args.quiet)
+    print(markdown_table(summary["rows"]))
+    print(f"wrote {args.out}/summary.json, report.md, coverage.png and episodes/ in {summary['wall_time_s']:.0f} s")
+    return 0
+
+
+def cmd_perf(args: argparse.Namespace) -> int:
+    """Print the speed and memory figures as JSON."""
+    from shared.eval.perf import run_perf
+
+    res = run_perf(args.maps, args.limit, args.out)
+    print(json.dumps(res, indent=1))
+    return 0
+
+
+def cmd_maps(args: argparse.Namespace) -> int:
+    """Generate maps or check map files."""
+    from shared.errors import MapError
+    from shared.world.maps import load_map, resolve_maps
+    from shared.world.mapgen import write_generated_maps
+
+    if args.maps_cmd == "generate":
+        paths = write_generated_maps(range(args.start, args.start + args.count), args.out)
+        print(f"wrote {len(paths)} maps to {args.out}")
+        return 0
+    bad = 0
+    sources = resolve_maps(args.spec)
+    for src in sources:
+        try:
+            g = load_map(src.path) if src.path else src.load()
+            if args.verbose:
+                print(f"ok {src.name}: start {g.start_cell}, {g.n_free} free cells")
+        except MapError as exc:
+            bad += 1
+            print(f"bad {exc}")
+    print(f"{len(sources) - bad} good, {bad} bad")
+    return 1 if bad else 0
+
+
+def cmd_planners(args: argparse.Namespace) -> int:
+    """List planner names."""
+    from shared.planning.registry import planner_names
+
+    print("\n".join(planner_names()))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of `marvel`."""
+    p = argparse.ArgumentParser(prog="marvel", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    s = sub.add_parser("sim", help="one simulated team exploration (default: 4 drones on generated map 0)")
+    s.add_argument("--map", default="generated:0-0", help="map file, folder (first map) or generated:A-A")
+    s.add_argument("--agents", type=int, default=4)
+    s.add_argument("--planner", default="nearest")
+    s.add_argument("--fov", type=float, default=120.0, help="field of view [deg]")
+    s.add_argument("--range", type=float, default=10.0, help="sensor range [m]")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", default="runs/sim")
+    s.set_defaults(func=cmd_sim)
+
+    b = sub.add_parser("bench", help="lockstep benchmark")
+    b.add_argument("--planner", default="nearest", help="planner name(s), comma-separated")
+    b.add_argument("--maps", default="generated:10", help="DIR | FILE | generated:N")
+    b.add_argument("--agents", default="4", help="team sizes, e.g. 2,4,8")
+    b.add_argument("--fov", default="120", help="field(s) of view [deg], comma-separated")
+    b.add_argument("--range", default="10", help="sensor range(s) [m], comma-separated")
+    b.add_argument("--seeds", type=int, default=1, help="episodes per map and setting")
+    b.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)))
+    b.add_argument("--limit", type=int, default=None, help="use the first N maps only")
+    b.add_argument("--sticky-passes", type=int, default=12, help="sticky-frontier rule (0 = off)")
+    b.add_argument("--out", default="runs/bench")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.set_defaults(func=cmd_bench)
+
+    f = sub.add_parser("perf", help="speed and memory figures")
+    f.add_argument("--maps", default="generated:10")
+    f.add_argument("--limit", type=int, default=10)
+    f.add_argument("--out", default=None, help="also write the JSON here")
+    f.set_defaults(func=cmd_perf)
+
+    m = sub.add_parser("maps", help="generate or check maps")
+    msub = m.add_subparsers(dest="maps_cmd", required=True)
+    g = msub.add_parser("generate", help="write generated maps as <seed>.png")
+    g.add_argument("--count", type=int, default=10)
+    g.add_argument("--start", type=int, default=0)
+    g.add_argument("--out", required=True)
+    c = msub.add_parser("check", help="validate map files")
+    c.add_argument("spec", help="DIR | FILE | generated:N")
+    c.add_argument("-v", "--verbose", action="store_true")
+    m.set_defaults(func=cmd_maps)
+
+    pl = sub.add_parser("planners", help="list planners")
+    pl.set_defaults(func=cmd_planners)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `marvel` console script."""
+    from shared.errors import SwarmError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except SwarmError as exc:
+        print(f"marvel: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
