@@ -1,0 +1,68 @@
+"""Subprocess smoke tests of the `marvel` entry point (each in its own process group, with a deadline)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+
+def marvel(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
+    """Run `python -m shared.cli ...`; kill the whole group on a timeout."""
+    proc = subprocess.Popen([sys.executable, "-m", "shared.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()
+        raise AssertionError(f"marvel {' '.join(args)} timed out\n{err}") from None
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def test_that_sim_prints_a_summary_and_writes_a_picture(tmp_path: Path) -> None:
+    r = marvel("sim", "--map", "generated:1-1", "--agents", "3", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    assert "explored" in r.stdout and "longest path" in r.stdout
+    ep = json.loads((tmp_path / "episode.json").read_text())
+    assert ep["n_agents"] == 3 and ep["success"]
+    with Image.open(tmp_path / "run.png") as im:
+        assert im.size[0] > 300
+
+
+def test_that_bench_writes_episodes_summary_table_and_plot_deterministically(tmp_path: Path) -> None:
+    args = ["bench", "--planner", "nearest", "--maps", "generated:3", "--agents", "2,3", "--seeds", "1",
+            "--workers", "2", "--quiet"]
+    a = marvel(*args, "--out", str(tmp_path / "a"))
+    assert a.returncode == 0, a.stderr
+    b = marvel(*args, "--workers", "1", "--out", str(tmp_path / "b"))
+    assert b.returncode == 0, b.stderr
+    for d in ("a", "b"):
+        out = tmp_path / d
+        assert (out / "coverage.png").is_file() and (out / "report.md").is_file()
+        assert len(list((out / "episodes").glob("*.json"))) == 6
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert {r["n_agents"] for r in summary["rows"]} == {2, 3}
+    assert "trajectory length (m)" in (tmp_path / "a" / "report.md").read_text()
+    for f in (tmp_path / "a" / "episodes").glob("*.json"):
+        ea, eb = json.loads(f.read_text()), json.loads((tmp_path / "b" / "episodes" / f.name).read_text())
+        assert ea["max_length_history"] == eb["max_length_history"]  # same seed, same episode in any process
+
+
+def test_that_maps_generate_and_check_report_bad_files(tmp_path: Path) -> None:
+    assert marvel("maps", "generate", "--count", "2", "--out", str(tmp_path)).returncode == 0
+    assert marvel("maps", "check", str(tmp_path)).returncode == 0
+    Image.fromarray(np.full((500, 500), 195, dtype=np.uint8)).save(tmp_path / "9.png")
+    r = marvel("maps", "check", str(tmp_path))
+    assert r.returncode == 1 and "9.png" in r.stdout and "no start marker" in r.stdout
+
+
+def test_that_errors_are_reported_without_a_traceback(tmp_path: Path) -> None:
+    r = marvel("bench", "--planner", "nope", "--maps", "generated:1", "--out", str(tmp_path))
+    assert r.returncode == 2 and "unknown planner" in r.stderr and "Traceback" not in r.stderr
