@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +11,17 @@ import pytest
 from shared.world.cells import FREE, OCCUPIED
 from shared.world.maps import GridMap
 
-SHARED_VAL = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "marvel_val"
+def _shared_val() -> Path | None:
+    """The reference validation maps: $MARVEL_SHARED, ../shared next to the checkout, or /work/shared."""
+    roots = [os.environ.get("MARVEL_SHARED", ""), str(Path(__file__).resolve().parents[2] / "shared"),
+             "/work/shared"]
+    for r in roots:
+        if r and (Path(r) / "maps" / "marvel_val").is_dir():
+            return Path(r) / "maps" / "marvel_val"
+    return None
+
+
+SHARED_VAL = _shared_val()
 
 
 def room(width: int = 80, height: int = 80, wall: int = 2) -> np.ndarray:
@@ -29,6 +40,6 @@ def open_room() -> GridMap:
 @pytest.fixture
 def val_dir() -> Path:
     """The shared validation maps; tests using it are skipped where ../shared is absent."""
-    if not SHARED_VAL.is_dir():
+    if SHARED_VAL is None:
         pytest.skip("../shared/maps/marvel_val not present")
     return SHARED_VAL
