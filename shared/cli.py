@@ -89,8 +89,8 @@ def cmd_perf(args: argparse.Namespace) -> int:
 def cmd_maps(args: argparse.Namespace) -> int:
     """Generate maps or check map files."""
     from shared.errors import MapError
-    from shared.world.maps import load_map, resolve_maps
     from shared.world.mapgen import write_generated_maps
+    from shared.world.maps import load_map, resolve_maps
 
     if args.maps_cmd == "generate":
         paths = write_generated_maps(range(args.start, args.start + args.count), args.out)

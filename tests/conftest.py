@@ -11,6 +11,7 @@ import pytest
 from shared.world.cells import FREE, OCCUPIED
 from shared.world.maps import GridMap
 
+
 def _shared_val() -> Path | None:
     """The reference validation maps: $MARVEL_SHARED, ../shared next to the checkout, or /work/shared."""
     roots = [os.environ.get("MARVEL_SHARED", ""), str(Path(__file__).resolve().parents[2] / "shared"),

@@ -70,3 +70,12 @@ def test_that_an_episode_ends_with_all_agents_done_and_a_success_bonus() -> None
         steps += 1
     assert env.world.metrics.success and all(terms.values()) and not any(truncs.values())
     assert min(last.values()) > 8.0  # the +10 success bonus lands on the final step
+
+
+def test_that_observations_lie_in_the_declared_spaces() -> None:
+    env = ExplorationEnv(MAPS, n_agents=2, privileged=True)
+    obs, _ = env.reset(seed=5)
+    for _ in range(3):
+        for a in env.agents:
+            assert env.observation_space(a).contains(obs[a])
+        obs, *_ = env.step({a: int(np.flatnonzero(obs[a]["action_mask"])[0]) for a in env.agents})

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import room
 
 from shared.world.belief import Belief
 from shared.world.cells import FREE, OCCUPIED, UNKNOWN
@@ -11,8 +12,6 @@ from shared.world.config import WorldConfig
 from shared.world.frontiers import FrontierTracker
 from shared.world.graph import ViewpointGraph, path_to
 from shared.world.headings import N_BINS
-
-from conftest import room
 
 
 def _graph(gt: np.ndarray, start: tuple[int, int], belief: np.ndarray | None = None
@@ -89,7 +88,8 @@ def test_that_graph_distances_follow_edge_lengths() -> None:
     g, _, _ = _graph(room(80, 80), (40, 40))
     a, b = g.node_at((20, 20)), g.node_at((40, 30))
     d, p = g.distances([a])
-    assert d[0, b] == pytest.approx(np.hypot(2, 1) * 4.0)  # one edge of 2 x 1 lattice steps
+    assert d[0, b] == pytest.approx(np.hypot(2, 1) * 4.0, abs=0.01)  # one edge of 2 x 1 lattice steps
     assert path_to(p[0], a, b) == [b]
     far = g.node_at((70, 70))
-    assert d[0, far] == pytest.approx(5 * np.sqrt(2) * 4.0)  # (2,2) + (2,2) + (1,1) steps along the diagonal
+    assert d[0, far] == pytest.approx(5 * np.sqrt(2) * 4.0, abs=0.01)  # straight along the diagonal
+    assert len(path_to(p[0], a, far)) == 3  # (2,2) + (2,2) + (1,1): the fewest edges of the equal-length paths

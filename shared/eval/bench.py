@@ -12,7 +12,7 @@ import sys
 import time
 import zlib
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -47,8 +47,6 @@ class BenchSettings:
     """Use only the first `limit` maps."""
     sticky_frontier_passes: int = WorldConfig().sticky_frontier_passes
     """World setting, see WorldConfig."""
-    extra: dict[str, Any] = field(default_factory=dict)
-    """Recorded in the summary (for example a note on the run)."""
 
 
 @dataclass(frozen=True)

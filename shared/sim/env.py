@@ -72,32 +72,14 @@ class ExplorationEnv(ParallelEnv):
         """Padded policy observation (+ privileged view) of one agent."""
         c = self.cfg
         p, k, nc = c.node_padding, c.k_size, c.n_heading_candidates
-        big = np.float32(1e6)
-        obs = {
-            "node_inputs": spaces.Box(-big, big, (p, NODE_DIM), np.float32),
-            "node_padding_mask": spaces.Box(0, 1, (p,), np.int8),
-            "edge_mask": spaces.Box(0, 1, (p, p), np.int8),
-            "current_index": spaces.Box(0, p - 1, (1,), np.int64),
-            "current_edge": spaces.Box(0, p - 1, (k,), np.int64),
-            "edge_padding_mask": spaces.Box(0, 1, (k,), np.int8),
-            "frontier_distribution": spaces.Box(0, big, (p, N_BINS), np.float32),
-            "heading_visited": spaces.Box(0, 1, (p, N_BINS), np.float32),
-            "neighbor_best_headings": spaces.Box(0, 1, (k, nc, N_BINS), np.float32),
-            "action_mask": spaces.Box(0, 1, (k * nc,), np.int8),
-            "candidate_headings_deg": spaces.Box(0, 360, (k, nc), np.float32),
-        }
+        obs = _graph_spaces(p, k, NODE_DIM)
+        obs["neighbor_best_headings"] = spaces.Box(0, 1, (k, nc, N_BINS), np.float32)
+        obs["action_mask"] = spaces.Box(0, 1, (k * nc,), np.int8)
+        obs["candidate_headings_deg"] = spaces.Box(0, 360, (k, nc), np.float32)
         if self.privileged:
-            obs["privileged"] = spaces.Dict({
-                "node_inputs": spaces.Box(-big, big, (p, PRIVILEGED_NODE_DIM), np.float32),
-                "node_padding_mask": spaces.Box(0, 1, (p,), np.int8),
-                "edge_mask": spaces.Box(0, 1, (p, p), np.int8),
-                "current_index": spaces.Box(0, p - 1, (1,), np.int64),
-                "current_edge": spaces.Box(0, p - 1, (k,), np.int64),
-                "edge_padding_mask": spaces.Box(0, 1, (k,), np.int8),
-                "frontier_distribution": spaces.Box(0, big, (p, N_BINS), np.float32),
-                "heading_visited": spaces.Box(0, 1, (p, N_BINS), np.float32),
-                "all_agent_indices": spaces.Box(0, p - 1, (self.n_agents,), np.int64),
-            })
+            priv = _graph_spaces(p, k, PRIVILEGED_NODE_DIM)
+            priv["all_agent_indices"] = spaces.Box(0, p - 1, (self.n_agents,), np.int64)
+            obs["privileged"] = spaces.Dict(priv)
         return spaces.Dict(obs)
 
     @functools.lru_cache(maxsize=None)  # noqa: B019
@@ -196,6 +178,21 @@ class ExplorationEnv(ParallelEnv):
     def close(self) -> None:
         """Drop the world."""
         self.world = None
+
+
+def _graph_spaces(p: int, k: int, node_dim: int) -> dict[str, spaces.Space]:
+    """Spaces of the graph tensors both views share (P padded nodes, K neighbour slots)."""
+    big = np.float32(1e6)
+    return {
+        "node_inputs": spaces.Box(-big, big, (p, node_dim), np.float32),
+        "node_padding_mask": spaces.Box(0, 1, (p,), np.int8),
+        "edge_mask": spaces.Box(0, 1, (p, p), np.int8),
+        "current_index": spaces.Box(0, p - 1, (1,), np.int64),
+        "current_edge": spaces.Box(0, p - 1, (k,), np.int64),
+        "edge_padding_mask": spaces.Box(0, 1, (k,), np.int8),
+        "frontier_distribution": spaces.Box(0, big, (p, N_BINS), np.float32),
+        "heading_visited": spaces.Box(0, 1, (p, N_BINS), np.float32),
+    }
 
 
 def _int8_masks(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

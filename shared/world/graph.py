@@ -30,6 +30,10 @@ from shared.world.frontiers import FrontierSet
 from shared.world.headings import N_BINS, bin_of, coverage_scores, separated_top_k, wedge_bins
 
 PENDING, OPEN, BLOCKED = 0, 1, 2
+HOP_TIE_BREAK_M = 1e-3
+"""Added to every edge weight so that among paths of equal length the one with fewer edges wins: on a lattice
+a straight 8 m run is both one 8 m edge and two 4 m edges, and moving one edge per step, the shorter hop count
+matters under the 128-step limit. Graph distances are therefore lengths plus 1 mm per edge."""
 EIGHT = np.ones((3, 3), dtype=bool)
 
 
@@ -170,7 +174,7 @@ class ViewpointGraph:
         n = self.n_nodes
         a = np.asarray(self._edge_a, dtype=np.int64)
         b = np.asarray(self._edge_b, dtype=np.int64)
-        w = np.asarray(self._edge_len, dtype=np.float64)
+        w = np.asarray(self._edge_len, dtype=np.float64) + HOP_TIE_BREAK_M
         self.csr = csr_matrix((np.concatenate((w, w)), (np.concatenate((a, b)), np.concatenate((b, a)))),
                               shape=(n, n))
         self.csr.sort_indices()

@@ -25,6 +25,7 @@ from scipy import ndimage
 
 from shared.errors import InvalidDecision, WorldError
 from shared.planning.protocol import AgentView, Decision
+from shared.world.actions import ActionSet
 from shared.world.belief import Belief
 from shared.world.cells import FREE
 from shared.world.config import WorldConfig
@@ -32,10 +33,9 @@ from shared.world.frontiers import FrontierSet, FrontierTracker
 from shared.world.graph import EIGHT, ViewpointGraph
 from shared.world.headings import in_wedge
 from shared.world.maps import GridMap
-from shared.world.actions import ActionSet
-from shared.world.observation import GroundTruthGraph, policy_observation, privileged_observation
 from shared.world.metrics import EpisodeMetrics, overlap_ratio, polygon_cells, sector_polygon
 from shared.world.motion import allowable_heading, sub_poses
+from shared.world.observation import GroundTruthGraph, policy_observation, privileged_observation
 
 
 @dataclass(frozen=True)
