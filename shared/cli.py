@@ -120,6 +120,8 @@ def cmd_planners(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `marvel`."""
+    from shared.world.config import WorldConfig
+
     p = argparse.ArgumentParser(prog="marvel", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
 
@@ -142,7 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seeds", type=int, default=1, help="episodes per map and setting")
     b.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)))
     b.add_argument("--limit", type=int, default=None, help="use the first N maps only")
-    b.add_argument("--sticky-passes", type=int, default=12, help="sticky-frontier rule (0 = off)")
+    b.add_argument("--sticky-passes", type=int, default=WorldConfig().sticky_frontier_passes,
+                   help="sticky-frontier rule: scans through an unchanged frontier cell before it retires (0 = off)")
     b.add_argument("--out", default="runs/bench")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=cmd_bench)

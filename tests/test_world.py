@@ -76,3 +76,24 @@ def test_that_a_room_is_explored_by_one_agent_and_metrics_add_up(open_room: Grid
 def test_that_an_episode_is_cut_at_the_step_limit(open_room: GridMap) -> None:
     m, _ = run_episode(open_room, make_planner("nearest"), 1, WorldConfig(max_steps=3), seed=0)
     assert m.steps == 3 and m.end_reason == "max_steps" and not m.success
+
+
+def _isolated_room() -> GridMap:
+    """A free 11x11 block holding one lattice node, with a thin corridor off the lattice rows."""
+    from shared.world.cells import FREE, OCCUPIED
+
+    gt = np.full((80, 130), OCCUPIED, dtype=np.uint8)
+    gt[35:46, 35:46] = FREE
+    gt[41:44, 45:125] = FREE
+    return GridMap(name="isolated", gt=gt, start_cell=(40, 40))
+
+
+def test_that_an_isolated_agent_can_only_stay_and_the_episode_runs_to_its_limit() -> None:
+    sut = ExplorationWorld(_isolated_room(), 1, WorldConfig(max_steps=4))
+    assert sut.graph.n_nodes == 1
+    obs, acts = sut.observe(0)
+    assert obs["action_mask"].sum() == 1 and acts.decode(acts.first_valid()).target_node == sut.nodes[0]
+    while not sut.done:
+        info = sut.step([acts.decode(acts.first_valid())])
+        assert info.moved_m[0] == 0.0
+    assert sut.metrics.end_reason == "max_steps" and not sut.metrics.success

@@ -34,9 +34,12 @@ class WorldConfig:
     """Edges reach +-span lattice steps in x and y (the 5x5 neighbourhood of the reference)."""
     frontier_cell_m: float = 0.8
     """Frontier downsampling voxel [m]; must be a whole number of cells."""
-    sticky_frontier_passes: int = 12
+    sticky_frontier_passes: int = 4
     """A frontier cell is retired after this many sensor scans passed a ray through it (with the ray going on
-    for at least two more cells) while its unknown neighbourhood stayed the same (§12.24). 0 disables it."""
+    for at least two more cells) while its unknown neighbourhood stayed the same (§12.24). 0 disables it.
+    Chosen by `deploy/campaigns/sticky_sweep.sh` (nearest, 200 val maps, 4 agents): off 497 m / 74 % success,
+    1 -> 419 m / 98 %, 2 -> 420 m / 100 %, 4 -> 422 m / 100 %, 8 -> 429 m, 12 -> 437 m; 4 keeps a margin from
+    the value at which real frontiers start to be dropped."""
     velocity_m_s: float = 1.0
     """Flight speed [m/s]; with `yaw_rate_deg_s` it sets the yaw limit per metre travelled."""
     yaw_rate_deg_s: float = 35.0
