@@ -5,11 +5,13 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from shared.errors import UnknownPlanner
+from shared.planning.explorer import ExplorerPlanner
 from shared.planning.nearest import NearestPlanner
 from shared.planning.protocol import Planner
 
 _FACTORIES: dict[str, Callable[[], Planner]] = {
     "nearest": NearestPlanner,
+    "explorer": ExplorerPlanner,
 }
 
 

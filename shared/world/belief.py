@@ -65,6 +65,18 @@ class Belief:
             range_cells: Range [cells]; ray ends are `round(cell + range * (cos, sin))`.
             step_deg: Angular spacing of the rays [deg].
         """
+        idx, steps, lengths = self._rays(cell_xy, heading_deg, fov_deg, range_cells, step_deg)
+        g = self._gt_flat[idx]
+        stop = (g != FREE) | (steps >= lengths[:, None])
+        first = stop.argmax(axis=1)
+        n_write = first + (g[np.arange(len(lengths)), first] == OCCUPIED)
+        written = idx[steps < n_write[:, None]]
+        self._belief_flat[written] = self._gt_flat[written]
+        self._passes_flat[idx[steps < (n_write - 2)[:, None]]] += 1  # buffered: once per scan per cell
+
+    def _rays(self, cell_xy: tuple[int, int], heading_deg: float, fov_deg: float, range_cells: float,
+              step_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Distinct ray walks of a sector scan: flat indices (rays, steps), step numbers, walk lengths."""
         x0, y0 = int(cell_xy[0]), int(cell_xy[1])
         t = self.table
         rad = np.deg2rad(sector_angles(heading_deg, fov_deg, step_deg))
@@ -73,15 +85,22 @@ class Belief:
         ids = t.unique_ids(t.walk_ids(dx, dy))
         lengths = t.lengths[ids]
         n = int(lengths.max()) + 1
-        idx = t.offsets[ids, :n] + self.flat_index(x0, y0)
-        g = self._gt_flat[idx]
-        steps = t.steps[:n]
-        stop = (g != FREE) | (steps >= lengths[:, None])
+        return t.offsets[ids, :n] + self.flat_index(x0, y0), t.steps[:n], lengths
+
+    def visible_unknown(self, cell_xy: tuple[int, int], heading_deg: float, fov_deg: float, range_cells: float,
+                        step_deg: float = 0.5) -> np.ndarray:
+        """Unknown cells a scan could reveal, optimistically: rays pass through unknown cells and stop at the
+        first known obstacle or the map edge (what the wedge would reveal if the unknown were free).
+
+        Returns:
+            Sorted distinct flat indices (padded grid) of unknown cells.
+        """
+        idx, steps, lengths = self._rays(cell_xy, heading_deg, fov_deg, range_cells, step_deg)
+        v = self._belief_flat[idx]
+        stop = (v == OCCUPIED) | (v == OUTSIDE) | (steps >= lengths[:, None])
         first = stop.argmax(axis=1)
-        n_write = first + (g[np.arange(len(ids)), first] == OCCUPIED)
-        written = idx[steps < n_write[:, None]]
-        self._belief_flat[written] = self._gt_flat[written]
-        self._passes_flat[idx[steps < (n_write - 2)[:, None]]] += 1  # buffered: once per scan per cell
+        seen = idx[(steps < first[:, None]) & (v == UNKNOWN)]
+        return np.unique(seen)
 
     def explored_rate(self) -> float:
         """Known free cells over ground-truth free cells."""

@@ -1,0 +1,168 @@
+"""`explorer`: the strongest non-learned planner (baselines.md §3, "proposed strongest non-learned planner").
+
+Every step (receding horizon) the team plan is rebuilt from the shared belief:
+1. Viewpoints: a greedy set cover of the observable frontier points by (node x heading) views, each view scored by
+   the frontier points inside its exact wedge with line of sight (`viewpoints.py`).
+2. Costs: graph distances from every agent and every viewpoint; looking again from the node an agent stands on,
+   or from another heading at the same node, costs a round trip over the shortest edge (no turning in place).
+3. Allocation: min-max open tours over the viewpoints (`allocation.py`), including the path each agent has
+   already flown, since the metric is the longest path; an agent's previous goal gets a hysteresis bonus so that
+   plans do not flip between near-equal options.
+4. Step: one edge along the shortest path to the first viewpoint of the agent's tour; the final heading is the
+   reachable heading (yaw limit) whose six sensing sub-poses could reveal the most unknown cells that teammates
+   are not already going to see this step (`gain.py`); ties prefer the viewpoint's heading on arrival.
+With no viewpoint left (frontiers that no node sees within range) it heads for the node nearest to any frontier.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared.planning.allocation import minmax_tours
+from shared.planning.gain import MoveGain
+from shared.planning.nearest import _nearest_to_frontier, bearing_deg, first_step
+from shared.planning.protocol import AgentView, Decision
+from shared.planning.viewpoints import Viewpoint, coverage_matrix, greedy_cover
+from shared.world.config import WorldConfig
+from shared.world.headings import wrap_deg
+
+
+@dataclass(frozen=True)
+class ExplorerSettings:
+    """Tuning of the explorer."""
+
+    min_gain: int = 2
+    """A viewpoint must newly cover at least this many frontier points."""
+    hysteresis_m: float = 4.0
+    """Bonus [m] on the cost of keeping an agent's previous goal node."""
+    tie_weight: float = 0.05
+    """Weight of the total tour length beside the longest one."""
+    max_views: int = 96
+    """Cap on viewpoints per plan."""
+
+
+@dataclass
+class _TeamPlan:
+    key: tuple
+    views: list[Viewpoint]
+    goals: list[Viewpoint | None]
+    claimed: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+class ExplorerPlanner:
+    """Set-cover viewpoints, min-max allocation and gain-driven headings."""
+
+    name = "explorer"
+    needs_ground_truth = False
+
+    def __init__(self, settings: ExplorerSettings | None = None) -> None:
+        self.settings = settings or ExplorerSettings()
+        self._plan: _TeamPlan | None = None
+        self._prev_goal: dict[int, int] = {}
+
+    def reset(self, n_agents: int, cfg: WorldConfig, seed: int) -> None:
+        """Forget plans and goals of a previous episode."""
+        self._plan = None
+        self._prev_goal = {}
+
+    # ------------------------------------------------------------------ team plan
+    def _team_plan(self, view: AgentView) -> _TeamPlan:
+        key = (view.graph.version, view.step, tuple(int(n) for n in view.team_nodes))
+        if self._plan is not None and self._plan.key == key:
+            return self._plan
+        g, s = view.graph, self.settings
+        dist_agents, _ = g.distances(view.team_nodes)
+        reachable = np.isfinite(dist_agents).any(axis=0)
+        rows, cover = coverage_matrix(g, view.cfg.fov_deg, allowed=reachable)
+        views = greedy_cover(rows, cover, min_gain=s.min_gain, max_views=s.max_views)
+        goals: list[Viewpoint | None] = [None] * view.n_agents
+        if views:
+            vnodes = np.array([v.node for v in views], dtype=np.int64)
+            dist_views, _ = g.distances(vnodes)
+            revisit = self._revisit_cost(view)
+            start = dist_agents[:, vnodes].copy()
+            for a, node in enumerate(view.team_nodes):
+                start[a, vnodes == node] = revisit
+                prev = self._prev_goal.get(a)
+                if prev is not None:
+                    start[a, vnodes == prev] = np.maximum(start[a, vnodes == prev] - s.hysteresis_m, 0.0)
+            between = dist_views[:, vnodes].copy()
+            same = vnodes[:, None] == vnodes[None, :]
+            between[same] = revisit
+            np.fill_diagonal(between, 0.0)
+            start[~np.isfinite(start)] = 1e6
+            between[~np.isfinite(between)] = 1e6
+            tours = minmax_tours(start, between, view.team_lengths_m, s.tie_weight)
+            for a, t in enumerate(tours):
+                if t:
+                    goals[a] = views[t[0]]
+                else:  # more agents than viewpoints: help at the nearest one
+                    goals[a] = views[int(np.argmin(start[a]))]
+        self._plan = _TeamPlan(key=key, views=views, goals=goals)
+        return self._plan
+
+    @staticmethod
+    def _revisit_cost(view: AgentView) -> float:
+        """Cost of looking again from a node one stands on: out and back over the shortest edge [m]."""
+        return 2.0 * view.cfg.node_resolution_m
+
+    # ------------------------------------------------------------------ one decision
+    def plan(self, view: AgentView) -> Decision:
+        """Choose the next node and heading for `view.agent_id`."""
+        team = self._team_plan(view)
+        g = view.graph
+        goal = team.goals[view.agent_id]
+        if goal is not None and goal.node == view.node:
+            nxt = self._step_off(view, goal)
+            goal_node = goal.node
+        elif goal is not None:
+            nxt = first_step(view, goal.node)
+            goal_node = goal.node
+        else:
+            reachable = np.isfinite(view.dist_m[: g.n_nodes]) & (np.arange(g.n_nodes) != view.node)
+            goal_node = _nearest_to_frontier(view, reachable)
+            nxt = first_step(view, goal_node) if goal_node >= 0 else -1
+        if nxt < 0:
+            nbrs = g.neighbours(view.node)
+            nxt = int(nbrs[0]) if nbrs.size else view.node
+            goal_node = nxt
+        self._prev_goal[view.agent_id] = int(goal_node)
+        heading = self._heading(view, team, nxt, goal if goal is not None and goal.node == nxt else None)
+        return Decision(int(nxt), heading, int(goal_node))
+
+    def _step_off(self, view: AgentView, goal: Viewpoint) -> int:
+        """Standing on the goal node: move to the neighbour from which the way back is shortest."""
+        nbrs = view.graph.neighbours(view.node)
+        if not nbrs.size:
+            return view.node
+        d = view.dist_m[nbrs]
+        return int(nbrs[int(np.argmin(d))])
+
+    def _heading(self, view: AgentView, team: _TeamPlan, nxt: int, arriving: Viewpoint | None) -> float:
+        g, cfg = view.graph, view.cfg
+        start_xy = tuple(int(v) for v in g.xy[view.node])
+        end_xy = tuple(int(v) for v in g.xy[nxt])
+        move = MoveGain(view.belief, cfg, start_xy, end_xy, view.heading_deg)
+        preferred = arriving.heading_deg if arriving is not None else bearing_deg(g.xy[view.node], g.xy[nxt])
+        cands = move.feasible_headings([preferred])
+        claimed = self._claimed_mask(view, team)
+        gains = move.gains(cands, claimed)
+        # ties (and near-ties within 2 %) go to the heading closest to the preferred one
+        closeness = np.abs(wrap_deg(cands - preferred))
+        score = gains - (0.02 * gains.max() + 1e-3) * (closeness / 180.0)
+        best = float(cands[int(np.argmax(score))])
+        if view.step is not None:
+            team.claimed[view.agent_id] = move.seen_cells(best)
+        return best
+
+    def _claimed_mask(self, view: AgentView, team: _TeamPlan) -> np.ndarray | None:
+        """Cells teammates who already decided this step are expected to see."""
+        others = [c for a, c in team.claimed.items() if a != view.agent_id and a in view.claims]
+        if not others:
+            return None
+        mask = np.zeros(view.belief.belief_pad.size, dtype=bool)
+        for c in others:
+            mask[c] = True
+        return mask

@@ -1,0 +1,72 @@
+"""What a move would reveal: optimistic visibility of unknown cells along a move's sensing sub-poses, used to
+choose the heading of each step within the yaw limit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shared.world.belief import Belief
+from shared.world.config import WorldConfig
+from shared.world.headings import BIN_CENTRES_DEG, in_wedge, wrap_deg
+from shared.world.motion import sub_poses
+
+
+class MoveGain:
+    """Per move, the unknown cells each sub-pose could see in any direction (computed once), then the gain of
+    any final heading as the number of distinct cells inside the sub-poses' wedges.
+
+    Args:
+        belief: The shared belief.
+        cfg: Sensor and motion settings.
+        start_xy, end_xy: Cells of the move.
+        start_deg: Heading at the start of the move [deg].
+    """
+
+    def __init__(self, belief: Belief, cfg: WorldConfig, start_xy: tuple[int, int], end_xy: tuple[int, int],
+                 start_deg: float) -> None:
+        self.cfg = cfg
+        self.start_deg = float(start_deg)
+        self.cells, _ = sub_poses(start_xy, end_xy, start_deg, start_deg, cfg.n_substeps)
+        self.idx: list[np.ndarray] = []
+        self.bearing: list[np.ndarray] = []
+        w, p = belief.padded_width, belief.pad
+        for x, y in self.cells:
+            seen = belief.visible_unknown((int(x), int(y)), 0.0, 360.0, cfg.range_cells, cfg.ray_step_deg)
+            sy, sx = np.divmod(seen, w)
+            self.idx.append(seen)
+            self.bearing.append(np.degrees(np.arctan2(sy - p - y, sx - p - x)) % 360.0)
+        self.distance_m = float(np.hypot(end_xy[0] - start_xy[0], end_xy[1] - start_xy[1])) * cfg.cell_size_m
+
+    def feasible_headings(self, extra: list[float] | None = None) -> np.ndarray:
+        """Final headings reachable on this move: bin centres within the yaw limit, the limits themselves, the
+        current heading and any `extra` headings that are reachable [deg]."""
+        reach = self.distance_m * self.cfg.yaw_per_m_deg
+        if reach >= 180.0:
+            cands = list(BIN_CENTRES_DEG)
+        else:
+            cands = [h for h in BIN_CENTRES_DEG if abs(wrap_deg(h - self.start_deg)) <= reach]
+            cands += [(self.start_deg + reach) % 360.0, (self.start_deg - reach) % 360.0]
+        cands.append(self.start_deg)
+        for h in extra or []:
+            if abs(wrap_deg(h - self.start_deg)) <= reach + 1e-9:
+                cands.append(float(h) % 360.0)
+        return np.asarray(cands, dtype=np.float64)
+
+    def seen_cells(self, final_deg: float) -> np.ndarray:
+        """Distinct flat indices of unknown cells the move could reveal ending at `final_deg`."""
+        d = float(wrap_deg(final_deg - self.start_deg))
+        n = len(self.idx)
+        parts = []
+        for k in range(n):
+            h = (self.start_deg + d * (k + 1) / n) % 360.0
+            parts.append(self.idx[k][in_wedge(self.bearing[k], h, self.cfg.fov_deg)])
+        return np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
+
+    def gains(self, headings: np.ndarray, claimed: np.ndarray | None = None) -> np.ndarray:
+        """Cells each final heading could reveal, not counting cells in the boolean flat mask `claimed`."""
+        out = np.zeros(len(headings))
+        for i, h in enumerate(headings):
+            s = self.seen_cells(float(h))
+            out[i] = s.size if claimed is None else np.count_nonzero(~claimed[s])
+        return out
