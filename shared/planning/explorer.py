@@ -35,12 +35,19 @@ class ExplorerSettings:
 
     min_gain: int = 2
     """A viewpoint must newly cover at least this many frontier points."""
-    hysteresis_m: float = 4.0
+    hysteresis_m: float = 0.0
     """Bonus [m] on the cost of keeping an agent's previous goal node."""
     tie_weight: float = 0.05
     """Weight of the total tour length beside the longest one."""
     max_views: int = 96
     """Cap on viewpoints per plan."""
+    balance_flown: bool = True
+    """Count the path each agent has already flown in the min-max objective."""
+    idle_short_steps: bool = True
+    """Agents without a viewpoint of their own move along the shortest edges toward the nearest viewpoint."""
+    path_slack_m: float = 0.5
+    """Next-node choice: among neighbours whose route to the goal is at most this much longer than the shortest,
+    take the one whose move could reveal the most."""
 
 
 @dataclass
@@ -48,6 +55,10 @@ class _TeamPlan:
     key: tuple
     views: list[Viewpoint]
     goals: list[Viewpoint | None]
+    goal_dist: dict[int, np.ndarray] = field(default_factory=dict)
+    """Graph distances from each goal node to every node, by goal node."""
+    idle: set[int] = field(default_factory=set)
+    """Agents without a viewpoint of their own (more agents than viewpoints)."""
     claimed: dict[int, np.ndarray] = field(default_factory=dict)
 
 
@@ -78,6 +89,7 @@ class ExplorerPlanner:
         rows, cover = coverage_matrix(g, view.cfg.fov_deg, allowed=reachable)
         views = greedy_cover(rows, cover, min_gain=s.min_gain, max_views=s.max_views)
         goals: list[Viewpoint | None] = [None] * view.n_agents
+        idle: set[int] = set()
         if views:
             vnodes = np.array([v.node for v in views], dtype=np.int64)
             dist_views, _ = g.distances(vnodes)
@@ -94,13 +106,17 @@ class ExplorerPlanner:
             np.fill_diagonal(between, 0.0)
             start[~np.isfinite(start)] = 1e6
             between[~np.isfinite(between)] = 1e6
-            tours = minmax_tours(start, between, view.team_lengths_m, s.tie_weight)
+            base = view.team_lengths_m if s.balance_flown else np.zeros(view.n_agents)
+            tours = minmax_tours(start, between, base, s.tie_weight)
             for a, t in enumerate(tours):
                 if t:
                     goals[a] = views[t[0]]
-                else:  # more agents than viewpoints: help at the nearest one
+                else:  # more agents than viewpoints: stand by near the nearest one
                     goals[a] = views[int(np.argmin(start[a]))]
-        self._plan = _TeamPlan(key=key, views=views, goals=goals)
+                    idle.add(a)
+        self._plan = _TeamPlan(key=key, views=views, goals=goals, idle=idle)
+        if views:
+            self._plan.goal_dist = {int(vnodes[i]): dist_views[i] for i in range(len(vnodes))}
         return self._plan
 
     @staticmethod
@@ -114,23 +130,50 @@ class ExplorerPlanner:
         team = self._team_plan(view)
         g = view.graph
         goal = team.goals[view.agent_id]
-        if goal is not None and goal.node == view.node:
-            nxt = self._step_off(view, goal)
+        if goal is not None:
             goal_node = goal.node
-        elif goal is not None:
-            nxt = first_step(view, goal.node)
-            goal_node = goal.node
+            options = self._next_options(view, team, goal)
         else:
             reachable = np.isfinite(view.dist_m[: g.n_nodes]) & (np.arange(g.n_nodes) != view.node)
             goal_node = _nearest_to_frontier(view, reachable)
             nxt = first_step(view, goal_node) if goal_node >= 0 else -1
-        if nxt < 0:
+            options = [nxt] if nxt >= 0 else []
+        if not options:
             nbrs = g.neighbours(view.node)
-            nxt = int(nbrs[0]) if nbrs.size else view.node
-            goal_node = nxt
+            options = [int(nbrs[0]) if nbrs.size else view.node]
+            goal_node = options[0]
         self._prev_goal[view.agent_id] = int(goal_node)
-        heading = self._heading(view, team, nxt, goal if goal is not None and goal.node == nxt else None)
+        best: tuple[float, int, float, np.ndarray] | None = None
+        for rank, nxt in enumerate(options):
+            arriving = goal if goal is not None and goal.node == nxt else None
+            heading, gain, seen = self._heading(view, team, nxt, arriving)
+            if best is None or gain > best[0] + 1e-9:
+                best = (gain, nxt, heading, seen)
+        assert best is not None
+        _, nxt, heading, seen = best
+        team.claimed[view.agent_id] = seen
         return Decision(int(nxt), heading, int(goal_node))
+
+    def _next_options(self, view: AgentView, team: _TeamPlan, goal: Viewpoint) -> list[int]:
+        """Neighbours on a route to the goal at most `path_slack_m` longer than the shortest, best route first."""
+        g = view.graph
+        to_goal = team.goal_dist.get(goal.node)
+        nbrs = g.neighbours(view.node)
+        if to_goal is None or not nbrs.size:
+            nxt = first_step(view, goal.node)
+            return [nxt] if nxt >= 0 else []
+        edge = np.linalg.norm((g.xy[nbrs] - g.xy[view.node]).astype(np.float64), axis=1) * view.cfg.cell_size_m
+        if view.agent_id in team.idle and self.settings.idle_short_steps:
+            # standing by: every step must move, so take the shortest edges and drift toward the goal
+            short = edge <= edge.min() + 1e-6
+            order = np.lexsort((nbrs[short], to_goal[nbrs[short]]))
+            return [int(nbrs[short][order[0]])]
+        if goal.node == view.node:
+            return [self._step_off(view, goal)]
+        via = edge + to_goal[nbrs]
+        ok = np.isfinite(via) & (via <= via.min() + self.settings.path_slack_m)
+        order = np.lexsort((nbrs[ok], via[ok]))
+        return [int(n) for n in nbrs[ok][order]]
 
     def _step_off(self, view: AgentView, goal: Viewpoint) -> int:
         """Standing on the goal node: move to the neighbour from which the way back is shortest."""
@@ -140,22 +183,22 @@ class ExplorerPlanner:
         d = view.dist_m[nbrs]
         return int(nbrs[int(np.argmin(d))])
 
-    def _heading(self, view: AgentView, team: _TeamPlan, nxt: int, arriving: Viewpoint | None) -> float:
+    def _heading(self, view: AgentView, team: _TeamPlan, nxt: int, arriving: Viewpoint | None
+                 ) -> tuple[float, float, np.ndarray]:
+        """Best reachable final heading of the move to `nxt`: (heading, its gain, the cells it could reveal)."""
         g, cfg = view.graph, view.cfg
         start_xy = tuple(int(v) for v in g.xy[view.node])
         end_xy = tuple(int(v) for v in g.xy[nxt])
         move = MoveGain(view.belief, cfg, start_xy, end_xy, view.heading_deg)
         preferred = arriving.heading_deg if arriving is not None else bearing_deg(g.xy[view.node], g.xy[nxt])
         cands = move.feasible_headings([preferred])
-        claimed = self._claimed_mask(view, team)
-        gains = move.gains(cands, claimed)
+        gains = move.gains(cands, self._claimed_mask(view, team))
         # ties (and near-ties within 2 %) go to the heading closest to the preferred one
         closeness = np.abs(wrap_deg(cands - preferred))
         score = gains - (0.02 * gains.max() + 1e-3) * (closeness / 180.0)
-        best = float(cands[int(np.argmax(score))])
-        if view.step is not None:
-            team.claimed[view.agent_id] = move.seen_cells(best)
-        return best
+        i = int(np.argmax(score))
+        best = float(cands[i])
+        return best, float(gains[i]), move.seen_cells(best)
 
     def _claimed_mask(self, view: AgentView, team: _TeamPlan) -> np.ndarray | None:
         """Cells teammates who already decided this step are expected to see."""
