@@ -13,12 +13,16 @@ from typing import Any
 
 from shared.errors import UnknownPlanner
 from shared.planning.explorer import ExplorerPlanner, ExplorerSettings
+from shared.planning.mmpf import MMPFPlanner, MMPFSettings
+from shared.planning.nbvp import NBVPPlanner, NBVPSettings
 from shared.planning.nearest import NearestPlanner
 from shared.planning.protocol import Planner
 
 _FACTORIES: dict[str, tuple[Callable[..., Planner], type | None]] = {
     "nearest": (NearestPlanner, None),
     "explorer": (ExplorerPlanner, ExplorerSettings),
+    "mmpf": (MMPFPlanner, MMPFSettings),
+    "nbvp": (NBVPPlanner, NBVPSettings),
 }
 
 
