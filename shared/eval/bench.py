@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 import time
 import zlib
@@ -69,7 +70,8 @@ class Job:
     @property
     def key(self) -> str:
         """File-name stem of the episode's JSON."""
-        return f"{self.planner}_{self.n_agents}a_fov{self.fov_deg:g}_r{self.range_m:g}_{self.source.name}_s{self.seed_index}"
+        planner = re.sub(r"[^A-Za-z0-9.-]+", "-", self.planner)
+        return f"{planner}_{self.n_agents}a_fov{self.fov_deg:g}_r{self.range_m:g}_{self.source.name}_s{self.seed_index}"
 
 
 def run_job(job: Job) -> dict[str, Any]:

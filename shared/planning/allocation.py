@@ -62,45 +62,31 @@ def _two_opt(start_cost: np.ndarray, between: np.ndarray, agent: int, tour: list
     return best
 
 
-def minmax_tours(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray | None = None,
-                 tie_weight: float = 0.05, max_rounds: int = 30) -> list[list[int]]:
-    """Assign every viewpoint to one agent's open tour, minimising the longest agent path.
-
-    Construction: viewpoints farthest from the team first, each inserted where it raises the objective least.
-    Improvement: relocate viewpoints off the agent that sets the maximum, and 2-opt every tour, until no move
-    helps or `max_rounds` passes.
-
-    Args:
-        start_cost: (A, V) cost from each agent to each viewpoint [m].
-        between: (V, V) cost between viewpoints [m] (need not be symmetric).
-        base: (A,) path already flown by each agent [m] (zeros if None).
-        tie_weight: Weight of the total tour length in the objective.
-        max_rounds: Improvement passes.
-
-    Returns:
-        One list of viewpoint indices per agent, in visiting order.
-    """
-    n_agents, n_views = start_cost.shape
-    base = np.zeros(n_agents) if base is None else np.asarray(base, dtype=np.float64)
-    tours: list[list[int]] = [[] for _ in range(n_agents)]
-    if n_views == 0:
-        return tours
-    lengths = np.zeros(n_agents)
-    order = np.argsort(-start_cost.min(axis=0), kind="stable")
+def _construct(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray, tie_weight: float,
+               tours: list[list[int]], order: list[int]) -> list[list[int]]:
+    """Insert viewpoints in `order`, each where it raises the objective least."""
+    n_agents = start_cost.shape[0]
+    lengths = np.array([tour_length(start_cost, between, a, t) for a, t in enumerate(tours)])
     for v in order:
         best: tuple[float, float, int, int] | None = None
         for a in range(n_agents):
             add, pos = _best_insertion(start_cost, between, a, tours[a], int(v))
             new = lengths.copy()
             new[a] += add
-            score = float((base + new).max()), float(new.sum())
-            key = (score[0] + tie_weight * score[1], add, a, pos)
+            key = (float((base + new).max()) + tie_weight * float(new.sum()), add, a, pos)
             if best is None or key < best:
                 best = key
         assert best is not None
         _, add, a, pos = best
         tours[a].insert(pos, int(v))
         lengths[a] += add
+    return tours
+
+
+def _improve(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray, tie_weight: float,
+             tours: list[list[int]], max_rounds: int) -> list[list[int]]:
+    """2-opt every tour, then relocate viewpoints off the agent that sets the maximum while that helps."""
+    n_agents = start_cost.shape[0]
     tours = [_two_opt(start_cost, between, a, t) for a, t in enumerate(tours)]
     current = objective(start_cost, between, base, tours, tie_weight)
     for _ in range(max_rounds):
@@ -115,8 +101,7 @@ def minmax_tours(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray |
                 _, pos = _best_insertion(start_cost, between, a, tours[a], v)
                 trial = [list(t) for t in tours]
                 trial[worst] = trial_src
-                trial[a] = tours[a][:pos] + [v] + tours[a][pos:]
-                trial[a] = _two_opt(start_cost, between, a, trial[a])
+                trial[a] = _two_opt(start_cost, between, a, tours[a][:pos] + [v] + tours[a][pos:])
                 value = objective(start_cost, between, base, trial, tie_weight)
                 if value < current - 1e-6:
                     tours, current, moved = trial, value, True
@@ -126,3 +111,47 @@ def minmax_tours(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray |
         if not moved:
             break
     return tours
+
+
+def minmax_tours(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray | None = None,
+                 tie_weight: float = 0.05, max_rounds: int = 30, initial: list[list[int]] | None = None,
+                 restarts: int = 0, seed: int = 0) -> list[list[int]]:
+    """Assign every viewpoint to one agent's open tour, minimising the longest agent path.
+
+    Construction: viewpoints farthest from the team first (or the tours of `initial`, completed), each inserted
+    where it raises the objective least. Improvement: 2-opt every tour and relocate viewpoints off the agent
+    that sets the maximum, until no move helps or `max_rounds` passes. With `restarts`, further constructions
+    in random orders are improved the same way and the best result is kept.
+
+    Args:
+        start_cost: (A, V) cost from each agent to each viewpoint [m].
+        between: (V, V) cost between viewpoints [m] (need not be symmetric).
+        base: (A,) path already flown by each agent [m] (zeros if None).
+        tie_weight: Weight of the total tour length in the objective.
+        max_rounds: Improvement passes.
+        initial: Optional tours to start from (a warm start: viewpoints missing from them are inserted).
+        restarts: Extra random-order constructions.
+        seed: Seeds the random orders.
+
+    Returns:
+        One list of viewpoint indices per agent, in visiting order.
+    """
+    n_agents, n_views = start_cost.shape
+    base = np.zeros(n_agents) if base is None else np.asarray(base, dtype=np.float64)
+    if n_views == 0:
+        return [[] for _ in range(n_agents)]
+    tours: list[list[int]] = [list(t) for t in initial] if initial is not None else [[] for _ in range(n_agents)]
+    placed = {v for t in tours for v in t}
+    order = [int(v) for v in np.argsort(-start_cost.min(axis=0), kind="stable") if int(v) not in placed]
+    best = _improve(start_cost, between, base, tie_weight,
+                    _construct(start_cost, between, base, tie_weight, tours, order), max_rounds)
+    best_value = objective(start_cost, between, base, best, tie_weight)
+    rng = np.random.default_rng(seed)
+    for _ in range(restarts):
+        cand = _construct(start_cost, between, base, tie_weight, [[] for _ in range(n_agents)],
+                          [int(v) for v in rng.permutation(n_views)])
+        cand = _improve(start_cost, between, base, tie_weight, cand, max_rounds)
+        value = objective(start_cost, between, base, cand, tie_weight)
+        if value < best_value - 1e-9:
+            best, best_value = cand, value
+    return best

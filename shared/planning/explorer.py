@@ -43,6 +43,8 @@ class ExplorerSettings:
     """Cap on viewpoints per plan."""
     balance_flown: bool = True
     """Count the path each agent has already flown in the min-max objective."""
+    restarts: int = 4
+    """Random-order restarts of the min-max tour construction."""
     idle_short_steps: bool = True
     """Agents without a viewpoint of their own move along the shortest edges toward the nearest viewpoint."""
     path_slack_m: float = 0.5
@@ -107,7 +109,7 @@ class ExplorerPlanner:
             start[~np.isfinite(start)] = 1e6
             between[~np.isfinite(between)] = 1e6
             base = view.team_lengths_m if s.balance_flown else np.zeros(view.n_agents)
-            tours = minmax_tours(start, between, base, s.tie_weight)
+            tours = minmax_tours(start, between, base, s.tie_weight, restarts=s.restarts, seed=view.step)
             for a, t in enumerate(tours):
                 if t:
                     goals[a] = views[t[0]]

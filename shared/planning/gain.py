@@ -4,6 +4,8 @@ choose the heading of each step within the yaw limit.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from shared.world.belief import Belief
@@ -21,18 +23,23 @@ class MoveGain:
         cfg: Sensor and motion settings.
         start_xy, end_xy: Cells of the move.
         start_deg: Heading at the start of the move [deg].
+        visible: Cells a 360-degree look from a cell could reveal (flat indices); default: the optimistic
+            `Belief.visible_unknown`. The oracle passes the true newly seen free cells instead.
     """
 
     def __init__(self, belief: Belief, cfg: WorldConfig, start_xy: tuple[int, int], end_xy: tuple[int, int],
-                 start_deg: float) -> None:
+                 start_deg: float, visible: Callable[[tuple[int, int]], np.ndarray] | None = None) -> None:
         self.cfg = cfg
         self.start_deg = float(start_deg)
         self.cells, _ = sub_poses(start_xy, end_xy, start_deg, start_deg, cfg.n_substeps)
         self.idx: list[np.ndarray] = []
         self.bearing: list[np.ndarray] = []
         w, p = belief.padded_width, belief.pad
+        if visible is None:
+            def visible(c: tuple[int, int]) -> np.ndarray:
+                return belief.visible_unknown(c, 0.0, 360.0, cfg.range_cells, cfg.ray_step_deg)
         for x, y in self.cells:
-            seen = belief.visible_unknown((int(x), int(y)), 0.0, 360.0, cfg.range_cells, cfg.ray_step_deg)
+            seen = visible((int(x), int(y)))
             sy, sx = np.divmod(seen, w)
             self.idx.append(seen)
             self.bearing.append(np.degrees(np.arctan2(sy - p - y, sx - p - x)) % 360.0)

@@ -16,6 +16,7 @@ from shared.planning.explorer import ExplorerPlanner, ExplorerSettings
 from shared.planning.mmpf import MMPFPlanner, MMPFSettings
 from shared.planning.nbvp import NBVPPlanner, NBVPSettings
 from shared.planning.nearest import NearestPlanner
+from shared.planning.oracle import OraclePlanner, OracleSettings
 from shared.planning.protocol import Planner
 
 _FACTORIES: dict[str, tuple[Callable[..., Planner], type | None]] = {
@@ -23,6 +24,7 @@ _FACTORIES: dict[str, tuple[Callable[..., Planner], type | None]] = {
     "explorer": (ExplorerPlanner, ExplorerSettings),
     "mmpf": (MMPFPlanner, MMPFSettings),
     "nbvp": (NBVPPlanner, NBVPSettings),
+    "oracle": (OraclePlanner, OracleSettings),
 }
 
 

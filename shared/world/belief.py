@@ -65,14 +65,26 @@ class Belief:
             range_cells: Range [cells]; ray ends are `round(cell + range * (cos, sin))`.
             step_deg: Angular spacing of the rays [deg].
         """
+        idx, written, passed = self._walk_gt(cell_xy, heading_deg, fov_deg, range_cells, step_deg)
+        cells = idx[written]
+        self._belief_flat[cells] = self._gt_flat[cells]
+        self._passes_flat[idx[passed]] += 1  # buffered: once per scan per cell
+
+    def _walk_gt(self, cell_xy: tuple[int, int], heading_deg: float, fov_deg: float, range_cells: float,
+                 step_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ray cells of a scan against the ground truth: (flat indices, written mask, passed-through mask)."""
         idx, steps, lengths = self._rays(cell_xy, heading_deg, fov_deg, range_cells, step_deg)
         g = self._gt_flat[idx]
         stop = (g != FREE) | (steps >= lengths[:, None])
         first = stop.argmax(axis=1)
         n_write = first + (g[np.arange(len(lengths)), first] == OCCUPIED)
-        written = idx[steps < n_write[:, None]]
-        self._belief_flat[written] = self._gt_flat[written]
-        self._passes_flat[idx[steps < (n_write - 2)[:, None]]] += 1  # buffered: once per scan per cell
+        return idx, steps < n_write[:, None], steps < (n_write - 2)[:, None]
+
+    def scan_cells(self, cell_xy: tuple[int, int], heading_deg: float, fov_deg: float, range_cells: float,
+                   step_deg: float = 0.5) -> np.ndarray:
+        """Sorted distinct flat indices (padded grid) of the cells a scan would write; changes nothing."""
+        idx, written, _ = self._walk_gt(cell_xy, heading_deg, fov_deg, range_cells, step_deg)
+        return np.unique(idx[written])
 
     def _rays(self, cell_xy: tuple[int, int], heading_deg: float, fov_deg: float, range_cells: float,
               step_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

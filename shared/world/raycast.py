@@ -19,7 +19,7 @@ class RayTable:
         max_delta: Largest |dx| or |dy| of a stored walk [cells].
         width: Row length of the padded grid the flat offsets index [cells].
         offsets: (n_walks, 2 * max_delta + 1) int64 flat offsets; entry k is the k-th cell of the walk.
-            Entries at k >= length are meaningless.
+            Entries at k >= length repeat the end cell, so every entry indexes inside the padded grid.
         lengths: (n_walks,) number of cells of each walk, `|dx| + |dy|` (the end cell is excluded).
         dx, dy: (n_walks, width) per-step cell offsets, for callers that need coordinates.
     """
@@ -45,10 +45,12 @@ class RayTable:
         for k in range(n_steps):
             xs[:, k] = x
             ys[:, k] = y
-            step_x = err > 0
+            moving = (x != dx_end) | (y != dy_end)  # a finished walk stays on its end cell
+            step_x = (err > 0) & moving
+            step_y = (err <= 0) & moving
             x = x + np.where(step_x, sx, 0)
-            y = y + np.where(step_x, 0, sy)
-            err = np.where(step_x, err - 2 * ady, err + 2 * adx)
+            y = y + np.where(step_y, sy, 0)
+            err = np.where(step_x, err - 2 * ady, np.where(step_y, err + 2 * adx, err))
         self.lengths = (adx + ady).astype(np.int64)
         self.dx = xs
         self.dy = ys
