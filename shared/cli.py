@@ -27,8 +27,18 @@ def _floats(text: str) -> tuple[float, ...]:
     return tuple(float(v) for v in text.split(",") if v.strip())
 
 
-def _strs(text: str) -> tuple[str, ...]:
-    return tuple(v.strip() for v in text.split(",") if v.strip())
+def _planner_list(text: str) -> tuple[str, ...]:
+    """Planner specs separated by spaces or by commas that are not inside a spec's settings."""
+    out: list[str] = []
+    for part in text.replace(" ", ",").split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if "=" in part and ":" not in part and out:
+            out[-1] += "," + part  # a further setting of the previous spec
+        else:
+            out.append(part)
+    return tuple(out)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -67,9 +77,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from shared.eval.bench import BenchSettings, run_bench
     from shared.eval.report import markdown_table
 
-    s = BenchSettings(planners=_strs(args.planner), maps=args.maps, agents=_ints(args.agents),
-                      fov_deg=_floats(args.fov), range_m=_floats(args.range), seeds=args.seeds,
-                      workers=args.workers, out=args.out, limit=args.limit,
+    s = BenchSettings(planners=_planner_list(args.planner), maps=args.maps, agents=_ints(args.agents),
+                      fov_deg=_floats(args.fov), range_m=_floats(args.range), suite=args.suite, seeds=args.seeds,
+                      workers=args.workers, ray_address=args.ray, out=args.out, limit=args.limit,
                       sticky_frontier_passes=args.sticky_passes)
     summary = run_bench(s, progress=not args.quiet)
     print(markdown_table(summary["rows"]))
@@ -136,7 +146,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_sim)
 
     b = sub.add_parser("bench", help="lockstep benchmark")
-    b.add_argument("--planner", default="nearest", help="planner name(s), comma-separated")
+    b.add_argument("--planner", default="nearest",
+                   help="planner spec(s), comma-separated; a spec may carry settings: explorer:restarts=8")
+    b.add_argument("--suite", default=None, help="named settings instead of --agents/--fov/--range: paper "
+                   "(Tables 1-3: 2/4/8 agents; FoV 90/180; range 12/15) or table1")
+    b.add_argument("--ray", default=None, metavar="ADDRESS", help="run the episodes on an existing Ray cluster")
     b.add_argument("--maps", default="generated:10", help="DIR | FILE | generated:N")
     b.add_argument("--agents", default="4", help="team sizes, e.g. 2,4,8")
     b.add_argument("--fov", default="120", help="field(s) of view [deg], comma-separated")

@@ -1,7 +1,10 @@
-"""The lockstep benchmark: episodes over maps x team sizes x seeds in parallel processes, and their report.
+"""The lockstep benchmark: episodes over maps x settings x seeds in parallel processes (or on a Ray cluster), and
+their report.
 
 Every episode is fully seeded: its seed is derived from the map name and the seed number, so the same map and
-seed give the same episode whatever else the run contains.
+seed give the same start state for every planner, and a rerun reproduces the episode exactly. Each episode also
+records the lower bound of its start state (`bounds.py`), so every report can show planner / bound and
+planner / oracle ratios per map.
 """
 
 from __future__ import annotations
@@ -12,16 +15,33 @@ import re
 import sys
 import time
 import zlib
+from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
+from shared.errors import SwarmError
+from shared.eval.bounds import lower_bounds
 from shared.eval.episode import run_episode
-from shared.eval.report import coverage_curves, markdown_table, summarise
+from shared.eval.report import write_report
 from shared.planning.registry import make_planner
 from shared.world.config import WorldConfig
 from shared.world.maps import MapSource, resolve_maps
+from shared.world.world import ExplorationWorld
+
+Setting = tuple[int, float, float]
+"""(agents, FoV [deg], range [m])."""
+
+SUITES: dict[str, tuple[Setting, ...]] = {
+    "paper": (
+        (2, 120.0, 10.0), (4, 120.0, 10.0), (8, 120.0, 10.0),  # Table 1: team size
+        (4, 90.0, 10.0), (4, 180.0, 10.0),  # Table 2: field of view
+        (4, 120.0, 12.0), (4, 120.0, 15.0),  # Table 3: sensor range
+    ),
+    "table1": ((2, 120.0, 10.0), (4, 120.0, 10.0), (8, 120.0, 10.0)),
+}
+"""Named sets of settings; `paper` is the MARVEL paper's Tables 1-3."""
 
 
 @dataclass(frozen=True)
@@ -29,25 +49,37 @@ class BenchSettings:
     """One benchmark run."""
 
     planners: tuple[str, ...] = ("nearest",)
-    """Planner names."""
+    """Planner specs (`name` or `name:key=value,...`)."""
     maps: str = "generated:10"
     """Map specification: a folder of reference PNGs, a file, or generated:N."""
     agents: tuple[int, ...] = (4,)
-    """Team sizes."""
+    """Team sizes (crossed with fov_deg and range_m unless a suite is given)."""
     fov_deg: tuple[float, ...] = (120.0,)
     """Sensor fields of view [deg]."""
     range_m: tuple[float, ...] = (10.0,)
     """Sensor ranges [m]."""
+    suite: str | None = None
+    """A named suite of settings (see SUITES) instead of agents x fov x range."""
     seeds: int = 1
     """Episodes per map and setting (seed numbers 0..seeds-1)."""
     workers: int = 1
-    """Worker processes."""
+    """Local worker processes."""
+    ray_address: str | None = None
+    """Run the jobs on an existing Ray cluster at this address instead of local workers."""
     out: str = "runs/bench"
     """Output folder."""
     limit: int | None = None
     """Use only the first `limit` maps."""
     sticky_frontier_passes: int = WorldConfig().sticky_frontier_passes
     """World setting, see WorldConfig."""
+
+    def combos(self) -> tuple[Setting, ...]:
+        """The (agents, FoV, range) settings of this run."""
+        if self.suite is not None:
+            if self.suite not in SUITES:
+                raise SwarmError(f"unknown suite {self.suite!r}; known: {', '.join(sorted(SUITES))}")
+            return SUITES[self.suite]
+        return tuple((n, f, r) for n in self.agents for f in self.fov_deg for r in self.range_m)
 
 
 @dataclass(frozen=True)
@@ -75,12 +107,15 @@ class Job:
 
 
 def run_job(job: Job) -> dict[str, Any]:
-    """Run one job (in a worker process) and return its metrics as a dict."""
+    """Run one job (in a worker process) and return its metrics and the start state's lower bound as a dict."""
     cfg = WorldConfig(fov_deg=job.fov_deg, range_m=job.range_m, sticky_frontier_passes=job.sticky)
-    metrics, _ = run_episode(job.source.load(), make_planner(job.planner), job.n_agents, cfg, job.episode_seed)
+    grid = job.source.load()
+    bounds = lower_bounds(ExplorationWorld(grid, job.n_agents, cfg, job.episode_seed))
+    metrics, _ = run_episode(grid, make_planner(job.planner), job.n_agents, cfg, job.episode_seed)
     d = metrics.to_dict()
-    d["seed_index"] = job.seed_index
-    d["key"] = job.key
+    d.update(planner=job.planner, seed_index=job.seed_index, key=job.key, lower_bound_m=bounds.bound_m,
+             lower_bound_parts={"area": bounds.area_m, "distance": bounds.distance_m,
+                                "pigeonhole": bounds.pigeonhole_m})
     return d
 
 
@@ -88,10 +123,9 @@ def make_jobs(s: BenchSettings) -> list[Job]:
     """All jobs of a benchmark run, in a stable order."""
     sources = resolve_maps(s.maps, s.limit)
     for p in s.planners:
-        make_planner(p)  # fail fast on unknown names
+        make_planner(p)  # fail fast on unknown names or settings
     return [Job(p, src, n, fov, rng, k, s.sticky_frontier_passes)
-            for p in s.planners for n in s.agents for fov in s.fov_deg for rng in s.range_m
-            for src in sources for k in range(s.seeds)]
+            for p in s.planners for (n, fov, rng) in s.combos() for src in sources for k in range(s.seeds)]
 
 
 class Progress:
@@ -114,10 +148,39 @@ class Progress:
         self.stream.flush()
 
 
-def run_bench(s: BenchSettings, progress: bool = True) -> dict[str, Any]:
+def _local(jobs: list[Job], workers: int) -> Iterable[dict[str, Any]]:
+    if workers <= 1:
+        for j in jobs:
+            yield run_job(j)
+        return
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(run_job, j) for j in jobs]
+        for f in as_completed(futures):
+            yield f.result()
+
+
+def _on_ray(jobs: list[Job], address: str) -> Iterable[dict[str, Any]]:
+    try:
+        import ray
+    except ImportError as exc:
+        raise SwarmError("--ray needs the ray package: pip install 'marvel-swarm[ray]'") from exc
+    ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+    remote = ray.remote(num_cpus=1)(run_job)
+    pending = [remote.remote(j) for j in jobs]
+    try:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
+    finally:
+        ray.shutdown()
+
+
+def run_bench(s: BenchSettings, progress: bool = True,
+              on_episode: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Run a benchmark and write its outputs.
 
-    Writes `episodes/<key>.json` per episode, `summary.json`, `report.md` and `coverage.png` into `s.out`.
+    Writes `episodes/<key>.json` per episode (as soon as it finishes), then `summary.json`, `report.md` and the
+    plots into `s.out`.
 
     Returns:
         The summary dict (also in summary.json).
@@ -128,32 +191,17 @@ def run_bench(s: BenchSettings, progress: bool = True) -> dict[str, Any]:
     bar = Progress(len(jobs)) if progress else None
     results: list[dict[str, Any]] = []
     t0 = time.monotonic()
-
-    def _keep(d: dict[str, Any]) -> None:
+    source = _on_ray(jobs, s.ray_address) if s.ray_address else _local(jobs, s.workers)
+    for d in source:
         (out / "episodes" / f"{d['key']}.json").write_text(json.dumps(d))
         results.append(d)
+        if on_episode:
+            on_episode(d)
         if bar:
             bar.advance(f"{d['key']}: {d['trajectory_length_m']:.0f} m")
-
-    if s.workers <= 1:
-        for j in jobs:
-            _keep(run_job(j))
-    else:
-        with ProcessPoolExecutor(max_workers=s.workers) as pool:
-            futures = [pool.submit(run_job, j) for j in jobs]
-            for f in as_completed(futures):
-                _keep(f.result())
     order = {j.key: i for i, j in enumerate(jobs)}
     results.sort(key=lambda d: order[d["key"]])
-    rows = summarise(results)
-    summary = {
-        "settings": {**asdict(s), "planners": list(s.planners), "agents": list(s.agents)},
-        "wall_time_s": time.monotonic() - t0,
-        "cpu_count": os.cpu_count(),
-        "rows": rows,
-    }
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    table = markdown_table(rows)
-    (out / "report.md").write_text(f"# Benchmark: {', '.join(s.planners)} on {s.maps}\n\n{table}\n")
-    coverage_curves(results, out / "coverage.png")
+    settings = {**asdict(s), "planners": list(s.planners), "agents": list(s.agents),
+                "combos": [list(c) for c in s.combos()]}
+    summary = write_report(results, out, settings, wall_time_s=time.monotonic() - t0, cpu_count=os.cpu_count())
     return summary

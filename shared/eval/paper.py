@@ -40,3 +40,44 @@ REFERENCE_WORLD_NEAREST_3801_3820 = {"length": (448.4, 64.1), "success": 95}
 
 PLANNER_TO_PAPER = {"nearest": "Nearest", "mmpf": "MMPF", "nbvp": "NBVP", "learnt-greedy": "Learnt-Greedy",
                     "marvel": "MARVEL"}
+
+TABLE2: dict[float, dict[str, dict[str, tuple[float, float] | float]]] = {
+    90.0: {
+        "Nearest": {"length": (414.64, 82.28), "dist90": (347.46, 84.07), "overlap": (0.594, 0.125), "success": 97},
+        "MMPF": {"length": (472.92, 87.65), "dist90": (388.45, 80.47), "overlap": (0.059, 0.130), "success": 90},
+        "NBVP": {"length": (455.28, 82.03), "dist90": (362.53, 85.70), "overlap": (0.203, 0.199), "success": 98},
+        "Learnt-Greedy": {"length": (511.77, 103.13), "dist90": (366.97, 102.75), "overlap": (0.180, 0.181),
+                          "success": 94},
+        "MARVEL": {"length": (378.99, 57.61), "dist90": (313.67, 54.57), "overlap": (0.147, 0.155), "success": 100},
+    },
+    180.0: {
+        "Nearest": {"length": (422.80, 108.04), "dist90": (348.05, 95.57), "overlap": (0.807, 0.124), "success": 99},
+        "MMPF": {"length": (389.08, 89.53), "dist90": (320.36, 70.86), "overlap": (0.098, 0.175), "success": 96},
+        "NBVP": {"length": (380.55, 84.31), "dist90": (320.88, 83.17), "overlap": (0.321, 0.228), "success": 99},
+        "Learnt-Greedy": {"length": (424.74, 105.14), "dist90": (315.65, 83.23), "overlap": (0.216, 0.189),
+                          "success": 97},
+        "MARVEL": {"length": (328.36, 61.31), "dist90": (273.18, 59.95), "overlap": (0.207, 0.183), "success": 100},
+    },
+}
+"""Table 2: field of view, 4 agents, range 10 m."""
+
+TABLE3: dict[float, dict[str, dict[str, tuple[float, float] | float]]] = {
+    12.0: {"MARVEL": {"length": (299.57, 60.33), "dist90": (247.93, 58.7), "overlap": (0.223, 0.188)}},
+    15.0: {"MARVEL": {"length": (258.35, 54.96), "dist90": (212.85, 49.5), "overlap": (0.208, 0.190)}},
+}
+"""Table 3: sensor range, MARVEL only, 4 agents, FoV 120 deg (trained at 10 m)."""
+
+
+def paper_value(n_agents: int, fov_deg: float, range_m: float, planner: str, key: str
+                ) -> tuple[float, float] | float | None:
+    """The paper's value of a metric for one of our planners and a setting, or None if the paper has none."""
+    name = PLANNER_TO_PAPER.get(planner.split(":")[0])
+    if name is None:
+        return None
+    if fov_deg == 120.0 and range_m == 10.0 and n_agents in TABLE1:
+        return TABLE1[n_agents].get(name, {}).get(key)
+    if n_agents == 4 and range_m == 10.0 and fov_deg in TABLE2:
+        return TABLE2[fov_deg].get(name, {}).get(key)
+    if n_agents == 4 and fov_deg == 120.0 and range_m in TABLE3:
+        return TABLE3[range_m].get(name, {}).get(key)
+    return None

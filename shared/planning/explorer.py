@@ -74,11 +74,17 @@ class ExplorerPlanner:
         self.settings = settings or ExplorerSettings()
         self._plan: _TeamPlan | None = None
         self._prev_goal: dict[int, int] = {}
+        self._looked: dict[int, np.ndarray] = {}
+        """Per agent: frontier cells its last move was meant to look at (it arrived at its viewpoint)."""
+        self._ghosts: set[tuple[int, int]] = set()
+        """Frontier cells looked at from their viewpoint without resolving: no longer planned for."""
 
     def reset(self, n_agents: int, cfg: WorldConfig, seed: int) -> None:
         """Forget plans and goals of a previous episode."""
         self._plan = None
         self._prev_goal = {}
+        self._looked = {}
+        self._ghosts = set()
 
     # ------------------------------------------------------------------ team plan
     def _team_plan(self, view: AgentView) -> _TeamPlan:
@@ -88,7 +94,12 @@ class ExplorerPlanner:
         g, s = view.graph, self.settings
         dist_agents, _ = g.distances(view.team_nodes)
         reachable = np.isfinite(dist_agents).any(axis=0)
+        self._update_ghosts(view)
         rows, cover = coverage_matrix(g, view.cfg.fov_deg, allowed=reachable)
+        if self._ghosts and cover.shape[0]:
+            reps = g.frontier_reps
+            ghost = np.array([(int(x), int(y)) in self._ghosts for x, y in reps], dtype=bool)
+            cover[:, ghost] = False
         views = greedy_cover(rows, cover, min_gain=s.min_gain, max_views=s.max_views)
         goals: list[Viewpoint | None] = [None] * view.n_agents
         idle: set[int] = set()
@@ -120,6 +131,15 @@ class ExplorerPlanner:
         if views:
             self._plan.goal_dist = {int(vnodes[i]): dist_views[i] for i in range(len(vnodes))}
         return self._plan
+
+    def _update_ghosts(self, view: AgentView) -> None:
+        """Frontier cells that are still frontiers after an agent looked at them from their viewpoint."""
+        if not self._looked:
+            return
+        current = {(int(x), int(y)) for x, y in view.graph.frontier_reps}
+        for reps in self._looked.values():
+            self._ghosts.update(c for c in ((int(x), int(y)) for x, y in reps) if c in current)
+        self._looked = {}
 
     @staticmethod
     def _revisit_cost(view: AgentView) -> float:
@@ -154,6 +174,11 @@ class ExplorerPlanner:
         assert best is not None
         _, nxt, heading, seen = best
         team.claimed[view.agent_id] = seen
+        if goal is not None and nxt == goal.node and abs(wrap_deg(heading - goal.heading_deg)) <= 15.0:
+            reps = g.frontier_reps[goal.covered]
+            self._looked[view.agent_id] = reps.copy()
+        else:
+            self._looked.pop(view.agent_id, None)
         return Decision(int(nxt), heading, int(goal_node))
 
     def _next_options(self, view: AgentView, team: _TeamPlan, goal: Viewpoint) -> list[int]:
