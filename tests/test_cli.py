@@ -66,3 +66,52 @@ def test_that_maps_generate_and_check_report_bad_files(tmp_path: Path) -> None:
 def test_that_errors_are_reported_without_a_traceback(tmp_path: Path) -> None:
     r = marvel("bench", "--planner", "nope", "--maps", "generated:1", "--out", str(tmp_path))
     assert r.returncode == 2 and "unknown planner" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_that_the_paper_suite_writes_all_three_tables_and_plots(tmp_path: Path) -> None:
+    r = marvel("bench", "--planner", "nearest,oracle", "--maps", "generated:1", "--suite", "paper",
+               "--workers", "2", "--quiet", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    report = (tmp_path / "report.md").read_text()
+    for title in ("Table 1: team size", "Table 2: field of view", "Table 3: sensor range"):
+        assert title in report
+    assert "637.84 ± 103.85" in report  # the paper's 2-agent Nearest next to ours
+    for plot in ("coverage.png", "box.png", "oracle_ratio.png", "decision_time.png"):
+        assert (tmp_path / plot).is_file()
+    rows = json.loads((tmp_path / "summary.json").read_text())["rows"]
+    assert len(rows) == 14  # 2 planners x 7 settings
+    oracle_rows = [r for r in rows if r["planner"] == "oracle"]
+    assert all(r["ratio_to_oracle"]["mean"] == 1.0 for r in oracle_rows)
+    assert all(r["lower_bound_m"]["mean"] > 0 for r in rows)
+
+
+def test_that_bench_runs_the_same_episodes_on_a_ray_cluster(tmp_path: Path) -> None:
+    import secrets
+    import shutil
+    import socket
+
+    import pytest
+
+    pytest.importorskip("ray")
+    ray_cli = shutil.which("ray") or str(Path(sys.executable).with_name("ray"))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, RAY_AUTH_TOKEN=secrets.token_hex(16))
+    start = subprocess.run([ray_cli, "start", "--head", f"--port={port}", "--num-cpus=2",
+                            "--include-dashboard=false", "--disable-usage-stats"],
+                           env=env, capture_output=True, text=True, timeout=120)
+    assert start.returncode == 0, start.stderr
+    try:
+        args = ["bench", "--planner", "nearest", "--maps", "generated:2", "--agents", "2", "--quiet"]
+        proc = subprocess.run([sys.executable, "-m", "shared.cli", *args, "--ray", f"127.0.0.1:{port}",
+                               "--out", str(tmp_path / "ray")], env=env, capture_output=True, text=True, timeout=240)
+        assert proc.returncode == 0, proc.stderr
+        local = marvel(*args, "--workers", "1", "--out", str(tmp_path / "local"))
+        assert local.returncode == 0, local.stderr
+        for f in (tmp_path / "local" / "episodes").glob("*.json"):
+            a = json.loads(f.read_text())
+            b = json.loads((tmp_path / "ray" / "episodes" / f.name).read_text())
+            assert a["max_length_history"] == b["max_length_history"]
+    finally:
+        subprocess.run([ray_cli, "stop", "--force"], env=env, capture_output=True, timeout=120)

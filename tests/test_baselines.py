@@ -1,0 +1,99 @@
+"""Issue-3 planners: each completes a small generated map; the oracle is the practical limit; bounds hold."""
+
+from __future__ import annotations
+
+import zlib
+
+import numpy as np
+import pytest
+
+from shared.eval.bounds import lower_bounds
+from shared.eval.episode import run_episode
+from shared.planning.allocation import minmax_tours, objective
+from shared.planning.registry import make_planner
+from shared.planning.viewpoints import greedy_cover
+from shared.world.mapgen import generate_map
+from shared.world.world import ExplorationWorld
+
+PLANNERS = ("nearest", "mmpf", "nbvp", "explorer", "oracle")
+MAPS = (2, 5, 9)
+
+
+def _seed(m: int) -> int:
+    return zlib.crc32(f"gen-{m}:0".encode()) & 0x7FFFFFFF
+
+
+@pytest.fixture(scope="module")
+def lengths() -> dict[tuple[str, int], float]:
+    """Longest path of every planner on every small-set map (4 agents, same seeds)."""
+    out = {}
+    for m in MAPS:
+        grid = generate_map(m)
+        for p in PLANNERS:
+            met, _ = run_episode(grid, make_planner(p), 4, seed=_seed(m))
+            assert met.success, f"{p} failed on gen-{m}: {met.explored_rate:.3f} after {met.steps} steps"
+            out[(p, m)] = met.trajectory_length_m
+    return out
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_that_each_planner_completes_the_small_maps(lengths: dict[tuple[str, int], float], planner: str) -> None:
+    assert all(lengths[(planner, m)] > 0 for m in MAPS)
+
+
+def test_that_the_oracle_is_no_longer_than_any_planner_on_the_same_seeds(lengths: dict[tuple[str, int], float]
+                                                                        ) -> None:
+    for m in MAPS:
+        for p in PLANNERS:
+            assert lengths[("oracle", m)] <= lengths[(p, m)] + 1e-9, (m, p)
+
+
+def test_that_the_lower_bound_is_below_the_oracle_on_every_map(lengths: dict[tuple[str, int], float]) -> None:
+    for m in MAPS:
+        b = lower_bounds(ExplorationWorld(generate_map(m), 4, seed=_seed(m)))
+        assert 0 < b.bound_m <= lengths[("oracle", m)]
+        assert b.bound_m == max(b.area_m, b.distance_m, b.pigeonhole_m)
+
+
+def test_that_minmax_tours_split_a_line_between_two_agents() -> None:
+    # Fixture: agents at x = 0 and x = 100, viewpoints at x = 10, 20, 90 on a line
+    pos = np.array([10.0, 20.0, 90.0])
+    start = np.abs(np.array([[0.0], [100.0]]) - pos[None, :])
+    between = np.abs(pos[:, None] - pos[None, :])
+    # Test
+    tours = minmax_tours(start, between)
+    # Assert: agent 0 takes 10 then 20 (20 m), agent 1 takes 90 (10 m)
+    assert tours == [[0, 1], [2]]
+    assert objective(start, between, np.zeros(2), tours, tie_weight=0.0) == pytest.approx(20.0)
+    # agent 0 has flown 50 m already: handing 20 to agent 1 would cost it 70 m more (max 80), so the split
+    # stays and the objective is 50 + 20 = 70
+    base = np.array([50.0, 0.0])
+    tours = minmax_tours(start, between, base=base)
+    assert tours == [[0, 1], [2]] and objective(start, between, base, tours, 0.0) == pytest.approx(70.0)
+    # at 75 m flown, agent 0 keeps only x = 10 (75 + 10 = 85) and agent 1 takes 90 then 20 (10 + 70 = 80);
+    # the alternatives are 75 + 20 = 95 (split as before) and 10 + 70 + 10 = 90 (agent 1 alone)
+    base = np.array([75.0, 0.0])
+    tours = minmax_tours(start, between, base=base, restarts=4)
+    assert tours == [[0], [2, 1]] and objective(start, between, base, tours, 0.0) == pytest.approx(85.0)
+
+
+def test_that_greedy_cover_takes_the_biggest_view_first_and_stops_below_the_minimum_gain() -> None:
+    rows = np.array([[0, 0], [0, 1], [1, 0]])
+    cover = np.array([[1, 1, 0, 0, 0], [1, 1, 1, 1, 0], [0, 0, 0, 1, 1]], dtype=bool)
+    views = greedy_cover(rows, cover, min_gain=2)
+    assert [(v.node, v.bin) for v in views] == [(0, 1)]  # then row 2 adds only point 4
+    assert views[0].covered.tolist() == [0, 1, 2, 3]
+    assert len(greedy_cover(rows, cover, min_gain=1)) == 2
+
+
+def test_that_planner_specs_set_settings_and_reject_unknown_ones() -> None:
+    from shared.errors import UnknownPlanner
+
+    p = make_planner("explorer:restarts=2,idle_short_steps=false")
+    assert p.settings.restarts == 2 and p.settings.idle_short_steps is False
+    with pytest.raises(UnknownPlanner, match="unknown setting"):
+        make_planner("explorer:nope=1")
+    with pytest.raises(UnknownPlanner, match="bad value"):
+        make_planner("nbvp:n_samples=many")
+    with pytest.raises(UnknownPlanner, match="takes no settings"):
+        make_planner("nearest:x=1")
