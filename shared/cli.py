@@ -2,6 +2,7 @@
 
     marvel sim      a simulated team exploration of one map (the embedded default job), summary + picture
     marvel bench    the lockstep benchmark over many maps, team sizes and seeds
+    marvel report   rebuild a benchmark report from its episode files (e.g. after merging runs)
     marvel perf     speed and memory figures of the exploration core
     marvel maps     generate reference-format maps, or check map files
     marvel planners list the registered planners
@@ -87,6 +88,28 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    """Rebuild summary.json, report.md and the plots of a benchmark folder from its episodes/*.json."""
+    from pathlib import Path
+
+    from shared.errors import SwarmError
+    from shared.eval.report import markdown_table, write_report
+
+    out = Path(args.dir)
+    files = sorted((out / "episodes").glob("*.json"))
+    if not files:
+        raise SwarmError(f"{out}/episodes holds no episode files")
+    episodes = [json.loads(f.read_text()) for f in files]
+    old = out / "summary.json"
+    settings = json.loads(old.read_text()).get("settings", {}) if old.is_file() else {}
+    settings["planners"] = sorted({e["planner"] for e in episodes})
+    settings.setdefault("maps", str(out))
+    summary = write_report(episodes, out, settings, episodes_from=str(out / "episodes"), cpu_count=os.cpu_count())
+    print(markdown_table(summary["rows"]))
+    print(f"rebuilt {out}/summary.json, report.md and plots from {len(episodes)} episodes")
+    return 0
+
+
 def cmd_perf(args: argparse.Namespace) -> int:
     """Print the speed and memory figures as JSON."""
     from shared.eval.perf import run_perf
@@ -163,6 +186,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default="runs/bench")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=cmd_bench)
+
+    r = sub.add_parser("report", help="rebuild a benchmark report from its episode files")
+    r.add_argument("dir", help="benchmark output folder (with episodes/)")
+    r.set_defaults(func=cmd_report)
 
     f = sub.add_parser("perf", help="speed and memory figures")
     f.add_argument("--maps", default="generated:10")

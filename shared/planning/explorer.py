@@ -5,9 +5,10 @@ Every step (receding horizon) the team plan is rebuilt from the shared belief:
    the frontier points inside its exact wedge with line of sight (`viewpoints.py`).
 2. Costs: graph distances from every agent and every viewpoint; looking again from the node an agent stands on,
    or from another heading at the same node, costs a round trip over the shortest edge (no turning in place).
-3. Allocation: min-max open tours over the viewpoints (`allocation.py`), including the path each agent has
-   already flown, since the metric is the longest path; an agent's previous goal gets a hysteresis bonus so that
-   plans do not flip between near-equal options.
+3. Allocation: min-max open tours over the viewpoints (`allocation.py`, insertion + relocate + 2-opt with
+   random restarts), including the path each agent has already flown, since the metric is the longest path. Costs
+   respect the yaw limit: reaching a pose costs at least |turn| / (35 deg/m). Hysteresis: the previous plan,
+   re-optimised from the new positions, is kept unless a fresh plan is better by more than 5 %.
 4. Step: one edge along the shortest path to the first viewpoint of the agent's tour; the final heading is the
    reachable heading (yaw limit) whose six sensing sub-poses could reveal the most unknown cells that teammates
    are not already going to see this step (`gain.py`); ties prefer the viewpoint's heading on arrival.
@@ -20,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.planning.allocation import minmax_tours
+from shared.planning.allocation import minmax_tours, objective
 from shared.planning.gain import MoveGain
 from shared.planning.nearest import _nearest_to_frontier, bearing_deg, first_step
 from shared.planning.protocol import AgentView, Decision
@@ -35,8 +36,9 @@ class ExplorerSettings:
 
     min_gain: int = 2
     """A viewpoint must newly cover at least this many frontier points."""
-    hysteresis_m: float = 0.0
-    """Bonus [m] on the cost of keeping an agent's previous goal node."""
+    hysteresis: float = 0.05
+    """The previous plan (re-optimised from the new positions) is kept unless a fresh plan's objective is lower
+    by more than this fraction."""
     tie_weight: float = 0.05
     """Weight of the total tour length beside the longest one."""
     max_views: int = 96
@@ -78,6 +80,8 @@ class ExplorerPlanner:
         """Per agent: frontier cells its last move was meant to look at (it arrived at its viewpoint)."""
         self._ghosts: set[tuple[int, int]] = set()
         """Frontier cells looked at from their viewpoint without resolving: no longer planned for."""
+        self._prev_tours: list[list[tuple[int, int]]] | None = None
+        """Last plan's tours as (node, heading bin) keys, for the plan hysteresis."""
 
     def reset(self, n_agents: int, cfg: WorldConfig, seed: int) -> None:
         """Forget plans and goals of a previous episode."""
@@ -85,6 +89,7 @@ class ExplorerPlanner:
         self._prev_goal = {}
         self._looked = {}
         self._ghosts = set()
+        self._prev_tours = None
 
     # ------------------------------------------------------------------ team plan
     def _team_plan(self, view: AgentView) -> _TeamPlan:
@@ -107,13 +112,15 @@ class ExplorerPlanner:
             vnodes = np.array([v.node for v in views], dtype=np.int64)
             dist_views, _ = g.distances(vnodes)
             revisit = self._revisit_cost(view)
+            vhead = np.array([v.heading_deg for v in views])
+            per_m = view.cfg.yaw_per_m_deg
             start = dist_agents[:, vnodes].copy()
+            # a pose is only reached once the turn fits the yaw limit: cost >= |turn| / (35 deg/m)
+            turn = np.abs(wrap_deg(vhead[None, :] - view.team_headings_deg[:, None])) / per_m
+            start = np.maximum(start, turn)
             for a, node in enumerate(view.team_nodes):
                 start[a, vnodes == node] = revisit
-                prev = self._prev_goal.get(a)
-                if prev is not None:
-                    start[a, vnodes == prev] = np.maximum(start[a, vnodes == prev] - s.hysteresis_m, 0.0)
-            between = dist_views[:, vnodes].copy()
+            between = np.maximum(dist_views[:, vnodes], np.abs(wrap_deg(vhead[None, :] - vhead[:, None])) / per_m)
             same = vnodes[:, None] == vnodes[None, :]
             between[same] = revisit
             np.fill_diagonal(between, 0.0)
@@ -121,6 +128,14 @@ class ExplorerPlanner:
             between[~np.isfinite(between)] = 1e6
             base = view.team_lengths_m if s.balance_flown else np.zeros(view.n_agents)
             tours = minmax_tours(start, between, base, s.tie_weight, restarts=s.restarts, seed=view.step)
+            keyed = {(v.node, v.bin): i for i, v in enumerate(views)}
+            if self._prev_tours is not None and s.hysteresis > 0:
+                initial = [[keyed[k] for k in t if k in keyed] for t in self._prev_tours]
+                kept = minmax_tours(start, between, base, s.tie_weight, initial=initial)
+                fresh_value = objective(start, between, base, tours, s.tie_weight)
+                if fresh_value >= (1.0 - s.hysteresis) * objective(start, between, base, kept, s.tie_weight):
+                    tours = kept
+            self._prev_tours = [[(views[i].node, views[i].bin) for i in t] for t in tours]
             for a, t in enumerate(tours):
                 if t:
                     goals[a] = views[t[0]]
