@@ -83,6 +83,9 @@ def test_that_the_paper_suite_writes_all_three_tables_and_plots(tmp_path: Path) 
     oracle_rows = [r for r in rows if r["planner"] == "oracle"]
     assert all(r["ratio_to_oracle"]["mean"] == 1.0 for r in oracle_rows)
     assert all(r["lower_bound_m"]["mean"] > 0 for r in rows)
+    (tmp_path / "report.md").unlink()
+    rebuilt = marvel("report", str(tmp_path))
+    assert rebuilt.returncode == 0 and "Table 3: sensor range" in (tmp_path / "report.md").read_text()
 
 
 def test_that_bench_runs_the_same_episodes_on_a_ray_cluster(tmp_path: Path) -> None:
