@@ -14,7 +14,14 @@ from shared.world.world import ExplorationWorld
 
 
 def test_that_every_registered_planner_implements_the_protocol() -> None:
+    from shared.errors import SwarmError
+    from shared.policy.planner import WEIGHTS_DIR
+
     for name in planner_names():
+        if name in ("marvel", "learnt-greedy") and not (WEIGHTS_DIR / name / "policy.pt").is_file():
+            with pytest.raises(SwarmError, match="no policy weights"):
+                make_planner(name)
+            continue
         p = make_planner(name)
         assert isinstance(p, Planner) and p.name == name
 

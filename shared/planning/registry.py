@@ -19,13 +19,33 @@ from shared.planning.nearest import NearestPlanner
 from shared.planning.oracle import OraclePlanner, OracleSettings
 from shared.planning.protocol import Planner
 
+def _learned(name: str) -> Callable[..., Planner]:
+    """Factory of a policy-backed planner; torch is imported only when one is made."""
+
+    def make(settings: Any = None) -> Planner:
+        from shared.policy.planner import LearnedPlanner
+
+        return LearnedPlanner(name, settings)
+
+    return make
+
+
+def _learned_settings() -> type:
+    from shared.policy.planner import LearnedSettings
+
+    return LearnedSettings
+
+
 _FACTORIES: dict[str, tuple[Callable[..., Planner], type | None]] = {
     "nearest": (NearestPlanner, None),
     "explorer": (ExplorerPlanner, ExplorerSettings),
     "mmpf": (MMPFPlanner, MMPFSettings),
     "nbvp": (NBVPPlanner, NBVPSettings),
     "oracle": (OraclePlanner, OracleSettings),
+    "marvel": (_learned("marvel"), None),
+    "learnt-greedy": (_learned("learnt-greedy"), None),
 }
+_LAZY_SETTINGS = {"marvel": _learned_settings, "learnt-greedy": _learned_settings}
 
 
 def planner_names() -> list[str]:
@@ -61,6 +81,8 @@ def make_planner(spec: str) -> Planner:
     if name not in _FACTORIES:
         raise UnknownPlanner(f"unknown planner {name!r}; known: {', '.join(planner_names())}")
     factory, settings_cls = _FACTORIES[name]
+    if settings_cls is None and name in _LAZY_SETTINGS:
+        settings_cls = _LAZY_SETTINGS[name]()
     if not text:
         return factory()
     return factory(_parse_settings(name, settings_cls, text))

@@ -1,0 +1,59 @@
+"""Saving and loading policy weights: one small file holding the network configuration and its parameters."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from shared.errors import SwarmError
+from shared.policy.gat import PolicyNet
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Size of the networks (the reference: 128 wide, 6 encoder layers, 4 heads)."""
+
+    dim: int = 128
+    """Embedding width."""
+    layers: int = 6
+    """Graph-encoder layers."""
+    heads: int = 4
+    """Attention heads."""
+    use_headings: bool = True
+    """False for Learnt-Greedy: no heading features, the policy picks a neighbour and the heading is greedy."""
+
+    def policy(self) -> PolicyNet:
+        """A fresh policy network of this size."""
+        return PolicyNet(node_dim=6, dim=self.dim, layers=self.layers, heads=self.heads,
+                         use_headings=self.use_headings)
+
+
+def save_policy(path: str | Path, net: PolicyNet, cfg: NetConfig, meta: dict[str, Any] | None = None) -> Path:
+    """Write the policy (configuration + float32 parameters) to `path`."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"format": "marvel-policy-v1", "net": asdict(cfg), "state_dict": net.state_dict(),
+                "meta": meta or {}}, p)
+    return p
+
+
+def load_policy(path: str | Path) -> tuple[PolicyNet, NetConfig, dict[str, Any]]:
+    """Read a policy written by `save_policy`, in eval mode.
+
+    Raises:
+        SwarmError: the file is missing or is not a marvel policy.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise SwarmError(f"{p}: no policy weights (train them with `marvel train`)")
+    blob = torch.load(p, map_location="cpu", weights_only=True)
+    if not isinstance(blob, dict) or blob.get("format") != "marvel-policy-v1":
+        raise SwarmError(f"{p}: not a marvel policy file")
+    cfg = NetConfig(**blob["net"])
+    net = cfg.policy()
+    net.load_state_dict(blob["state_dict"])
+    net.eval()
+    return net, cfg, dict(blob.get("meta", {}))

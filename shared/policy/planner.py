@@ -1,0 +1,69 @@
+"""Planners backed by a trained policy: `marvel` (heading-aware) and `learnt-greedy` (neighbour only, heading
+greedy). Both run the policy greedily (argmax) on the unpadded observation, on one CPU thread.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shared.planning.protocol import AgentView, Decision
+from shared.policy.checkpoint import load_policy
+from shared.policy.gat import obs_to_tensors
+from shared.world.config import WorldConfig
+from shared.world.observation import policy_observation
+
+WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "policy_weights"
+
+
+def greedy_mask(action_mask: torch.Tensor, n_candidates: int) -> torch.Tensor:
+    """Keep only the first heading candidate (the best heading) of every slot: the Learnt-Greedy action space."""
+    m = action_mask.clone().reshape(*action_mask.shape[:-1], -1, n_candidates)
+    m[..., 1:] = False
+    return m.reshape(action_mask.shape)
+
+
+@dataclass(frozen=True)
+class LearnedSettings:
+    """Where the weights are and how to act."""
+
+    weights: str = ""
+    """Policy file; empty: `policy_weights/<planner name>/policy.pt` of the project."""
+    sample: bool = False
+    """Sample from the policy instead of taking its most likely action."""
+
+
+class LearnedPlanner:
+    """Greedy execution of a trained graph-attention policy."""
+
+    needs_ground_truth = False
+
+    def __init__(self, name: str, settings: LearnedSettings | None = None) -> None:
+        self.name = name
+        self.settings = settings or LearnedSettings()
+        path = Path(self.settings.weights) if self.settings.weights else WEIGHTS_DIR / name / "policy.pt"
+        self.net, self.net_cfg, self.meta = load_policy(path)
+        self._rng = torch.Generator().manual_seed(0)
+
+    def reset(self, n_agents: int, cfg: WorldConfig, seed: int) -> None:
+        """Seed the sampler (used only with `sample=True`)."""
+        self._rng = torch.Generator().manual_seed(int(seed))
+
+    def plan(self, view: AgentView) -> Decision:
+        """One forward pass on the agent's observation; argmax over the valid actions."""
+        obs, acts = policy_observation(view.graph, view.agent_id, view.team_nodes, view.dist_m, view.pred, pad=False)
+        batch = obs_to_tensors(obs)
+        if not self.net_cfg.use_headings:
+            batch["action_mask"] = greedy_mask(batch["action_mask"], acts.n_candidates)
+        with torch.inference_mode():
+            logp = self.net(batch)[0]
+        if self.settings.sample:
+            a = int(torch.multinomial(torch.exp(logp), 1, generator=self._rng))
+        else:
+            a = int(torch.argmax(logp))
+        if not acts.mask[a]:  # cannot happen with a valid mask; keep the contract anyway
+            a = int(np.flatnonzero(acts.mask)[0])
+        return acts.decode(a)
