@@ -2,6 +2,7 @@
 
     marvel sim      a simulated team exploration of one map (the embedded default job), summary + picture
     marvel bench    the lockstep benchmark over many maps, team sizes and seeds
+    marvel train    train the MARVEL policy (imitation, then SAC), resumable
     marvel report   rebuild a benchmark report from its episode files (e.g. after merging runs)
     marvel perf     speed and memory figures of the exploration core
     marvel maps     generate reference-format maps, or check map files
@@ -110,6 +111,18 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train (or resume) a policy from a TOML config."""
+    from services.trainer.config import load_config
+    from services.trainer.train import main as train_main
+
+    res = train_main(load_config(args.config), progress=not args.quiet)
+    last = res["curve"][-1] if res["curve"] else {}
+    print(f"trained {res['episodes']} episodes in {res['train_time_s']:.0f} s; last validation: "
+          f"{last.get('val_length_m', float('nan')):.1f} m, success {last.get('val_success', float('nan')):.2f}")
+    return 0
+
+
 def cmd_perf(args: argparse.Namespace) -> int:
     """Print the speed and memory figures as JSON."""
     from shared.eval.perf import run_perf
@@ -186,6 +199,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default="runs/bench")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=cmd_bench)
+
+    t = sub.add_parser("train", help="train the MARVEL policy: imitation of explorer, then SAC (resumable)")
+    t.add_argument("--config", default=None, help="TOML file (fields: services/trainer/config.py)")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=cmd_train)
 
     r = sub.add_parser("report", help="rebuild a benchmark report from its episode files")
     r.add_argument("dir", help="benchmark output folder (with episodes/)")

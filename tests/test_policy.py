@@ -37,8 +37,8 @@ def test_that_no_probability_falls_on_invalid_actions_and_q_has_one_value_per_ac
     torch.manual_seed(0)
     w, recs = _states()
     batch = collate([r[0] for r in recs], [r[1] for r in recs], w.cfg)
-    logp = SMALL.policy()(batch)
-    p = torch.exp(logp)
+    with torch.no_grad():
+        p = torch.exp(SMALL.policy()(batch))
     assert torch.allclose(p.sum(dim=1), torch.ones(len(recs)), atol=1e-5)
     assert float(p[~batch["action_mask"]].max()) < 1e-20
     obs, _ = w.observe(0)

@@ -4,13 +4,7 @@ Each agent's action is a flat index into its pruned action space (neighbour slot
 `shared.world.actions`); its observation is the padded policy view plus `action_mask`, and, with
 `privileged=True`, the critic's ground-truth view under the key "privileged".
 
-Reward (marvel-reference.md §9, bugs fixed and recorded here):
-* utility term: observable frontiers of the target node inside the final wedge / (78 / (360 / FoV)), counted on the
-  graph before this step's update for every agent alike (the reference's value depends on agent order, §12.9);
-* trajectory term: cos(final heading - move direction), 0 for an agent that did not move (the reference takes
-  atan2(0, 0) = 0 as the move direction);
-* team term, shared: frontier voxels emptied this step / 39 - 0.5 (counted by voxel, not by representative
-  point, §12.8), plus 10 on the step that reaches the exploration threshold (not one step later, §12.7).
+Reward: `shared.sim.rewards.step_rewards` (marvel-reference.md §9, bugs fixed and recorded there).
 Termination: success (explored > 99 %) or no frontier left; truncation: the step limit.
 An invalid action (masked, or out of range) is replaced by the agent's lowest valid action and counted in
 `invalid_actions` and in the agent's info; it never raises.
@@ -25,6 +19,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from shared.sim.rewards import step_rewards
 from shared.world.actions import ActionSet
 from shared.world.cells import FREE, OCCUPIED
 from shared.world.config import WorldConfig
@@ -143,17 +138,11 @@ class ExplorationEnv(ParallelEnv):
             invalid.append(not ok)
             decisions.append(acts.decode(int(a)))
         info = w.step(decisions)
-        c = self.cfg
-        r_util = info.facing_frontiers / (c.utility_norm / (360.0 / c.fov_deg))
-        moved = info.moved_m > 0
-        r_traj = np.where(moved, np.cos(np.deg2rad(info.headings_deg - np.nan_to_num(info.move_bearing_deg))), 0.0)
-        r_team = info.removed_frontier_voxels / c.team_reward_norm - 0.5
-        if info.done and w.metrics.success:
-            r_team += 10.0
+        r = step_rewards(info, self.cfg, w.metrics.success)
         terminated = info.done and w.metrics.end_reason != "max_steps"
         truncated = info.done and not terminated
         names = list(self.possible_agents)
-        rewards = {n: float(r_util[i] + r_traj[i] + r_team) for i, n in enumerate(names)}
+        rewards = {n: float(r[i]) for i, n in enumerate(names)}
         infos = {n: {"explored_rate": info.explored_rate, "invalid_action": invalid[i],
                      "redirected": bool(info.redirected[i])} for i, n in enumerate(names)}
         obs = self._observe()

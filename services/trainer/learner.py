@@ -1,0 +1,156 @@
+"""Gradient steps of the two training phases: behaviour cloning from labelled decisions, and discrete SAC with the
+privileged attentive critic (marvel-reference.md §10; the update order of the reference: policy, target, critics,
+temperature)."""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from services.trainer.config import SACConfig
+from services.trainer.rollout import Decision_
+from shared.policy.checkpoint import NetConfig
+from shared.policy.gat import PolicyNet, QNet
+from shared.policy.planner import greedy_mask
+from shared.policy.records import collate
+from shared.world.config import WorldConfig
+
+
+def policy_batch(items: list[Decision_], world: WorldConfig, net: NetConfig) -> dict[str, torch.Tensor]:
+    """Collated policy inputs of decisions (Learnt-Greedy keeps only each slot's first heading)."""
+    batch = collate([d.obs for d in items], [d.actions for d in items], world)
+    if not net.use_headings:
+        c = items[0].actions.bins.shape[1]
+        batch["action_mask"] = greedy_mask(batch["action_mask"], c)
+    return batch
+
+
+def bc_step(policy: PolicyNet, opt: torch.optim.Optimizer, items: list[Decision_], world: WorldConfig,
+            net: NetConfig) -> float:
+    """One behaviour-cloning step: negative log-likelihood of the teacher's actions."""
+    batch = policy_batch(items, world, net)
+    k = batch["current_edge"].shape[1]
+    c = items[0].actions.bins.shape[1]
+    labels = torch.tensor([d.label for d in items])
+    labels = torch.clamp(labels, max=k * c - 1)
+    loss = F.nll_loss(policy(batch), labels)
+    opt.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0)
+    opt.step()
+    return float(loss.detach())
+
+
+@dataclass
+class Transition:
+    """One SAC transition of one agent."""
+
+    now: Decision_
+    nxt: Decision_ | None
+    """The same agent's next decision; None at the end of the episode."""
+
+
+def _critic_inputs(items: list[Decision_], world: WorldConfig, net: NetConfig, n_agents: int
+                   ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(privileged batch, policy batch, agent indices, agent next indices, own position)."""
+    pol = policy_batch(items, world, net)
+    k = pol["current_edge"].shape[1]
+    priv = collate([d.priv for d in items], [d.actions for d in items], world, k_size=k)  # type: ignore[misc]
+    team = torch.tensor(np.stack([d.team_nodes for d in items]), dtype=torch.long)
+    nxt = torch.tensor(np.stack([d.next_nodes for d in items]), dtype=torch.long)
+    own = torch.tensor([d.agent for d in items], dtype=torch.long)
+    return priv, pol, team, nxt, own
+
+
+class SACLearner:
+    """Policy, twin critics with hard-copied targets, and the temperature."""
+
+    def __init__(self, policy: PolicyNet, net: NetConfig, cfg: SACConfig, world: WorldConfig, n_agents: int) -> None:
+        self.policy, self.net, self.cfg, self.world, self.n_agents = policy, net, cfg, world, n_agents
+        self.q1 = QNet(7, net.dim, net.layers, net.heads, use_headings=net.use_headings)
+        self.q2 = QNet(7, net.dim, net.layers, net.heads, use_headings=net.use_headings)
+        self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
+        self.log_alpha = torch.tensor(cfg.log_alpha_init, requires_grad=True)
+        self.opt_pi = torch.optim.Adam(policy.parameters(), lr=cfg.lr_policy)
+        self.opt_q1 = torch.optim.Adam(self.q1.parameters(), lr=cfg.lr_q)
+        self.opt_q2 = torch.optim.Adam(self.q2.parameters(), lr=cfg.lr_q)
+        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr_alpha)
+        self.iterations = 0
+
+    def state_dict(self) -> dict:
+        """Everything needed to resume."""
+        return {k: getattr(self, k).state_dict() for k in ("q1", "q2", "q1_t", "q2_t", "opt_pi", "opt_q1", "opt_q2",
+                                                            "opt_alpha")} | {"log_alpha": self.log_alpha.detach(),
+                                                                               "iterations": self.iterations}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore from `state_dict()`."""
+        for k in ("q1", "q2", "q1_t", "q2_t", "opt_pi", "opt_q1", "opt_q2", "opt_alpha"):
+            getattr(self, k).load_state_dict(state[k])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        self.iterations = int(state["iterations"])
+
+    def update(self, batch: list[Transition]) -> dict[str, float]:
+        """One SAC iteration on a batch of transitions."""
+        cfg = self.cfg
+        now = [t.now for t in batch]
+        priv, pol, team, nxt_nodes, own = _critic_inputs(now, self.world, self.net, self.n_agents)
+        mask = pol["action_mask"]
+        alpha = float(self.log_alpha.exp())
+        with torch.no_grad():
+            q_now = torch.min(self.q1(priv, pol["neighbor_best_headings"], mask, team, nxt_nodes, own),
+                              self.q2(priv, pol["neighbor_best_headings"], mask, team, nxt_nodes, own))
+        logp = self.policy(pol)
+        probs = logp.exp()
+        safe_logp = torch.where(mask, logp, torch.zeros_like(logp))
+        loss_pi = (probs * (alpha * safe_logp - q_now)).sum(dim=1).mean()
+        self.opt_pi.zero_grad()
+        loss_pi.backward()
+        torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip_policy)
+        self.opt_pi.step()
+        # targets with the updated policy
+        rewards = torch.tensor([t.now.reward for t in batch], dtype=torch.float32)
+        dones = torch.tensor([float(t.nxt is None or t.now.done) for t in batch])
+        v_next = torch.zeros(len(batch))
+        live = [i for i, t in enumerate(batch) if t.nxt is not None and not t.now.done]
+        if live:
+            nxt = [batch[i].nxt for i in live]
+            p2, pol2, team2, nn2, own2 = _critic_inputs(nxt, self.world, self.net, self.n_agents)  # type: ignore[arg-type]
+            with torch.no_grad():
+                lp2 = self.policy(pol2)
+                q2t = torch.min(self.q1_t(p2, pol2["neighbor_best_headings"], pol2["action_mask"], team2, nn2, own2),
+                                self.q2_t(p2, pol2["neighbor_best_headings"], pol2["action_mask"], team2, nn2, own2))
+                m2 = pol2["action_mask"]
+                v = (lp2.exp() * (q2t - alpha * torch.where(m2, lp2, torch.zeros_like(lp2)))).sum(dim=1)
+                v_next[live] = v
+        y = rewards + cfg.gamma * (1.0 - dones) * v_next
+        actions = torch.tensor([t.now.action for t in batch], dtype=torch.long)[:, None]
+        losses = {}
+        for name, q, opt in (("q1", self.q1, self.opt_q1), ("q2", self.q2, self.opt_q2)):
+            qa = q(priv, pol["neighbor_best_headings"], mask, team, nxt_nodes, own).gather(1, actions).squeeze(1)
+            loss_q = F.mse_loss(qa, y)
+            opt.zero_grad()
+            loss_q.backward()
+            torch.nn.utils.clip_grad_norm_(q.parameters(), cfg.grad_clip_q)
+            opt.step()
+            losses[name] = float(loss_q)
+        neg_entropy = (probs.detach() * safe_logp.detach()).sum(dim=1)
+        n_valid = mask.sum(dim=1).clamp(min=1).float()
+        target = cfg.target_entropy_scale * torch.log(n_valid)
+        loss_alpha = -(self.log_alpha * (neg_entropy + target)).mean()
+        self.opt_alpha.zero_grad()
+        loss_alpha.backward()
+        self.opt_alpha.step()
+        self.iterations += 1
+        if self.iterations % cfg.target_every == 0:
+            self.q1_t.load_state_dict(self.q1.state_dict())
+            self.q2_t.load_state_dict(self.q2.state_dict())
+        return {"losses/policy": float(loss_pi), "losses/q1": losses["q1"], "losses/q2": losses["q2"],
+                "losses/alpha": float(loss_alpha), "charts/alpha": math.exp(float(self.log_alpha)),
+                "charts/entropy": float(-neg_entropy.mean())}

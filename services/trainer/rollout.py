@@ -1,0 +1,176 @@
+"""One training episode in a worker process: the student policy acts (or the teacher, with probability beta), the
+teacher labels every decision, and every decision becomes a compact record (`shared.policy.records`).
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from shared.planning.protocol import Decision
+from shared.planning.registry import make_planner
+from shared.policy.checkpoint import NetConfig
+from shared.policy.planner import greedy_mask
+from shared.policy.records import ActionRecord, GraphRecord, action_record, collate, policy_record, privileged_record
+from shared.sim.rewards import step_rewards
+from shared.world.actions import ActionSet
+from shared.world.config import WorldConfig
+from shared.world.headings import BIN_CENTRES_DEG, wrap_deg
+from shared.world.maps import MapSource
+from shared.world.world import ExplorationWorld
+
+
+@dataclass(frozen=True)
+class RolloutJob:
+    """Everything a worker needs for one episode."""
+
+    episode: int
+    source: MapSource
+    seed: int
+    world: WorldConfig
+    n_agents: int
+    net: NetConfig
+    weights: bytes | None
+    """Serialized policy state_dict (None: the teacher acts alone)."""
+    beta: float = 1.0
+    """Probability that the teacher's action is executed."""
+    sample: bool = False
+    """Student actions are sampled (SAC) rather than greedy."""
+    teacher: str = "explorer"
+    """Teacher planner spec; empty for no labels."""
+    privileged: bool = False
+    """Also record the privileged views (SAC)."""
+
+
+@dataclass
+class Decision_:
+    """One agent's decision at one step."""
+
+    agent: int
+    step: int
+    obs: GraphRecord
+    actions: ActionRecord
+    label: int
+    """Teacher's action in the pruned action space (-1 without teacher)."""
+    action: int
+    """Executed action in the pruned action space."""
+    reward: float = 0.0
+    done: bool = False
+    priv: GraphRecord | None = None
+    team_nodes: np.ndarray | None = None
+    next_nodes: np.ndarray | None = None
+
+
+@dataclass
+class EpisodeResult:
+    """Records and metrics of one episode."""
+
+    episode: int
+    decisions: list[Decision_] = field(default_factory=list)
+    trajectory_length_m: float = 0.0
+    success: bool = False
+    explored_rate: float = 0.0
+    steps: int = 0
+    wall_time_s: float = 0.0
+
+
+def teacher_label(acts: ActionSet, d: Decision, use_headings: bool) -> int:
+    """The teacher's decision as a flat action: its target's slot and the candidate nearest its heading."""
+    slots = np.flatnonzero(acts.current_edge[: acts.n_real] == d.target_node)
+    if slots.size == 0:
+        return -1
+    slot = int(slots[0])
+    if not use_headings:
+        return slot * acts.n_candidates
+    diff = np.abs(wrap_deg(BIN_CENTRES_DEG[acts.bins[slot]] - d.heading_deg))
+    return slot * acts.n_candidates + int(np.argmin(diff))
+
+
+def _load(net_cfg: NetConfig, weights: bytes | None) -> torch.nn.Module | None:
+    if weights is None:
+        return None
+    net = net_cfg.policy()
+    net.load_state_dict(torch.load(io.BytesIO(weights), map_location="cpu", weights_only=True))
+    net.eval()
+    return net
+
+
+def play(job: RolloutJob) -> EpisodeResult:
+    """Play one episode and return its labelled records (runs in a worker with one torch thread)."""
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(np.random.SeedSequence([job.seed, job.episode]))
+    gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
+    grid = job.source.load()
+    world = ExplorationWorld(grid, job.n_agents, job.world, seed=int(rng.integers(2**31)))
+    teacher = make_planner(job.teacher) if job.teacher else None
+    if teacher is not None:
+        teacher.reset(job.n_agents, job.world, job.episode)
+    student = _load(job.net, job.weights)
+    out = EpisodeResult(episode=job.episode)
+    pending: list[Decision_] = []
+    while not world.done:
+        recs, sets, privs = [], [], []
+        for i in range(job.n_agents):
+            obs, acts = world.observe(i, pad=False)
+            recs.append(policy_record(world.graph, obs["node_inputs"], int(obs["current_index"][0])))
+            sets.append(acts)
+            if job.privileged:
+                priv = world.observe_privileged(i, world.observe(i, pad=True)[0])
+                g = world.graph
+                privs.append(privileged_record(priv, np.minimum(g.distribution[: g.n_nodes], 255).astype(np.uint8),
+                                               g.heading_visited[: g.n_nodes]))
+            else:
+                privs.append(None)
+        arecs = [action_record(a) for a in sets]
+        student_actions = [-1] * job.n_agents
+        if student is not None:
+            batch = collate(recs, arecs, job.world)
+            if not job.net.use_headings:
+                batch["action_mask"] = greedy_mask(batch["action_mask"], sets[0].n_candidates)
+            with torch.inference_mode():
+                logp = student(batch)
+            if job.sample:
+                student_actions = torch.multinomial(torch.exp(logp), 1, generator=gen).squeeze(1).tolist()
+            else:
+                student_actions = torch.argmax(logp, dim=1).tolist()
+        labels = [-1] * job.n_agents
+        teacher_dec: list[Decision | None] = [None] * job.n_agents
+        if teacher is not None:
+            claims: dict[int, Decision] = {}
+            for i in range(job.n_agents):
+                claims[i] = teacher.plan(world.view(i, claims))
+                teacher_dec[i] = claims[i]
+                labels[i] = teacher_label(sets[i], claims[i], job.net.use_headings)
+        decisions, executed = [], []
+        for i in range(job.n_agents):
+            use_teacher = teacher_dec[i] is not None and (student is None or rng.random() < job.beta)
+            if use_teacher:
+                d = teacher_dec[i]
+                assert d is not None
+                decisions.append(d)
+                executed.append(labels[i])
+            else:
+                a = int(student_actions[i])
+                if not sets[i].mask[a]:
+                    a = sets[i].first_valid()
+                decisions.append(sets[i].decode(a))
+                executed.append(a)
+        team = world.nodes.copy()
+        info = world.step(decisions)
+        rewards = step_rewards(info, job.world, world.metrics.success)
+        for i in range(job.n_agents):
+            d = Decision_(agent=i, step=world.step_count - 1, obs=recs[i], actions=arecs[i], label=labels[i],
+                          action=executed[i], reward=float(rewards[i]), done=bool(info.done),
+                          priv=privs[i], team_nodes=team, next_nodes=info.targets.copy())
+            pending.append(d)
+    out.decisions = pending
+    m = world.metrics
+    out.trajectory_length_m, out.success, out.explored_rate, out.steps = (m.trajectory_length_m, m.success,
+                                                                         m.explored_rate, m.steps)
+    out.wall_time_s = time.perf_counter() - t0
+    return out

@@ -1,0 +1,249 @@
+"""`marvel train --config FILE`: imitation of the explorer (DAgger), then discrete SAC, from one command.
+
+The loop is deterministic and resumable: episodes are dispatched in rounds of `workers` jobs that all use the
+weights of the round's start and are consumed in episode order; every random draw comes from generators whose
+state is checkpointed with the networks, the optimisers and the data, atomically (write, then rename). After any
+interruption (kill -9 included) the same command continues from the last checkpoint and reproduces the same
+curve from there. Logs: TensorBoard under `<out>/tb`, the learning curve in `<out>/curve.json`.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import pickle
+import random
+import sys
+import time
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from services.trainer.config import TrainConfig
+from services.trainer.learner import SACLearner, Transition, bc_step
+from services.trainer.rollout import Decision_, EpisodeResult, RolloutJob, play
+from shared.eval.bench import Progress
+from shared.policy.checkpoint import save_policy
+from shared.policy.planner import WEIGHTS_DIR
+from shared.world.config import WorldConfig
+from shared.world.maps import MapSource, resolve_maps
+
+
+def _maps(spec: str, fallback: str, limit: int | None = None) -> list[MapSource]:
+    path = Path(spec)
+    use = spec if spec.startswith("generated:") or path.exists() else fallback
+    return resolve_maps(use, limit)
+
+
+class Trainer:
+    """State of one training run (everything in here is checkpointed)."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.cfg = cfg
+        self.out = Path(cfg.run.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        torch.manual_seed(cfg.run.seed)
+        self.policy = cfg.net.policy()
+        self.opt_bc = torch.optim.Adam(self.policy.parameters(), lr=cfg.imitation.lr)
+        self.world = WorldConfig(fov_deg=cfg.env.fov_deg, range_m=cfg.env.range_m, max_steps=cfg.env.max_steps,
+                                 initial_heading="random")
+        self.sac = SACLearner(self.policy, cfg.net, cfg.sac, self.world, cfg.env.n_agents)
+        self.train_maps = _maps(cfg.env.maps, cfg.env.fallback_maps)
+        self.val_maps = _maps(cfg.validation.maps, cfg.validation.fallback_maps, cfg.validation.n_maps)
+        self.episode = 0
+        """Episodes finished over both phases."""
+        self.dataset: deque[Decision_] = deque(maxlen=cfg.imitation.dataset_size)
+        self.replay: deque[Transition] = deque(maxlen=cfg.sac.replay_size)
+        self.curve: list[dict[str, Any]] = []
+        self.train_time_s = 0.0
+        self.rng = random.Random(cfg.run.seed)
+
+    # ------------------------------------------------------------------ checkpoints
+    @property
+    def ckpt_path(self) -> Path:
+        """The run's checkpoint file."""
+        return self.out / "checkpoint.pt"
+
+    def save(self) -> None:
+        """Write the checkpoint atomically."""
+        state = {"episode": self.episode, "policy": self.policy.state_dict(), "opt_bc": self.opt_bc.state_dict(),
+                 "sac": self.sac.state_dict(), "curve": self.curve, "train_time_s": self.train_time_s,
+                 "rng": self.rng.getstate(), "torch_rng": torch.get_rng_state(), "config": asdict(self.cfg),
+                 "dataset": pickle.dumps(list(self.dataset)), "replay": pickle.dumps(list(self.replay))}
+        tmp = self.ckpt_path.with_suffix(".tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, self.ckpt_path)
+        (self.out / "curve.json").write_text(json.dumps(self.curve, indent=1))
+
+    def load(self) -> bool:
+        """Resume from the checkpoint if there is one."""
+        if not self.ckpt_path.is_file():
+            return False
+        state = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
+        self.episode = int(state["episode"])
+        self.policy.load_state_dict(state["policy"])
+        self.opt_bc.load_state_dict(state["opt_bc"])
+        self.sac.load_state_dict(state["sac"])
+        self.curve = list(state["curve"])
+        self.train_time_s = float(state["train_time_s"])
+        self.rng.setstate(state["rng"])
+        torch.set_rng_state(state["torch_rng"])
+        self.dataset.extend(pickle.loads(state["dataset"]))
+        self.replay.extend(pickle.loads(state["replay"]))
+        return True
+
+    # ------------------------------------------------------------------ rollouts
+    def _weights(self) -> bytes:
+        buf = io.BytesIO()
+        torch.save(self.policy.state_dict(), buf)
+        return buf.getvalue()
+
+    def _job(self, episode: int, beta: float, sample: bool, privileged: bool, teacher: str) -> RolloutJob:
+        src = self.train_maps[episode % len(self.train_maps)]
+        return RolloutJob(episode=episode, source=src, seed=self.cfg.run.seed, world=self.world,
+                          n_agents=self.cfg.env.n_agents, net=self.cfg.net, weights=self._weights(), beta=beta,
+                          sample=sample, teacher=teacher, privileged=privileged)
+
+    def _rounds(self, pool: ProcessPoolExecutor | None, jobs: list[RolloutJob]) -> list[EpisodeResult]:
+        if pool is None:
+            return [play(j) for j in jobs]
+        return list(pool.map(play, jobs))
+
+    def validate(self) -> dict[str, Any]:
+        """Greedy policy on the validation maps (fixed seeds, protocol start headings)."""
+        cfg = WorldConfig(fov_deg=self.cfg.env.fov_deg, range_m=self.cfg.env.range_m)
+        lengths, success = [], []
+        for k, src in enumerate(self.val_maps):
+            job = RolloutJob(episode=10_000_000 + k, source=src, seed=12345, world=cfg, n_agents=self.cfg.env.n_agents,
+                             net=self.cfg.net, weights=self._weights(), beta=0.0, teacher="")
+            r = play(job)
+            lengths.append(r.trajectory_length_m)
+            success.append(r.success)
+        return {"val_length_m": float(np.mean(lengths)), "val_success": float(np.mean(success)),
+                "val_lengths_m": lengths}
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, progress: bool = True) -> dict[str, Any]:
+        """Train to the end of both phases (resuming if a checkpoint exists)."""
+        from torch.utils.tensorboard import SummaryWriter
+
+        cfg = self.cfg
+        torch.set_num_threads(cfg.run.torch_threads)
+        resumed = self.load()
+        writer = SummaryWriter(str(self.out / "tb"))
+        total = cfg.imitation.episodes + cfg.sac.episodes
+        bar = Progress(total) if progress else None
+        if bar:
+            bar.done = self.episode
+        if not resumed and not self.curve:
+            self._log_validation(writer, phase="start")
+        workers = max(1, cfg.workers)
+        pool = ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
+        try:
+            while self.episode < total:
+                t0 = time.perf_counter()
+                in_bc = self.episode < cfg.imitation.episodes
+                n = min(workers, (cfg.imitation.episodes if in_bc else total) - self.episode)
+                jobs = []
+                for e in range(self.episode, self.episode + n):
+                    if in_bc:
+                        frac = e / max(1, cfg.imitation.episodes - 1)
+                        beta = cfg.imitation.beta_start + (cfg.imitation.beta_end - cfg.imitation.beta_start) * frac
+                        jobs.append(self._job(e, beta, False, False, cfg.imitation.teacher))
+                    else:
+                        jobs.append(self._job(e, 0.0, True, True, ""))
+                results = self._rounds(pool, jobs)
+                stats: dict[str, float] = {}
+                for r in results:
+                    self.episode += 1
+                    if in_bc:
+                        self.dataset.extend(d for d in r.decisions if d.label >= 0)
+                        stats = self._bc_updates()
+                    else:
+                        self._add_transitions(r)
+                        stats = self._sac_updates()
+                    writer.add_scalar("charts/episode_length_m", r.trajectory_length_m, self.episode)
+                    writer.add_scalar("charts/explored_rate", r.explored_rate, self.episode)
+                    writer.add_scalar("charts/success", float(r.success), self.episode)
+                    writer.add_scalar("charts/episode_return",
+                                      float(np.mean([d.reward for d in r.decisions])) if r.decisions else 0.0,
+                                      self.episode)
+                    for k, v in stats.items():
+                        writer.add_scalar(k, v, self.episode)
+                    if bar:
+                        bar.advance(f"{'bc' if in_bc else 'sac'} ep {self.episode}: {r.trajectory_length_m:.0f} m")
+                self.train_time_s += time.perf_counter() - t0
+                steps = sum(r.steps for r in results) * cfg.env.n_agents
+                writer.add_scalar("charts/SPS", steps / max(time.perf_counter() - t0, 1e-9), self.episode)
+                phase_end = self.episode in (cfg.imitation.episodes, total)
+                if self.episode % cfg.validation.every < n or phase_end:
+                    self._log_validation(writer, phase="bc" if in_bc else "sac")
+                if self.episode % cfg.run.checkpoint_every < n or phase_end:
+                    self.save()
+        finally:
+            if pool is not None:
+                pool.shutdown()
+            writer.close()
+        self.save()
+        if cfg.run.export:
+            self.export(WEIGHTS_DIR / cfg.run.name / "policy.pt")
+        return {"episodes": self.episode, "train_time_s": self.train_time_s, "curve": self.curve}
+
+    def _bc_updates(self) -> dict[str, float]:
+        c = self.cfg.imitation
+        if len(self.dataset) < c.batch_size:
+            return {}
+        losses = []
+        for _ in range(c.updates_per_episode):
+            idx = self.rng.sample(range(len(self.dataset)), c.batch_size)
+            losses.append(bc_step(self.policy, self.opt_bc, [self.dataset[i] for i in idx], self.world, self.cfg.net))
+        return {"losses/bc": float(np.mean(losses))}
+
+    def _add_transitions(self, r: EpisodeResult) -> None:
+        n = self.cfg.env.n_agents
+        ds = r.decisions
+        for j, d in enumerate(ds):
+            nxt = ds[j + n] if j + n < len(ds) and not d.done else None
+            self.replay.append(Transition(now=d, nxt=nxt))
+
+    def _sac_updates(self) -> dict[str, float]:
+        c = self.cfg.sac
+        if len(self.replay) < max(c.min_replay, c.batch_size):
+            return {}
+        out: dict[str, list[float]] = {}
+        for _ in range(c.updates_per_episode):
+            idx = self.rng.sample(range(len(self.replay)), c.batch_size)
+            for k, v in self.sac.update([self.replay[i] for i in idx]).items():
+                out.setdefault(k, []).append(v)
+        return {k: float(np.mean(v)) for k, v in out.items()}
+
+    def _log_validation(self, writer: Any, phase: str) -> None:
+        v = self.validate()
+        point = {"episode": self.episode, "train_time_s": self.train_time_s, "phase": phase, **v}
+        self.curve.append(point)
+        writer.add_scalar("charts/val_length_m", v["val_length_m"], self.episode)
+        writer.add_scalar("charts/val_success", v["val_success"], self.episode)
+        (self.out / "curve.json").write_text(json.dumps(self.curve, indent=1))
+
+    def export(self, path: Path) -> Path:
+        """Write the current policy as a shippable weights file."""
+        meta = {"name": self.cfg.run.name, "episodes": self.episode, "train_time_s": self.train_time_s,
+                "curve": self.curve[-1] if self.curve else None}
+        return save_policy(path, self.policy, self.cfg.net, meta)
+
+
+def main(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
+    """Train (or resume) a run and return its summary."""
+    return Trainer(cfg).run(progress=progress)
+
+
+if __name__ == "__main__":  # pragma: no cover - use `marvel train`
+    from services.trainer.config import load_config
+
+    main(load_config(sys.argv[1] if len(sys.argv) > 1 else None))

@@ -1,0 +1,61 @@
+"""The training pipeline: a smoke run of both phases, and resume after kill -9 with the same curve."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from services.trainer.config import load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _config(tmp: Path, name: str) -> Path:
+    text = (ROOT / "deploy" / "train" / "smoke.toml").read_text().replace('"runs/train/smoke"', f'"{tmp / name}"')
+    path = tmp / f"{name}.toml"
+    path.write_text(text)
+    return path
+
+
+def _train(cfg: Path) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "shared.cli", "train", "--config", str(cfg), "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def test_that_the_config_file_documents_a_complete_smoke_run(tmp_path: Path) -> None:
+    cfg = load_config(_config(tmp_path, "x"))
+    assert cfg.net.dim == 32 and cfg.imitation.episodes == 3 and cfg.sac.episodes == 2
+    assert cfg.net.heads == 4 and cfg.run.name == "marvel"
+
+
+def test_that_training_resumes_after_kill_9_with_the_same_curve(tmp_path: Path) -> None:
+    # Fixture: one uninterrupted run
+    full = _train(_config(tmp_path, "full"))
+    out, err = full.communicate(timeout=600)
+    assert full.returncode == 0, err
+    assert "trained 5 episodes" in out
+    curve_full = json.loads((tmp_path / "full" / "curve.json").read_text())
+    assert [p["phase"] for p in curve_full][0] == "start" and curve_full[-1]["phase"] == "sac"
+    assert (tmp_path / "full" / "tb").is_dir()
+    # Test: a second run killed hard once its first checkpoint exists, then started again
+    cfg = _config(tmp_path, "cut")
+    first = _train(cfg)
+    ckpt = tmp_path / "cut" / "checkpoint.pt"
+    deadline = time.monotonic() + 300
+    while not ckpt.exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert ckpt.exists()
+    os.killpg(first.pid, signal.SIGKILL)
+    first.communicate()
+    again = _train(cfg)
+    out, err = again.communicate(timeout=600)
+    assert again.returncode == 0, err
+    curve_cut = json.loads((tmp_path / "cut" / "curve.json").read_text())
+    # Assert: the same points at the same episodes
+    assert [p["episode"] for p in curve_cut] == [p["episode"] for p in curve_full]
+    assert [round(p["val_length_m"], 6) for p in curve_cut] == [round(p["val_length_m"], 6) for p in curve_full]
