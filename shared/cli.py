@@ -118,8 +118,11 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     res = train_main(load_config(args.config), progress=not args.quiet)
     last = res["curve"][-1] if res["curve"] else {}
+    c = res["counters"]
     print(f"trained {res['episodes']} episodes in {res['train_time_s']:.0f} s; last validation: "
-          f"{last.get('val_length_m', float('nan')):.1f} m, success {last.get('val_success', float('nan')):.2f}")
+          f"{last.get('val_length_m', float('nan')):.1f} m, success {last.get('val_success', float('nan')):.2f}; "
+          f"{c['env_steps'] / max(c['rollout_s'], 1e-9):.1f} decisions/s collecting, "
+          f"{c['updates'] / max(c['update_s'], 1e-9):.2f} updates/s learning")
     return 0
 
 

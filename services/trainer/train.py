@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from services.trainer.card import write_card
 from services.trainer.config import TrainConfig
 from services.trainer.learner import SACLearner, Transition, bc_step
 from services.trainer.rollout import Decision_, EpisodeResult, RolloutJob, play
@@ -62,6 +63,8 @@ class Trainer:
         self.replay: deque[Transition] = deque(maxlen=cfg.sac.replay_size)
         self.curve: list[dict[str, Any]] = []
         self.train_time_s = 0.0
+        self.counters = {"env_steps": 0, "updates": 0, "rollout_s": 0.0, "update_s": 0.0}
+        """Agent decisions played, gradient iterations, and the time spent in each."""
         self.rng = random.Random(cfg.run.seed)
 
     # ------------------------------------------------------------------ checkpoints
@@ -75,6 +78,7 @@ class Trainer:
         state = {"episode": self.episode, "policy": self.policy.state_dict(), "opt_bc": self.opt_bc.state_dict(),
                  "sac": self.sac.state_dict(), "curve": self.curve, "train_time_s": self.train_time_s,
                  "rng": self.rng.getstate(), "torch_rng": torch.get_rng_state(), "config": asdict(self.cfg),
+                 "counters": self.counters,
                  "dataset": pickle.dumps(list(self.dataset)), "replay": pickle.dumps(list(self.replay))}
         tmp = self.ckpt_path.with_suffix(".tmp")
         torch.save(state, tmp)
@@ -93,6 +97,7 @@ class Trainer:
         self.curve = list(state["curve"])
         self.train_time_s = float(state["train_time_s"])
         self.rng.setstate(state["rng"])
+        self.counters = dict(state.get("counters", self.counters))
         torch.set_rng_state(state["torch_rng"])
         self.dataset.extend(pickle.loads(state["dataset"]))
         self.replay.extend(pickle.loads(state["replay"]))
@@ -159,15 +164,20 @@ class Trainer:
                     else:
                         jobs.append(self._job(e, 0.0, True, True, ""))
                 results = self._rounds(pool, jobs)
+                t1 = time.perf_counter()
+                self.counters["rollout_s"] += t1 - t0
                 stats: dict[str, float] = {}
                 for r in results:
                     self.episode += 1
+                    self.counters["env_steps"] += r.steps * cfg.env.n_agents
+                    t2 = time.perf_counter()
                     if in_bc:
                         self.dataset.extend(d for d in r.decisions if d.label >= 0)
                         stats = self._bc_updates()
                     else:
                         self._add_transitions(r)
                         stats = self._sac_updates()
+                    self.counters["update_s"] += time.perf_counter() - t2
                     writer.add_scalar("charts/episode_length_m", r.trajectory_length_m, self.episode)
                     writer.add_scalar("charts/explored_rate", r.explored_rate, self.episode)
                     writer.add_scalar("charts/success", float(r.success), self.episode)
@@ -193,7 +203,13 @@ class Trainer:
         self.save()
         if cfg.run.export:
             self.export(WEIGHTS_DIR / cfg.run.name / "policy.pt")
-        return {"episodes": self.episode, "train_time_s": self.train_time_s, "curve": self.curve}
+            c = self.counters
+            extra = (f"\n## Throughput\n* {c['env_steps'] / max(c['rollout_s'], 1e-9):.1f} agent decisions/s while "
+                     f"collecting, {c['updates'] / max(c['update_s'], 1e-9):.2f} gradient iterations/s while learning "
+                     f"({c['env_steps']} decisions, {c['updates']} iterations).\n")
+            write_card(WEIGHTS_DIR / cfg.run.name, cfg, self.curve, self.train_time_s, self.episode, extra)
+        return {"episodes": self.episode, "train_time_s": self.train_time_s, "curve": self.curve,
+                "counters": dict(self.counters)}
 
     def _bc_updates(self) -> dict[str, float]:
         c = self.cfg.imitation
@@ -203,6 +219,7 @@ class Trainer:
         for _ in range(c.updates_per_episode):
             idx = self.rng.sample(range(len(self.dataset)), c.batch_size)
             losses.append(bc_step(self.policy, self.opt_bc, [self.dataset[i] for i in idx], self.world, self.cfg.net))
+            self.counters["updates"] += 1
         return {"losses/bc": float(np.mean(losses))}
 
     def _add_transitions(self, r: EpisodeResult) -> None:
@@ -221,11 +238,13 @@ class Trainer:
             idx = self.rng.sample(range(len(self.replay)), c.batch_size)
             for k, v in self.sac.update([self.replay[i] for i in idx]).items():
                 out.setdefault(k, []).append(v)
+            self.counters["updates"] += 1
         return {k: float(np.mean(v)) for k, v in out.items()}
 
     def _log_validation(self, writer: Any, phase: str) -> None:
         v = self.validate()
-        point = {"episode": self.episode, "train_time_s": self.train_time_s, "phase": phase, **v}
+        point = {"episode": self.episode, "train_time_s": self.train_time_s, "phase": phase, **v,
+                 **{k: self.counters[k] for k in ("env_steps", "updates")}}
         self.curve.append(point)
         writer.add_scalar("charts/val_length_m", v["val_length_m"], self.episode)
         writer.add_scalar("charts/val_success", v["val_success"], self.episode)

@@ -16,7 +16,8 @@ def run_episode(grid: GridMap, planner: Planner, n_agents: int, cfg: WorldConfig
     """Play one episode to its end.
 
     Agents decide in id order on the same pre-step state; each sees the decisions of the agents before it in
-    `claims`. Planner time per decision is recorded in `metrics.decision_ms`.
+    `claims`. A planner with a `plan_team(views)` method decides for the whole team in one call instead (its time
+    is shared equally among the agents). Planner time per decision is recorded in `metrics.decision_ms`.
 
     Args:
         grid: Ground-truth map.
@@ -35,8 +36,17 @@ def run_episode(grid: GridMap, planner: Planner, n_agents: int, cfg: WorldConfig
     world.metrics.planner = planner.name
     gt = grid if getattr(planner, "needs_ground_truth", False) else None
     decision_ms = world.metrics.decision_ms
+    team = getattr(planner, "plan_team", None)
     while not world.done:
         claims: dict[int, Decision] = {}
+        if team is not None:  # agents that decide together in one batched call (learned policies)
+            views = [world.view(i) for i in range(n_agents)]
+            t0 = time.perf_counter()
+            decisions = team(views)
+            per_agent = (time.perf_counter() - t0) * 1e3 / n_agents
+            decision_ms.extend([per_agent] * n_agents)
+            world.step(decisions)
+            continue
         for i in range(n_agents):
             view = world.view(i, claims)
             view.oracle_map = gt

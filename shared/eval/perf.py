@@ -128,6 +128,68 @@ def bench_memory(map_spec: str) -> dict[str, float]:
     return {"peak_rss_mb": float(rss), "steps": int(steps)}
 
 
+def bench_policy(grids: list[GridMap], weights: str | None = None, n_agents: int = 4) -> dict[str, Any]:
+    """Policy forward-pass time per decision (observation building excluded), one thread.
+
+    Uses the shipped `marvel` weights if present (else a fresh network of the shipped size): single-agent
+    decisions on the graphs met in `nearest` episodes, the batched 4-agent decision per agent, and the worst case
+    of a full 360-node graph.
+    """
+    import torch
+
+    from shared.policy.checkpoint import NetConfig, load_policy
+    from shared.policy.planner import WEIGHTS_DIR
+    from shared.policy.records import action_record, collate, policy_record
+
+    torch.set_num_threads(1)
+    path = Path(weights) if weights else WEIGHTS_DIR / "marvel" / "policy.pt"
+    net = load_policy(path)[0] if path.is_file() else NetConfig(dim=64, layers=4).policy().eval()
+    single, batched, nodes = [], [], []
+    planner = make_planner("nearest")
+    for k, grid in enumerate(grids[:4]):
+        world = ExplorationWorld(grid, n_agents, seed=k)
+        planner.reset(n_agents, world.cfg, k)
+        while not world.done:
+            recs, acts = [], []
+            for i in range(n_agents):
+                obs, a = world.observe(i, pad=False)
+                recs.append(policy_record(world.graph, obs["node_inputs"], int(obs["current_index"][0])))
+                acts.append(action_record(a))
+            with torch.inference_mode():
+                b1 = collate(recs[:1], acts[:1], world.cfg)
+                t0 = time.perf_counter()
+                net(b1)
+                single.append((time.perf_counter() - t0) * 1e3)
+                b4 = collate(recs, acts, world.cfg)
+                t0 = time.perf_counter()
+                net(b4)
+                batched.append((time.perf_counter() - t0) * 1e3 / n_agents)
+            nodes.append(world.graph.n_nodes)
+            claims: dict[int, Decision] = {}
+            for i in range(n_agents):
+                claims[i] = planner.plan(world.view(i, claims))
+            world.step([claims[i] for i in range(n_agents)])
+    n, kk = 360, 25
+    em = torch.ones(1, n, n, dtype=torch.bool)
+    em[0, torch.arange(n), torch.arange(n)] = False
+    idx = torch.randint(0, n, (n, 24))
+    em[0, torch.arange(n)[:, None], idx] = False
+    full = {"node_inputs": torch.randn(1, n, 6), "node_padding_mask": torch.zeros(1, n, dtype=torch.bool),
+            "edge_mask": em, "current_index": torch.zeros(1, 1, dtype=torch.long),
+            "current_edge": torch.randint(0, n, (1, kk)), "frontier_distribution": torch.rand(1, n, 36),
+            "heading_visited": torch.rand(1, n, 36), "neighbor_best_headings": torch.rand(1, kk, 3, 36),
+            "action_mask": torch.ones(1, kk * 3, dtype=torch.bool)}
+    worst = []
+    with torch.inference_mode():
+        for _ in range(50):
+            t0 = time.perf_counter()
+            net(full)
+            worst.append((time.perf_counter() - t0) * 1e3)
+    return {"weights": str(path) if path.is_file() else "untrained (shipped size)", "single": _stats(single),
+            "batched_per_agent": _stats(batched), "graph_nodes_mean": float(np.mean(nodes)),
+            "graph_nodes_max": int(np.max(nodes)), "full_360_nodes": _stats(worst)}
+
+
 def run_perf(maps: str = "generated:10", limit: int = 10, out: str | None = None) -> dict[str, Any]:
     """Run every figure and return (and optionally write) them as a dict."""
     sources = resolve_maps(maps, limit)
@@ -140,6 +202,7 @@ def run_perf(maps: str = "generated:10", limit: int = 10, out: str | None = None
         "decision": bench_decisions(grids),
         "episode_4_agents": bench_episodes(grids),
         "memory_4_agents": bench_memory(sources[0].path or f"generated:{sources[0].seed}-{sources[0].seed}"),
+        "policy_inference": bench_policy(grids),
     }
     if out:
         Path(out).parent.mkdir(parents=True, exist_ok=True)

@@ -81,7 +81,11 @@ class AgentView:
 
 @runtime_checkable
 class Planner(Protocol):
-    """A planner: `reset` once per episode, then `plan` for every decision of every agent."""
+    """A planner: `reset` once per episode, then `plan` for every decision of every agent.
+
+    A planner may also offer `plan_team(views) -> list[Decision]` to decide for agents that decide together in one
+    call (the learned policies batch their forward passes this way); the lockstep runner then uses it.
+    """
 
     name: str
     needs_ground_truth: bool

@@ -12,7 +12,7 @@ import torch
 
 from shared.planning.protocol import AgentView, Decision
 from shared.policy.checkpoint import load_policy
-from shared.policy.gat import obs_to_tensors
+from shared.policy.records import action_record, collate, policy_record
 from shared.world.config import WorldConfig
 from shared.world.observation import policy_observation
 
@@ -54,16 +54,27 @@ class LearnedPlanner:
 
     def plan(self, view: AgentView) -> Decision:
         """One forward pass on the agent's observation; argmax over the valid actions."""
-        obs, acts = policy_observation(view.graph, view.agent_id, view.team_nodes, view.dist_m, view.pred, pad=False)
-        batch = obs_to_tensors(obs)
+        return self.plan_team([view])[0]
+
+    def plan_team(self, views: list[AgentView]) -> list[Decision]:
+        """Decisions of agents that decide together, from one batched forward pass."""
+        graphs, sets = [], []
+        for v in views:
+            obs, acts = policy_observation(v.graph, v.agent_id, v.team_nodes, v.dist_m, v.pred, pad=False)
+            graphs.append(policy_record(v.graph, obs["node_inputs"], int(obs["current_index"][0])))
+            sets.append(acts)
+        batch = collate(graphs, [action_record(a) for a in sets], views[0].cfg)
         if not self.net_cfg.use_headings:
-            batch["action_mask"] = greedy_mask(batch["action_mask"], acts.n_candidates)
+            batch["action_mask"] = greedy_mask(batch["action_mask"], sets[0].n_candidates)
         with torch.inference_mode():
-            logp = self.net(batch)[0]
+            logp = self.net(batch)
         if self.settings.sample:
-            a = int(torch.multinomial(torch.exp(logp), 1, generator=self._rng))
+            chosen = torch.multinomial(torch.exp(logp), 1, generator=self._rng).squeeze(1).tolist()
         else:
-            a = int(torch.argmax(logp))
-        if not acts.mask[a]:  # cannot happen with a valid mask; keep the contract anyway
-            a = int(np.flatnonzero(acts.mask)[0])
-        return acts.decode(a)
+            chosen = torch.argmax(logp, dim=1).tolist()
+        out = []
+        for a, acts in zip(chosen, sets, strict=True):
+            if a >= len(acts.mask) or not acts.mask[a]:  # cannot happen with a valid mask; keep the contract
+                a = int(np.flatnonzero(acts.mask)[0])
+            out.append(acts.decode(int(a)))
+        return out
