@@ -1,0 +1,182 @@
+"""Versioned message models of the swarm (pydantic v2; no zenoh or torch here).
+
+Every message is frozen, forbids extra fields and carries a `kind` tag with its version (`agent_state_v1`), so
+one tagged union decodes any of them and a rename bumps the version. Frames and units:
+
+* map frame: metres, origin at the map's start cell, x along image columns (right), y along image rows (down),
+  z up; yaw in radians, 0 along +x, positive toward +y (the reference's angle convention in radians);
+* times: `t_mono_ns` is the sender's monotonic clock (for rates and staleness on the sender), `t_wall_ns` its wall
+  clock (for logs); ordering uses (sender, seq), never wall time across machines.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+AgentId = Annotated[str, Field(pattern=r"^[a-z0-9_-]{1,32}$")]
+"""Agent and service ids: one lower-case key-expression chunk."""
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+"""A float that must be finite (NaN and infinities are rejected at the decode boundary)."""
+
+
+class _Msg(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+
+
+class Header(_Msg):
+    """Who sent a message, its sequence number, and when."""
+
+    sender: AgentId
+    seq: Annotated[int, Field(ge=0)]
+    t_mono_ns: Annotated[int, Field(ge=0)]
+    t_wall_ns: Annotated[int, Field(ge=0)]
+
+
+Mode = Literal["idle", "takeoff", "flying", "hovering", "landing", "landed", "estop", "lost"]
+"""Flight mode of a drone as its bridge reports it."""
+
+
+class AgentState(_Msg):
+    """Pose of a drone [map frame], published by its bridge at 20 Hz."""
+
+    kind: Literal["agent_state_v1"] = "agent_state_v1"
+    hdr: Header
+    agent: AgentId
+    x_m: Finite
+    y_m: Finite
+    z_m: Finite
+    yaw_rad: Finite
+    vx_m_s: Finite = 0.0
+    vy_m_s: Finite = 0.0
+    mode: Mode = "flying"
+    goal_id: Annotated[int, Field(ge=-1)] = -1
+    """Approved goal being flown (-1: none)."""
+    at_goal: bool = False
+    """True once the drone holds the position and yaw of `goal_id`."""
+    battery_v: Finite | None = None
+
+
+class Intent(_Msg):
+    """A planner's next viewpoint for its drone (planner -> arbiter)."""
+
+    kind: Literal["intent_v1"] = "intent_v1"
+    hdr: Header
+    agent: AgentId
+    x_m: Finite
+    y_m: Finite
+    yaw_rad: Finite
+    goal_x_m: Finite | None = None
+    """Longer-term goal the move heads for, for teammates' coordination."""
+    goal_y_m: Finite | None = None
+    planner: str = ""
+
+
+class Goal(_Msg):
+    """An approved goal for a drone (arbiter -> bridge)."""
+
+    kind: Literal["goal_v1"] = "goal_v1"
+    hdr: Header
+    agent: AgentId
+    goal_id: Annotated[int, Field(ge=0)]
+    x_m: Finite
+    y_m: Finite
+    z_m: Finite
+    yaw_rad: Finite
+    intent_seq: Annotated[int, Field(ge=0)]
+    """Sequence number of the intent this goal answers."""
+
+
+class Observation(_Msg):
+    """Cells a virtual sensor scan wrote (sensor -> map server): flat cell indices (int32 little-endian) of the
+    map grid and their values (uint8: 255 free, 1 occupied)."""
+
+    kind: Literal["observation_v1"] = "observation_v1"
+    hdr: Header
+    agent: AgentId
+    cells: bytes
+    values: bytes
+
+
+class MapDelta(_Msg):
+    """Cells that changed from revision `base_rev` to `rev` (map server -> everyone)."""
+
+    kind: Literal["map_delta_v1"] = "map_delta_v1"
+    hdr: Header
+    rev: Annotated[int, Field(ge=1)]
+    base_rev: Annotated[int, Field(ge=0)]
+    cells: bytes
+    values: bytes
+
+
+class MapSnapshot(_Msg):
+    """The whole belief at revision `rev` (zlib-compressed uint8 grid, row-major)."""
+
+    kind: Literal["map_snapshot_v1"] = "map_snapshot_v1"
+    hdr: Header
+    rev: Annotated[int, Field(ge=0)]
+    height: Annotated[int, Field(ge=1, le=4096)]
+    width: Annotated[int, Field(ge=1, le=4096)]
+    data: bytes
+
+
+class MapInfo(_Msg):
+    """The map a mission explores (static for the mission)."""
+
+    kind: Literal["map_info_v1"] = "map_info_v1"
+    hdr: Header
+    name: str
+    height: Annotated[int, Field(ge=1, le=4096)]
+    width: Annotated[int, Field(ge=1, le=4096)]
+    cell_m: Annotated[float, Field(gt=0)]
+    start_col: Annotated[int, Field(ge=0)]
+    start_row: Annotated[int, Field(ge=0)]
+    n_free: Annotated[int, Field(ge=1)]
+    """Free cells of the ground truth, for the coverage figure."""
+
+
+class Mission(_Msg):
+    """Mission progress (map server, ~2 Hz)."""
+
+    kind: Literal["mission_v1"] = "mission_v1"
+    hdr: Header
+    rev: Annotated[int, Field(ge=0)]
+    coverage: Annotated[float, Field(ge=0.0, le=1.0)]
+    state: Literal["starting", "running", "complete", "stopped"]
+
+
+class Heartbeat(_Msg):
+    """Application health of a service (1 Hz): the process is alive and its loop is turning."""
+
+    kind: Literal["heartbeat_v1"] = "heartbeat_v1"
+    hdr: Header
+    role: AgentId
+    ok: bool = True
+    loop_hz: Finite = 0.0
+    rejected: Annotated[int, Field(ge=0)] = 0
+    """Messages this service has refused at its decode boundary so far."""
+
+
+class EStop(_Msg):
+    """Emergency stop of every drone (motors off)."""
+
+    kind: Literal["estop_v1"] = "estop_v1"
+    hdr: Header
+    reason: str = ""
+
+
+class LandAll(_Msg):
+    """Land every drone where it is."""
+
+    kind: Literal["land_all_v1"] = "land_all_v1"
+    hdr: Header
+    reason: str = ""
+
+
+Message = Annotated[
+    AgentState | Intent | Goal | Observation | MapDelta | MapSnapshot | MapInfo | Mission | Heartbeat | EStop
+    | LandAll,
+    Field(discriminator="kind"),
+]
+"""Any message, tagged by `kind`."""
