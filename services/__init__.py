@@ -1,2 +1,12 @@
 """The marvel-swarm processes, one sub-package per service (map server, planner, arbiter, bridges, sensor
 simulator, monitor). They talk over Zenoh and import everything else from `shared`."""
+
+SERVICES: dict[str, str] = {
+    "map-server": "services.map_server.service",
+    "planner": "services.planner.service",
+    "arbiter": "services.arbiter.service",
+    "bridge-sim": "services.bridge_sim.service",
+    "sensor-sim": "services.sensor_sim.service",
+    "monitor": "services.monitor.service",
+}
+"""Service name -> module with `main(settings, bus_settings, stop)`, `add_arguments(parser)`, `settings_from(args)`."""

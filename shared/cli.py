@@ -7,6 +7,10 @@
     marvel perf     speed and memory figures of the exploration core
     marvel maps     generate reference-format maps, or check map files
     marvel planners list the registered planners
+    marvel up       the whole swarm on this machine: Zenoh router + every service as a process, live monitor
+    marvel service  one service process (map-server, planner, arbiter, bridge-sim, sensor-sim, monitor)
+    marvel estop    emergency-stop every drone of a mission (or land them: --land)
+    marvel replay   summarise a mission recording
 """
 
 from __future__ import annotations
@@ -167,6 +171,82 @@ def cmd_planners(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bus_settings(args: argparse.Namespace):  # noqa: ANN202 - lazy import of zenoh
+    from shared.bus.zenoh_bus import BusSettings
+
+    extra = tuple(tuple(kv.split(":", 1)) for kv in (args.cfg or []))
+    return BusSettings(mission=args.mission, connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
+                       mode=args.mode, lease_ms=args.lease_ms, config_file=args.zenoh_config,
+                       extra=extra)  # type: ignore[arg-type]
+
+
+def _add_bus_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable), e.g. "
+                   "tcp/192.168.1.10:7447")
+    p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable)")
+    p.add_argument("--mode", default="client", choices=("client", "peer", "router"), help="Zenoh session mode")
+    p.add_argument("--mission", default="up", help="mission id: scopes every key")
+    p.add_argument("--lease-ms", type=int, default=2000, help="Zenoh transport lease [ms]")
+    p.add_argument("--zenoh-config", default=None, help="JSON5 Zenoh config file (multicast scouting is forced off)")
+    p.add_argument("--cfg", action="append", metavar="KEY:JSON5", help="extra Zenoh config entry (repeatable)")
+
+
+def cmd_service(args: argparse.Namespace) -> int:
+    """Run one service process."""
+    import importlib
+    import logging
+
+    from services import SERVICES
+
+    logging.basicConfig(level=os.environ.get("MARVEL_LOG", "INFO"),
+                        format=f"%(asctime)s {args.service} %(levelname)s %(message)s")
+    mod = importlib.import_module(SERVICES[args.service])
+    return int(mod.main(mod.settings_from(args), _bus_settings(args)))
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    """Run a whole mission on this machine."""
+    from services.launcher.up import UpSettings, up
+
+    s = UpSettings(agents=args.agents, map=args.map, planner=args.planner, fov_deg=args.fov, range_m=args.range,
+                   seed=args.seed, time_scale=args.speed, mission=args.mission, endpoint=args.listen,
+                   out=args.out, max_time_s=args.max_time, monitor=not args.no_monitor, record=not args.no_record)
+    fig = up(s)
+    print(f"mission {s.mission}: {fig['end_reason']}, coverage {100 * float(fig['coverage']):.2f} %, longest path "
+          f"{float(fig['max_path_m']):.1f} m, report {s.out}/report.md")
+    return 0 if fig["end_reason"] in ("coverage", "interrupted") else 1
+
+
+def cmd_estop(args: argparse.Namespace) -> int:
+    """Send an emergency stop (or land-all) to a mission."""
+    from shared.bus.zenoh_bus import Bus
+    from shared.msgs.models import EStop, LandAll
+
+    with Bus(_bus_settings(args), "operator", "cli") as bus:
+        if args.land:
+            bus.publish("land_all", bus.keys.land_all(), LandAll(hdr=bus.stamp(), reason=args.reason))
+        else:
+            bus.publish("estop", bus.keys.estop(), EStop(hdr=bus.stamp(), reason=args.reason))
+        import time
+
+        time.sleep(0.2)  # let the BLOCK publication leave before the session closes
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Print the figures of a mission recording."""
+    from services.monitor.record import read_recording
+    from services.monitor.view import MissionView
+
+    view = MissionView()
+    for t_mono, _wall, key, payload in read_recording(args.file):
+        view.feed(key, payload, t_mono)
+    s = view.summary()
+    print(view.render(view.t0_ns + int(1e9 * float(s["duration_s"])) if view.t0_ns else None))
+    print(json.dumps({k: v for k, v in s.items() if k != "messages"}, indent=1, default=float))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `marvel`."""
     from shared.world.config import WorldConfig
@@ -231,6 +311,44 @@ def build_parser() -> argparse.ArgumentParser:
 
     pl = sub.add_parser("planners", help="list planners")
     pl.set_defaults(func=cmd_planners)
+
+    from services import SERVICES
+
+    sv = sub.add_parser("service", help="run one service process")
+    svs = sv.add_subparsers(dest="service", required=True)
+    for name, module in SERVICES.items():
+        sp = svs.add_parser(name, help=f"the {name} service")
+        _add_bus_arguments(sp)
+        import importlib
+
+        importlib.import_module(module).add_arguments(sp)
+    sv.set_defaults(func=cmd_service)
+
+    u = sub.add_parser("up", help="a whole mission on this machine (router + every service + monitor)")
+    u.add_argument("--agents", type=int, default=4)
+    u.add_argument("--map", default="generated:0", help="map file, folder (first map) or generated:SEED")
+    u.add_argument("--planner", default="explorer")
+    u.add_argument("--fov", type=float, default=120.0, help="field of view [deg]")
+    u.add_argument("--range", type=float, default=10.0, help="sensor range [m]")
+    u.add_argument("--seed", type=int, default=0, help="start-state seed (as the lockstep episode seed)")
+    u.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    u.add_argument("--mission", default="up", help="mission id")
+    u.add_argument("--listen", default=None, help="router endpoint (default: a free loopback port)")
+    u.add_argument("--out", default="runs/up", help="folder for logs, recording and report")
+    u.add_argument("--max-time", type=float, default=1800.0, help="wall-time limit [s]")
+    u.add_argument("--no-monitor", action="store_true", help="do not draw the live view")
+    u.add_argument("--no-record", action="store_true", help="do not record the mission's messages")
+    u.set_defaults(func=cmd_up)
+
+    e = sub.add_parser("estop", help="emergency-stop (or --land) every drone of a mission")
+    _add_bus_arguments(e)
+    e.add_argument("--land", action="store_true", help="land instead of cutting the motors")
+    e.add_argument("--reason", default="operator")
+    e.set_defaults(func=cmd_estop)
+
+    rp = sub.add_parser("replay", help="summarise a mission recording")
+    rp.add_argument("file")
+    rp.set_defaults(func=cmd_replay)
     return p
 
 

@@ -56,6 +56,8 @@ class AgentState(_Msg):
     at_goal: bool = False
     """True once the drone holds the position and yaw of `goal_id`."""
     battery_v: Finite | None = None
+    path_m: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = 0.0
+    """Distance flown since take-off [m] (the bridge's odometer)."""
 
 
 class Intent(_Msg):
@@ -71,6 +73,10 @@ class Intent(_Msg):
     """Longer-term goal the move heads for, for teammates' coordination."""
     goal_y_m: Finite | None = None
     planner: str = ""
+    trigger_t_mono_ns: Annotated[int, Field(ge=0)] = 0
+    """Monotonic time of the drone state that triggered this decision (latency tracing on one host)."""
+    plan_ms: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = 0.0
+    """Planner compute spent on this intent (map update + decision) [ms]."""
 
 
 class Goal(_Msg):
@@ -86,21 +92,35 @@ class Goal(_Msg):
     yaw_rad: Finite
     intent_seq: Annotated[int, Field(ge=0)]
     """Sequence number of the intent this goal answers."""
+    hold: bool = False
+    """True when the arbiter refused the intent and the drone is to hold where it is (see `reason`)."""
+    reason: str = ""
 
 
 class Observation(_Msg):
-    """Cells a virtual sensor scan wrote (sensor -> map server): flat cell indices (int32 little-endian) of the
-    map grid and their values (uint8: 255 free, 1 occupied)."""
+    """Cells one sensor scan wrote (sensor -> map server), as `shared.msgs.cells` packed lists: `cells` and their
+    `values` (uint8: 255 free, 1 occupied), and `passed`, the cells a ray went through and beyond (the input of
+    the sticky-frontier rule)."""
 
     kind: Literal["observation_v1"] = "observation_v1"
     hdr: Header
     agent: AgentId
     cells: bytes
     values: bytes
+    passed: bytes = b""
+    x_m: Finite = 0.0
+    """Sensor pose [map frame] (for logs and pictures)."""
+    y_m: Finite = 0.0
+    yaw_rad: Finite = 0.0
+    arrival_goal_id: Annotated[int, Field(ge=-1)] = -1
+    """The goal whose arrival this scan marks (-1: a scan on the way). Sent even when the pose did not change
+    (then with no cells), so the drone's planner knows its map holds everything seen on arrival."""
 
 
 class MapDelta(_Msg):
-    """Cells that changed from revision `base_rev` to `rev` (map server -> everyone)."""
+    """Cells that changed from revision `base_rev` to `rev` (map server -> everyone), packed as in
+    `Observation`; `passed` repeats the observation's passed-through cells so every replica keeps the same
+    sticky-frontier counts."""
 
     kind: Literal["map_delta_v1"] = "map_delta_v1"
     hdr: Header
@@ -108,10 +128,16 @@ class MapDelta(_Msg):
     base_rev: Annotated[int, Field(ge=0)]
     cells: bytes
     values: bytes
+    passed: bytes = b""
+    source: str = ""
+    """Agent whose observation made this delta ("" for merged or unknown sources)."""
+    arrival_goal_id: Annotated[int, Field(ge=-1)] = -1
+    """The observation's `arrival_goal_id`."""
 
 
 class MapSnapshot(_Msg):
-    """The whole belief at revision `rev` (zlib-compressed uint8 grid, row-major)."""
+    """The whole belief at revision `rev` (zlib-compressed uint8 grid, row-major) and the sticky-frontier pass
+    counts (zlib-compressed uint16 grid)."""
 
     kind: Literal["map_snapshot_v1"] = "map_snapshot_v1"
     hdr: Header
@@ -119,6 +145,7 @@ class MapSnapshot(_Msg):
     height: Annotated[int, Field(ge=1, le=4096)]
     width: Annotated[int, Field(ge=1, le=4096)]
     data: bytes
+    passes: bytes = b""
 
 
 class MapInfo(_Msg):

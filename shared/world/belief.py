@@ -86,6 +86,13 @@ class Belief:
         idx, written, _ = self._walk_gt(cell_xy, heading_deg, fov_deg, range_cells, step_deg)
         return np.unique(idx[written])
 
+    def footprint(self, cell_xy: tuple[int, int], heading_deg: float, fov_deg: float, range_cells: float,
+                  step_deg: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+        """What `scan` would do, without doing it: sorted distinct padded flat indices of the cells it writes and
+        of the cells whose pass count it increments (the virtual sensor's observation)."""
+        idx, written, passed = self._walk_gt(cell_xy, heading_deg, fov_deg, range_cells, step_deg)
+        return np.unique(idx[written]), np.unique(idx[passed])
+
     def _rays(self, cell_xy: tuple[int, int], heading_deg: float, fov_deg: float, range_cells: float,
               step_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Distinct ray walks of a sector scan: flat indices (rays, steps), step numbers, walk lengths."""

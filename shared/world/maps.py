@@ -190,3 +190,16 @@ def _resolve_one(spec: str) -> Iterable[MapSource]:
     if p.is_file():
         return [MapSource(name=p.stem, path=str(p))]
     raise MapError(f"{spec}: no such map folder or file (or use generated:N)")
+
+
+def load_one(spec: str) -> GridMap:
+    """The one map of a mission: a file, a folder's first map, `generated:SEED` (that seed) or `generated:A-B`
+    (seed A).
+
+    Raises:
+        MapError: the spec names no usable map.
+    """
+    m = re.fullmatch(r"generated:(\d+)", spec.strip())
+    if m:
+        spec = f"generated:{m.group(1)}-{m.group(1)}"
+    return resolve_maps(spec, limit=1)[0].load()

@@ -1,0 +1,75 @@
+"""The mission report `marvel up` writes: figures (JSON, markdown), the coverage curve and the final map."""
+
+from __future__ import annotations
+
+import json
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from shared.msgs.models import MapInfo, MapSnapshot
+from shared.world.cells import FREE, OCCUPIED, UNKNOWN
+from services.monitor.view import MissionView
+
+
+def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSnapshot | None,
+                 extra: dict[str, object]) -> dict[str, object]:
+    """Write report.json, report.md, coverage.png and map.png into `out`; returns the figures."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    figures = {**extra, **view.summary(), "coverage_curve": view.coverage}
+    (out / "report.json").write_text(json.dumps(figures, indent=1, default=float))
+    if view.coverage:
+        t, c = zip(*view.coverage, strict=True)
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        ax.plot(t, np.asarray(c) * 100)
+        ax.set_xlabel("wall time [s]")
+        ax.set_ylabel("coverage [%]")
+        ax.set_ylim(0, 101)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out / "coverage.png", dpi=100)
+        plt.close(fig)
+    if info is not None and snap is not None:
+        grid = np.frombuffer(zlib.decompress(snap.data), dtype=np.uint8).reshape(snap.height, snap.width)
+        img = np.full(grid.shape + (3,), 0.62, dtype=np.float32)
+        img[grid == FREE] = 1.0
+        img[grid == OCCUPIED] = 0.1
+        img[grid == UNKNOWN] = (0.62, 0.62, 0.62)
+        fig, ax = plt.subplots(figsize=(7, 7))
+        ax.imshow(img, interpolation="nearest")
+        cmap = plt.get_cmap("tab10")
+        for i, (a, row) in enumerate(sorted(view.agents.items())):
+            if not row.track:
+                continue
+            pts = np.asarray(row.track) / info.cell_m + np.array([info.start_col, info.start_row])
+            ln = row.state.path_m if row.state else 0.0
+            ax.plot(pts[:, 0], pts[:, 1], "-", color=cmap(i % 10), lw=1.3, label=f"{a}: {ln:.0f} m")
+            ax.plot(pts[0, 0], pts[0, 1], "o", color=cmap(i % 10), ms=6)
+            ax.plot(pts[-1, 0], pts[-1, 1], "^", color=cmap(i % 10), ms=8)
+        ax.plot(info.start_col, info.start_row, "k*", ms=10)
+        ax.set_title(f"{info.name}: coverage {100 * figures['coverage']:.1f} %, longest path "
+                     f"{figures['max_path_m']:.0f} m")
+        ax.legend(loc="lower left", fontsize=7)
+        ax.set_axis_off()
+        fig.tight_layout()
+        fig.savefig(out / "map.png", dpi=110)
+        plt.close(fig)
+    lines = [f"# Mission {extra.get('mission', '')}", "",
+             f"map {extra.get('map', '')}, {extra.get('agents', '')} drones, planner {extra.get('planner', '')}, "
+             f"end: {extra.get('end_reason', '')}", "",
+             f"* coverage {100 * float(figures['coverage']):.2f} % after {figures['duration_s']:.1f} s wall",
+             f"* longest path {figures['max_path_m']:.1f} m, total {figures['sum_path_m']:.1f} m",
+             *(f"  * {a}: {v:.1f} m" for a, v in figures["path_lengths_m"].items()),  # type: ignore[union-attr]
+             f"* intents {figures['intents']}, holds {figures['holds']}",
+             f"* state -> approved goal minus planning: p50 {figures['loop_ms_p50']} ms, p99 {figures['loop_ms_p99']} ms",
+             f"* planner decision p50 {figures['plan_ms_p50']} ms, p95 {figures['plan_ms_p95']} ms",
+             f"* map delta median {figures['delta_bytes_median']} B over {figures['n_deltas']} deltas",
+             f"* rejected at the monitor: {figures['rejected']}; by services: {figures['service_rejections']}", ""]
+    (out / "report.md").write_text("\n".join(lines))
+    return figures

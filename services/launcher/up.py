@@ -1,0 +1,220 @@
+"""`marvel up`: the whole swarm on one machine. Opens a router-mode Zenoh session in this process, starts every
+service as a child process connected to it, shows the monitor, stops at coverage > 99 % (or Ctrl-C, or the time
+limit) and writes a mission report.
+
+Start-up order: map server (its token means it listens) -> sensor, arbiter, bridge -> one planner per drone.
+Take-off poses are the lockstep benchmark's start state for the same map and seed, so service-mode and lockstep
+runs start alike. Shutdown: land-all, SIGINT to every child, SIGKILL after `grace_s`; nothing is left behind.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
+from shared.errors import SwarmError
+from shared.msgs.models import LandAll, MapInfo, MapSnapshot
+from shared.world.config import WorldConfig
+from shared.world.maps import load_one
+from shared.world.replica import MapFrame
+from shared.world.world import ExplorationWorld
+from services.launcher.report import write_report
+from services.monitor.record import Recorder
+from services.monitor.service import attach
+from services.monitor.view import MissionView
+
+
+@dataclass(frozen=True)
+class UpSettings:
+    """Settings of a one-machine mission.
+
+    Attributes:
+        agents: Number of drones.
+        map: Map spec (file, folder's first map, `generated:SEED`).
+        planner: Planner spec for every drone.
+        fov_deg, range_m: Virtual sensor.
+        seed: Start-state seed (the lockstep episode seed of the same start).
+        time_scale: Simulated seconds per wall second (drones fly 1 m/s in simulated time).
+        mission: Mission id (key scope).
+        endpoint: Router endpoint (None: a free loopback port).
+        out: Folder for logs, recording and report.
+        max_time_s: Wall-time limit [s].
+        monitor: Redraw the live view on stdout.
+        record: Record every message to `out/mission.rec`.
+        done_coverage: Stop once coverage is above this.
+        grace_s: Time children get to exit after SIGINT before SIGKILL [s].
+        stall_s: Stop when no drone has had a new intent for this long [s] (nothing left it can reach).
+    """
+
+    agents: int = 4
+    map: str = "generated:0"
+    planner: str = "explorer"
+    fov_deg: float = 120.0
+    range_m: float = 10.0
+    seed: int = 0
+    time_scale: float = 1.0
+    mission: str = "up"
+    endpoint: str | None = None
+    out: str = "runs/up"
+    max_time_s: float = 1800.0
+    monitor: bool = True
+    record: bool = True
+    done_coverage: float = 0.99
+    grace_s: float = 4.0
+    stall_s: float = 30.0
+
+
+def start_poses(settings: UpSettings) -> list[tuple[str, float, float, float]]:
+    """Drone ids and take-off poses (x_m, y_m, yaw_deg) in the map frame: the lockstep start for the seed."""
+    grid = load_one(settings.map)
+    cfg = WorldConfig(fov_deg=settings.fov_deg, range_m=settings.range_m)
+    world = ExplorationWorld(grid, settings.agents, cfg, settings.seed)
+    frame = MapFrame(grid.start_cell, cfg.cell_size_m)
+    out = []
+    for i in range(settings.agents):
+        x, y = frame.to_m(world.graph.xy[int(world.nodes[i])])
+        out.append((f"cf{i + 1}", x, y, float(world.headings[i])))
+    return out
+
+
+class Children:
+    """The launched service processes."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+
+    def start(self, name: str, args: list[str]) -> None:
+        """Start `marvel service ...` as a child process logging to `log_dir/name.log`."""
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        log = (self.log_dir / f"{name}.log").open("wb")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.procs[name] = subprocess.Popen([sys.executable, "-m", "shared.cli", "service", *args],
+                                            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+        log.close()
+
+    def dead(self) -> list[str]:
+        """Children that exited."""
+        return [n for n, p in self.procs.items() if p.poll() is not None]
+
+    def stop(self, grace_s: float) -> dict[str, int | None]:
+        """SIGINT every child, SIGKILL those still running after `grace_s`; exit codes by name."""
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + grace_s
+        for p in self.procs.values():
+            try:
+                p.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(2.0)
+        return {n: p.returncode for n, p in self.procs.items()}
+
+
+def _wait_alive(bus: Bus, role: str, instance: str, timeout_s: float, children: Children) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if bus.live_instances(role, instance, timeout_s=0.5):
+            return
+        if children.dead():
+            break
+        time.sleep(0.1)
+    raise SwarmError(f"{role} {instance} did not come up (logs: {children.log_dir}); exited: {children.dead()}")
+
+
+def up(settings: UpSettings, stop: threading.Event | None = None) -> dict[str, object]:
+    """Run one mission on this machine; returns the report's figures."""
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+    out = Path(settings.out)
+    out.mkdir(parents=True, exist_ok=True)
+    drones = start_poses(settings)
+    endpoint = settings.endpoint or free_tcp_endpoint()
+    bus = Bus(BusSettings(mission=settings.mission, listen=(endpoint,), mode="router"), "launcher", "main")
+    view, lock = MissionView(), threading.Lock()
+    rec = Recorder(out / "mission.rec") if settings.record else None
+    children = Children(out / "logs")
+    common = ["--connect", endpoint, "--mission", settings.mission]
+    team = ",".join(d[0] for d in drones)
+    end_reason = "error"
+    info: MapInfo | None = None
+    snap: MapSnapshot | None = None
+    t_start = time.monotonic()
+    try:
+        bus.claim()
+        attach(bus, view, lock, rec)
+        children.start("map-server", ["map-server", *common, "--map", settings.map,
+                                      "--snapshot", str(out / "map.snapshot")])
+        _wait_alive(bus, "map-server", "main", 60.0, children)
+        info = bus.query(bus.keys.map_info(), MapInfo, timeout_s=5.0)
+        if info is None:
+            raise SwarmError("the map server does not answer map-info queries")
+        fence = f"{-info.start_col * info.cell_m},{-info.start_row * info.cell_m}," \
+                f"{(info.width - 1 - info.start_col) * info.cell_m},{(info.height - 1 - info.start_row) * info.cell_m}"
+        children.start("sensor-sim", ["sensor-sim", *common, "--map", settings.map, "--fov", str(settings.fov_deg),
+                                      "--range", str(settings.range_m)])
+        children.start("arbiter", ["arbiter", *common, f"--fence={fence}"])
+        children.start("bridge-sim", ["bridge-sim", *common, "--time-scale", str(settings.time_scale),
+                                      "--drones=" + ";".join(f"{a}:{x},{y},{yaw}" for a, x, y, yaw in drones)])
+        for name, inst in (("sensor-sim", "main"), ("arbiter", "main"), ("bridge", "sim")):
+            _wait_alive(bus, name, inst, 60.0, children)
+        for i, (a, *_pose) in enumerate(drones):
+            children.start(f"planner-{a}", ["planner", *common, "--agent", a, "--team", team, "--planner",
+                                            settings.planner, "--fov", str(settings.fov_deg), "--range",
+                                            str(settings.range_m), "--seed", str(settings.seed + i)])
+        t_start = time.monotonic()
+        last_intents, last_change = -1, time.monotonic()
+        next_draw = 0.0
+        while True:
+            if stop.wait(0.2):
+                end_reason = "interrupted"
+                break
+            now = time.monotonic()
+            with lock:
+                m = view.mission
+                intents = sum(r.intents for r in view.agents.values())
+                text = view.render() if settings.monitor and now >= next_draw else None
+            if text is not None:
+                sys.stdout.write(("\x1b[H\x1b[2J" if sys.stdout.isatty() else "") + text + "\n\n")
+                sys.stdout.flush()
+                next_draw = now + 1.0
+            if m is not None and m.coverage > settings.done_coverage:
+                end_reason = "coverage"
+                break
+            if intents != last_intents:
+                last_intents, last_change = intents, now
+            elif now - last_change > settings.stall_s:
+                end_reason = "stalled"
+                break
+            if now - t_start > settings.max_time_s:
+                end_reason = "time_limit"
+                break
+            dead = children.dead()
+            if dead:
+                end_reason = f"service exited: {','.join(dead)}"
+                break
+        bus.publish("land_all", bus.keys.land_all(), LandAll(hdr=bus.stamp(), reason=f"mission end: {end_reason}"))
+        snap = bus.query(bus.keys.map_snapshot(), MapSnapshot, timeout_s=2.0)
+    finally:
+        codes = children.stop(settings.grace_s)
+        bus.close()
+        if rec is not None:
+            rec.close()
+    with lock:
+        figures = write_report(out, view, info, snap, {
+            "mission": settings.mission, "map": settings.map, "agents": settings.agents,
+            "planner": settings.planner, "seed": settings.seed, "time_scale": settings.time_scale,
+            "end_reason": end_reason, "wall_time_s": time.monotonic() - t_start, "exit_codes": codes,
+            "fov_deg": settings.fov_deg, "range_m": settings.range_m,
+        })
+    return figures

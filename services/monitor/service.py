@@ -1,0 +1,84 @@
+"""monitor: a live terminal view of a mission built on subscriptions only, and an optional recording of every
+message (`--record FILE`) for `marvel replay`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+from shared.bus.zenoh_bus import Bus, BusSettings
+from services.monitor.record import Recorder
+from services.monitor.view import MissionView
+from services.runtime import Runtime
+
+
+@dataclass(frozen=True)
+class MonitorSettings:
+    """Settings of the monitor.
+
+    Attributes:
+        record: File to record every message to (None: no recording).
+        refresh_s: Redraw period [s].
+        instance: Instance id (several monitors may watch one mission).
+    """
+
+    record: str | None = None
+    refresh_s: float = 1.0
+    instance: str = "main"
+
+
+def attach(bus: Bus, view: MissionView, lock: threading.Lock, recorder: Recorder | None = None) -> None:
+    """Feed a view (and a recorder) from every key of the bus's mission."""
+    def on_sample(payload: bytes, key: str) -> None:
+        t = time.monotonic_ns()
+        if recorder is not None:
+            recorder.write(t, time.time_ns(), key, payload)
+        with lock:
+            view.feed(key, payload, t)
+
+    def on_alive(key: str, alive: bool) -> None:
+        with lock:
+            view.set_alive(key, alive)
+
+    bus.subscribe_raw(bus.keys.everything(), on_sample)
+    bus.watch_alive(on_alive)
+
+
+def main(settings: MonitorSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
+    """Show the mission until stopped."""
+    bus = Bus(bus_settings, "monitor", settings.instance)
+    rt = Runtime(bus, stop)
+    rt.install_signals()
+    view, lock = MissionView(), threading.Lock()
+    rec = Recorder(settings.record) if settings.record else None
+    tty = sys.stdout.isatty()
+    try:
+        bus.claim()
+        attach(bus, view, lock, rec)
+        while not rt.stop.wait(settings.refresh_s):
+            rt.heartbeat()
+            with lock:
+                text = view.render()
+            sys.stdout.write(("\x1b[H\x1b[2J" if tty else "") + text + "\n")
+            sys.stdout.flush()
+        return 0
+    finally:
+        bus.close()
+        if rec is not None:
+            rec.close()
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """CLI options of the monitor."""
+    p.add_argument("--record", default=None, help="record every message of the mission to this file")
+    p.add_argument("--refresh", type=float, default=1.0, help="redraw period [s]")
+    p.add_argument("--instance", default="main", help="instance id of this monitor")
+
+
+def settings_from(args: argparse.Namespace) -> MonitorSettings:
+    """Settings from parsed CLI options."""
+    return MonitorSettings(record=args.record, refresh_s=args.refresh, instance=args.instance)

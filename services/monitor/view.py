@@ -1,0 +1,178 @@
+"""What a mission looks like from its messages: the monitor's model, fed by subscriptions or a recording.
+
+Pure: `feed(key, payload, t_mono_ns)` in, figures out. The launcher, the live monitor, `marvel replay` and the
+service benchmark all read missions through it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared.msgs.codec import Rejections, decode
+from shared.msgs.models import AgentState, Goal, Heartbeat, Intent, MapDelta, Mission, Observation
+
+
+def stream_of(key: str) -> str:
+    """Stream name of a mission key (`state`, `map/delta`, `heartbeat`, ...)."""
+    parts = key.split("/")[2:]
+    if not parts:
+        return "?"
+    if parts[0] == "agent" and len(parts) >= 3:
+        return parts[2]
+    if parts[0] in ("map",) and len(parts) >= 2:
+        return f"map/{parts[1]}"
+    return parts[0]
+
+
+@dataclass
+class AgentRow:
+    """The monitor's line for one drone."""
+
+    state: AgentState | None = None
+    goal: Goal | None = None
+    intents: int = 0
+    holds: int = 0
+    track: list[tuple[float, float]] = field(default_factory=list)
+
+
+@dataclass
+class MissionView:
+    """Everything the monitor shows, built from messages only."""
+
+    t0_ns: int | None = None
+    agents: dict[str, AgentRow] = field(default_factory=lambda: defaultdict(AgentRow))
+    coverage: list[tuple[float, float]] = field(default_factory=list)
+    mission: Mission | None = None
+    rejections: Rejections = field(default_factory=Rejections)
+    counts: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    recent: dict[str, deque] = field(default_factory=lambda: defaultdict(lambda: deque(maxlen=2000)))
+    heartbeats: dict[str, tuple[Heartbeat, int]] = field(default_factory=dict)
+    alive: dict[str, bool] = field(default_factory=dict)
+    delta_bytes: list[int] = field(default_factory=list)
+    observation_bytes: list[int] = field(default_factory=list)
+    plan_ms: list[float] = field(default_factory=list)
+    loop_ms: list[float] = field(default_factory=list)
+    """state (arrival) -> approved goal received, minus planner compute [ms]."""
+    loop_total_ms: list[float] = field(default_factory=list)
+    arbiter_ms: list[float] = field(default_factory=list)
+    """intent sent -> goal sent, on the arbiter [ms]."""
+    _intents: dict[tuple[str, int], tuple[Intent, int]] = field(default_factory=dict)
+
+    def feed(self, key: str, payload: bytes, t_mono_ns: int | None = None) -> None:
+        """Take one sample (any key of the mission)."""
+        t = time.monotonic_ns() if t_mono_ns is None else int(t_mono_ns)
+        if self.t0_ns is None:
+            self.t0_ns = t
+        stream = stream_of(key)
+        self.counts[stream] += 1
+        self.recent[stream].append(t)
+        msg = decode(payload, None, self.rejections)
+        if msg is None:
+            return
+        if isinstance(msg, AgentState):
+            row = self.agents[msg.agent]
+            row.state = msg
+            if not row.track or np.hypot(row.track[-1][0] - msg.x_m, row.track[-1][1] - msg.y_m) > 0.2:
+                row.track.append((msg.x_m, msg.y_m))
+        elif isinstance(msg, Intent):
+            self.agents[msg.agent].intents += 1
+            self.plan_ms.append(msg.plan_ms)
+            self._intents[(msg.hdr.sender, msg.hdr.seq)] = (msg, t)
+            if len(self._intents) > 10_000:
+                self._intents.pop(next(iter(self._intents)))
+        elif isinstance(msg, Goal):
+            row = self.agents[msg.agent]
+            row.goal = msg
+            row.holds += int(msg.hold)
+            match = self._intents.pop((f"planner-{msg.agent}"[:32], msg.intent_seq), None)
+            if match is not None:
+                it, _ = match
+                self.arbiter_ms.append((msg.hdr.t_mono_ns - it.hdr.t_mono_ns) / 1e6)
+                if it.trigger_t_mono_ns > 0:
+                    total = (t - it.trigger_t_mono_ns) / 1e6
+                    self.loop_total_ms.append(total)
+                    self.loop_ms.append(max(0.0, total - it.plan_ms))
+        elif isinstance(msg, MapDelta):
+            self.delta_bytes.append(len(payload))
+        elif isinstance(msg, Observation):
+            self.observation_bytes.append(len(payload))
+        elif isinstance(msg, Mission):
+            self.mission = msg
+            self.coverage.append(((t - self.t0_ns) / 1e9, msg.coverage))
+        elif isinstance(msg, Heartbeat):
+            self.heartbeats[msg.hdr.sender] = (msg, t)
+
+    def set_alive(self, token_key: str, alive: bool) -> None:
+        """Record a liveliness change (`.../alive/<role>/<instance>/<zid>`)."""
+        parts = token_key.split("/")
+        self.alive["/".join(parts[3:5])] = alive
+
+    def rate_hz(self, stream: str, now_ns: int, window_s: float = 5.0) -> float:
+        """Messages per second of a stream over the last `window_s`."""
+        q = self.recent.get(stream)
+        if not q:
+            return 0.0
+        n = sum(1 for t in q if now_ns - t <= window_s * 1e9)
+        return n / window_s
+
+    def path_lengths_m(self) -> dict[str, float]:
+        """Distance flown by each drone (the bridges' odometers) [m]."""
+        return {a: (r.state.path_m if r.state else 0.0) for a, r in sorted(self.agents.items())}
+
+    def summary(self) -> dict[str, object]:
+        """Figures of the mission so far (the report's numbers)."""
+        def pct(v: list[float], q: float) -> float | None:
+            return float(np.percentile(v, q)) if v else None
+
+        lengths = self.path_lengths_m()
+        return {
+            "coverage": self.mission.coverage if self.mission else 0.0,
+            "state": self.mission.state if self.mission else "unknown",
+            "duration_s": self.coverage[-1][0] if self.coverage else 0.0,
+            "path_lengths_m": lengths,
+            "max_path_m": max(lengths.values()) if lengths else 0.0,
+            "sum_path_m": float(sum(lengths.values())),
+            "intents": int(sum(r.intents for r in self.agents.values())),
+            "holds": int(sum(r.holds for r in self.agents.values())),
+            "plan_ms_p50": pct(self.plan_ms, 50), "plan_ms_p95": pct(self.plan_ms, 95),
+            "loop_ms_p50": pct(self.loop_ms, 50), "loop_ms_p99": pct(self.loop_ms, 99),
+            "loop_total_ms_p50": pct(self.loop_total_ms, 50), "loop_total_ms_p99": pct(self.loop_total_ms, 99),
+            "arbiter_ms_p99": pct(self.arbiter_ms, 99),
+            "delta_bytes_median": pct(self.delta_bytes, 50), "delta_bytes_p95": pct(self.delta_bytes, 95),
+            "n_deltas": len(self.delta_bytes), "n_observations": len(self.observation_bytes),
+            "messages": dict(self.counts),
+            "rejected": self.rejections.snapshot(),
+            "service_rejections": {s: hb.rejected for s, (hb, _) in self.heartbeats.items()},
+        }
+
+    def render(self, now_ns: int | None = None) -> str:
+        """The terminal view."""
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        m = self.mission
+        lines = [f"mission  coverage {100 * (m.coverage if m else 0):5.1f} %  state {m.state if m else '-'}  "
+                 f"rev {m.rev if m else 0}  t {((now - (self.t0_ns or now)) / 1e9):6.1f} s"]
+        lines.append(f"{'drone':8} {'mode':9} {'x_m':>7} {'y_m':>7} {'yaw':>5} {'goal':>5} {'at':>3} {'path_m':>7} "
+                     f"{'intents':>7} {'holds':>5}")
+        for a, r in sorted(self.agents.items()):
+            s = r.state
+            if s is None:
+                continue
+            lines.append(f"{a:8} {s.mode:9} {s.x_m:7.1f} {s.y_m:7.1f} {np.degrees(s.yaw_rad) % 360:5.0f} "
+                         f"{s.goal_id:5d} {'y' if s.at_goal else '-':>3} {s.path_m:7.1f} {r.intents:7d} {r.holds:5d}")
+        rates = "  ".join(f"{k} {self.rate_hz(k, now):.0f}/s" for k in sorted(self.recent))
+        lines.append(f"rates    {rates}")
+        sm = self.summary()
+        def f(v: object) -> str:
+            return "-" if v is None else f"{v:.1f}"
+        lines.append(f"latency  state->goal (minus planning) p50 {f(sm['loop_ms_p50'])} p99 {f(sm['loop_ms_p99'])} ms"
+                     f"   planning p95 {f(sm['plan_ms_p95'])} ms   delta median {f(sm['delta_bytes_median'])} B")
+        health = []
+        for sender, (hb, t) in sorted(self.heartbeats.items()):
+            age = (now - t) / 1e9
+            health.append(f"{sender}{'' if age < 3 else ' STALE'}{'' if hb.rejected == 0 else f' rej={hb.rejected}'}")
+        lines.append("services " + ", ".join(health))
+        return "\n".join(lines)

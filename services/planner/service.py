@@ -1,0 +1,318 @@
+"""planner: one per drone. Follows the map deltas and the team's states, keeps its own viewpoint graph, and
+publishes the drone's next viewpoint (an intent) each time the drone reaches its current one: asynchronous, each
+drone on its own clock, never lockstep.
+
+Cycle: decide -> intent -> the arbiter's goal (approved, or a hold at the drone's pose) -> the drone flies it ->
+`at_goal` -> wait until the map holds the arrival scan (`MapDelta.arrival_goal_id`, at most `arrival_wait_s`)
+-> decide again. After a hold, the planner waits `hold_backoff_s` before deciding, so a crossing teammate can
+pass. Any registered planner works (`nearest`, `explorer`, `marvel`, ...): they all see the same `AgentView`
+contract as in the lockstep benchmark, with the teammates' approved targets as their nodes and claims.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.bus.zenoh_bus import Bus, BusSettings
+from shared.errors import SwarmError
+from shared.msgs.cells import unpack_cells, unpack_values
+from shared.msgs.models import AgentState, Goal, Header, Intent, MapDelta, MapInfo, MapSnapshot
+from shared.planning.protocol import AgentView, Decision, Planner
+from shared.planning.registry import make_planner
+from shared.world.config import WorldConfig
+from shared.world.motion import allowable_heading
+from shared.world.replica import MapFrame, PlanningMap
+from services.runtime import Runtime
+
+log = logging.getLogger("marvel.planner")
+FLYING = ("flying",)
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """Settings of one drone's planner.
+
+    Attributes:
+        agent: The drone this planner serves.
+        team: Every drone of the mission, in a fixed order (planners index teammates by it).
+        planner: Planner spec (`explorer`, `nearest`, `marvel`, `explorer:restarts=8`, ...).
+        fov_deg, range_m: Sensor of the mission (planners score headings with it).
+        seed: Seed of the planner's own randomness.
+        arrival_wait_s: Longest wait for the arrival scan before deciding anyway [s].
+        hold_backoff_s: Wait after a refused intent before deciding again [s].
+        goal_timeout_s: Re-send the intent if no goal answers it within this time [s].
+    """
+
+    agent: str
+    team: tuple[str, ...]
+    planner: str = "explorer"
+    fov_deg: float = 120.0
+    range_m: float = 10.0
+    seed: int = 0
+    arrival_wait_s: float = 1.0
+    hold_backoff_s: float = 0.3
+    goal_timeout_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.agent not in self.team:
+            raise SwarmError(f"agent {self.agent!r} is not in the team {list(self.team)}")
+
+
+class DronePlanner:
+    """The planner's state machine and map replica (no threads; messages and time passed in)."""
+
+    def __init__(self, settings: PlannerSettings, info: MapInfo, planner: Planner) -> None:
+        self.s = settings
+        self.cfg = WorldConfig(fov_deg=settings.fov_deg, range_m=settings.range_m)
+        self.map = PlanningMap(info.height, info.width, (info.start_col, info.start_row), self.cfg)
+        self.frame = MapFrame((info.start_col, info.start_row), info.cell_m)
+        self.planner = planner
+        planner.reset(len(settings.team), self.cfg, settings.seed)
+        self.index = settings.team.index(settings.agent)
+        self.states: dict[str, AgentState] = {}
+        self.goals: dict[str, Goal] = {}
+        self.intents: dict[str, Intent] = {}
+        self.synced = False
+        self.need_snapshot = True
+        self.phase = "start"
+        """start -> (decide) -> wait_goal -> flying -> arrived -> (decide) ...; `done` once nothing is left."""
+        self.sent: Intent | None = None
+        self.sent_at = 0.0
+        self.goal: Goal | None = None
+        self.arrived_at = 0.0
+        self.trigger: AgentState | None = None
+        self.seen_arrival: set[int] = set()
+        self.own_scan_seen = False
+        self.hold_until = 0.0
+        self.n_decisions = 0
+        self.plan_ms: list[float] = []
+        self.errors = 0
+
+    # ------------------------------------------------------------------ inputs
+    def load_snapshot(self, snap: MapSnapshot) -> None:
+        """Start (or restart) the replica from a snapshot."""
+        self.map.load_snapshot(snap.data, snap.passes, snap.rev)
+        self.map.track_frontiers()
+        self.synced, self.need_snapshot = True, False
+
+    def on_delta(self, d: MapDelta) -> None:
+        """Apply a delta in revision order; a gap asks for a snapshot."""
+        m = self.map
+        if not self.synced or d.rev <= m.rev:
+            return
+        if d.base_rev != m.rev:
+            log.warning("%s: map delta gap (have %d, got base %d); re-syncing", self.s.agent, m.rev, d.base_rev)
+            self.synced, self.need_snapshot = False, True
+            return
+        cells = unpack_cells(d.cells, m.n_cells)
+        m.apply(cells, unpack_values(d.values, int(cells.size)), unpack_cells(d.passed, m.n_cells))
+        m.rev = d.rev
+        m.track_frontiers()
+        if d.source == self.s.agent:
+            self.own_scan_seen = True
+            if d.arrival_goal_id >= 0:
+                self.seen_arrival.add(d.arrival_goal_id)
+
+    def on_state(self, st: AgentState, now: float) -> None:
+        """Record a drone state; for our drone, notice arrivals."""
+        self.states[st.agent] = st
+        if st.agent != self.s.agent:
+            return
+        if self.phase == "flying" and self.goal is not None and st.at_goal and st.goal_id == self.goal.goal_id:
+            self.phase, self.arrived_at, self.trigger = "arrived", now, st
+            if self.goal.hold:
+                self.hold_until = now + self.s.hold_backoff_s
+        elif self.phase == "start" and self.trigger is None:
+            self.trigger, self.arrived_at = st, now
+
+    def on_goal(self, g: Goal) -> None:
+        """Record an approved goal; ours moves the cycle on."""
+        self.goals[g.agent] = g
+        if g.agent == self.s.agent and self.phase == "wait_goal" and self.sent is not None \
+                and g.intent_seq == self.sent.hdr.seq:
+            self.goal, self.phase = g, "flying"
+
+    def on_intent(self, it: Intent) -> None:
+        """Record a teammate's intent (its long-term goal shows in the claims)."""
+        self.intents[it.agent] = it
+
+    # ------------------------------------------------------------------ decisions
+    def ready(self, now: float) -> bool:
+        """True when it is time to decide."""
+        me = self.states.get(self.s.agent)
+        if not self.synced or me is None or me.mode not in FLYING or self.phase in ("wait_goal", "flying"):
+            if self.phase == "wait_goal" and now - self.sent_at > self.s.goal_timeout_s:
+                self.phase = "resend"
+                return True
+            return False
+        if self.phase == "done":
+            return bool(self.map.frontiers.reps.shape[0])
+        if now < self.hold_until:
+            return False
+        if self.phase == "start":
+            return self.own_scan_seen or now - self.arrived_at > self.s.arrival_wait_s
+        if self.phase == "arrived":
+            gid = self.goal.goal_id if self.goal is not None else -1
+            return gid in self.seen_arrival or now - self.arrived_at > self.s.arrival_wait_s
+        return False
+
+    def _node_of(self, agent: str) -> int:
+        """Where a drone will be: its approved target while it flies there, else where it is."""
+        st = self.states.get(agent)
+        g = self.goals.get(agent)
+        if g is not None and st is not None and not (st.at_goal and st.goal_id == g.goal_id):
+            return self.map.nearest_node(self.frame.to_cell(g.x_m, g.y_m))
+        if st is not None:
+            return self.map.nearest_node(self.frame.to_cell(st.x_m, st.y_m))
+        return -1
+
+    def view(self) -> AgentView:
+        """The planner's view of the world now."""
+        m = self.map
+        m.refresh()
+        me = self.states[self.s.agent]
+        my_node = m.nearest_node(self.frame.to_cell(me.x_m, me.y_m))
+        n = len(self.s.team)
+        nodes = np.full(n, my_node, dtype=np.int64)
+        headings = np.zeros(n)
+        lengths = np.zeros(n)
+        claims: dict[int, Decision] = {}
+        for i, a in enumerate(self.s.team):
+            st = self.states.get(a)
+            if a != self.s.agent:
+                node = self._node_of(a)
+                nodes[i] = node if node >= 0 else my_node
+            if st is not None:
+                headings[i] = math.degrees(st.yaw_rad) % 360.0
+                lengths[i] = st.path_m
+            g = self.goals.get(a)
+            if a != self.s.agent and g is not None and not g.hold:
+                it = self.intents.get(a)
+                goal_node = None
+                if it is not None and it.goal_x_m is not None and it.goal_y_m is not None:
+                    goal_node = m.nearest_node(self.frame.to_cell(it.goal_x_m, it.goal_y_m))
+                claims[i] = Decision(int(nodes[i]), math.degrees(g.yaw_rad) % 360.0, goal_node)
+        dist, pred = m.graph.distances([my_node])
+        return AgentView(agent_id=self.index, node=my_node, heading_deg=float(headings[self.index]),
+                         team_nodes=nodes, team_headings_deg=headings, claims=claims, dist_m=dist[0], pred=pred[0],
+                         graph=m.graph, belief=m.belief, frontiers=m.frontiers, cfg=self.cfg,
+                         step=self.n_decisions, team_lengths_m=lengths)
+
+    def decide(self, stamp: Callable[[], Header], now: float) -> Intent | None:
+        """The next intent (None when no frontier is left: the drone holds); `stamp` makes its header."""
+        t0 = time.perf_counter()
+        if self.phase == "resend" and self.sent is not None:
+            self.phase, self.sent_at = "wait_goal", now
+            self.sent = self.sent.model_copy(update={"hdr": stamp(), "trigger_t_mono_ns": 0})
+            return self.sent
+        v = self.view()
+        if v.frontiers.reps.shape[0] == 0 or v.node < 0:
+            self.phase = "done"
+            return None
+        g = v.graph
+        try:
+            d = self.planner.plan(v)
+            allowed = g.neighbours(v.node)
+            if int(d.target_node) not in set(allowed.tolist()) and not (allowed.size == 0
+                                                                        and d.target_node == v.node):
+                raise SwarmError(f"node {d.target_node} is not a neighbour of {v.node}")
+        except Exception as e:  # a planner bug must not take the drone down: step to a neighbour instead
+            self.errors += 1
+            log.warning("%s: planner failed (%s); stepping to the nearest neighbour", self.s.agent, e)
+            nb = g.neighbours(v.node)
+            d = Decision(int(nb[0]) if nb.size else v.node, v.heading_deg, None)
+        move_m = float(np.linalg.norm((g.xy[d.target_node] - g.xy[v.node]).astype(float))) * self.cfg.cell_size_m
+        heading = allowable_heading(v.heading_deg, float(d.heading_deg), move_m, self.cfg.yaw_per_m_deg)
+        tx, ty = self.frame.to_m(g.xy[d.target_node])
+        gx = gy = None
+        if d.goal_node is not None and 0 <= d.goal_node < g.n_nodes:
+            gx, gy = self.frame.to_m(g.xy[d.goal_node])
+        self.n_decisions += 1
+        ms = (time.perf_counter() - t0) * 1e3
+        self.plan_ms.append(ms)
+        # traced: decisions on arrival at an approved goal. Not traced: the first one (it waits for start-up)
+        # and those after a hold (they wait `hold_backoff_s` on purpose)
+        traced = self.trigger is not None and self.n_decisions > 1 and self.goal is not None and not self.goal.hold
+        trig = self.trigger.hdr.t_mono_ns if traced and self.trigger is not None else 0
+        it = Intent(hdr=stamp(), agent=self.s.agent, x_m=tx, y_m=ty, yaw_rad=math.radians(heading), goal_x_m=gx,
+                    goal_y_m=gy, planner=self.planner.name, trigger_t_mono_ns=trig, plan_ms=ms)
+        self.sent, self.sent_at, self.phase = it, now, "wait_goal"
+        return it
+
+
+def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
+    """Plan for one drone until stopped."""
+    bus = Bus(bus_settings, "planner", settings.agent)
+    rt = Runtime(bus, stop)
+    rt.install_signals()
+    try:
+        bus.claim()
+        k = bus.keys
+        planner = make_planner(settings.planner)
+        info = None
+        while info is None and not rt.stop.is_set():
+            info = bus.query(k.map_info(), MapInfo, timeout_s=1.0)
+            rt.heartbeat()
+        if info is None:
+            return 0
+        core = DronePlanner(settings, info, planner)
+        bus.subscribe(k.map_delta(), MapDelta, rt.handler("delta"))
+        bus.subscribe(k.state(), AgentState, rt.handler("state"))
+        bus.subscribe(k.goal(), Goal, rt.handler("goal"))
+        bus.subscribe(k.intent(), Intent, rt.handler("intent"))
+        while not rt.stop.is_set():
+            if core.need_snapshot:
+                snap = bus.query(k.map_snapshot(), MapSnapshot, timeout_s=1.0)
+                if snap is not None:
+                    core.load_snapshot(snap)
+            item = rt.next(0.02)
+            while item is not None:
+                what, msg, t = item
+                if what == "delta":
+                    try:
+                        core.on_delta(msg)
+                    except ValueError as e:
+                        bus.rejections.add("content")
+                        log.warning("%s: bad map delta refused: %s", settings.agent, e)
+                elif what == "state":
+                    core.on_state(msg, t)
+                elif what == "goal":
+                    core.on_goal(msg)
+                elif what == "intent" and msg.agent != settings.agent:
+                    core.on_intent(msg)
+                try:
+                    item = rt.inbox.get_nowait()
+                except Exception:
+                    item = None
+            now = time.monotonic()
+            if core.ready(now):
+                it = core.decide(bus.stamp, now)
+                if it is not None:
+                    bus.publish("intent", k.intent(settings.agent), it)
+        return 0
+    finally:
+        bus.close()
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """CLI options of a drone's planner."""
+    p.add_argument("--agent", required=True, help="drone id")
+    p.add_argument("--team", required=True, help="all drone ids, comma-separated, same order for every planner")
+    p.add_argument("--planner", default="explorer", help="planner spec (see `marvel planners`)")
+    p.add_argument("--fov", type=float, default=120.0, help="sensor field of view [deg]")
+    p.add_argument("--range", type=float, default=10.0, help="sensor range [m]")
+    p.add_argument("--seed", type=int, default=0, help="planner seed")
+
+
+def settings_from(args: argparse.Namespace) -> PlannerSettings:
+    """Settings from parsed CLI options."""
+    return PlannerSettings(agent=args.agent, team=tuple(a for a in args.team.split(",") if a),
+                           planner=args.planner, fov_deg=args.fov, range_m=args.range, seed=args.seed)

@@ -1,0 +1,186 @@
+"""sensor-sim: the virtual sensor. Ground-truth map + drone states -> field-of-view observations.
+
+A drone is sensed every `spacing_m` of travel and every `yaw_step_deg` of turning, at poses interpolated between
+consecutive states (so the sensing does not depend on the state rate or the simulation speed), and once more when
+it arrives at a goal. The lockstep protocol senses 6 sub-poses per edge: 0.67 m apart on a 4 m edge, the default
+spacing here. Before the drones fly, one 360-degree scan from the start cell (the protocol's initial scan) is sent
+as agent `base` as soon as the map server is up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.bus.zenoh_bus import Bus, BusSettings
+from shared.msgs.cells import pack_cells, pack_values
+from shared.msgs.models import AgentState, Observation
+from shared.world.belief import Belief
+from shared.world.config import WorldConfig
+from shared.world.maps import GridMap, load_one
+from shared.world.replica import MapFrame, reach_cells
+from services.runtime import Runtime
+
+log = logging.getLogger("marvel.sensor-sim")
+SENSING_MODES = ("flying", "hovering", "takeoff")
+
+
+@dataclass(frozen=True)
+class SensorSettings:
+    """Settings of the virtual sensor.
+
+    Attributes:
+        map: Map spec of the ground truth.
+        fov_deg: Field of view [deg].
+        range_m: Range [m].
+        spacing_m: Travel between two scans [m].
+        yaw_step_deg: Turn between two scans [deg].
+        initial_scan: Send the 360-degree scan from the start cell first.
+    """
+
+    map: str = "generated:0"
+    fov_deg: float = 120.0
+    range_m: float = 10.0
+    spacing_m: float = 4.0 / 6.0
+    yaw_step_deg: float = 20.0
+    initial_scan: bool = True
+
+
+@dataclass
+class _Track:
+    x: float
+    y: float
+    yaw: float
+    scan_x: float
+    scan_y: float
+    scan_yaw: float
+    since_m: float = 0.0
+    arrived_goal: int = -1
+
+
+def _wrap_deg(d: float) -> float:
+    return (d + 180.0) % 360.0 - 180.0
+
+
+class VirtualSensor:
+    """Scan scheduling and footprints (no I/O): states in, scan poses and observations out."""
+
+    def __init__(self, settings: SensorSettings, grid: GridMap) -> None:
+        self.s = settings
+        self.cfg = WorldConfig(fov_deg=settings.fov_deg, range_m=settings.range_m)
+        self.grid = grid
+        self.belief = Belief(grid.gt, reach_cells(self.cfg))
+        self.frame = MapFrame(grid.start_cell, self.cfg.cell_size_m)
+        self.tracks: dict[str, _Track] = {}
+        self.n_scans = 0
+
+    def poses_for(self, st: AgentState) -> tuple[list[tuple[float, float, float]], bool]:
+        """Scan poses (x_m, y_m, yaw_deg) that a new state calls for, and whether it marks an arrival (the last
+        pose, or an empty observation if the drone already scanned from there)."""
+        yaw = math.degrees(st.yaw_rad) % 360.0
+        tr = self.tracks.get(st.agent)
+        arrival = st.at_goal and st.goal_id >= 0 and st.goal_id != (tr.arrived_goal if tr else -1)
+        if tr is None:
+            self.tracks[st.agent] = _Track(st.x_m, st.y_m, yaw, st.x_m, st.y_m, yaw,
+                                           arrived_goal=st.goal_id if arrival else -1)
+            return [(st.x_m, st.y_m, yaw)], arrival
+        out: list[tuple[float, float, float]] = []
+        seg = math.hypot(st.x_m - tr.x, st.y_m - tr.y)
+        dyaw = _wrap_deg(yaw - tr.yaw)
+        sp, done = self.s.spacing_m, 0.0
+        while seg > 0 and tr.since_m + (seg - done) >= sp:
+            done += sp - tr.since_m
+            f = done / seg
+            out.append((tr.x + f * (st.x_m - tr.x), tr.y + f * (st.y_m - tr.y), (tr.yaw + f * dyaw) % 360.0))
+            tr.since_m = 0.0
+        tr.since_m += seg - done
+        last = out[-1] if out else (tr.scan_x, tr.scan_y, tr.scan_yaw)
+        moved = math.hypot(st.x_m - last[0], st.y_m - last[1]) > 0.01 or abs(_wrap_deg(yaw - last[2])) > 1.0
+        if moved and (arrival or abs(_wrap_deg(yaw - last[2])) >= self.s.yaw_step_deg):
+            out.append((st.x_m, st.y_m, yaw))
+            tr.since_m = 0.0
+        if arrival:
+            tr.arrived_goal = st.goal_id
+        tr.x, tr.y, tr.yaw = st.x_m, st.y_m, yaw
+        if out:
+            tr.scan_x, tr.scan_y, tr.scan_yaw = out[-1]
+        return out, arrival
+
+    def observe(self, bus: Bus, agent: str, pose: tuple[float, float, float], fov_deg: float,
+                arrival_goal_id: int = -1) -> Observation | None:
+        """The observation of one scan (None when the pose is outside the map)."""
+        cx, cy = self.frame.to_cell(pose[0], pose[1])
+        b = self.belief
+        if not (0 <= cx < b.width and 0 <= cy < b.height):
+            return None
+        written, passed = b.footprint((cx, cy), pose[2], fov_deg, self.cfg.range_cells, self.cfg.ray_step_deg)
+        p, pw = b.pad, b.padded_width
+
+        def interior(flat: np.ndarray) -> np.ndarray:
+            y, x = np.divmod(flat, pw)
+            return (y - p) * b.width + (x - p)
+
+        cells = interior(written)
+        self.n_scans += 1
+        return Observation(hdr=bus.stamp(), agent=agent, cells=pack_cells(cells),
+                           values=pack_values(b.gt_pad.ravel()[written]), passed=pack_cells(interior(passed)),
+                           x_m=pose[0], y_m=pose[1], yaw_rad=math.radians(pose[2]),
+                           arrival_goal_id=arrival_goal_id)
+
+
+def main(settings: SensorSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
+    """Run the virtual sensor until stopped."""
+    bus = Bus(bus_settings, "sensor-sim", "main")
+    rt = Runtime(bus, stop)
+    rt.install_signals()
+    try:
+        bus.claim()
+        sensor = VirtualSensor(settings, load_one(settings.map))
+        k = bus.keys
+        bus.subscribe(k.state(), AgentState, rt.handler("state"))
+        if settings.initial_scan:  # states queue up in the inbox meanwhile
+            while not rt.stop.is_set() and not bus.live_instances("map-server", "main", timeout_s=0.5):
+                rt.heartbeat()
+                rt.stop.wait(0.1)
+            obs = sensor.observe(bus, "base", (0.0, 0.0, 0.0), sensor.cfg.initial_scan_fov_deg)
+            if obs is not None and not rt.stop.is_set():
+                bus.publish("observation", k.observation("base"), obs)
+        while not rt.stop.is_set():
+            item = rt.next(0.2)
+            if item is None:
+                continue
+            st: AgentState = item[1]
+            if st.mode not in SENSING_MODES:
+                continue
+            poses, arrival = sensor.poses_for(st)
+            for i, pose in enumerate(poses):
+                last = i == len(poses) - 1
+                obs = sensor.observe(bus, st.agent, pose, settings.fov_deg,
+                                     st.goal_id if arrival and last else -1)
+                if obs is not None:
+                    bus.publish("observation", k.observation(st.agent), obs)
+            if arrival and not poses:
+                bus.publish("observation", k.observation(st.agent), Observation(
+                    hdr=bus.stamp(), agent=st.agent, cells=b"", values=b"", x_m=st.x_m, y_m=st.y_m,
+                    yaw_rad=st.yaw_rad, arrival_goal_id=st.goal_id))
+        return 0
+    finally:
+        bus.close()
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """CLI options of the virtual sensor."""
+    p.add_argument("--map", default="generated:0", help="ground-truth map file, folder or generated:SEED")
+    p.add_argument("--fov", type=float, default=120.0, help="field of view [deg]")
+    p.add_argument("--range", type=float, default=10.0, help="sensor range [m]")
+    p.add_argument("--spacing", type=float, default=4.0 / 6.0, help="travel between scans [m]")
+
+
+def settings_from(args: argparse.Namespace) -> SensorSettings:
+    """Settings from parsed CLI options."""
+    return SensorSettings(map=args.map, fov_deg=args.fov, range_m=args.range, spacing_m=args.spacing)

@@ -1,0 +1,235 @@
+"""The swarm's Zenoh session: explicit endpoints, multicast scouting off, QoS from the stream table, one decode
+boundary on every subscription, liveliness tokens with the session id in the key, and a close with a deadline.
+
+Rules it enforces (middleware-and-radio.md §A, §E.3): callbacks only decode and hand over (never plan in them);
+`connect/timeout_ms` is always set so `open()` cannot hang; `close()` runs in a daemon thread under a deadline
+because a frozen peer can block it for ~12 s.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal, TypeVar
+
+import zenoh
+from pydantic import BaseModel
+
+from shared.bus.keys import STREAMS, Keys, check_id
+from shared.errors import SwarmError
+from shared.msgs.codec import HeaderStamper, Rejections, decode, encode
+
+T = TypeVar("T", bound=BaseModel)
+
+_PRIORITY = {"real_time": zenoh.Priority.REAL_TIME, "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
+             "data_high": zenoh.Priority.DATA_HIGH, "data": zenoh.Priority.DATA,
+             "background": zenoh.Priority.BACKGROUND}
+_CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionControl.BLOCK}
+
+
+@dataclass(frozen=True)
+class BusSettings:
+    """How a service joins the swarm's Zenoh network.
+
+    Attributes:
+        mission: Mission id; every key lives under `marvel/<mission>/`.
+        connect: Endpoints to connect to (e.g. `tcp/127.0.0.1:7447`, a router on a base station).
+        listen: Endpoints to listen on (a router lists its own; peers usually none).
+        mode: Zenoh session mode.
+        lease_ms: Transport lease: a hung peer is declared gone after about this long.
+        connect_timeout_ms: How long `open()` may try the connect endpoints before failing.
+        config_file: Optional JSON5 Zenoh config loaded first (the fields above then override it).
+        extra: Further `key: json5-value` config entries (like zenoh's `--cfg KEY:VALUE`).
+    """
+
+    mission: str = "default"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    mode: Literal["peer", "client", "router"] = "peer"
+    lease_ms: int = 2000
+    connect_timeout_ms: int = 5000
+    config_file: str | None = None
+    extra: tuple[tuple[str, str], ...] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        check_id(self.mission, "mission id")
+
+
+def zenoh_config(s: BusSettings) -> zenoh.Config:
+    """The Zenoh config of a settings value (multicast scouting always off)."""
+    c = zenoh.Config.from_file(s.config_file) if s.config_file else zenoh.Config()
+    c.insert_json5("mode", json.dumps(s.mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    if s.connect:
+        c.insert_json5("connect/endpoints", json.dumps(list(s.connect)))
+        c.insert_json5("connect/timeout_ms", str(int(s.connect_timeout_ms)))
+        c.insert_json5("connect/exit_on_failure", "true")
+        c.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000,
+                                                    "period_increase_factor": 2}))
+    c.insert_json5("listen/endpoints", json.dumps(list(s.listen)))
+    c.insert_json5("transport/link/tx/lease", str(int(s.lease_ms)))
+    c.insert_json5("transport/shared_memory/enabled", "false")
+    for key, value in s.extra:
+        c.insert_json5(key, value)
+    return c
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """A `tcp/host:port` endpoint on a port that was free a moment ago (for launchers and tests)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        return f"tcp/{host}:{sock.getsockname()[1]}"
+
+
+class DuplicateInstance(SwarmError):
+    """Another live service already holds this role and instance id."""
+
+
+class Bus:
+    """One service instance's view of the swarm network.
+
+    Args:
+        settings: Network settings.
+        role: Service role (`planner`, `map-server`, ...), a key chunk.
+        instance: Instance id within the role (the agent id for per-drone services).
+    """
+
+    def __init__(self, settings: BusSettings, role: str, instance: str) -> None:
+        zenoh.init_log_from_env_or("error")
+        self.settings = settings
+        self.role, self.instance = check_id(role, "role"), check_id(instance, "instance id")
+        self.keys = Keys(settings.mission)
+        self.rejections = Rejections()
+        self.stamp = HeaderStamper(f"{role}-{instance}"[:32])
+        try:
+            self.session = zenoh.open(zenoh_config(settings))
+        except zenoh.ZError as e:
+            raise SwarmError(f"cannot join the Zenoh network at {list(settings.connect) or 'no endpoint'}: {e}"
+                             ) from e
+        self.zid = str(self.session.zid())
+        self._pubs: dict[str, Any] = {}
+        self._decls: list[Any] = []
+        self._token: Any = None
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ identity
+    def live_instances(self, role: str, instance: str, timeout_s: float = 1.0) -> list[str]:
+        """Session ids holding a liveliness token for a role and instance."""
+        out = []
+        for r in self.session.liveliness().get(self.keys.alive(role, instance), timeout=timeout_s):
+            if r.ok is not None:
+                out.append(str(r.ok.key_expr).rsplit("/", 1)[-1])
+        return out
+
+    def claim(self, unique: bool = True) -> None:
+        """Declare this instance's liveliness token; with `unique`, refuse to start if the id is taken.
+
+        Raises:
+            DuplicateInstance: another live session holds a token for the same role and instance.
+        """
+        if unique:
+            self.ensure_unique(self.role, self.instance)
+        self._token = self.session.liveliness().declare_token(self.keys.alive(self.role, self.instance, self.zid))
+
+    def ensure_unique(self, role: str, instance: str) -> None:
+        """Raise DuplicateInstance if another live session holds a token for `role`/`instance`."""
+        others = [z for z in self.live_instances(role, instance) if z != self.zid]
+        if others:
+            raise DuplicateInstance(f"{role} {instance!r} is already running (session {others[0]}); "
+                                    "refusing to start a second one")
+
+    def declare_alive(self, role: str, instance: str) -> None:
+        """An extra liveliness token (e.g. one per drone a bridge serves), kept until `close()`."""
+        self._decls.append(self.session.liveliness().declare_token(self.keys.alive(role, instance, self.zid)))
+
+    # ------------------------------------------------------------------ publish
+    def publish(self, stream: str, key: str, msg: BaseModel) -> int:
+        """Encode and publish a message with its stream's QoS; returns the payload size [bytes]."""
+        payload = encode(msg)
+        pub = self._pubs.get(key)
+        if pub is None:
+            q = STREAMS[stream]
+            pub = self.session.declare_publisher(key, priority=_PRIORITY[q.priority],
+                                                 congestion_control=_CONGESTION[q.congestion], express=q.express)
+            self._pubs[key] = pub
+        pub.put(payload)
+        return len(payload)
+
+    def put_raw(self, key: str, payload: bytes) -> None:
+        """Publish raw bytes, reliably (tests and fault injection)."""
+        self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    # ------------------------------------------------------------------ subscribe
+    def subscribe(self, key: str, expect: type[T] | tuple[type[BaseModel], ...],
+                  handler: Callable[[Any, str], None]) -> None:
+        """Call `handler(msg, key)` for every valid message on `key`; bad payloads are counted and dropped.
+
+        The handler runs on a Zenoh callback thread: it must only store or enqueue.
+        """
+        def on_sample(sample: zenoh.Sample) -> None:
+            msg = decode(sample.payload.to_bytes(), expect, self.rejections)
+            if msg is not None:
+                handler(msg, str(sample.key_expr))
+
+        self._decls.append(self.session.declare_subscriber(key, on_sample))
+
+    def subscribe_raw(self, key: str, handler: Callable[[bytes, str], None]) -> None:
+        """Call `handler(payload, key)` for every sample (monitors and recorders)."""
+        self._decls.append(self.session.declare_subscriber(
+            key, lambda s: handler(s.payload.to_bytes(), str(s.key_expr))))
+
+    def watch_alive(self, handler: Callable[[str, bool], None]) -> None:
+        """Call `handler(token_key, alive)` for every liveliness token of the mission (existing ones first)."""
+        def on_token(sample: zenoh.Sample) -> None:
+            handler(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        self._decls.append(self.session.liveliness().declare_subscriber(f"{self.keys.root}/alive/**", on_token, history=True))
+
+    # ------------------------------------------------------------------ query
+    def serve(self, key: str, answer: Callable[[dict[str, str]], BaseModel | None]) -> None:
+        """Answer queries on `key` with `answer(parameters)` (None: no reply)."""
+        def on_query(q: zenoh.Query) -> None:
+            params = dict(p.split("=", 1) for p in str(q.parameters).split(";") if "=" in p)
+            msg = answer(params)
+            if msg is not None:
+                q.reply(key, encode(msg))
+
+        self._decls.append(self.session.declare_queryable(key, on_query))
+
+    def query(self, key: str, expect: type[T], timeout_s: float = 2.0) -> T | None:
+        """First valid reply of a query, or None."""
+        for r in self.session.get(key, timeout=timeout_s):
+            if r.ok is not None:
+                msg = decode(r.ok.payload.to_bytes(), expect, self.rejections)
+                if msg is not None:
+                    return msg
+        return None
+
+    # ------------------------------------------------------------------ teardown
+    def close(self, deadline_s: float = 3.0) -> bool:
+        """Undeclare everything and close the session within a deadline; False if the close did not finish."""
+        def run() -> None:
+            try:
+                if self._token is not None:
+                    self._token.undeclare()
+                for d in self._decls:
+                    d.undeclare()
+                for p in self._pubs.values():
+                    p.undeclare()
+                self.session.close()
+            except zenoh.ZError:
+                pass
+
+        t = threading.Thread(target=run, daemon=True, name="zenoh-close")
+        t.start()
+        t.join(deadline_s)
+        return not t.is_alive()
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

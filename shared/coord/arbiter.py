@@ -1,0 +1,161 @@
+"""The arbiter's decision core: intents in, approved or held goals out. Pure: no I/O, time passed in.
+
+Rules, checked in this order for an intent of agent A to fly to point P:
+1. `estop` / `landing`: once latched, nothing is approved again.
+2. `no_state`: A's pose is unknown (or A is not flying), so the move cannot be checked.
+3. `geofence`: P lies outside the fence rectangle.
+4. `occupied`: P is within `min_separation_m` of another drone's position or of its reserved target (same
+   viewpoint, or too close to one).
+5. `crossing`: A's straight path crosses another drone's remaining path and both would reach the crossing point
+   within `crossing_window_s` of each other at the cruise speed.
+An approved intent becomes A's reservation until A reaches it; a refused one gets a hold goal at A's current
+pose, so the planner re-plans from there with the teammates' reservations in view.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class ArbiterSettings:
+    """Rules of the arbiter.
+
+    Attributes:
+        min_separation_m: Two drones' positions or targets closer than this conflict [m].
+        fence_m: (x_min, y_min, x_max, y_max) allowed region [m, map frame]; None: no fence.
+        flight_height_m: Height of approved goals [m].
+        speed_m_s: Cruise speed used to time crossings [m/s].
+        crossing_window_s: Two drones reaching a crossing point closer in time than this conflict [s].
+    """
+
+    min_separation_m: float = 1.0
+    fence_m: tuple[float, float, float, float] | None = None
+    flight_height_m: float = 1.0
+    speed_m_s: float = 1.0
+    crossing_window_s: float = 2.0
+
+
+@dataclass
+class Pose:
+    """Last known pose of a drone [m, rad; map frame]."""
+
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    flying: bool = True
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The arbiter's answer to one intent.
+
+    Attributes:
+        approved: True if the intent became a goal as asked.
+        x_m, y_m, yaw_rad: The goal to fly (the intent, or the hold pose).
+        reason: Why it was refused ("" when approved).
+        goal_id: Goal number for the agent (increasing per agent).
+    """
+
+    approved: bool
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    reason: str
+    goal_id: int
+
+
+@dataclass
+class Arbiter:
+    """Reservations and rules of one mission."""
+
+    settings: ArbiterSettings = field(default_factory=ArbiterSettings)
+    poses: dict[str, Pose] = field(default_factory=dict)
+    targets: dict[str, tuple[float, float]] = field(default_factory=dict)
+    """Reserved target of each drone still flying to it."""
+    latched: str = ""
+    """"estop" or "landing" once latched."""
+    counts: dict[str, int] = field(default_factory=dict)
+    _next_goal: dict[str, int] = field(default_factory=dict)
+
+    def update_pose(self, agent: str, x_m: float, y_m: float, yaw_rad: float, flying: bool,
+                    reached_goal_id: int | None = None) -> None:
+        """Record a drone's pose; `reached_goal_id` releases the reservation of that goal."""
+        self.poses[agent] = Pose(x_m, y_m, yaw_rad, flying)
+        if reached_goal_id is not None and reached_goal_id == self._next_goal.get(agent, 0) - 1:
+            self.targets.pop(agent, None)
+        if not flying:
+            self.targets.pop(agent, None)
+
+    def latch(self, what: str) -> None:
+        """Stop approving anything ("estop" or "landing"); an e-stop overrides a landing."""
+        if what not in ("estop", "landing"):
+            raise ValueError(f"unknown latch {what!r}")
+        if self.latched != "estop":
+            self.latched = what
+        self.targets.clear()
+
+    def decide(self, agent: str, x_m: float, y_m: float, yaw_rad: float) -> Verdict:
+        """Approve an intent or turn it into a hold."""
+        reason = self._check(agent, x_m, y_m)
+        gid = self._next_goal.get(agent, 0)
+        self._next_goal[agent] = gid + 1
+        self.counts[reason or "approved"] = self.counts.get(reason or "approved", 0) + 1
+        if not reason:
+            self.targets[agent] = (x_m, y_m)
+            return Verdict(True, x_m, y_m, yaw_rad, "", gid)
+        self.targets.pop(agent, None)
+        p = self.poses.get(agent)
+        hx, hy, hyaw = (p.x_m, p.y_m, p.yaw_rad) if p else (x_m, y_m, yaw_rad)
+        return Verdict(False, hx, hy, hyaw, reason, gid)
+
+    def _check(self, agent: str, x: float, y: float) -> str:
+        s = self.settings
+        if self.latched:
+            return self.latched
+        me = self.poses.get(agent)
+        if me is None or not me.flying:
+            return "no_state"
+        if s.fence_m is not None:
+            x0, y0, x1, y1 = s.fence_m
+            if not (x0 <= x <= x1 and y0 <= y <= y1):
+                return "geofence"
+        for other, p in self.poses.items():
+            if other == agent or not p.flying:
+                continue
+            if math.hypot(x - p.x_m, y - p.y_m) < s.min_separation_m:
+                return "occupied"
+            t = self.targets.get(other)
+            if t is not None and math.hypot(x - t[0], y - t[1]) < s.min_separation_m:
+                return "occupied"
+            if t is not None and self._crossing((me.x_m, me.y_m), (x, y), (p.x_m, p.y_m), t):
+                return "crossing"
+        return ""
+
+    def _crossing(self, a0: tuple[float, float], a1: tuple[float, float], b0: tuple[float, float],
+                  b1: tuple[float, float]) -> bool:
+        hit = segment_intersection(a0, a1, b0, b1)
+        if hit is None:
+            return False
+        v = self.settings.speed_m_s
+        ta = math.hypot(hit[0] - a0[0], hit[1] - a0[1]) / v
+        tb = math.hypot(hit[0] - b0[0], hit[1] - b0[1]) / v
+        return abs(ta - tb) < self.settings.crossing_window_s
+
+
+def segment_intersection(a0: tuple[float, float], a1: tuple[float, float], b0: tuple[float, float],
+                         b1: tuple[float, float]) -> tuple[float, float] | None:
+    """Point where segments a0-a1 and b0-b1 cross, or None (parallel, disjoint, or touching only at a0/b0)."""
+    rx, ry = a1[0] - a0[0], a1[1] - a0[1]
+    sx, sy = b1[0] - b0[0], b1[1] - b0[1]
+    den = rx * sy - ry * sx
+    if abs(den) < 1e-12:
+        return None
+    qx, qy = b0[0] - a0[0], b0[1] - a0[1]
+    t = (qx * sy - qy * sx) / den
+    u = (qx * ry - qy * rx) / den
+    eps = 1e-9
+    if eps < t <= 1.0 and eps < u <= 1.0:
+        return (a0[0] + t * rx, a0[1] + t * ry)
+    return None

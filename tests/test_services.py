@@ -1,0 +1,251 @@
+"""The services as real processes on real Zenoh over loopback (explicit endpoints, multicast scouting off).
+
+Every process runs in its own session and is torn down with SIGINT, then SIGKILL; every wait has a deadline.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import msgpack
+import pytest
+
+from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
+from shared.msgs.codec import decode, encode
+from shared.msgs.models import AgentState, Header, Heartbeat, Intent, MapSnapshot, Mission, Observation
+
+HDR = Header(sender="test", seq=1, t_mono_ns=1, t_wall_ns=1)
+
+
+def await_for(cond: Callable[[], bool], timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def spawn(*args: str, log: Path) -> subprocess.Popen[bytes]:
+    f = log.open("wb")
+    p = subprocess.Popen([sys.executable, "-m", "shared.cli", *args], stdout=f, stderr=subprocess.STDOUT,
+                         start_new_session=True)
+    f.close()
+    return p
+
+
+def stop(procs: list[subprocess.Popen[bytes]], grace: float = 5.0) -> None:
+    for p in procs:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGINT)
+    deadline = time.monotonic() + grace
+    for p in procs:
+        try:
+            p.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(5)
+
+
+def client(endpoint: str, mission: str, timeout: float = 30.0) -> Bus:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return Bus(BusSettings(mission=mission, connect=(endpoint,), mode="client", connect_timeout_ms=1000),
+                       "tester", "main")
+        except Exception:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.3)
+
+
+def session_pids(pgid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[3]) == pgid and fields[0] != "Z":
+                out.append(int(d.name))
+    return out
+
+
+@pytest.fixture()
+def router() -> Iterator[tuple[Bus, str]]:
+    ep = free_tcp_endpoint()
+    bus = Bus(BusSettings(mission="t", listen=(ep,), mode="router"), "router", "test")
+    yield bus, ep
+    bus.close()
+
+
+@pytest.mark.timeout(400)
+def test_that_marvel_up_explores_a_generated_map_to_99_percent_seen_through_subscriptions(tmp_path: Path) -> None:
+    ep = free_tcp_endpoint()
+    proc = spawn("up", "--agents", "4", "--map", "generated:0", "--speed", "20", "--listen", ep, "--mission", "e2e",
+                 "--no-monitor", "--out", str(tmp_path), "--max-time", "300", log=tmp_path / "up.log")
+    try:
+        bus = client(ep, "e2e")
+        seen: dict[str, set[str] | float] = {"agents": set(), "coverage": 0.0}
+        lock = threading.Lock()
+
+        def on_mission(m: Mission, _k: str) -> None:
+            with lock:
+                seen["coverage"] = max(float(seen["coverage"]), m.coverage)  # type: ignore[arg-type]
+
+        def on_state(s: AgentState, _k: str) -> None:
+            with lock:
+                seen["agents"].add(s.agent)  # type: ignore[union-attr]
+
+        bus.subscribe(bus.keys.mission_state(), Mission, on_mission)
+        bus.subscribe(bus.keys.state(), AgentState, on_state)
+        rc = proc.wait(360)
+        bus.close()
+    finally:
+        stop([proc])
+    log = (tmp_path / "up.log").read_text()
+    assert rc == 0, log
+    assert seen["agents"] == {"cf1", "cf2", "cf3", "cf4"}
+    assert float(seen["coverage"]) > 0.99  # type: ignore[arg-type]
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["end_reason"] == "coverage" and report["coverage"] > 0.99
+    assert set(report["path_lengths_m"]) == {"cf1", "cf2", "cf3", "cf4"} and report["max_path_m"] > 20
+    assert all(code == 0 for code in report["exit_codes"].values()), report["exit_codes"]
+    assert (tmp_path / "map.png").stat().st_size > 0 and (tmp_path / "coverage.png").stat().st_size > 0
+    assert report["n_deltas"] > 0 and report["intents"] > 0
+
+
+def _bad_payloads(valid_other: bytes) -> list[bytes]:
+    unknown_version = msgpack.packb({"kind": "agent_state_v9", "hdr": HDR.model_dump()}, use_bin_type=True)
+    wrong_type = msgpack.packb({**AgentState(hdr=HDR, agent="cf1", x_m=0, y_m=0, z_m=0, yaw_rad=0).model_dump(),
+                                "x_m": "far"}, use_bin_type=True)
+    return [b"\xc1", b"", b"\x00" * (5 * 1024 * 1024), unknown_version, wrong_type, valid_other]
+
+
+@pytest.mark.timeout(240)
+def test_that_bad_messages_on_every_key_are_counted_and_change_nothing(router, tmp_path: Path) -> None:
+    bus, ep = router
+    common = ["--connect", ep, "--mission", "t"]
+    procs = [
+        spawn("service", "map-server", *common, "--map", "generated:1", log=tmp_path / "map.log"),
+        spawn("service", "sensor-sim", *common, "--map", "generated:1", log=tmp_path / "sensor.log"),
+        spawn("service", "arbiter", *common, log=tmp_path / "arbiter.log"),
+        spawn("service", "bridge-sim", *common, "--drones=", log=tmp_path / "bridge.log"),
+        spawn("service", "planner", *common, "--agent", "cf1", "--team", "cf1", log=tmp_path / "planner.log"),
+    ]
+    try:
+        k = bus.keys
+        for role, inst in (("map-server", "main"), ("sensor-sim", "main"), ("arbiter", "main"), ("bridge", "sim"),
+                           ("planner", "cf1")):
+            await_for(lambda r=role, i=inst: bool(bus.live_instances(r, i, 0.3)), 60, f"{role} up")
+        beats: dict[str, Heartbeat] = {}
+        traffic: dict[str, int] = defaultdict(int)
+        bus.subscribe(k.heartbeat(), Heartbeat, lambda m, _k: beats.__setitem__(m.hdr.sender, m))
+        bus.subscribe_raw(k.everything(), lambda _p, key: traffic.__setitem__(key.split("/")[-1], traffic[key.split(
+            "/")[-1]] + 1))
+        await_for(lambda: len(beats) >= 5, 30, "heartbeats")
+        snap0 = bus.query(k.map_snapshot(), MapSnapshot)
+        await_for(lambda: (s := bus.query(k.map_snapshot(), MapSnapshot)) is not None and s.rev >= 1, 30,
+                  "initial scan")
+        rev0 = bus.query(k.map_snapshot(), MapSnapshot).rev  # type: ignore[union-attr]
+        assert snap0 is not None
+        time.sleep(0.5)
+        before = dict(traffic)
+        intent = encode(Intent(hdr=HDR, agent="cf1", x_m=1.0, y_m=1.0, yaw_rad=0.0))
+        state = encode(AgentState(hdr=HDR, agent="cf1", x_m=0, y_m=0, z_m=0, yaw_rad=0))
+        bad_obs = encode(Observation(hdr=HDR, agent="cf1", cells=b"not zlib", values=b""))
+        targets = {
+            k.observation("cf1"): _bad_payloads(state) + [bad_obs],
+            k.state("cf1"): _bad_payloads(intent),
+            k.intent("cf1"): _bad_payloads(state),
+            k.goal("cf1"): _bad_payloads(state),
+            k.map_delta(): _bad_payloads(state),
+            k.mission_state(): _bad_payloads(state),
+            k.estop(): _bad_payloads(state),
+            k.land_all(): _bad_payloads(state),
+        }
+        for key, payloads in targets.items():
+            for p in payloads:
+                bus.put_raw(key, p)
+        expected = {"map-server-main": 7, "sensor-sim-main": 6, "arbiter-main": 6 * 4, "bridge-sim": 6 * 4,
+                    "planner-cf1": 6 * 4}
+        await_for(lambda: all(beats.get(s) is not None and beats[s].rejected >= n for s, n in expected.items()), 30,
+                  f"rejections counted {({s: b.rejected for s, b in beats.items()})}")
+        for s, n in expected.items():
+            assert beats[s].rejected == n, (s, beats[s].rejected)
+        time.sleep(0.5)
+        assert all(p.poll() is None for p in procs), "a service died"
+        snap = bus.query(k.map_snapshot(), MapSnapshot)
+        assert snap is not None and snap.rev == rev0  # the map did not change
+        after = dict(traffic)
+        for stream in ("goal", "intent", "observation", "delta"):  # nothing was produced from bad input
+            assert after.get(stream, 0) - before.get(stream, 0) == sum(
+                len(v) for key, v in targets.items() if key.endswith(stream)), stream
+    finally:
+        stop(procs)
+    assert all(p.returncode == 0 for p in procs), [p.returncode for p in procs]
+
+
+@pytest.mark.timeout(120)
+def test_that_a_second_service_claiming_an_existing_agent_id_is_refused(router, tmp_path: Path) -> None:
+    bus, ep = router
+    common = ["--connect", ep, "--mission", "t"]
+    first = spawn("service", "planner", *common, "--agent", "cf1", "--team", "cf1,cf2", log=tmp_path / "a.log")
+    try:
+        await_for(lambda: bool(bus.live_instances("planner", "cf1", 0.3)), 60, "first planner")
+        second = spawn("service", "planner", *common, "--agent", "cf1", "--team", "cf1,cf2", log=tmp_path / "b.log")
+        rc = second.wait(60)
+        assert rc == 2
+        assert "already running" in (tmp_path / "b.log").read_text()
+        assert first.poll() is None and len(bus.live_instances("planner", "cf1", 0.5)) == 1
+    finally:
+        stop([first])
+
+
+@pytest.mark.timeout(200)
+def test_that_ctrl_c_stops_every_process_within_5_s(tmp_path: Path) -> None:
+    ep = free_tcp_endpoint()
+    proc = spawn("up", "--agents", "2", "--map", "generated:2", "--listen", ep, "--mission", "stop", "--no-monitor",
+                 "--out", str(tmp_path), log=tmp_path / "up.log")
+    try:
+        bus = client(ep, "stop")
+        states: list[AgentState] = []
+        bus.subscribe(bus.keys.state(), AgentState, lambda m, _k: states.append(m))
+        await_for(lambda: len({s.agent for s in states}) == 2 and len(states) > 40, 120, "drones flying")
+        pids = session_pids(proc.pid)
+        assert len(pids) >= 7, pids  # launcher + map, sensor, arbiter, bridge, 2 planners
+        bus.close()
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)  # the launcher alone: it must stop its children itself
+        proc.wait(10)
+        took = time.monotonic() - t0
+        await_for(lambda: not session_pids(proc.pid), 2.0, "no process left")
+    finally:
+        stop([proc])
+    assert took <= 5.0, took
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["end_reason"] == "interrupted"
+    assert all(code == 0 for code in report["exit_codes"].values()), report["exit_codes"]
+
+
+def test_that_decode_of_the_recorded_stream_matches(tmp_path: Path) -> None:
+    from services.monitor.record import Recorder, read_recording
+
+    r = Recorder(tmp_path / "m.rec")
+    msg = encode(Mission(hdr=HDR, rev=1, coverage=0.5, state="running"))
+    r.write(1, 2, "marvel/t/mission", msg)
+    r.write(3, 4, "marvel/t/mission", b"\xc1")
+    r.close()
+    recs = list(read_recording(tmp_path / "m.rec"))
+    assert [(a, b, c) for a, b, c, _ in recs] == [(1, 2, "marvel/t/mission"), (3, 4, "marvel/t/mission")]
+    assert decode(recs[0][3]) is not None and recs[1][3] == b"\xc1"
