@@ -25,6 +25,7 @@ from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import SwarmError
 from shared.msgs.cells import unpack_cells, unpack_values
 from shared.msgs.models import AgentState, Goal, Header, Intent, MapDelta, MapInfo, MapSnapshot
+from shared.planning.gain import MoveGain
 from shared.planning.protocol import AgentView, Decision, Planner
 from shared.planning.registry import make_planner
 from shared.world.config import WorldConfig
@@ -190,10 +191,12 @@ class DronePlanner:
             if a != self.s.agent:
                 node = self._node_of(a)
                 nodes[i] = node if node >= 0 else my_node
-            if st is not None:
-                headings[i] = math.degrees(st.yaw_rad) % 360.0
-                lengths[i] = st.path_m
             g = self.goals.get(a)
+            if st is not None:
+                flying_to = a != self.s.agent and g is not None and not (st.at_goal and st.goal_id == g.goal_id)
+                headings[i] = math.degrees(g.yaw_rad if flying_to and g is not None else st.yaw_rad) % 360.0
+                lengths[i] = st.path_m + (math.hypot(g.x_m - st.x_m, g.y_m - st.y_m)
+                                          if flying_to and g is not None else 0.0)
             if a != self.s.agent and g is not None and not g.hold:
                 it = self.intents.get(a)
                 goal_node = None
@@ -204,7 +207,22 @@ class DronePlanner:
         return AgentView(agent_id=self.index, node=my_node, heading_deg=float(headings[self.index]),
                          team_nodes=nodes, team_headings_deg=headings, claims=claims, dist_m=dist[0], pred=pred[0],
                          graph=m.graph, belief=m.belief, frontiers=m.frontiers, cfg=self.cfg,
-                         step=self.n_decisions, team_lengths_m=lengths)
+                         step=self.n_decisions, team_lengths_m=lengths, claimed_cells=self._teammates_view())
+
+    def _teammates_view(self) -> np.ndarray:
+        """Unknown cells the teammates flying to approved goals are expected to reveal on the way (the async
+        counterpart of lockstep's claims: this drone's heading choice does not count them)."""
+        parts = []
+        for a in self.s.team:
+            st, g = self.states.get(a), self.goals.get(a)
+            if a == self.s.agent or st is None or g is None or g.hold or (st.at_goal and st.goal_id == g.goal_id):
+                continue
+            start, end = self.frame.to_cell(st.x_m, st.y_m), self.frame.to_cell(g.x_m, g.y_m)
+            if start == end:
+                continue
+            move = MoveGain(self.map.belief, self.cfg, start, end, math.degrees(st.yaw_rad) % 360.0)
+            parts.append(move.seen_cells(math.degrees(g.yaw_rad) % 360.0))
+        return np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
 
     def decide(self, stamp: Callable[[], Header], now: float) -> Intent | None:
         """The next intent (None when no frontier is left: the drone holds); `stamp` makes its header."""

@@ -245,6 +245,8 @@ class ExplorerPlanner:
     def _claimed_mask(self, view: AgentView, team: _TeamPlan) -> np.ndarray | None:
         """Cells teammates who already decided this step are expected to see."""
         others = [c for a, c in team.claimed.items() if a != view.agent_id and a in view.claims]
+        if view.claimed_cells is not None and view.claimed_cells.size:
+            others.append(view.claimed_cells)
         if not others:
             return None
         mask = np.zeros(view.belief.belief_pad.size, dtype=bool)

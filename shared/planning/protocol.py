@@ -55,6 +55,8 @@ class AgentView:
         step: Decision step number (0 = first decision).
         team_lengths_m: (n_agents,) path flown so far by every agent [m].
         oracle_map: The ground truth, given only to planners that declare `needs_ground_truth`.
+        claimed_cells: Padded flat indices of unknown cells that teammates already on their way are expected to
+            reveal (asynchronous mode; in lockstep planners derive this from `claims` themselves), or None.
     """
 
     agent_id: int
@@ -72,6 +74,7 @@ class AgentView:
     step: int
     team_lengths_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
     oracle_map: GridMap | None = None
+    claimed_cells: np.ndarray | None = None
 
     @property
     def n_agents(self) -> int:
