@@ -205,16 +205,43 @@ def cmd_service(args: argparse.Namespace) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    """Run a whole mission on this machine."""
-    from services.launcher.up import UpSettings, up
+    """Run a whole mission on this machine (or print its service commands for several machines)."""
+    import shlex
+
+    from services.launcher.up import UpSettings, service_commands, up
 
     s = UpSettings(agents=args.agents, map=args.map, planner=args.planner, fov_deg=args.fov, range_m=args.range,
                    seed=args.seed, time_scale=args.speed, mission=args.mission, endpoint=args.listen,
                    out=args.out, max_time_s=args.max_time, monitor=not args.no_monitor, record=not args.no_record)
+    if args.print_commands:
+        ep = args.listen or "tcp/127.0.0.1:7447"
+        print(f"# router (base station):\nmarvel router --listen {ep.replace('127.0.0.1', '0.0.0.0')}")
+        for name, cmd in service_commands(s, ep):
+            print(f"# {name}:\nmarvel service {shlex.join(cmd)}")
+        print(f"# monitor (any machine):\nmarvel service monitor --connect {ep} --mission {s.mission}")
+        return 0
     fig = up(s)
     print(f"mission {s.mission}: {fig['end_reason']}, coverage {100 * float(fig['coverage']):.2f} %, longest path "
           f"{float(fig['max_path_m']):.1f} m, report {s.out}/report.md")
     return 0 if fig["end_reason"] in ("coverage", "interrupted") else 1
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    """Run a Zenoh router (the base station's) until Ctrl-C."""
+    import signal
+    import threading
+
+    from shared.bus.zenoh_bus import Bus, BusSettings
+
+    listen = tuple(args.listen or ["tcp/0.0.0.0:7447"])
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with Bus(BusSettings(mission=args.mission, listen=listen, connect=tuple(args.connect or ()), mode="router",
+                         config_file=args.zenoh_config), "router", args.name):
+        print(f"zenoh router listening on {', '.join(listen)} (multicast scouting off); Ctrl-C to stop", flush=True)
+        stop.wait()
+    return 0
 
 
 def cmd_estop(args: argparse.Namespace) -> int:
@@ -338,7 +365,17 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--max-time", type=float, default=1800.0, help="wall-time limit [s]")
     u.add_argument("--no-monitor", action="store_true", help="do not draw the live view")
     u.add_argument("--no-record", action="store_true", help="do not record the mission's messages")
+    u.add_argument("--print-commands", action="store_true",
+                   help="print the router and service commands of this mission (for several machines) and exit")
     u.set_defaults(func=cmd_up)
+
+    ro = sub.add_parser("router", help="a Zenoh router for a base station (services connect to it)")
+    ro.add_argument("--listen", action="append", help="endpoint (repeatable; default tcp/0.0.0.0:7447)")
+    ro.add_argument("--connect", action="append", help="another router to connect to (repeatable)")
+    ro.add_argument("--mission", default="up")
+    ro.add_argument("--name", default="base", help="instance id of this router")
+    ro.add_argument("--zenoh-config", default=None, help="JSON5 Zenoh config file (multicast forced off)")
+    ro.set_defaults(func=cmd_router)
 
     e = sub.add_parser("estop", help="emergency-stop (or --land) every drone of a mission")
     _add_bus_arguments(e)

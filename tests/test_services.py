@@ -21,7 +21,7 @@ import pytest
 
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.msgs.codec import decode, encode
-from shared.msgs.models import AgentState, Header, Heartbeat, Intent, MapSnapshot, Mission, Observation
+from shared.msgs.models import AgentState, EStop, Header, Heartbeat, Intent, MapSnapshot, Mission, Observation
 
 HDR = Header(sender="test", seq=1, t_mono_ns=1, t_wall_ns=1)
 
@@ -224,6 +224,14 @@ def test_that_ctrl_c_stops_every_process_within_5_s(tmp_path: Path) -> None:
         await_for(lambda: len({s.agent for s in states}) == 2 and len(states) > 40, 120, "drones flying")
         pids = session_pids(proc.pid)
         assert len(pids) >= 7, pids  # launcher + map, sensor, arbiter, bridge, 2 planners
+        t_stop = time.monotonic()
+        bus.publish("estop", bus.keys.estop(), EStop(hdr=bus.stamp(), reason="test"))
+        await_for(lambda: all(s.mode == "estop" for s in states[-2:]) and states[-1].hdr.t_mono_ns > 0, 2.0,
+                  "drones stopped")
+        assert time.monotonic() - t_stop < 2.0
+        frozen = {s.agent: (s.x_m, s.y_m) for s in states[-2:]}
+        time.sleep(0.5)
+        assert {s.agent: (s.x_m, s.y_m) for s in states[-2:]} == frozen  # nothing moves after the e-stop
         bus.close()
         t0 = time.monotonic()
         proc.send_signal(signal.SIGINT)  # the launcher alone: it must stop its children itself
@@ -249,3 +257,29 @@ def test_that_decode_of_the_recorded_stream_matches(tmp_path: Path) -> None:
     recs = list(read_recording(tmp_path / "m.rec"))
     assert [(a, b, c) for a, b, c, _ in recs] == [(1, 2, "marvel/t/mission"), (3, 4, "marvel/t/mission")]
     assert decode(recs[0][3]) is not None and recs[1][3] == b"\xc1"
+
+
+@pytest.mark.timeout(120)
+def test_that_a_restarted_map_server_resumes_from_its_snapshot(router, tmp_path: Path) -> None:
+    bus, ep = router
+    common = ["--connect", ep, "--mission", "t"]
+    snap_file = tmp_path / "map.snapshot"
+    args = ("service", "map-server", *common, "--map", "generated:1", "--snapshot", str(snap_file),
+            "--snapshot-every", "0.2")
+    first = spawn(*args, log=tmp_path / "a.log")
+    sensor = spawn("service", "sensor-sim", *common, "--map", "generated:1", log=tmp_path / "s.log")
+    try:
+        await_for(lambda: (s := bus.query(bus.keys.map_snapshot(), MapSnapshot, 0.5)) is not None and s.rev >= 1,
+                  60, "initial scan merged")
+        before = bus.query(bus.keys.map_snapshot(), MapSnapshot)
+        assert before is not None
+    finally:
+        stop([sensor, first])
+    assert first.returncode == 0 and snap_file.exists()
+    second = spawn(*args, log=tmp_path / "b.log")
+    try:
+        await_for(lambda: bool(bus.live_instances("map-server", "main", 0.3)), 60, "restarted map server")
+        after = bus.query(bus.keys.map_snapshot(), MapSnapshot)
+        assert after is not None and after.rev == before.rev and after.data == before.data
+    finally:
+        stop([second])

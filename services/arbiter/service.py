@@ -13,10 +13,10 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from services.runtime import Runtime
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.coord.arbiter import Arbiter, ArbiterSettings
 from shared.msgs.models import AgentState, EStop, Goal, Intent, LandAll
-from services.runtime import Runtime
 
 FLYING = ("flying", "hovering")
 

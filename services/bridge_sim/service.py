@@ -16,9 +16,9 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from services.runtime import Runtime
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission
-from services.runtime import Runtime
 
 
 @dataclass(frozen=True)

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+from services.monitor.view import MissionView
 from shared.msgs.models import MapInfo, MapSnapshot
 from shared.world.cells import FREE, OCCUPIED, UNKNOWN
-from services.monitor.view import MissionView
 
 
 def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSnapshot | None,

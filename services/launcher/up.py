@@ -18,6 +18,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from services.launcher.report import write_report
+from services.monitor.record import Recorder
+from services.monitor.service import attach
+from services.monitor.view import MissionView
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.errors import SwarmError
 from shared.msgs.models import LandAll, MapInfo, MapSnapshot
@@ -25,10 +29,6 @@ from shared.world.config import WorldConfig
 from shared.world.maps import load_one
 from shared.world.replica import MapFrame
 from shared.world.world import ExplorationWorld
-from services.launcher.report import write_report
-from services.monitor.record import Recorder
-from services.monitor.service import attach
-from services.monitor.view import MissionView
 
 
 @dataclass(frozen=True)
@@ -82,6 +82,32 @@ def start_poses(settings: UpSettings) -> list[tuple[str, float, float, float]]:
         x, y = frame.to_m(world.graph.xy[int(world.nodes[i])])
         out.append((f"cf{i + 1}", x, y, float(world.headings[i])))
     return out
+
+
+def service_commands(settings: UpSettings, endpoint: str, snapshot: str | None = None
+                     ) -> list[tuple[str, list[str]]]:
+    """Every service of a mission as `marvel service ...` arguments, in start-up order (name, args)."""
+    grid = load_one(settings.map)
+    drones = start_poses(settings)
+    cell = WorldConfig().cell_size_m
+    (h, w), (sc, sr) = grid.shape, grid.start_cell
+    fence = f"{-sc * cell:g},{-sr * cell:g},{(w - 1 - sc) * cell:g},{(h - 1 - sr) * cell:g}"
+    common = ["--connect", endpoint, "--mission", settings.mission]
+    team = ",".join(d[0] for d in drones)
+    cmds: list[tuple[str, list[str]]] = [
+        ("map-server", ["map-server", *common, "--map", settings.map,
+                        *(["--snapshot", snapshot] if snapshot else [])]),
+        ("sensor-sim", ["sensor-sim", *common, "--map", settings.map, "--fov", f"{settings.fov_deg:g}",
+                        "--range", f"{settings.range_m:g}"]),
+        ("arbiter", ["arbiter", *common, f"--fence={fence}"]),
+        ("bridge-sim", ["bridge-sim", *common, "--time-scale", f"{settings.time_scale:g}",
+                        "--drones=" + ";".join(f"{a}:{x:g},{y:g},{yaw:g}" for a, x, y, yaw in drones)]),
+    ]
+    for i, (a, *_pose) in enumerate(drones):
+        cmds.append((f"planner-{a}", ["planner", *common, "--agent", a, "--team", team, "--planner",
+                                      settings.planner, "--fov", f"{settings.fov_deg:g}", "--range",
+                                      f"{settings.range_m:g}", "--seed", str(settings.seed + i)]))
+    return cmds
 
 
 class Children:
@@ -138,14 +164,12 @@ def up(settings: UpSettings, stop: threading.Event | None = None) -> dict[str, o
             signal.signal(sig, lambda *_: stop.set())
     out = Path(settings.out)
     out.mkdir(parents=True, exist_ok=True)
-    drones = start_poses(settings)
     endpoint = settings.endpoint or free_tcp_endpoint()
+    cmds = dict(service_commands(settings, endpoint, str(out / "map.snapshot")))
     bus = Bus(BusSettings(mission=settings.mission, listen=(endpoint,), mode="router"), "launcher", "main")
     view, lock = MissionView(), threading.Lock()
     rec = Recorder(out / "mission.rec") if settings.record else None
     children = Children(out / "logs")
-    common = ["--connect", endpoint, "--mission", settings.mission]
-    team = ",".join(d[0] for d in drones)
     end_reason = "error"
     info: MapInfo | None = None
     snap: MapSnapshot | None = None
@@ -153,25 +177,19 @@ def up(settings: UpSettings, stop: threading.Event | None = None) -> dict[str, o
     try:
         bus.claim()
         attach(bus, view, lock, rec)
-        children.start("map-server", ["map-server", *common, "--map", settings.map,
-                                      "--snapshot", str(out / "map.snapshot")])
+        children.start("map-server", cmds.pop("map-server"))
         _wait_alive(bus, "map-server", "main", 60.0, children)
         info = bus.query(bus.keys.map_info(), MapInfo, timeout_s=5.0)
         if info is None:
             raise SwarmError("the map server does not answer map-info queries")
-        fence = f"{-info.start_col * info.cell_m},{-info.start_row * info.cell_m}," \
-                f"{(info.width - 1 - info.start_col) * info.cell_m},{(info.height - 1 - info.start_row) * info.cell_m}"
-        children.start("sensor-sim", ["sensor-sim", *common, "--map", settings.map, "--fov", str(settings.fov_deg),
-                                      "--range", str(settings.range_m)])
-        children.start("arbiter", ["arbiter", *common, f"--fence={fence}"])
-        children.start("bridge-sim", ["bridge-sim", *common, "--time-scale", str(settings.time_scale),
-                                      "--drones=" + ";".join(f"{a}:{x},{y},{yaw}" for a, x, y, yaw in drones)])
+        planners = {n: c for n, c in cmds.items() if n.startswith("planner-")}
+        for name, args in cmds.items():
+            if name not in planners:
+                children.start(name, args)
         for name, inst in (("sensor-sim", "main"), ("arbiter", "main"), ("bridge", "sim")):
             _wait_alive(bus, name, inst, 60.0, children)
-        for i, (a, *_pose) in enumerate(drones):
-            children.start(f"planner-{a}", ["planner", *common, "--agent", a, "--team", team, "--planner",
-                                            settings.planner, "--fov", str(settings.fov_deg), "--range",
-                                            str(settings.range_m), "--seed", str(settings.seed + i)])
+        for name, args in planners.items():
+            children.start(name, args)
         t_start = time.monotonic()
         last_intents, last_change = -1, time.monotonic()
         next_draw = 0.0

@@ -15,6 +15,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from services.runtime import Runtime
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.msgs.cells import pack_cells, pack_values, unpack_cells, unpack_values
 from shared.msgs.codec import decode, encode
@@ -22,7 +23,6 @@ from shared.msgs.models import MapDelta, MapInfo, MapSnapshot, Mission, Observat
 from shared.world.config import WorldConfig
 from shared.world.maps import load_one
 from shared.world.replica import MapReplica
-from services.runtime import Runtime
 
 log = logging.getLogger("marvel.map-server")
 

@@ -10,10 +10,10 @@ import threading
 import time
 from dataclasses import dataclass
 
-from shared.bus.zenoh_bus import Bus, BusSettings
 from services.monitor.record import Recorder
 from services.monitor.view import MissionView
 from services.runtime import Runtime
+from shared.bus.zenoh_bus import Bus, BusSettings
 
 
 @dataclass(frozen=True)

@@ -175,4 +175,6 @@ class MissionView:
             age = (now - t) / 1e9
             health.append(f"{sender}{'' if age < 3 else ' STALE'}{'' if hb.rejected == 0 else f' rej={hb.rejected}'}")
         lines.append("services " + ", ".join(health))
+        gone = sorted(k for k, up in self.alive.items() if not up)
+        lines.append(f"alive    {sum(self.alive.values())} tokens" + (f"; GONE: {', '.join(gone)}" if gone else ""))
         return "\n".join(lines)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import queue
 import threading
 import time
 from collections.abc import Callable
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.runtime import Runtime
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import SwarmError
 from shared.msgs.cells import unpack_cells, unpack_values
@@ -31,7 +33,6 @@ from shared.planning.registry import make_planner
 from shared.world.config import WorldConfig
 from shared.world.motion import allowable_heading
 from shared.world.replica import MapFrame, PlanningMap
-from services.runtime import Runtime
 
 log = logging.getLogger("marvel.planner")
 FLYING = ("flying",)
@@ -242,7 +243,7 @@ class DronePlanner:
             if int(d.target_node) not in set(allowed.tolist()) and not (allowed.size == 0
                                                                         and d.target_node == v.node):
                 raise SwarmError(f"node {d.target_node} is not a neighbour of {v.node}")
-        except Exception as e:  # a planner bug must not take the drone down: step to a neighbour instead
+        except Exception as e:  # noqa: BLE001 - a planner bug must not take the drone down: step to a neighbour
             self.errors += 1
             log.warning("%s: planner failed (%s); stepping to the nearest neighbour", self.s.agent, e)
             nb = g.neighbours(v.node)
@@ -308,7 +309,7 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
                     core.on_intent(msg)
                 try:
                     item = rt.inbox.get_nowait()
-                except Exception:
+                except queue.Empty:
                     item = None
             now = time.monotonic()
             if core.ready(now):

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.runtime import Runtime
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.msgs.cells import pack_cells, pack_values
 from shared.msgs.models import AgentState, Observation
@@ -24,7 +25,6 @@ from shared.world.belief import Belief
 from shared.world.config import WorldConfig
 from shared.world.maps import GridMap, load_one
 from shared.world.replica import MapFrame, reach_cells
-from services.runtime import Runtime
 
 log = logging.getLogger("marvel.sensor-sim")
 SENSING_MODES = ("flying", "hovering", "takeoff")

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
+from services.launcher.up import UpSettings, up
 from shared.eval.episode import run_episode
 from shared.planning.registry import make_planner
 from shared.world.config import WorldConfig
 from shared.world.maps import resolve_maps
-from services.launcher.up import UpSettings, up
 
 
 def episode_seed(map_name: str, seed_index: int = 0) -> int:

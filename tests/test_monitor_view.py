@@ -1,0 +1,38 @@
+"""The monitor's model: figures computed from messages alone (latency matching, sizes, paths, rejections)."""
+
+from __future__ import annotations
+
+from shared.msgs.codec import encode
+from shared.msgs.models import AgentState, Goal, Header, Intent, MapDelta, Mission
+
+K = "marvel/m"
+
+
+def hdr(sender: str, seq: int, t_ms: float) -> Header:
+    return Header(sender=sender, seq=seq, t_mono_ns=int(t_ms * 1e6), t_wall_ns=0)
+
+
+def test_that_the_view_matches_goals_to_intents_and_their_triggers() -> None:
+    from services.monitor.view import MissionView, stream_of
+
+    v = MissionView()
+    st = AgentState(hdr=hdr("bridge-sim", 1, 100.0), agent="cf1", x_m=0, y_m=0, z_m=1, yaw_rad=0, at_goal=True,
+                    goal_id=0, path_m=12.5)
+    v.feed(f"{K}/agent/cf1/state", encode(st), int(100.5e6))
+    it = Intent(hdr=hdr("planner-cf1", 7, 110.0), agent="cf1", x_m=4, y_m=0, yaw_rad=0, trigger_t_mono_ns=int(100e6),
+                plan_ms=6.0)
+    v.feed(f"{K}/agent/cf1/intent", encode(it), int(110.2e6))
+    g = Goal(hdr=hdr("arbiter-main", 1, 111.0), agent="cf1", goal_id=1, x_m=4, y_m=0, z_m=1, yaw_rad=0, intent_seq=7)
+    v.feed(f"{K}/agent/cf1/goal", encode(g), int(112e6))
+    d = encode(MapDelta(hdr=hdr("map-server-main", 1, 1.0), rev=1, base_rev=0, cells=b"x" * 100, values=b""))
+    v.feed(f"{K}/map/delta", d, int(113e6))
+    v.feed(f"{K}/mission", encode(Mission(hdr=hdr("map-server-main", 2, 1.0), rev=1, coverage=0.5,
+                                          state="running")), int(114e6))
+    v.feed(f"{K}/agent/cf1/state", b"\xc1", int(115e6))
+    s = v.summary()
+    assert s["loop_total_ms_p50"] == 12.0 and s["loop_ms_p50"] == 6.0  # 112 - 100 ms, minus 6 ms planning
+    assert abs(s["arbiter_ms_p99"] - 1.0) < 1e-9
+    assert s["delta_bytes_median"] == len(d) and s["path_lengths_m"] == {"cf1": 12.5} and s["coverage"] == 0.5
+    assert s["rejected"] == {"msgpack": 1} and s["intents"] == 1
+    assert stream_of(f"{K}/agent/cf1/state") == "state" and stream_of(f"{K}/map/delta") == "map/delta"
+    assert "cf1" in v.render(int(120e6))
