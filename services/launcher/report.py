@@ -22,7 +22,9 @@ def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSn
     import matplotlib.pyplot as plt
 
     out.mkdir(parents=True, exist_ok=True)
-    figures = {**extra, **view.summary(), "coverage_curve": view.coverage}
+    figures = {**extra, **view.summary(), "coverage_curve": view.coverage,
+               "samples": {"loop_ms": view.loop_ms, "loop_total_ms": view.loop_total_ms, "plan_ms": view.plan_ms,
+                           "delta_bytes": view.delta_bytes}}
     (out / "report.json").write_text(json.dumps(figures, indent=1, default=float))
     if view.coverage:
         t, c = zip(*view.coverage, strict=True)

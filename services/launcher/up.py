@@ -50,7 +50,8 @@ class UpSettings:
         record: Record every message to `out/mission.rec`.
         done_coverage: Stop once coverage is above this.
         grace_s: Time children get to exit after SIGINT before SIGKILL [s].
-        stall_s: Stop when no drone has had a new intent for this long [s] (nothing left it can reach).
+        stall_s: Stop when the coverage has not grown for this long [s] (nothing left the team can reach, or
+            the drones block each other).
     """
 
     agents: int = 4
@@ -68,7 +69,7 @@ class UpSettings:
     record: bool = True
     done_coverage: float = 0.99
     grace_s: float = 4.0
-    stall_s: float = 30.0
+    stall_s: float = 60.0
 
 
 def start_poses(settings: UpSettings) -> list[tuple[str, float, float, float]]:
@@ -159,9 +160,18 @@ def _wait_alive(bus: Bus, role: str, instance: str, timeout_s: float, children: 
 def up(settings: UpSettings, stop: threading.Event | None = None) -> dict[str, object]:
     """Run one mission on this machine; returns the report's figures."""
     stop = stop or threading.Event()
+    previous = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
+            previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    try:
+        return _run(settings, stop)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _run(settings: UpSettings, stop: threading.Event) -> dict[str, object]:
     out = Path(settings.out)
     out.mkdir(parents=True, exist_ok=True)
     endpoint = settings.endpoint or free_tcp_endpoint()
@@ -191,7 +201,7 @@ def up(settings: UpSettings, stop: threading.Event | None = None) -> dict[str, o
         for name, args in planners.items():
             children.start(name, args)
         t_start = time.monotonic()
-        last_intents, last_change = -1, time.monotonic()
+        best_cov, last_change = -1.0, time.monotonic()
         next_draw = 0.0
         while True:
             if stop.wait(0.2):
@@ -200,7 +210,6 @@ def up(settings: UpSettings, stop: threading.Event | None = None) -> dict[str, o
             now = time.monotonic()
             with lock:
                 m = view.mission
-                intents = sum(r.intents for r in view.agents.values())
                 text = view.render() if settings.monitor and now >= next_draw else None
             if text is not None:
                 sys.stdout.write(("\x1b[H\x1b[2J" if sys.stdout.isatty() else "") + text + "\n\n")
@@ -209,8 +218,8 @@ def up(settings: UpSettings, stop: threading.Event | None = None) -> dict[str, o
             if m is not None and m.coverage > settings.done_coverage:
                 end_reason = "coverage"
                 break
-            if intents != last_intents:
-                last_intents, last_change = intents, now
+            if m is not None and m.coverage > best_cov:
+                best_cov, last_change = m.coverage, now
             elif now - last_change > settings.stall_s:
                 end_reason = "stalled"
                 break

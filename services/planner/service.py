@@ -87,6 +87,7 @@ class DronePlanner:
         self.phase = "start"
         """start -> (decide) -> wait_goal -> flying -> arrived -> (decide) ...; `done` once nothing is left."""
         self.sent: Intent | None = None
+        self.sent_node = -1
         self.sent_at = 0.0
         self.goal: Goal | None = None
         self.arrived_at = 0.0
@@ -97,6 +98,9 @@ class DronePlanner:
         self.n_decisions = 0
         self.plan_ms: list[float] = []
         self.errors = 0
+        self.refused: dict[int, int] = {}
+        """Target node -> decision count until which it is avoided (the arbiter refused it)."""
+        self.rng = np.random.default_rng(settings.seed)
 
     # ------------------------------------------------------------------ inputs
     def load_snapshot(self, snap: MapSnapshot) -> None:
@@ -130,17 +134,19 @@ class DronePlanner:
             return
         if self.phase == "flying" and self.goal is not None and st.at_goal and st.goal_id == self.goal.goal_id:
             self.phase, self.arrived_at, self.trigger = "arrived", now, st
-            if self.goal.hold:
-                self.hold_until = now + self.s.hold_backoff_s
+            if self.goal.hold:  # randomised, so that drones refused against each other do not retry in step
+                self.hold_until = now + self.s.hold_backoff_s * float(self.rng.uniform(0.5, 1.5))
         elif self.phase == "start" and self.trigger is None:
             self.trigger, self.arrived_at = st, now
 
     def on_goal(self, g: Goal) -> None:
-        """Record an approved goal; ours moves the cycle on."""
+        """Record an approved goal; ours moves the cycle on (a refused target is avoided for a while)."""
         self.goals[g.agent] = g
         if g.agent == self.s.agent and self.phase == "wait_goal" and self.sent is not None \
                 and g.intent_seq == self.sent.hdr.seq:
             self.goal, self.phase = g, "flying"
+            if g.hold and self.sent_node >= 0:
+                self.refused[self.sent_node] = self.n_decisions + 3
 
     def on_intent(self, it: Intent) -> None:
         """Record a teammate's intent (its long-term goal shows in the claims)."""
@@ -248,6 +254,7 @@ class DronePlanner:
             log.warning("%s: planner failed (%s); stepping to the nearest neighbour", self.s.agent, e)
             nb = g.neighbours(v.node)
             d = Decision(int(nb[0]) if nb.size else v.node, v.heading_deg, None)
+        d = self._detour(v, d)
         move_m = float(np.linalg.norm((g.xy[d.target_node] - g.xy[v.node]).astype(float))) * self.cfg.cell_size_m
         heading = allowable_heading(v.heading_deg, float(d.heading_deg), move_m, self.cfg.yaw_per_m_deg)
         tx, ty = self.frame.to_m(g.xy[d.target_node])
@@ -263,8 +270,37 @@ class DronePlanner:
         trig = self.trigger.hdr.t_mono_ns if traced and self.trigger is not None else 0
         it = Intent(hdr=stamp(), agent=self.s.agent, x_m=tx, y_m=ty, yaw_rad=math.radians(heading), goal_x_m=gx,
                     goal_y_m=gy, planner=self.planner.name, trigger_t_mono_ns=trig, plan_ms=ms)
-        self.sent, self.sent_at, self.phase = it, now, "wait_goal"
+        self.sent, self.sent_node, self.sent_at, self.phase = it, int(d.target_node), now, "wait_goal"
         return it
+
+    def blocked_nodes(self, v: AgentView) -> set[int]:
+        """Nodes this drone should not target now: where teammates stand or fly to, and targets the arbiter
+        refused in the last few decisions."""
+        out = {int(n) for i, n in enumerate(v.team_nodes) if i != self.index}
+        for a in self.s.team:
+            st = self.states.get(a)
+            if a != self.s.agent and st is not None:
+                out.add(self.map.nearest_node(self.frame.to_cell(st.x_m, st.y_m)))
+        out.update(n for n, until in self.refused.items() if until > self.n_decisions)
+        return out
+
+    def _detour(self, v: AgentView, d: Decision) -> Decision:
+        """The planner's move, or the best free neighbour when its target is blocked (deadlock breaking: the
+        lockstep world lets drones swap places, real drones must not)."""
+        blocked = self.blocked_nodes(v)
+        if int(d.target_node) not in blocked:
+            return d
+        g = v.graph
+        free = [int(n) for n in g.neighbours(v.node) if int(n) not in blocked]
+        if not free:
+            return d  # nothing better: the arbiter will hold it and we retry after the backoff
+        aim = d.goal_node if d.goal_node is not None and 0 <= d.goal_node < g.n_nodes else int(d.target_node)
+        to_aim, _ = g.distances([aim])
+        opts = np.asarray(free)
+        edge = np.linalg.norm((g.xy[opts] - g.xy[v.node]).astype(float), axis=1) * self.cfg.cell_size_m
+        cost = edge + to_aim[0][opts]
+        best = int(opts[int(np.lexsort((opts, cost))[0])])
+        return Decision(best, d.heading_deg, d.goal_node)
 
 
 def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
