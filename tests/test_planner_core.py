@@ -1,0 +1,112 @@
+"""The per-drone planner's state machine on a real map replica: arrival waits for the arrival scan, deadlocks are
+broken by detours, refused targets are avoided, teammates' flights are claimed."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from services.planner.service import DronePlanner, PlannerSettings
+from shared.msgs.models import AgentState, Goal, Header, MapDelta, MapInfo, MapSnapshot
+from shared.planning.protocol import Decision
+from shared.planning.registry import make_planner
+from shared.world.belief import Belief
+from shared.world.config import WorldConfig
+from shared.world.mapgen import generate_map
+from shared.world.replica import MapFrame, MapReplica, reach_cells
+
+
+def hdr(seq: int = 1) -> Header:
+    return Header(sender="test", seq=seq, t_mono_ns=seq, t_wall_ns=0)
+
+
+def setup(team: tuple[str, ...] = ("cf1", "cf2")) -> tuple[DronePlanner, MapFrame]:
+    grid = generate_map(0)
+    cfg = WorldConfig()
+    sensor = Belief(grid.gt, reach_cells(cfg))
+    rep = MapReplica(*grid.shape, cfg)
+    written, passed = sensor.footprint(grid.start_cell, 0.0, 360.0, cfg.range_cells)
+    rep.apply(rep.interior(written), sensor.gt_pad.ravel()[written], rep.interior(passed))
+    data, passes = rep.snapshot_bytes()
+    h, w = grid.shape
+    info = MapInfo(hdr=hdr(), name=grid.name, height=h, width=w, cell_m=cfg.cell_size_m,
+                   start_col=grid.start_cell[0], start_row=grid.start_cell[1], n_free=grid.n_free)
+    core = DronePlanner(PlannerSettings(agent="cf1", team=team, planner="explorer"), info, make_planner("explorer"))
+    core.load_snapshot(MapSnapshot(hdr=hdr(), rev=1, height=h, width=w, data=data, passes=passes))
+    return core, MapFrame(grid.start_cell, cfg.cell_size_m)
+
+
+def state(agent: str, x: float, y: float, goal: int = -1, at: bool = True, seq: int = 1) -> AgentState:
+    return AgentState(hdr=hdr(seq), agent=agent, x_m=x, y_m=y, z_m=1.0, yaw_rad=math.radians(270), goal_id=goal,
+                      at_goal=at)
+
+
+def test_that_the_first_decision_waits_for_the_drones_own_scan() -> None:
+    core, _ = setup()
+    core.on_state(state("cf1", 0.0, 0.0), now=0.0)
+    assert not core.ready(now=0.1)
+    core.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    assert core.ready(now=0.2)
+    it = core.decide(lambda: hdr(5), now=0.2)
+    assert it is not None and core.phase == "wait_goal" and it.trigger_t_mono_ns == 0  # first: not traced
+
+
+def test_that_after_arrival_it_waits_for_the_arrival_scan_then_decides() -> None:
+    core, _ = setup()
+    core.on_state(state("cf1", 0.0, 0.0), now=0.0)
+    core.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    it = core.decide(lambda: hdr(5), now=0.0)
+    assert it is not None
+    core.on_goal(Goal(hdr=hdr(), agent="cf1", goal_id=0, x_m=it.x_m, y_m=it.y_m, z_m=1, yaw_rad=it.yaw_rad,
+                      intent_seq=5))
+    assert core.phase == "flying" and not core.ready(now=0.5)
+    core.on_state(state("cf1", it.x_m, it.y_m, goal=0, at=True, seq=9), now=1.0)
+    assert core.phase == "arrived" and not core.ready(now=1.01)
+    core.on_delta(MapDelta(hdr=hdr(), rev=3, base_rev=2, cells=b"", values=b"", source="cf1", arrival_goal_id=0))
+    assert core.ready(now=1.02)
+    it2 = core.decide(lambda: hdr(6), now=1.02)
+    assert it2 is not None and it2.trigger_t_mono_ns == 9  # traced from the arrival state
+
+
+def test_that_a_target_where_a_teammate_stands_is_replaced_by_a_free_neighbour() -> None:
+    core, frame = setup()
+    core.on_state(state("cf1", 0.0, 0.0), now=0.0)
+    v = core.view()
+    nbrs = v.graph.neighbours(v.node)
+    assert nbrs.size >= 2
+    taken = int(nbrs[0])
+    x, y = frame.to_m(v.graph.xy[taken])
+    core.on_state(state("cf2", x, y), now=0.0)
+    v = core.view()
+    assert taken in core.blocked_nodes(v)
+    d = core._detour(v, Decision(taken, 90.0, taken))
+    assert d.target_node != taken and d.target_node in set(nbrs.tolist())
+    free = core._detour(v, Decision(int(nbrs[1]), 90.0, None))
+    assert free.target_node == int(nbrs[1]) or int(nbrs[1]) in core.blocked_nodes(v)
+
+
+def test_that_a_refused_target_is_avoided_for_the_next_decisions() -> None:
+    core, _ = setup()
+    core.on_state(state("cf1", 0.0, 0.0), now=0.0)
+    core.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    it = core.decide(lambda: hdr(5), now=0.0)
+    assert it is not None
+    target = core.sent_node
+    core.on_goal(Goal(hdr=hdr(), agent="cf1", goal_id=0, x_m=0.0, y_m=0.0, z_m=1, yaw_rad=0.0, intent_seq=5,
+                      hold=True, reason="crossing"))
+    assert target in core.blocked_nodes(core.view())
+
+
+def test_that_a_flying_teammates_view_is_claimed() -> None:
+    core, frame = setup()
+    core.on_state(state("cf1", 0.0, 0.0), now=0.0)
+    v = core.view()
+    nb = int(v.graph.neighbours(v.node)[0])
+    gx, gy = frame.to_m(v.graph.xy[nb])
+    core.on_state(state("cf2", 0.0, 0.0, goal=3, at=False), now=0.0)
+    core.on_goal(Goal(hdr=hdr(), agent="cf2", goal_id=3, x_m=gx, y_m=gy, z_m=1, yaw_rad=math.radians(90),
+                      intent_seq=1))
+    v = core.view()
+    assert v.claimed_cells is not None and v.claimed_cells.size > 0
+    assert v.team_nodes[1] == nb and np.isclose(v.team_headings_deg[1], 90.0) and 1 in v.claims
