@@ -34,6 +34,9 @@ class RunConfig:
     """Episodes between checkpoints (also written at the end of each phase)."""
     export: bool = False
     """Copy the final policy to policy_weights/<name>/policy.pt."""
+    nice: int = 10
+    """Raise the process niceness by this much (rollout workers inherit it): training is a batch job and must
+    not delay the swarm services that may share the machine. 0 keeps the priority."""
 
 
 @dataclass(frozen=True)

@@ -140,6 +140,8 @@ class Trainer:
 
         cfg = self.cfg
         torch.set_num_threads(cfg.run.torch_threads)
+        if cfg.run.nice > 0:
+            os.nice(cfg.run.nice)
         resumed = self.load()
         writer = SummaryWriter(str(self.out / "tb"))
         total = cfg.imitation.episodes + cfg.sac.episodes
