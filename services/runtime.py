@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import queue
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -17,6 +18,9 @@ from shared.bus.zenoh_bus import Bus
 from shared.msgs.models import Heartbeat
 
 INBOX_SIZE = 10_000
+GIL_SWITCH_S = 0.0005
+"""Python's GIL hand-over interval in services (default 5 ms): a message's callback thread must not wait a whole
+default interval behind the busy service loop."""
 
 
 class Runtime:
@@ -30,6 +34,7 @@ class Runtime:
 
     def __init__(self, bus: Bus, stop: threading.Event | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
+        sys.setswitchinterval(GIL_SWITCH_S)
         self.bus = bus
         self.stop = stop or threading.Event()
         self.clock = clock
@@ -64,6 +69,18 @@ class Runtime:
             return self.inbox.get(timeout=max(timeout_s, 0.0))
         except queue.Empty:
             return None
+
+    def drain(self, timeout_s: float) -> list[tuple[str, Any, float]]:
+        """Everything in the inbox (waiting up to `timeout_s` for the first item); also sends the heartbeat."""
+        first = self.next(timeout_s)
+        if first is None:
+            return []
+        items = [first]
+        while True:
+            try:
+                items.append(self.inbox.get_nowait())
+            except queue.Empty:
+                return items
 
     def heartbeat(self, period_s: float = 1.0) -> None:
         """Publish the application heartbeat once per period."""

@@ -50,6 +50,8 @@ class UpSettings:
         record: Record every message to `out/mission.rec`.
         done_coverage: Stop once coverage is above this.
         grace_s: Time children get to exit after SIGINT before SIGKILL [s].
+        planner_nice: Planners run this many nice steps below the other services: they are the CPU-heavy ones,
+            the map, sensor, arbiter and bridge carry the latency-critical message loop.
         stall_s: Stop when the coverage has not grown for this long [s] (nothing left the team can reach, or
             the drones block each other).
     """
@@ -70,6 +72,7 @@ class UpSettings:
     done_coverage: float = 0.99
     grace_s: float = 4.0
     stall_s: float = 60.0
+    planner_nice: int = 5
 
 
 def start_poses(settings: UpSettings) -> list[tuple[str, float, float, float]]:
@@ -118,13 +121,15 @@ class Children:
         self.log_dir = log_dir
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
 
-    def start(self, name: str, args: list[str]) -> None:
-        """Start `marvel service ...` as a child process logging to `log_dir/name.log`."""
+    def start(self, name: str, args: list[str], nice: int = 0) -> None:
+        """Start `marvel service ...` as a child process logging to `log_dir/name.log`, `nice` steps below this
+        process's priority."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log = (self.log_dir / f"{name}.log").open("wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.procs[name] = subprocess.Popen([sys.executable, "-m", "shared.cli", "service", *args],
-                                            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
+                                            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                            preexec_fn=(lambda: os.nice(nice)) if nice > 0 else None)
         log.close()
 
     def dead(self) -> list[str]:
@@ -199,7 +204,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> dict[str, object]:
         for name, inst in (("sensor-sim", "main"), ("arbiter", "main"), ("bridge", "sim")):
             _wait_alive(bus, name, inst, 60.0, children)
         for name, args in planners.items():
-            children.start(name, args)
+            children.start(name, args, nice=settings.planner_nice)
         t_start = time.monotonic()
         best_cov, last_change = -1.0, time.monotonic()
         next_draw = 0.0

@@ -141,9 +141,10 @@ def main(settings: MapServerSettings, bus_settings: BusSettings, stop: threading
         period = 1.0 / settings.mission_hz
         next_mission = next_snap = time.monotonic()
         while not rt.stop.is_set():
-            item = rt.next(min(period, max(0.0, next_mission - time.monotonic())))
-            if item is not None:
-                delta = srv.on_observation(item[1])
+            batch = rt.drain(min(period, max(0.0, next_mission - time.monotonic())))
+            # arrival scans first: a planner waits for each of them before it decides
+            for _, obs, _ in sorted(batch, key=lambda it: it[1].arrival_goal_id < 0):
+                delta = srv.on_observation(obs)
                 if delta is not None:
                     srv.delta_bytes.append(bus.publish("map_delta", k.map_delta(), delta))
             now = time.monotonic()

@@ -60,7 +60,14 @@ class MissionView:
     loop_total_ms: list[float] = field(default_factory=list)
     arbiter_ms: list[float] = field(default_factory=list)
     """intent sent -> goal sent, on the arbiter [ms]."""
+    hops_ms: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    """Stage times of traced decisions [ms, senders' stamps]: arrival state -> arrival scan (sensor), -> map
+    delta (map server), -> intent minus planning (planner wait), planning, intent -> goal (arbiter), goal ->
+    received here."""
     _intents: dict[tuple[str, int], tuple[Intent, int]] = field(default_factory=dict)
+    _arrivals: dict[int, tuple[str, int]] = field(default_factory=dict)
+    _scan_t: dict[tuple[str, int], int] = field(default_factory=dict)
+    _delta_t: dict[tuple[str, int], int] = field(default_factory=dict)
 
     def feed(self, key: str, payload: bytes, t_mono_ns: int | None = None) -> None:
         """Take one sample (any key of the mission)."""
@@ -75,6 +82,11 @@ class MissionView:
             return
         if isinstance(msg, AgentState):
             row = self.agents[msg.agent]
+            prev = row.state
+            if msg.at_goal and msg.goal_id >= 0 and not (prev and prev.at_goal and prev.goal_id == msg.goal_id):
+                self._arrivals[msg.hdr.t_mono_ns] = (msg.agent, msg.goal_id)
+                if len(self._arrivals) > 5000:
+                    self._arrivals.pop(next(iter(self._arrivals)))
             row.state = msg
             if not row.track or np.hypot(row.track[-1][0] - msg.x_m, row.track[-1][1] - msg.y_m) > 0.2:
                 row.track.append((msg.x_m, msg.y_m))
@@ -96,15 +108,34 @@ class MissionView:
                     total = (t - it.trigger_t_mono_ns) / 1e6
                     self.loop_total_ms.append(total)
                     self.loop_ms.append(max(0.0, total - it.plan_ms))
+                    self._trace(it, msg, t)
         elif isinstance(msg, MapDelta):
             self.delta_bytes.append(len(payload))
+            if msg.arrival_goal_id >= 0:
+                self._delta_t[(msg.source, msg.arrival_goal_id)] = msg.hdr.t_mono_ns
         elif isinstance(msg, Observation):
             self.observation_bytes.append(len(payload))
+            if msg.arrival_goal_id >= 0:
+                self._scan_t[(msg.agent, msg.arrival_goal_id)] = msg.hdr.t_mono_ns
         elif isinstance(msg, Mission):
             self.mission = msg
             self.coverage.append(((t - self.t0_ns) / 1e9, msg.coverage))
         elif isinstance(msg, Heartbeat):
             self.heartbeats[msg.hdr.sender] = (msg, t)
+
+    def _trace(self, it: Intent, goal: Goal, t_recv: int) -> None:
+        key = self._arrivals.get(it.trigger_t_mono_ns)
+        scan = self._scan_t.get(key) if key else None
+        delta = self._delta_t.get(key) if key else None
+        if scan is None or delta is None:
+            return
+        h = self.hops_ms
+        h["sensor"].append((scan - it.trigger_t_mono_ns) / 1e6)
+        h["map_server"].append((delta - scan) / 1e6)
+        h["planner_wait"].append((it.hdr.t_mono_ns - delta) / 1e6 - it.plan_ms)
+        h["planning"].append(it.plan_ms)
+        h["arbiter"].append((goal.hdr.t_mono_ns - it.hdr.t_mono_ns) / 1e6)
+        h["to_monitor"].append((t_recv - goal.hdr.t_mono_ns) / 1e6)
 
     def set_alive(self, token_key: str, alive: bool) -> None:
         """Record a liveliness change (`.../alive/<role>/<instance>/<zid>`)."""
@@ -144,6 +175,7 @@ class MissionView:
             "arbiter_ms_p99": pct(self.arbiter_ms, 99),
             "delta_bytes_median": pct(self.delta_bytes, 50), "delta_bytes_p95": pct(self.delta_bytes, 95),
             "n_deltas": len(self.delta_bytes), "n_observations": len(self.observation_bytes),
+            "hops_ms": {k: {"p50": pct(v, 50), "p99": pct(v, 99)} for k, v in self.hops_ms.items()},
             "messages": dict(self.counts),
             "rejected": self.rejections.snapshot(),
             "service_rejections": {s: hb.rejected for s, (hb, _) in self.heartbeats.items()},

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import queue
 import threading
 import time
 from collections.abc import Callable
@@ -121,7 +120,6 @@ class DronePlanner:
         cells = unpack_cells(d.cells, m.n_cells)
         m.apply(cells, unpack_values(d.values, int(cells.size)), unpack_cells(d.passed, m.n_cells))
         m.rev = d.rev
-        m.track_frontiers()
         if d.source == self.s.agent:
             self.own_scan_seen = True
             if d.arrival_goal_id >= 0:
@@ -328,9 +326,7 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
                 snap = bus.query(k.map_snapshot(), MapSnapshot, timeout_s=1.0)
                 if snap is not None:
                     core.load_snapshot(snap)
-            item = rt.next(0.02)
-            while item is not None:
-                what, msg, t = item
+            for what, msg, t in rt.drain(0.02):
                 if what == "delta":
                     try:
                         core.on_delta(msg)
@@ -343,10 +339,7 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
                     core.on_goal(msg)
                 elif what == "intent" and msg.agent != settings.agent:
                     core.on_intent(msg)
-                try:
-                    item = rt.inbox.get_nowait()
-                except queue.Empty:
-                    item = None
+            core.map.track_frontiers()  # once per batch of deltas
             now = time.monotonic()
             if core.ready(now):
                 it = core.decide(bus.stamp, now)

@@ -133,6 +133,20 @@ class VirtualSensor:
                            arrival_goal_id=arrival_goal_id)
 
 
+def _sense(bus: Bus, sensor: VirtualSensor, st: AgentState, fov_deg: float) -> None:
+    """Publish the observations one drone state calls for."""
+    k = bus.keys
+    poses, arrival = sensor.poses_for(st)
+    for i, pose in enumerate(poses):
+        obs = sensor.observe(bus, st.agent, pose, fov_deg, st.goal_id if arrival and i == len(poses) - 1 else -1)
+        if obs is not None:
+            bus.publish("observation", k.observation(st.agent), obs)
+    if arrival and not poses:
+        bus.publish("observation", k.observation(st.agent), Observation(
+            hdr=bus.stamp(), agent=st.agent, cells=b"", values=b"", x_m=st.x_m, y_m=st.y_m, yaw_rad=st.yaw_rad,
+            arrival_goal_id=st.goal_id))
+
+
 def main(settings: SensorSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
     """Run the virtual sensor until stopped."""
     bus = Bus(bus_settings, "sensor-sim", "main")
@@ -151,23 +165,13 @@ def main(settings: SensorSettings, bus_settings: BusSettings, stop: threading.Ev
             if obs is not None and not rt.stop.is_set():
                 bus.publish("observation", k.observation("base"), obs)
         while not rt.stop.is_set():
-            item = rt.next(0.2)
-            if item is None:
-                continue
-            st: AgentState = item[1]
-            if st.mode not in SENSING_MODES:
-                continue
-            poses, arrival = sensor.poses_for(st)
-            for i, pose in enumerate(poses):
-                last = i == len(poses) - 1
-                obs = sensor.observe(bus, st.agent, pose, settings.fov_deg,
-                                     st.goal_id if arrival and last else -1)
-                if obs is not None:
-                    bus.publish("observation", k.observation(st.agent), obs)
-            if arrival and not poses:
-                bus.publish("observation", k.observation(st.agent), Observation(
-                    hdr=bus.stamp(), agent=st.agent, cells=b"", values=b"", x_m=st.x_m, y_m=st.y_m,
-                    yaw_rad=st.yaw_rad, arrival_goal_id=st.goal_id))
+            batch = [m for _, m, _ in rt.drain(0.2) if m.mode in SENSING_MODES]
+            # drones that just arrived first (their planners wait for that scan), each drone's states in order
+            agents = sorted({m.agent for m in batch}, key=lambda a: not any(m.agent == a and m.at_goal
+                                                                               for m in batch))
+            for agent in agents:
+                for st in (m for m in batch if m.agent == agent):
+                    _sense(bus, sensor, st, settings.fov_deg)
         return 0
     finally:
         bus.close()

@@ -48,7 +48,7 @@ class BusSettings:
     mission: str = "default"
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
-    mode: Literal["peer", "client", "router"] = "peer"
+    mode: Literal["peer", "client", "router"] = "client"
     lease_ms: int = 2000
     connect_timeout_ms: int = 5000
     config_file: str | None = None

@@ -157,17 +157,31 @@ class PlanningMap(MapReplica):
         self.graph = ViewpointGraph(cfg, self.belief, self.start_cell)
         self.frontiers: FrontierSet = self.tracker.update()
         self.dirty = True
+        self._tracked = True
+
+    def apply(self, cells: np.ndarray, values: np.ndarray, passed: np.ndarray) -> np.ndarray:
+        """`MapReplica.apply`, marking frontiers and graph stale."""
+        changed = super().apply(cells, values, passed)
+        self.dirty, self._tracked = True, False
+        return changed
+
+    def load_snapshot(self, data: bytes, passes: bytes, rev: int) -> None:
+        """`MapReplica.load_snapshot`, marking frontiers and graph stale."""
+        super().load_snapshot(data, passes, rev)
+        self.dirty, self._tracked = True, False
 
     def track_frontiers(self) -> None:
-        """Update the frontier cells' sticky state after a delta (cheap; keeps pass resets as in lockstep)."""
-        self.frontiers = self.tracker.update()
-        self.dirty = True
+        """Update the frontier cells' sticky state after a batch of deltas (cheap; keeps the pass resets close to
+        the lockstep world's once-per-step update)."""
+        if not self._tracked:
+            self.frontiers = self.tracker.update()
+            self._tracked = True
 
     def refresh(self) -> None:
         """Bring frontiers, labels and graph up to date (call before planning; no-op when nothing changed)."""
         if not self.dirty:
             return
-        self.frontiers = self.tracker.update()
+        self.track_frontiers()
         labels, _ = ndimage.label(self.belief.belief == FREE, structure=EIGHT)
         self.graph.update(self.frontiers, labels)
         self.dirty = False
