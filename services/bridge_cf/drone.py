@@ -1,0 +1,80 @@
+"""One Crazyflie behind cflib: commands of the flight state machine to the high-level commander and the
+supervisor, the pose log block to callbacks, and the link callbacks to a lost-link event.
+
+Units at this boundary: cflib's high-level commander takes yaw in radians; the `stateEstimate.yaw` log variable
+is in degrees (converted here, once).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable
+
+from cflib.crazyflie import Crazyflie
+from cflib.crazyflie.log import LogConfig
+
+from services.bridge_cf.fsm import Command
+
+POSE_VARIABLES = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "stateEstimate.yaw")
+
+
+class CflibDrone:
+    """Adapter from `Command`s to one `Crazyflie` (any cflib link: radio, USB, or `udp://` for a simulator).
+
+    Args:
+        cf: The cflib Crazyflie (real, or `MagicMock(spec=Crazyflie)` in tests).
+        on_pose: Called with (x_m, y_m, z_m, yaw_rad, timestamp_ms) [arena frame] for every pose sample.
+        on_lost: Called with a reason when the link is lost (cflib's callback, or the telemetry timeout).
+    """
+
+    def __init__(self, cf: Crazyflie, on_pose: Callable[[float, float, float, float, int], None],
+                 on_lost: Callable[[str], None]) -> None:
+        self.cf = cf
+        self._on_pose = on_pose
+        self._on_lost = on_lost
+        self.lost = threading.Event()
+        self.log_config: LogConfig | None = None
+        cf.connection_lost.add_callback(self._link_lost)
+
+    def _link_lost(self, uri: str, msg: str) -> None:
+        if not self.lost.is_set():
+            self.lost.set()
+            self._on_lost(f"{uri}: {msg}")
+
+    def start_pose_log(self, period_ms: int = 50) -> LogConfig:
+        """Stream stateEstimate x/y/z/yaw every `period_ms` (10..2550 ms, 10 ms steps)."""
+        if not 10 <= period_ms <= 2550:
+            raise ValueError(f"log period {period_ms} ms outside cflib's 10..2550 ms")
+        lc = LogConfig(name="pose", period_in_ms=period_ms)
+        for name in POSE_VARIABLES:
+            lc.add_variable(name, "float")
+        self.cf.log.add_config(lc)
+        lc.data_received_cb.add_callback(self._pose)
+        lc.start()
+        self.log_config = lc
+        return lc
+
+    def _pose(self, timestamp: int, data: dict[str, float], _conf: LogConfig) -> None:
+        self._on_pose(float(data["stateEstimate.x"]), float(data["stateEstimate.y"]), float(data["stateEstimate.z"]),
+                      math.radians(float(data["stateEstimate.yaw"])), int(timestamp))
+
+    def execute(self, cmd: Command) -> None:
+        """Send one command (nothing once the link is lost)."""
+        if self.lost.is_set():
+            return
+        hlc = self.cf.high_level_commander
+        if cmd.kind == "arm":
+            self.cf.supervisor.send_arming_request(True)
+        elif cmd.kind == "takeoff":
+            hlc.takeoff(cmd.z_m, cmd.duration_s)
+        elif cmd.kind == "go_to":
+            hlc.go_to(cmd.x_m, cmd.y_m, cmd.z_m, cmd.yaw_rad, cmd.duration_s, relative=False)
+        elif cmd.kind == "land":
+            hlc.land(cmd.z_m, cmd.duration_s)
+        elif cmd.kind == "stop":
+            hlc.stop()
+        elif cmd.kind == "emergency_stop":
+            self.cf.supervisor.send_emergency_stop()
+        else:
+            raise ValueError(f"unknown command {cmd.kind!r}")
