@@ -77,3 +77,16 @@ def test_that_the_map_frame_is_metres_from_the_start_cell() -> None:
     f = MapFrame((100, 50), 0.4)
     assert f.to_m((110, 40)) == pytest.approx((4.0, -4.0))
     assert f.to_cell(4.0, -4.0) == (110, 40)
+
+
+def test_that_merging_a_stale_snapshot_keeps_our_knowledge_and_returns_what_the_server_lost() -> None:
+    cfg = WorldConfig()
+    server = MapReplica(20, 30, cfg)
+    server.apply(np.array([0, 1]), np.array([255, 1], dtype=np.uint8), np.zeros(0, dtype=np.int64))
+    stale, _ = server.snapshot_bytes()
+    mine = MapReplica(20, 30, cfg)
+    mine.apply(np.array([1, 7, 8]), np.array([1, 255, 255], dtype=np.uint8), np.zeros(0, dtype=np.int64))
+    lost, values = mine.merge_snapshot(stale, rev=4)
+    assert mine.rev == 4
+    assert list(lost) == [7, 8] and list(values) == [255, 255]  # known here, unknown at the server
+    assert list(mine.values_at(np.array([0, 1, 7, 8]))) == [255, 1, 255, 255]  # nothing forgotten, cell 0 gained

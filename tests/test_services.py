@@ -283,3 +283,61 @@ def test_that_a_restarted_map_server_resumes_from_its_snapshot(router, tmp_path:
         assert after is not None and after.rev == before.rev and after.data == before.data
     finally:
         stop([second])
+
+
+@pytest.mark.timeout(400)
+def test_that_the_shipped_marvel_policy_flies_a_service_mission(tmp_path: Path) -> None:
+    weights = Path(__file__).parents[1] / "policy_weights" / "marvel" / "policy.pt"
+    if not weights.is_file():
+        pytest.skip("no shipped marvel weights in this checkout")
+    proc = spawn("up", "--agents", "2", "--map", "generated:4", "--planner", "marvel", "--speed", "20",
+                 "--mission", "pol", "--no-monitor", "--out", str(tmp_path), "--max-time", "300",
+                 log=tmp_path / "up.log")
+    try:
+        rc = proc.wait(360)
+    finally:
+        stop([proc])
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert rc == 0, (tmp_path / "up.log").read_text()
+    assert report["end_reason"] == "coverage" and report["planner"] == "marvel" and report["intents"] > 10
+
+
+def _child_pid(pgid: int, marker: str) -> int | None:
+    for pid in session_pids(pgid):
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if marker in cmd:
+            return pid
+    return None
+
+
+@pytest.mark.timeout(400)
+def test_that_a_killed_map_server_is_restarted_and_the_mission_completes(tmp_path: Path) -> None:
+    ep = free_tcp_endpoint()
+    proc = spawn("up", "--agents", "3", "--map", "generated:5", "--speed", "10", "--listen", ep, "--mission", "rl13",
+                 "--no-monitor", "--out", str(tmp_path), "--max-time", "300", log=tmp_path / "up.log")
+    try:
+        bus = client(ep, "rl13")
+        cov: list[float] = []
+        bus.subscribe(bus.keys.mission_state(), Mission, lambda m, _k: cov.append(m.coverage))
+        await_for(lambda: bool(cov) and cov[-1] > 0.4, 200, "mission under way")
+        pid = _child_pid(proc.pid, "service map-server")
+        assert pid is not None
+        before = cov[-1]
+        os.kill(pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        await_for(lambda: _child_pid(proc.pid, "service map-server") not in (None, pid), 10, "map server restarted")
+        n = len(cov)
+        await_for(lambda: len(cov) > n, 10, "mission state again")
+        resumed_s = time.monotonic() - t_kill
+        await_for(lambda: cov[-1] >= before, 10, "coverage back to where it was")  # no map regression kept
+        rc = proc.wait(300)
+        bus.close()
+    finally:
+        stop([proc])
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert rc == 0, (tmp_path / "up.log").read_text()
+    assert report["end_reason"] == "coverage" and report["restarts"] == {"map-server": 1}
+    assert resumed_s < 6.0, resumed_s

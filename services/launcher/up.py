@@ -50,6 +50,9 @@ class UpSettings:
         record: Record every message to `out/mission.rec`.
         done_coverage: Stop once coverage is above this.
         grace_s: Time children get to exit after SIGINT before SIGKILL [s].
+        max_restarts: A service that exits is restarted after `restart_delay_s`, at most this many times (the
+            map server resumes from its snapshot file, planners re-sync); then the mission ends.
+        restart_delay_s: Wait before a restart [s].
         planner_nice: Planners run this many nice steps below the other services: they are the CPU-heavy ones,
             the map, sensor, arbiter and bridge carry the latency-critical message loop.
         stall_s: Stop when the coverage has not grown for this long [s] (nothing left the team can reach, or
@@ -73,6 +76,8 @@ class UpSettings:
     grace_s: float = 4.0
     stall_s: float = 60.0
     planner_nice: int = 5
+    max_restarts: int = 3
+    restart_delay_s: float = 1.0
 
 
 def start_poses(settings: UpSettings) -> list[tuple[str, float, float, float]]:
@@ -120,12 +125,34 @@ class Children:
     def __init__(self, log_dir: Path) -> None:
         self.log_dir = log_dir
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.specs: dict[str, tuple[list[str], int]] = {}
+        self.restarts: dict[str, int] = {}
+        self._died_at: dict[str, float] = {}
+
+    def supervise(self, now: float, max_restarts: int, delay_s: float) -> list[str]:
+        """Restart children that exited, `delay_s` after they did, at most `max_restarts` times each; returns the
+        names of those that exited for good."""
+        gone = []
+        for name, p in list(self.procs.items()):
+            if p.poll() is None:
+                continue
+            if self.restarts.get(name, 0) >= max_restarts:
+                gone.append(name)
+                continue
+            died = self._died_at.setdefault(name, now)
+            if now - died >= delay_s:
+                args, nice = self.specs[name]
+                self.restarts[name] = self.restarts.get(name, 0) + 1
+                del self._died_at[name]
+                self.start(name, args, nice)
+        return gone
 
     def start(self, name: str, args: list[str], nice: int = 0) -> None:
         """Start `marvel service ...` as a child process logging to `log_dir/name.log`, `nice` steps below this
         process's priority."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        log = (self.log_dir / f"{name}.log").open("wb")
+        log = (self.log_dir / f"{name}.log").open("ab")
+        self.specs[name] = (args, nice)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.procs[name] = subprocess.Popen([sys.executable, "-m", "shared.cli", "service", *args],
                                             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
@@ -231,9 +258,9 @@ def _run(settings: UpSettings, stop: threading.Event) -> dict[str, object]:
             if now - t_start > settings.max_time_s:
                 end_reason = "time_limit"
                 break
-            dead = children.dead()
-            if dead:
-                end_reason = f"service exited: {','.join(dead)}"
+            gone = children.supervise(now, settings.max_restarts, settings.restart_delay_s)
+            if gone:
+                end_reason = f"service exited: {','.join(gone)}"
                 break
         bus.publish("land_all", bus.keys.land_all(), LandAll(hdr=bus.stamp(), reason=f"mission end: {end_reason}"))
         snap = bus.query(bus.keys.map_snapshot(), MapSnapshot, timeout_s=2.0)
@@ -247,6 +274,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> dict[str, object]:
             "mission": settings.mission, "map": settings.map, "agents": settings.agents,
             "planner": settings.planner, "seed": settings.seed, "time_scale": settings.time_scale,
             "end_reason": end_reason, "wall_time_s": time.monotonic() - t_start, "exit_codes": codes,
+            "restarts": children.restarts,
             "fov_deg": settings.fov_deg, "range_m": settings.range_m,
         })
     return figures

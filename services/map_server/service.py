@@ -1,5 +1,9 @@
 """map-server: owns the team's belief, merges sensor observations, publishes map deltas and mission progress.
 
+A restarted map server resumes from its last snapshot file under a new `epoch`; planners that see the epoch
+change re-sync from its snapshot, keep what they knew (the map never regresses) and send back, as an
+observation, the cells the server lost, so the server is whole again within a second.
+
 Streams: in `agent/*/observation`; out `map/delta` (one per observation that changed anything), `mission` (2 Hz
 and on completion); queryables `map/info` and `map/snapshot` (late joiners and restarts). The belief and pass
 counts are written to `snapshot_path` every `snapshot_every_s`, so a restarted map server resumes its revision.
@@ -61,6 +65,8 @@ class MapServer:
                             start_col=grid.start_cell[0], start_row=grid.start_cell[1], n_free=self.n_free)
         self.complete = False
         self.delta_bytes: list[int] = []
+        self.epoch = time.time_ns()
+        """This process's epoch: replicas that see it change re-sync (and send back what this one lost)."""
         if settings.snapshot_path and Path(settings.snapshot_path).exists():
             self._resume(Path(settings.snapshot_path))
 
@@ -96,7 +102,7 @@ class MapServer:
             return None
         return MapDelta(hdr=self.bus.stamp(), rev=base + 1, base_rev=base, cells=pack_cells(changed),
                         values=pack_values(vals), passed=obs.passed, source=obs.agent,
-                        arrival_goal_id=obs.arrival_goal_id)
+                        arrival_goal_id=obs.arrival_goal_id, epoch=self.epoch)
 
     def snapshot(self) -> MapSnapshot:
         """The whole belief now."""
@@ -104,7 +110,7 @@ class MapServer:
             data, passes = self.replica.snapshot_bytes()
             rev = self.replica.rev
         return MapSnapshot(hdr=self.bus.stamp(), rev=rev, height=self.replica.height, width=self.replica.width,
-                           data=data, passes=passes)
+                           data=data, passes=passes, epoch=self.epoch)
 
     def mission(self) -> Mission:
         """Mission progress now."""

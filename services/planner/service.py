@@ -24,8 +24,8 @@ import numpy as np
 from services.runtime import Runtime
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import SwarmError
-from shared.msgs.cells import unpack_cells, unpack_values
-from shared.msgs.models import AgentState, Goal, Header, Intent, MapDelta, MapInfo, MapSnapshot
+from shared.msgs.cells import pack_cells, pack_values, unpack_cells, unpack_values
+from shared.msgs.models import AgentState, Goal, Header, Intent, MapDelta, MapInfo, MapSnapshot, Observation
 from shared.planning.gain import MoveGain
 from shared.planning.protocol import AgentView, Decision, Planner
 from shared.planning.registry import make_planner
@@ -83,6 +83,8 @@ class DronePlanner:
         self.intents: dict[str, Intent] = {}
         self.synced = False
         self.need_snapshot = True
+        self.epoch: int | None = None
+        """The map server epoch our replica follows (None before the first snapshot)."""
         self.phase = "start"
         """start -> (decide) -> wait_goal -> flying -> arrived -> (decide) ...; `done` once nothing is left."""
         self.sent: Intent | None = None
@@ -102,15 +104,27 @@ class DronePlanner:
         self.rng = np.random.default_rng(settings.seed)
 
     # ------------------------------------------------------------------ inputs
-    def load_snapshot(self, snap: MapSnapshot) -> None:
-        """Start (or restart) the replica from a snapshot."""
-        self.map.load_snapshot(snap.data, snap.passes, snap.rev)
+    def load_snapshot(self, snap: MapSnapshot) -> tuple[np.ndarray, np.ndarray]:
+        """Start from a snapshot, or re-sync after a gap or a map-server restart: the first load takes the snapshot
+        as is; later ones merge it (our knowledge is kept). Returns cells (and values) we know that the server
+        does not, to send back to it."""
+        if self.epoch is None:
+            self.map.load_snapshot(snap.data, snap.passes, snap.rev)
+            lost = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.uint8))
+        else:
+            lost = self.map.merge_snapshot(snap.data, snap.rev)
+        self.epoch = snap.epoch
         self.map.track_frontiers()
         self.synced, self.need_snapshot = True, False
+        return lost
 
     def on_delta(self, d: MapDelta) -> None:
         """Apply a delta in revision order; a gap asks for a snapshot."""
         m = self.map
+        if self.epoch is not None and d.epoch != self.epoch:
+            log.warning("%s: the map server restarted (new epoch); re-syncing", self.s.agent)
+            self.synced, self.need_snapshot = False, True
+            return
         if not self.synced or d.rev <= m.rev:
             return
         if d.base_rev != m.rev:
@@ -325,7 +339,12 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
             if core.need_snapshot:
                 snap = bus.query(k.map_snapshot(), MapSnapshot, timeout_s=1.0)
                 if snap is not None:
-                    core.load_snapshot(snap)
+                    cells, values = core.load_snapshot(snap)
+                    if cells.size:  # the server lost these (restart): give them back
+                        bus.publish("observation", k.observation(settings.agent), Observation(
+                            hdr=bus.stamp(), agent=settings.agent, cells=pack_cells(cells),
+                            values=pack_values(values)))
+                        log.info("%s: sent %d cells the map server had lost", settings.agent, cells.size)
             for what, msg, t in rt.drain(0.02):
                 if what == "delta":
                     try:

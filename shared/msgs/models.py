@@ -131,6 +131,8 @@ class MapDelta(_Msg):
     passed: bytes = b""
     source: str = ""
     """Agent whose observation made this delta ("" for merged or unknown sources)."""
+    epoch: Annotated[int, Field(ge=0)] = 0
+    """Start time of the map server process [ns]: a new epoch means it restarted, and replicas re-sync."""
     arrival_goal_id: Annotated[int, Field(ge=-1)] = -1
     """The observation's `arrival_goal_id`."""
 
@@ -146,6 +148,8 @@ class MapSnapshot(_Msg):
     width: Annotated[int, Field(ge=1, le=4096)]
     data: bytes
     passes: bytes = b""
+    epoch: Annotated[int, Field(ge=0)] = 0
+    """The map server's epoch (see `MapDelta.epoch`)."""
 
 
 class MapInfo(_Msg):

@@ -124,6 +124,24 @@ class MapReplica:
             self.belief.passes_pad[p : p + self.height, p : p + self.width] = counts
         self.rev = int(rev)
 
+    def merge_snapshot(self, data: bytes, rev: int) -> tuple[np.ndarray, np.ndarray]:
+        """Take a snapshot's knowledge without forgetting ours: unknown cells get the snapshot's values, known
+        cells stay. Returns the interior indices and values we know and the snapshot does not (to send back).
+
+        Raises:
+            ValueError: the snapshot does not match this map.
+        """
+        grid = np.frombuffer(_inflate(data, self.n_cells), dtype=np.uint8).reshape(self.height, self.width)
+        if not np.all((grid == FREE) | (grid == OCCUPIED) | (grid == UNKNOWN)):
+            raise ValueError("snapshot holds invalid cell values")
+        mine = self.belief.belief
+        theirs_only = (mine == UNKNOWN) & (grid != UNKNOWN)
+        mine_only = (mine != UNKNOWN) & (grid == UNKNOWN)
+        mine[theirs_only] = grid[theirs_only]
+        self.rev = int(rev)
+        flat = np.flatnonzero(mine_only.ravel())
+        return flat, mine.ravel()[flat].copy()
+
     def n_known_free(self) -> int:
         """Known free cells."""
         return int(np.count_nonzero(self.belief.belief == FREE))
@@ -169,6 +187,12 @@ class PlanningMap(MapReplica):
         """`MapReplica.load_snapshot`, marking frontiers and graph stale."""
         super().load_snapshot(data, passes, rev)
         self.dirty, self._tracked = True, False
+
+    def merge_snapshot(self, data: bytes, rev: int) -> tuple[np.ndarray, np.ndarray]:
+        """`MapReplica.merge_snapshot`, marking frontiers and graph stale."""
+        out = super().merge_snapshot(data, rev)
+        self.dirty, self._tracked = True, False
+        return out
 
     def track_frontiers(self) -> None:
         """Update the frontier cells' sticky state after a batch of deltas (cheap; keeps the pass resets close to
