@@ -1,13 +1,14 @@
 """The `marvel` command line: one entry point, one subcommand per job.
 
-    marvel sim      a simulated team exploration of one map (the embedded default job), summary + picture
+    marvel sim      one team exploration in the lockstep world (about a second), summary + picture
     marvel bench    the lockstep benchmark over many maps, team sizes and seeds
     marvel train    train the MARVEL policy (imitation, then SAC), resumable
     marvel report   rebuild a benchmark report from its episode files (e.g. after merging runs)
     marvel perf     speed and memory figures of the exploration core
     marvel maps     generate reference-format maps, or check map files
     marvel planners list the registered planners
-    marvel up       the whole swarm on this machine: Zenoh router + every service as a process, live monitor
+    marvel up       the whole swarm on this machine (the main job): Zenoh router + every service as a process,
+                    live monitor, mission report
     marvel service  one service process (map-server, planner, arbiter, bridge-sim, sensor-sim, monitor)
     marvel estop    emergency-stop every drone of a mission (or land them: --land)
     marvel replay   summarise a mission recording
@@ -189,6 +190,7 @@ def _add_bus_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lease-ms", type=int, default=2000, help="Zenoh transport lease [ms]")
     p.add_argument("--zenoh-config", default=None, help="JSON5 Zenoh config file (multicast scouting is forced off)")
     p.add_argument("--cfg", action="append", metavar="KEY:JSON5", help="extra Zenoh config entry (repeatable)")
+    p.add_argument("--nice", type=int, default=0, help="lower this process's priority by N (CPU-heavy services)")
 
 
 def cmd_service(args: argparse.Namespace) -> int:
@@ -201,6 +203,8 @@ def cmd_service(args: argparse.Namespace) -> int:
     logging.basicConfig(level=os.environ.get("MARVEL_LOG", "INFO"),
                         format=f"%(asctime)s {args.service} %(levelname)s %(message)s")
     mod = importlib.import_module(SERVICES[args.service])
+    if args.nice > 0:
+        os.nice(args.nice)
     return int(mod.main(mod.settings_from(args), _bus_settings(args)))
 
 

@@ -154,9 +154,10 @@ class Children:
         log = (self.log_dir / f"{name}.log").open("ab")
         self.specs[name] = (args, nice)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.procs[name] = subprocess.Popen([sys.executable, "-m", "shared.cli", "service", *args],
-                                            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
-                                            preexec_fn=(lambda: os.nice(nice)) if nice > 0 else None)
+        extra = ["--nice", str(nice)] if nice > 0 else []
+        self.procs[name] = subprocess.Popen([sys.executable, "-m", "shared.cli", "service", *args[:1], *extra,
+                                             *args[1:]], stdout=log, stderr=subprocess.STDOUT,
+                                            stdin=subprocess.DEVNULL, env=env)
         log.close()
 
     def dead(self) -> list[str]:
