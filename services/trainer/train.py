@@ -32,6 +32,7 @@ from services.trainer.rollout import Decision_, EpisodeResult, RolloutJob, play
 from shared.eval.bench import Progress
 from shared.policy.checkpoint import save_policy
 from shared.policy.planner import WEIGHTS_DIR
+from shared.planning.registry import make_planner
 from shared.world.config import WorldConfig
 from shared.world.maps import MapSource, resolve_maps
 
@@ -133,6 +134,28 @@ class Trainer:
         return {"val_length_m": float(np.mean(lengths)), "val_success": float(np.mean(success)),
                 "val_lengths_m": lengths}
 
+    def references(self) -> dict[str, float]:
+        """Mean longest path of `explorer` (the teacher) and `nearest` on the validation maps with the validation
+        start states, for the learning curve (computed once, kept in the run folder)."""
+        path = self.out / "references.json"
+        if path.is_file():
+            return {k: float(v) for k, v in json.loads(path.read_text()).items()}
+        from shared.eval.episode import run_episode
+
+        cfg = WorldConfig(fov_deg=self.cfg.env.fov_deg, range_m=self.cfg.env.range_m)
+        out = {}
+        for name in ("explorer", "nearest"):
+            lengths = []
+            for k, src in enumerate(self.val_maps):
+                rng = np.random.default_rng(np.random.SeedSequence([12345, 10_000_000 + k]))
+                rng.integers(2**31)  # the rollout's torch seed draw comes first (see `play`)
+                metrics, _ = run_episode(src.load(), make_planner(name), self.cfg.env.n_agents, cfg,
+                                         int(rng.integers(2**31)))
+                lengths.append(metrics.trajectory_length_m)
+            out[name] = float(np.mean(lengths))
+        path.write_text(json.dumps(out, indent=1))
+        return out
+
     # ------------------------------------------------------------------ the loop
     def run(self, progress: bool = True) -> dict[str, Any]:
         """Train to the end of both phases (resuming if a checkpoint exists)."""
@@ -204,12 +227,7 @@ class Trainer:
             writer.close()
         self.save()
         if cfg.run.export:
-            self.export(WEIGHTS_DIR / cfg.run.name / "policy.pt")
-            c = self.counters
-            extra = (f"\n## Throughput\n* {c['env_steps'] / max(c['rollout_s'], 1e-9):.1f} agent decisions/s while "
-                     f"collecting, {c['updates'] / max(c['update_s'], 1e-9):.2f} gradient iterations/s while learning "
-                     f"({c['env_steps']} decisions, {c['updates']} iterations).\n")
-            write_card(WEIGHTS_DIR / cfg.run.name, cfg, self.curve, self.train_time_s, self.episode, extra)
+            self.publish()
         return {"episodes": self.episode, "train_time_s": self.train_time_s, "curve": self.curve,
                 "counters": dict(self.counters)}
 
@@ -251,6 +269,18 @@ class Trainer:
         writer.add_scalar("charts/val_length_m", v["val_length_m"], self.episode)
         writer.add_scalar("charts/val_success", v["val_success"], self.episode)
         (self.out / "curve.json").write_text(json.dumps(self.curve, indent=1))
+
+    def publish(self) -> Path:
+        """Export the policy to policy_weights/<name>/ with its model card, curve and validation references."""
+        cfg = self.cfg
+        folder = WEIGHTS_DIR / cfg.run.name
+        self.export(folder / "policy.pt")
+        c = self.counters
+        extra = (f"\n## Throughput\n* {c['env_steps'] / max(c['rollout_s'], 1e-9):.1f} agent decisions/s while "
+                 f"collecting, {c['updates'] / max(c['update_s'], 1e-9):.2f} gradient iterations/s while learning "
+                 f"({c['env_steps']} decisions, {c['updates']} iterations).\n")
+        return write_card(folder, cfg, self.curve, self.train_time_s, self.episode, extra,
+                          reference=self.references())
 
     def export(self, path: Path) -> Path:
         """Write the current policy as a shippable weights file."""
