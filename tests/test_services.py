@@ -81,6 +81,14 @@ def session_pids(pgid: int) -> list[int]:
     return out
 
 
+def start_up(tmp: Path, mission: str, agents: int, map_spec: str, *extra: str) -> tuple[subprocess.Popen[bytes], str]:
+    """`marvel up` as a subprocess on a fresh loopback endpoint (no monitor drawing)."""
+    ep = free_tcp_endpoint()
+    proc = spawn("up", "--agents", str(agents), "--map", map_spec, "--listen", ep, "--mission", mission,
+                 "--no-monitor", "--out", str(tmp), *extra, log=tmp / "up.log")
+    return proc, ep
+
+
 @pytest.fixture()
 def router() -> Iterator[tuple[Bus, str]]:
     ep = free_tcp_endpoint()
@@ -91,9 +99,7 @@ def router() -> Iterator[tuple[Bus, str]]:
 
 @pytest.mark.timeout(400)
 def test_that_marvel_up_explores_a_generated_map_to_99_percent_seen_through_subscriptions(tmp_path: Path) -> None:
-    ep = free_tcp_endpoint()
-    proc = spawn("up", "--agents", "4", "--map", "generated:0", "--speed", "20", "--listen", ep, "--mission", "e2e",
-                 "--no-monitor", "--out", str(tmp_path), "--max-time", "300", log=tmp_path / "up.log")
+    proc, ep = start_up(tmp_path, "e2e", 4, "generated:0", "--speed", "20", "--max-time", "300")
     try:
         bus = client(ep, "e2e")
         seen: dict[str, set[str] | float] = {"agents": set(), "coverage": 0.0}
@@ -214,9 +220,7 @@ def test_that_a_second_service_claiming_an_existing_agent_id_is_refused(router, 
 
 @pytest.mark.timeout(200)
 def test_that_ctrl_c_stops_every_process_within_5_s(tmp_path: Path) -> None:
-    ep = free_tcp_endpoint()
-    proc = spawn("up", "--agents", "2", "--map", "generated:2", "--listen", ep, "--mission", "stop", "--no-monitor",
-                 "--out", str(tmp_path), log=tmp_path / "up.log")
+    proc, ep = start_up(tmp_path, "stop", 2, "generated:2")
     try:
         bus = client(ep, "stop")
         states: list[AgentState] = []
@@ -290,9 +294,7 @@ def test_that_the_shipped_marvel_policy_flies_a_service_mission(tmp_path: Path) 
     weights = Path(__file__).parents[1] / "policy_weights" / "marvel" / "policy.pt"
     if not weights.is_file():
         pytest.skip("no shipped marvel weights in this checkout")
-    proc = spawn("up", "--agents", "2", "--map", "generated:4", "--planner", "marvel", "--speed", "20",
-                 "--mission", "pol", "--no-monitor", "--out", str(tmp_path), "--max-time", "300",
-                 log=tmp_path / "up.log")
+    proc, _ = start_up(tmp_path, "pol", 2, "generated:4", "--planner", "marvel", "--speed", "20", "--max-time", "300")
     try:
         rc = proc.wait(360)
     finally:
@@ -315,9 +317,7 @@ def _child_pid(pgid: int, marker: str) -> int | None:
 
 @pytest.mark.timeout(400)
 def test_that_a_killed_map_server_is_restarted_and_the_mission_completes(tmp_path: Path) -> None:
-    ep = free_tcp_endpoint()
-    proc = spawn("up", "--agents", "3", "--map", "generated:5", "--speed", "10", "--listen", ep, "--mission", "rl13",
-                 "--no-monitor", "--out", str(tmp_path), "--max-time", "300", log=tmp_path / "up.log")
+    proc, ep = start_up(tmp_path, "rl13", 3, "generated:5", "--speed", "10", "--max-time", "300")
     try:
         bus = client(ep, "rl13")
         cov: list[float] = []
