@@ -15,7 +15,6 @@ import math
 import threading
 from dataclasses import dataclass
 
-import numpy as np
 
 from services.runtime import Runtime
 from shared.bus.zenoh_bus import Bus, BusSettings
@@ -119,16 +118,10 @@ class VirtualSensor:
         if not (0 <= cx < b.width and 0 <= cy < b.height):
             return None
         written, passed = b.footprint((cx, cy), pose[2], fov_deg, self.cfg.range_cells, self.cfg.ray_step_deg)
-        p, pw = b.pad, b.padded_width
-
-        def interior(flat: np.ndarray) -> np.ndarray:
-            y, x = np.divmod(flat, pw)
-            return (y - p) * b.width + (x - p)
-
-        cells = interior(written)
+        cells = b.interior_index(written)
         self.n_scans += 1
         return Observation(hdr=bus.stamp(), agent=agent, cells=pack_cells(cells),
-                           values=pack_values(b.gt_pad.ravel()[written]), passed=pack_cells(interior(passed)),
+                           values=pack_values(b.gt_pad.ravel()[written]), passed=pack_cells(b.interior_index(passed)),
                            x_m=pose[0], y_m=pose[1], yaw_rad=math.radians(pose[2]),
                            arrival_goal_id=arrival_goal_id)
 

@@ -82,6 +82,11 @@ class BenchSettings:
         return tuple((n, f, r) for n in self.agents for f in self.fov_deg for r in self.range_m)
 
 
+def episode_seed(map_name: str, seed_index: int = 0) -> int:
+    """Seed of an episode: a hash of the map name and seed number (the same start state for every planner)."""
+    return zlib.crc32(f"{map_name}:{seed_index}".encode()) & 0x7FFFFFFF
+
+
 @dataclass(frozen=True)
 class Job:
     """One episode to run."""
@@ -96,8 +101,8 @@ class Job:
 
     @property
     def episode_seed(self) -> int:
-        """Seed of the episode: a hash of the map name and seed number."""
-        return zlib.crc32(f"{self.source.name}:{self.seed_index}".encode()) & 0x7FFFFFFF
+        """Seed of the episode (see `episode_seed`)."""
+        return episode_seed(self.source.name, self.seed_index)
 
     @property
     def key(self) -> str:

@@ -13,21 +13,16 @@ from __future__ import annotations
 import argparse
 import json
 import time
-import zlib
 from pathlib import Path
 
 import numpy as np
 
 from services.launcher.up import UpSettings, up
+from shared.eval.bench import episode_seed
 from shared.eval.episode import run_episode
 from shared.planning.registry import make_planner
 from shared.world.config import WorldConfig
 from shared.world.maps import resolve_maps
-
-
-def episode_seed(map_name: str, seed_index: int = 0) -> int:
-    """The lockstep benchmark's episode seed (same formula as `shared.eval.bench`)."""
-    return zlib.crc32(f"{map_name}:{seed_index}".encode()) & 0x7FFFFFFF
 
 
 def main(argv: list[str] | None = None) -> int:

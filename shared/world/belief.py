@@ -86,6 +86,11 @@ class Belief:
         idx, written, _ = self._walk_gt(cell_xy, heading_deg, fov_deg, range_cells, step_deg)
         return np.unique(idx[written])
 
+    def interior_index(self, flat_pad: np.ndarray) -> np.ndarray:
+        """Flat indices `y * width + x` of the interior for padded-grid flat indices (inverse of `flat_index`)."""
+        y, x = np.divmod(flat_pad, self.padded_width)
+        return (y - self.pad) * self.width + (x - self.pad)
+
     def footprint(self, cell_xy: tuple[int, int], heading_deg: float, fov_deg: float, range_cells: float,
                   step_deg: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
         """What `scan` would do, without doing it: sorted distinct padded flat indices of the cells it writes and

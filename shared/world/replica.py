@@ -71,9 +71,7 @@ class MapReplica:
 
     def interior(self, flat_pad: np.ndarray) -> np.ndarray:
         """Interior flat indices of padded-grid flat indices."""
-        p, pw = self.belief.pad, self.belief.padded_width
-        y, x = np.divmod(flat_pad, pw)
-        return (y - p) * self.width + (x - p)
+        return self.belief.interior_index(flat_pad)
 
     def apply(self, cells: np.ndarray, values: np.ndarray, passed: np.ndarray) -> np.ndarray:
         """Write observed cells and count passes; returns the interior indices whose value changed.
