@@ -59,3 +59,22 @@ def test_that_training_resumes_after_kill_9_with_the_same_curve(tmp_path: Path) 
     # Assert: the same points at the same episodes
     assert [p["episode"] for p in curve_cut] == [p["episode"] for p in curve_full]
     assert [round(p["val_length_m"], 6) for p in curve_cut] == [round(p["val_length_m"], 6) for p in curve_full]
+
+
+def test_that_critic_warmup_leaves_the_policy_as_imitation_left_it(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from services.trainer.train import Trainer
+
+    # Fixture: the smoke run with every SAC iteration inside the critic warm-up
+    cfg = load_config(_config(tmp_path, "warm"))
+    cfg = replace(cfg, sac=replace(cfg.sac, critic_warmup=10_000))
+    trainer = Trainer(cfg)
+    # Test
+    summary = trainer.run(progress=False)
+    # Assert: SAC iterations ran, yet greedy validation after SAC equals the end of imitation
+    bc_updates = cfg.imitation.episodes * cfg.imitation.updates_per_episode
+    assert summary["counters"]["updates"] > bc_updates
+    bc_end = [p for p in summary["curve"] if p["phase"] == "bc"][-1]
+    assert summary["curve"][-1]["phase"] == "sac"
+    assert summary["curve"][-1]["val_length_m"] == bc_end["val_length_m"]

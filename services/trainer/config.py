@@ -107,6 +107,9 @@ class SACConfig:
     """Gradient iterations after each episode."""
     target_every: int = 64
     """Hard copy of the target critics every this many iterations."""
+    critic_warmup: int = 0
+    """The first this many iterations train only the critics (policy and temperature frozen), so the policy's first
+    SAC gradients come from a critic that has seen the imitation policy's returns rather than from random Q values."""
     grad_clip_policy: float = 100.0
     """Gradient-norm clip of the policy."""
     grad_clip_q: float = 20000.0

@@ -106,14 +106,16 @@ class SACLearner:
         with torch.no_grad():
             q_now = torch.min(self.q1(priv, pol["neighbor_best_headings"], mask, team, nxt_nodes, own),
                               self.q2(priv, pol["neighbor_best_headings"], mask, team, nxt_nodes, own))
+        warming = self.iterations < cfg.critic_warmup
         logp = self.policy(pol)
         probs = logp.exp()
         safe_logp = torch.where(mask, logp, torch.zeros_like(logp))
         loss_pi = (probs * (alpha * safe_logp - q_now)).sum(dim=1).mean()
-        self.opt_pi.zero_grad()
-        loss_pi.backward()
-        torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip_policy)
-        self.opt_pi.step()
+        if not warming:
+            self.opt_pi.zero_grad()
+            loss_pi.backward()
+            torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip_policy)
+            self.opt_pi.step()
         # targets with the updated policy
         rewards = torch.tensor([t.now.reward for t in batch], dtype=torch.float32)
         dones = torch.tensor([float(t.nxt is None or t.now.done) for t in batch])
@@ -144,9 +146,10 @@ class SACLearner:
         n_valid = mask.sum(dim=1).clamp(min=1).float()
         target = cfg.target_entropy_scale * torch.log(n_valid)
         loss_alpha = -(self.log_alpha * (neg_entropy + target)).mean()
-        self.opt_alpha.zero_grad()
-        loss_alpha.backward()
-        self.opt_alpha.step()
+        if not warming:
+            self.opt_alpha.zero_grad()
+            loss_alpha.backward()
+            self.opt_alpha.step()
         self.iterations += 1
         if self.iterations % cfg.target_every == 0:
             self.q1_t.load_state_dict(self.q1.state_dict())
