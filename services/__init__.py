@@ -6,6 +6,7 @@ SERVICES: dict[str, str] = {
     "planner": "services.planner.service",
     "arbiter": "services.arbiter.service",
     "bridge-sim": "services.bridge_sim.service",
+    "bridge-crazyflie": "services.bridge_cf.service",
     "sensor-sim": "services.sensor_sim.service",
     "monitor": "services.monitor.service",
 }

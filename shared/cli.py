@@ -214,9 +214,20 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     from services.launcher.up import UpSettings, service_commands, up
 
-    s = UpSettings(agents=args.agents, map=args.map, planner=args.planner, fov_deg=args.fov, range_m=args.range,
-                   seed=args.seed, time_scale=args.speed, mission=args.mission, endpoint=args.listen,
-                   out=args.out, max_time_s=args.max_time, monitor=not args.no_monitor, record=not args.no_record)
+    agents, speed = args.agents, args.speed
+    if args.bridge == "crazyflie":
+        from services.bridge_cf.fleet import load_fleet
+
+        if not args.crazyflies:
+            print("marvel up: --bridge crazyflie needs --crazyflies FILE", file=sys.stderr)
+            return 2
+        agents, speed = len(load_fleet(args.crazyflies).drones), 1.0  # real drones fly in real time
+    s = UpSettings(agents=agents, map=args.map, planner=args.planner, fov_deg=args.fov, range_m=args.range,
+                   seed=args.seed, time_scale=speed, mission=args.mission, endpoint=args.listen,
+                   out=args.out, max_time_s=args.max_time, monitor=not args.no_monitor, record=not args.no_record,
+                   bridge=args.bridge, crazyflies=args.crazyflies)
+    if args.placement:
+        return _print_placement(s)
     if args.print_commands:
         ep = args.listen or "tcp/127.0.0.1:7447"
         print(f"# router (base station):\nmarvel router --listen {ep.replace('127.0.0.1', '0.0.0.0')}")
@@ -228,6 +239,32 @@ def cmd_up(args: argparse.Namespace) -> int:
     print(f"mission {s.mission}: {fig['end_reason']}, coverage {100 * float(fig['coverage']):.2f} %, longest path "
           f"{float(fig['max_path_m']):.1f} m, report {s.out}/report.md")
     return 0 if fig["end_reason"] in ("coverage", "interrupted") else 1
+
+
+def _print_placement(s: object) -> int:
+    """Where the map lies in the arena and where each drone should stand before take-off."""
+    from services.bridge_cf.fleet import load_fleet
+    from services.bridge_cf.placement import arena_placement, centred_origin
+    from services.launcher.up import UpSettings, start_poses
+    from shared.world.config import WorldConfig
+    from shared.world.maps import load_one
+
+    assert isinstance(s, UpSettings)
+    if not s.crazyflies:
+        print("marvel up --placement: needs --crazyflies FILE", file=sys.stderr)
+        return 2
+    fleet = load_fleet(s.crazyflies)
+    grid = load_one(s.map)
+    ox, oy = centred_origin(grid, fleet.transform, WorldConfig().cell_size_m)
+    print(f"# map {s.map}: transform.origin_m that centres it in the arena: [{ox:.3f}, {oy:.3f}]"
+          f" (the file has [{fleet.transform.origin_m[0]:.3f}, {fleet.transform.origin_m[1]:.3f}])")
+    sim = UpSettings(agents=len(fleet.drones), map=s.map, fov_deg=s.fov_deg, range_m=s.range_m, seed=s.seed)
+    names = [d.name for d in fleet.drones]
+    poses = [(names[i], x, y, yaw) for i, (_n, x, y, yaw) in enumerate(start_poses(sim))]
+    print("# take-off poses of the benchmark's start state, arena frame (initial_position, initial_yaw_deg):")
+    for name, x, y, yaw in arena_placement(fleet.transform, poses):
+        print(f"{name}: {{initial_position: [{x:.3f}, {y:.3f}, 0.0], initial_yaw_deg: {yaw:.1f}}}")
+    return 0
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -369,6 +406,11 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--max-time", type=float, default=1800.0, help="wall-time limit [s]")
     u.add_argument("--no-monitor", action="store_true", help="do not draw the live view")
     u.add_argument("--no-record", action="store_true", help="do not record the mission's messages")
+    u.add_argument("--bridge", choices=("sim", "crazyflie"), default="sim",
+                   help="simulated drones, or the Crazyflies of --crazyflies over cflib (real time)")
+    u.add_argument("--crazyflies", default=None, help="fleet file for --bridge crazyflie (deploy/crazyflies.yaml)")
+    u.add_argument("--placement", action="store_true",
+                   help="with --crazyflies: print where the map lies in the arena and where to put each drone")
     u.add_argument("--print-commands", action="store_true",
                    help="print the router and service commands of this mission (for several machines) and exit")
     u.set_defaults(func=cmd_up)

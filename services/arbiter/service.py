@@ -50,7 +50,7 @@ def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: thre
                 what, msg, _ = item
                 if what == "state":
                     core.update_pose(msg.agent, msg.x_m, msg.y_m, msg.yaw_rad, msg.mode in FLYING,
-                                     msg.goal_id if msg.at_goal else None)
+                                     msg.goal_id if msg.at_goal else None, lost=msg.mode == "lost")
                 elif what == "intent":
                     v = core.decide(msg.agent, msg.x_m, msg.y_m, msg.yaw_rad)
                     bus.publish("goal", k.goal(msg.agent), Goal(

@@ -17,6 +17,7 @@ from cflib.crazyflie.log import LogConfig
 from services.bridge_cf.fsm import Command
 
 POSE_VARIABLES = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "stateEstimate.yaw")
+BATTERY_VARIABLE = "pm.vbat"
 
 
 class CflibDrone:
@@ -25,30 +26,42 @@ class CflibDrone:
     Args:
         cf: The cflib Crazyflie (real, or `MagicMock(spec=Crazyflie)` in tests).
         on_pose: Called with (x_m, y_m, z_m, yaw_rad, timestamp_ms) [arena frame] for every pose sample.
-        on_lost: Called with a reason when the link is lost (cflib's callback, or the telemetry timeout).
+        on_lost: Called with a reason when cflib reports the link lost.
+        on_battery: Called with the battery voltage [V] of every sample (when the log block carries `pm.vbat`).
     """
 
     def __init__(self, cf: Crazyflie, on_pose: Callable[[float, float, float, float, int], None],
-                 on_lost: Callable[[str], None]) -> None:
+                 on_lost: Callable[[str], None], on_battery: Callable[[float], None] | None = None) -> None:
         self.cf = cf
         self._on_pose = on_pose
         self._on_lost = on_lost
+        self._on_battery = on_battery
         self.lost = threading.Event()
         self.log_config: LogConfig | None = None
         cf.connection_lost.add_callback(self._link_lost)
+
+    def prepare(self, reset_estimator: bool = True) -> None:
+        """After connecting: enable the high-level commander and (positioning systems) reset the Kalman filter."""
+        self.cf.param.set_value("commander.enHighLevel", "1")
+        if reset_estimator:
+            self.cf.param.set_value("kalman.resetEstimation", "1")
+            self.cf.param.set_value("kalman.resetEstimation", "0")
 
     def _link_lost(self, uri: str, msg: str) -> None:
         if not self.lost.is_set():
             self.lost.set()
             self._on_lost(f"{uri}: {msg}")
 
-    def start_pose_log(self, period_ms: int = 50) -> LogConfig:
-        """Stream stateEstimate x/y/z/yaw every `period_ms` (10..2550 ms, 10 ms steps)."""
+    def start_pose_log(self, period_ms: int = 50, battery: bool = False) -> LogConfig:
+        """Stream stateEstimate x/y/z/yaw (and `pm.vbat` with `battery`: 20 of a log packet's 26 data bytes) every
+        `period_ms` (10..2550 ms, 10 ms steps)."""
         if not 10 <= period_ms <= 2550:
             raise ValueError(f"log period {period_ms} ms outside cflib's 10..2550 ms")
         lc = LogConfig(name="pose", period_in_ms=period_ms)
         for name in POSE_VARIABLES:
             lc.add_variable(name, "float")
+        if battery:
+            lc.add_variable(BATTERY_VARIABLE, "float")
         self.cf.log.add_config(lc)
         lc.data_received_cb.add_callback(self._pose)
         lc.start()
@@ -56,6 +69,8 @@ class CflibDrone:
         return lc
 
     def _pose(self, timestamp: int, data: dict[str, float], _conf: LogConfig) -> None:
+        if self._on_battery is not None and BATTERY_VARIABLE in data:
+            self._on_battery(float(data[BATTERY_VARIABLE]))
         self._on_pose(float(data["stateEstimate.x"]), float(data["stateEstimate.y"]), float(data["stateEstimate.z"]),
                       math.radians(float(data["stateEstimate.yaw"])), int(timestamp))
 
@@ -76,5 +91,7 @@ class CflibDrone:
             hlc.stop()
         elif cmd.kind == "emergency_stop":
             self.cf.supervisor.send_emergency_stop()
+        elif cmd.kind == "watchdog":
+            self.cf.supervisor.send_emergency_stop_watchdog()
         else:
             raise ValueError(f"unknown command {cmd.kind!r}")

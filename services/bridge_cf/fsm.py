@@ -41,7 +41,8 @@ class FlightSettings:
 class Command:
     """One high-level command for the Crazyflie (arena frame, yaw in radians)."""
 
-    kind: Literal["arm", "takeoff", "go_to", "land", "stop", "emergency_stop"]
+    kind: Literal["arm", "takeoff", "go_to", "land", "stop", "emergency_stop", "watchdog"]
+    """`watchdog` renews the firmware's e-stop watchdog (link-loss policy `emergency_stop_watchdog`)."""
     x_m: float = 0.0
     y_m: float = 0.0
     z_m: float = 0.0

@@ -17,7 +17,10 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
+from services.bridge_cf.fleet import load_fleet
+from services.bridge_cf.placement import fleet_start_poses, map_fence
 from services.launcher.report import write_report
 from services.monitor.record import Recorder
 from services.monitor.service import attach
@@ -57,6 +60,9 @@ class UpSettings:
             the map, sensor, arbiter and bridge carry the latency-critical message loop.
         stall_s: Stop when the coverage has not grown for this long [s] (nothing left the team can reach, or
             the drones block each other).
+        bridge: `sim` (simulated drones) or `crazyflie` (the fleet of `crazyflies` over cflib; real time, the
+            drones' count, names and take-off poses come from the fleet file).
+        crazyflies: Fleet file for `bridge = crazyflie`.
     """
 
     agents: int = 4
@@ -78,11 +84,22 @@ class UpSettings:
     planner_nice: int = 5
     max_restarts: int = 3
     restart_delay_s: float = 1.0
+    bridge: Literal["sim", "crazyflie"] = "sim"
+    crazyflies: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.bridge not in ("sim", "crazyflie"):
+            raise SwarmError(f"unknown bridge {self.bridge!r} (sim or crazyflie)")
+        if self.bridge == "crazyflie" and not self.crazyflies:
+            raise SwarmError("--bridge crazyflie needs --crazyflies FILE")
 
 
 def start_poses(settings: UpSettings) -> list[tuple[str, float, float, float]]:
-    """Drone ids and take-off poses (x_m, y_m, yaw_deg) in the map frame: the lockstep start for the seed."""
+    """Drone ids and take-off poses (x_m, y_m, yaw_deg) in the map frame: the lockstep start for the seed, or,
+    with the radio bridge, where the fleet file's drones stand (checked to be free map cells)."""
     grid = load_one(settings.map)
+    if settings.bridge == "crazyflie" and settings.crazyflies:
+        return fleet_start_poses(load_fleet(settings.crazyflies), grid, WorldConfig().cell_size_m)
     cfg = WorldConfig(fov_deg=settings.fov_deg, range_m=settings.range_m)
     world = ExplorationWorld(grid, settings.agents, cfg, settings.seed)
     frame = MapFrame(grid.start_cell, cfg.cell_size_m)
@@ -103,14 +120,20 @@ def service_commands(settings: UpSettings, endpoint: str, snapshot: str | None =
     fence = f"{-sc * cell:g},{-sr * cell:g},{(w - 1 - sc) * cell:g},{(h - 1 - sr) * cell:g}"
     common = ["--connect", endpoint, "--mission", settings.mission]
     team = ",".join(d[0] for d in drones)
+    if settings.bridge == "crazyflie" and settings.crazyflies:
+        fence = ",".join(f"{v:g}" for v in map_fence(load_fleet(settings.crazyflies), grid, cell))
+        bridge = ("bridge-crazyflie", ["bridge-crazyflie", *common, "--crazyflies", settings.crazyflies,
+                                       "--cache-dir", str(Path(settings.out) / "cf-toc-cache")])
+    else:
+        bridge = ("bridge-sim", ["bridge-sim", *common, "--time-scale", f"{settings.time_scale:g}",
+                                 "--drones=" + ";".join(f"{a}:{x:g},{y:g},{yaw:g}" for a, x, y, yaw in drones)])
     cmds: list[tuple[str, list[str]]] = [
         ("map-server", ["map-server", *common, "--map", settings.map,
                         *(["--snapshot", snapshot] if snapshot else [])]),
         ("sensor-sim", ["sensor-sim", *common, "--map", settings.map, "--fov", f"{settings.fov_deg:g}",
                         "--range", f"{settings.range_m:g}"]),
         ("arbiter", ["arbiter", *common, f"--fence={fence}"]),
-        ("bridge-sim", ["bridge-sim", *common, "--time-scale", f"{settings.time_scale:g}",
-                        "--drones=" + ";".join(f"{a}:{x:g},{y:g},{yaw:g}" for a, x, y, yaw in drones)]),
+        bridge,
     ]
     for i, (a, *_pose) in enumerate(drones):
         cmds.append((f"planner-{a}", ["planner", *common, "--agent", a, "--team", team, "--planner",
@@ -229,8 +252,9 @@ def _run(settings: UpSettings, stop: threading.Event) -> dict[str, object]:
         for name, args in cmds.items():
             if name not in planners:
                 children.start(name, args)
-        for name, inst in (("sensor-sim", "main"), ("arbiter", "main"), ("bridge", "sim")):
-            _wait_alive(bus, name, inst, 60.0, children)
+        radio = settings.bridge == "crazyflie"
+        for name, inst in (("sensor-sim", "main"), ("arbiter", "main"), ("bridge", "crazyflie" if radio else "sim")):
+            _wait_alive(bus, name, inst, 90.0 if radio else 60.0, children)
         for name, args in planners.items():
             children.start(name, args, nice=settings.planner_nice)
         t_start = time.monotonic()
@@ -266,7 +290,10 @@ def _run(settings: UpSettings, stop: threading.Event) -> dict[str, object]:
         bus.publish("land_all", bus.keys.land_all(), LandAll(hdr=bus.stamp(), reason=f"mission end: {end_reason}"))
         snap = bus.query(bus.keys.map_snapshot(), MapSnapshot, timeout_s=2.0)
     finally:
-        codes = children.stop(settings.grace_s)
+        # the radio bridge lands its drones before it exits: give it the landing time
+        grace = settings.grace_s + (load_fleet(settings.crazyflies).flight.land_s + 3.0
+                                    if settings.bridge == "crazyflie" and settings.crazyflies else 0.0)
+        codes = children.stop(grace)
         bus.close()
         if rec is not None:
             rec.close()
@@ -276,6 +303,6 @@ def _run(settings: UpSettings, stop: threading.Event) -> dict[str, object]:
             "planner": settings.planner, "seed": settings.seed, "time_scale": settings.time_scale,
             "end_reason": end_reason, "wall_time_s": time.monotonic() - t_start, "exit_codes": codes,
             "restarts": children.restarts,
-            "fov_deg": settings.fov_deg, "range_m": settings.range_m,
+            "fov_deg": settings.fov_deg, "range_m": settings.range_m, "bridge": settings.bridge,
         })
     return figures

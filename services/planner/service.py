@@ -184,10 +184,18 @@ class DronePlanner:
             return gid in self.seen_arrival or now - self.arrived_at > self.s.arrival_wait_s
         return False
 
+    def _goal_of(self, agent: str) -> Goal | None:
+        """A drone's approved goal, None once its link is lost (state mode `lost`): a lost teammate stays where it
+        was last seen and its target and area are free for the others to re-plan."""
+        st = self.states.get(agent)
+        if st is not None and st.mode == "lost":
+            return None
+        return self.goals.get(agent)
+
     def _node_of(self, agent: str) -> int:
         """Where a drone will be: its approved target while it flies there, else where it is."""
         st = self.states.get(agent)
-        g = self.goals.get(agent)
+        g = self._goal_of(agent)
         if g is not None and st is not None and not (st.at_goal and st.goal_id == g.goal_id):
             return self.map.nearest_node(self.frame.to_cell(g.x_m, g.y_m))
         if st is not None:
@@ -210,7 +218,7 @@ class DronePlanner:
             if a != self.s.agent:
                 node = self._node_of(a)
                 nodes[i] = node if node >= 0 else my_node
-            g = self.goals.get(a)
+            g = self._goal_of(a)
             if st is not None:
                 flying_to = a != self.s.agent and g is not None and not (st.at_goal and st.goal_id == g.goal_id)
                 headings[i] = math.degrees(g.yaw_rad if flying_to and g is not None else st.yaw_rad) % 360.0
@@ -233,7 +241,7 @@ class DronePlanner:
         counterpart of lockstep's claims: this drone's heading choice does not count them)."""
         parts = []
         for a in self.s.team:
-            st, g = self.states.get(a), self.goals.get(a)
+            st, g = self.states.get(a), self._goal_of(a)
             if a == self.s.agent or st is None or g is None or g.hold or (st.at_goal and st.goal_id == g.goal_id):
                 continue
             start, end = self.frame.to_cell(st.x_m, st.y_m), self.frame.to_cell(g.x_m, g.y_m)

@@ -45,6 +45,8 @@ class Pose:
     y_m: float
     yaw_rad: float
     flying: bool = True
+    lost: bool = False
+    """Link lost: the drone may still hover here (an obstacle), but it flies nowhere and holds no reservation."""
 
 
 @dataclass(frozen=True)
@@ -80,12 +82,13 @@ class Arbiter:
     _next_goal: dict[str, int] = field(default_factory=dict)
 
     def update_pose(self, agent: str, x_m: float, y_m: float, yaw_rad: float, flying: bool,
-                    reached_goal_id: int | None = None) -> None:
-        """Record a drone's pose; `reached_goal_id` releases the reservation of that goal."""
-        self.poses[agent] = Pose(x_m, y_m, yaw_rad, flying)
+                    reached_goal_id: int | None = None, lost: bool = False) -> None:
+        """Record a drone's pose; `reached_goal_id` releases the reservation of that goal; a `lost` drone keeps
+        its last pose as an obstacle (it may hover there) and loses its reservation."""
+        self.poses[agent] = Pose(x_m, y_m, yaw_rad, flying or lost, lost)
         if reached_goal_id is not None and reached_goal_id == self._next_goal.get(agent, 0) - 1:
             self.targets.pop(agent, None)
-        if not flying:
+        if not flying or lost:
             self.targets.pop(agent, None)
 
     def latch(self, what: str) -> None:
@@ -117,6 +120,8 @@ class Arbiter:
         me = self.poses.get(agent)
         if me is None or not me.flying:
             return "no_state"
+        if me.lost:
+            return "lost"
         if s.fence_m is not None:
             x0, y0, x1, y1 = s.fence_m
             if not (x0 <= x <= x1 and y0 <= y <= y1):

@@ -1,0 +1,212 @@
+"""The radio bridge's decisions for the whole fleet, pure: bus events, telemetry and time in, high-level commands
+and agent states out. No cflib and no Zenoh here (services/bridge_cf/service.py does the I/O).
+
+Frames: goals and published states are in the map frame; commands, samples, the geofence and the flight envelope
+are in the arena frame (`Fleet.transform` converts).
+
+Decisions recorded here:
+* A goal is transformed to the arena, clamped to the geofence or refused (NaN, too far outside); its height is the
+  fleet's flight height (the map frame's height means nothing in the arena).
+* A hold from the arbiter is flown like a goal (a short go_to to where the drone is), so `at_goal` answers it.
+* `at_goal` needs the go_to's planned duration to have passed and the pose within `arrive_tol_m` / `arrive_tol_deg`.
+* Link loss: cflib's callback, or no telemetry for `telemetry_timeout_s`, makes the drone `lost` (published in
+  the agent state, so the arbiter releases its reservation and the planners re-plan its area). If telemetry comes
+  back on a link that was never closed, the drone is `flying` again (hover policy: the firmware finished its go_to
+  and hovers) or `estop` (watchdog policy: the firmware cut the motors when the watchdog ran out).
+* Battery: `warn` is published; `land` lands that drone and refuses its goals.
+* Mission complete: drones hover where they are and take no more goals; land-all (sent by the launcher at the
+  end) lands them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from services.bridge_cf.fleet import Fleet
+from services.bridge_cf.fsm import Command, FlightFsm
+from services.bridge_cf.safety import BatteryWatch
+
+WATCHDOG_PERIOD_S = 0.25
+"""How often the e-stop watchdog is renewed under the `emergency_stop_watchdog` link-loss policy [s]."""
+
+MODE = {"disconnected": "idle", "connected": "idle", "armed": "idle", "takeoff": "takeoff", "flying": "flying",
+        "landing": "landing", "landed": "landed", "estop": "estop", "lost": "lost"}
+"""Flight-state-machine state -> the `mode` of the published agent state."""
+
+
+@dataclass
+class DroneSlot:
+    """Everything the core knows about one drone."""
+
+    name: str
+    fsm: FlightFsm
+    battery: BatteryWatch
+    last_sample_s: float | None = None
+    vbat_v: float | None = None
+    lost_reason: str = ""
+    link_closed: bool = False
+    hovering: bool = False
+    """Mission complete: hold here, no more goals."""
+    path_m: float = 0.0
+    """Map-frame distance flown since take-off [m]."""
+    map_pose: tuple[float, float, float, float] | None = None
+    """Last pose in the map frame (x_m, y_m, z_m, yaw_rad)."""
+    last_watchdog_s: float = -1e9
+    refused: int = 0
+
+
+@dataclass
+class BridgeCore:
+    """Decisions of the bridge for every drone of a fleet.
+
+    Args:
+        fleet: The fleet file's contents.
+        names: The drones this bridge flies (a subset of the fleet; default all).
+        arrive_tol_m: Position tolerance of `at_goal` [m, arena frame].
+        arrive_tol_deg: Yaw tolerance of `at_goal` [deg].
+    """
+
+    fleet: Fleet
+    names: tuple[str, ...] = ()
+    arrive_tol_m: float = 0.05
+    arrive_tol_deg: float = 5.0
+    drones: dict[str, DroneSlot] = field(default_factory=dict)
+    events: list[tuple[float, str, str]] = field(default_factory=list)
+    """(time [s], drone, what) of every safety event: refusals, losses, battery, e-stop."""
+
+    def __post_init__(self) -> None:
+        names = self.names or tuple(d.name for d in self.fleet.drones)
+        known = {d.name for d in self.fleet.drones}
+        missing = [n for n in names if n not in known]
+        if missing:
+            raise ValueError(f"not in the fleet file: {missing}")
+        self.names = names
+        for n in names:
+            f = self.fleet
+            self.drones[n] = DroneSlot(n, FlightFsm(f.flight), BatteryWatch(f.battery_warn_v, f.battery_land_v))
+
+    # ------------------------------------------------------------------ events
+    def on_connected(self, name: str, now: float) -> list[Command]:
+        """The link is up and the pose log runs: arm and take off."""
+        d = self.drones[name]
+        d.last_sample_s = now
+        return d.fsm.on_connected() + d.fsm.take_off(now)
+
+    def on_sample(self, name: str, x_m: float, y_m: float, z_m: float, yaw_rad: float, vbat_v: float | None,
+                  now: float) -> list[Command]:
+        """A telemetry sample [arena frame]; may recover a lost drone or start a battery landing."""
+        d = self.drones[name]
+        if not all(math.isfinite(v) for v in (x_m, y_m, z_m, yaw_rad)):
+            self._event(now, name, "non-finite pose sample ignored")
+            return []
+        d.last_sample_s = now
+        d.fsm.on_pose(x_m, y_m, z_m, yaw_rad)
+        mx, my, myaw = self.fleet.transform.to_map(x_m, y_m, yaw_rad)
+        if d.map_pose is not None and d.fsm.state in ("flying", "takeoff", "landing"):
+            d.path_m += math.hypot(mx - d.map_pose[0], my - d.map_pose[1])
+        d.map_pose = (mx, my, z_m / self.fleet.transform.scale, myaw)
+        out: list[Command] = []
+        if d.fsm.state == "lost" and not d.link_closed:
+            if self.fleet.on_link_loss == "hover":
+                d.fsm.state = "flying"
+                self._event(now, name, "telemetry back: flying")
+            else:
+                d.fsm.state = "estop"
+                self._event(now, name, "telemetry back after the watchdog ran out: estop")
+        if vbat_v is not None and math.isfinite(vbat_v):
+            before = d.battery.level
+            d.vbat_v = vbat_v
+            level = d.battery.update(vbat_v, now)
+            if level != before:
+                self._event(now, name, f"battery {level} at {vbat_v:.2f} V")
+            if level == "land":
+                out += d.fsm.land(now)
+        return out
+
+    def on_goal(self, name: str, x_m: float, y_m: float, yaw_rad: float, goal_id: int, now: float) -> str:
+        """An approved goal [map frame]; returns "" when queued, else why it was refused."""
+        d = self.drones.get(name)
+        if d is None:
+            return "not this bridge's drone"
+        if d.hovering or d.battery.level == "land":
+            reason = "mission complete" if d.hovering else "battery low"
+        elif not all(math.isfinite(v) for v in (x_m, y_m, yaw_rad)):
+            reason = "not finite"
+        else:
+            ax, ay, ayaw = self.fleet.transform.to_arena(x_m, y_m, yaw_rad)
+            checked = self.fleet.geofence.check(ax, ay, self.fleet.flight.height_m)
+            if isinstance(checked, str):
+                reason = checked
+            else:
+                reason = "" if d.fsm.on_goal(checked[0], checked[1], checked[2], ayaw, goal_id) else d.fsm.state
+        if reason:
+            d.refused += 1
+            self._event(now, name, f"goal {goal_id} refused: {reason}")
+        return reason
+
+    def on_link_lost(self, name: str, reason: str, now: float, closed: bool = True) -> None:
+        """The link is gone (`closed`: cflib closed it; else the telemetry timeout)."""
+        d = self.drones[name]
+        if d.fsm.state in ("estop", "landed", "lost"):
+            d.link_closed = d.link_closed or closed
+            return
+        d.fsm.on_link_lost()
+        d.lost_reason, d.link_closed = reason, closed
+        self._event(now, name, f"link lost: {reason}")
+
+    def emergency_stop(self, now: float) -> dict[str, list[Command]]:
+        """Motors off on every drone."""
+        self._event(now, "*", "emergency stop")
+        return {n: d.fsm.emergency_stop() for n, d in self.drones.items() if d.fsm.state != "lost"}
+
+    def land_all(self, now: float) -> dict[str, list[Command]]:
+        """Land every airborne drone where it is."""
+        return {n: d.fsm.land(now) for n, d in self.drones.items()}
+
+    def mission_complete(self) -> None:
+        """Hold every drone where it is; no more goals."""
+        for d in self.drones.values():
+            d.hovering = True
+            d.fsm.pending = None
+
+    # ------------------------------------------------------------------ time
+    def tick(self, now: float) -> dict[str, list[Command]]:
+        """Commands due now: telemetry timeouts, finished take-offs/landings, waiting goals, watchdog renewals."""
+        out: dict[str, list[Command]] = {}
+        timeout = self.fleet.telemetry_timeout_s
+        for n, d in self.drones.items():
+            cmds: list[Command] = []
+            if (d.last_sample_s is not None and now - d.last_sample_s > timeout
+                    and d.fsm.state not in ("disconnected", "estop", "landed", "lost")):
+                self.on_link_lost(n, f"no telemetry for {now - d.last_sample_s:.2f} s", now, closed=False)
+            cmds += d.fsm.tick(now)  # a hovering drone has no waiting goal: this only ends landings
+            if (self.fleet.on_link_loss == "emergency_stop_watchdog" and d.fsm.state in ("takeoff", "flying", "landing")
+                    and now - d.last_watchdog_s >= WATCHDOG_PERIOD_S):
+                d.last_watchdog_s = now
+                cmds.append(Command("watchdog"))
+            if cmds:
+                out[n] = cmds
+        return out
+
+    # ------------------------------------------------------------------ out
+    def state_of(self, name: str, now: float) -> dict[str, object] | None:
+        """Fields of the drone's AgentState [map frame], or None before its first sample."""
+        d = self.drones[name]
+        if d.map_pose is None:
+            return None
+        f = d.fsm
+        mode = MODE[f.state]
+        if d.hovering and f.state == "flying":
+            mode = "hovering"
+        at_goal = (f.at_goal(self.arrive_tol_m, self.arrive_tol_deg) and now >= f.busy_until)
+        x, y, z, yaw = d.map_pose
+        return {"agent": name, "x_m": x, "y_m": y, "z_m": z, "yaw_rad": yaw, "mode": mode,
+                "goal_id": f.current_goal, "at_goal": at_goal, "battery_v": d.vbat_v, "path_m": d.path_m}
+
+    def airborne(self) -> list[str]:
+        """Drones in the air (or on the way up or down)."""
+        return [n for n, d in self.drones.items() if d.fsm.state in ("takeoff", "flying", "landing")]
+
+    def _event(self, now: float, name: str, what: str) -> None:
+        self.events.append((now, name, what))

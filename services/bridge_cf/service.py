@@ -1,0 +1,240 @@
+"""bridge-crazyflie: the fleet of a `crazyflies.yaml` behind cflib; the same bus contract as bridge-sim.
+
+In: `agent/<id>/goal` (approved goals, map frame), `estop`, `land_all`, `mission`. Out: `agent/<id>/state` at
+`state_hz` (map frame, from the drones' own state estimate), one liveliness token per drone.
+
+Start-up: every drone is connected in parallel (cflib `Crazyflie.open_link` with a TOC cache, so a second start
+skips the TOC download), the high-level commander is enabled, the Kalman filter reset, the pose log block started
+(stateEstimate x/y/z/yaw + pm.vbat at `log_period_ms`), then every drone arms and takes off together. A drone that
+does not connect within `connect_timeout_s` ends the service with exit code 2 and names it. On SIGINT/SIGTERM the
+bridge lands what is airborne (waiting up to the landing time plus a second) before it closes the links.
+
+The decisions (geofence, link loss, battery, at_goal) are in `services.bridge_cf.core`, the flight state machine
+in `services.bridge_cf.fsm`; this module only moves events between cflib, Zenoh and the core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from services.bridge_cf.core import BridgeCore
+from services.bridge_cf.fleet import Fleet, load_fleet
+from services.bridge_cf.fsm import Command
+from services.runtime import Runtime
+from shared.bus.zenoh_bus import Bus, BusSettings
+from shared.errors import SwarmError
+from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission
+
+log = logging.getLogger("marvel.bridge-cf")
+
+
+@dataclass(frozen=True)
+class BridgeCfSettings:
+    """Settings of the radio bridge.
+
+    Attributes:
+        fleet_path: The fleet file (deploy/crazyflies.yaml format).
+        agents: Drones of the fleet this bridge flies (empty: all).
+        cache_dir: cflib TOC cache folder.
+        connect_timeout_s: Longest wait for one drone's link and TOCs [s].
+        state_hz: Agent-state publication rate [Hz].
+        tick_hz: Rate of the decision loop (timeouts, waiting goals) [Hz].
+        reset_estimator: Reset the Kalman filter after connecting (positioning decks).
+    """
+
+    fleet_path: str
+    agents: tuple[str, ...] = ()
+    cache_dir: str = "runs/cf-toc-cache"
+    connect_timeout_s: float = 20.0
+    state_hz: float = 20.0
+    tick_hz: float = 50.0
+    reset_estimator: bool = True
+
+
+class _Link:
+    """One drone's cflib objects, callbacks posting into the runtime's inbox."""
+
+    def __init__(self, name: str, uri: str, rt: Runtime, cache_dir: str) -> None:
+        from cflib.crazyflie import Crazyflie
+        from services.bridge_cf.drone import CflibDrone
+
+        self.name, self.uri = name, uri
+        self.connected = threading.Event()
+        self.failed = ""
+        self.cf = Crazyflie(rw_cache=cache_dir) if cache_dir else Crazyflie()
+        self._vbat: float | None = None
+        self.drone = CflibDrone(self.cf, self._pose, lambda why: rt.post("lost", (name, why)), self._battery)
+        self.cf.fully_connected.add_callback(lambda _uri: self.connected.set())
+        self.cf.connection_failed.add_callback(self._failed)
+        self._rt = rt
+
+    def _failed(self, _uri: str, msg: str) -> None:
+        self.failed = msg
+        self.connected.set()
+
+    def _battery(self, volts: float) -> None:
+        self._vbat = volts
+
+    def _pose(self, x: float, y: float, z: float, yaw_rad: float, _t_ms: int) -> None:
+        self._rt.post("sample", (self.name, x, y, z, yaw_rad, self._vbat))
+
+    def open(self) -> None:
+        self.cf.open_link(self.uri)
+
+    def close(self) -> None:
+        try:
+            self.cf.close_link()
+        except Exception as e:  # noqa: BLE001 - closing must not stop the others from closing
+            log.warning("%s: close failed: %s", self.name, e)
+
+
+def _connect_all(links: dict[str, _Link], fleet: Fleet, settings: BridgeCfSettings) -> None:
+    """Open every link in parallel and start each pose log; raises SwarmError naming the drones that failed."""
+    for lk in links.values():
+        lk.open()
+    deadline = time.monotonic() + settings.connect_timeout_s
+    bad = []
+    for lk in links.values():
+        if not lk.connected.wait(max(0.0, deadline - time.monotonic())) or lk.failed:
+            bad.append(f"{lk.name} ({lk.uri}): {lk.failed or f'no connection within {settings.connect_timeout_s:g} s'}")
+    if bad:
+        raise SwarmError("could not connect: " + "; ".join(bad))
+    for lk in links.values():
+        lk.drone.prepare(settings.reset_estimator)
+        lk.drone.start_pose_log(fleet.log_period_ms, battery=True)
+
+
+def main(settings: BridgeCfSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
+    """Fly the fleet until stopped."""
+    import cflib.crtp
+
+    fleet = load_fleet(settings.fleet_path)
+    core = BridgeCore(fleet, settings.agents)
+    uris = {d.name: d.uri for d in fleet.drones}
+    bus = Bus(bus_settings, "bridge", "crazyflie")
+    rt = Runtime(bus, stop)
+    rt.install_signals()
+    links: dict[str, _Link] = {}
+    try:
+        for n in core.names:
+            bus.ensure_unique("drone", n)
+        cflib.crtp.init_drivers()
+        Path(settings.cache_dir).mkdir(parents=True, exist_ok=True)
+        links = {n: _Link(n, uris[n], rt, settings.cache_dir) for n in core.names}
+        t0 = time.monotonic()
+        _connect_all(links, fleet, settings)
+        log.info("connected %d drones in %.2f s", len(links), time.monotonic() - t0)
+        k = bus.keys
+        bus.subscribe(k.goal(), Goal, rt.handler("goal"))
+        bus.subscribe(k.estop(), EStop, rt.handler("estop"))
+        bus.subscribe(k.land_all(), LandAll, rt.handler("land"))
+        bus.subscribe(k.mission_state(), Mission, rt.handler("mission"))
+        now = time.monotonic()
+        for n in core.names:
+            _send(links, n, core.on_connected(n, now))
+        bus.claim()
+        for n in core.names:
+            bus.declare_alive("drone", n)
+        _loop(core, links, bus, rt, settings)
+        _land_before_exit(core, links, rt, fleet)
+        return 0
+    except SwarmError as e:
+        log.error("%s", e)
+        return 2
+    finally:
+        closers = [threading.Thread(target=lk.close, daemon=True) for lk in links.values()]
+        for t in closers:
+            t.start()
+        for t in closers:
+            t.join(3.0)
+        bus.close()
+
+
+def _send(links: dict[str, _Link], name: str, cmds: list[Command]) -> None:
+    for c in cmds:
+        links[name].drone.execute(c)
+
+
+def _handle(core: BridgeCore, links: dict[str, _Link], item: tuple[str, object, float]) -> None:
+    what, msg, t = item
+    if what == "estop":
+        for n, cmds in core.emergency_stop(t).items():
+            _send(links, n, cmds)
+    elif what == "sample":
+        name, x, y, z, yaw, vbat = msg  # type: ignore[misc]
+        _send(links, name, core.on_sample(name, x, y, z, yaw, vbat, t))
+    elif what == "goal":
+        g: Goal = msg  # type: ignore[assignment]
+        if g.agent in core.drones:
+            reason = core.on_goal(g.agent, g.x_m, g.y_m, g.yaw_rad, g.goal_id, t)
+            if reason:
+                log.warning("%s: goal %d refused: %s", g.agent, g.goal_id, reason)
+    elif what == "lost":
+        name, why = msg  # type: ignore[misc]
+        core.on_link_lost(name, why, t, closed=True)
+        log.warning("%s: link lost: %s", name, why)
+    elif what == "land":
+        for n, cmds in core.land_all(t).items():
+            _send(links, n, cmds)
+    elif what == "mission" and getattr(msg, "state", "") == "complete":
+        core.mission_complete()
+
+
+def _loop(core: BridgeCore, links: dict[str, _Link], bus: Bus, rt: Runtime, settings: BridgeCfSettings) -> None:
+    tick, publish = 1.0 / settings.tick_hz, 1.0 / settings.state_hz
+    next_tick = next_pub = time.monotonic()
+    reported: dict[str, str] = {}
+    while not rt.stop.is_set():
+        for item in rt.drain(max(0.0, min(next_tick, next_pub) - time.monotonic())):
+            _handle(core, links, item)
+        now = time.monotonic()
+        if now >= next_tick:
+            next_tick = now + tick
+            for n, cmds in core.tick(now).items():
+                _send(links, n, cmds)
+        if now >= next_pub:
+            next_pub = now + publish
+            for n in core.names:
+                st = core.state_of(n, now)
+                if st is None:
+                    continue
+                if st["mode"] != reported.get(n):
+                    reported[n] = str(st["mode"])
+                    log.info("%s: %s", n, st["mode"])
+                bus.publish("state", bus.keys.state(n), AgentState(hdr=bus.stamp(), **st))  # type: ignore[arg-type]
+
+
+def _land_before_exit(core: BridgeCore, links: dict[str, _Link], rt: Runtime, fleet: Fleet) -> None:
+    """Land whatever is airborne and wait for it (at most the landing time plus a second)."""
+    now = time.monotonic()
+    for n, cmds in core.land_all(now).items():
+        _send(links, n, cmds)
+    deadline = now + fleet.flight.land_s + 1.0
+    while core.airborne() and time.monotonic() < deadline:
+        for item in rt.drain(0.05):
+            if item[0] in ("sample", "lost"):
+                _handle(core, links, item)
+        for n, cmds in core.tick(time.monotonic()).items():
+            _send(links, n, cmds)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """CLI options of the radio bridge."""
+    p.add_argument("--crazyflies", required=True, help="fleet file (deploy/crazyflies.yaml format)")
+    p.add_argument("--agents", default="", help="comma-separated subset of the fleet (default: all)")
+    p.add_argument("--cache-dir", default="runs/cf-toc-cache", help="cflib TOC cache folder")
+    p.add_argument("--connect-timeout", type=float, default=20.0, help="longest wait for one link [s]")
+    p.add_argument("--state-hz", type=float, default=20.0, help="agent-state rate [Hz]")
+    p.add_argument("--no-estimator-reset", action="store_true", help="skip the Kalman reset after connecting")
+
+
+def settings_from(args: argparse.Namespace) -> BridgeCfSettings:
+    """Settings from parsed CLI options."""
+    return BridgeCfSettings(fleet_path=args.crazyflies, agents=tuple(a for a in args.agents.split(",") if a),
+                            cache_dir=args.cache_dir, connect_timeout_s=args.connect_timeout,
+                            state_hz=args.state_hz, reset_estimator=not args.no_estimator_reset)
