@@ -100,3 +100,15 @@ def test_that_goal_ids_count_up_per_drone_and_verdicts_are_counted() -> None:
 def test_segment_intersection(a0, a1, b0, b1, hit) -> None:
     got = segment_intersection(a0, a1, b0, b1)
     assert got == hit if hit is None else got == pytest.approx(hit)
+
+
+def test_that_a_lost_drone_frees_its_target_stays_an_obstacle_and_gets_no_goal() -> None:
+    # Fixture: cf1 reserved a target, then its link was lost where it hovers (0, 0)
+    a = arbiter()
+    assert a.decide("cf1", 5.0, 4.0, 0.0).approved
+    # Test
+    a.update_pose("cf1", 0.0, 0.0, 0.0, False, lost=True)
+    # Assert: its target is free for cf2, its last pose is not, and it is approved nothing
+    assert a.decide("cf2", 5.0, 4.0, 0.0).approved
+    assert a.decide("cf2", 0.5, 0.0, 0.0).reason == "occupied"
+    assert a.decide("cf1", 2.0, 0.0, 0.0).reason == "lost"

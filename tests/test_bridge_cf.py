@@ -11,7 +11,7 @@ import pytest
 from cflib.crazyflie import Crazyflie
 from cflib.utils.callbacks import Caller
 
-from services.bridge_cf.drone import POSE_VARIABLES, CflibDrone
+from services.bridge_cf.drone import ESTOP_REPEATS, POSE_VARIABLES, CflibDrone
 from services.bridge_cf.fleet import load_fleet
 from services.bridge_cf.fsm import Command, FlightFsm, FlightSettings
 from services.bridge_cf.safety import BatteryWatch, Geofence
@@ -47,7 +47,23 @@ def test_that_arm_takeoff_land_and_estop_use_the_supervisor_and_commander() -> N
     cf.supervisor.send_arming_request.assert_called_once_with(True)
     cf.high_level_commander.takeoff.assert_called_once_with(0.5, 2.5)
     cf.high_level_commander.land.assert_called_once_with(0.0, 2.0)
-    cf.supervisor.send_emergency_stop.assert_called_once_with()
+    assert cf.supervisor.send_emergency_stop.call_count == ESTOP_REPEATS
+    d.execute(Command("watchdog"))
+    cf.supervisor.send_emergency_stop_watchdog.assert_called_once_with()
+
+
+def test_that_prepare_sets_only_parameters_the_firmware_has() -> None:
+    # Fixture: a TOC without the deprecated commander.enHighLevel
+    cf = mock_cf()
+    cf.param = MagicMock()
+    cf.param.toc.get_element_by_complete_name.side_effect = lambda n: None if n == "commander.enHighLevel" else n
+    d = CflibDrone(cf, lambda *a: None, lambda r: None)
+    # Test
+    done = d.prepare(reset_estimator=True)
+    # Assert: the Kalman reset is 1 then 0; nothing is set that would raise KeyError
+    assert done == ["kalman.resetEstimation", "kalman.resetEstimation"]
+    assert [c.args for c in cf.param.set_value.call_args_list] == [("kalman.resetEstimation", "1"),
+                                                                   ("kalman.resetEstimation", "0")]
 
 
 def test_that_the_pose_log_converts_yaw_degrees_to_radians() -> None:

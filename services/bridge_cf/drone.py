@@ -18,6 +18,7 @@ from services.bridge_cf.fsm import Command
 
 POSE_VARIABLES = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "stateEstimate.yaw")
 BATTERY_VARIABLE = "pm.vbat"
+ESTOP_REPEATS = 3
 
 
 class CflibDrone:
@@ -40,12 +41,20 @@ class CflibDrone:
         self.log_config: LogConfig | None = None
         cf.connection_lost.add_callback(self._link_lost)
 
-    def prepare(self, reset_estimator: bool = True) -> None:
-        """After connecting: enable the high-level commander and (positioning systems) reset the Kalman filter."""
-        self.cf.param.set_value("commander.enHighLevel", "1")
+    def prepare(self, reset_estimator: bool = True) -> list[str]:
+        """After connecting: enable the high-level commander where the firmware still has that parameter
+        (`commander.enHighLevel` is deprecated and gone from recent firmware) and, for positioning systems, reset
+        the Kalman filter. Returns the parameters it set."""
+        toc = self.cf.param.toc
+        wanted = [("commander.enHighLevel", "1")]
         if reset_estimator:
-            self.cf.param.set_value("kalman.resetEstimation", "1")
-            self.cf.param.set_value("kalman.resetEstimation", "0")
+            wanted += [("kalman.resetEstimation", "1"), ("kalman.resetEstimation", "0")]
+        done = []
+        for name, value in wanted:
+            if toc.get_element_by_complete_name(name) is not None:
+                self.cf.param.set_value(name, value)
+                done.append(name)
+        return done
 
     def _link_lost(self, uri: str, msg: str) -> None:
         if not self.lost.is_set():
@@ -90,7 +99,8 @@ class CflibDrone:
         elif cmd.kind == "stop":
             hlc.stop()
         elif cmd.kind == "emergency_stop":
-            self.cf.supervisor.send_emergency_stop()
+            for _ in range(ESTOP_REPEATS):  # latching and unacknowledged on some links: repeat, it costs nothing
+                self.cf.supervisor.send_emergency_stop()
         elif cmd.kind == "watchdog":
             self.cf.supervisor.send_emergency_stop_watchdog()
         else:
