@@ -4,7 +4,7 @@ fileversion: 1
 arena: {x_min: -2.0, x_max: 2.0, y_min: -2.0, y_max: 2.0, z_max: 1.5, margin_m: 0.2}
 # map frame -> arena: mirror y, rotate, scale (100 m maps in a 4 m arena: 0.04), put the map origin here
 transform: {scale: 0.04, origin_m: [0.0, 0.0], yaw_offset_deg: 0.0}
-flight: {height_m: 0.5, speed_m_s: 0.3, yaw_rate_deg_s: 35.0, takeoff_s: 2.5, land_s: 2.5}
+flight: {height_m: 0.5, speed_m_s: 0.3, yaw_rate_deg_s: 35.0, takeoff_s: 2.5, land_s: 2.5, min_goto_s: 0.5}
 # on_loss: hover (firmware default: a running go_to completes, the drone hovers) or emergency_stop_watchdog
 link: {telemetry_timeout_s: 1.0, on_loss: hover}
 battery: {warn_v: 3.5, land_v: 3.3}

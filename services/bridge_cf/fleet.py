@@ -93,7 +93,8 @@ def load_fleet(path: str | Path) -> Fleet:
         w = f"{p} flight"
         flight = FlightSettings(height_m=_num(fl, "height_m", 0.5, w), speed_m_s=_num(fl, "speed_m_s", 0.3, w),
                                 yaw_rate_deg_s=_num(fl, "yaw_rate_deg_s", 35.0, w),
-                                takeoff_s=_num(fl, "takeoff_s", 2.5, w), land_s=_num(fl, "land_s", 2.5, w))
+                                takeoff_s=_num(fl, "takeoff_s", 2.5, w), land_s=_num(fl, "land_s", 2.5, w),
+                                min_goto_s=_num(fl, "min_goto_s", 0.5, w))
         if flight.height_m > fence.z_max or flight.speed_m_s <= 0 or flight.yaw_rate_deg_s <= 0:
             raise SwarmError(f"{w}: need 0 < height_m <= arena z_max and positive speed and yaw rate")
         link = raw.get("link") or {}

@@ -70,3 +70,26 @@ def map_fence(fleet: Fleet, grid: GridMap, cell_m: float) -> tuple[float, float,
     if x0 >= x1 or y0 >= y1:
         raise SwarmError("the map and the arena geofence do not overlap: check transform.origin_m and scale")
     return x0, y0, x1, y1
+
+
+def fleet_yaml(poses_arena: list[tuple[str, float, float, float]], uris: list[str], transform: ArenaTransform,
+               flight: dict[str, float] | None = None, link: dict[str, object] | None = None,
+               arena: dict[str, float] | None = None) -> str:
+    """A fleet file (fileversion 1) for drones at arena poses (name, x_m, y_m, yaw_deg) with the given URIs."""
+    fl = {"height_m": 0.5, "speed_m_s": 0.3, "yaw_rate_deg_s": 35.0, "takeoff_s": 2.5, "land_s": 2.5,
+          "min_goto_s": 0.5, **(flight or {})}
+    lk = {"telemetry_timeout_s": 1.0, "on_loss": "hover", **(link or {})}
+    ar = {"x_min": -2.0, "x_max": 2.0, "y_min": -2.0, "y_max": 2.0, "z_max": 1.5, "margin_m": 0.2, **(arena or {})}
+
+    def inline(d: dict[str, object]) -> str:
+        return "{" + ", ".join(f"{k}: {v}" for k, v in d.items()) + "}"
+
+    lines = ["fileversion: 1", f"arena: {inline(ar)}",
+             f"transform: {{scale: {transform.scale:g}, origin_m: [{transform.origin_m[0]:.4f}, "
+             f"{transform.origin_m[1]:.4f}], yaw_offset_deg: {transform.yaw_offset_deg:g}}}",
+             f"flight: {inline(fl)}", f"link: {inline(lk)}", "battery: {warn_v: 3.5, land_v: 3.3}",
+             "log_period_ms: 50", "crazyflies:"]
+    for (name, x, y, yaw), uri in zip(poses_arena, uris, strict=True):
+        lines.append(f'  {name}: {{uri: "{uri}", initial_position: [{x:.4f}, {y:.4f}, 0.0], '
+                     f"initial_yaw_deg: {yaw:.2f}}}")
+    return "\n".join(lines) + "\n"

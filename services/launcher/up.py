@@ -20,7 +20,8 @@ from pathlib import Path
 from typing import Literal
 
 from services.bridge_cf.fleet import load_fleet
-from services.bridge_cf.placement import fleet_start_poses, map_fence
+from services.bridge_cf.placement import arena_placement, centred_origin, fleet_start_poses, fleet_yaml, map_fence
+from services.bridge_cf.transform import ArenaTransform
 from services.launcher.report import write_report
 from services.monitor.record import Recorder
 from services.monitor.service import attach
@@ -108,6 +109,20 @@ def start_poses(settings: UpSettings) -> list[tuple[str, float, float, float]]:
         x, y = frame.to_m(world.graph.xy[int(world.nodes[i])])
         out.append((f"cf{i + 1}", x, y, float(world.headings[i])))
     return out
+
+
+def virtual_fleet_text(map_spec: str, agents: int, base_port: int = 19850, seed: int = 0,
+                       flight: dict[str, float] | None = None, link: dict[str, object] | None = None,
+                       scale: float = 0.04) -> str:
+    """A fleet file for `agents` virtual Crazyflies on `udp://127.0.0.1:base_port+i`: the map centred in a 4 m
+    arena, each drone at the benchmark's start pose for `seed`, so `--bridge crazyflie` starts like `--bridge sim`."""
+    grid = load_one(map_spec)
+    cell = WorldConfig().cell_size_m
+    tr = ArenaTransform(scale, (0.0, 0.0), 0.0)
+    tr = ArenaTransform(scale, centred_origin(grid, tr, cell), 0.0)
+    poses = start_poses(UpSettings(agents=agents, map=map_spec, seed=seed))
+    uris = [f"udp://127.0.0.1:{base_port + i}" for i in range(agents)]
+    return fleet_yaml(arena_placement(tr, poses), uris, tr, flight, link)
 
 
 def service_commands(settings: UpSettings, endpoint: str, snapshot: str | None = None
