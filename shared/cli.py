@@ -9,7 +9,9 @@
     marvel planners list the registered planners
     marvel up       the whole swarm on this machine (the main job): Zenoh router + every service as a process,
                     live monitor, mission report
-    marvel service  one service process (map-server, planner, arbiter, bridge-sim, sensor-sim, monitor)
+    marvel service  one service process (map-server, planner, arbiter, bridge-sim, bridge-crazyflie, sensor-sim,
+                    monitor)
+    marvel virtual-cf  virtual Crazyflies over udp:// for `marvel up --bridge crazyflie` without hardware
     marvel estop    emergency-stop every drone of a mission (or land them: --land)
     marvel replay   summarise a mission recording
 """
@@ -21,6 +23,7 @@ import json
 import os
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # one core per process; parallelism comes from worker processes
@@ -267,6 +270,28 @@ def _print_placement(s: object) -> int:
     return 0
 
 
+def cmd_virtual_cf(args: argparse.Namespace) -> int:
+    """Serve virtual Crazyflies over udp:// (writing their fleet file first with --write)."""
+    from services.virtual_cf.server import main as serve
+
+    path = args.crazyflies
+    if args.write:
+        from services.launcher.up import virtual_fleet_text
+
+        flight = {"speed_m_s": args.speed_m_s} if args.speed_m_s else None
+        text = virtual_fleet_text(args.map, args.agents, base_port=args.base_port, seed=args.seed, flight=flight)
+        Path(args.write).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.write).write_text(text)
+        print(f"wrote {args.write}: marvel up --bridge crazyflie --crazyflies {args.write} --map {args.map}",
+              flush=True)
+        path = args.write
+    if not path:
+        print("marvel virtual-cf: needs --crazyflies FILE or --write FILE", file=sys.stderr)
+        return 2
+    extra = ["--control-port", str(args.control_port)] if args.control_port is not None else []
+    return serve(["--crazyflies", str(path), "--speedup", f"{args.speedup:g}", *extra])
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     """Run a Zenoh router (the base station's) until Ctrl-C."""
     import signal
@@ -414,6 +439,18 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--print-commands", action="store_true",
                    help="print the router and service commands of this mission (for several machines) and exit")
     u.set_defaults(func=cmd_up)
+
+    vc = sub.add_parser("virtual-cf", help="virtual Crazyflies over udp:// for --bridge crazyflie without hardware")
+    vc.add_argument("--crazyflies", default=None, help="serve the udp:// drones of this fleet file")
+    vc.add_argument("--write", default=None, help="first write a fleet file for --map/--agents here, then serve it")
+    vc.add_argument("--map", default="generated:0", help="with --write: the mission's map (centred in the arena)")
+    vc.add_argument("--agents", type=int, default=4, help="with --write: number of drones")
+    vc.add_argument("--seed", type=int, default=0, help="with --write: start-state seed")
+    vc.add_argument("--base-port", type=int, default=19850, help="with --write: UDP port of the first drone")
+    vc.add_argument("--speed-m-s", type=float, default=None, help="with --write: flight speed [m/s, arena]")
+    vc.add_argument("--speedup", type=float, default=1.0, help="virtual drones fly commanded durations X times faster")
+    vc.add_argument("--control-port", type=int, default=None, help="UDP port for JSON fault switches and queries")
+    vc.set_defaults(func=cmd_virtual_cf)
 
     ro = sub.add_parser("router", help="a Zenoh router for a base station (services connect to it)")
     ro.add_argument("--listen", action="append", help="endpoint (repeatable; default tcp/0.0.0.0:7447)")

@@ -113,6 +113,7 @@ def main(settings: BridgeCfSettings, bus_settings: BusSettings, stop: threading.
     """Fly the fleet until stopped."""
     import cflib.crtp
 
+    logging.getLogger("cflib").setLevel(logging.WARNING)  # cflib logs every connection step at INFO
     fleet = load_fleet(settings.fleet_path)
     core = BridgeCore(fleet, settings.agents)
     uris = {d.name: d.uri for d in fleet.drones}

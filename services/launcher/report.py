@@ -69,9 +69,15 @@ def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSn
              f"* longest path {figures['max_path_m']:.1f} m, total {figures['sum_path_m']:.1f} m",
              *(f"  * {a}: {v:.1f} m" for a, v in figures["path_lengths_m"].items()),  # type: ignore[union-attr]
              f"* intents {figures['intents']}, holds {figures['holds']}",
-             f"* state -> approved goal minus planning: p50 {figures['loop_ms_p50']} ms, p99 {figures['loop_ms_p99']} ms",
-             f"* planner decision p50 {figures['plan_ms_p50']} ms, p95 {figures['plan_ms_p95']} ms",
+             f"* state -> approved goal minus planning: p50 {_ms(figures['loop_ms_p50'])} ms, "
+             f"p99 {_ms(figures['loop_ms_p99'])} ms",
+             f"* planner decision p50 {_ms(figures['plan_ms_p50'])} ms, p95 {_ms(figures['plan_ms_p95'])} ms",
              f"* map delta median {figures['delta_bytes_median']} B over {figures['n_deltas']} deltas",
              f"* rejected at the monitor: {figures['rejected']}; by services: {figures['service_rejections']}", ""]
     (out / "report.md").write_text("\n".join(lines))
     return figures
+
+
+def _ms(v: object) -> str:
+    """A latency for the report: one decimal, or "n/a" when nothing was measured."""
+    return f"{float(v):.1f}" if isinstance(v, (int, float)) else "n/a"

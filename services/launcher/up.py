@@ -113,15 +113,16 @@ def start_poses(settings: UpSettings) -> list[tuple[str, float, float, float]]:
 
 def virtual_fleet_text(map_spec: str, agents: int, base_port: int = 19850, seed: int = 0,
                        flight: dict[str, float] | None = None, link: dict[str, object] | None = None,
-                       scale: float = 0.04) -> str:
-    """A fleet file for `agents` virtual Crazyflies on `udp://127.0.0.1:base_port+i`: the map centred in a 4 m
-    arena, each drone at the benchmark's start pose for `seed`, so `--bridge crazyflie` starts like `--bridge sim`."""
+                       scale: float = 0.04, uris: list[str] | None = None) -> str:
+    """A fleet file for `agents` virtual Crazyflies on `udp://127.0.0.1:base_port+i` (or `uris`): the map centred
+    in a 4 m arena, each drone at the benchmark's start pose for `seed`, so `--bridge crazyflie` starts like
+    `--bridge sim`."""
     grid = load_one(map_spec)
     cell = WorldConfig().cell_size_m
     tr = ArenaTransform(scale, (0.0, 0.0), 0.0)
     tr = ArenaTransform(scale, centred_origin(grid, tr, cell), 0.0)
     poses = start_poses(UpSettings(agents=agents, map=map_spec, seed=seed))
-    uris = [f"udp://127.0.0.1:{base_port + i}" for i in range(agents)]
+    uris = uris or [f"udp://127.0.0.1:{base_port + i}" for i in range(agents)]
     return fleet_yaml(arena_placement(tr, poses), uris, tr, flight, link)
 
 

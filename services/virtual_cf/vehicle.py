@@ -14,6 +14,9 @@ degrees counter-clockwise, wrapped to [-180, 180)):
   holds its pose instead, so a bridge that sends `stop` as a "halt" sees a halted drone. Documented choice.
 * emergency stop (supervisor, legacy localization packet, or the e-stop watchdog expiring): motors off, disarmed,
   locked, z -> 0 at once; every later motion or arming command is refused (a real Crazyflie must be rebooted);
+* low-level stop (a zero-thrust setpoint on port 3, e.g. the one cflib's `close_link` sends, or a generic STOP
+  setpoint): the firmware lets it override the high-level commander, so a flying drone's motors stop; the virtual
+  drone drops to z = 0 (still armed, not locked). Other low-level setpoints are ignored;
 * battery: `vbat` drains linearly from `vbat_start_v` at `drain_v_per_s` (both settable at run time);
 * freeze (a fault switch): the motion clock stops, so the drone holds still; commands are still recorded and
   start from where the drone is when it thaws.
@@ -177,6 +180,7 @@ class Vehicle:
         self._locked = False
         self._hl_active = False
         self._hl_disabled = False
+        self._hl_commanded = False
         self._group_mask = 0
         self._watchdog_last_s: float | None = None
         self._vbat_ref_v = settings.vbat_start_v
@@ -260,6 +264,19 @@ class Vehicle:
                 self._estop(now, source)
             self._record("estop", now, source=source)
 
+    def cut_motors(self, source: str) -> None:
+        """A zero-thrust low-level setpoint or a STOP setpoint (cflib's `close_link` sends one): a flying drone
+        drops to z = 0 where it is; it stays armed and unlocked, so it can take off again."""
+        with self._lock:
+            now = self._clock()
+            self._update(now)
+            was_flying = self._flying
+            if was_flying:
+                p = self._current(now)
+                self._segment = _hold(Pose(p.x_m, p.y_m, 0.0, p.yaw_deg), self._motion_time(now))
+                self._flying = self._hl_active = False
+            self._record("motors_off", now, source=source, was_flying=was_flying)
+
     def watchdog(self) -> None:
         """An e-stop watchdog refresh; from the first one on, a gap above `watchdog_timeout_s` e-stops."""
         with self._lock:
@@ -292,6 +309,7 @@ class Vehicle:
             self._segment = _move("takeoff", p, end, self._motion_time(now), self._duration(duration_s))
             self._flying = self._hl_active = True
             self._hl_disabled = False
+            self._hl_commanded = True
             self._record("takeoff", now, accepted=True, **data)
             return True
 
@@ -311,6 +329,7 @@ class Vehicle:
             self._segment = _move("land", p, end, self._motion_time(now), self._duration(duration_s))
             self._hl_active = True
             self._hl_disabled = False
+            self._hl_commanded = True
             self._record("land", now, accepted=True, **data)
             return True
 
@@ -335,6 +354,7 @@ class Vehicle:
             self._segment = _move("go_to", p, end, self._motion_time(now), self._duration(duration_s))
             self._hl_active = True
             self._hl_disabled = False
+            self._hl_commanded = True
             self._record("go_to", now, accepted=True, **data)
             return True
 
@@ -361,17 +381,13 @@ class Vehicle:
         return None
 
     # ------------------------------------------------------------------ estimator, battery, faults
-    def reset_estimation(self, pose: Pose) -> bool:
-        """`kalman.resetEstimation`: the estimate jumps to `pose` (only on the ground; ignored in flight)."""
+    def reset_estimation(self) -> None:
+        """`kalman.resetEstimation`: recorded only. The virtual drone stands for one with absolute positioning
+        (mocap, Lighthouse, LPS), whose estimate re-converges to the true pose at once, so the pose is unchanged."""
         with self._lock:
             now = self._clock()
             self._update(now)
-            ok = not self._flying
-            if ok:
-                self._segment = _hold(Pose(pose.x_m, pose.y_m, pose.z_m, wrap_deg(pose.yaw_deg)),
-                                      self._motion_time(now))
-            self._record("reset_estimation", now, accepted=ok)
-            return ok
+            self._record("reset_estimation", now, flying=self._flying)
 
     def set_drain(self, drain_v_per_s: float) -> None:
         """Change the battery drain rate from now on."""
@@ -426,7 +442,7 @@ class Vehicle:
             vbat = self._vbat(now)
             return VehicleState(t_s=now, pose=pose, vx_m_s=vel[0], vy_m_s=vel[1], vz_m_s=vel[2], vbat_v=vbat,
                                 armed=self._armed, flying=self._flying, locked=self._locked,
-                                hl_active=self._hl_active, hl_finished=self._segment.done(t),
+                                hl_active=self._hl_active, hl_finished=self._hl_commanded and self._segment.done(t),
                                 hl_disabled=self._hl_disabled, low_power=vbat < self.settings.low_power_v)
 
     def events(self) -> list[VehicleEvent]:
