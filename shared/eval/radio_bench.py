@@ -1,0 +1,90 @@
+"""Radio-bridge timings over repeated missions with four virtual Crazyflies (cflib `udp://` links).
+
+Each trial: `marvel up --bridge crazyflie` on a generated map; at 20 % coverage cf2's link is dropped (the time
+until a subscriber receives cf2's `lost` state is the link-loss latency), the link comes back after 2 s (the
+bridge resumes cf2: hover policy); at 50 % coverage an e-stop is published and the time until each virtual
+Crazyflie has the e-stop packet is the e-stop latency. Also the bridge's connect time (from its log).
+
+    python -m shared.eval.radio_bench --trials 10 --out deploy/results/radio
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+
+from shared.eval.radio_mission import start_radio_mission, wait_for
+
+
+def trial(out: Path, map_spec: str, k: int) -> dict[str, object]:
+    """One mission; returns its timings [s]."""
+    m = start_radio_mission(out, map_spec=map_spec, mission=f"radiobench{k}", extra=("--max-time", "200"))
+    try:
+        m.connect()
+        wait_for(lambda: m.watch.coverage > 0.2, 120, "20 % coverage", m.proc)
+        victim = m.fleet.by_name("cf2")
+        t_drop = time.monotonic()
+        victim.drop_link(True)
+        wait_for(lambda: m.watch.first("cf2", "lost", t_drop) is not None, 10, "cf2 lost", m.proc)
+        lost_s = m.watch.first("cf2", "lost", t_drop) - t_drop  # type: ignore[operator]
+        time.sleep(max(0.0, t_drop + 2.0 - time.monotonic()))
+        t_back = time.monotonic()
+        victim.drop_link(False)
+        wait_for(lambda: m.watch.first("cf2", "flying", t_back) is not None, 10, "cf2 back", m.proc)
+        back_s = m.watch.first("cf2", "flying", t_back) - t_back  # type: ignore[operator]
+        wait_for(lambda: m.watch.coverage > 0.5, 120, "50 % coverage", m.proc)
+        t0 = m.estop("radio bench")
+        wait_for(lambda: all(any(e.kind == "estop" and e.t_s >= t0 for e in v.events()) for v in m.fleet), 5,
+                 "e-stop everywhere")
+        estop = {v.name: min(e.t_s for e in v.events() if e.kind == "estop" and e.t_s >= t0) - t0 for v in m.fleet}
+    finally:
+        m.close()
+    log = (out / "logs" / "bridge-crazyflie.log").read_text()
+    found = re.search(r"connected \d+ drones in ([0-9.]+) s", log)
+    return {"trial": k, "lost_latency_s": lost_s, "resume_latency_s": back_s, "estop_latency_s": estop,
+            "estop_max_s": max(estop.values()), "connect_s": float(found.group(1)) if found else None,
+            "coverage_at_estop": m.watch.coverage}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the trials and write radio_bench.json / .md."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--trials", type=int, default=10)
+    p.add_argument("--map", default="generated:0")
+    p.add_argument("--out", default="deploy/results/radio")
+    p.add_argument("--work", default="runs/radio_bench", help="folder for the missions' logs")
+    args = p.parse_args(argv)
+    out, work = Path(args.out), Path(args.work)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for k in range(args.trials):
+        r = trial(work / f"trial{k}", args.map, k)
+        rows.append(r)
+        print(f"trial {k}: lost after {1e3 * float(r['lost_latency_s']):.0f} ms, resumed after "
+              f"{1e3 * float(r['resume_latency_s']):.0f} ms, e-stop max {1e3 * float(r['estop_max_s']):.1f} ms, "
+              f"connect {r['connect_s']} s", flush=True)
+        (out / "radio_bench.json").write_text(json.dumps(rows, indent=1))
+    lost = np.array([float(r["lost_latency_s"]) for r in rows]) * 1e3
+    estop = np.array([v for r in rows for v in r["estop_latency_s"].values()]) * 1e3  # type: ignore[union-attr]
+    conn = np.array([float(r["connect_s"]) for r in rows if r["connect_s"] is not None])
+    lines = ["# Radio bridge timings (virtual Crazyflies over cflib udp://)", "",
+             f"{len(rows)} missions on {args.map}, 4 drones, telemetry timeout 1.0 s, log period 50 ms", "",
+             f"* link loss -> `lost` state at a subscriber: p50 {np.percentile(lost, 50):.0f} ms, max "
+             f"{lost.max():.0f} ms (target <= 1500 ms)",
+             f"* e-stop command -> packet at the virtual Crazyflie ({estop.size} drone-stops): p50 "
+             f"{np.percentile(estop, 50):.1f} ms, p95 {np.percentile(estop, 95):.1f} ms, max {estop.max():.1f} ms "
+             f"(target <= 100 ms)",
+             f"* bridge connect (4 links in parallel, cold TOC cache: each mission its own folder): p50 "
+             f"{np.percentile(conn, 50):.2f} s, max {conn.max():.2f} s" if conn.size else "* connect: n/a", ""]
+    (out / "radio_bench.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,90 @@
+"""`marvel up --bridge crazyflie` end to end: real service processes, the bridge's real cflib code over `udp://`
+links to four virtual Crazyflies in this process. Figures over repeated trials: `python -m shared.eval.radio_bench`."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import pytest
+
+from shared.eval.radio_mission import start_radio_mission, wait_for
+
+NAMES = ("cf1", "cf2", "cf3", "cf4")
+
+
+def _report(out: Path) -> dict:
+    return json.loads((out / "report.json").read_text())
+
+
+@pytest.mark.timeout(300)
+def test_that_four_virtual_crazyflies_explore_a_generated_map_to_99_percent_and_land(tmp_path: Path) -> None:
+    # Fixture
+    m = start_radio_mission(tmp_path, mission="cfe2e", extra=("--max-time", "200"))
+    try:
+        m.connect()
+        # Test: the mission runs to its end on its own
+        m.proc.wait(240)
+        log = (tmp_path / "up.log").read_text()
+        # Assert: complete, every service exited cleanly, drones flew and then landed, no packet was refused
+        assert m.proc.returncode == 0, log
+        rep = _report(tmp_path)
+        assert rep["end_reason"] == "coverage" and rep["coverage"] > 0.99 and rep["bridge"] == "crazyflie"
+        assert set(rep["path_lengths_m"]) == set(NAMES) and min(rep["path_lengths_m"].values()) > 20
+        assert all(code == 0 for code in rep["exit_codes"].values()), rep["exit_codes"]
+        assert m.watch.coverage > 0.99 and all("flying" in [md for _, md in m.watch.modes[n]] for n in NAMES)
+        for v in m.fleet:
+            kinds = [e.kind for e in v.events()]
+            flight = [k for k in kinds if k != "reset_estimation"]
+            assert flight[:2] == ["arm", "takeoff"] and kinds.count("go_to") > 10 and "landed" in kinds, kinds[:5]
+            assert not v.state().flying and v.pose().z_m < 0.06
+            c = v.counters()
+            assert c.malformed == 0 and c.unknown == 0 and c.rejected == 0, c
+    finally:
+        m.close()
+
+
+@pytest.mark.timeout(300)
+def test_that_a_dropped_link_is_published_lost_within_1_5_s_and_the_others_finish_the_map(tmp_path: Path) -> None:
+    # Fixture
+    m = start_radio_mission(tmp_path, mission="cfloss", extra=("--max-time", "200"))
+    try:
+        m.connect()
+        wait_for(lambda: m.watch.coverage > 0.2, 120, "20 % coverage", m.proc)
+        # Test: cf2's radio goes silent mid-mission
+        t0 = time.monotonic()
+        m.fleet.by_name("cf2").drop_link(True)
+        wait_for(lambda: m.watch.first("cf2", "lost", t0) is not None, 5, "cf2 published lost", m.proc)
+        latency = m.watch.first("cf2", "lost", t0) - t0  # type: ignore[operator]
+        m.proc.wait(240)
+        # Assert: detected and published within 1.5 s; the other three completed the mission
+        assert latency <= 1.5, latency
+        assert m.proc.returncode == 0, (tmp_path / "up.log").read_text()
+        rep = _report(tmp_path)
+        assert rep["end_reason"] == "coverage" and rep["coverage"] > 0.99
+        assert m.watch.mode("cf2") == "lost"
+        assert "lost" in (tmp_path / "logs" / "bridge-crazyflie.log").read_text()
+    finally:
+        m.close()
+
+
+@pytest.mark.timeout(300)
+def test_that_an_emergency_stop_reaches_every_virtual_crazyflie_within_100_ms(tmp_path: Path) -> None:
+    # Fixture: all four in the air
+    m = start_radio_mission(tmp_path, mission="cfstop", extra=("--max-time", "200"))
+    try:
+        m.connect()
+        wait_for(lambda: all(m.watch.mode(n) == "flying" for n in NAMES), 120, "four drones flying", m.proc)
+        # Test
+        t0 = m.estop()
+        wait_for(lambda: all(any(e.kind == "estop" and e.t_s >= t0 for e in v.events()) for v in m.fleet), 5,
+                 "e-stop at every virtual Crazyflie")
+        # Assert: every vehicle got it within 100 ms, its motors are off and it reports estop
+        latencies = {v.name: min(e.t_s for e in v.events() if e.kind == "estop" and e.t_s >= t0) - t0
+                     for v in m.fleet}
+        assert max(latencies.values()) <= 0.100, latencies
+        assert all(v.state().locked and not v.state().flying for v in m.fleet)
+        wait_for(lambda: all(m.watch.mode(n) == "estop" for n in NAMES), 5, "estop states", m.proc)
+    finally:
+        m.close()
