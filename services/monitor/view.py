@@ -188,13 +188,14 @@ class MissionView:
         lines = [f"mission  coverage {100 * (m.coverage if m else 0):5.1f} %  state {m.state if m else '-'}  "
                  f"rev {m.rev if m else 0}  t {((now - (self.t0_ns or now)) / 1e9):6.1f} s"]
         lines.append(f"{'drone':8} {'mode':9} {'x_m':>7} {'y_m':>7} {'yaw':>5} {'goal':>5} {'at':>3} {'path_m':>7} "
-                     f"{'intents':>7} {'holds':>5}")
+                     f"{'intents':>7} {'holds':>5} {'bat_V':>5}")
         for a, r in sorted(self.agents.items()):
             s = r.state
             if s is None:
                 continue
             lines.append(f"{a:8} {s.mode:9} {s.x_m:7.1f} {s.y_m:7.1f} {np.degrees(s.yaw_rad) % 360:5.0f} "
-                         f"{s.goal_id:5d} {'y' if s.at_goal else '-':>3} {s.path_m:7.1f} {r.intents:7d} {r.holds:5d}")
+                         f"{s.goal_id:5d} {'y' if s.at_goal else '-':>3} {s.path_m:7.1f} {r.intents:7d} {r.holds:5d} "
+                         f"{'-' if s.battery_v is None else f'{s.battery_v:.2f}':>5}")
         rates = "  ".join(f"{k} {self.rate_hz(k, now):.0f}/s" for k in sorted(self.recent))
         lines.append(f"rates    {rates}")
         sm = self.summary()
