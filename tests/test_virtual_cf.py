@@ -50,7 +50,8 @@ def _drivers() -> None:
 @pytest.fixture
 def vcf() -> Iterator[VirtualCrazyflie]:
     """A started virtual Crazyflie at (0.5, -0.5, 0) yaw 30 deg on a free port."""
-    v = VirtualCrazyflie(VirtualCfSettings(name="cf1", x_m=0.5, y_m=-0.5, yaw_deg=30.0, watchdog_timeout_s=0.4))
+    v = VirtualCrazyflie(VirtualCfSettings(name="cf1", vehicle=VehicleSettings(x_m=0.5, y_m=-0.5, yaw_deg=30.0,
+                                                                            watchdog_timeout_s=0.4)))
     v.start()
     yield v
     v.stop()
@@ -327,7 +328,8 @@ def test_that_the_delay_fault_delays_log_samples_by_the_set_delay(vcf: VirtualCr
 # ---------------------------------------------------------------------------------------------- freeze, fleet
 def test_that_a_frozen_vehicle_answers_params_but_sends_no_log_data_while_the_fleet_runs_on() -> None:
     # Fixture
-    fleet = VirtualFleet([VirtualCfSettings(name="cf1"), VirtualCfSettings(name="cf2", x_m=1.0)]).start()
+    fleet = VirtualFleet([VirtualCfSettings(name="cf1"),
+                          VirtualCfSettings(name="cf2", vehicle=VehicleSettings(x_m=1.0))]).start()
     updates: list[str] = []
     try:
         with connected(fleet.by_name("cf1").uri) as s1, connected(fleet.by_name("cf2").uri) as s2:

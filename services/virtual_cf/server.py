@@ -40,31 +40,19 @@ _Addr = tuple[str, int]
 
 @dataclass(frozen=True)
 class VirtualCfSettings:
-    """One virtual Crazyflie: where it listens, where it starts, its battery and timing.
+    """One virtual Crazyflie: where it listens and how often it ticks; its pose, battery and timing are `vehicle`.
 
     Attributes:
         port: UDP port; 0 picks a free one (see `VirtualCrazyflie.uri`).
-        speedup: Commanded durations are divided by it (battery drain multiplied); link timing is unchanged.
+        tick_hz: Kinematics and log-emission rate [Hz].
+        vehicle: Initial pose [arena frame], battery model, watchdog timeout and speed-up of the vehicle model.
     """
 
     name: str = "cf1"
     host: str = "127.0.0.1"
     port: int = 0
-    x_m: float = 0.0
-    y_m: float = 0.0
-    z_m: float = 0.0
-    yaw_deg: float = 0.0
-    vbat_start_v: float = 4.1
-    drain_v_per_s: float = 0.0
-    watchdog_timeout_s: float = 1.0
     tick_hz: float = 100.0
-    speedup: float = 1.0
-
-    def vehicle_settings(self) -> VehicleSettings:
-        """The vehicle-model part of these settings."""
-        return VehicleSettings(x_m=self.x_m, y_m=self.y_m, z_m=self.z_m, yaw_deg=self.yaw_deg,
-                               vbat_start_v=self.vbat_start_v, drain_v_per_s=self.drain_v_per_s,
-                               watchdog_timeout_s=self.watchdog_timeout_s, speedup=self.speedup)
+    vehicle: VehicleSettings = VehicleSettings()
 
 
 @dataclass(frozen=True)
@@ -131,7 +119,7 @@ class VirtualCrazyflie:
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.settings = settings
         self._clock = clock
-        self.vehicle = Vehicle(settings.vehicle_settings(), clock)
+        self.vehicle = Vehicle(settings.vehicle, clock)
         self.firmware = CrtpFirmware(self.vehicle, clock)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -361,9 +349,9 @@ def fleet_settings(path: str | Path, speedup: float = 1.0, drain_v_per_s: float 
         if u.port is None:
             raise SwarmError(f"{path} crazyflies.{d.name}: {d.uri} needs a port")
         x, y, z = d.initial_xyz_m
-        out.append(VirtualCfSettings(name=d.name, host=u.hostname or "127.0.0.1", port=u.port, x_m=x, y_m=y,
-                                     z_m=z, yaw_deg=d.initial_yaw_deg, speedup=speedup,
-                                     drain_v_per_s=drain_v_per_s))
+        out.append(VirtualCfSettings(name=d.name, host=u.hostname or "127.0.0.1", port=u.port,
+                                     vehicle=VehicleSettings(x_m=x, y_m=y, z_m=z, yaw_deg=d.initial_yaw_deg,
+                                                             speedup=speedup, drain_v_per_s=drain_v_per_s)))
     return out
 
 
