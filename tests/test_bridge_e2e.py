@@ -88,3 +88,25 @@ def test_that_an_emergency_stop_reaches_every_virtual_crazyflie_within_100_ms(tm
         wait_for(lambda: all(m.watch.mode(n) == "estop" for n in NAMES), 5, "estop states", m.proc)
     finally:
         m.close()
+
+
+@pytest.mark.timeout(300)
+def test_that_a_drained_battery_lands_that_drone_and_the_others_finish(tmp_path: Path) -> None:
+    # Fixture
+    m = start_radio_mission(tmp_path, mission="cfbat", extra=("--max-time", "200"))
+    try:
+        m.connect()
+        wait_for(lambda: m.watch.coverage > 0.2, 120, "20 % coverage", m.proc)
+        # Test: cf3's battery falls below the fleet file's land_v (3.3 V) and stays there
+        t0 = time.monotonic()
+        m.fleet.by_name("cf3").set_vbat(3.2)
+        wait_for(lambda: any(e.kind == "land" and e.t_s >= t0 for e in m.fleet.by_name("cf3").events()), 10,
+                 "cf3 told to land")
+        t_land = min(e.t_s for e in m.fleet.by_name("cf3").events() if e.kind == "land" and e.t_s >= t0)
+        m.proc.wait(240)
+        # Assert: landed after the 2 s the voltage must stay low (motor-load dips do not count), others finished
+        assert 2.0 <= t_land - t0 <= 3.0, t_land - t0
+        assert m.watch.first("cf3", "landed", t0) is not None
+        assert m.proc.returncode == 0 and _report(tmp_path)["coverage"] > 0.99
+    finally:
+        m.close()
