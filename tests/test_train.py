@@ -68,7 +68,7 @@ def test_that_critic_warmup_leaves_the_policy_as_imitation_left_it(tmp_path: Pat
 
     # Fixture: the smoke run with every SAC iteration inside the critic warm-up
     cfg = load_config(_config(tmp_path, "warm"))
-    cfg = replace(cfg, sac=replace(cfg.sac, critic_warmup=10_000))
+    cfg = replace(cfg, sac=replace(cfg.sac, critic_warmup=10_000), run=replace(cfg.run, export_checkpoint="best"))
     trainer = Trainer(cfg)
     # Test
     summary = trainer.run(progress=False)
@@ -78,3 +78,9 @@ def test_that_critic_warmup_leaves_the_policy_as_imitation_left_it(tmp_path: Pat
     bc_end = [p for p in summary["curve"] if p["phase"] == "bc"][-1]
     assert summary["curve"][-1]["phase"] == "sac"
     assert summary["curve"][-1]["val_length_m"] == bc_end["val_length_m"]
+    # and the exported policy is the best validation point's (success first, then length)
+    from shared.policy.checkpoint import load_policy
+
+    _net, _cfg, meta = load_policy(trainer.export(tmp_path / "best.pt"))
+    best = max(summary["curve"], key=lambda p: (p["val_success"], -p["val_length_m"]))
+    assert meta["exported"] == "best" and meta["curve"]["val_length_m"] == best["val_length_m"]

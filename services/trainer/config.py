@@ -12,7 +12,7 @@ import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from shared.errors import SwarmError
 from shared.policy.checkpoint import NetConfig
@@ -33,7 +33,10 @@ class RunConfig:
     checkpoint_every: int = 20
     """Episodes between checkpoints (also written at the end of each phase)."""
     export: bool = False
-    """Copy the final policy to policy_weights/<name>/policy.pt."""
+    """Copy the policy to policy_weights/<name>/policy.pt at the end of the run."""
+    export_checkpoint: Literal["final", "best"] = "final"
+    """Which policy `export` ships: the final one, or the best validation point's (highest success rate, then the
+    shortest validation trajectory). The validation maps are `validation.maps`' first `n_maps`."""
     nice: int = 10
     """Raise the process niceness by this much (rollout workers inherit it): training is a batch job and must
     not delay the swarm services that may share the machine. 0 keeps the priority."""
@@ -159,6 +162,8 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
             if not isinstance(value, dict):
                 raise SwarmError(f"{where}.{key}: expected a table")
             values[key] = _build(kind, value, f"{where}.{key}")
+        elif typing.get_origin(kind) is Literal and value not in typing.get_args(kind):
+            raise SwarmError(f"{where}.{key}: {value!r} is not one of {list(typing.get_args(kind))}")
         else:
             values[key] = value
     return cls(**values)

@@ -67,6 +67,9 @@ class Trainer:
         self.counters = {"env_steps": 0, "updates": 0, "rollout_s": 0.0, "update_s": 0.0}
         """Agent decisions played, gradient iterations, and the time spent in each."""
         self.rng = random.Random(cfg.run.seed)
+        self.best: dict[str, Any] | None = None
+        """The best validation point so far (see RunConfig.export_checkpoint) and `best_policy`, its weights."""
+        self.best_policy: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ checkpoints
     @property
@@ -79,7 +82,7 @@ class Trainer:
         state = {"episode": self.episode, "policy": self.policy.state_dict(), "opt_bc": self.opt_bc.state_dict(),
                  "sac": self.sac.state_dict(), "curve": self.curve, "train_time_s": self.train_time_s,
                  "rng": self.rng.getstate(), "torch_rng": torch.get_rng_state(), "config": asdict(self.cfg),
-                 "counters": self.counters,
+                 "counters": self.counters, "best": self.best, "best_policy": self.best_policy,
                  "dataset": pickle.dumps(list(self.dataset)), "replay": pickle.dumps(list(self.replay))}
         tmp = self.ckpt_path.with_suffix(".tmp")
         torch.save(state, tmp)
@@ -99,6 +102,7 @@ class Trainer:
         self.train_time_s = float(state["train_time_s"])
         self.rng.setstate(state["rng"])
         self.counters = dict(state.get("counters", self.counters))
+        self.best, self.best_policy = state.get("best"), state.get("best_policy")
         torch.set_rng_state(state["torch_rng"])
         self.dataset.extend(pickle.loads(state["dataset"]))
         self.replay.extend(pickle.loads(state["replay"]))
@@ -266,6 +270,10 @@ class Trainer:
         point = {"episode": self.episode, "train_time_s": self.train_time_s, "phase": phase, **v,
                  **{k: self.counters[k] for k in ("env_steps", "updates")}}
         self.curve.append(point)
+        if self.best is None or (v["val_success"], -v["val_length_m"]) > (self.best["val_success"],
+                                                                          -self.best["val_length_m"]):
+            self.best = point
+            self.best_policy = {k: t.detach().clone() for k, t in self.policy.state_dict().items()}
         writer.add_scalar("charts/val_length_m", v["val_length_m"], self.episode)
         writer.add_scalar("charts/val_success", v["val_success"], self.episode)
         (self.out / "curve.json").write_text(json.dumps(self.curve, indent=1))
@@ -279,14 +287,26 @@ class Trainer:
         extra = (f"\n## Throughput\n* {c['env_steps'] / max(c['rollout_s'], 1e-9):.1f} agent decisions/s while "
                  f"collecting, {c['updates'] / max(c['update_s'], 1e-9):.2f} gradient iterations/s while learning "
                  f"({c['env_steps']} decisions, {c['updates']} iterations).\n")
+        if cfg.run.export_checkpoint == "best" and self.best is not None:
+            b = self.best
+            extra += (f"\n## Exported checkpoint\n* The best validation point, not the final policy: episode "
+                      f"{b['episode']} ({b['phase']}), {b['val_length_m']:.1f} m, success "
+                      f"{100 * b['val_success']:.0f} % on the validation maps (`run.export_checkpoint = \"best\"`; "
+                      f"points tracked from the first validation after the checkpoint that introduced it).\n")
         return write_card(folder, cfg, self.curve, self.train_time_s, self.episode, extra,
                           reference=self.references())
 
     def export(self, path: Path) -> Path:
-        """Write the current policy as a shippable weights file."""
+        """Write the policy `run.export_checkpoint` names (final or best validation point) as a weights file."""
+        best = self.cfg.run.export_checkpoint == "best" and self.best_policy is not None
+        net = self.policy
+        if best:
+            net = self.cfg.net.policy()
+            net.load_state_dict(self.best_policy)  # type: ignore[arg-type]
         meta = {"name": self.cfg.run.name, "episodes": self.episode, "train_time_s": self.train_time_s,
-                "curve": self.curve[-1] if self.curve else None}
-        return save_policy(path, self.policy, self.cfg.net, meta)
+                "exported": "best" if best else "final",
+                "curve": self.best if best else (self.curve[-1] if self.curve else None)}
+        return save_policy(path, net, self.cfg.net, meta)
 
 
 def main(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
