@@ -74,7 +74,8 @@ Graph-attention policy over the viewpoint graph (`shared/policy/gat.py`), traine
   -> {cfg.imitation.beta_end}), batch {cfg.imitation.batch_size}, {cfg.imitation.updates_per_episode} steps per
   episode, lr {cfg.imitation.lr}.
 * SAC: {cfg.sac.episodes} episodes, batch {cfg.sac.batch_size}, {cfg.sac.updates_per_episode} updates per episode,
-  replay {cfg.sac.replay_size}, lr policy {cfg.sac.lr_policy} / critics {cfg.sac.lr_q}, gamma {cfg.sac.gamma}.
+  replay {cfg.sac.replay_size}, lr policy {cfg.sac.lr_policy} / critics {cfg.sac.lr_q}, gamma {cfg.sac.gamma},
+  critic warm-up {cfg.sac.critic_warmup} iterations (policy and temperature frozen).
 * Compute: {episodes} episodes in {train_time_s / 3600:.2f} h of training time on {os.cpu_count()} CPU cores
   ({platform.processor() or platform.machine()}), torch {torch.__version__}.
 * Reproduce: `marvel train --config deploy/train/{cfg.run.name}.toml` (resumable; rerun the same command).
