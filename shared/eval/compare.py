@@ -50,9 +50,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--order", default="nearest,mmpf,nbvp,explorer,learnt-greedy,marvel,oracle")
     p.add_argument("--title", default="Longest path (m), mean ± std (success, episodes)")
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--fov", type=float, default=None, help="keep only settings with this FoV [deg]")
+    p.add_argument("--range", type=float, default=None, help="keep only settings with this range [m]")
     args = p.parse_args(argv)
     text = f"# {args.title}\n\nFrom: " + ", ".join(f"`{s}`" for s in args.summaries) + "\n\n"
-    text += markdown(load_rows(args.summaries), args.order.split(","))
+    rows = {k: v for k, v in load_rows(args.summaries).items()
+            if (args.fov is None or k[1] == args.fov) and (args.range is None or k[2] == args.range)}
+    text += markdown(rows, args.order.split(","))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)
