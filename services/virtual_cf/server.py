@@ -38,6 +38,12 @@ from services.virtual_cf.vehicle import Pose, Vehicle, VehicleEvent, VehicleSett
 _Addr = tuple[str, int]
 
 
+GIL_SWITCH_S = 0.0005
+"""A real Crazyflie answers from its own microcontroller; virtual ones share one Python process (and its GIL) with
+each other and often with a test, so the process hands the GIL over every 0.5 ms instead of Python's 5 ms: a packet's
+receive thread then does not wait whole default intervals behind the ticker threads."""
+
+
 @dataclass(frozen=True)
 class VirtualCfSettings:
     """One virtual Crazyflie: where it listens and how often it ticks; its pose, battery and timing are `vehicle`.
@@ -157,6 +163,7 @@ class VirtualCrazyflie:
         """Start the receiver, ticker and sender threads (once)."""
         if not self._started:
             self._started = True
+            sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_S))
             for t in self._threads:
                 t.start()
         return self
