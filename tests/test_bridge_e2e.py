@@ -71,11 +71,12 @@ def test_that_a_dropped_link_is_published_lost_within_1_5_s_and_the_others_finis
 
 @pytest.mark.timeout(300)
 def test_that_an_emergency_stop_reaches_every_virtual_crazyflie_within_100_ms(tmp_path: Path) -> None:
-    # Fixture: all four in the air
+    # Fixture: all four in the air, exploring
     m = start_radio_mission(tmp_path, mission="cfstop", extra=("--max-time", "200"))
     try:
         m.connect()
         wait_for(lambda: all(m.watch.mode(n) == "flying" for n in NAMES), 120, "four drones flying", m.proc)
+        time.sleep(2.0)  # mid-mission, past the start-up burst of four planners building their first graphs
         # Test
         t0 = m.estop()
         wait_for(lambda: all(any(e.kind == "estop" and e.t_s >= t0 for e in v.events()) for v in m.fleet), 5,
