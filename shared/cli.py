@@ -124,7 +124,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     from services.trainer.config import load_config
     from services.trainer.train import main as train_main
 
-    res = train_main(load_config(args.config), progress=not args.quiet)
+    cfg = load_config(args.config)
+    if args.ray:
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, ray_address=args.ray)
+    res = train_main(cfg, progress=not args.quiet)
     last = res["curve"][-1] if res["curve"] else {}
     c = res["counters"]
     print(f"trained {res['episodes']} episodes in {res['train_time_s']:.0f} s; last validation: "
@@ -379,6 +384,8 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train the MARVEL policy: imitation of explorer, then SAC (resumable)")
     t.add_argument("--config", default=None, help="TOML file (fields: services/trainer/config.py)")
     t.add_argument("--quiet", action="store_true")
+    t.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run the rollout workers on an existing Ray cluster (e.g. HEAD_IP:6379)")
     t.set_defaults(func=cmd_train)
 
     r = sub.add_parser("report", help="rebuild a benchmark report from its episode files")

@@ -10,6 +10,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from services.trainer.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,3 +86,23 @@ def test_that_critic_warmup_leaves_the_policy_as_imitation_left_it(tmp_path: Pat
     _net, _cfg, meta = load_policy(trainer.export(tmp_path / "best.pt"))
     best = max(summary["curve"], key=lambda p: (p["val_success"], -p["val_length_m"]))
     assert meta["exported"] == "best" and meta["curve"]["val_length_m"] == best["val_length_m"]
+
+
+@pytest.mark.timeout(300)
+def test_that_rollouts_on_a_ray_cluster_come_back_in_order_and_equal_to_local_ones(tmp_path: Path) -> None:
+    from services.trainer.rollout import play
+    from services.trainer.train import RayRollouts, Trainer
+
+    # Fixture: two imitation rollout jobs of the smoke run, and a local Ray cluster
+    trainer = Trainer(load_config(_config(tmp_path, "ray")))
+    jobs = [trainer._job(e, 1.0, False, False, trainer.cfg.imitation.teacher) for e in (0, 1)]
+    cluster = RayRollouts("local")
+    try:
+        # Test
+        remote = cluster.map(play, jobs)
+    finally:
+        cluster.shutdown()
+    # Assert: the same episodes as played here, in job order
+    local = [play(j) for j in jobs]
+    assert [r.trajectory_length_m for r in remote] == [r.trajectory_length_m for r in local]
+    assert [r.steps for r in remote] == [r.steps for r in local] and remote[0].steps > 0

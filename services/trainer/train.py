@@ -29,6 +29,7 @@ from services.trainer.card import write_card
 from services.trainer.config import TrainConfig
 from services.trainer.learner import SACLearner, Transition, bc_step
 from services.trainer.rollout import Decision_, EpisodeResult, RolloutJob, play
+from shared.errors import SwarmError
 from shared.eval.bench import Progress
 from shared.policy.checkpoint import save_policy
 from shared.policy.planner import WEIGHTS_DIR
@@ -120,7 +121,7 @@ class Trainer:
                           n_agents=self.cfg.env.n_agents, net=self.cfg.net, weights=self._weights(), beta=beta,
                           sample=sample, teacher=teacher, privileged=privileged)
 
-    def _rounds(self, pool: ProcessPoolExecutor | None, jobs: list[RolloutJob]) -> list[EpisodeResult]:
+    def _rounds(self, pool: Any, jobs: list[RolloutJob]) -> list[EpisodeResult]:
         if pool is None:
             return [play(j) for j in jobs]
         return list(pool.map(play, jobs))
@@ -178,7 +179,11 @@ class Trainer:
         if not resumed and not self.curve:
             self._log_validation(writer, phase="start")
         workers = max(1, cfg.workers)
-        pool = ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
+        pool: Any = None
+        if cfg.ray_address:
+            pool = RayRollouts(cfg.ray_address)
+        elif workers > 1:
+            pool = ProcessPoolExecutor(max_workers=workers)
         try:
             while self.episode < total:
                 t0 = time.perf_counter()
@@ -307,6 +312,31 @@ class Trainer:
                 "exported": "best" if best else "final",
                 "curve": self.best if best else (self.curve[-1] if self.curve else None)}
         return save_policy(path, net, self.cfg.net, meta)
+
+
+class RayRollouts:
+    """Rollout workers on an existing Ray cluster (one CPU each), with the executor's `map` and `shutdown`.
+
+    Results come back in job order, so a run on Ray gives the same curve as one with local workers.
+    """
+
+    def __init__(self, address: str) -> None:
+        try:
+            import ray
+        except ImportError as exc:
+            raise SwarmError("--ray needs the ray package: pip install 'marvel-swarm[ray]'") from exc
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+        self._ray = ray
+        self._play = ray.remote(num_cpus=1)(play)
+
+    def map(self, fn: Any, jobs: list[RolloutJob]) -> list[EpisodeResult]:
+        """Play every job on the cluster (`fn` is always `play`: Ray runs its own remote copy)."""
+        assert fn is play
+        return list(self._ray.get([self._play.remote(j) for j in jobs]))
+
+    def shutdown(self) -> None:
+        """Disconnect from the cluster (the cluster keeps running)."""
+        self._ray.shutdown()
 
 
 def main(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
