@@ -24,6 +24,10 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from services.launcher.up import UpSettings
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # one core per process; parallelism comes from worker processes
@@ -249,15 +253,14 @@ def cmd_up(args: argparse.Namespace) -> int:
     return 0 if fig["end_reason"] in ("coverage", "interrupted") else 1
 
 
-def _print_placement(s: object) -> int:
+def _print_placement(s: UpSettings) -> int:
     """Where the map lies in the arena and where each drone should stand before take-off."""
     from services.bridge_cf.fleet import load_fleet
     from services.bridge_cf.placement import arena_placement, centred_origin
-    from services.launcher.up import UpSettings, start_poses
+    from services.launcher.up import UpSettings, start_poses  # noqa: F811 - the runtime import of the annotation
     from shared.world.config import WorldConfig
     from shared.world.maps import load_one
 
-    assert isinstance(s, UpSettings)
     if not s.crazyflies:
         print("marvel up --placement: needs --crazyflies FILE", file=sys.stderr)
         return 2
