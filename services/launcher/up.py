@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from services.bridge_cf.fleet import load_fleet
+from services.bridge_cf.fleet import Fleet, load_fleet
 from services.bridge_cf.placement import arena_placement, centred_origin, fleet_start_poses, fleet_yaml, map_fence
 from services.bridge_cf.transform import ArenaTransform
 from services.launcher.report import write_report
@@ -94,13 +94,18 @@ class UpSettings:
         if self.bridge == "crazyflie" and not self.crazyflies:
             raise SwarmError("--bridge crazyflie needs --crazyflies FILE")
 
+    def fleet(self) -> Fleet | None:
+        """The radio bridge's fleet file, read and checked (None with the simulated bridge)."""
+        return load_fleet(self.crazyflies) if self.bridge == "crazyflie" and self.crazyflies else None
+
 
 def start_poses(settings: UpSettings) -> list[tuple[str, float, float, float]]:
     """Drone ids and take-off poses (x_m, y_m, yaw_deg) in the map frame: the lockstep start for the seed, or,
     with the radio bridge, where the fleet file's drones stand (checked to be free map cells)."""
     grid = load_one(settings.map)
-    if settings.bridge == "crazyflie" and settings.crazyflies:
-        return fleet_start_poses(load_fleet(settings.crazyflies), grid, WorldConfig().cell_size_m)
+    fleet = settings.fleet()
+    if fleet is not None:
+        return fleet_start_poses(fleet, grid, WorldConfig().cell_size_m)
     cfg = WorldConfig(fov_deg=settings.fov_deg, range_m=settings.range_m)
     world = ExplorationWorld(grid, settings.agents, cfg, settings.seed)
     frame = MapFrame(grid.start_cell, cfg.cell_size_m)
@@ -119,8 +124,7 @@ def virtual_fleet_text(map_spec: str, agents: int, base_port: int = 19850, seed:
     `--bridge sim`."""
     grid = load_one(map_spec)
     cell = WorldConfig().cell_size_m
-    tr = ArenaTransform(scale, (0.0, 0.0), 0.0)
-    tr = ArenaTransform(scale, centred_origin(grid, tr, cell), 0.0)
+    tr = ArenaTransform(scale, centred_origin(grid, ArenaTransform(scale), cell))
     poses = start_poses(UpSettings(agents=agents, map=map_spec, seed=seed))
     uris = uris or [f"udp://127.0.0.1:{base_port + i}" for i in range(agents)]
     return fleet_yaml(arena_placement(tr, poses), uris, tr, flight, link)
@@ -136,8 +140,9 @@ def service_commands(settings: UpSettings, endpoint: str, snapshot: str | None =
     fence = f"{-sc * cell:g},{-sr * cell:g},{(w - 1 - sc) * cell:g},{(h - 1 - sr) * cell:g}"
     common = ["--connect", endpoint, "--mission", settings.mission]
     team = ",".join(d[0] for d in drones)
-    if settings.bridge == "crazyflie" and settings.crazyflies:
-        fence = ",".join(f"{v:g}" for v in map_fence(load_fleet(settings.crazyflies), grid, cell))
+    fleet = settings.fleet()
+    if fleet is not None and settings.crazyflies:
+        fence = ",".join(f"{v:g}" for v in map_fence(fleet, grid, cell))  # the map cut to the arena
         bridge = ("bridge-crazyflie", ["bridge-crazyflie", *common, "--crazyflies", settings.crazyflies,
                                        "--cache-dir", str(Path(settings.out) / "cf-toc-cache")])
     else:
@@ -248,6 +253,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> dict[str, object]:
     out.mkdir(parents=True, exist_ok=True)
     endpoint = settings.endpoint or free_tcp_endpoint()
     cmds = dict(service_commands(settings, endpoint, str(out / "map.snapshot")))
+    fleet = settings.fleet()
     bus = Bus(BusSettings(mission=settings.mission, listen=(endpoint,), mode="router"), "launcher", "main")
     view, lock = MissionView(), threading.Lock()
     rec = Recorder(out / "mission.rec") if settings.record else None
@@ -268,7 +274,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> dict[str, object]:
         for name, args in cmds.items():
             if name not in planners:
                 children.start(name, args)
-        radio = settings.bridge == "crazyflie"
+        radio = fleet is not None
         for name, inst in (("sensor-sim", "main"), ("arbiter", "main"), ("bridge", "crazyflie" if radio else "sim")):
             _wait_alive(bus, name, inst, 90.0 if radio else 60.0, children)
         for name, args in planners.items():
@@ -307,8 +313,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> dict[str, object]:
         snap = bus.query(bus.keys.map_snapshot(), MapSnapshot, timeout_s=2.0)
     finally:
         # the radio bridge lands its drones before it exits: give it the landing time
-        grace = settings.grace_s + (load_fleet(settings.crazyflies).flight.land_s + 3.0
-                                    if settings.bridge == "crazyflie" and settings.crazyflies else 0.0)
+        grace = settings.grace_s + (fleet.flight.land_s + 3.0 if fleet is not None else 0.0)
         codes = children.stop(grace)
         bus.close()
         if rec is not None:
