@@ -110,3 +110,21 @@ def test_that_a_flying_teammates_view_is_claimed() -> None:
     v = core.view()
     assert v.claimed_cells is not None and v.claimed_cells.size > 0
     assert v.team_nodes[1] == nb and np.isclose(v.team_headings_deg[1], 90.0) and 1 in v.claims
+
+
+def test_that_a_lost_teammate_keeps_its_last_pose_but_loses_its_target_claim_and_view() -> None:
+    # Fixture: cf2 flies to a neighbour of the start, then its link is lost on the way
+    core, frame = setup()
+    core.on_state(state("cf1", 0.0, 0.0), now=0.0)
+    v = core.view()
+    nb = int(v.graph.neighbours(v.node)[0])
+    gx, gy = frame.to_m(v.graph.xy[nb])
+    core.on_goal(Goal(hdr=hdr(), agent="cf2", goal_id=3, x_m=gx, y_m=gy, z_m=1, yaw_rad=math.radians(90),
+                      intent_seq=1))
+    lost = state("cf2", 0.0, 0.0, goal=3, at=False).model_copy(update={"mode": "lost"})
+    # Test
+    core.on_state(lost, now=0.0)
+    v = core.view()
+    # Assert: cf2 stands where it was last seen, claims nothing, and its flight reveals nothing for cf1's gains
+    assert v.team_nodes[1] == v.node and 1 not in v.claims
+    assert v.claimed_cells is not None and v.claimed_cells.size == 0
