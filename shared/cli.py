@@ -145,9 +145,15 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_perf(args: argparse.Namespace) -> int:
     """Print the speed and memory figures as JSON."""
-    from shared.eval.perf import run_perf
+    from shared.eval.perf import bench_policy, run_perf
+    from shared.world.maps import resolve_maps
 
-    res = run_perf(args.maps, args.limit, args.out)
+    if args.policy_only:
+        res = bench_policy([src.load() for src in resolve_maps(args.maps, args.limit)])
+        if args.out:
+            Path(args.out).write_text(json.dumps(res, indent=1))
+    else:
+        res = run_perf(args.maps, args.limit, args.out)
     print(json.dumps(res, indent=1))
     return 0
 
@@ -399,6 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--maps", default="generated:10")
     f.add_argument("--limit", type=int, default=10)
     f.add_argument("--out", default=None, help="also write the JSON here")
+    f.add_argument("--policy-only", action="store_true",
+                   help="only the policy's inference time (one torch thread; pin it: taskset -c 1 marvel perf ...)")
     f.set_defaults(func=cmd_perf)
 
     m = sub.add_parser("maps", help="generate or check maps")
