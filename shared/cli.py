@@ -22,6 +22,7 @@ import argparse
 import json
 import os
 import sys
+import typing
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -33,12 +34,26 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # one core per process; parallelism comes from worker processes
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors as one `marvel: error: ...` line (and exit 2), like every other refused setting."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        """Print the error on one line and exit 2."""
+        self.exit(2, f"marvel: error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def _ints(text: str) -> tuple[int, ...]:
-    return tuple(int(v) for v in text.split(",") if v.strip())
+    try:
+        return tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated whole numbers, got {text!r}") from None
 
 
 def _floats(text: str) -> tuple[float, ...]:
-    return tuple(float(v) for v in text.split(",") if v.strip())
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
 
 
 def _planner_list(text: str) -> tuple[str, ...]:
@@ -91,8 +106,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from shared.eval.bench import BenchSettings, run_bench
     from shared.eval.report import markdown_table
 
-    s = BenchSettings(planners=_planner_list(args.planner), maps=args.maps, agents=_ints(args.agents),
-                      fov_deg=_floats(args.fov), range_m=_floats(args.range), suite=args.suite, seeds=args.seeds,
+    s = BenchSettings(planners=_planner_list(args.planner), maps=args.maps, agents=args.agents,
+                      fov_deg=args.fov, range_m=args.range, suite=args.suite, seeds=args.seeds,
                       workers=args.workers, ray_address=args.ray, out=args.out, limit=args.limit,
                       sticky_frontier_passes=args.sticky_passes)
     summary = run_bench(s, progress=not args.quiet)
@@ -243,19 +258,26 @@ def cmd_up(args: argparse.Namespace) -> int:
     s = UpSettings(agents=agents, map=args.map, planner=args.planner, fov_deg=args.fov, range_m=args.range,
                    seed=args.seed, time_scale=speed, mission=args.mission, endpoint=args.listen,
                    out=args.out, max_time_s=args.max_time, monitor=not args.no_monitor, record=not args.no_record,
-                   bridge=args.bridge, crazyflies=args.crazyflies)
+                   bridge=args.bridge, crazyflies=args.crazyflies, resume=args.resume)
     if args.placement:
         return _print_placement(s)
     if args.print_commands:
+        from pathlib import Path
+
+        from shared.msgs.identity import new_run_id
+
         ep = args.listen or "tcp/127.0.0.1:7447"
+        run_id = new_run_id()
+        snapshot = str(Path(s.out) / f"{run_id}-{s.mission}" / "map.snapshot")
         print(f"# router (base station):\nmarvel router --listen {ep.replace('127.0.0.1', '0.0.0.0')}")
-        for name, cmd in service_commands(s, ep):
+        print(f"# mission run {run_id}: restarting the map server with the same command resumes its snapshot")
+        for name, cmd in service_commands(s, ep, run_id, snapshot):
             print(f"# {name}:\nmarvel service {shlex.join(cmd)}")
         print(f"# monitor (any machine):\nmarvel service monitor --connect {ep} --mission {s.mission}")
         return 0
     fig = up(s)
     print(f"mission {s.mission}: {fig['end_reason']}, coverage {100 * float(fig['coverage']):.2f} %, longest path "
-          f"{float(fig['max_path_m']):.1f} m, report {s.out}/report.md")
+          f"{float(fig['max_path_m']):.1f} m, report {fig['run_dir']}/report.md")
     return 0 if fig["end_reason"] in ("coverage", "interrupted") else 1
 
 
@@ -358,8 +380,8 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `marvel`."""
     from shared.world.config import WorldConfig
 
-    p = argparse.ArgumentParser(prog="marvel", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    sub = p.add_subparsers(dest="cmd", required=True)
+    p = _Parser(prog="marvel", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
 
     s = sub.add_parser("sim", help="one simulated team exploration (default: 4 drones on generated map 0)")
     s.add_argument("--map", default="generated:0-0", help="map file, folder (first map) or generated:A-A")
@@ -378,9 +400,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(Tables 1-3: 2/4/8 agents; FoV 90/180; range 12/15) or table1")
     b.add_argument("--ray", default=None, metavar="ADDRESS", help="run the episodes on an existing Ray cluster")
     b.add_argument("--maps", default="generated:10", help="DIR | FILE | generated:N")
-    b.add_argument("--agents", default="4", help="team sizes, e.g. 2,4,8")
-    b.add_argument("--fov", default="120", help="field(s) of view [deg], comma-separated")
-    b.add_argument("--range", default="10", help="sensor range(s) [m], comma-separated")
+    b.add_argument("--agents", type=_ints, default=(4,), help="team sizes, e.g. 2,4,8")
+    b.add_argument("--fov", type=_floats, default=(120.0,), help="field(s) of view [deg], comma-separated")
+    b.add_argument("--range", type=_floats, default=(10.0,), help="sensor range(s) [m], comma-separated")
     b.add_argument("--seeds", type=int, default=1, help="episodes per map and setting")
     b.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)))
     b.add_argument("--limit", type=int, default=None, help="use the first N maps only")
@@ -445,7 +467,11 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     u.add_argument("--mission", default="up", help="mission id")
     u.add_argument("--listen", default=None, help="router endpoint (default: a free loopback port)")
-    u.add_argument("--out", default="runs/up", help="folder for logs, recording and report")
+    u.add_argument("--out", default="runs/up", help="parent of the run folders: each run writes its logs, "
+                   "snapshot, recording and report to OUT/<time>-<mission>/ (OUT/latest points at the newest)")
+    u.add_argument("--resume", nargs="?", const="latest", default=None, metavar="RUN",
+                   help="continue the map of an earlier run of the same mission and map (a run folder, its name "
+                   "under --out, or its map.snapshot; default: latest) instead of an empty one")
     u.add_argument("--max-time", type=float, default=1800.0, help="wall-time limit [s]")
     u.add_argument("--no-monitor", action="store_true", help="do not draw the live view")
     u.add_argument("--no-record", action="store_true", help="do not record the mission's messages")

@@ -21,3 +21,8 @@ class InvalidDecision(SwarmError):
 
 class UnknownPlanner(SwarmError):
     """No planner is registered under the requested name."""
+
+
+class ConfigError(SwarmError, ValueError):
+    """A setting is out of its domain (a FoV of 0, a negative range, an empty team); the message names the
+    setting and the value. Also a ValueError, so callers that check values keep working."""

@@ -29,7 +29,7 @@ def test_that_four_virtual_crazyflies_explore_a_generated_map_to_99_percent_and_
         log = (tmp_path / "up.log").read_text()
         # Assert: complete, every service exited cleanly, drones flew and then landed, no packet was refused
         assert m.proc.returncode == 0, log
-        rep = _report(tmp_path)
+        rep = _report(m.run_dir)
         assert rep["end_reason"] == "coverage" and rep["coverage"] > 0.99 and rep["bridge"] == "crazyflie"
         assert set(rep["path_lengths_m"]) == set(NAMES) and min(rep["path_lengths_m"].values()) > 20
         assert all(code == 0 for code in rep["exit_codes"].values()), rep["exit_codes"]
@@ -61,10 +61,10 @@ def test_that_a_dropped_link_is_published_lost_within_1_5_s_and_the_others_finis
         # Assert: detected and published within 1.5 s; the other three completed the mission
         assert latency <= 1.5, latency
         assert m.proc.returncode == 0, (tmp_path / "up.log").read_text()
-        rep = _report(tmp_path)
+        rep = _report(m.run_dir)
         assert rep["end_reason"] == "coverage" and rep["coverage"] > 0.99
         assert m.watch.mode("cf2") == "lost"
-        assert "lost" in (tmp_path / "logs" / "bridge-crazyflie.log").read_text()
+        assert "lost" in (m.run_dir / "logs" / "bridge-crazyflie.log").read_text()
     finally:
         m.close()
 
@@ -108,6 +108,6 @@ def test_that_a_drained_battery_lands_that_drone_and_the_others_finish(tmp_path:
         # Assert: landed after the 2 s the voltage must stay low (motor-load dips do not count), others finished
         assert 2.0 <= t_land - t0 <= 3.0, t_land - t0
         assert m.watch.first("cf3", "landed", t0) is not None
-        assert m.proc.returncode == 0 and _report(tmp_path)["coverage"] > 0.99
+        assert m.proc.returncode == 0 and _report(m.run_dir)["coverage"] > 0.99
     finally:
         m.close()

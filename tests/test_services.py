@@ -35,10 +35,10 @@ def await_for(cond: Callable[[], bool], timeout: float, what: str) -> None:
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
-def spawn(*args: str, log: Path) -> subprocess.Popen[bytes]:
+def spawn(*args: str, log: Path, cwd: Path | None = None) -> subprocess.Popen[bytes]:
     f = log.open("wb")
     p = subprocess.Popen([sys.executable, "-m", "shared.cli", *args], stdout=f, stderr=subprocess.STDOUT,
-                         start_new_session=True)
+                         start_new_session=True, cwd=cwd)
     f.close()
     return p
 
@@ -123,12 +123,39 @@ def test_that_marvel_up_explores_a_generated_map_to_99_percent_seen_through_subs
     assert rc == 0, log
     assert seen["agents"] == {"cf1", "cf2", "cf3", "cf4"}
     assert float(seen["coverage"]) > 0.99  # type: ignore[arg-type]
-    report = json.loads((tmp_path / "report.json").read_text())
+    run = tmp_path / "latest"
+    report = json.loads((run / "report.json").read_text())
     assert report["end_reason"] == "coverage" and report["coverage"] > 0.99
     assert set(report["path_lengths_m"]) == {"cf1", "cf2", "cf3", "cf4"} and report["max_path_m"] > 20
     assert all(code == 0 for code in report["exit_codes"].values()), report["exit_codes"]
-    assert (tmp_path / "map.png").stat().st_size > 0 and (tmp_path / "coverage.png").stat().st_size > 0
+    assert (run / "map.png").stat().st_size > 0 and (run / "coverage.png").stat().st_size > 0
     assert report["n_deltas"] > 0 and report["intents"] > 0
+
+
+@pytest.mark.timeout(500)
+def test_that_the_readme_main_command_twice_in_one_folder_gives_two_full_missions(tmp_path: Path) -> None:
+    # the README's main command (faster drones, no drawing), twice in the same working folder
+    reports = []
+    for k in range(2):
+        proc = spawn("up", "--speed", "20", "--no-monitor", "--max-time", "200", log=tmp_path / f"up{k}.log",
+                     cwd=tmp_path)
+        try:
+            rc = proc.wait(240)
+        finally:
+            stop([proc])
+        out = (tmp_path / f"up{k}.log").read_text()
+        assert rc == 0, out
+        run = (tmp_path / "runs" / "up" / "latest").resolve()
+        reports.append((run, json.loads((run / "report.json").read_text())))
+        assert str(run.relative_to(tmp_path)) + "/report.md" in out  # the command names its own run folder
+    (run_a, a), (run_b, b) = reports
+    assert run_a != run_b and a["run_id"] != b["run_id"]
+    for r in (a, b):  # coverage reached by flying, from an empty map
+        assert r["end_reason"] == "coverage" and r["coverage"] > 0.99 and r["max_path_m"] > 20, r["max_path_m"]
+        assert r["resumed_from"] is None
+    log_b = (run_b / "logs" / "map-server.log").read_text()
+    assert "starting from an empty belief" in log_b and "resum" not in log_b
+    assert json.loads((run_a / "report.json").read_text()) == a  # the first run's files are untouched
 
 
 def _bad_payloads(valid_other: bytes) -> list[bytes]:
@@ -245,7 +272,7 @@ def test_that_ctrl_c_stops_every_process_within_5_s(tmp_path: Path) -> None:
     finally:
         stop([proc])
     assert took <= 5.0, took
-    report = json.loads((tmp_path / "report.json").read_text())
+    report = json.loads((tmp_path / "latest" / "report.json").read_text())
     assert report["end_reason"] == "interrupted"
     assert all(code == 0 for code in report["exit_codes"].values()), report["exit_codes"]
 
@@ -263,30 +290,57 @@ def test_that_decode_of_the_recorded_stream_matches(tmp_path: Path) -> None:
     assert decode(recs[0][3]) is not None and recs[1][3] == b"\xc1"
 
 
-@pytest.mark.timeout(120)
-def test_that_a_restarted_map_server_resumes_from_its_snapshot(router, tmp_path: Path) -> None:
+@pytest.mark.timeout(180)
+def test_that_a_restarted_map_server_resumes_its_own_snapshot_and_refuses_another_maps(router, tmp_path: Path
+                                                                                      ) -> None:
     bus, ep = router
     common = ["--connect", ep, "--mission", "t"]
     snap_file = tmp_path / "map.snapshot"
-    args = ("service", "map-server", *common, "--map", "generated:1", "--snapshot", str(snap_file),
-            "--snapshot-every", "0.2")
-    first = spawn(*args, log=tmp_path / "a.log")
+
+    def map_server(map_spec: str, run_id: str, log: str) -> subprocess.Popen[bytes]:
+        return spawn("service", "map-server", *common, "--map", map_spec, "--snapshot", str(snap_file),
+                     "--snapshot-every", "0.2", "--run-id", run_id, log=tmp_path / log)
+
+    first = map_server("generated:1", "run-a", "a.log")
     sensor = spawn("service", "sensor-sim", *common, "--map", "generated:1", log=tmp_path / "s.log")
     try:
         await_for(lambda: (s := bus.query(bus.keys.map_snapshot(), MapSnapshot, 0.5)) is not None and s.rev >= 1,
                   60, "initial scan merged")
         before = bus.query(bus.keys.map_snapshot(), MapSnapshot)
-        assert before is not None
+        assert before is not None and before.identity is not None and before.identity.run_id == "run-a"
     finally:
         stop([sensor, first])
     assert first.returncode == 0 and snap_file.exists()
-    second = spawn(*args, log=tmp_path / "b.log")
+    stored = snap_file.read_bytes()
+
+    # the same run restarted (the launcher's restart, or the same command by hand): resumes
+    second = map_server("generated:1", "run-a", "b.log")
     try:
         await_for(lambda: bool(bus.live_instances("map-server", "main", 0.3)), 60, "restarted map server")
         after = bus.query(bus.keys.map_snapshot(), MapSnapshot)
         assert after is not None and after.rev == before.rev and after.data == before.data
     finally:
         stop([second])
+    assert "resuming this mission's own snapshot" in (tmp_path / "b.log").read_text()
+    stored = snap_file.read_bytes()
+
+    # a mission on another map finds the file: refused with an error naming both maps; the file is untouched
+    other = map_server("generated:2", "run-b", "c.log")
+    assert other.wait(60) == 2
+    err = (tmp_path / "c.log").read_text()
+    assert "marvel: error: map server: refusing snapshot" in err and "gen-1" in err and "gen-2" in err, err
+    assert snap_file.read_bytes() == stored
+
+    # a new run of the same mission and map: starts empty, the old run's file is kept aside
+    fresh = map_server("generated:1", "run-c", "d.log")
+    try:
+        await_for(lambda: bool(bus.live_instances("map-server", "main", 0.3)), 60, "new run's map server")
+        new = bus.query(bus.keys.map_snapshot(), MapSnapshot)
+        assert new is not None and new.rev == 0 and new.identity is not None and new.identity.run_id == "run-c"
+    finally:
+        stop([fresh])
+    assert "starting from an empty belief" in (tmp_path / "d.log").read_text()
+    assert (tmp_path / "map.snapshot.run-run-a").read_bytes() == stored
 
 
 @pytest.mark.timeout(400)
@@ -299,7 +353,7 @@ def test_that_the_shipped_marvel_policy_flies_a_service_mission(tmp_path: Path) 
         rc = proc.wait(360)
     finally:
         stop([proc])
-    report = json.loads((tmp_path / "report.json").read_text())
+    report = json.loads((tmp_path / "latest" / "report.json").read_text())
     assert rc == 0, (tmp_path / "up.log").read_text()
     assert report["end_reason"] == "coverage" and report["planner"] == "marvel" and report["intents"] > 10
 
@@ -337,7 +391,9 @@ def test_that_a_killed_map_server_is_restarted_and_the_mission_completes(tmp_pat
         bus.close()
     finally:
         stop([proc])
-    report = json.loads((tmp_path / "report.json").read_text())
+    report = json.loads((tmp_path / "latest" / "report.json").read_text())
     assert rc == 0, (tmp_path / "up.log").read_text()
     assert report["end_reason"] == "coverage" and report["restarts"] == {"map-server": 1}
     assert resumed_s < 6.0, resumed_s
+    log = (tmp_path / "latest" / "logs" / "map-server.log").read_text()
+    assert log.count("resuming this mission's own snapshot") == 1, log  # the restart, not the first start

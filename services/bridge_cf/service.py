@@ -61,6 +61,7 @@ class _Link:
 
     def __init__(self, name: str, uri: str, rt: Runtime, cache_dir: str) -> None:
         from cflib.crazyflie import Crazyflie
+
         from services.bridge_cf.drone import CflibDrone
 
         self.name, self.uri = name, uri

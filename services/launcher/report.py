@@ -65,6 +65,9 @@ def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSn
     lines = [f"# Mission {extra.get('mission', '')}", "",
              f"map {extra.get('map', '')}, {extra.get('agents', '')} drones, planner {extra.get('planner', '')}, "
              f"end: {extra.get('end_reason', '')}", "",
+             f"run {extra.get('run_id', '')}, "
+             + (f"resumed from {extra['resumed_from']}" if extra.get("resumed_from") else "from an empty belief"),
+             "",
              f"* coverage {100 * float(figures['coverage']):.2f} % after {figures['duration_s']:.1f} s wall",
              f"* longest path {figures['max_path_m']:.1f} m, total {figures['sum_path_m']:.1f} m",
              *(f"  * {a}: {v:.1f} m" for a, v in figures["path_lengths_m"].items()),  # type: ignore[union-attr]

@@ -2,6 +2,10 @@
 service as a child process connected to it, shows the monitor, stops at coverage > 99 % (or Ctrl-C, or the time
 limit) and writes a mission report.
 
+Every setting is checked before any process starts (a bad one is a `SwarmError`). Each run writes to its own
+folder `out/<time>-<mission>/` (`out/latest` points at it) and has a unique run id; its map server resumes only its
+own snapshot (after a restart by the launcher), or, with `resume`, an earlier run's of the same mission and map.
+
 Start-up order: map server (its token means it listens) -> sensor, arbiter, bridge -> one planner per drone.
 Take-off poses are the lockstep benchmark's start state for the same map and seed, so service-mode and lockstep
 runs start alike. Shutdown: land-all, SIGINT to every child, SIGKILL after `grace_s`; nothing is left behind.
@@ -10,6 +14,7 @@ runs start alike. Shutdown: land-all, SIGINT to every child, SIGKILL after `grac
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -23,16 +28,24 @@ from services.bridge_cf.fleet import Fleet, load_fleet
 from services.bridge_cf.placement import arena_placement, centred_origin, fleet_start_poses, fleet_yaml, map_fence
 from services.bridge_cf.transform import ArenaTransform
 from services.launcher.report import write_report
+from services.launcher.run_folder import make_run_folder, resolve_run
 from services.monitor.record import Recorder
 from services.monitor.service import attach
 from services.monitor.view import MissionView
+from shared.bus.keys import check_id
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
-from shared.errors import SwarmError
-from shared.msgs.models import LandAll, MapInfo, MapSnapshot
+from shared.errors import ConfigError, SwarmError
+from shared.msgs.codec import decode
+from shared.msgs.identity import Resume, new_run_id, resume_choice
+from shared.msgs.models import LandAll, MapInfo, MapSnapshot, MissionIdentity
+from shared.planning.registry import parse_planner_spec
 from shared.world.config import WorldConfig
 from shared.world.maps import load_one
 from shared.world.replica import MapFrame
 from shared.world.world import ExplorationWorld
+
+SNAPSHOT_FILE = "map.snapshot"
+"""The map server's snapshot in a run folder."""
 
 
 @dataclass(frozen=True)
@@ -48,7 +61,10 @@ class UpSettings:
         time_scale: Simulated seconds per wall second (drones fly 1 m/s in simulated time).
         mission: Mission id (key scope).
         endpoint: Router endpoint (None: a free loopback port).
-        out: Folder for logs, recording and report.
+        out: Parent of the run folders: each run writes logs, snapshot, recording and report to its own
+            `out/<time>-<mission>/`, and `out/latest` points at the newest.
+        resume: Continue the belief of an earlier run of the same mission and map: its run folder (a path, a
+            folder name under `out`, or `latest`) or its `map.snapshot` file. None: start from an empty belief.
         max_time_s: Wall-time limit [s].
         monitor: Redraw the live view on stdout.
         record: Record every message to `out/mission.rec`.
@@ -87,12 +103,35 @@ class UpSettings:
     restart_delay_s: float = 1.0
     bridge: Literal["sim", "crazyflie"] = "sim"
     crazyflies: str | None = None
+    resume: str | None = None
 
     def __post_init__(self) -> None:
+        """Check every value that needs no file: team size, sensor, planner spec, mission id, times.
+
+        Raises:
+            SwarmError: the first bad value, named.
+        """
         if self.bridge not in ("sim", "crazyflie"):
             raise SwarmError(f"unknown bridge {self.bridge!r} (sim or crazyflie)")
         if self.bridge == "crazyflie" and not self.crazyflies:
             raise SwarmError("--bridge crazyflie needs --crazyflies FILE")
+        if self.agents < 1:
+            raise ConfigError(f"a mission needs at least one drone, got --agents {self.agents}")
+        self.world_config()  # FoV and range
+        parse_planner_spec(self.planner)
+        check_id(self.mission, "mission id")
+        for name in ("time_scale", "max_time_s", "grace_s", "stall_s"):
+            value = getattr(self, name)
+            if not 0.0 < value < float("inf"):
+                raise ConfigError(f"{name} must be a positive number, got {value:g}")
+        if not 0.0 < self.done_coverage <= 1.0:
+            raise ConfigError(f"done_coverage must be within (0, 1], got {self.done_coverage:g}")
+        if self.max_restarts < 0:
+            raise ConfigError(f"max_restarts must be >= 0, got {self.max_restarts}")
+
+    def world_config(self) -> WorldConfig:
+        """The world settings of this mission's sensor."""
+        return WorldConfig(fov_deg=self.fov_deg, range_m=self.range_m)
 
     def fleet(self) -> Fleet | None:
         """The radio bridge's fleet file, read and checked (None with the simulated bridge)."""
@@ -106,7 +145,7 @@ def start_poses(settings: UpSettings) -> list[tuple[str, float, float, float]]:
     fleet = settings.fleet()
     if fleet is not None:
         return fleet_start_poses(fleet, grid, WorldConfig().cell_size_m)
-    cfg = WorldConfig(fov_deg=settings.fov_deg, range_m=settings.range_m)
+    cfg = settings.world_config()
     world = ExplorationWorld(grid, settings.agents, cfg, settings.seed)
     frame = MapFrame(grid.start_cell, cfg.cell_size_m)
     out = []
@@ -130,9 +169,13 @@ def virtual_fleet_text(map_spec: str, agents: int, base_port: int = 19850, seed:
     return fleet_yaml(arena_placement(tr, poses), uris, tr, flight, link)
 
 
-def service_commands(settings: UpSettings, endpoint: str, snapshot: str | None = None
-                     ) -> list[tuple[str, list[str]]]:
-    """Every service of a mission as `marvel service ...` arguments, in start-up order (name, args)."""
+def service_commands(settings: UpSettings, endpoint: str, run_id: str, snapshot: str | None = None,
+                     resume: bool = False) -> list[tuple[str, list[str]]]:
+    """Every service of a mission as `marvel service ...` arguments, in start-up order (name, args).
+
+    Loads the map and places the team on it, so a map that cannot be read or a team that does not fit fails
+    here, before any process starts.
+    """
     grid = load_one(settings.map)
     drones = start_poses(settings)
     cell = WorldConfig().cell_size_m
@@ -149,8 +192,9 @@ def service_commands(settings: UpSettings, endpoint: str, snapshot: str | None =
         bridge = ("bridge-sim", ["bridge-sim", *common, "--time-scale", f"{settings.time_scale:g}",
                                  "--drones=" + ";".join(f"{a}:{x:g},{y:g},{yaw:g}" for a, x, y, yaw in drones)])
     cmds: list[tuple[str, list[str]]] = [
-        ("map-server", ["map-server", *common, "--map", settings.map,
-                        *(["--snapshot", snapshot] if snapshot else [])]),
+        ("map-server", ["map-server", *common, "--map", settings.map, "--run-id", run_id, "--team", team,
+                        "--fov", f"{settings.fov_deg:g}", "--range", f"{settings.range_m:g}",
+                        *(["--snapshot", snapshot] if snapshot else []), *(["--resume"] if resume else [])]),
         ("sensor-sim", ["sensor-sim", *common, "--map", settings.map, "--fov", f"{settings.fov_deg:g}",
                         "--range", f"{settings.range_m:g}"]),
         ("arbiter", ["arbiter", *common, f"--fence={fence}"]),
@@ -248,11 +292,50 @@ def up(settings: UpSettings, stop: threading.Event | None = None) -> dict[str, o
             signal.signal(sig, handler)
 
 
+def resume_source(settings: UpSettings) -> Path | None:
+    """The snapshot file `settings.resume` names (a run folder, `latest`, or a file), checked to belong to the same
+    mission, map and sensor settings; None without `resume`.
+
+    Raises:
+        SwarmError: no such run or snapshot, or it belongs to another mission or map (both named).
+    """
+    if settings.resume is None:
+        return None
+    spec = Path(settings.resume)
+    if spec.is_file():
+        path = spec
+    else:
+        try:
+            path = resolve_run(Path(settings.out), settings.resume) / SNAPSHOT_FILE
+        except FileNotFoundError:
+            raise SwarmError(f"--resume {settings.resume}: no such run folder or snapshot file") from None
+        if not path.is_file():
+            raise SwarmError(f"--resume {settings.resume}: {path} does not exist (the run wrote no snapshot)")
+    snap = decode(path.read_bytes(), MapSnapshot)
+    if snap is None:
+        raise SwarmError(f"--resume: {path} is not a readable map snapshot")
+    grid = load_one(settings.map)
+    cfg = settings.world_config()
+    team = tuple(d[0] for d in start_poses(settings))
+    current = MissionIdentity(mission=settings.mission, run_id="new", map_name=grid.name, map_sha256=grid.sha256(),
+                              cell_m=cfg.cell_size_m, fov_deg=cfg.fov_deg, range_m=cfg.range_m, team=list(team))
+    decision = resume_choice(snap.identity, current, resume_asked=True, path=str(path))
+    if decision.choice is not Resume.RESUME:
+        raise SwarmError(f"--resume: {decision.reason}")
+    return path
+
+
 def _run(settings: UpSettings, stop: threading.Event) -> dict[str, object]:
-    out = Path(settings.out)
-    out.mkdir(parents=True, exist_ok=True)
+    # everything that can be wrong is found before a folder is made or a process starts
+    start_poses(settings)  # the map loads, the fleet file reads, the team fits on the map
+    source = resume_source(settings)
     endpoint = settings.endpoint or free_tcp_endpoint()
-    cmds = dict(service_commands(settings, endpoint, str(out / "map.snapshot")))
+    run_id = new_run_id()
+    out = make_run_folder(Path(settings.out), settings.mission)
+    snapshot = out / SNAPSHOT_FILE
+    if source is not None:
+        shutil.copyfile(source, snapshot)
+    cmds = dict(service_commands(settings, endpoint, run_id, str(snapshot), resume=source is not None))
     fleet = settings.fleet()
     bus = Bus(BusSettings(mission=settings.mission, listen=(endpoint,), mode="router"), "launcher", "main")
     view, lock = MissionView(), threading.Lock()
@@ -325,5 +408,6 @@ def _run(settings: UpSettings, stop: threading.Event) -> dict[str, object]:
             "end_reason": end_reason, "wall_time_s": time.monotonic() - t_start, "exit_codes": codes,
             "restarts": children.restarts,
             "fov_deg": settings.fov_deg, "range_m": settings.range_m, "bridge": settings.bridge,
+            "run_id": run_id, "run_dir": str(out), "resumed_from": str(source) if source is not None else None,
         })
     return figures

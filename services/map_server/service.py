@@ -7,6 +7,9 @@ observation, the cells the server lost, so the server is whole again within a se
 Streams: in `agent/*/observation`; out `map/delta` (one per observation that changed anything), `mission` (2 Hz
 and on completion); queryables `map/info` and `map/snapshot` (late joiners and restarts). The belief and pass
 counts are written to `snapshot_path` every `snapshot_every_s`, so a restarted map server resumes its revision.
+The snapshot carries the mission identity (mission, run, map hash, sensor settings, team); a map server resumes
+only its own run's snapshot, or another run's of the same mission and map with `resume`, and refuses any other
+(`shared.msgs.identity`). `MapInfo` publishes the identity.
 """
 
 from __future__ import annotations
@@ -14,16 +17,20 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from services.runtime import Runtime
+from shared.bus.keys import check_id
 from shared.bus.zenoh_bus import Bus, BusSettings
+from shared.errors import ConfigError, SwarmError
 from shared.msgs.cells import pack_cells, pack_values, unpack_cells, unpack_values
 from shared.msgs.codec import decode, encode
-from shared.msgs.models import MapDelta, MapInfo, MapSnapshot, Mission, Observation
+from shared.msgs.identity import Resume, describe, new_run_id, resume_choice
+from shared.msgs.models import MapDelta, MapInfo, MapSnapshot, Mission, MissionIdentity, Observation
 from shared.world.config import WorldConfig
 from shared.world.maps import load_one
 from shared.world.replica import MapReplica
@@ -37,10 +44,15 @@ class MapServerSettings:
 
     Attributes:
         map: Map spec (file, folder's first map, or `generated:SEED`) of the mission.
-        snapshot_path: File for periodic snapshots (resumed on start when it matches the map); None: off.
+        snapshot_path: File for periodic snapshots (resumed on start when it is this run's); None: off.
         snapshot_every_s: Snapshot period [s].
         mission_hz: Rate of mission-progress messages [Hz].
         done_coverage: Coverage above which the mission is complete (the protocol's 0.99).
+        run_id: This mission run's id (the launcher's; a restart with the same id resumes its snapshot). Empty:
+            a new id is made at start.
+        resume: Continue the belief of another run of the same mission and map found at `snapshot_path`.
+        fov_deg, range_m: The mission's sensor (part of its identity, published in `MapInfo`).
+        team: The mission's drone ids (part of its identity).
     """
 
     map: str = "generated:0"
@@ -48,6 +60,20 @@ class MapServerSettings:
     snapshot_every_s: float = 2.0
     mission_hz: float = 2.0
     done_coverage: float = 0.99
+    run_id: str = ""
+    resume: bool = False
+    fov_deg: float = WorldConfig.fov_deg
+    range_m: float = WorldConfig.range_m
+    team: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        WorldConfig(fov_deg=self.fov_deg, range_m=self.range_m)  # checks the sensor
+        for a in self.team:
+            check_id(a, "drone id")
+        if self.run_id and not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", self.run_id):
+            raise ConfigError(f"invalid run id {self.run_id!r}: use 1-64 characters of A-Z, a-z, 0-9, '_', '.', '-'")
+        if not (self.snapshot_every_s > 0 and self.mission_hz > 0):
+            raise ConfigError("snapshot period and mission rate must be positive")
 
 
 class MapServer:
@@ -58,25 +84,59 @@ class MapServer:
         grid = load_one(settings.map)
         self.grid = grid
         h, w = grid.shape
-        self.replica = MapReplica(h, w, WorldConfig())
+        cfg = WorldConfig(fov_deg=settings.fov_deg, range_m=settings.range_m)
+        self.replica = MapReplica(h, w, cfg)
         self.n_free = grid.n_free
         self.lock = threading.Lock()
-        self.info = MapInfo(hdr=bus.stamp(), name=grid.name, height=h, width=w, cell_m=WorldConfig().cell_size_m,
-                            start_col=grid.start_cell[0], start_row=grid.start_cell[1], n_free=self.n_free)
+        self.identity = MissionIdentity(mission=bus.keys.mission, run_id=settings.run_id or new_run_id(),
+                                        map_name=grid.name, map_sha256=grid.sha256(), cell_m=cfg.cell_size_m,
+                                        fov_deg=cfg.fov_deg, range_m=cfg.range_m, team=list(settings.team))
+        self.info = MapInfo(hdr=bus.stamp(), name=grid.name, height=h, width=w, cell_m=cfg.cell_size_m,
+                            start_col=grid.start_cell[0], start_row=grid.start_cell[1], n_free=self.n_free,
+                            identity=self.identity)
         self.complete = False
         self.delta_bytes: list[int] = []
         self.epoch = time.time_ns()
         """This process's epoch: replicas that see it change re-sync (and send back what this one lost)."""
+        self.resumed = False
+        """Whether the belief was loaded from the snapshot file at start."""
+        log.info("serving %s", describe(self.identity))
         if settings.snapshot_path and Path(settings.snapshot_path).exists():
             self._resume(Path(settings.snapshot_path))
+        else:
+            log.info("starting from an empty belief (%s)", "no snapshot file yet" if settings.snapshot_path
+                     else "snapshots off")
 
     def _resume(self, path: Path) -> None:
+        """Load the snapshot at `path` if it is this mission's; keep another run's aside; refuse another map's.
+
+        Raises:
+            SwarmError: the snapshot belongs to another map or mission (the message names both).
+        """
         snap = decode(path.read_bytes(), MapSnapshot)
-        if snap is None or (snap.height, snap.width) != (self.replica.height, self.replica.width):
-            log.warning("ignoring snapshot %s: unreadable or for another map", path)
+        if snap is None:
+            aside = self._keep_aside(path, "unreadable")
+            log.warning("snapshot %s is unreadable: starting from an empty belief (kept as %s)", path, aside)
+            return
+        decision = resume_choice(snap.identity, self.identity, self.s.resume, str(path))
+        if decision.choice is Resume.REFUSE:
+            log.error("refusing snapshot: %s", decision.reason)
+            raise SwarmError(f"map server: refusing snapshot: {decision.reason}")
+        if decision.choice is Resume.FRESH:
+            assert snap.identity is not None
+            aside = self._keep_aside(path, f"run-{snap.identity.run_id}")
+            log.info("%s (kept as %s)", decision.reason, aside)
             return
         self.replica.load_snapshot(snap.data, snap.passes, snap.rev)
-        log.info("resumed from %s at revision %d", path, snap.rev)
+        self.resumed = True
+        log.info("%s at revision %d", decision.reason, snap.rev)
+
+    @staticmethod
+    def _keep_aside(path: Path, tag: str) -> Path:
+        """Rename a snapshot file that will not be resumed, so the new run never overwrites it."""
+        aside = path.with_name(f"{path.name}.{tag}")
+        os.replace(path, aside)
+        return aside
 
     def coverage(self) -> float:
         """Known free cells over the ground truth's free cells."""
@@ -110,7 +170,7 @@ class MapServer:
             data, passes = self.replica.snapshot_bytes()
             rev = self.replica.rev
         return MapSnapshot(hdr=self.bus.stamp(), rev=rev, height=self.replica.height, width=self.replica.width,
-                           data=data, passes=passes, epoch=self.epoch)
+                           data=data, passes=passes, epoch=self.epoch, identity=self.identity)
 
     def mission(self) -> Mission:
         """Mission progress now."""
@@ -172,10 +232,19 @@ def main(settings: MapServerSettings, bus_settings: BusSettings, stop: threading
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """CLI options of the map server."""
     p.add_argument("--map", default="generated:0", help="map file, folder (first map) or generated:SEED")
-    p.add_argument("--snapshot", default=None, help="snapshot file (resumed on restart)")
+    p.add_argument("--snapshot", default=None, help="snapshot file (this run's is resumed on restart)")
     p.add_argument("--snapshot-every", type=float, default=2.0, help="snapshot period [s]")
+    p.add_argument("--run-id", default="", help="mission run id (a restart with the same id resumes its snapshot; "
+                   "default: a new one)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the belief of another run of the same mission and map found at --snapshot")
+    p.add_argument("--fov", type=float, default=WorldConfig.fov_deg, help="the mission's field of view [deg]")
+    p.add_argument("--range", type=float, default=WorldConfig.range_m, help="the mission's sensor range [m]")
+    p.add_argument("--team", default="", help="the mission's drone ids, comma-separated")
 
 
 def settings_from(args: argparse.Namespace) -> MapServerSettings:
     """Settings from parsed CLI options."""
-    return MapServerSettings(map=args.map, snapshot_path=args.snapshot, snapshot_every_s=args.snapshot_every)
+    return MapServerSettings(map=args.map, snapshot_path=args.snapshot, snapshot_every_s=args.snapshot_every,
+                             run_id=args.run_id, resume=args.resume, fov_deg=args.fov, range_m=args.range,
+                             team=tuple(a for a in args.team.split(",") if a))

@@ -28,7 +28,7 @@ from shared.msgs.cells import pack_cells, pack_values, unpack_cells, unpack_valu
 from shared.msgs.models import AgentState, Goal, Header, Intent, MapDelta, MapInfo, MapSnapshot, Observation
 from shared.planning.gain import MoveGain
 from shared.planning.protocol import AgentView, Decision, Planner
-from shared.planning.registry import make_planner
+from shared.planning.registry import make_planner, parse_planner_spec
 from shared.world.config import WorldConfig
 from shared.world.motion import allowable_heading
 from shared.world.replica import MapFrame, PlanningMap
@@ -65,6 +65,8 @@ class PlannerSettings:
     def __post_init__(self) -> None:
         if self.agent not in self.team:
             raise SwarmError(f"agent {self.agent!r} is not in the team {list(self.team)}")
+        WorldConfig(fov_deg=self.fov_deg, range_m=self.range_m)  # checks the sensor
+        parse_planner_spec(self.planner)
 
 
 class DronePlanner:

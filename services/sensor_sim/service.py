@@ -15,9 +15,9 @@ import math
 import threading
 from dataclasses import dataclass
 
-
 from services.runtime import Runtime
 from shared.bus.zenoh_bus import Bus, BusSettings
+from shared.errors import ConfigError
 from shared.msgs.cells import pack_cells, pack_values
 from shared.msgs.models import AgentState, Observation
 from shared.world.belief import Belief
@@ -48,6 +48,12 @@ class SensorSettings:
     spacing_m: float = 4.0 / 6.0
     yaw_step_deg: float = 20.0
     initial_scan: bool = True
+
+    def __post_init__(self) -> None:
+        WorldConfig(fov_deg=self.fov_deg, range_m=self.range_m)  # checks the sensor
+        if not (self.spacing_m > 0 and self.yaw_step_deg > 0):
+            raise ConfigError(f"scan spacing and yaw step must be positive, got {self.spacing_m:g} m, "
+                              f"{self.yaw_step_deg:g} deg")
 
 
 @dataclass

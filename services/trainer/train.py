@@ -31,9 +31,9 @@ from services.trainer.learner import SACLearner, Transition, bc_step
 from services.trainer.rollout import Decision_, EpisodeResult, RolloutJob, play
 from shared.errors import SwarmError
 from shared.eval.bench import Progress
-from shared.policy.checkpoint import save_policy
-from shared.policy.planner import WEIGHTS_DIR
 from shared.planning.registry import make_planner
+from shared.policy.checkpoint import save_policy
+from shared.policy.settings import WEIGHTS_DIR
 from shared.world.config import WorldConfig
 from shared.world.maps import MapSource, resolve_maps
 

@@ -21,11 +21,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
-from shared.errors import SwarmError
+from shared.errors import ConfigError, SwarmError
 from shared.eval.bounds import lower_bounds
 from shared.eval.episode import run_episode
 from shared.eval.report import write_report
-from shared.planning.registry import make_planner
+from shared.planning.registry import make_planner, parse_planner_spec
 from shared.world.config import WorldConfig
 from shared.world.maps import MapSource, resolve_maps
 from shared.world.world import ExplorationWorld
@@ -72,6 +72,26 @@ class BenchSettings:
     """Use only the first `limit` maps."""
     sticky_frontier_passes: int = WorldConfig().sticky_frontier_passes
     """World setting, see WorldConfig."""
+
+    def __post_init__(self) -> None:
+        """Check every setting before any episode runs.
+
+        Raises:
+            SwarmError: a bad planner spec, team size, sensor setting, seed count or worker count (named).
+        """
+        if not self.planners:
+            raise ConfigError("no planner given")
+        for p in self.planners:
+            parse_planner_spec(p)
+        for n, fov, rng in self.combos():
+            if n < 1:
+                raise ConfigError(f"a team needs at least one agent, got {n}")
+            WorldConfig(fov_deg=fov, range_m=rng, sticky_frontier_passes=self.sticky_frontier_passes)
+        if self.seeds < 1 or self.workers < 1 or (self.limit is not None and self.limit < 1):
+            raise ConfigError(f"seeds, workers and limit must be >= 1 (got {self.seeds}, {self.workers}, "
+                              f"{self.limit})")
+        if self.sticky_frontier_passes < 0:
+            raise ConfigError(f"sticky passes must be >= 0, got {self.sticky_frontier_passes}")
 
     def combos(self) -> tuple[Setting, ...]:
         """The (agents, FoV, range) settings of this run."""
@@ -127,8 +147,6 @@ def run_job(job: Job) -> dict[str, Any]:
 def make_jobs(s: BenchSettings) -> list[Job]:
     """All jobs of a benchmark run, in a stable order."""
     sources = resolve_maps(s.maps, s.limit)
-    for p in s.planners:
-        make_planner(p)  # fail fast on unknown names or settings
     return [Job(p, src, n, fov, rng, k, s.sticky_frontier_passes)
             for p in s.planners for (n, fov, rng) in s.combos() for src in sources for k in range(s.seeds)]
 
@@ -190,9 +208,9 @@ def run_bench(s: BenchSettings, progress: bool = True,
     Returns:
         The summary dict (also in summary.json).
     """
+    jobs = make_jobs(s)
     out = Path(s.out)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
-    jobs = make_jobs(s)
     bar = Progress(len(jobs)) if progress else None
     results: list[dict[str, Any]] = []
     t0 = time.monotonic()

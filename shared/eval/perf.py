@@ -138,8 +138,8 @@ def bench_policy(grids: list[GridMap], weights: str | None = None, n_agents: int
     import torch
 
     from shared.policy.checkpoint import NetConfig, load_policy
-    from shared.policy.planner import WEIGHTS_DIR
     from shared.policy.records import action_record, collate, policy_record
+    from shared.policy.settings import WEIGHTS_DIR
 
     torch.set_num_threads(1)
     path = Path(weights) if weights else WEIGHTS_DIR / "marvel" / "policy.pt"

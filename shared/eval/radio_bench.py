@@ -44,7 +44,7 @@ def trial(out: Path, map_spec: str, k: int) -> dict[str, object]:
         estop = {v.name: min(e.t_s for e in v.events() if e.kind == "estop" and e.t_s >= t0) - t0 for v in m.fleet}
     finally:
         m.close()
-    log = (out / "logs" / "bridge-crazyflie.log").read_text()
+    log = (m.run_dir / "logs" / "bridge-crazyflie.log").read_text()
     found = re.search(r"connected \d+ drones in ([0-9.]+) s", log)
     return {"trial": k, "lost_latency_s": lost_s, "resume_latency_s": back_s, "estop_latency_s": estop,
             "estop_max_s": max(estop.values()), "connect_s": float(found.group(1)) if found else None,

@@ -95,6 +95,11 @@ class RadioMission:
     bus: Bus | None = None
     watch: RadioWatch = field(default_factory=RadioWatch)
 
+    @property
+    def run_dir(self) -> Path:
+        """The newest run folder `marvel up` wrote under `out` (report, logs, recording)."""
+        return self.out / "latest"
+
     def connect(self, timeout_s: float = 30.0) -> Bus:
         """A client session on the mission's router, subscribed to states and mission."""
         deadline = time.monotonic() + timeout_s

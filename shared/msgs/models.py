@@ -137,6 +137,23 @@ class MapDelta(_Msg):
     """The observation's `arrival_goal_id`."""
 
 
+class MissionIdentity(_Msg):
+    """Which mission a belief belongs to: the mission id, the run (one start of `marvel up` or of a map server
+    without `--run-id`), the map's content and the settings its cells were sensed with. A map server resumes a
+    snapshot only of its own identity (`shared.msgs.identity`)."""
+
+    mission: AgentId
+    run_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
+    map_name: Annotated[str, Field(max_length=256)]
+    map_sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+    """SHA-256 of the ground-truth grid (shape, start cell and cells), so two files of one map match."""
+    cell_m: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    fov_deg: Annotated[float, Field(ge=1, le=360)]
+    range_m: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    team: Annotated[list[AgentId], Field(max_length=64)] = []
+    """Drone ids of the mission, in start order (empty: not told)."""
+
+
 class MapSnapshot(_Msg):
     """The whole belief at revision `rev` (zlib-compressed uint8 grid, row-major) and the sticky-frontier pass
     counts (zlib-compressed uint16 grid)."""
@@ -150,6 +167,8 @@ class MapSnapshot(_Msg):
     passes: bytes = b""
     epoch: Annotated[int, Field(ge=0)] = 0
     """The map server's epoch (see `MapDelta.epoch`)."""
+    identity: MissionIdentity | None = None
+    """The mission this belief belongs to (None: written before identities existed; never resumed)."""
 
 
 class MapInfo(_Msg):
@@ -165,6 +184,8 @@ class MapInfo(_Msg):
     start_row: Annotated[int, Field(ge=0)]
     n_free: Annotated[int, Field(ge=1)]
     """Free cells of the ground truth, for the coverage figure."""
+    identity: MissionIdentity | None = None
+    """The mission the map server serves (run, map hash, sensor settings, team)."""
 
 
 class Mission(_Msg):

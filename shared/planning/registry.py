@@ -18,6 +18,8 @@ from shared.planning.nbvp import NBVPPlanner, NBVPSettings
 from shared.planning.nearest import NearestPlanner
 from shared.planning.oracle import OraclePlanner, OracleSettings
 from shared.planning.protocol import Planner
+from shared.policy.settings import LearnedSettings
+
 
 def _learned(name: str) -> Callable[..., Planner]:
     """Factory of a policy-backed planner; torch is imported only when one is made."""
@@ -30,22 +32,15 @@ def _learned(name: str) -> Callable[..., Planner]:
     return make
 
 
-def _learned_settings() -> type:
-    from shared.policy.planner import LearnedSettings
-
-    return LearnedSettings
-
-
 _FACTORIES: dict[str, tuple[Callable[..., Planner], type | None]] = {
     "nearest": (NearestPlanner, None),
     "explorer": (ExplorerPlanner, ExplorerSettings),
     "mmpf": (MMPFPlanner, MMPFSettings),
     "nbvp": (NBVPPlanner, NBVPSettings),
     "oracle": (OraclePlanner, OracleSettings),
-    "marvel": (_learned("marvel"), None),
-    "learnt-greedy": (_learned("learnt-greedy"), None),
+    "marvel": (_learned("marvel"), LearnedSettings),
+    "learnt-greedy": (_learned("learnt-greedy"), LearnedSettings),
 }
-_LAZY_SETTINGS = {"marvel": _learned_settings, "learnt-greedy": _learned_settings}
 
 
 def planner_names() -> list[str]:
@@ -65,24 +60,59 @@ def _parse_settings(name: str, settings_cls: type | None, text: str) -> Any:
             raise UnknownPlanner(f"planner {name!r}: unknown setting {key!r}; known: {', '.join(fields)}")
         kind = types[key]
         try:
-            values[key] = (raw.lower() in ("1", "true", "yes")) if kind is bool else kind(raw)
+            values[key] = _convert(kind, raw)
         except (TypeError, ValueError) as exc:
-            raise UnknownPlanner(f"planner {name!r}: bad value {raw!r} for {key}") from exc
-    return settings_cls(**values)
+            raise UnknownPlanner(f"planner {name!r}: bad value {raw!r} for {key} ({_type_name(kind)})") from exc
+    try:
+        return settings_cls(**values)
+    except (TypeError, ValueError) as exc:  # the settings' own range checks
+        raise UnknownPlanner(f"planner {name!r}: {exc}") from exc
+
+
+def _convert(kind: Any, raw: str) -> Any:
+    if kind is bool:
+        low = raw.lower()
+        if low not in ("1", "true", "yes", "0", "false", "no"):
+            raise ValueError(raw)
+        return low in ("1", "true", "yes")
+    value = kind(raw)
+    if isinstance(value, float) and value != value:
+        raise ValueError("NaN")
+    return value
+
+
+def _type_name(kind: Any) -> str:
+    return getattr(kind, "__name__", str(kind))
+
+
+def parse_planner_spec(spec: str) -> tuple[str, Any]:
+    """Check a spec `name` or `name:key=value,...` without making the planner: (name, settings or None).
+
+    A policy-backed planner's weights file must exist. Cheap (no torch import), so a launcher checks every
+    planner of a mission before it starts a process.
+
+    Raises:
+        UnknownPlanner: no planner has that name, a setting is unknown or has a bad value, or the weights of a
+            learned planner are missing; the message lists the known names or settings.
+    """
+    name, _, text = spec.strip().partition(":")
+    if name not in _FACTORIES:
+        raise UnknownPlanner(f"unknown planner {name!r}; known: {', '.join(planner_names())}")
+    settings_cls = _FACTORIES[name][1]
+    settings = _parse_settings(name, settings_cls, text) if text else None
+    if settings_cls is LearnedSettings:
+        path = (settings or LearnedSettings()).weights_path(name)
+        if not path.is_file():
+            raise UnknownPlanner(f"planner {name!r}: no weights file {path}")
+    return name, settings
 
 
 def make_planner(spec: str) -> Planner:
     """A fresh planner instance from a spec `name` or `name:key=value,...`.
 
     Raises:
-        UnknownPlanner: no planner has that name, or a setting is unknown; the message lists the known ones.
+        UnknownPlanner: as `parse_planner_spec`.
     """
-    name, _, text = spec.partition(":")
-    if name not in _FACTORIES:
-        raise UnknownPlanner(f"unknown planner {name!r}; known: {', '.join(planner_names())}")
-    factory, settings_cls = _FACTORIES[name]
-    if settings_cls is None and name in _LAZY_SETTINGS:
-        settings_cls = _LAZY_SETTINGS[name]()
-    if not text:
-        return factory()
-    return factory(_parse_settings(name, settings_cls, text))
+    name, settings = parse_planner_spec(spec)
+    factory = _FACTORIES[name][0]
+    return factory() if settings is None else factory(settings)

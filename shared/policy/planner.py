@@ -4,19 +4,15 @@ greedy). Both run the policy greedily (argmax) on the unpadded observation, on o
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from pathlib import Path
-
 import numpy as np
 import torch
 
 from shared.planning.protocol import AgentView, Decision
 from shared.policy.checkpoint import load_policy
 from shared.policy.records import action_record, collate, policy_record
+from shared.policy.settings import LearnedSettings
 from shared.world.config import WorldConfig
 from shared.world.observation import policy_observation
-
-WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "policy_weights"
 
 
 def greedy_mask(action_mask: torch.Tensor, n_candidates: int) -> torch.Tensor:
@@ -24,16 +20,6 @@ def greedy_mask(action_mask: torch.Tensor, n_candidates: int) -> torch.Tensor:
     m = action_mask.clone().reshape(*action_mask.shape[:-1], -1, n_candidates)
     m[..., 1:] = False
     return m.reshape(action_mask.shape)
-
-
-@dataclass(frozen=True)
-class LearnedSettings:
-    """Where the weights are and how to act."""
-
-    weights: str = ""
-    """Policy file; empty: `policy_weights/<planner name>/policy.pt` of the project."""
-    sample: bool = False
-    """Sample from the policy instead of taking its most likely action."""
 
 
 class LearnedPlanner:
@@ -44,8 +30,7 @@ class LearnedPlanner:
     def __init__(self, name: str, settings: LearnedSettings | None = None) -> None:
         self.name = name
         self.settings = settings or LearnedSettings()
-        path = Path(self.settings.weights) if self.settings.weights else WEIGHTS_DIR / name / "policy.pt"
-        self.net, self.net_cfg, self.meta = load_policy(path)
+        self.net, self.net_cfg, self.meta = load_policy(self.settings.weights_path(name))
         self._rng = torch.Generator().manual_seed(0)
 
     def reset(self, n_agents: int, cfg: WorldConfig, seed: int) -> None:

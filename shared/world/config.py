@@ -9,6 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Literal
 
+from shared.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class WorldConfig:
@@ -68,14 +70,16 @@ class WorldConfig:
     """Padded neighbour slots of observations (24 neighbours plus the node itself)."""
 
     def __post_init__(self) -> None:
-        if not 1.0 <= self.fov_deg <= 360.0:
-            raise ValueError(f"fov_deg must be within 1..360, got {self.fov_deg}")
-        if self.range_m <= 0:
-            raise ValueError(f"range_m must be positive, got {self.range_m}")
+        if not 1.0 <= self.fov_deg <= 360.0:  # also refuses NaN
+            raise ConfigError(f"field of view must be within 1..360 deg, got {self.fov_deg:g}")
+        if not 0.0 < self.range_m < float("inf"):
+            raise ConfigError(f"sensor range must be a positive number of metres, got {self.range_m:g}")
+        if not 0.0 < self.cell_size_m < float("inf"):
+            raise ConfigError(f"cell size must be a positive number of metres, got {self.cell_size_m:g}")
         for name in ("node_resolution_m", "frontier_cell_m"):
             cells = getattr(self, name) / self.cell_size_m
             if abs(cells - round(cells)) > 1e-9 or round(cells) < 1:
-                raise ValueError(f"{name} must be a whole number of cells, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be a whole number of cells, got {getattr(self, name)}")
 
     @property
     def range_cells(self) -> float:

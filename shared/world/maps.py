@@ -7,6 +7,7 @@ Format (marvel-reference.md §1): a 500x500 8-bit greyscale PNG with the values 
 
 from __future__ import annotations
 
+import hashlib
 import re
 from collections.abc import Iterable
 from dataclasses import dataclass, replace
@@ -50,6 +51,13 @@ class GridMap:
     def n_free(self) -> int:
         """Number of free ground-truth cells."""
         return int(np.count_nonzero(self.gt == FREE))
+
+    def sha256(self) -> str:
+        """Hex SHA-256 of the map's content (shape, start cell, cells), independent of its file name."""
+        h = hashlib.sha256()
+        h.update(np.asarray([*self.shape, *self.start_cell], dtype="<i8").tobytes())
+        h.update(np.ascontiguousarray(self.gt, dtype=np.uint8).tobytes())
+        return h.hexdigest()
 
 
 def pool_pixels(img: np.ndarray) -> np.ndarray:
