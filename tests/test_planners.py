@@ -15,7 +15,7 @@ from shared.world.world import ExplorationWorld
 
 def test_that_every_registered_planner_implements_the_protocol() -> None:
     from shared.errors import SwarmError
-    from shared.policy.planner import WEIGHTS_DIR
+    from shared.policy.settings import WEIGHTS_DIR
 
     for name in planner_names():
         if name in ("marvel", "learnt-greedy") and not (WEIGHTS_DIR / name / "policy.pt").is_file():
