@@ -1,5 +1,5 @@
 """`marvel up --bridge crazyflie` end to end: real service processes, the bridge's real cflib code over `udp://`
-links to four virtual Crazyflies in this process. Figures over repeated trials: `python -m shared.eval.radio_bench`."""
+links to four virtual Crazyflies in this process. Figures over repeated trials: `python -m services.bench.radio_bench`."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from shared.eval.radio_mission import start_radio_mission, wait_for
+from services.bench.radio_mission import start_radio_mission, wait_for
 
 NAMES = ("cf1", "cf2", "cf3", "cf4")
 

@@ -14,8 +14,8 @@ from PIL import Image
 
 
 def marvel(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
-    """Run `python -m shared.cli ...`; kill the whole group on a timeout."""
-    proc = subprocess.Popen([sys.executable, "-m", "shared.cli", *args], stdout=subprocess.PIPE,
+    """Run `python -m services.cli ...`; kill the whole group on a timeout."""
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         out, err = proc.communicate(timeout=timeout)
@@ -107,7 +107,7 @@ def test_that_bench_runs_the_same_episodes_on_a_ray_cluster(tmp_path: Path) -> N
     assert start.returncode == 0, start.stderr
     try:
         args = ["bench", "--planner", "nearest", "--maps", "generated:2", "--agents", "2", "--quiet"]
-        proc = subprocess.run([sys.executable, "-m", "shared.cli", *args, "--ray", f"127.0.0.1:{port}",
+        proc = subprocess.run([sys.executable, "-m", "services.cli", *args, "--ray", f"127.0.0.1:{port}",
                                "--out", str(tmp_path / "ray")], env=env, capture_output=True, text=True, timeout=240)
         assert proc.returncode == 0, proc.stderr
         local = marvel(*args, "--workers", "1", "--out", str(tmp_path / "local"))

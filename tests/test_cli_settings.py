@@ -21,7 +21,7 @@ def hook(event, args):
         with open(log, "a") as f:
             f.write(event + "\\n")
 sys.addaudithook(hook)
-from shared.cli import main
+from services.cli import main
 sys.exit(main(sys.argv[1:]))
 """
 

@@ -7,7 +7,7 @@ from pettingzoo.test import parallel_api_test
 from pettingzoo.test.seed_test import parallel_seed_test
 
 from shared.sim.env import ExplorationEnv
-from shared.world.maps import resolve_maps
+from shared.world.mapspec import resolve_maps
 
 MAPS = resolve_maps("generated:3")
 

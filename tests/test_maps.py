@@ -10,7 +10,8 @@ from PIL import Image
 
 from shared.errors import MapError
 from shared.world.cells import FREE, OCCUPIED
-from shared.world.maps import list_map_files, load_map, resolve_maps
+from shared.world.maps import list_map_files, load_map
+from shared.world.mapspec import resolve_maps
 
 
 def _pixels() -> np.ndarray:

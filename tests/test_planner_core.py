@@ -9,7 +9,7 @@ import numpy as np
 
 from services.planner.service import DronePlanner, PlannerSettings
 from shared.msgs.models import AgentState, Goal, Header, MapDelta, MapInfo, MapSnapshot
-from shared.planning.protocol import Decision
+from shared.world.view import Decision
 from shared.planning.registry import make_planner
 from shared.world.belief import Belief
 from shared.world.config import WorldConfig

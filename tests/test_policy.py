@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from shared.eval.episode import run_episode
-from shared.planning.protocol import Decision
+from shared.world.view import Decision
 from shared.planning.registry import make_planner
 from shared.policy.checkpoint import NetConfig, load_policy, save_policy
 from shared.policy.gat import QNet, obs_to_tensors

@@ -37,7 +37,7 @@ def await_for(cond: Callable[[], bool], timeout: float, what: str) -> None:
 
 def spawn(*args: str, log: Path, cwd: Path | None = None) -> subprocess.Popen[bytes]:
     f = log.open("wb")
-    p = subprocess.Popen([sys.executable, "-m", "shared.cli", *args], stdout=f, stderr=subprocess.STDOUT,
+    p = subprocess.Popen([sys.executable, "-m", "services.cli", *args], stdout=f, stderr=subprocess.STDOUT,
                          start_new_session=True, cwd=cwd)
     f.close()
     return p

@@ -25,7 +25,7 @@ def _config(tmp: Path, name: str) -> Path:
 
 
 def _train(cfg: Path) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-m", "shared.cli", "train", "--config", str(cfg), "--quiet"],
+    return subprocess.Popen([sys.executable, "-m", "services.cli", "train", "--config", str(cfg), "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
 
 

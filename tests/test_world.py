@@ -7,7 +7,7 @@ import pytest
 
 from shared.errors import InvalidDecision, WorldError
 from shared.eval.episode import run_episode
-from shared.planning.protocol import Decision
+from shared.world.view import Decision
 from shared.planning.registry import make_planner
 from shared.world.config import WorldConfig
 from shared.world.maps import GridMap

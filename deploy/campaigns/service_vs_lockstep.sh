@@ -4,5 +4,5 @@
 # Writes runs/service_bench/service_bench.{json,md}.
 set -euo pipefail
 MAPS=${1:-../shared/maps/marvel_val}
-python -m shared.eval.service_bench --maps "$MAPS" --limit 20 --agents 4 --planner explorer --speed 10 \
+python -m services.bench.service_bench --maps "$MAPS" --limit 20 --agents 4 --planner explorer --speed 10 \
   --out runs/service_bench

@@ -40,7 +40,7 @@ from shared.msgs.identity import Resume, new_run_id, resume_choice
 from shared.msgs.models import LandAll, MapInfo, MapSnapshot, MissionIdentity
 from shared.planning.registry import parse_planner_spec
 from shared.world.config import WorldConfig
-from shared.world.maps import load_one
+from shared.world.mapspec import load_one
 from shared.world.replica import MapFrame
 from shared.world.world import ExplorationWorld
 
@@ -243,7 +243,7 @@ class Children:
         self.specs[name] = (args, nice)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         extra = ["--nice", str(nice)] if nice > 0 else []
-        self.procs[name] = subprocess.Popen([sys.executable, "-m", "shared.cli", "service", *args[:1], *extra,
+        self.procs[name] = subprocess.Popen([sys.executable, "-m", "services.cli", "service", *args[:1], *extra,
                                              *args[1:]], stdout=log, stderr=subprocess.STDOUT,
                                             stdin=subprocess.DEVNULL, env=env)
         log.close()

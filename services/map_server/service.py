@@ -32,7 +32,7 @@ from shared.msgs.codec import decode, encode
 from shared.msgs.identity import Resume, describe, new_run_id, resume_choice
 from shared.msgs.models import MapDelta, MapInfo, MapSnapshot, Mission, MissionIdentity, Observation
 from shared.world.config import WorldConfig
-from shared.world.maps import load_one
+from shared.world.mapspec import load_one
 from shared.world.replica import MapReplica
 
 log = logging.getLogger("marvel.map-server")

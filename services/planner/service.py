@@ -27,7 +27,8 @@ from shared.errors import SwarmError
 from shared.msgs.cells import pack_cells, pack_values, unpack_cells, unpack_values
 from shared.msgs.models import AgentState, Goal, Header, Intent, MapDelta, MapInfo, MapSnapshot, Observation
 from shared.planning.gain import MoveGain
-from shared.planning.protocol import AgentView, Decision, Planner
+from shared.planning.protocol import Planner
+from shared.world.view import AgentView, Decision
 from shared.planning.registry import make_planner, parse_planner_spec
 from shared.world.config import WorldConfig
 from shared.world.motion import allowable_heading

@@ -22,7 +22,8 @@ from shared.msgs.cells import pack_cells, pack_values
 from shared.msgs.models import AgentState, Observation
 from shared.world.belief import Belief
 from shared.world.config import WorldConfig
-from shared.world.maps import GridMap, load_one
+from shared.world.maps import GridMap
+from shared.world.mapspec import load_one
 from shared.world.replica import MapFrame, reach_cells
 
 log = logging.getLogger("marvel.sensor-sim")

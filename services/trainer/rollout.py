@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from shared.planning.protocol import Decision
+from shared.world.view import Decision
 from shared.planning.registry import make_planner
 from shared.policy.checkpoint import NetConfig
 from shared.policy.planner import greedy_mask
@@ -20,7 +20,7 @@ from shared.sim.rewards import step_rewards
 from shared.world.actions import ActionSet
 from shared.world.config import WorldConfig
 from shared.world.headings import BIN_CENTRES_DEG, wrap_deg
-from shared.world.maps import MapSource
+from shared.world.mapspec import MapSource
 from shared.world.world import ExplorationWorld
 
 

@@ -35,7 +35,7 @@ from shared.planning.registry import make_planner
 from shared.policy.checkpoint import save_policy
 from shared.policy.settings import WEIGHTS_DIR
 from shared.world.config import WorldConfig
-from shared.world.maps import MapSource, resolve_maps
+from shared.world.mapspec import MapSource, resolve_maps
 
 
 def _maps(spec: str, fallback: str, limit: int | None = None) -> list[MapSource]:

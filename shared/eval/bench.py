@@ -27,7 +27,7 @@ from shared.eval.episode import run_episode
 from shared.eval.report import write_report
 from shared.planning.registry import make_planner, parse_planner_spec
 from shared.world.config import WorldConfig
-from shared.world.maps import MapSource, resolve_maps
+from shared.world.mapspec import MapSource, resolve_maps
 from shared.world.world import ExplorationWorld
 
 Setting = tuple[int, float, float]

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import time
 
-from shared.planning.protocol import Decision, Planner
+from shared.planning.protocol import Planner
+from shared.world.view import Decision
 from shared.world.config import WorldConfig
 from shared.world.maps import GridMap
 from shared.world.metrics import EpisodeMetrics

@@ -16,11 +16,12 @@ from typing import Any
 import numpy as np
 
 from shared.eval.episode import run_episode
-from shared.planning.protocol import Decision
+from shared.world.view import Decision
 from shared.planning.registry import make_planner
 from shared.world.cells import FREE
 from shared.world.config import WorldConfig
-from shared.world.maps import GridMap, resolve_maps
+from shared.world.maps import GridMap
+from shared.world.mapspec import resolve_maps
 from shared.world.world import ExplorationWorld
 
 
@@ -114,7 +115,7 @@ _RSS_SCRIPT = """
 import resource, sys
 from shared.eval.episode import run_episode
 from shared.planning.registry import make_planner
-from shared.world.maps import resolve_maps
+from shared.world.mapspec import resolve_maps
 src = resolve_maps(sys.argv[1])[0]
 m, _ = run_episode(src.load(), make_planner("nearest"), 4, seed=0)
 print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, m.steps)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.planning.nearest import NearestPlanner, bearing_deg, first_step
-from shared.planning.protocol import AgentView, Decision
+from shared.world.view import AgentView, Decision
 from shared.world.config import WorldConfig
 from shared.world.graph import path_to
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.planning.protocol import AgentView, Decision
+from shared.world.view import AgentView, Decision
 from shared.world.config import WorldConfig
 from shared.world.graph import path_to
 from shared.world.headings import bin_centre_deg

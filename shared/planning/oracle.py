@@ -26,7 +26,7 @@ from scipy.sparse.csgraph import dijkstra
 from shared.planning.allocation import minmax_tours
 from shared.planning.gain import MoveGain
 from shared.planning.nearest import NearestPlanner
-from shared.planning.protocol import AgentView, Decision
+from shared.world.view import AgentView, Decision
 from shared.world.cells import FREE, UNKNOWN
 from shared.world.config import WorldConfig
 from shared.world.graph import ViewpointGraph

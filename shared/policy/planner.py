@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from shared.planning.protocol import AgentView, Decision
+from shared.world.view import AgentView, Decision
 from shared.policy.checkpoint import load_policy
 from shared.policy.records import action_record, collate, policy_record
 from shared.policy.settings import LearnedSettings

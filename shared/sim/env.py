@@ -24,7 +24,8 @@ from shared.world.actions import ActionSet
 from shared.world.cells import FREE, OCCUPIED
 from shared.world.config import WorldConfig
 from shared.world.headings import N_BINS
-from shared.world.maps import GridMap, MapSource
+from shared.world.maps import GridMap
+from shared.world.mapspec import MapSource
 from shared.world.observation import NODE_DIM, PRIVILEGED_NODE_DIM
 from shared.world.world import ExplorationWorld
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.planning.protocol import Decision
+from shared.world.view import Decision
 from shared.world.graph import ViewpointGraph
 from shared.world.headings import N_BINS, bin_centre_deg, bin_of, wedge_table
 

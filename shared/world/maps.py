@@ -1,4 +1,4 @@
-"""Reference-format map files: loading, validation, numeric ordering and map specifications.
+"""Reference-format map files: loading, validation and numeric ordering (map specifications: `mapspec`).
 
 Format (marvel-reference.md §1): a 500x500 8-bit greyscale PNG with the values 127 (obstacle), 195 (free) and
 208 (start marker). One pixel is 0.2 m; a 2x2 min-pool gives 0.4 m cells. The start cell is the 11th marker cell
@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import re
-from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -142,72 +141,3 @@ def list_map_files(folder: str | Path) -> list[Path]:
     if not files:
         raise MapError(f"{d}: no .png map files")
     return files
-
-
-@dataclass(frozen=True)
-class MapSource:
-    """A map that can be loaded in any process: a file, or a generator seed."""
-
-    name: str
-    path: str | None = None
-    seed: int | None = None
-
-    def load(self) -> GridMap:
-        """Read or generate the map."""
-        if self.path is not None:
-            return load_map(self.path)
-        from shared.world.mapgen import generate_map  # generator imports this module
-
-        assert self.seed is not None
-        return generate_map(self.seed)
-
-
-def resolve_maps(spec: str, limit: int | None = None) -> list[MapSource]:
-    """Turn a map specification into map sources.
-
-    Args:
-        spec: `DIR` (every PNG in numeric order), `FILE.png`, `generated:N` (seeds 0..N-1) or
-            `generated:A-B` (seeds A..B inclusive). Several specs may be joined with commas.
-        limit: Keep only the first `limit` maps.
-
-    Raises:
-        MapError: unknown specification, missing folder or file.
-    """
-    out: list[MapSource] = []
-    for part in (s.strip() for s in spec.split(",") if s.strip()):
-        out.extend(_resolve_one(part))
-    if not out:
-        raise MapError(f"map specification {spec!r} names no maps")
-    return out[:limit] if limit is not None else out
-
-
-def _resolve_one(spec: str) -> Iterable[MapSource]:
-    if spec.startswith("generated:"):
-        arg = spec.split(":", 1)[1]
-        m = re.fullmatch(r"(\d+)-(\d+)", arg)
-        if m:
-            seeds = range(int(m.group(1)), int(m.group(2)) + 1)
-        elif arg.isdigit():
-            seeds = range(int(arg))
-        else:
-            raise MapError(f"bad generated map specification {spec!r}: use generated:N or generated:A-B")
-        return [MapSource(name=f"gen-{s}", seed=s) for s in seeds]
-    p = Path(spec)
-    if p.is_dir():
-        return [MapSource(name=f.stem, path=str(f)) for f in list_map_files(p)]
-    if p.is_file():
-        return [MapSource(name=p.stem, path=str(p))]
-    raise MapError(f"{spec}: no such map folder or file (or use generated:N)")
-
-
-def load_one(spec: str) -> GridMap:
-    """The one map of a mission: a file, a folder's first map, `generated:SEED` (that seed) or `generated:A-B`
-    (seed A).
-
-    Raises:
-        MapError: the spec names no usable map.
-    """
-    m = re.fullmatch(r"generated:(\d+)", spec.strip())
-    if m:
-        spec = f"generated:{m.group(1)}-{m.group(1)}"
-    return resolve_maps(spec, limit=1)[0].load()

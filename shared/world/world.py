@@ -24,7 +24,7 @@ import numpy as np
 from scipy import ndimage
 
 from shared.errors import InvalidDecision, WorldError
-from shared.planning.protocol import AgentView, Decision
+from shared.world.view import AgentView, Decision
 from shared.world.actions import ActionSet
 from shared.world.belief import Belief
 from shared.world.cells import FREE

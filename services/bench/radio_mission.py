@@ -149,7 +149,7 @@ def start_radio_mission(out: Path, map_spec: str = "generated:0", agents: int = 
     fleet = VirtualFleet(fleet_settings(path)).start()
     ep = free_tcp_endpoint()
     log = (out / "up.log").open("wb")
-    proc = subprocess.Popen([sys.executable, "-m", "shared.cli", "up", "--bridge", "crazyflie", "--crazyflies",
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--bridge", "crazyflie", "--crazyflies",
                              str(path), "--map", map_spec, "--listen", ep, "--mission", mission, "--no-monitor",
                              "--out", str(out), *extra], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     log.close()

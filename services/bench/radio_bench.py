@@ -5,7 +5,7 @@ until a subscriber receives cf2's `lost` state is the link-loss latency), the li
 bridge resumes cf2: hover policy); at 50 % coverage an e-stop is published and the time until each virtual
 Crazyflie has the e-stop packet is the e-stop latency. Also the bridge's connect time (from its log).
 
-    python -m shared.eval.radio_bench --trials 10 --out deploy/results/radio
+    python -m services.bench.radio_bench --trials 10 --out deploy/results/radio
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.eval.radio_mission import start_radio_mission, wait_for
+from services.bench.radio_mission import start_radio_mission, wait_for
 
 
 def trial(out: Path, map_spec: str, k: int) -> dict[str, object]:

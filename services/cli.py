@@ -78,7 +78,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from shared.eval.picture import draw_world
     from shared.planning.registry import make_planner
     from shared.world.config import WorldConfig
-    from shared.world.maps import resolve_maps
+    from shared.world.mapspec import resolve_maps
 
     source = resolve_maps(args.map)[0]
     grid = source.load()
@@ -161,7 +161,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_perf(args: argparse.Namespace) -> int:
     """Print the speed and memory figures as JSON."""
     from shared.eval.perf import bench_policy, run_perf
-    from shared.world.maps import resolve_maps
+    from shared.world.mapspec import resolve_maps
 
     if args.policy_only:
         res = bench_policy([src.load() for src in resolve_maps(args.maps, args.limit)])
@@ -177,7 +177,8 @@ def cmd_maps(args: argparse.Namespace) -> int:
     """Generate maps or check map files."""
     from shared.errors import MapError
     from shared.world.mapgen import write_generated_maps
-    from shared.world.maps import load_map, resolve_maps
+    from shared.world.maps import load_map
+    from shared.world.mapspec import resolve_maps
 
     if args.maps_cmd == "generate":
         paths = write_generated_maps(range(args.start, args.start + args.count), args.out)
@@ -287,7 +288,7 @@ def _print_placement(s: UpSettings) -> int:
     from services.bridge_cf.placement import arena_placement, centred_origin
     from services.launcher.up import UpSettings, start_poses  # noqa: F811 - the runtime import of the annotation
     from shared.world.config import WorldConfig
-    from shared.world.maps import load_one
+    from shared.world.mapspec import load_one
 
     if not s.crazyflies:
         print("marvel up --placement: needs --crazyflies FILE", file=sys.stderr)

@@ -5,7 +5,7 @@ episode with the same planner, team size, sensor and episode seed (so the same t
 `service_bench.json` and `service_bench.md` with per-map longest paths, their ratio, and the service-mode
 latencies, delta sizes and planner decision times.
 
-    python -m shared.eval.service_bench --maps ../shared/maps/marvel_val --limit 20 --speed 10
+    python -m services.bench.service_bench --maps ../shared/maps/marvel_val --limit 20 --speed 10
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from shared.eval.bench import episode_seed
 from shared.eval.episode import run_episode
 from shared.planning.registry import make_planner
 from shared.world.config import WorldConfig
-from shared.world.maps import resolve_maps
+from shared.world.mapspec import resolve_maps
 
 
 def main(argv: list[str] | None = None) -> int:
