@@ -22,6 +22,7 @@ import argparse
 import json
 import os
 import sys
+import threading
 import typing
 from collections.abc import Sequence
 from pathlib import Path
@@ -349,14 +350,15 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 def cmd_estop(args: argparse.Namespace) -> int:
     """Send an emergency stop (or land-all) to a mission."""
+    from shared.bus.streams import Streams
     from shared.bus.zenoh_bus import Bus
     from shared.msgs.models import EStop, LandAll
 
     with Bus(_bus_settings(args), "operator", "cli") as bus:
         if args.land:
-            bus.publish("land_all", bus.keys.land_all(), LandAll(hdr=bus.stamp(), reason=args.reason))
+            bus.publish(Streams.LAND_ALL, LandAll(hdr=bus.stamp(), reason=args.reason))
         else:
-            bus.publish("estop", bus.keys.estop(), EStop(hdr=bus.stamp(), reason=args.reason))
+            bus.publish(Streams.ESTOP, EStop(hdr=bus.stamp(), reason=args.reason))
         import time
 
         time.sleep(0.2)  # let the BLOCK publication leave before the session closes
@@ -517,10 +519,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _stop_quietly_while_starting() -> None:
+    """A service told to stop (SIGINT/SIGTERM) while it is still importing exits 0, not with a traceback; the
+    service's own runtime replaces these handlers once it runs."""
+    import signal
+
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: sys.exit(0))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `marvel` console script."""
     from shared.errors import SwarmError
 
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["service"]:
+        _stop_quietly_while_starting()
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))

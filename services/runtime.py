@@ -1,7 +1,17 @@
-"""What every service process shares: stop on SIGINT/SIGTERM, an inbox the Zenoh callbacks fill, heartbeats.
+"""The skeleton every service process shares: its bus, uniqueness check, liveliness, signals, typed inbox,
+heartbeats and close, in one context manager.
 
-A service's `main(settings, bus_settings, stop)` builds a `Runtime`, subscribes with handlers that only call
-`runtime.post(...)`, and turns its loop with `runtime.next(timeout)`; `stop` lets tests and the launcher end it.
+    def main(settings, bus_settings, stop=None) -> int:
+        with service_runtime(bus_settings, "arbiter", "main", stop) as rt:
+            rt.subscribe(Streams.INTENT)              # Zenoh callbacks only post into the inbox
+            rt.announce()                             # liveliness token: "I am up and listening"
+            while not rt.stop.is_set():
+                for item in rt.drain(0.2):            # Received(msg=..., t_s=...)
+                    match item.msg:
+                        case Intent() as it: ...
+        return 0
+
+`stop` lets tests and the launcher end a service; SIGINT and SIGTERM set it too.
 """
 
 from __future__ import annotations
@@ -11,10 +21,13 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
 
-from shared.bus.zenoh_bus import Bus
+from shared.bus.streams import Stream, Streams
+from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.msgs.models import Heartbeat
 
 INBOX_SIZE = 10_000
@@ -22,12 +35,27 @@ GIL_SWITCH_S = 0.0005
 """Python's GIL hand-over interval in services (default 5 ms): a message's callback thread must not wait a whole
 default interval behind the busy service loop."""
 
+E = TypeVar("E")
+
+
+@dataclass(frozen=True)
+class Received(Generic[E]):
+    """One inbox item: a decoded message (or a service's own event dataclass) and when it arrived.
+
+    Attributes:
+        msg: The message model instance or event.
+        t_s: Arrival time on the runtime's monotonic clock [s].
+    """
+
+    msg: E
+    t_s: float
+
 
 class Runtime:
-    """Inbox, heartbeat and stop flag of one service instance.
+    """Inbox, heartbeat, liveliness and stop flag of one service instance.
 
     Args:
-        bus: The service's bus (already claimed).
+        bus: The service's bus.
         stop: Set to end the service; created here if None.
         clock: Monotonic clock [s] (injected for tests).
     """
@@ -38,7 +66,7 @@ class Runtime:
         self.bus = bus
         self.stop = stop or threading.Event()
         self.clock = clock
-        self.inbox: queue.Queue[tuple[str, Any, float]] = queue.Queue(INBOX_SIZE)
+        self.inbox: queue.Queue[Received[Any]] = queue.Queue(INBOX_SIZE)
         self.dropped = 0
         self._loops = 0
         self._last_hb = -1e9
@@ -50,18 +78,22 @@ class Runtime:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: self.stop.set())
 
-    def post(self, what: str, msg: Any) -> None:
-        """Hand a decoded message to the service loop (called from Zenoh callback threads)."""
+    def post(self, msg: object) -> None:
+        """Hand a message or event to the service loop (called from Zenoh or driver callback threads)."""
         try:
-            self.inbox.put_nowait((what, msg, self.clock()))
+            self.inbox.put_nowait(Received(msg, self.clock()))
         except queue.Full:
             self.dropped += 1
 
-    def handler(self, what: str) -> Callable[[Any, str], None]:
-        """A subscription handler that posts messages tagged `what`."""
-        return lambda msg, _key: self.post(what, msg)
+    def subscribe(self, stream: Stream[Any], **parts: str) -> None:
+        """Post every valid message of `stream` (key parts not given: all) into the inbox."""
+        self.bus.subscribe(stream, lambda msg, _key: self.post(msg), **parts)
 
-    def next(self, timeout_s: float) -> tuple[str, Any, float] | None:
+    def announce(self) -> None:
+        """Declare this instance's liveliness token (once it listens; others wait for it)."""
+        self.bus.claim(unique=False)
+
+    def next(self, timeout_s: float) -> Received[Any] | None:
         """The next inbox item, or None after `timeout_s`; also sends the heartbeat when due."""
         self._loops += 1
         self.heartbeat()
@@ -70,7 +102,7 @@ class Runtime:
         except queue.Empty:
             return None
 
-    def drain(self, timeout_s: float) -> list[tuple[str, Any, float]]:
+    def drain(self, timeout_s: float) -> list[Received[Any]]:
         """Everything in the inbox (waiting up to `timeout_s` for the first item); also sends the heartbeat."""
         first = self.next(timeout_s)
         if first is None:
@@ -91,6 +123,28 @@ class Runtime:
         hz = (self._loops - self._hb_loops) / dt if self._last_hb > 0 else 0.0
         self._last_hb, self._hb_loops = now, self._loops
         b = self.bus
-        b.publish("heartbeat", b.keys.heartbeat(b.role, b.instance),
-                  Heartbeat(hdr=b.stamp(), role=b.role, ok=True, loop_hz=float(hz),
-                            rejected=b.rejections.total + self.dropped))
+        b.publish(Streams.HEARTBEAT, Heartbeat(hdr=b.stamp(), role=b.role, ok=True, loop_hz=float(hz),
+                                               rejected=b.rejections.total + self.dropped),
+                  role=b.role, instance=b.instance)
+
+
+@contextmanager
+def service_runtime(bus_settings: BusSettings, role: str, instance: str, stop: threading.Event | None = None,
+                    unique: tuple[tuple[str, str], ...] = (),
+                    clock: Callable[[], float] = time.monotonic) -> Iterator[Runtime]:
+    """Join the network as `role`/`instance`, refuse to start if that instance (or any of `unique`, such as the
+    drones a bridge serves) is already live, install the signal handlers, and close the bus on the way out.
+
+    Raises:
+        SwarmError: the network cannot be joined, or a `DuplicateInstance`.
+    """
+    bus = Bus(bus_settings, role, instance)
+    try:
+        rt = Runtime(bus, stop, clock)
+        rt.install_signals()
+        for r, i in ((role, instance), *unique):
+            bus.ensure_unique(r, i)
+        yield rt
+    finally:
+        bus.close()
+

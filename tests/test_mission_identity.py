@@ -10,9 +10,9 @@ import pytest
 from services.launcher.run_folder import make_run_folder, resolve_run
 from shared.msgs.identity import Resume, differences, new_run_id, resume_choice
 from shared.msgs.models import MissionIdentity
+from shared.world.mapgen import write_generated_maps
 from shared.world.maps import GridMap
 from shared.world.mapspec import load_one
-from shared.world.mapgen import write_generated_maps
 
 
 def ident(**changes: object) -> MissionIdentity:

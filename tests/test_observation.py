@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.world.view import Decision
 from shared.planning.registry import make_planner
 from shared.world.mapgen import generate_map
+from shared.world.view import Decision
 from shared.world.world import ExplorationWorld
 
 

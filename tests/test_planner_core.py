@@ -9,12 +9,12 @@ import numpy as np
 
 from services.planner.service import DronePlanner, PlannerSettings
 from shared.msgs.models import AgentState, Goal, Header, MapDelta, MapInfo, MapSnapshot
-from shared.world.view import Decision
 from shared.planning.registry import make_planner
 from shared.world.belief import Belief
 from shared.world.config import WorldConfig
 from shared.world.mapgen import generate_map
 from shared.world.replica import MapFrame, MapReplica, reach_cells
+from shared.world.view import Decision
 
 
 def hdr(seq: int = 1) -> Header:

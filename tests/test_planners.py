@@ -7,10 +7,10 @@ import pytest
 from shared.errors import UnknownPlanner
 from shared.eval.episode import run_episode
 from shared.planning.protocol import Planner
-from shared.world.view import Decision
 from shared.planning.registry import make_planner, planner_names
 from shared.world.config import WorldConfig
 from shared.world.mapgen import generate_map
+from shared.world.view import Decision
 from shared.world.world import ExplorationWorld
 
 

@@ -8,12 +8,12 @@ import numpy as np
 import torch
 
 from shared.eval.episode import run_episode
-from shared.world.view import Decision
 from shared.planning.registry import make_planner
 from shared.policy.checkpoint import NetConfig, load_policy, save_policy
 from shared.policy.gat import QNet, obs_to_tensors
 from shared.policy.records import action_record, collate, policy_record
 from shared.world.mapgen import generate_map
+from shared.world.view import Decision
 from shared.world.world import ExplorationWorld
 
 SMALL = NetConfig(dim=32, layers=2, heads=4)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.world.view import Decision
 from shared.planning.registry import make_planner
 from shared.policy.records import action_record, collate, policy_record, privileged_record
 from shared.world.mapgen import generate_map
+from shared.world.view import Decision
 from shared.world.world import ExplorationWorld
 
 

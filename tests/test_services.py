@@ -19,9 +19,10 @@ from pathlib import Path
 import msgpack
 import pytest
 
+from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.msgs.codec import decode, encode
-from shared.msgs.models import AgentState, EStop, Header, Heartbeat, Intent, MapSnapshot, Mission, Observation
+from shared.msgs.models import AgentState, EStop, Header, Heartbeat, Intent, Mission, Observation
 
 HDR = Header(sender="test", seq=1, t_mono_ns=1, t_wall_ns=1)
 
@@ -113,8 +114,8 @@ def test_that_marvel_up_explores_a_generated_map_to_99_percent_seen_through_subs
             with lock:
                 seen["agents"].add(s.agent)  # type: ignore[union-attr]
 
-        bus.subscribe(bus.keys.mission_state(), Mission, on_mission)
-        bus.subscribe(bus.keys.state(), AgentState, on_state)
+        bus.subscribe(Streams.MISSION, on_mission)
+        bus.subscribe(Streams.STATE, on_state)
         rc = proc.wait(360)
         bus.close()
     finally:
@@ -183,14 +184,16 @@ def test_that_bad_messages_on_every_key_are_counted_and_change_nothing(router, t
             await_for(lambda r=role, i=inst: bool(bus.live_instances(r, i, 0.3)), 60, f"{role} up")
         beats: dict[str, Heartbeat] = {}
         traffic: dict[str, int] = defaultdict(int)
-        bus.subscribe(k.heartbeat(), Heartbeat, lambda m, _k: beats.__setitem__(m.hdr.sender, m))
+        bus.subscribe(Streams.HEARTBEAT, lambda m, _k: beats.__setitem__(m.hdr.sender, m))
         bus.subscribe_raw(k.everything(), lambda _p, key: traffic.__setitem__(key.split("/")[-1], traffic[key.split(
             "/")[-1]] + 1))
         await_for(lambda: len(beats) >= 5, 30, "heartbeats")
-        snap0 = bus.query(k.map_snapshot(), MapSnapshot)
-        await_for(lambda: (s := bus.query(k.map_snapshot(), MapSnapshot)) is not None and s.rev >= 1, 30,
+        snap0 = bus.query(Streams.MAP_SNAPSHOT)
+        await_for(lambda: (s := bus.query(Streams.MAP_SNAPSHOT)) is not None and s.rev >= 1, 30,
                   "initial scan")
-        rev0 = bus.query(k.map_snapshot(), MapSnapshot).rev  # type: ignore[union-attr]
+        snap1 = bus.query(Streams.MAP_SNAPSHOT)
+        assert snap1 is not None
+        rev0 = snap1.rev
         assert snap0 is not None
         time.sleep(0.5)
         before = dict(traffic)
@@ -198,14 +201,14 @@ def test_that_bad_messages_on_every_key_are_counted_and_change_nothing(router, t
         state = encode(AgentState(hdr=HDR, agent="cf1", x_m=0, y_m=0, z_m=0, yaw_rad=0))
         bad_obs = encode(Observation(hdr=HDR, agent="cf1", cells=b"not zlib", values=b""))
         targets = {
-            k.observation("cf1"): _bad_payloads(state) + [bad_obs],
-            k.state("cf1"): _bad_payloads(intent),
-            k.intent("cf1"): _bad_payloads(state),
-            k.goal("cf1"): _bad_payloads(state),
-            k.map_delta(): _bad_payloads(state),
-            k.mission_state(): _bad_payloads(state),
-            k.estop(): _bad_payloads(state),
-            k.land_all(): _bad_payloads(state),
+            k.of(Streams.OBSERVATION, agent="cf1"): _bad_payloads(state) + [bad_obs],
+            k.of(Streams.STATE, agent="cf1"): _bad_payloads(intent),
+            k.of(Streams.INTENT, agent="cf1"): _bad_payloads(state),
+            k.of(Streams.GOAL, agent="cf1"): _bad_payloads(state),
+            k.of(Streams.MAP_DELTA): _bad_payloads(state),
+            k.of(Streams.MISSION): _bad_payloads(state),
+            k.of(Streams.ESTOP): _bad_payloads(state),
+            k.of(Streams.LAND_ALL): _bad_payloads(state),
         }
         for key, payloads in targets.items():
             for p in payloads:
@@ -218,7 +221,7 @@ def test_that_bad_messages_on_every_key_are_counted_and_change_nothing(router, t
             assert beats[s].rejected == n, (s, beats[s].rejected)
         time.sleep(0.5)
         assert all(p.poll() is None for p in procs), "a service died"
-        snap = bus.query(k.map_snapshot(), MapSnapshot)
+        snap = bus.query(Streams.MAP_SNAPSHOT)
         assert snap is not None and snap.rev == rev0  # the map did not change
         after = dict(traffic)
         for stream in ("goal", "intent", "observation", "delta"):  # nothing was produced from bad input
@@ -251,12 +254,12 @@ def test_that_ctrl_c_stops_every_process_within_5_s(tmp_path: Path) -> None:
     try:
         bus = client(ep, "stop")
         states: list[AgentState] = []
-        bus.subscribe(bus.keys.state(), AgentState, lambda m, _k: states.append(m))
+        bus.subscribe(Streams.STATE, lambda m, _k: states.append(m))
         await_for(lambda: len({s.agent for s in states}) == 2 and len(states) > 40, 120, "drones flying")
         pids = session_pids(proc.pid)
         assert len(pids) >= 7, pids  # launcher + map, sensor, arbiter, bridge, 2 planners
         t_stop = time.monotonic()
-        bus.publish("estop", bus.keys.estop(), EStop(hdr=bus.stamp(), reason="test"))
+        bus.publish(Streams.ESTOP, EStop(hdr=bus.stamp(), reason="test"))
         await_for(lambda: all(s.mode == "estop" for s in states[-2:]) and states[-1].hdr.t_mono_ns > 0, 2.0,
                   "drones stopped")
         assert time.monotonic() - t_stop < 2.0
@@ -304,9 +307,9 @@ def test_that_a_restarted_map_server_resumes_its_own_snapshot_and_refuses_anothe
     first = map_server("generated:1", "run-a", "a.log")
     sensor = spawn("service", "sensor-sim", *common, "--map", "generated:1", log=tmp_path / "s.log")
     try:
-        await_for(lambda: (s := bus.query(bus.keys.map_snapshot(), MapSnapshot, 0.5)) is not None and s.rev >= 1,
+        await_for(lambda: (s := bus.query(Streams.MAP_SNAPSHOT, 0.5)) is not None and s.rev >= 1,
                   60, "initial scan merged")
-        before = bus.query(bus.keys.map_snapshot(), MapSnapshot)
+        before = bus.query(Streams.MAP_SNAPSHOT)
         assert before is not None and before.identity is not None and before.identity.run_id == "run-a"
     finally:
         stop([sensor, first])
@@ -317,7 +320,7 @@ def test_that_a_restarted_map_server_resumes_its_own_snapshot_and_refuses_anothe
     second = map_server("generated:1", "run-a", "b.log")
     try:
         await_for(lambda: bool(bus.live_instances("map-server", "main", 0.3)), 60, "restarted map server")
-        after = bus.query(bus.keys.map_snapshot(), MapSnapshot)
+        after = bus.query(Streams.MAP_SNAPSHOT)
         assert after is not None and after.rev == before.rev and after.data == before.data
     finally:
         stop([second])
@@ -335,7 +338,7 @@ def test_that_a_restarted_map_server_resumes_its_own_snapshot_and_refuses_anothe
     fresh = map_server("generated:1", "run-c", "d.log")
     try:
         await_for(lambda: bool(bus.live_instances("map-server", "main", 0.3)), 60, "new run's map server")
-        new = bus.query(bus.keys.map_snapshot(), MapSnapshot)
+        new = bus.query(Streams.MAP_SNAPSHOT)
         assert new is not None and new.rev == 0 and new.identity is not None and new.identity.run_id == "run-c"
     finally:
         stop([fresh])
@@ -375,7 +378,7 @@ def test_that_a_killed_map_server_is_restarted_and_the_mission_completes(tmp_pat
     try:
         bus = client(ep, "rl13")
         cov: list[float] = []
-        bus.subscribe(bus.keys.mission_state(), Mission, lambda m, _k: cov.append(m.coverage))
+        bus.subscribe(Streams.MISSION, lambda m, _k: cov.append(m.coverage))
         await_for(lambda: bool(cov) and cov[-1] > 0.4, 200, "mission under way")
         pid = _child_pid(proc.pid, "service map-server")
         assert pid is not None
@@ -397,3 +400,44 @@ def test_that_a_killed_map_server_is_restarted_and_the_mission_completes(tmp_pat
     assert resumed_s < 6.0, resumed_s
     log = (tmp_path / "latest" / "logs" / "map-server.log").read_text()
     assert log.count("resuming this mission's own snapshot") == 1, log  # the restart, not the first start
+
+
+@pytest.mark.timeout(180)
+def test_that_a_planner_or_sensor_that_disagrees_with_the_map_servers_mission_exits_naming_both(router, tmp_path: Path
+                                                                                              ) -> None:
+    bus, ep = router
+    common = ["--connect", ep, "--mission", "t"]
+    server = spawn("service", "map-server", *common, "--map", "generated:1", "--fov", "120", "--range", "10",
+                   "--team", "cf1,cf2", log=tmp_path / "map.log")
+    try:
+        await_for(lambda: bool(bus.live_instances("map-server", "main", 0.3)), 60, "map server up")
+        info = bus.query(Streams.MAP_INFO)
+        assert info is not None and info.identity is not None and info.identity.fov_deg == 120.0
+        cases = {
+            "fov": (["planner", "--agent", "cf1", "--team", "cf1,cf2", "--fov", "90"],
+                    "field of view 90 deg differs from the mission's 120 deg"),
+            "range": (["planner", "--agent", "cf2", "--team", "cf1,cf2", "--range", "12"],
+                      "sensor range 12 m differs from the mission's 10 m"),
+            "team": (["planner", "--agent", "cf1", "--team", "cf1,cf3,cf2"], "team cf1,cf3,cf2 differs"),
+            "sensor-map": (["sensor-sim", "--map", "generated:2"], "is not the mission's gen-1"),
+            "sensor-fov": (["sensor-sim", "--map", "generated:1", "--fov", "90"], "field of view 90 deg differs"),
+        }
+        procs = {name: spawn("service", args[0], *common, *args[1:], log=tmp_path / f"{name}.log")
+                 for name, (args, _says) in cases.items()}
+        try:
+            for name, (_args, says) in cases.items():
+                assert procs[name].wait(60) == 2, name
+                log = (tmp_path / f"{name}.log").read_text()
+                assert "marvel: error: " in log and says in log, (name, log)
+        finally:
+            stop(list(procs.values()))
+        # agreeing services run: the planner takes the mission's sensor from the map server
+        ok = spawn("service", "planner", *common, "--agent", "cf1", "--team", "cf1,cf2", log=tmp_path / "ok.log")
+        try:
+            await_for(lambda: bool(bus.live_instances("planner", "cf1", 0.3)), 60, "agreeing planner up")
+            time.sleep(1.0)
+            assert ok.poll() is None, (tmp_path / "ok.log").read_text()
+        finally:
+            stop([ok])
+    finally:
+        stop([server])

@@ -26,6 +26,7 @@ from cflib.crazyflie.log import LogConfig, LogTocElement
 from cflib.crazyflie.param import ParamTocElement
 from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
 
+from services.virtual_cf.fleet import VirtualFleet
 from services.virtual_cf.protocol import (
     LOG_VARIABLES,
     CrtpFirmware,
@@ -35,7 +36,7 @@ from services.virtual_cf.protocol import (
     default_params,
     toc_item,
 )
-from services.virtual_cf.server import VirtualCfSettings, VirtualCrazyflie, VirtualFleet
+from services.virtual_cf.udp_vehicle import VirtualCfSettings, VirtualCrazyflie
 from services.virtual_cf.vehicle import Pose, Vehicle, VehicleSettings
 
 REPO = Path(__file__).resolve().parents[1]

@@ -7,10 +7,10 @@ import pytest
 
 from shared.errors import InvalidDecision, WorldError
 from shared.eval.episode import run_episode
-from shared.world.view import Decision
 from shared.planning.registry import make_planner
 from shared.world.config import WorldConfig
 from shared.world.maps import GridMap
+from shared.world.view import Decision
 from shared.world.world import ExplorationWorld
 
 

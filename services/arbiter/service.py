@@ -1,7 +1,7 @@
 """arbiter: turns planner intents into approved goals (reservations, separation, crossings, geofence) and relays
 emergency stop and land-all.
 
-In: `agent/*/intent`, `agent/*/state`, `estop`, `land_all`. Out: `agent/<id>/goal` (one per intent: the intent
+In: `Streams.INTENT`, `STATE`, `ESTOP`, `LAND_ALL`. Out: `GOAL` (one per intent: the intent
 itself or a hold at the drone's pose, with the reason), and, once latched, the e-stop or land-all again every
 second so a bridge that missed it still stops. The decisions are `shared.coord.arbiter.Arbiter`'s.
 """
@@ -13,8 +13,9 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from services.runtime import Runtime
-from shared.bus.zenoh_bus import Bus, BusSettings
+from services.runtime import service_runtime
+from shared.bus.streams import Streams
+from shared.bus.zenoh_bus import BusSettings
 from shared.coord.arbiter import Arbiter, ArbiterSettings
 from shared.msgs.models import AgentState, EStop, Goal, Intent, LandAll
 
@@ -31,48 +32,38 @@ class ArbiterServiceSettings:
 
 def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
     """Run the arbiter until stopped."""
-    bus = Bus(bus_settings, "arbiter", "main")
-    rt = Runtime(bus, stop)
-    rt.install_signals()
     core = Arbiter(settings.rules)
-    try:
-        bus.claim()
-        k = bus.keys
-        bus.subscribe(k.intent(), Intent, rt.handler("intent"))
-        bus.subscribe(k.state(), AgentState, rt.handler("state"))
-        bus.subscribe(k.estop(), EStop, rt.handler("estop"))
-        bus.subscribe(k.land_all(), LandAll, rt.handler("land"))
+    with service_runtime(bus_settings, "arbiter", "main", stop) as rt:
+        bus = rt.bus
+        for stream in (Streams.INTENT, Streams.STATE, Streams.ESTOP, Streams.LAND_ALL):
+            rt.subscribe(stream)
+        rt.announce()
         latched_msg: EStop | LandAll | None = None
         next_relay = 0.0
         while not rt.stop.is_set():
             item = rt.next(0.2)
-            if item is not None:
-                what, msg, _ = item
-                if what == "state":
-                    core.update_pose(msg.agent, msg.x_m, msg.y_m, msg.yaw_rad, msg.mode in FLYING,
-                                     msg.goal_id if msg.at_goal else None, lost=msg.mode == "lost")
-                elif what == "intent":
-                    v = core.decide(msg.agent, msg.x_m, msg.y_m, msg.yaw_rad)
-                    bus.publish("goal", k.goal(msg.agent), Goal(
-                        hdr=bus.stamp(), agent=msg.agent, goal_id=v.goal_id, x_m=v.x_m, y_m=v.y_m,
-                        z_m=settings.rules.flight_height_m, yaw_rad=v.yaw_rad, intent_seq=msg.hdr.seq,
-                        hold=not v.approved, reason=v.reason))
-                elif what in ("estop", "land"):
-                    if msg.hdr.sender != bus.stamp.sender:  # not our own relay
-                        core.latch("estop" if what == "estop" else "landing")
-                        if what == "estop" or not isinstance(latched_msg, EStop):
-                            latched_msg = msg
+            match item.msg if item is not None else None:
+                case AgentState() as st:
+                    core.update_pose(st.agent, st.x_m, st.y_m, st.yaw_rad, st.mode in FLYING,
+                                     st.goal_id if st.at_goal else None, lost=st.mode == "lost")
+                case Intent() as it:
+                    v = core.decide(it.agent, it.x_m, it.y_m, it.yaw_rad)
+                    bus.publish(Streams.GOAL, Goal(
+                        hdr=bus.stamp(), agent=it.agent, goal_id=v.goal_id, x_m=v.x_m, y_m=v.y_m,
+                        z_m=settings.rules.flight_height_m, yaw_rad=v.yaw_rad, intent_seq=it.hdr.seq,
+                        hold=not v.approved, reason=v.reason), agent=it.agent)
+                case EStop() | LandAll() as cmd if cmd.hdr.sender != bus.stamp.sender:  # not our own relay
+                    core.latch("estop" if isinstance(cmd, EStop) else "landing")
+                    if isinstance(cmd, EStop) or not isinstance(latched_msg, EStop):
+                        latched_msg = cmd
             now = time.monotonic()
             if latched_msg is not None and now >= next_relay:
                 next_relay = now + settings.relay_every_s
                 if isinstance(latched_msg, EStop):
-                    bus.publish("estop", k.estop(), EStop(hdr=bus.stamp(), reason=f"relay: {latched_msg.reason}"))
+                    bus.publish(Streams.ESTOP, EStop(hdr=bus.stamp(), reason=f"relay: {latched_msg.reason}"))
                 else:
-                    bus.publish("land_all", k.land_all(), LandAll(hdr=bus.stamp(),
-                                                                   reason=f"relay: {latched_msg.reason}"))
-        return 0
-    finally:
-        bus.close()
+                    bus.publish(Streams.LAND_ALL, LandAll(hdr=bus.stamp(), reason=f"relay: {latched_msg.reason}"))
+    return 0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -19,7 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.launcher.up import virtual_fleet_text
-from services.virtual_cf.server import VirtualFleet, fleet_settings
+from services.virtual_cf.fleet import VirtualFleet, fleet_settings
+from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.msgs.models import AgentState, EStop, Mission
 
@@ -111,15 +112,15 @@ class RadioMission:
                 if time.monotonic() > deadline or self.proc.poll() is not None:
                     raise
                 time.sleep(0.3)
-        self.bus.subscribe(self.bus.keys.state(), AgentState, self.watch.on_state)
-        self.bus.subscribe(self.bus.keys.mission_state(), Mission, self.watch.on_mission)
+        self.bus.subscribe(Streams.STATE, self.watch.on_state)
+        self.bus.subscribe(Streams.MISSION, self.watch.on_mission)
         return self.bus
 
     def estop(self, reason: str = "test") -> float:
         """Publish an e-stop; returns the time just before publishing."""
         assert self.bus is not None
         t0 = time.monotonic()
-        self.bus.publish("estop", self.bus.keys.estop(), EStop(hdr=self.bus.stamp(), reason=reason))
+        self.bus.publish(Streams.ESTOP, EStop(hdr=self.bus.stamp(), reason=reason))
         return t0
 
     def close(self, grace_s: float = 15.0) -> int | None:

@@ -1,6 +1,6 @@
 """bridge-crazyflie: the fleet of a `crazyflies.yaml` behind cflib; the same bus contract as bridge-sim.
 
-In: `agent/<id>/goal` (approved goals, map frame), `estop`, `land_all`, `mission`. Out: `agent/<id>/state` at
+In: `Streams.GOAL` (approved goals, map frame), `ESTOP`, `LAND_ALL`, `MISSION`. Out: `STATE` at
 `state_hz` (map frame, from the drones' own state estimate), one liveliness token per drone.
 
 Start-up: every drone is connected in parallel (cflib `Crazyflie.open_link` with a TOC cache, so a second start
@@ -25,12 +25,33 @@ from pathlib import Path
 from services.bridge_cf.core import BridgeCore
 from services.bridge_cf.fleet import Fleet, load_fleet
 from services.bridge_cf.fsm import Command
-from services.runtime import Runtime
+from services.runtime import Received, Runtime, service_runtime
+from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import SwarmError
 from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission
 
 log = logging.getLogger("marvel.bridge-cf")
+
+
+@dataclass(frozen=True)
+class PoseSample:
+    """A drone's pose log sample, as its cflib callback posts it [arena frame, m / rad; battery V]."""
+
+    name: str
+    x_m: float
+    y_m: float
+    z_m: float
+    yaw_rad: float
+    vbat_v: float | None
+
+
+@dataclass(frozen=True)
+class LinkLost:
+    """cflib closed or lost a drone's link."""
+
+    name: str
+    why: str
 
 
 @dataclass(frozen=True)
@@ -69,7 +90,7 @@ class _Link:
         self.failed = ""
         self.cf = Crazyflie(rw_cache=cache_dir) if cache_dir else Crazyflie()
         self._vbat: float | None = None
-        self.drone = CflibDrone(self.cf, self._pose, lambda why: rt.post("lost", (name, why)), self._battery)
+        self.drone = CflibDrone(self.cf, self._pose, lambda why: rt.post(LinkLost(name, why)), self._battery)
         self.cf.fully_connected.add_callback(lambda _uri: self.connected.set())
         self.cf.connection_failed.add_callback(self._failed)
         self._rt = rt
@@ -82,7 +103,7 @@ class _Link:
         self._vbat = volts
 
     def _pose(self, x: float, y: float, z: float, yaw_rad: float, _t_ms: int) -> None:
-        self._rt.post("sample", (self.name, x, y, z, yaw_rad, self._vbat))
+        self._rt.post(PoseSample(self.name, x, y, z, yaw_rad, self._vbat))
 
     def open(self) -> None:
         self.cf.open_link(self.uri)
@@ -118,43 +139,37 @@ def main(settings: BridgeCfSettings, bus_settings: BusSettings, stop: threading.
     fleet = load_fleet(settings.fleet_path)
     core = BridgeCore(fleet, settings.agents)
     uris = {d.name: d.uri for d in fleet.drones}
-    bus = Bus(bus_settings, "bridge", "crazyflie")
-    rt = Runtime(bus, stop)
-    rt.install_signals()
     links: dict[str, _Link] = {}
-    try:
-        for n in core.names:
-            bus.ensure_unique("drone", n)
-        cflib.crtp.init_drivers()
-        Path(settings.cache_dir).mkdir(parents=True, exist_ok=True)
-        links = {n: _Link(n, uris[n], rt, settings.cache_dir) for n in core.names}
-        t0 = time.monotonic()
-        _connect_all(links, fleet, settings)
-        log.info("connected %d drones in %.2f s", len(links), time.monotonic() - t0)
-        k = bus.keys
-        bus.subscribe(k.goal(), Goal, rt.handler("goal"))
-        bus.subscribe(k.estop(), EStop, rt.handler("estop"))
-        bus.subscribe(k.land_all(), LandAll, rt.handler("land"))
-        bus.subscribe(k.mission_state(), Mission, rt.handler("mission"))
-        now = time.monotonic()
-        for n in core.names:
-            _send(links, n, core.on_connected(n, now))
-        bus.claim()
-        for n in core.names:
-            bus.declare_alive("drone", n)
-        _loop(core, links, bus, rt, settings)
-        _land_before_exit(core, links, rt, fleet)
-        return 0
-    except SwarmError as e:
-        log.error("%s", e)
-        return 2
-    finally:
-        closers = [threading.Thread(target=lk.close, daemon=True) for lk in links.values()]
-        for t in closers:
-            t.start()
-        for t in closers:
-            t.join(3.0)
-        bus.close()
+    unique = tuple(("drone", n) for n in core.names)
+    with service_runtime(bus_settings, "bridge", "crazyflie", stop, unique=unique) as rt:
+        bus = rt.bus
+        try:
+            cflib.crtp.init_drivers()
+            Path(settings.cache_dir).mkdir(parents=True, exist_ok=True)
+            links = {n: _Link(n, uris[n], rt, settings.cache_dir) for n in core.names}
+            t0 = time.monotonic()
+            _connect_all(links, fleet, settings)
+            log.info("connected %d drones in %.2f s", len(links), time.monotonic() - t0)
+            for stream in (Streams.GOAL, Streams.ESTOP, Streams.LAND_ALL, Streams.MISSION):
+                rt.subscribe(stream)
+            now = time.monotonic()
+            for n in core.names:
+                _send(links, n, core.on_connected(n, now))
+            rt.announce()
+            for n in core.names:
+                bus.declare_alive("drone", n)
+            _loop(core, links, bus, rt, settings)
+            _land_before_exit(core, links, rt, fleet)
+            return 0
+        except SwarmError as e:
+            log.error("%s", e)
+            return 2
+        finally:
+            closers = [threading.Thread(target=lk.close, daemon=True) for lk in links.values()]
+            for t in closers:
+                t.start()
+            for t in closers:
+                t.join(3.0)
 
 
 def _send(links: dict[str, _Link], name: str, cmds: list[Command]) -> None:
@@ -162,29 +177,26 @@ def _send(links: dict[str, _Link], name: str, cmds: list[Command]) -> None:
         links[name].drone.execute(c)
 
 
-def _handle(core: BridgeCore, links: dict[str, _Link], item: tuple[str, object, float]) -> None:
-    what, msg, t = item
-    if what == "estop":
-        for n, cmds in core.emergency_stop(t).items():
-            _send(links, n, cmds)
-    elif what == "sample":
-        name, x, y, z, yaw, vbat = msg  # type: ignore[misc]
-        _send(links, name, core.on_sample(name, x, y, z, yaw, vbat, t))
-    elif what == "goal":
-        g: Goal = msg  # type: ignore[assignment]
-        if g.agent in core.drones:
+def _handle(core: BridgeCore, links: dict[str, _Link], item: Received[object]) -> None:
+    t = item.t_s
+    match item.msg:
+        case EStop():
+            for n, cmds in core.emergency_stop(t).items():
+                _send(links, n, cmds)
+        case PoseSample() as p:
+            _send(links, p.name, core.on_sample(p.name, p.x_m, p.y_m, p.z_m, p.yaw_rad, p.vbat_v, t))
+        case Goal() as g if g.agent in core.drones:
             reason = core.on_goal(g.agent, g.x_m, g.y_m, g.yaw_rad, g.goal_id, t)
             if reason:
                 log.warning("%s: goal %d refused: %s", g.agent, g.goal_id, reason)
-    elif what == "lost":
-        name, why = msg  # type: ignore[misc]
-        core.on_link_lost(name, why, t, closed=True)
-        log.warning("%s: link lost: %s", name, why)
-    elif what == "land":
-        for n, cmds in core.land_all(t).items():
-            _send(links, n, cmds)
-    elif what == "mission" and getattr(msg, "state", "") == "complete":
-        core.mission_complete()
+        case LinkLost() as lost:
+            core.on_link_lost(lost.name, lost.why, t, closed=True)
+            log.warning("%s: link lost: %s", lost.name, lost.why)
+        case LandAll():
+            for n, cmds in core.land_all(t).items():
+                _send(links, n, cmds)
+        case Mission(state="complete"):
+            core.mission_complete()
 
 
 def _loop(core: BridgeCore, links: dict[str, _Link], bus: Bus, rt: Runtime, settings: BridgeCfSettings) -> None:
@@ -208,7 +220,7 @@ def _loop(core: BridgeCore, links: dict[str, _Link], bus: Bus, rt: Runtime, sett
                 if st["mode"] != reported.get(n):
                     reported[n] = str(st["mode"])
                     log.info("%s: %s", n, st["mode"])
-                bus.publish("state", bus.keys.state(n), AgentState(hdr=bus.stamp(), **st))  # type: ignore[arg-type]
+                bus.publish(Streams.STATE, AgentState(hdr=bus.stamp(), **st), agent=n)  # type: ignore[arg-type]
 
 
 def _land_before_exit(core: BridgeCore, links: dict[str, _Link], rt: Runtime, fleet: Fleet) -> None:
@@ -219,7 +231,7 @@ def _land_before_exit(core: BridgeCore, links: dict[str, _Link], rt: Runtime, fl
     deadline = now + fleet.flight.land_s + 1.0
     while core.airborne() and time.monotonic() < deadline:
         for item in rt.drain(0.05):
-            if item[0] in ("sample", "lost"):
+            if isinstance(item.msg, (PoseSample, LinkLost)):
                 _handle(core, links, item)
         for n, cmds in core.tick(time.monotonic()).items():
             _send(links, n, cmds)

@@ -16,8 +16,9 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from services.runtime import Runtime
-from shared.bus.zenoh_bus import Bus, BusSettings
+from services.runtime import service_runtime
+from shared.bus.streams import Streams
+from shared.bus.zenoh_bus import BusSettings
 from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission
 
 
@@ -102,42 +103,35 @@ class SimDrone:
 
 def main(settings: BridgeSimSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
     """Fly the simulated drones until stopped."""
-    bus = Bus(bus_settings, "bridge", "sim")
-    rt = Runtime(bus, stop)
-    rt.install_signals()
-    try:
-        for d in settings.drones:
-            bus.ensure_unique("drone", d.agent)
-        bus.claim()
-        for d in settings.drones:
-            bus.declare_alive("drone", d.agent)
+    unique = tuple(("drone", d.agent) for d in settings.drones)
+    with service_runtime(bus_settings, "bridge", "sim", stop, unique=unique) as rt:
+        bus = rt.bus
         drones = {d.agent: SimDrone(d, d.x_m, d.y_m, d.yaw_rad % (2 * math.pi), z=settings.height_m)
                   for d in settings.drones}
-        k = bus.keys
-        bus.subscribe(k.goal(), Goal, rt.handler("goal"))
-        bus.subscribe(k.estop(), EStop, rt.handler("estop"))
-        bus.subscribe(k.land_all(), LandAll, rt.handler("land"))
-        bus.subscribe(k.mission_state(), Mission, rt.handler("mission"))
+        for stream in (Streams.GOAL, Streams.ESTOP, Streams.LAND_ALL, Streams.MISSION):
+            rt.subscribe(stream)
+        rt.announce()
+        for d in settings.drones:
+            bus.declare_alive("drone", d.agent)
         period = 1.0 / settings.state_hz
         yaw_rate = math.radians(settings.yaw_rate_deg_s)
         last = time.monotonic()
         next_tick = last
         while not rt.stop.is_set():
             item = rt.next(max(0.0, next_tick - time.monotonic()))
-            if item is not None:
-                what, msg, _ = item
-                if what == "goal" and msg.agent in drones:
-                    dr = drones[msg.agent]
+            match item.msg if item is not None else None:
+                case Goal() as g if g.agent in drones:
+                    dr = drones[g.agent]
                     if dr.mode == "flying":
-                        dr.goal, dr.at_goal = msg, False
-                elif what == "estop":
+                        dr.goal, dr.at_goal = g, False
+                case EStop():
                     for dr in drones.values():
                         dr.mode, dr.goal = "estop", None
-                elif what == "mission" and msg.state == "complete":
+                case Mission(state="complete"):
                     for dr in drones.values():  # mission done: hold where they are until told to land
                         if dr.mode == "flying":
                             dr.mode, dr.goal = "hovering", None
-                elif what == "land":
+                case LandAll():
                     for dr in drones.values():
                         if dr.mode not in ("estop", "landed"):
                             dr.mode, dr.goal = "landing", None
@@ -150,12 +144,11 @@ def main(settings: BridgeSimSettings, bus_settings: BusSettings, stop: threading
             for dr in drones.values():
                 dr.step(dt, settings.speed_m_s, yaw_rate)
                 gid = dr.goal.goal_id if dr.goal is not None else -1
-                bus.publish("state", k.state(dr.spec.agent), AgentState(
+                bus.publish(Streams.STATE, AgentState(
                     hdr=bus.stamp(), agent=dr.spec.agent, x_m=dr.x, y_m=dr.y, z_m=dr.z, yaw_rad=dr.yaw,
-                    vx_m_s=dr.vx, vy_m_s=dr.vy, mode=dr.mode, goal_id=gid, at_goal=dr.at_goal, path_m=dr.path_m))
-        return 0
-    finally:
-        bus.close()
+                    vx_m_s=dr.vx, vy_m_s=dr.vy, mode=dr.mode, goal_id=gid, at_goal=dr.at_goal, path_m=dr.path_m),
+                    agent=dr.spec.agent)
+    return 0
 
 
 def parse_drones(text: str) -> tuple[SimDroneSpec, ...]:

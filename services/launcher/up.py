@@ -33,6 +33,7 @@ from services.monitor.record import Recorder
 from services.monitor.service import attach
 from services.monitor.view import MissionView
 from shared.bus.keys import check_id
+from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.errors import ConfigError, SwarmError
 from shared.msgs.codec import decode
@@ -173,6 +174,9 @@ def service_commands(settings: UpSettings, endpoint: str, run_id: str, snapshot:
                      resume: bool = False) -> list[tuple[str, list[str]]]:
     """Every service of a mission as `marvel service ...` arguments, in start-up order (name, args).
 
+    The sensor settings and the team go to the map server only; it publishes them in `MapInfo`, and the sensor and
+    the planners take them from there.
+
     Loads the map and places the team on it, so a map that cannot be read or a team that does not fit fails
     here, before any process starts.
     """
@@ -195,15 +199,13 @@ def service_commands(settings: UpSettings, endpoint: str, run_id: str, snapshot:
         ("map-server", ["map-server", *common, "--map", settings.map, "--run-id", run_id, "--team", team,
                         "--fov", f"{settings.fov_deg:g}", "--range", f"{settings.range_m:g}",
                         *(["--snapshot", snapshot] if snapshot else []), *(["--resume"] if resume else [])]),
-        ("sensor-sim", ["sensor-sim", *common, "--map", settings.map, "--fov", f"{settings.fov_deg:g}",
-                        "--range", f"{settings.range_m:g}"]),
+        ("sensor-sim", ["sensor-sim", *common, "--map", settings.map]),  # its sensor: the map server's
         ("arbiter", ["arbiter", *common, f"--fence={fence}"]),
         bridge,
     ]
     for i, (a, *_pose) in enumerate(drones):
         cmds.append((f"planner-{a}", ["planner", *common, "--agent", a, "--team", team, "--planner",
-                                      settings.planner, "--fov", f"{settings.fov_deg:g}", "--range",
-                                      f"{settings.range_m:g}", "--seed", str(settings.seed + i)]))
+                                      settings.planner, "--seed", str(settings.seed + i)]))
     return cmds
 
 
@@ -350,7 +352,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> dict[str, object]:
         attach(bus, view, lock, rec)
         children.start("map-server", cmds.pop("map-server"))
         _wait_alive(bus, "map-server", "main", 60.0, children)
-        info = bus.query(bus.keys.map_info(), MapInfo, timeout_s=5.0)
+        info = bus.query(Streams.MAP_INFO, timeout_s=5.0)
         if info is None:
             raise SwarmError("the map server does not answer map-info queries")
         planners = {n: c for n, c in cmds.items() if n.startswith("planner-")}
@@ -392,8 +394,8 @@ def _run(settings: UpSettings, stop: threading.Event) -> dict[str, object]:
             if gone:
                 end_reason = f"service exited: {','.join(gone)}"
                 break
-        bus.publish("land_all", bus.keys.land_all(), LandAll(hdr=bus.stamp(), reason=f"mission end: {end_reason}"))
-        snap = bus.query(bus.keys.map_snapshot(), MapSnapshot, timeout_s=2.0)
+        bus.publish(Streams.LAND_ALL, LandAll(hdr=bus.stamp(), reason=f"mission end: {end_reason}"))
+        snap = bus.query(Streams.MAP_SNAPSHOT, timeout_s=2.0)
     finally:
         # the radio bridge lands its drones before it exits: give it the landing time
         grace = settings.grace_s + (fleet.flight.land_s + 3.0 if fleet is not None else 0.0)

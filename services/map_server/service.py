@@ -4,8 +4,8 @@ A restarted map server resumes from its last snapshot file under a new `epoch`; 
 change re-sync from its snapshot, keep what they knew (the map never regresses) and send back, as an
 observation, the cells the server lost, so the server is whole again within a second.
 
-Streams: in `agent/*/observation`; out `map/delta` (one per observation that changed anything), `mission` (2 Hz
-and on completion); queryables `map/info` and `map/snapshot` (late joiners and restarts). The belief and pass
+Streams: in `Streams.OBSERVATION`; out `MAP_DELTA` (one per observation that changed anything), `MISSION` (2 Hz
+and on completion); queryables `MAP_INFO` and `MAP_SNAPSHOT` (late joiners and restarts). The belief and pass
 counts are written to `snapshot_path` every `snapshot_every_s`, so a restarted map server resumes its revision.
 The snapshot carries the mission identity (mission, run, map hash, sensor settings, team); a map server resumes
 only its own run's snapshot, or another run's of the same mission and map with `resume`, and refuses any other
@@ -23,8 +23,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from services.runtime import Runtime
+from services.runtime import service_runtime
 from shared.bus.keys import check_id
+from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import ConfigError, SwarmError
 from shared.msgs.cells import pack_cells, pack_values, unpack_cells, unpack_values
@@ -193,30 +194,26 @@ class MapServer:
 
 def main(settings: MapServerSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
     """Run the map server until `stop` is set (or SIGINT/SIGTERM)."""
-    bus = Bus(bus_settings, "map-server", "main")
-    rt = Runtime(bus, stop)
-    rt.install_signals()
-    try:
-        bus.ensure_unique("map-server", "main")
+    with service_runtime(bus_settings, "map-server", "main", stop) as rt:
+        bus = rt.bus
         srv = MapServer(settings, bus)
-        k = bus.keys
-        bus.serve(k.map_info(), lambda _p: srv.info)
-        bus.serve(k.map_snapshot(), lambda _p: srv.snapshot())
-        bus.subscribe(k.observation(), Observation, rt.handler("obs"))
-        bus.claim(unique=False)  # alive only once it listens: the sensor's first scan waits for this token
+        bus.serve(Streams.MAP_INFO, lambda _p: srv.info)
+        bus.serve(Streams.MAP_SNAPSHOT, lambda _p: srv.snapshot())
+        rt.subscribe(Streams.OBSERVATION)
+        rt.announce()  # alive only once it listens: the sensor's first scan waits for this token
         period = 1.0 / settings.mission_hz
         next_mission = next_snap = time.monotonic()
         while not rt.stop.is_set():
-            batch = rt.drain(min(period, max(0.0, next_mission - time.monotonic())))
+            batch = [it.msg for it in rt.drain(min(period, max(0.0, next_mission - time.monotonic())))]
             # arrival scans first: a planner waits for each of them before it decides
-            for _, obs, _ in sorted(batch, key=lambda it: it[1].arrival_goal_id < 0):
+            for obs in sorted(batch, key=lambda o: o.arrival_goal_id < 0):
                 delta = srv.on_observation(obs)
                 if delta is not None:
-                    srv.delta_bytes.append(bus.publish("map_delta", k.map_delta(), delta))
+                    srv.delta_bytes.append(bus.publish(Streams.MAP_DELTA, delta))
             now = time.monotonic()
             if now >= next_mission or (not srv.complete and srv.coverage() > settings.done_coverage):
                 was = srv.complete
-                bus.publish("mission", k.mission_state(), srv.mission())
+                bus.publish(Streams.MISSION, srv.mission())
                 if srv.complete and not was:
                     log.info("mission complete at coverage %.4f", srv.coverage())
                 next_mission = now + period
@@ -224,9 +221,7 @@ def main(settings: MapServerSettings, bus_settings: BusSettings, stop: threading
                 srv.write_snapshot()
                 next_snap = now + settings.snapshot_every_s
         srv.write_snapshot()
-        return 0
-    finally:
-        bus.close()
+    return 0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

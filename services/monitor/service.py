@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 from services.monitor.record import Recorder
 from services.monitor.view import MissionView
-from services.runtime import Runtime
+from services.runtime import service_runtime
 from shared.bus.zenoh_bus import Bus, BusSettings
 
 
@@ -50,26 +50,23 @@ def attach(bus: Bus, view: MissionView, lock: threading.Lock, recorder: Recorder
 
 def main(settings: MonitorSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
     """Show the mission until stopped."""
-    bus = Bus(bus_settings, "monitor", settings.instance)
-    rt = Runtime(bus, stop)
-    rt.install_signals()
     view, lock = MissionView(), threading.Lock()
-    rec = Recorder(settings.record) if settings.record else None
     tty = sys.stdout.isatty()
-    try:
-        bus.claim()
-        attach(bus, view, lock, rec)
-        while not rt.stop.wait(settings.refresh_s):
-            rt.heartbeat()
-            with lock:
-                text = view.render()
-            sys.stdout.write(("\x1b[H\x1b[2J" if tty else "") + text + "\n")
-            sys.stdout.flush()
-        return 0
-    finally:
-        bus.close()
-        if rec is not None:
-            rec.close()
+    with service_runtime(bus_settings, "monitor", settings.instance, stop) as rt:
+        rec = Recorder(settings.record) if settings.record else None
+        try:
+            attach(rt.bus, view, lock, rec)
+            rt.announce()
+            while not rt.stop.wait(settings.refresh_s):
+                rt.heartbeat()
+                with lock:
+                    text = view.render()
+                sys.stdout.write(("\x1b[H\x1b[2J" if tty else "") + text + "\n")
+                sys.stdout.flush()
+        finally:
+            if rec is not None:
+                rec.close()
+    return 0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -17,25 +17,45 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from enum import StrEnum
 
 import numpy as np
 
-from services.runtime import Runtime
-from shared.bus.zenoh_bus import Bus, BusSettings
+from services.runtime import service_runtime
+from shared.bus.streams import Streams
+from shared.bus.zenoh_bus import BusSettings
 from shared.errors import SwarmError
 from shared.msgs.cells import pack_cells, pack_values, unpack_cells, unpack_values
+from shared.msgs.identity import mission_sensor
 from shared.msgs.models import AgentState, Goal, Header, Intent, MapDelta, MapInfo, MapSnapshot, Observation
 from shared.planning.gain import MoveGain
 from shared.planning.protocol import Planner
-from shared.world.view import AgentView, Decision
 from shared.planning.registry import make_planner, parse_planner_spec
 from shared.world.config import WorldConfig
 from shared.world.motion import allowable_heading
 from shared.world.replica import MapFrame, PlanningMap
+from shared.world.view import AgentView, Decision
 
 log = logging.getLogger("marvel.planner")
 FLYING = ("flying",)
+
+
+class Phase(StrEnum):
+    """Where a drone's planning cycle stands."""
+
+    START = "start"
+    """Nothing sent yet: decide once the map is in sync and the drone flies."""
+    WAIT_GOAL = "wait_goal"
+    """An intent is out; waiting for the arbiter's goal."""
+    RESEND = "resend"
+    """No goal answered within `goal_timeout_s`: send the intent again."""
+    FLYING = "flying"
+    """The drone flies its approved goal."""
+    ARRIVED = "arrived"
+    """At the goal; deciding once the arrival scan is in the map (or after `arrival_wait_s`)."""
+    DONE = "done"
+    """Nothing left to explore that this drone can reach."""
 
 
 @dataclass(frozen=True)
@@ -46,7 +66,8 @@ class PlannerSettings:
         agent: The drone this planner serves.
         team: Every drone of the mission, in a fixed order (planners index teammates by it).
         planner: Planner spec (`explorer`, `nearest`, `marvel`, `explorer:restarts=8`, ...).
-        fov_deg, range_m: Sensor of the mission (planners score headings with it).
+        fov_deg, range_m: Sensor of the mission (planners score headings with it); None: the mission's, from the
+            map server's `MapInfo` (a value given must agree with it).
         seed: Seed of the planner's own randomness.
         arrival_wait_s: Longest wait for the arrival scan before deciding anyway [s].
         hold_backoff_s: Wait after a refused intent before deciding again [s].
@@ -56,8 +77,8 @@ class PlannerSettings:
     agent: str
     team: tuple[str, ...]
     planner: str = "explorer"
-    fov_deg: float = 120.0
-    range_m: float = 10.0
+    fov_deg: float | None = None
+    range_m: float | None = None
     seed: int = 0
     arrival_wait_s: float = 1.0
     hold_backoff_s: float = 0.3
@@ -66,8 +87,27 @@ class PlannerSettings:
     def __post_init__(self) -> None:
         if self.agent not in self.team:
             raise SwarmError(f"agent {self.agent!r} is not in the team {list(self.team)}")
-        WorldConfig(fov_deg=self.fov_deg, range_m=self.range_m)  # checks the sensor
+        self.world_config()  # checks the sensor
         parse_planner_spec(self.planner)
+
+    def world_config(self) -> WorldConfig:
+        """World settings with this sensor (protocol defaults for values not given)."""
+        given = {k: v for k, v in (("fov_deg", self.fov_deg), ("range_m", self.range_m)) if v is not None}
+        return WorldConfig().with_(**given)
+
+    def for_mission(self, info: MapInfo) -> PlannerSettings:
+        """These settings with the mission's sensor from `info`, checked to agree with the ones given and with
+        the mission's team.
+
+        Raises:
+            SwarmError: a FoV, range or team that differs from the map server's (both named).
+        """
+        who = f"planner {self.agent}"
+        fov, rng = mission_sensor(info.identity, self.fov_deg, self.range_m, who)
+        team = info.identity.team if info.identity is not None else []
+        if team and list(self.team) != team:
+            raise SwarmError(f"{who}: team {','.join(self.team)} differs from the mission's {','.join(team)}")
+        return replace(self, fov_deg=fov, range_m=rng)
 
 
 class DronePlanner:
@@ -75,7 +115,7 @@ class DronePlanner:
 
     def __init__(self, settings: PlannerSettings, info: MapInfo, planner: Planner) -> None:
         self.s = settings
-        self.cfg = WorldConfig(fov_deg=settings.fov_deg, range_m=settings.range_m)
+        self.cfg = settings.world_config()
         self.map = PlanningMap(info.height, info.width, (info.start_col, info.start_row), self.cfg)
         self.frame = MapFrame((info.start_col, info.start_row), info.cell_m)
         self.planner = planner
@@ -88,8 +128,8 @@ class DronePlanner:
         self.need_snapshot = True
         self.epoch: int | None = None
         """The map server epoch our replica follows (None before the first snapshot)."""
-        self.phase = "start"
-        """start -> (decide) -> wait_goal -> flying -> arrived -> (decide) ...; `done` once nothing is left."""
+        self.phase = Phase.START
+        """START -> (decide) -> WAIT_GOAL -> FLYING -> ARRIVED -> (decide) ...; DONE once nothing is left."""
         self.sent: Intent | None = None
         self.sent_node = -1
         self.sent_at = 0.0
@@ -147,19 +187,19 @@ class DronePlanner:
         self.states[st.agent] = st
         if st.agent != self.s.agent:
             return
-        if self.phase == "flying" and self.goal is not None and st.at_goal and st.goal_id == self.goal.goal_id:
-            self.phase, self.arrived_at, self.trigger = "arrived", now, st
+        if self.phase == Phase.FLYING and self.goal is not None and st.at_goal and st.goal_id == self.goal.goal_id:
+            self.phase, self.arrived_at, self.trigger = Phase.ARRIVED, now, st
             if self.goal.hold:  # randomised, so that drones refused against each other do not retry in step
                 self.hold_until = now + self.s.hold_backoff_s * float(self.rng.uniform(0.5, 1.5))
-        elif self.phase == "start" and self.trigger is None:
+        elif self.phase == Phase.START and self.trigger is None:
             self.trigger, self.arrived_at = st, now
 
     def on_goal(self, g: Goal) -> None:
         """Record an approved goal; ours moves the cycle on (a refused target is avoided for a while)."""
         self.goals[g.agent] = g
-        if g.agent == self.s.agent and self.phase == "wait_goal" and self.sent is not None \
+        if g.agent == self.s.agent and self.phase == Phase.WAIT_GOAL and self.sent is not None \
                 and g.intent_seq == self.sent.hdr.seq:
-            self.goal, self.phase = g, "flying"
+            self.goal, self.phase = g, Phase.FLYING
             if g.hold and self.sent_node >= 0:
                 self.refused[self.sent_node] = self.n_decisions + 3
 
@@ -171,18 +211,18 @@ class DronePlanner:
     def ready(self, now: float) -> bool:
         """True when it is time to decide."""
         me = self.states.get(self.s.agent)
-        if not self.synced or me is None or me.mode not in FLYING or self.phase in ("wait_goal", "flying"):
-            if self.phase == "wait_goal" and now - self.sent_at > self.s.goal_timeout_s:
-                self.phase = "resend"
+        if not self.synced or me is None or me.mode not in FLYING or self.phase in (Phase.WAIT_GOAL, Phase.FLYING):
+            if self.phase == Phase.WAIT_GOAL and now - self.sent_at > self.s.goal_timeout_s:
+                self.phase = Phase.RESEND
                 return True
             return False
-        if self.phase == "done":
+        if self.phase == Phase.DONE:
             return bool(self.map.frontiers.reps.shape[0])
         if now < self.hold_until:
             return False
-        if self.phase == "start":
+        if self.phase == Phase.START:
             return self.own_scan_seen or now - self.arrived_at > self.s.arrival_wait_s
-        if self.phase == "arrived":
+        if self.phase == Phase.ARRIVED:
             gid = self.goal.goal_id if self.goal is not None else -1
             return gid in self.seen_arrival or now - self.arrived_at > self.s.arrival_wait_s
         return False
@@ -257,13 +297,13 @@ class DronePlanner:
     def decide(self, stamp: Callable[[], Header], now: float) -> Intent | None:
         """The next intent (None when no frontier is left: the drone holds); `stamp` makes its header."""
         t0 = time.perf_counter()
-        if self.phase == "resend" and self.sent is not None:
-            self.phase, self.sent_at = "wait_goal", now
+        if self.phase == Phase.RESEND and self.sent is not None:
+            self.phase, self.sent_at = Phase.WAIT_GOAL, now
             self.sent = self.sent.model_copy(update={"hdr": stamp(), "trigger_t_mono_ns": 0})
             return self.sent
         v = self.view()
         if v.frontiers.reps.shape[0] == 0 or v.node < 0:
-            self.phase = "done"
+            self.phase = Phase.DONE
             return None
         g = v.graph
         try:
@@ -293,7 +333,7 @@ class DronePlanner:
         trig = self.trigger.hdr.t_mono_ns if traced and self.trigger is not None else 0
         it = Intent(hdr=stamp(), agent=self.s.agent, x_m=tx, y_m=ty, yaw_rad=math.radians(heading), goal_x_m=gx,
                     goal_y_m=gy, planner=self.planner.name, trigger_t_mono_ns=trig, plan_ms=ms)
-        self.sent, self.sent_node, self.sent_at, self.phase = it, int(d.target_node), now, "wait_goal"
+        self.sent, self.sent_node, self.sent_at, self.phase = it, int(d.target_node), now, Phase.WAIT_GOAL
         return it
 
     def blocked_nodes(self, v: AgentView) -> set[int]:
@@ -328,56 +368,51 @@ class DronePlanner:
 
 def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
     """Plan for one drone until stopped."""
-    bus = Bus(bus_settings, "planner", settings.agent)
-    rt = Runtime(bus, stop)
-    rt.install_signals()
-    try:
-        bus.claim()
-        k = bus.keys
-        planner = make_planner(settings.planner)
+    planner = make_planner(settings.planner)
+    with service_runtime(bus_settings, "planner", settings.agent, stop) as rt:
+        bus = rt.bus
+        rt.announce()
         info = None
         while info is None and not rt.stop.is_set():
-            info = bus.query(k.map_info(), MapInfo, timeout_s=1.0)
+            info = bus.query(Streams.MAP_INFO, timeout_s=1.0)
             rt.heartbeat()
         if info is None:
             return 0
+        settings = settings.for_mission(info)
         core = DronePlanner(settings, info, planner)
-        bus.subscribe(k.map_delta(), MapDelta, rt.handler("delta"))
-        bus.subscribe(k.state(), AgentState, rt.handler("state"))
-        bus.subscribe(k.goal(), Goal, rt.handler("goal"))
-        bus.subscribe(k.intent(), Intent, rt.handler("intent"))
+        for stream in (Streams.MAP_DELTA, Streams.STATE, Streams.GOAL, Streams.INTENT):
+            rt.subscribe(stream)
         while not rt.stop.is_set():
             if core.need_snapshot:
-                snap = bus.query(k.map_snapshot(), MapSnapshot, timeout_s=1.0)
+                snap = bus.query(Streams.MAP_SNAPSHOT, timeout_s=1.0)
                 if snap is not None:
                     cells, values = core.load_snapshot(snap)
                     if cells.size:  # the server lost these (restart): give them back
-                        bus.publish("observation", k.observation(settings.agent), Observation(
+                        bus.publish(Streams.OBSERVATION, Observation(
                             hdr=bus.stamp(), agent=settings.agent, cells=pack_cells(cells),
-                            values=pack_values(values)))
+                            values=pack_values(values)), agent=settings.agent)
                         log.info("%s: sent %d cells the map server had lost", settings.agent, cells.size)
-            for what, msg, t in rt.drain(0.02):
-                if what == "delta":
-                    try:
-                        core.on_delta(msg)
-                    except ValueError as e:
-                        bus.rejections.add("content")
-                        log.warning("%s: bad map delta refused: %s", settings.agent, e)
-                elif what == "state":
-                    core.on_state(msg, t)
-                elif what == "goal":
-                    core.on_goal(msg)
-                elif what == "intent" and msg.agent != settings.agent:
-                    core.on_intent(msg)
+            for item in rt.drain(0.02):
+                match item.msg:
+                    case MapDelta() as delta:
+                        try:
+                            core.on_delta(delta)
+                        except ValueError as e:
+                            bus.rejections.add("content")
+                            log.warning("%s: bad map delta refused: %s", settings.agent, e)
+                    case AgentState() as st:
+                        core.on_state(st, item.t_s)
+                    case Goal() as g:
+                        core.on_goal(g)
+                    case Intent() as it if it.agent != settings.agent:
+                        core.on_intent(it)
             core.map.track_frontiers()  # once per batch of deltas
             now = time.monotonic()
             if core.ready(now):
                 it = core.decide(bus.stamp, now)
                 if it is not None:
-                    bus.publish("intent", k.intent(settings.agent), it)
-        return 0
-    finally:
-        bus.close()
+                    bus.publish(Streams.INTENT, it, agent=settings.agent)
+    return 0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -385,8 +420,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agent", required=True, help="drone id")
     p.add_argument("--team", required=True, help="all drone ids, comma-separated, same order for every planner")
     p.add_argument("--planner", default="explorer", help="planner spec (see `marvel planners`)")
-    p.add_argument("--fov", type=float, default=120.0, help="sensor field of view [deg]")
-    p.add_argument("--range", type=float, default=10.0, help="sensor range [m]")
+    p.add_argument("--fov", type=float, default=None, help="sensor field of view [deg] (default: the mission's, "
+                   "from the map server; a value given must agree with it)")
+    p.add_argument("--range", type=float, default=None, help="sensor range [m] (default: the mission's)")
     p.add_argument("--seed", type=int, default=0, help="planner seed")
 
 

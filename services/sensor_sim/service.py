@@ -13,13 +13,15 @@ import argparse
 import logging
 import math
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
-from services.runtime import Runtime
+from services.runtime import service_runtime
+from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
-from shared.errors import ConfigError
+from shared.errors import ConfigError, SwarmError
 from shared.msgs.cells import pack_cells, pack_values
-from shared.msgs.models import AgentState, Observation
+from shared.msgs.identity import mission_sensor
+from shared.msgs.models import AgentState, MapInfo, Observation
 from shared.world.belief import Belief
 from shared.world.config import WorldConfig
 from shared.world.maps import GridMap
@@ -35,26 +37,32 @@ class SensorSettings:
     """Settings of the virtual sensor.
 
     Attributes:
-        map: Map spec of the ground truth.
-        fov_deg: Field of view [deg].
-        range_m: Range [m].
+        map: Map spec of the ground truth (its content must be the map server's).
+        fov_deg: Field of view [deg]; None: the mission's, from the map server's `MapInfo` (a value given must
+            agree with it).
+        range_m: Range [m]; None: the mission's.
         spacing_m: Travel between two scans [m].
         yaw_step_deg: Turn between two scans [deg].
         initial_scan: Send the 360-degree scan from the start cell first.
     """
 
     map: str = "generated:0"
-    fov_deg: float = 120.0
-    range_m: float = 10.0
+    fov_deg: float | None = None
+    range_m: float | None = None
     spacing_m: float = 4.0 / 6.0
     yaw_step_deg: float = 20.0
     initial_scan: bool = True
 
     def __post_init__(self) -> None:
-        WorldConfig(fov_deg=self.fov_deg, range_m=self.range_m)  # checks the sensor
+        self.world_config()  # checks the sensor
         if not (self.spacing_m > 0 and self.yaw_step_deg > 0):
             raise ConfigError(f"scan spacing and yaw step must be positive, got {self.spacing_m:g} m, "
                               f"{self.yaw_step_deg:g} deg")
+
+    def world_config(self) -> WorldConfig:
+        """World settings with this sensor (protocol defaults for values not given)."""
+        given = {k: v for k, v in (("fov_deg", self.fov_deg), ("range_m", self.range_m)) if v is not None}
+        return WorldConfig().with_(**given)
 
 
 @dataclass
@@ -78,7 +86,7 @@ class VirtualSensor:
 
     def __init__(self, settings: SensorSettings, grid: GridMap) -> None:
         self.s = settings
-        self.cfg = WorldConfig(fov_deg=settings.fov_deg, range_m=settings.range_m)
+        self.cfg = settings.world_config()
         self.grid = grid
         self.belief = Belief(grid.gt, reach_cells(self.cfg))
         self.frame = MapFrame(grid.start_cell, self.cfg.cell_size_m)
@@ -133,56 +141,73 @@ class VirtualSensor:
                            arrival_goal_id=arrival_goal_id)
 
 
-def _sense(bus: Bus, sensor: VirtualSensor, st: AgentState, fov_deg: float) -> None:
+def _sense(bus: Bus, sensor: VirtualSensor, st: AgentState) -> None:
     """Publish the observations one drone state calls for."""
-    k = bus.keys
     poses, arrival = sensor.poses_for(st)
     for i, pose in enumerate(poses):
-        obs = sensor.observe(bus, st.agent, pose, fov_deg, st.goal_id if arrival and i == len(poses) - 1 else -1)
+        obs = sensor.observe(bus, st.agent, pose, sensor.cfg.fov_deg,
+                             st.goal_id if arrival and i == len(poses) - 1 else -1)
         if obs is not None:
-            bus.publish("observation", k.observation(st.agent), obs)
+            bus.publish(Streams.OBSERVATION, obs, agent=st.agent)
     if arrival and not poses:
-        bus.publish("observation", k.observation(st.agent), Observation(
+        bus.publish(Streams.OBSERVATION, Observation(
             hdr=bus.stamp(), agent=st.agent, cells=b"", values=b"", x_m=st.x_m, y_m=st.y_m, yaw_rad=st.yaw_rad,
-            arrival_goal_id=st.goal_id))
+            arrival_goal_id=st.goal_id), agent=st.agent)
+
+
+def mission_settings(settings: SensorSettings, info: MapInfo, grid: GridMap) -> SensorSettings:
+    """The sensor settings of the mission the map server serves, checked against this sensor's own options and
+    ground truth.
+
+    Raises:
+        SwarmError: a FoV or range option differs from the mission's, or the ground truth is another map.
+    """
+    fov, rng = mission_sensor(info.identity, settings.fov_deg, settings.range_m, "sensor-sim")
+    ident = info.identity
+    if ident is not None and grid.sha256() != ident.map_sha256:
+        raise SwarmError(f"sensor-sim: its map {settings.map} ({grid.name}, sha256 {grid.sha256()[:12]}) is not the "
+                         f"mission's {ident.map_name} (sha256 {ident.map_sha256[:12]})")
+    return replace(settings, fov_deg=fov, range_m=rng)
 
 
 def main(settings: SensorSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
     """Run the virtual sensor until stopped."""
-    bus = Bus(bus_settings, "sensor-sim", "main")
-    rt = Runtime(bus, stop)
-    rt.install_signals()
-    try:
-        bus.claim()
-        sensor = VirtualSensor(settings, load_one(settings.map))
-        k = bus.keys
-        bus.subscribe(k.state(), AgentState, rt.handler("state"))
-        if settings.initial_scan:  # states queue up in the inbox meanwhile
-            while not rt.stop.is_set() and not bus.live_instances("map-server", "main", timeout_s=0.5):
-                rt.heartbeat()
-                rt.stop.wait(0.1)
+    grid = load_one(settings.map)
+    with service_runtime(bus_settings, "sensor-sim", "main", stop) as rt:
+        bus = rt.bus
+        rt.subscribe(Streams.STATE)  # states queue up in the inbox while the map server comes up
+        info = None
+        while info is None and not rt.stop.is_set():
+            if bus.live_instances("map-server", "main", timeout_s=0.5):
+                info = bus.query(Streams.MAP_INFO, timeout_s=1.0)
+            rt.heartbeat()
+        if info is None:
+            return 0
+        sensor = VirtualSensor(mission_settings(settings, info, grid), grid)
+        log.info("sensing with FoV %g deg, range %g m on %s", sensor.cfg.fov_deg, sensor.cfg.range_m, grid.name)
+        rt.announce()
+        if settings.initial_scan:
             obs = sensor.observe(bus, "base", (0.0, 0.0, 0.0), sensor.cfg.initial_scan_fov_deg)
             if obs is not None and not rt.stop.is_set():
-                bus.publish("observation", k.observation("base"), obs)
+                bus.publish(Streams.OBSERVATION, obs, agent="base")
         while not rt.stop.is_set():
-            batch = [m for _, m, _ in rt.drain(0.2) if m.mode in SENSING_MODES]
+            batch = [it.msg for it in rt.drain(0.2) if it.msg.mode in SENSING_MODES]
             # drones that just arrived first (their planners wait for that scan), each drone's states in order
             agents = sorted({m.agent for m in batch}, key=lambda a: not any(m.agent == a and m.at_goal
                                                                                for m in batch))
             for agent in agents:
                 for st in (m for m in batch if m.agent == agent):
-                    _sense(bus, sensor, st, settings.fov_deg)
-        return 0
-    finally:
-        bus.close()
+                    _sense(bus, sensor, st)
+    return 0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """CLI options of the virtual sensor."""
     p.add_argument("--map", default="generated:0", help="ground-truth map file, folder or generated:SEED")
-    p.add_argument("--fov", type=float, default=120.0, help="field of view [deg]")
-    p.add_argument("--range", type=float, default=10.0, help="sensor range [m]")
-    p.add_argument("--spacing", type=float, default=4.0 / 6.0, help="travel between scans [m]")
+    p.add_argument("--fov", type=float, default=None, help="field of view [deg] (default: the mission's, from the "
+                   "map server; a value given must agree with it)")
+    p.add_argument("--range", type=float, default=None, help="sensor range [m] (default: the mission's)")
+    p.add_argument("--spacing", type=float, default=SensorSettings.spacing_m, help="travel between scans [m]")
 
 
 def settings_from(args: argparse.Namespace) -> SensorSettings:

@@ -10,130 +10,148 @@ from __future__ import annotations
 import dataclasses
 import tomllib
 import typing
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from shared.errors import SwarmError
+import pydantic
+from pydantic import ConfigDict, Field, Strict, TypeAdapter, ValidationError, field_validator
+
+from shared.errors import ConfigError, SwarmError
 from shared.policy.checkpoint import NetConfig
 
+# Every section is a frozen pydantic dataclass: validated on construction (also by `dataclasses.replace`), and
+# still a dataclass, so `dataclasses.replace` and `dataclasses.asdict` keep working on the configuration.
+_SECTION = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-@dataclass(frozen=True)
+# Strict-ish field types: ints must be ints (not floats or booleans), floats accept ints, strings must be strings.
+Count = Annotated[int, Strict(), Field(ge=0)]
+Positive = Annotated[int, Strict(), Field(ge=1)]
+Float = Annotated[float, Strict()]
+NonNegative = Annotated[float, Strict(), Field(ge=0)]
+Rate = Annotated[float, Strict(), Field(gt=0)]
+Probability = Annotated[float, Strict(), Field(ge=0, le=1)]
+Degrees = Annotated[float, Strict(), Field(ge=1, le=360)]
+Text = Annotated[str, Strict()]
+Flag = Annotated[bool, Strict()]
+
+
+@pydantic.dataclasses.dataclass(frozen=True, config=_SECTION)
 class RunConfig:
     """Where and how the run is kept."""
 
-    out: str = "runs/train/marvel"
+    out: Text = "runs/train/marvel"
     """Folder of checkpoints, TensorBoard logs and the learning curve."""
-    name: str = "marvel"
+    name: Text = "marvel"
     """Policy name: `marvel` or `learnt-greedy` (the weights are exported to policy_weights/<name>/)."""
-    seed: int = 0
+    seed: Count = 0
     """Seeds episodes, sampling and network initialisation."""
-    torch_threads: int = 1
+    torch_threads: Positive = 1
     """Threads of the learner process (rollout workers always use one)."""
-    checkpoint_every: int = 20
+    checkpoint_every: Positive = 20
     """Episodes between checkpoints (also written at the end of each phase)."""
-    export: bool = False
+    export: Flag = False
     """Copy the policy to policy_weights/<name>/policy.pt at the end of the run."""
     export_checkpoint: Literal["final", "best"] = "final"
     """Which policy `export` ships: the final one, or the best validation point's (highest success rate, then the
     shortest validation trajectory). The validation maps are `validation.maps`' first `n_maps`."""
-    nice: int = 10
+    nice: Count = 10
     """Raise the process niceness by this much (rollout workers inherit it): training is a batch job and must
     not delay the swarm services that may share the machine. 0 keeps the priority."""
 
 
-@dataclass(frozen=True)
+@pydantic.dataclasses.dataclass(frozen=True, config=_SECTION)
 class EnvConfig:
     """The training world."""
 
-    maps: str = "../shared/maps/marvel_train"
+    maps: Text = "../shared/maps/marvel_train"
     """Training maps: a folder of reference PNGs or generated:N (used when the folder is missing)."""
-    fallback_maps: str = "generated:2000"
+    fallback_maps: Text = "generated:2000"
     """Maps to use where `maps` does not exist (for example on a user's machine without ../shared)."""
-    n_agents: int = 4
+    n_agents: Positive = 4
     """Team size."""
-    fov_deg: float = 120.0
+    fov_deg: Degrees = 120.0
     """Field of view [deg]."""
-    range_m: float = 10.0
+    range_m: Rate = 10.0
     """Sensor range [m]."""
-    max_steps: int = 128
+    max_steps: Positive = 128
     """Decision steps per episode."""
 
 
-@dataclass(frozen=True)
+@pydantic.dataclasses.dataclass(frozen=True, config=_SECTION)
 class ImitationConfig:
     """DAgger-style behaviour cloning from the `explorer` teacher."""
 
-    episodes: int = 60
+    episodes: Count = 60
     """Episodes in this phase (0 skips it)."""
-    beta_start: float = 1.0
+    beta_start: Probability = 1.0
     """Probability that the teacher's action is executed, at the start (1 = pure behaviour cloning)."""
-    beta_end: float = 0.0
+    beta_end: Probability = 0.0
     """... at the end of the phase (linear decay; below 1 the student's own mistakes are visited and labelled)."""
-    dataset_size: int = 40000
+    dataset_size: Positive = 40000
     """Labelled decisions kept (oldest dropped first)."""
-    batch_size: int = 64
+    batch_size: Positive = 64
     """Decisions per gradient step."""
-    updates_per_episode: int = 16
+    updates_per_episode: Count = 16
     """Gradient steps after each episode."""
-    lr: float = 1e-3
+    lr: Rate = 1e-3
     """Adam learning rate."""
-    teacher: str = "explorer"
+    teacher: Text = "explorer"
     """Teacher planner spec."""
 
 
-@dataclass(frozen=True)
+@pydantic.dataclasses.dataclass(frozen=True, config=_SECTION)
 class SACConfig:
     """Discrete soft actor-critic with the privileged attentive critic (reference §10)."""
 
-    episodes: int = 0
+    episodes: Count = 0
     """Episodes in this phase (0 skips it)."""
-    lr_policy: float = 1e-5
+    lr_policy: Rate = 1e-5
     """Policy learning rate."""
-    lr_q: float = 1e-5
+    lr_q: Rate = 1e-5
     """Critic learning rate."""
-    lr_alpha: float = 1e-4
+    lr_alpha: Rate = 1e-4
     """Temperature learning rate."""
-    log_alpha_init: float = -2.0
+    log_alpha_init: Float = -2.0
     """Initial log temperature."""
-    target_entropy_scale: float = 0.05
+    target_entropy_scale: NonNegative = 0.05
     """Target entropy = scale * log(number of valid actions averaged over the batch) (§12.17: not K_SIZE)."""
-    gamma: float = 1.0
+    gamma: Probability = 1.0
     """Discount (the reference is undiscounted over 128-step episodes)."""
-    batch_size: int = 64
+    batch_size: Positive = 64
     """Transitions per update."""
-    replay_size: int = 10000
+    replay_size: Positive = 10000
     """Replay buffer capacity (transitions)."""
-    min_replay: int = 2000
+    min_replay: Count = 2000
     """Updates start once the buffer holds this many transitions."""
-    updates_per_episode: int = 4
+    updates_per_episode: Count = 4
     """Gradient iterations after each episode."""
-    target_every: int = 64
+    target_every: Positive = 64
     """Hard copy of the target critics every this many iterations."""
-    critic_warmup: int = 0
+    critic_warmup: Count = 0
     """The first this many iterations train only the critics (policy and temperature frozen), so the policy's first
     SAC gradients come from a critic that has seen the imitation policy's returns rather than from random Q values."""
-    grad_clip_policy: float = 100.0
+    grad_clip_policy: Rate = 100.0
     """Gradient-norm clip of the policy."""
-    grad_clip_q: float = 20000.0
+    grad_clip_q: Rate = 20000.0
     """Gradient-norm clip of the critics."""
 
 
-@dataclass(frozen=True)
+@pydantic.dataclasses.dataclass(frozen=True, config=_SECTION)
 class ValidationConfig:
     """Greedy evaluation points of the learning curve."""
 
-    maps: str = "../shared/maps/marvel_val"
+    maps: Text = "../shared/maps/marvel_val"
     """Validation maps (the first `n_maps` are used)."""
-    fallback_maps: str = "generated:5000-5019"
+    fallback_maps: Text = "generated:5000-5019"
     """Used where `maps` does not exist."""
-    n_maps: int = 8
+    n_maps: Positive = 8
     """Maps per evaluation."""
-    every: int = 20
+    every: Positive = 20
     """Episodes between evaluations."""
 
 
-@dataclass(frozen=True)
+@pydantic.dataclasses.dataclass(frozen=True, config=_SECTION)
 class TrainConfig:
     """A whole training run: imitation, then SAC fine-tuning, from one command."""
 
@@ -143,37 +161,54 @@ class TrainConfig:
     imitation: ImitationConfig = field(default_factory=ImitationConfig)
     sac: SACConfig = field(default_factory=SACConfig)
     validation: ValidationConfig = field(default_factory=ValidationConfig)
-    workers: int = 1
+    workers: Positive = 1
     """Rollout worker processes (one torch thread each)."""
-    ray_address: str | None = None
+    ray_address: Text | None = None
     """Run rollout workers on an existing Ray cluster instead of local processes."""
 
+    @field_validator("net")
+    @classmethod
+    def _heads_divide_width(cls, net: NetConfig) -> NetConfig:
+        """The attention heads split the width evenly."""
+        if net.dim % net.heads:
+            raise ValueError(f"dim {net.dim} is not a multiple of heads {net.heads}")
+        return net
 
-def _build(cls: type, data: dict[str, Any], where: str) -> Any:
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names
-    if unknown:
-        raise SwarmError(f"{where}: unknown field(s) {sorted(unknown)}; known: {sorted(names)}")
-    values = {}
-    for key, value in data.items():
-        kind = hints[key]
-        if dataclasses.is_dataclass(kind):
-            if not isinstance(value, dict):
-                raise SwarmError(f"{where}.{key}: expected a table")
-            values[key] = _build(kind, value, f"{where}.{key}")
-        elif typing.get_origin(kind) is Literal and value not in typing.get_args(kind):
-            raise SwarmError(f"{where}.{key}: {value!r} is not one of {list(typing.get_args(kind))}")
-        else:
-            values[key] = value
-    return cls(**values)
+
+_TRAIN_CONFIG = TypeAdapter(TrainConfig)
+
+
+def _describe(error: Any, where: str) -> str:
+    """One pydantic error as `where: field.path: message, got value`."""
+    loc = ".".join(str(part) for part in error["loc"]) or "(top level)"
+    msg = error["msg"]
+    if error["type"] == "value_error":
+        msg = str(error["ctx"]["error"])
+    elif error["type"] == "unexpected_keyword_argument":
+        known = _known_fields(error["loc"][:-1])
+        msg = f"unknown field (known: {', '.join(known)})"
+    value = repr(error.get("input"))
+    if len(value) > 80:
+        value = value[:77] + "..."
+    return f"{where}: {loc}: {msg}, got {value}"
+
+
+def _known_fields(section: tuple[Any, ...]) -> list[str]:
+    """The field names of the section at `section` (a path of field names from TrainConfig)."""
+    cls: Any = TrainConfig
+    for name in section:
+        cls = typing.get_type_hints(cls).get(name)
+        if not dataclasses.is_dataclass(cls):
+            return []
+    return [f.name for f in dataclasses.fields(cls)]
 
 
 def load_config(path: str | Path | None) -> TrainConfig:
     """A TrainConfig from a TOML file (missing fields keep their defaults); None gives the defaults.
 
     Raises:
-        SwarmError: unreadable file or unknown fields.
+        SwarmError: unreadable file; ConfigError (a SwarmError) naming the file, the field and the value for an
+            unknown section or field, a wrong type or a value out of its range.
     """
     if path is None:
         return TrainConfig()
@@ -182,13 +217,15 @@ def load_config(path: str | Path | None) -> TrainConfig:
         data = tomllib.loads(p.read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise SwarmError(f"{p}: cannot read config ({exc})") from exc
-    defaults = dataclasses.asdict(TrainConfig())
+    # A section table given in part keeps the other fields of TrainConfig's default section (for `net`, the
+    # trainer's 64-wide default rather than NetConfig's own).
+    merged = dataclasses.asdict(TrainConfig())
     for key, value in data.items():
-        if isinstance(value, dict) and isinstance(defaults.get(key), dict):
-            unknown = set(value) - set(defaults[key])
-            if unknown:
-                raise SwarmError(f"{p.name}.{key}: unknown field(s) {sorted(unknown)}; known: {sorted(defaults[key])}")
-            defaults[key] = {**defaults[key], **value}
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = {**merged[key], **value}
         else:
-            defaults[key] = value
-    return _build(TrainConfig, defaults, p.name)
+            merged[key] = value
+    try:
+        return _TRAIN_CONFIG.validate_python(merged)
+    except ValidationError as exc:
+        raise ConfigError("; ".join(_describe(e, p.name) for e in exc.errors())) from None

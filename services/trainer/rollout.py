@@ -11,16 +11,17 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from shared.world.view import Decision
+from shared.planning.protocol import Planner
 from shared.planning.registry import make_planner
 from shared.policy.checkpoint import NetConfig
 from shared.policy.planner import greedy_mask
 from shared.policy.records import ActionRecord, GraphRecord, action_record, collate, policy_record, privileged_record
-from shared.sim.rewards import step_rewards
+from shared.sim.loop import StepOutcome, plan_in_order, run_loop
 from shared.world.actions import ActionSet
 from shared.world.config import WorldConfig
 from shared.world.headings import BIN_CENTRES_DEG, wrap_deg
 from shared.world.mapspec import MapSource
+from shared.world.view import Decision
 from shared.world.world import ExplorationWorld
 
 
@@ -99,22 +100,28 @@ def _load(net_cfg: NetConfig, weights: bytes | None) -> torch.nn.Module | None:
     return net
 
 
-def play(job: RolloutJob) -> EpisodeResult:
-    """Play one episode and return its labelled records (runs in a worker with one torch thread)."""
-    torch.set_num_threads(1)
-    t0 = time.perf_counter()
-    rng = np.random.default_rng(np.random.SeedSequence([job.seed, job.episode]))
-    gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
-    grid = job.source.load()
-    world = ExplorationWorld(grid, job.n_agents, job.world, seed=int(rng.integers(2**31)))
-    teacher = make_planner(job.teacher) if job.teacher else None
-    if teacher is not None:
-        teacher.reset(job.n_agents, job.world, job.episode)
-    student = _load(job.net, job.weights)
-    out = EpisodeResult(episode=job.episode)
-    pending: list[Decision_] = []
-    while not world.done:
-        recs, sets, privs = [], [], []
+class _TeacherStudentDecider:
+    """The trainer's `TeamDecider` and step hook for one episode.
+
+    Deciding: the student policy proposes an action per agent (greedy or sampled), the teacher plans for the team
+    in id order with `claims`, and each agent executes the teacher's decision with probability `job.beta` (always
+    without a student) or else the student's (a masked action falls back to the lowest valid one). `record`, the
+    step hook, turns the step's decisions into labelled `Decision_` records with the step's rewards.
+    """
+
+    def __init__(self, job: RolloutJob, rng: np.random.Generator, gen: torch.Generator, teacher: Planner | None,
+                 student: torch.nn.Module | None) -> None:
+        self.job, self.rng, self.gen, self.teacher, self.student = job, rng, gen, teacher, student
+        self.records: list[Decision_] = []
+        self._pending: tuple[list[GraphRecord], list[ActionRecord], list[int], list[int],
+                             list[GraphRecord | None]] | None = None
+
+    def __call__(self, world: ExplorationWorld) -> list[Decision]:
+        """The executed decisions of the team; the step's records wait for `record`."""
+        job, student, teacher = self.job, self.student, self.teacher
+        recs: list[GraphRecord] = []
+        sets: list[ActionSet] = []
+        privs: list[GraphRecord | None] = []
         for i in range(job.n_agents):
             obs, acts = world.observe(i, pad=False)
             recs.append(policy_record(world.graph, obs["node_inputs"], int(obs["current_index"][0])))
@@ -135,20 +142,18 @@ def play(job: RolloutJob) -> EpisodeResult:
             with torch.inference_mode():
                 logp = student(batch)
             if job.sample:
-                student_actions = torch.multinomial(torch.exp(logp), 1, generator=gen).squeeze(1).tolist()
+                student_actions = torch.multinomial(torch.exp(logp), 1, generator=self.gen).squeeze(1).tolist()
             else:
                 student_actions = torch.argmax(logp, dim=1).tolist()
         labels = [-1] * job.n_agents
         teacher_dec: list[Decision | None] = [None] * job.n_agents
         if teacher is not None:
-            claims: dict[int, Decision] = {}
-            for i in range(job.n_agents):
-                claims[i] = teacher.plan(world.view(i, claims))
-                teacher_dec[i] = claims[i]
-                labels[i] = teacher_label(sets[i], claims[i], job.net.use_headings)
+            planned = plan_in_order(world, teacher)
+            teacher_dec = list(planned)
+            labels = [teacher_label(sets[i], d, job.net.use_headings) for i, d in enumerate(planned)]
         decisions, executed = [], []
         for i in range(job.n_agents):
-            use_teacher = teacher_dec[i] is not None and (student is None or rng.random() < job.beta)
+            use_teacher = teacher_dec[i] is not None and (student is None or self.rng.random() < job.beta)
             if use_teacher:
                 d = teacher_dec[i]
                 assert d is not None
@@ -160,16 +165,40 @@ def play(job: RolloutJob) -> EpisodeResult:
                     a = sets[i].first_valid()
                 decisions.append(sets[i].decode(a))
                 executed.append(a)
-        team = world.nodes.copy()
-        info = world.step(decisions)
-        rewards = step_rewards(info, job.world, world.metrics.success)
-        for i in range(job.n_agents):
-            d = Decision_(agent=i, step=world.step_count - 1, obs=recs[i], actions=arecs[i], label=labels[i],
-                          action=executed[i], reward=float(rewards[i]), done=bool(info.done),
-                          priv=privs[i], team_nodes=team, next_nodes=info.targets.copy())
-            pending.append(d)
-    out.decisions = pending
-    m = world.metrics
+        self._pending = (recs, arecs, labels, executed, privs)
+        return decisions
+
+    def record(self, world: ExplorationWorld, out: StepOutcome) -> None:
+        """Step hook: one labelled record per agent for the step just taken."""
+        assert self._pending is not None
+        recs, arecs, labels, executed, privs = self._pending
+        info = out.info
+        for i in range(self.job.n_agents):
+            self.records.append(Decision_(agent=i, step=world.step_count - 1, obs=recs[i], actions=arecs[i],
+                                          label=labels[i], action=executed[i], reward=float(out.rewards[i]),
+                                          done=bool(info.done), priv=privs[i], team_nodes=out.team_nodes,
+                                          next_nodes=info.targets.copy()))
+        self._pending = None
+
+
+def play(job: RolloutJob) -> EpisodeResult:
+    """Play one episode and return its labelled records (runs in a worker with one torch thread).
+
+    The episode runs through the shared loop (`shared.sim.loop.run_loop`) with the trainer's teacher/student
+    decider and its record-labelling step hook.
+    """
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(np.random.SeedSequence([job.seed, job.episode]))
+    gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
+    grid = job.source.load()
+    world = ExplorationWorld(grid, job.n_agents, job.world, seed=int(rng.integers(2**31)))
+    teacher = make_planner(job.teacher) if job.teacher else None
+    if teacher is not None:
+        teacher.reset(job.n_agents, job.world, job.episode)
+    decider = _TeacherStudentDecider(job, rng, gen, teacher, _load(job.net, job.weights))
+    m = run_loop(world, decider, decider.record)
+    out = EpisodeResult(episode=job.episode, decisions=decider.records)
     out.trajectory_length_m, out.success, out.explored_rate, out.steps = (m.trajectory_length_m, m.success,
                                                                          m.explored_rate, m.steps)
     out.wall_time_s = time.perf_counter() - t0

@@ -4,7 +4,9 @@ arm, fly the high-level commander and e-stop without hardware; with fault switch
 measurement hooks (events, counters).
 
 Modules: `vehicle` (pure kinematics and flight state), `protocol` (CRTP formats and firmware services),
-`server` (UDP sockets, threads, fleet, CLI: `python -m services.virtual_cf.server --crazyflies FILE`).
+`udp_vehicle` (one vehicle on a UDP socket: threads, fault switches, measurement hooks), `fleet` (several vehicles
+in one process, their settings from a fleet file), `control` (the JSON fault/query protocol and its UDP port),
+`server` (the CLI only: `python -m services.virtual_cf.server --crazyflies FILE`).
 The names below are imported lazily so that `python -m services.virtual_cf.server` runs without a warning.
 """
 
@@ -13,10 +15,10 @@ from __future__ import annotations
 from typing import Any
 
 _EXPORTS = {
-    "VirtualCfSettings": "services.virtual_cf.server",
-    "VirtualCrazyflie": "services.virtual_cf.server",
-    "VirtualFleet": "services.virtual_cf.server",
-    "Faults": "services.virtual_cf.server",
+    "VirtualCfSettings": "services.virtual_cf.udp_vehicle",
+    "VirtualCrazyflie": "services.virtual_cf.udp_vehicle",
+    "VirtualFleet": "services.virtual_cf.fleet",
+    "Faults": "services.virtual_cf.udp_vehicle",
     "CrtpFirmware": "services.virtual_cf.protocol",
     "Counters": "services.virtual_cf.protocol",
     "Vehicle": "services.virtual_cf.vehicle",

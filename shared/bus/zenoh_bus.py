@@ -18,11 +18,12 @@ from typing import Any, Literal, TypeVar
 import zenoh
 from pydantic import BaseModel
 
-from shared.bus.keys import STREAMS, Keys, check_id
+from shared.bus.keys import Keys, check_id
+from shared.bus.streams import Stream
 from shared.errors import SwarmError
 from shared.msgs.codec import HeaderStamper, Rejections, decode, encode
 
-T = TypeVar("T", bound=BaseModel)
+M = TypeVar("M", bound=BaseModel)
 
 _PRIORITY = {"real_time": zenoh.Priority.REAL_TIME, "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
              "data_high": zenoh.Priority.DATA_HIGH, "data": zenoh.Priority.DATA,
@@ -146,12 +147,20 @@ class Bus:
         self._decls.append(self.session.liveliness().declare_token(self.keys.alive(role, instance, self.zid)))
 
     # ------------------------------------------------------------------ publish
-    def publish(self, stream: str, key: str, msg: BaseModel) -> int:
-        """Encode and publish a message with its stream's QoS; returns the payload size [bytes]."""
+    def publish(self, stream: Stream[M], msg: M, **parts: str) -> int:
+        """Encode and publish a message on `stream` (key parts such as `agent=`) with the stream's QoS; returns
+        the payload size [bytes].
+
+        Raises:
+            TypeError: `msg` is not the stream's model.
+        """
+        if not isinstance(msg, stream.model):
+            raise TypeError(f"stream {stream.name} carries {stream.model.__name__}, not {type(msg).__name__}")
+        key = self.keys.of(stream, **parts)
         payload = encode(msg)
         pub = self._pubs.get(key)
         if pub is None:
-            q = STREAMS[stream]
+            q = stream.qos
             pub = self.session.declare_publisher(key, priority=_PRIORITY[q.priority],
                                                  congestion_control=_CONGESTION[q.congestion], express=q.express)
             self._pubs[key] = pub
@@ -163,16 +172,20 @@ class Bus:
         self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
     # ------------------------------------------------------------------ subscribe
-    def subscribe(self, key: str, expect: type[T] | tuple[type[BaseModel], ...],
-                  handler: Callable[[Any, str], None]) -> None:
-        """Call `handler(msg, key)` for every valid message on `key`; bad payloads are counted and dropped.
+    def subscribe(self, stream: Stream[M], handler: Callable[[M, str], None], **parts: str) -> None:
+        """Call `handler(msg, key)` for every valid message of `stream` (parts not given: every one); payloads
+        that are not the stream's model are counted and dropped.
 
         The handler runs on a Zenoh callback thread: it must only store or enqueue.
         """
+        model = stream.model
+
         def on_sample(sample: zenoh.Sample) -> None:
-            msg = decode(sample.payload.to_bytes(), expect, self.rejections)
+            msg = decode(sample.payload.to_bytes(), model, self.rejections)
             if msg is not None:
                 handler(msg, str(sample.key_expr))
+
+        key = self.keys.of(stream, **parts)
 
         self._decls.append(self.session.declare_subscriber(key, on_sample))
 
@@ -189,8 +202,10 @@ class Bus:
         self._decls.append(self.session.liveliness().declare_subscriber(f"{self.keys.root}/alive/**", on_token, history=True))
 
     # ------------------------------------------------------------------ query
-    def serve(self, key: str, answer: Callable[[dict[str, str]], BaseModel | None]) -> None:
-        """Answer queries on `key` with `answer(parameters)` (None: no reply)."""
+    def serve(self, stream: Stream[M], answer: Callable[[dict[str, str]], M | None], **parts: str) -> None:
+        """Answer queries of a queryable stream with `answer(parameters)` (None: no reply)."""
+        key = self.keys.of(stream, **parts)
+
         def on_query(q: zenoh.Query) -> None:
             params = dict(p.split("=", 1) for p in str(q.parameters).split(";") if "=" in p)
             msg = answer(params)
@@ -199,11 +214,11 @@ class Bus:
 
         self._decls.append(self.session.declare_queryable(key, on_query))
 
-    def query(self, key: str, expect: type[T], timeout_s: float = 2.0) -> T | None:
-        """First valid reply of a query, or None."""
-        for r in self.session.get(key, timeout=timeout_s):
+    def query(self, stream: Stream[M], timeout_s: float = 2.0, **parts: str) -> M | None:
+        """First valid reply to a query of a queryable stream, or None."""
+        for r in self.session.get(self.keys.of(stream, **parts), timeout=timeout_s):
             if r.ok is not None:
-                msg = decode(r.ok.payload.to_bytes(), expect, self.rejections)
+                msg = decode(r.ok.payload.to_bytes(), stream.model, self.rejections)
                 if msg is not None:
                     return msg
         return None

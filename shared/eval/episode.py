@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import time
-
 from shared.planning.protocol import Planner
-from shared.world.view import Decision
+from shared.sim.loop import PlannerDecider, run_loop
 from shared.world.config import WorldConfig
 from shared.world.maps import GridMap
 from shared.world.metrics import EpisodeMetrics
@@ -16,9 +14,10 @@ def run_episode(grid: GridMap, planner: Planner, n_agents: int, cfg: WorldConfig
                 keep_world: bool = False) -> tuple[EpisodeMetrics, ExplorationWorld | None]:
     """Play one episode to its end.
 
-    Agents decide in id order on the same pre-step state; each sees the decisions of the agents before it in
-    `claims`. A planner with a `plan_team(views)` method decides for the whole team in one call instead (its time
-    is shared equally among the agents). Planner time per decision is recorded in `metrics.decision_ms`.
+    The episode runs through the shared loop (`shared.sim.loop.run_loop` with a `PlannerDecider`): agents decide
+    in id order on the same pre-step state; each sees the decisions of the agents before it in `claims`. A planner
+    with a `plan_team(views)` method decides for the whole team in one call instead (its time is shared equally
+    among the agents). Planner time per decision is recorded in `metrics.decision_ms`.
 
     Args:
         grid: Ground-truth map.
@@ -36,23 +35,5 @@ def run_episode(grid: GridMap, planner: Planner, n_agents: int, cfg: WorldConfig
     planner.reset(n_agents, cfg, seed)
     world.metrics.planner = planner.name
     gt = grid if getattr(planner, "needs_ground_truth", False) else None
-    decision_ms = world.metrics.decision_ms
-    team = getattr(planner, "plan_team", None)
-    while not world.done:
-        claims: dict[int, Decision] = {}
-        if team is not None:  # agents that decide together in one batched call (learned policies)
-            views = [world.view(i) for i in range(n_agents)]
-            t0 = time.perf_counter()
-            decisions = team(views)
-            per_agent = (time.perf_counter() - t0) * 1e3 / n_agents
-            decision_ms.extend([per_agent] * n_agents)
-            world.step(decisions)
-            continue
-        for i in range(n_agents):
-            view = world.view(i, claims)
-            view.oracle_map = gt
-            t0 = time.perf_counter()
-            claims[i] = planner.plan(view)
-            decision_ms.append((time.perf_counter() - t0) * 1e3)
-        world.step([claims[i] for i in range(n_agents)])
+    run_loop(world, PlannerDecider(planner, gt))
     return world.metrics, (world if keep_world else None)

@@ -16,12 +16,12 @@ from typing import Any
 import numpy as np
 
 from shared.eval.episode import run_episode
-from shared.world.view import Decision
 from shared.planning.registry import make_planner
 from shared.world.cells import FREE
 from shared.world.config import WorldConfig
 from shared.world.maps import GridMap
 from shared.world.mapspec import resolve_maps
+from shared.world.view import Decision
 from shared.world.world import ExplorationWorld
 
 

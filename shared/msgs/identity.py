@@ -17,6 +17,7 @@ import time
 from dataclasses import dataclass
 from enum import Enum
 
+from shared.errors import SwarmError
 from shared.msgs.models import MissionIdentity
 
 
@@ -93,3 +94,24 @@ def resume_choice(stored: MissionIdentity | None, current: MissionIdentity, resu
                               f"(--resume); this run is {current.run_id}")
     return ResumeDecision(Resume.FRESH, f"new mission run {current.run_id}: starting from an empty belief; {path} "
                           f"of run {stored.run_id} is kept aside, not resumed (--resume continues it)")
+
+
+def mission_sensor(ident: MissionIdentity | None, fov_deg: float | None, range_m: float | None,
+                   who: str) -> tuple[float, float]:
+    """The sensor (FoV [deg], range [m]) a service runs with: the mission's, as the map server publishes it in
+    `MapInfo`. A value the service was also given must agree with it.
+
+    Raises:
+        SwarmError: a given value differs from the mission's (both named), or neither is known.
+    """
+    if ident is None:
+        if fov_deg is None or range_m is None:
+            raise SwarmError(f"{who}: the map server publishes no sensor settings; give --fov and --range")
+        return fov_deg, range_m
+    for name, mine, theirs, unit in (("field of view", fov_deg, ident.fov_deg, "deg"),
+                                     ("sensor range", range_m, ident.range_m, "m")):
+        if mine is not None and abs(mine - theirs) > 1e-9:
+            raise SwarmError(f"{who}: {name} {mine:g} {unit} differs from the mission's {theirs:g} {unit} (map "
+                             f"server of mission {ident.mission} run {ident.run_id}); drop the option or use "
+                             f"{theirs:g}")
+    return ident.fov_deg, ident.range_m

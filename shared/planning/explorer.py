@@ -24,10 +24,10 @@ import numpy as np
 from shared.planning.allocation import minmax_tours, objective
 from shared.planning.gain import MoveGain
 from shared.planning.nearest import _nearest_to_frontier, bearing_deg, first_step
-from shared.world.view import AgentView, Decision
 from shared.planning.viewpoints import Viewpoint, coverage_matrix, greedy_cover
 from shared.world.config import WorldConfig
 from shared.world.headings import wrap_deg
+from shared.world.view import AgentView, Decision
 
 
 @dataclass(frozen=True)

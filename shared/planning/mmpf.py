@@ -25,9 +25,9 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from shared.planning.nearest import NearestPlanner, bearing_deg, first_step
-from shared.world.view import AgentView, Decision
 from shared.world.cells import FREE
 from shared.world.config import WorldConfig
+from shared.world.view import AgentView, Decision
 
 
 @dataclass(frozen=True)

@@ -22,9 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.planning.nearest import NearestPlanner, bearing_deg, first_step
-from shared.world.view import AgentView, Decision
 from shared.world.config import WorldConfig
 from shared.world.graph import path_to
+from shared.world.view import AgentView, Decision
 
 
 @dataclass(frozen=True)

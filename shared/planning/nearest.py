@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.world.view import AgentView, Decision
 from shared.world.config import WorldConfig
 from shared.world.graph import path_to
 from shared.world.headings import bin_centre_deg
+from shared.world.view import AgentView, Decision
 
 
 def bearing_deg(from_xy: np.ndarray, to_xy: np.ndarray) -> float:

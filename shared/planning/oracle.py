@@ -26,12 +26,12 @@ from scipy.sparse.csgraph import dijkstra
 from shared.planning.allocation import minmax_tours
 from shared.planning.gain import MoveGain
 from shared.planning.nearest import NearestPlanner
-from shared.world.view import AgentView, Decision
 from shared.world.cells import FREE, UNKNOWN
 from shared.world.config import WorldConfig
 from shared.world.graph import ViewpointGraph
 from shared.world.headings import BIN_CENTRES_DEG, N_BINS, in_wedge, wrap_deg
 from shared.world.observation import GroundTruthGraph
+from shared.world.view import AgentView, Decision
 
 
 @dataclass(frozen=True)

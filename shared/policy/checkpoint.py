@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import torch
+from pydantic import ConfigDict, Field, Strict
 
 from shared.errors import SwarmError
 from shared.policy.gat import PolicyNet
@@ -14,15 +15,20 @@ from shared.policy.gat import PolicyNet
 
 @dataclass(frozen=True)
 class NetConfig:
-    """Size of the networks (the reference: 128 wide, 6 encoder layers, 4 heads)."""
+    """Size of the networks (the reference: 128 wide, 6 encoder layers, 4 heads).
 
-    dim: int = 128
+    A plain dataclass; the annotations (strict types, ranges) let pydantic check a `[net]` table of a config file.
+    """
+
+    __pydantic_config__ = ConfigDict(extra="forbid")
+
+    dim: Annotated[int, Strict(), Field(ge=1)] = 128
     """Embedding width."""
-    layers: int = 6
+    layers: Annotated[int, Strict(), Field(ge=1)] = 6
     """Graph-encoder layers."""
-    heads: int = 4
+    heads: Annotated[int, Strict(), Field(ge=1)] = 4
     """Attention heads."""
-    use_headings: bool = True
+    use_headings: Annotated[bool, Strict()] = True
     """False for Learnt-Greedy: no heading features, the policy picks a neighbour and the heading is greedy."""
 
     def policy(self) -> PolicyNet:

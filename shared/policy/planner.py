@@ -7,12 +7,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from shared.world.view import AgentView, Decision
 from shared.policy.checkpoint import load_policy
 from shared.policy.records import action_record, collate, policy_record
 from shared.policy.settings import LearnedSettings
 from shared.world.config import WorldConfig
 from shared.world.observation import policy_observation
+from shared.world.view import AgentView, Decision
 
 
 def greedy_mask(action_mask: torch.Tensor, n_candidates: int) -> torch.Tensor:

@@ -5,6 +5,8 @@ Each agent's action is a flat index into its pruned action space (neighbour slot
 `privileged=True`, the critic's ground-truth view under the key "privileged".
 
 Reward: `shared.sim.rewards.step_rewards` (marvel-reference.md §9, bugs fixed and recorded there).
+The env is driven from outside (reset/step), but each step goes through the shared `shared.sim.loop.apply_step`,
+the same step the benchmark and the trainer use.
 Termination: success (explored > 99 %) or no frontier left; truncation: the step limit.
 An invalid action (masked, or out of range) is replaced by the agent's lowest valid action and counted in
 `invalid_actions` and in the agent's info; it never raises.
@@ -19,7 +21,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from shared.sim.rewards import step_rewards
+from shared.sim.loop import apply_step
 from shared.world.actions import ActionSet
 from shared.world.cells import FREE, OCCUPIED
 from shared.world.config import WorldConfig
@@ -138,12 +140,10 @@ class ExplorationEnv(ParallelEnv):
                 a = acts.first_valid()
             invalid.append(not ok)
             decisions.append(acts.decode(int(a)))
-        info = w.step(decisions)
-        r = step_rewards(info, self.cfg, w.metrics.success)
-        terminated = info.done and w.metrics.end_reason != "max_steps"
-        truncated = info.done and not terminated
+        out = apply_step(w, decisions)
+        info, terminated, truncated = out.info, out.terminated, out.truncated
         names = list(self.possible_agents)
-        rewards = {n: float(r[i]) for i, n in enumerate(names)}
+        rewards = {n: float(out.rewards[i]) for i, n in enumerate(names)}
         infos = {n: {"explored_rate": info.explored_rate, "invalid_action": invalid[i],
                      "redirected": bool(info.redirected[i])} for i, n in enumerate(names)}
         obs = self._observe()

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.world.view import Decision
 from shared.world.graph import ViewpointGraph
 from shared.world.headings import N_BINS, bin_centre_deg, bin_of, wedge_table
+from shared.world.view import Decision
 
 
 @dataclass(frozen=True)

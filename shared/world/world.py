@@ -24,7 +24,6 @@ import numpy as np
 from scipy import ndimage
 
 from shared.errors import InvalidDecision, WorldError
-from shared.world.view import AgentView, Decision
 from shared.world.actions import ActionSet
 from shared.world.belief import Belief
 from shared.world.cells import FREE
@@ -36,6 +35,7 @@ from shared.world.maps import GridMap
 from shared.world.metrics import EpisodeMetrics, overlap_ratio, polygon_cells, sector_polygon
 from shared.world.motion import allowable_heading, sub_poses
 from shared.world.observation import GroundTruthGraph, policy_observation, privileged_observation
+from shared.world.view import AgentView, Decision
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,124 @@
+"""The one table of the swarm's streams: for each, its name, key pattern, message model and QoS together.
+
+Every publisher and subscriber names a stream from `Streams`, never a key string or a QoS of its own:
+
+    bus.publish(Streams.OBSERVATION, obs, agent="cf1")      # key marvel/<mission>/agent/cf1/observation
+    bus.subscribe(Streams.STATE, on_state)                  # every drone: agent=*
+
+The key of a stream is `marvel/<mission>/` + its pattern with the `{part}` fields filled in (a missing part is the
+wildcard `*`, for subscriptions). The bus checks that a published message is the stream's model, and decodes
+received payloads against it. QoS names are symbolic here (no zenoh import); `shared.bus.zenoh_bus` maps them to
+zenoh's enums. Every subscriber sees every sample that arrives: state streams use DROP congestion control, so a
+congested link drops old states instead of blocking the sender, while commands and map data BLOCK.
+"""
+
+from __future__ import annotations
+
+import re
+import string
+from dataclasses import dataclass
+from typing import Generic, Literal, TypeVar
+
+from pydantic import BaseModel
+
+from shared.errors import SwarmError
+from shared.msgs.models import (
+    AgentState,
+    EStop,
+    Goal,
+    Heartbeat,
+    Intent,
+    LandAll,
+    MapDelta,
+    MapInfo,
+    MapSnapshot,
+    Mission,
+    Observation,
+)
+
+M = TypeVar("M", bound=BaseModel)
+
+_PART = re.compile(r"^[a-z0-9_-]{1,32}$|^\*$")
+
+
+@dataclass(frozen=True)
+class QoS:
+    """Delivery of one stream."""
+
+    priority: Literal["real_time", "interactive_high", "data_high", "data", "background"] = "data"
+    congestion: Literal["drop", "block"] = "drop"
+    express: bool = False
+    """Send at once instead of batching (commands where every millisecond counts)."""
+
+
+@dataclass(frozen=True)
+class Stream(Generic[M]):
+    """One stream of the swarm.
+
+    Attributes:
+        name: Short name (logs, reports).
+        pattern: Key under the mission root, with `{part}` fields (`agent/{agent}/state`).
+        model: The message model it carries.
+        qos: How it is delivered.
+        queryable: Served as a query answer (`Bus.serve` / `Bus.query`) rather than published.
+        doc: Who writes it and who reads it.
+    """
+
+    name: str
+    pattern: str
+    model: type[M]
+    qos: QoS
+    queryable: bool = False
+    doc: str = ""
+
+    @property
+    def parts(self) -> tuple[str, ...]:
+        """The `{part}` field names of the pattern, in order."""
+        return tuple(f for _, f, _, _ in string.Formatter().parse(self.pattern) if f)
+
+    def key(self, root: str, **parts: str) -> str:
+        """The key under `root` with `parts` filled in (missing parts: `*`).
+
+        Raises:
+            SwarmError: a part the pattern does not have, or a value that is not one key chunk.
+        """
+        unknown = set(parts) - set(self.parts)
+        if unknown:
+            raise SwarmError(f"stream {self.name} has no key part {sorted(unknown)} (it has {list(self.parts)})")
+        values = {p: parts.get(p, "*") for p in self.parts}
+        for p, v in values.items():
+            if not _PART.match(v):
+                raise SwarmError(f"stream {self.name}: bad {p} {v!r} (one lower-case key chunk or *)")
+        return f"{root}/{self.pattern.format(**values)}"
+
+
+class Streams:
+    """Every stream of a mission (the architecture table of the README lists the same)."""
+
+    STATE = Stream("state", "agent/{agent}/state", AgentState, QoS("data", "drop"),
+                   doc="drone pose, mode and goal progress; bridge -> everyone, 20 Hz per drone")
+    INTENT = Stream("intent", "agent/{agent}/intent", Intent, QoS("interactive_high", "block"),
+                    doc="the viewpoint a planner wants next; planner -> arbiter and teammates")
+    GOAL = Stream("goal", "agent/{agent}/goal", Goal, QoS("real_time", "block", express=True),
+                  doc="approved (or held) goal; arbiter -> bridge and planner")
+    OBSERVATION = Stream("observation", "agent/{agent}/observation", Observation, QoS("data_high", "block"),
+                         doc="cells a scan revealed; sensor (and re-syncing planners) -> map server")
+    MAP_DELTA = Stream("map_delta", "map/delta", MapDelta, QoS("data_high", "block"),
+                       doc="cells that changed in the shared belief; map server -> planners, monitors")
+    MAP_INFO = Stream("map_info", "map/info", MapInfo, QoS("data", "block"), queryable=True,
+                      doc="the mission's map, identity and sensor settings; map server, queried at start")
+    MAP_SNAPSHOT = Stream("map_snapshot", "map/snapshot", MapSnapshot, QoS("data", "block"), queryable=True,
+                          doc="the whole belief; map server, queried by late joiners and after a restart")
+    MISSION = Stream("mission", "mission", Mission, QoS("data", "drop"),
+                     doc="coverage and mission state; map server -> everyone, 2 Hz and on completion")
+    HEARTBEAT = Stream("heartbeat", "heartbeat/{role}/{instance}", Heartbeat, QoS("background", "drop"),
+                       doc="application heartbeat of every service, 1 Hz")
+    ESTOP = Stream("estop", "estop", EStop, QoS("real_time", "block", express=True),
+                   doc="emergency stop of every drone; operator, launcher, arbiter relay -> bridges")
+    LAND_ALL = Stream("land_all", "land_all", LandAll, QoS("real_time", "block", express=True),
+                      doc="land every drone; operator, launcher, arbiter relay -> bridges")
+
+    @classmethod
+    def all(cls) -> list[Stream[BaseModel]]:
+        """Every stream, in table order."""
+        return [v for v in vars(cls).values() if isinstance(v, Stream)]
