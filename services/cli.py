@@ -28,8 +28,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from shared.errors import SwarmError
+
 if TYPE_CHECKING:
-    from services.launcher.up import UpSettings
+    from services.launcher.settings import UpSettings
+    from shared.bus.zenoh_bus import BusSettings
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # one core per process; parallelism comes from worker processes
@@ -121,7 +124,6 @@ def cmd_report(args: argparse.Namespace) -> int:
     """Rebuild summary.json, report.md and the plots of a benchmark folder from its episodes/*.json."""
     from pathlib import Path
 
-    from shared.errors import SwarmError
     from shared.eval.report import markdown_table, write_report
 
     out = Path(args.dir)
@@ -207,13 +209,18 @@ def cmd_planners(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bus_settings(args: argparse.Namespace):  # noqa: ANN202 - lazy import of zenoh
+def _bus_settings(args: argparse.Namespace) -> BusSettings:
+    """The bus settings of `--connect/--listen/--mode/--mission/--lease-ms/--zenoh-config/--cfg`."""
     from shared.bus.zenoh_bus import BusSettings
 
-    extra = tuple(tuple(kv.split(":", 1)) for kv in (args.cfg or []))
+    extra: list[tuple[str, str]] = []
+    for kv in args.cfg or []:
+        key, sep, value = kv.partition(":")
+        if not sep:
+            raise SwarmError(f"--cfg {kv!r}: use KEY:JSON5")
+        extra.append((key, value))
     return BusSettings(mission=args.mission, connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
-                       mode=args.mode, lease_ms=args.lease_ms, config_file=args.zenoh_config,
-                       extra=extra)  # type: ignore[arg-type]
+                       mode=args.mode, lease_ms=args.lease_ms, config_file=args.zenoh_config, extra=tuple(extra))
 
 
 def _add_bus_arguments(p: argparse.ArgumentParser) -> None:
@@ -247,7 +254,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     """Run a whole mission on this machine (or print its service commands for several machines)."""
     import shlex
 
-    from services.launcher.up import UpSettings, service_commands, up
+    from services.launcher.commands import service_commands
+    from services.launcher.settings import UpSettings
+    from services.launcher.up import up
 
     agents, speed = args.agents, args.speed
     if args.bridge == "crazyflie":
@@ -278,16 +287,17 @@ def cmd_up(args: argparse.Namespace) -> int:
         print(f"# monitor (any machine):\nmarvel service monitor --connect {ep} --mission {s.mission}")
         return 0
     fig = up(s)
-    print(f"mission {s.mission}: {fig['end_reason']}, coverage {100 * float(fig['coverage']):.2f} %, longest path "
-          f"{float(fig['max_path_m']):.1f} m, report {fig['run_dir']}/report.md")
-    return 0 if fig["end_reason"] in ("coverage", "interrupted") else 1
+    print(f"mission {s.mission}: {fig.end_reason}, coverage {100 * fig.coverage:.2f} %, longest path "
+          f"{fig.max_path_m:.1f} m, report {fig.run_dir}/report.md")
+    return 0 if fig.ok else 1
 
 
 def _print_placement(s: UpSettings) -> int:
     """Where the map lies in the arena and where each drone should stand before take-off."""
     from services.bridge_cf.fleet import load_fleet
     from services.bridge_cf.placement import arena_placement, centred_origin
-    from services.launcher.up import UpSettings, start_poses  # noqa: F811 - the runtime import of the annotation
+    from services.launcher.settings import UpSettings  # noqa: F811 - the runtime import of the annotation
+    from services.launcher.team import start_poses
     from shared.world.config import WorldConfig
     from shared.world.mapspec import load_one
 
@@ -314,7 +324,7 @@ def cmd_virtual_cf(args: argparse.Namespace) -> int:
 
     path = args.crazyflies
     if args.write:
-        from services.launcher.up import virtual_fleet_text
+        from services.launcher.team import virtual_fleet_text
 
         flight = {"speed_m_s": args.speed_m_s} if args.speed_m_s else None
         text = virtual_fleet_text(args.map, args.agents, base_port=args.base_port, seed=args.seed, flight=flight)
@@ -379,63 +389,67 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of `marvel`."""
+def add_sim_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel sim`."""
     from shared.world.config import WorldConfig
 
-    p = _Parser(prog="marvel", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    p.add_argument("--map", default="generated:0-0", help="map file, folder (first map) or generated:A-A")
+    p.add_argument("--agents", type=int, default=4, help="team size")
+    p.add_argument("--planner", default="nearest", help="planner spec (see `marvel planners`)")
+    p.add_argument("--fov", type=float, default=WorldConfig.fov_deg, help="field of view [deg]")
+    p.add_argument("--range", type=float, default=WorldConfig.range_m, help="sensor range [m]")
+    p.add_argument("--seed", type=int, default=0, help="episode seed")
+    p.add_argument("--out", default="runs/sim", help="folder for episode.json and run.png")
 
-    s = sub.add_parser("sim", help="one simulated team exploration (default: 4 drones on generated map 0)")
-    s.add_argument("--map", default="generated:0-0", help="map file, folder (first map) or generated:A-A")
-    s.add_argument("--agents", type=int, default=4)
-    s.add_argument("--planner", default="nearest")
-    s.add_argument("--fov", type=float, default=120.0, help="field of view [deg]")
-    s.add_argument("--range", type=float, default=10.0, help="sensor range [m]")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--out", default="runs/sim")
-    s.set_defaults(func=cmd_sim)
 
-    b = sub.add_parser("bench", help="lockstep benchmark")
-    b.add_argument("--planner", default="nearest",
+def add_bench_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel bench` (defaults: `BenchSettings`'s, but one worker per core)."""
+    from shared.eval.bench import BenchSettings as B
+
+    p.add_argument("--planner", default=",".join(B.planners),
                    help="planner spec(s), comma-separated; a spec may carry settings: explorer:restarts=8")
-    b.add_argument("--suite", default=None, help="named settings instead of --agents/--fov/--range: paper "
+    p.add_argument("--suite", default=B.suite, help="named settings instead of --agents/--fov/--range: paper "
                    "(Tables 1-3: 2/4/8 agents; FoV 90/180; range 12/15) or table1")
-    b.add_argument("--ray", default=None, metavar="ADDRESS", help="run the episodes on an existing Ray cluster")
-    b.add_argument("--maps", default="generated:10", help="DIR | FILE | generated:N")
-    b.add_argument("--agents", type=_ints, default=(4,), help="team sizes, e.g. 2,4,8")
-    b.add_argument("--fov", type=_floats, default=(120.0,), help="field(s) of view [deg], comma-separated")
-    b.add_argument("--range", type=_floats, default=(10.0,), help="sensor range(s) [m], comma-separated")
-    b.add_argument("--seeds", type=int, default=1, help="episodes per map and setting")
-    b.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)))
-    b.add_argument("--limit", type=int, default=None, help="use the first N maps only")
-    b.add_argument("--sticky-passes", type=int, default=WorldConfig().sticky_frontier_passes,
+    p.add_argument("--ray", default=B.ray_address, metavar="ADDRESS",
+                   help="run the episodes on an existing Ray cluster")
+    p.add_argument("--maps", default=B.maps, help="DIR | FILE | generated:N")
+    p.add_argument("--agents", type=_ints, default=B.agents, help="team sizes, e.g. 2,4,8")
+    p.add_argument("--fov", type=_floats, default=B.fov_deg, help="field(s) of view [deg], comma-separated")
+    p.add_argument("--range", type=_floats, default=B.range_m, help="sensor range(s) [m], comma-separated")
+    p.add_argument("--seeds", type=int, default=B.seeds, help="episodes per map and setting")
+    p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="worker processes")
+    p.add_argument("--limit", type=int, default=B.limit, help="use the first N maps only")
+    p.add_argument("--sticky-passes", type=int, default=B.sticky_frontier_passes,
                    help="sticky-frontier rule: scans through an unchanged frontier cell before it retires (0 = off)")
-    b.add_argument("--out", default="runs/bench")
-    b.add_argument("--quiet", action="store_true", help="no progress bar")
-    b.set_defaults(func=cmd_bench)
+    p.add_argument("--out", default=B.out, help="output folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
 
-    t = sub.add_parser("train", help="train the MARVEL policy: imitation of explorer, then SAC (resumable)")
-    t.add_argument("--config", default=None, help="TOML file (fields: services/trainer/config.py)")
-    t.add_argument("--quiet", action="store_true")
-    t.add_argument("--ray", default=None, metavar="ADDRESS",
+
+def add_train_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel train`."""
+    p.add_argument("--config", default=None, help="TOML file (fields: services/trainer/config.py)")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--ray", default=None, metavar="ADDRESS",
                    help="run the rollout workers on an existing Ray cluster (e.g. HEAD_IP:6379)")
-    t.set_defaults(func=cmd_train)
 
-    r = sub.add_parser("report", help="rebuild a benchmark report from its episode files")
-    r.add_argument("dir", help="benchmark output folder (with episodes/)")
-    r.set_defaults(func=cmd_report)
 
-    f = sub.add_parser("perf", help="speed and memory figures")
-    f.add_argument("--maps", default="generated:10")
-    f.add_argument("--limit", type=int, default=10)
-    f.add_argument("--out", default=None, help="also write the JSON here")
-    f.add_argument("--policy-only", action="store_true",
+def add_report_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel report`."""
+    p.add_argument("dir", help="benchmark output folder (with episodes/)")
+
+
+def add_perf_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel perf`."""
+    p.add_argument("--maps", default="generated:10")
+    p.add_argument("--limit", type=int, default=10)
+    p.add_argument("--out", default=None, help="also write the JSON here")
+    p.add_argument("--policy-only", action="store_true",
                    help="only the policy's inference time (one torch thread; pin it: taskset -c 1 marvel perf ...)")
-    f.set_defaults(func=cmd_perf)
 
-    m = sub.add_parser("maps", help="generate or check maps")
-    msub = m.add_subparsers(dest="maps_cmd", required=True)
+
+def add_maps_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel maps generate|check`."""
+    msub = p.add_subparsers(dest="maps_cmd", required=True)
     g = msub.add_parser("generate", help="write generated maps as <seed>.png")
     g.add_argument("--count", type=int, default=10)
     g.add_argument("--start", type=int, default=0)
@@ -443,79 +457,122 @@ def build_parser() -> argparse.ArgumentParser:
     c = msub.add_parser("check", help="validate map files")
     c.add_argument("spec", help="DIR | FILE | generated:N")
     c.add_argument("-v", "--verbose", action="store_true")
-    m.set_defaults(func=cmd_maps)
 
-    pl = sub.add_parser("planners", help="list planners")
-    pl.set_defaults(func=cmd_planners)
+
+def add_planners_arguments(p: argparse.ArgumentParser) -> None:
+    """`marvel planners` takes no options."""
+
+
+def add_service_arguments(p: argparse.ArgumentParser) -> None:
+    """`marvel service NAME`: the bus options, then each service module's own `add_arguments`."""
+    import importlib
 
     from services import SERVICES
 
-    sv = sub.add_parser("service", help="run one service process")
-    svs = sv.add_subparsers(dest="service", required=True)
+    svs = p.add_subparsers(dest="service", required=True)
     for name, module in SERVICES.items():
         sp = svs.add_parser(name, help=f"the {name} service")
         _add_bus_arguments(sp)
-        import importlib
-
         importlib.import_module(module).add_arguments(sp)
-    sv.set_defaults(func=cmd_service)
 
-    u = sub.add_parser("up", help="a whole mission on this machine (router + every service + monitor)")
-    u.add_argument("--agents", type=int, default=4)
-    u.add_argument("--map", default="generated:0", help="map file, folder (first map) or generated:SEED")
-    u.add_argument("--planner", default="explorer")
-    u.add_argument("--fov", type=float, default=120.0, help="field of view [deg]")
-    u.add_argument("--range", type=float, default=10.0, help="sensor range [m]")
-    u.add_argument("--seed", type=int, default=0, help="start-state seed (as the lockstep episode seed)")
-    u.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
-    u.add_argument("--mission", default="up", help="mission id")
-    u.add_argument("--listen", default=None, help="router endpoint (default: a free loopback port)")
-    u.add_argument("--out", default="runs/up", help="parent of the run folders: each run writes its logs, "
+
+def add_up_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel up` (defaults: `UpSettings`'s)."""
+    from services.launcher.settings import UpSettings as U
+
+    p.add_argument("--agents", type=int, default=U.agents, help="team size")
+    p.add_argument("--map", default=U.map, help="map file, folder (first map) or generated:SEED")
+    p.add_argument("--planner", default=U.planner, help="planner spec for every drone (see `marvel planners`)")
+    p.add_argument("--fov", type=float, default=U.fov_deg, help="field of view [deg]")
+    p.add_argument("--range", type=float, default=U.range_m, help="sensor range [m]")
+    p.add_argument("--seed", type=int, default=U.seed, help="start-state seed (as the lockstep episode seed)")
+    p.add_argument("--speed", type=float, default=U.time_scale, help="simulated seconds per wall second")
+    p.add_argument("--mission", default=U.mission, help="mission id")
+    p.add_argument("--listen", default=U.endpoint, help="router endpoint (default: a free loopback port)")
+    p.add_argument("--out", default=U.out, help="parent of the run folders: each run writes its logs, "
                    "snapshot, recording and report to OUT/<time>-<mission>/ (OUT/latest points at the newest)")
-    u.add_argument("--resume", nargs="?", const="latest", default=None, metavar="RUN",
+    p.add_argument("--resume", nargs="?", const="latest", default=U.resume, metavar="RUN",
                    help="continue the map of an earlier run of the same mission and map (a run folder, its name "
                    "under --out, or its map.snapshot; default: latest) instead of an empty one")
-    u.add_argument("--max-time", type=float, default=1800.0, help="wall-time limit [s]")
-    u.add_argument("--no-monitor", action="store_true", help="do not draw the live view")
-    u.add_argument("--no-record", action="store_true", help="do not record the mission's messages")
-    u.add_argument("--bridge", choices=("sim", "crazyflie"), default="sim",
+    p.add_argument("--max-time", type=float, default=U.max_time_s, help="wall-time limit [s]")
+    p.add_argument("--no-monitor", action="store_true", help="do not draw the live view")
+    p.add_argument("--no-record", action="store_true", help="do not record the mission's messages")
+    p.add_argument("--bridge", choices=("sim", "crazyflie"), default=U.bridge,
                    help="simulated drones, or the Crazyflies of --crazyflies over cflib (real time)")
-    u.add_argument("--crazyflies", default=None, help="fleet file for --bridge crazyflie (deploy/crazyflies.yaml)")
-    u.add_argument("--placement", action="store_true",
+    p.add_argument("--crazyflies", default=U.crazyflies,
+                   help="fleet file for --bridge crazyflie (deploy/crazyflies.yaml)")
+    p.add_argument("--placement", action="store_true",
                    help="with --crazyflies: print where the map lies in the arena and where to put each drone")
-    u.add_argument("--print-commands", action="store_true",
+    p.add_argument("--print-commands", action="store_true",
                    help="print the router and service commands of this mission (for several machines) and exit")
-    u.set_defaults(func=cmd_up)
 
-    vc = sub.add_parser("virtual-cf", help="virtual Crazyflies over udp:// for --bridge crazyflie without hardware")
-    vc.add_argument("--crazyflies", default=None, help="serve the udp:// drones of this fleet file")
-    vc.add_argument("--write", default=None, help="first write a fleet file for --map/--agents here, then serve it")
-    vc.add_argument("--map", default="generated:0", help="with --write: the mission's map (centred in the arena)")
-    vc.add_argument("--agents", type=int, default=4, help="with --write: number of drones")
-    vc.add_argument("--seed", type=int, default=0, help="with --write: start-state seed")
-    vc.add_argument("--base-port", type=int, default=19850, help="with --write: UDP port of the first drone")
-    vc.add_argument("--speed-m-s", type=float, default=None, help="with --write: flight speed [m/s, arena]")
-    vc.add_argument("--speedup", type=float, default=1.0, help="virtual drones fly commanded durations X times faster")
-    vc.add_argument("--control-port", type=int, default=None, help="UDP port for JSON fault switches and queries")
-    vc.set_defaults(func=cmd_virtual_cf)
 
-    ro = sub.add_parser("router", help="a Zenoh router for a base station (services connect to it)")
-    ro.add_argument("--listen", action="append", help="endpoint (repeatable; default tcp/0.0.0.0:7447)")
-    ro.add_argument("--connect", action="append", help="another router to connect to (repeatable)")
-    ro.add_argument("--mission", default="up")
-    ro.add_argument("--name", default="base", help="instance id of this router")
-    ro.add_argument("--zenoh-config", default=None, help="JSON5 Zenoh config file (multicast forced off)")
-    ro.set_defaults(func=cmd_router)
+def add_virtual_cf_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel virtual-cf`."""
+    p.add_argument("--crazyflies", default=None, help="serve the udp:// drones of this fleet file")
+    p.add_argument("--write", default=None, help="first write a fleet file for --map/--agents here, then serve it")
+    p.add_argument("--map", default="generated:0", help="with --write: the mission's map (centred in the arena)")
+    p.add_argument("--agents", type=int, default=4, help="with --write: number of drones")
+    p.add_argument("--seed", type=int, default=0, help="with --write: start-state seed")
+    p.add_argument("--base-port", type=int, default=19850, help="with --write: UDP port of the first drone")
+    p.add_argument("--speed-m-s", type=float, default=None, help="with --write: flight speed [m/s, arena]")
+    p.add_argument("--speedup", type=float, default=1.0,
+                   help="virtual drones fly commanded durations X times faster")
+    p.add_argument("--control-port", type=int, default=None, help="UDP port for JSON fault switches and queries")
 
-    e = sub.add_parser("estop", help="emergency-stop (or --land) every drone of a mission")
-    _add_bus_arguments(e)
-    e.add_argument("--land", action="store_true", help="land instead of cutting the motors")
-    e.add_argument("--reason", default="operator")
-    e.set_defaults(func=cmd_estop)
 
-    rp = sub.add_parser("replay", help="summarise a mission recording")
-    rp.add_argument("file")
-    rp.set_defaults(func=cmd_replay)
+def add_router_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel router`."""
+    p.add_argument("--listen", action="append", help="endpoint (repeatable; default tcp/0.0.0.0:7447)")
+    p.add_argument("--connect", action="append", help="another router to connect to (repeatable)")
+    p.add_argument("--mission", default="up")
+    p.add_argument("--name", default="base", help="instance id of this router")
+    p.add_argument("--zenoh-config", default=None, help="JSON5 Zenoh config file (multicast forced off)")
+
+
+def add_estop_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel estop`."""
+    _add_bus_arguments(p)
+    p.add_argument("--land", action="store_true", help="land instead of cutting the motors")
+    p.add_argument("--reason", default="operator")
+
+
+def add_replay_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel replay`."""
+    p.add_argument("file")
+
+
+Handler = typing.Callable[[argparse.Namespace], int]
+COMMANDS: dict[str, tuple[str, typing.Callable[[argparse.ArgumentParser], None], Handler]] = {
+    "sim": ("one simulated team exploration (default: 4 drones on generated map 0)", add_sim_arguments, cmd_sim),
+    "bench": ("lockstep benchmark", add_bench_arguments, cmd_bench),
+    "train": ("train the MARVEL policy: imitation of explorer, then SAC (resumable)", add_train_arguments,
+              cmd_train),
+    "report": ("rebuild a benchmark report from its episode files", add_report_arguments, cmd_report),
+    "perf": ("speed and memory figures", add_perf_arguments, cmd_perf),
+    "maps": ("generate or check maps", add_maps_arguments, cmd_maps),
+    "planners": ("list planners", add_planners_arguments, cmd_planners),
+    "service": ("run one service process", add_service_arguments, cmd_service),
+    "up": ("a whole mission on this machine (router + every service + monitor)", add_up_arguments, cmd_up),
+    "virtual-cf": ("virtual Crazyflies over udp:// for --bridge crazyflie without hardware",
+                   add_virtual_cf_arguments, cmd_virtual_cf),
+    "router": ("a Zenoh router for a base station (services connect to it)", add_router_arguments, cmd_router),
+    "estop": ("emergency-stop (or --land) every drone of a mission", add_estop_arguments, cmd_estop),
+    "replay": ("summarise a mission recording", add_replay_arguments, cmd_replay),
+}
+"""Subcommand -> (help, options, handler)."""
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser of `marvel` (with `only`, just that subcommand's options are built: a service child
+    does not import every other service to parse its own command line)."""
+    p = _Parser(prog="marvel", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+    for name, (help_text, add_arguments, handler) in COMMANDS.items():
+        sp = sub.add_parser(name, help=help_text)
+        if only is None or name == only:
+            add_arguments(sp)
+        sp.set_defaults(func=handler)
     return p
 
 
@@ -531,12 +588,10 @@ def _stop_quietly_while_starting() -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `marvel` console script."""
-    from shared.errors import SwarmError
-
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["service"]:
         _stop_quietly_while_starting()
-    args = build_parser().parse_args(argv)
+    args = build_parser(only=argv[0] if argv and argv[0] in COMMANDS else None).parse_args(argv)
     try:
         return int(args.func(args))
     except SwarmError as exc:

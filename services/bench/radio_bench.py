@@ -74,11 +74,11 @@ def main(argv: list[str] | None = None) -> int:
     conn = np.array([float(r["connect_s"]) for r in rows if r["connect_s"] is not None])
     lines = ["# Radio bridge timings (virtual Crazyflies over cflib udp://)", "",
              f"{len(rows)} missions on {args.map}, 4 drones, telemetry timeout 1.0 s, log period 50 ms", "",
-             f"* link loss -> `lost` state at a subscriber: p50 {np.percentile(lost, 50):.0f} ms, max "
-             f"{lost.max():.0f} ms (target <= 1500 ms)",
-             f"* e-stop command -> packet at the virtual Crazyflie ({estop.size} drone-stops): p50 "
-             f"{np.percentile(estop, 50):.1f} ms, p95 {np.percentile(estop, 95):.1f} ms, max {estop.max():.1f} ms "
-             f"(target <= 100 ms)",
+             (f"* link loss -> `lost` state at a subscriber: p50 {np.percentile(lost, 50):.0f} ms, max "
+              f"{lost.max():.0f} ms (target <= 1500 ms)"),
+             (f"* e-stop command -> packet at the virtual Crazyflie ({estop.size} drone-stops): p50 "
+              f"{np.percentile(estop, 50):.1f} ms, p95 {np.percentile(estop, 95):.1f} ms, max {estop.max():.1f} ms "
+              f"(target <= 100 ms)"),
              f"* bridge connect (4 links in parallel, cold TOC cache: each mission its own folder): p50 "
              f"{np.percentile(conn, 50):.2f} s, max {conn.max():.2f} s" if conn.size else "* connect: n/a", ""]
     (out / "radio_bench.md").write_text("\n".join(lines))

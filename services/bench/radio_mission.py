@@ -18,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.launcher.up import virtual_fleet_text
+from services.launcher.team import virtual_fleet_text
 from services.virtual_cf.fleet import VirtualFleet, fleet_settings
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.launcher.up import UpSettings, up
+from services.launcher.settings import UpSettings
+from services.launcher.up import up
 from shared.eval.bench import episode_seed
 from shared.eval.episode import run_episode
 from shared.planning.registry import make_planner
@@ -46,42 +47,41 @@ def main(argv: list[str] | None = None) -> int:
         lock = None if args.no_lockstep else run_episode(grid, make_planner(args.planner), args.agents,
                                                          WorldConfig(), seed)[0]
         t0 = time.monotonic()
-        fig = up(UpSettings(agents=args.agents, map=src.path if src.path else f"generated:{src.seed}", planner=args.planner,
+        res = up(UpSettings(agents=args.agents, map=src.path or f"generated:{src.seed}", planner=args.planner,
                             seed=seed, time_scale=args.speed, mission=f"bench-{grid.name}"[:32].lower(),
                             out=str(out / grid.name), monitor=False, record=False, max_time_s=900.0))
         row = {"map": grid.name, "seed": seed, "lockstep_m": lock.trajectory_length_m if lock else float("nan"),
-               "lockstep_success": lock.success if lock else None, "service_m": float(fig["max_path_m"]),
-               "service_coverage": float(fig["coverage"]), "service_end": fig["end_reason"],
+               "lockstep_success": lock.success if lock else None, "service_m": res.max_path_m,
+               "service_coverage": res.coverage, "service_end": res.end_reason,
                "wall_s": time.monotonic() - t0,
-               **{k: fig[k] for k in ("loop_ms_p50", "loop_ms_p99", "loop_total_ms_p99", "plan_ms_p50",
+               **{k: res.figures[k] for k in ("loop_ms_p50", "loop_ms_p99", "loop_total_ms_p99", "plan_ms_p50",
                                       "plan_ms_p95", "delta_bytes_median", "holds", "intents")}}
         row["ratio"] = row["service_m"] / max(row["lockstep_m"], 1e-9)
         rows.append(row)
-        for name, values in fig["samples"].items():  # type: ignore[union-attr]
+        for name, values in res.figures["samples"].items():
             pooled.setdefault(name, []).extend(values)
         print(f"{grid.name}: lockstep {row['lockstep_m']:.1f} m, service {row['service_m']:.1f} m "
               f"({100 * (row['ratio'] - 1):+.1f} %), coverage {100 * row['service_coverage']:.2f} %, "
               f"loop p99 {row['loop_ms_p99']} ms, plan p95 {row['plan_ms_p95']} ms", flush=True)
         (out / "service_bench.json").write_text(json.dumps(rows, indent=1, default=float))
-        if fig["end_reason"] == "interrupted":
+        if res.end_reason == "interrupted":
             print("interrupted: stopping the benchmark", flush=True)
             break
     lock_m = np.array([r["lockstep_m"] for r in rows])
     serv_m = np.array([r["service_m"] for r in rows])
     lines = ["# Service mode vs lockstep", "",
-             f"{len(rows)} maps from {args.maps}, {args.agents} drones, planner {args.planner}, time scale "
-             f"{args.speed:g}", "",
-             f"* lockstep longest path {lock_m.mean():.1f} ± {lock_m.std():.1f} m; service mode "
-             f"{serv_m.mean():.1f} ± {serv_m.std():.1f} m ({100 * (serv_m.mean() / lock_m.mean() - 1):+.1f} %)",
+             (f"{len(rows)} maps from {args.maps}, {args.agents} drones, planner {args.planner}, time scale "
+              f"{args.speed:g}"), "",
+             (f"* lockstep longest path {lock_m.mean():.1f} ± {lock_m.std():.1f} m; service mode "
+              f"{serv_m.mean():.1f} ± {serv_m.std():.1f} m ({100 * (serv_m.mean() / lock_m.mean() - 1):+.1f} %)"),
              f"* service missions reaching > 99 %: {sum(r['service_coverage'] > 0.99 for r in rows)}/{len(rows)}",
              *(f"* {name} over all missions: p50 {np.percentile(v, 50):.1f}, p95 {np.percentile(v, 95):.1f}, "
                f"p99 {np.percentile(v, 99):.1f} ({len(v)} samples)" for name, v in pooled.items() if v),
              "", "| map | lockstep m | service m | ratio | coverage % | loop p99 ms | plan p95 ms | delta median B |",
              "|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['map']} | {r['lockstep_m']:.1f} | {r['service_m']:.1f} | {r['ratio']:.3f} | "
-                     f"{100 * r['service_coverage']:.2f} | {r['loop_ms_p99']:.1f} | {r['plan_ms_p95']:.1f} | "
-                     f"{r['delta_bytes_median']:.0f} |")
+    lines.extend(f"| {r['map']} | {r['lockstep_m']:.1f} | {r['service_m']:.1f} | {r['ratio']:.3f} | "
+                 f"{100 * r['service_coverage']:.2f} | {r['loop_ms_p99']:.1f} | {r['plan_ms_p95']:.1f} | "
+                 f"{r['delta_bytes_median']:.0f} |" for r in rows)
     (out / "service_bench.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines[:6]))
     return 0

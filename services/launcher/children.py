@@ -1,0 +1,90 @@
+"""The service processes of a one-machine mission: start (as `python -m services.cli service ...`, niced where
+asked, logging to a file each), restart after an exit, wait for their liveliness, stop."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from shared.bus.zenoh_bus import Bus
+from shared.errors import SwarmError
+
+
+class Children:
+    """The launched service processes."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.specs: dict[str, tuple[list[str], int]] = {}
+        self.restarts: dict[str, int] = {}
+        self._died_at: dict[str, float] = {}
+
+    def supervise(self, now: float, max_restarts: int, delay_s: float) -> list[str]:
+        """Restart children that exited, `delay_s` after they did, at most `max_restarts` times each; returns the
+        names of those that exited for good."""
+        gone = []
+        for name, p in list(self.procs.items()):
+            if p.poll() is None:
+                continue
+            if self.restarts.get(name, 0) >= max_restarts:
+                gone.append(name)
+                continue
+            died = self._died_at.setdefault(name, now)
+            if now - died >= delay_s:
+                args, nice = self.specs[name]
+                self.restarts[name] = self.restarts.get(name, 0) + 1
+                del self._died_at[name]
+                self.start(name, args, nice)
+        return gone
+
+    def start(self, name: str, args: list[str], nice: int = 0) -> None:
+        """Start `marvel service ...` as a child process logging to `log_dir/name.log`, `nice` steps below this
+        process's priority."""
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        log = (self.log_dir / f"{name}.log").open("ab")
+        self.specs[name] = (args, nice)
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        extra = ["--nice", str(nice)] if nice > 0 else []
+        self.procs[name] = subprocess.Popen([sys.executable, "-m", "services.cli", "service", *args[:1], *extra,
+                                             *args[1:]], stdout=log, stderr=subprocess.STDOUT,
+                                            stdin=subprocess.DEVNULL, env=env)
+        log.close()
+
+    def dead(self) -> list[str]:
+        """Children that exited."""
+        return [n for n, p in self.procs.items() if p.poll() is not None]
+
+    def stop(self, grace_s: float) -> dict[str, int | None]:
+        """SIGINT every child, SIGKILL those still running after `grace_s`; exit codes by name."""
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + grace_s
+        for p in self.procs.values():
+            try:
+                p.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(2.0)
+        return {n: p.returncode for n, p in self.procs.items()}
+
+
+def wait_alive(bus: Bus, role: str, instance: str, timeout_s: float, children: Children) -> None:
+    """Wait until `role`/`instance` holds a liveliness token.
+
+    Raises:
+        SwarmError: it did not come up within `timeout_s`, or a child exited meanwhile.
+    """
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if bus.live_instances(role, instance, timeout_s=0.5):
+            return
+        if children.dead():
+            break
+        time.sleep(0.1)
+    raise SwarmError(f"{role} {instance} did not come up (logs: {children.log_dir}); exited: {children.dead()}")

@@ -1,0 +1,105 @@
+"""Settings of a mission started by `marvel up`, checked when they are made (every value that needs no file)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from services.bridge_cf.fleet import Fleet, load_fleet
+from shared.bus.keys import check_id
+from shared.errors import ConfigError, SwarmError
+from shared.planning.registry import parse_planner_spec
+from shared.world.config import WorldConfig
+
+SNAPSHOT_FILE = "map.snapshot"
+"""The map server's snapshot in a run folder."""
+
+
+@dataclass(frozen=True)
+class UpSettings:
+    """Settings of a one-machine mission.
+
+    Attributes:
+        agents: Number of drones.
+        map: Map spec (file, folder's first map, `generated:SEED`).
+        planner: Planner spec for every drone.
+        fov_deg, range_m: Virtual sensor.
+        seed: Start-state seed (the lockstep episode seed of the same start).
+        time_scale: Simulated seconds per wall second (drones fly 1 m/s in simulated time).
+        mission: Mission id (key scope).
+        endpoint: Router endpoint (None: a free loopback port).
+        out: Parent of the run folders: each run writes logs, snapshot, recording and report to its own
+            `out/<time>-<mission>/`, and `out/latest` points at the newest.
+        resume: Continue the belief of an earlier run of the same mission and map: its run folder (a path, a
+            folder name under `out`, or `latest`) or its `map.snapshot` file. None: start from an empty belief.
+        max_time_s: Wall-time limit [s].
+        monitor: Redraw the live view on stdout.
+        record: Record every message to `out/mission.rec`.
+        done_coverage: Stop once coverage is above this.
+        grace_s: Time children get to exit after SIGINT before SIGKILL [s].
+        max_restarts: A service that exits is restarted after `restart_delay_s`, at most this many times (the
+            map server resumes from its snapshot file, planners re-sync); then the mission ends.
+        restart_delay_s: Wait before a restart [s].
+        planner_nice: Planners run this many nice steps below the other services: they are the CPU-heavy ones,
+            the map, sensor, arbiter and bridge carry the latency-critical message loop.
+        stall_s: Stop when the coverage has not grown for this long [s] (nothing left the team can reach, or
+            the drones block each other).
+        bridge: `sim` (simulated drones) or `crazyflie` (the fleet of `crazyflies` over cflib; real time, the
+            drones' count, names and take-off poses come from the fleet file).
+        crazyflies: Fleet file for `bridge = crazyflie`.
+    """
+
+    agents: int = 4
+    map: str = "generated:0"
+    planner: str = "explorer"
+    fov_deg: float = 120.0
+    range_m: float = 10.0
+    seed: int = 0
+    time_scale: float = 1.0
+    mission: str = "up"
+    endpoint: str | None = None
+    out: str = "runs/up"
+    max_time_s: float = 1800.0
+    monitor: bool = True
+    record: bool = True
+    done_coverage: float = 0.99
+    grace_s: float = 4.0
+    stall_s: float = 60.0
+    planner_nice: int = 5
+    max_restarts: int = 3
+    restart_delay_s: float = 1.0
+    bridge: Literal["sim", "crazyflie"] = "sim"
+    crazyflies: str | None = None
+    resume: str | None = None
+
+    def __post_init__(self) -> None:
+        """Check every value that needs no file: team size, sensor, planner spec, mission id, times.
+
+        Raises:
+            SwarmError: the first bad value, named.
+        """
+        if self.bridge not in ("sim", "crazyflie"):
+            raise SwarmError(f"unknown bridge {self.bridge!r} (sim or crazyflie)")
+        if self.bridge == "crazyflie" and not self.crazyflies:
+            raise SwarmError("--bridge crazyflie needs --crazyflies FILE")
+        if self.agents < 1:
+            raise ConfigError(f"a mission needs at least one drone, got --agents {self.agents}")
+        self.world_config()  # FoV and range
+        parse_planner_spec(self.planner)
+        check_id(self.mission, "mission id")
+        for name in ("time_scale", "max_time_s", "grace_s", "stall_s"):
+            value = getattr(self, name)
+            if not 0.0 < value < float("inf"):
+                raise ConfigError(f"{name} must be a positive number, got {value:g}")
+        if not 0.0 < self.done_coverage <= 1.0:
+            raise ConfigError(f"done_coverage must be within (0, 1], got {self.done_coverage:g}")
+        if self.max_restarts < 0:
+            raise ConfigError(f"max_restarts must be >= 0, got {self.max_restarts}")
+
+    def world_config(self) -> WorldConfig:
+        """The world settings of this mission's sensor."""
+        return WorldConfig(fov_deg=self.fov_deg, range_m=self.range_m)
+
+    def fleet(self) -> Fleet | None:
+        """The radio bridge's fleet file, read and checked (None with the simulated bridge)."""
+        return load_fleet(self.crazyflies) if self.bridge == "crazyflie" and self.crazyflies else None
