@@ -324,9 +324,10 @@ def cmd_virtual_cf(args: argparse.Namespace) -> int:
 
     path = args.crazyflies
     if args.write:
+        from services.fleet.fsm import FlightSettings
         from services.launcher.team import virtual_fleet_text
 
-        flight = {"speed_m_s": args.speed_m_s} if args.speed_m_s else None
+        flight = FlightSettings(speed_m_s=args.speed_m_s) if args.speed_m_s else None
         text = virtual_fleet_text(args.map, args.agents, base_port=args.base_port, seed=args.seed, flight=flight)
         Path(args.write).parent.mkdir(parents=True, exist_ok=True)
         Path(args.write).write_text(text)

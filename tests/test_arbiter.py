@@ -80,7 +80,7 @@ def test_that_estop_and_landing_latch_and_estop_wins() -> None:
     a.latch("estop")
     a.latch("landing")
     assert a.latched == "estop" and a.decide("cf1", 4.0, 0.0, 0.0).reason == "estop"
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="unknown latch"):
         a.latch("party")
 
 

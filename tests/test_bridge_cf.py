@@ -13,9 +13,9 @@ from cflib.utils.callbacks import Caller
 
 from services.bridge_cf.drone import ESTOP_REPEATS, POSE_VARIABLES, CflibDrone
 from services.bridge_cf.fleet import load_fleet
-from services.bridge_cf.fsm import Command, FlightFsm, FlightSettings
-from services.bridge_cf.safety import BatteryWatch, Geofence
-from services.bridge_cf.transform import ArenaTransform
+from services.fleet.fsm import Command, FlightFsm, FlightSettings
+from services.fleet.safety import BatteryWatch, Geofence
+from services.fleet.transform import ArenaTransform
 from shared.errors import SwarmError
 
 
@@ -76,7 +76,7 @@ def test_that_the_pose_log_converts_yaw_degrees_to_radians() -> None:
     d._pose(1234, {"stateEstimate.x": 1.0, "stateEstimate.y": 2.0, "stateEstimate.z": 0.5,
                    "stateEstimate.yaw": 90.0}, lc)
     assert got == [(1.0, 2.0, 0.5, pytest.approx(math.pi / 2), 1234)]
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="outside cflib's"):
         d.start_pose_log(5)
 
 
@@ -102,7 +102,7 @@ def test_that_the_transform_round_trips_and_mirrors_y(yaw_offset: float) -> None
                                                                   abs_tol=1e-9)
     t0 = ArenaTransform(scale=0.04, origin_m=(0.0, 0.0))
     assert t0.to_arena(25.0, 25.0, math.pi / 2) == pytest.approx((1.0, -1.0, -math.pi / 2))  # map +y (down) = arena -y
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="scale must be a positive number"):
         ArenaTransform(scale=0.0)
 
 
@@ -111,9 +111,9 @@ def test_that_the_geofence_clamps_near_misses_and_refuses_bad_goals() -> None:
     g = Geofence(-2, 2, -2, 2, z_max=1.5, margin_m=0.2, tolerance_m=0.3)
     assert g.check(0.0, 0.0, 0.5) == (0.0, 0.0, 0.5)
     assert g.check(1.9, -2.0, 0.5) == pytest.approx((1.8, -1.8, 0.5))  # within tolerance: clamped
-    assert "outside" in g.check(2.5, 0.0, 0.5)  # type: ignore[operator]
+    assert "outside" in str(g.check(2.5, 0.0, 0.5))
     assert g.check(float("nan"), 0.0, 0.5) == "not finite"
-    assert "height" in g.check(0.0, 0.0, 3.0)  # type: ignore[operator]
+    assert "height" in str(g.check(0.0, 0.0, 3.0))
 
 
 def test_that_the_battery_watch_warns_with_hysteresis_and_lands_after_a_sustained_dip() -> None:

@@ -8,19 +8,20 @@ from pathlib import Path
 
 import pytest
 
-from services.bridge_cf.core import BridgeCore
-from services.bridge_cf.fleet import Fleet, load_fleet
+from services.bridge_cf.fleet import load_fleet
 from services.bridge_cf.placement import arena_placement, centred_origin, fleet_start_poses, map_fence
-from services.bridge_cf.transform import ArenaTransform
+from services.fleet.core import FleetCore
+from services.fleet.settings import Fleet
+from services.fleet.transform import ArenaTransform
 from shared.errors import SwarmError
 from shared.world.mapgen import generate_map
 
 FLEET = Path(__file__).parents[1] / "deploy" / "crazyflies.yaml"
 
 
-def _flying(fleet: Fleet | None = None) -> tuple[BridgeCore, float]:
+def _flying(fleet: Fleet | None = None) -> tuple[FleetCore, float]:
     """A core whose cf1 has connected, sampled its pose at the arena origin and finished its take-off."""
-    core = BridgeCore(fleet or load_fleet(FLEET), ("cf1",))
+    core = FleetCore(fleet or load_fleet(FLEET), ("cf1",))
     cmds = core.on_connected("cf1", 0.0)
     assert [c.kind for c in cmds] == ["arm", "takeoff"]
     core.on_sample("cf1", 0.0, 0.0, 0.5, 0.0, 4.0, 0.1)
@@ -40,11 +41,11 @@ def test_that_a_map_goal_is_flown_in_the_arena_at_flight_height_and_reported_rea
     # Assert: scale 0.04, y mirrored, yaw mirrored; height from the fleet file; not at the goal before it is flown
     assert go.kind == "go_to" and go.x_m == pytest.approx(0.4) and go.y_m == pytest.approx(-0.2)
     assert go.yaw_rad == pytest.approx(-math.pi / 2) and go.z_m == core.fleet.flight.height_m
-    assert core.state_of("cf1", t)["at_goal"] is False
+    assert core.state_of("cf1", t).at_goal is False
     core.on_sample("cf1", 0.4, -0.2, 0.5, -math.pi / 2, 4.0, t + go.duration_s)
     st = core.state_of("cf1", t + go.duration_s)
-    assert st["at_goal"] is True and st["goal_id"] == 7
-    assert st["x_m"] == pytest.approx(10.0) and st["y_m"] == pytest.approx(5.0) and st["path_m"] == pytest.approx(
+    assert st.at_goal is True and st.goal_id == 7
+    assert st.x_m == pytest.approx(10.0) and st.y_m == pytest.approx(5.0) and st.path_m == pytest.approx(
         math.hypot(10.0, 5.0))
 
 
@@ -71,13 +72,13 @@ def test_that_silence_longer_than_the_telemetry_timeout_makes_the_drone_lost_the
     timeout = core.fleet.telemetry_timeout_s
     # Test + Assert: just under the timeout nothing happens; just over, the drone is lost
     core.tick(t + timeout - 0.01)
-    assert core.state_of("cf1", t + timeout - 0.01)["mode"] == "flying"
+    assert core.state_of("cf1", t + timeout - 0.01).mode == "flying"
     core.tick(t + timeout + 0.02)
-    assert core.state_of("cf1", t + timeout + 0.02)["mode"] == "lost"
+    assert core.state_of("cf1", t + timeout + 0.02).mode == "lost"
     assert core.on_goal("cf1", 1.0, 1.0, 0.0, 2, t + 2) == "lost"
     # the link was never closed (hover policy): telemetry back -> flying again
     core.on_sample("cf1", 0.0, 0.0, 0.5, 0.0, 4.0, t + 3)
-    assert core.state_of("cf1", t + 3)["mode"] == "flying"
+    assert core.state_of("cf1", t + 3).mode == "flying"
 
 
 def test_that_under_the_watchdog_policy_the_bridge_renews_it_and_a_returning_drone_is_estopped() -> None:
@@ -87,14 +88,14 @@ def test_that_under_the_watchdog_policy_the_bridge_renews_it_and_a_returning_dro
     assert kinds.count("watchdog") == 3  # one per 0.25 s period while telemetry flows
     core.tick(t + 5.0)  # silent: lost
     core.on_sample("cf1", 0.0, 0.0, 0.0, 0.0, 4.0, t + 6.0)
-    assert core.state_of("cf1", t + 6.0)["mode"] == "estop"
+    assert core.state_of("cf1", t + 6.0).mode == "estop"
 
 
 def test_that_a_closed_link_stays_lost() -> None:
     core, t = _flying()
     core.on_link_lost("cf1", "radio gone", t)
     core.on_sample("cf1", 0.0, 0.0, 0.5, 0.0, 4.0, t + 0.1)  # a late sample
-    assert core.state_of("cf1", t + 0.1)["mode"] == "lost"
+    assert core.state_of("cf1", t + 0.1).mode == "lost"
 
 
 def test_that_a_sustained_low_battery_lands_the_drone_and_refuses_its_goals() -> None:
@@ -108,19 +109,33 @@ def test_that_a_sustained_low_battery_lands_the_drone_and_refuses_its_goals() ->
 
 def test_that_mission_completion_holds_the_drones_and_land_all_lands_them() -> None:
     core, t = _flying()
-    core.mission_complete()
-    assert core.state_of("cf1", t)["mode"] == "hovering"
+    assert core.mission_complete(t) == {}  # hovering at its last goal already: nothing to cut
+    assert core.state_of("cf1", t).mode == "hovering"
     assert core.on_goal("cf1", 1.0, 1.0, 0.0, 4, t) == "mission complete"
     assert [c.kind for c in core.land_all(t)["cf1"]] == ["land"]
     end = t + core.fleet.flight.land_s + 0.1
     core.on_sample("cf1", 0.0, 0.0, 0.0, 0.0, 4.0, end - 0.05)
     core.tick(end)
-    assert core.state_of("cf1", end)["mode"] == "landed" and core.airborne() == []
+    assert core.state_of("cf1", end).mode == "landed" and core.airborne() == []
+
+
+def test_that_mission_completion_cuts_a_running_go_to_with_one_to_the_current_pose() -> None:
+    core, t = _flying()
+    assert core.on_goal("cf1", 10.0, 0.0, 0.0, 5, t) == ""
+    (go,) = core.tick(t)["cf1"]
+    assert go.kind == "go_to" and go.duration_s > 1.0
+    core.on_sample("cf1", 0.1, 0.0, 0.5, 0.0, 4.0, t + 0.5)  # a quarter of the way
+    (hold,) = core.mission_complete(t + 0.5)["cf1"]
+    assert hold.kind == "go_to" and (hold.x_m, hold.y_m) == (0.1, 0.0) and hold.z_m == core.fleet.flight.height_m
+    assert hold.duration_s == core.fleet.flight.min_goto_s  # never the firmware's `stop`, which drops a Crazyflie
+    core.on_sample("cf1", 0.1, 0.0, 0.5, 0.0, 4.0, t + 0.5 + hold.duration_s)
+    st = core.state_of("cf1", t + 0.5 + hold.duration_s)
+    assert st is not None and st.mode == "hovering" and st.at_goal
 
 
 def test_that_emergency_stop_reaches_every_drone_and_is_terminal() -> None:
     fleet = load_fleet(FLEET)
-    core = BridgeCore(fleet)
+    core = FleetCore(fleet)
     for n in core.names:
         core.on_connected(n, 0.0)
     out = core.emergency_stop(0.5)
@@ -139,11 +154,11 @@ def test_that_placement_centres_the_map_and_checks_the_drones_stand_in_free_spac
     cx, cy = ((w - 1) / 2 - grid.start_cell[0]) * 0.4, ((h - 1) / 2 - grid.start_cell[1]) * 0.4
     assert tr.to_arena(cx, cy, 0.0)[:2] == pytest.approx((0.0, 0.0), abs=1e-9)
     centred = replace(fleet, transform=tr)
-    x0, y0, x1, y1 = map_fence(centred, grid, 0.4)
+    x0, _, x1, _ = map_fence(centred, grid, 0.4)
     assert x1 - x0 == pytest.approx((fleet.geofence.x_max - fleet.geofence.x_min - 0.4) / 0.04)
     # drones put where `arena_placement` says pass the check; the shipped positions (map origin 0,0) do not
     starts = [("cf1", 0.0, 0.0, 90.0)]
-    (name, ax, ay, yaw), = arena_placement(tr, starts)
+    ((_, ax, ay, yaw),) = arena_placement(tr, starts)
     entry = replace(centred.drones[0], initial_xyz_m=(ax, ay, 0.0), initial_yaw_deg=yaw)
     ok = replace(centred, drones=(entry,))
     (pose,) = fleet_start_poses(ok, grid, 0.4)

@@ -1,5 +1,6 @@
 """`marvel up --bridge crazyflie` end to end: real service processes, the bridge's real cflib code over `udp://`
-links to four virtual Crazyflies in this process. Figures over repeated trials: `python -m services.bench.radio_bench`."""
+links to four virtual Crazyflies in this process. Figures over repeated trials:
+`python -m services.bench.radio_bench`."""
 
 from __future__ import annotations
 
@@ -55,8 +56,7 @@ def test_that_a_dropped_link_is_published_lost_within_1_5_s_and_the_others_finis
         # Test: cf2's radio goes silent mid-mission
         t0 = time.monotonic()
         m.fleet.by_name("cf2").drop_link(True)
-        wait_for(lambda: m.watch.first("cf2", "lost", t0) is not None, 5, "cf2 published lost", m.proc)
-        latency = m.watch.first("cf2", "lost", t0) - t0  # type: ignore[operator]
+        latency = m.watch.wait_first("cf2", "lost", t0, 5, "cf2 published lost", m.proc) - t0
         m.proc.wait(240)
         # Assert: detected and published within 1.5 s; the other three completed the mission
         assert latency <= 1.5, latency

@@ -103,12 +103,13 @@ def test_that_bench_runs_the_same_episodes_on_a_ray_cluster(tmp_path: Path) -> N
     env = dict(os.environ, RAY_AUTH_TOKEN=secrets.token_hex(16))
     start = subprocess.run([ray_cli, "start", "--head", f"--port={port}", "--num-cpus=2",
                             "--include-dashboard=false", "--disable-usage-stats"],
-                           env=env, capture_output=True, text=True, timeout=120)
+                           env=env, capture_output=True, text=True, timeout=120, check=False)
     assert start.returncode == 0, start.stderr
     try:
         args = ["bench", "--planner", "nearest", "--maps", "generated:2", "--agents", "2", "--quiet"]
         proc = subprocess.run([sys.executable, "-m", "services.cli", *args, "--ray", f"127.0.0.1:{port}",
-                               "--out", str(tmp_path / "ray")], env=env, capture_output=True, text=True, timeout=240)
+                               "--out", str(tmp_path / "ray")], env=env, capture_output=True, text=True, timeout=240,
+                              check=False)
         assert proc.returncode == 0, proc.stderr
         local = marvel(*args, "--workers", "1", "--out", str(tmp_path / "local"))
         assert local.returncode == 0, local.stderr
@@ -117,4 +118,4 @@ def test_that_bench_runs_the_same_episodes_on_a_ray_cluster(tmp_path: Path) -> N
             b = json.loads((tmp_path / "ray" / "episodes" / f.name).read_text())
             assert a["max_length_history"] == b["max_length_history"]
     finally:
-        subprocess.run([ray_cli, "stop", "--force"], env=env, capture_output=True, timeout=120)
+        subprocess.run([ray_cli, "stop", "--force"], env=env, capture_output=True, timeout=120, check=False)

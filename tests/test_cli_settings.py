@@ -31,7 +31,7 @@ def marvel_watched(tmp: Path, *args: str) -> tuple[int, list[str], list[str]]:
     log = tmp / "spawns.log"
     log.unlink(missing_ok=True)
     r = subprocess.run([sys.executable, "-c", HARNESS, *args], capture_output=True, text=True, timeout=120,
-                       cwd=tmp, env=dict(os.environ, SPAWN_LOG=str(log)))
+                       cwd=tmp, env=dict(os.environ, SPAWN_LOG=str(log)), check=False)
     events = log.read_text().split() if log.exists() else []
     return r.returncode, r.stderr.strip().splitlines(), events
 

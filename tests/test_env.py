@@ -32,8 +32,8 @@ def test_that_the_same_seed_and_actions_give_identical_observations() -> None:
         return out
 
     a, b, c = roll(3), roll(3), roll(4)
-    assert all(np.array_equal(x, y) for x, y in zip(a, b))
-    assert not all(np.array_equal(x, y) for x, y in zip(a, c))
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert not all(np.array_equal(x, y) for x, y in zip(a, c, strict=False))  # c is one step longer
 
 
 def test_that_invalid_actions_are_replaced_and_counted_without_raising() -> None:
@@ -48,7 +48,7 @@ def test_that_invalid_actions_are_replaced_and_counted_without_raising() -> None
 
 def test_that_an_episode_ends_with_all_agents_done_and_a_success_bonus() -> None:
     env = ExplorationEnv(resolve_maps("generated:1"), n_agents=4)
-    obs, _ = env.reset(seed=1)
+    env.reset(seed=1)
     from shared.planning.registry import make_planner
 
     planner = make_planner("nearest")
@@ -66,7 +66,7 @@ def test_that_an_episode_ends_with_all_agents_done_and_a_success_bonus() -> None
             ae = env._actions[i]
             slot = int(np.flatnonzero(ae.current_edge[: ae.n_real] == d.target_node)[0])
             acts[name] = slot * ae.n_candidates
-        obs, last, terms, truncs, _ = env.step(acts)
+        _, last, terms, truncs, _ = env.step(acts)
         steps += 1
     assert env.world.metrics.success and all(terms.values()) and not any(truncs.values())
     assert min(last.values()) > 8.0  # the +10 success bonus lands on the final step

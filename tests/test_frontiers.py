@@ -19,7 +19,7 @@ def _belief(known: np.ndarray) -> Belief:
 def _frontiers(b: Belief) -> set[tuple[int, int]]:
     counts = unknown_neighbour_counts(b.belief_pad, b.pad, b.height, b.width)
     ys, xs = np.nonzero(frontier_mask(b.belief, counts))
-    return set(zip(xs.tolist(), ys.tolist()))
+    return set(zip(xs.tolist(), ys.tolist(), strict=True))
 
 
 def test_that_the_free_column_next_to_unknown_space_is_the_frontier() -> None:

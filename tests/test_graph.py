@@ -43,7 +43,7 @@ def test_that_walls_block_edges_and_a_door_connects_the_other_side() -> None:
     a, b = g.node_at((40, 40)), g.node_at((50, 40))
     assert a >= 0 and b >= 0  # the far side is in the start component through the door
     assert b not in g.neighbours(a)
-    d, p = g.distances([a])
+    d, _ = g.distances([a])
     assert np.isfinite(d[0, b])  # reachable through the door
     assert d[0, b] > 16.0  # down to row 70 and back up on the other side
 

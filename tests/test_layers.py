@@ -17,6 +17,7 @@ LAYERS: list[set[str]] = [
     {"shared.sim"},
     {"shared.eval"},
     {"services.runtime"},
+    {"services.fleet"},  # the drone back-end core both bridges share
     {"services.arbiter", "services.bridge_cf", "services.bridge_sim", "services.map_server", "services.monitor",
      "services.planner", "services.sensor_sim", "services.trainer"},
     {"services.virtual_cf"},
@@ -43,17 +44,15 @@ def imports() -> list[tuple[str, str, int, str]]:
         for f in sorted((ROOT / top).rglob("*.py")):
             rel = f.relative_to(ROOT)
             module = ".".join(rel.with_suffix("").parts)
-            if module.endswith(".__init__"):
-                module = module[: -len(".__init__")]
+            module = module.removesuffix(".__init__")
             for node in ast.walk(ast.parse(f.read_text(), str(rel))):
                 names: list[str] = []
                 if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
                     names = [node.module]
                 elif isinstance(node, ast.Import):
                     names = [a.name for a in node.names]
-                for name in names:
-                    if name.split(".")[0] in ("shared", "services"):
-                        out.append((str(rel), name, node.lineno, package_of(module)))
+                out.extend((str(rel), name, node.lineno, package_of(module))
+                           for name in names if name.split(".")[0] in ("shared", "services"))
     return out
 
 

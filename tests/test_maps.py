@@ -43,13 +43,20 @@ def test_that_a_min_pool_makes_a_cell_with_any_obstacle_pixel_an_obstacle(tmp_pa
     assert m.gt[130, 130] == OCCUPIED and m.gt[130, 131] == FREE
 
 
+def _marker_in_wall(a: np.ndarray) -> np.ndarray:
+    a = a.copy()
+    a[300:325, 326:351] = 195
+    a[50:75, 50:75] = 208
+    return a
+
+
 @pytest.mark.parametrize(
     ("edit", "message"),
     [
         (lambda a: a[:400, :400], "expected 500x500"),
         (lambda a: np.where(a == 195, 100, a).astype(np.uint8), "unexpected pixel values"),
         (lambda a: np.where(a == 208, 195, a).astype(np.uint8), "no start marker"),
-        (lambda a: _marker_in_wall(a), "not inside free space"),
+        (_marker_in_wall, "not inside free space"),
     ],
 )
 def test_that_bad_maps_get_a_clear_error_naming_the_file(tmp_path: Path, edit, message: str) -> None:
@@ -59,19 +66,12 @@ def test_that_bad_maps_get_a_clear_error_naming_the_file(tmp_path: Path, edit, m
     assert "bad.png" in str(err.value)
 
 
-def _marker_in_wall(a: np.ndarray) -> np.ndarray:
-    a = a.copy()
-    a[300:325, 326:351] = 195
-    a[50:75, 50:75] = 208
-    return a
-
-
 def test_that_non_greyscale_or_broken_files_are_refused(tmp_path: Path) -> None:
     with pytest.raises(MapError, match="greyscale"):
         load_map(_save(_pixels(), tmp_path / "rgb.png", "RGB"))
     junk = tmp_path / "junk.png"
     junk.write_bytes(b"not a png")
-    with pytest.raises(MapError, match="junk.png"):
+    with pytest.raises(MapError, match=r"junk\.png"):
         load_map(junk)
     with pytest.raises(MapError):
         load_map(tmp_path / "missing.png")

@@ -27,7 +27,7 @@ def test_that_overlap_is_shared_cells_over_covered_cells() -> None:
 def test_that_a_square_polygon_covers_the_cells_whose_centres_are_inside() -> None:
     square = np.array([[0.5, 0.5], [4.5, 0.5], [4.5, 4.5], [0.5, 4.5], [0.5, 0.5]])
     ys, xs = polygon_cells(square, (10, 10))
-    assert set(zip(xs.tolist(), ys.tolist())) == {(x, y) for x in range(1, 5) for y in range(1, 5)}
+    assert set(zip(xs.tolist(), ys.tolist(), strict=True)) == {(x, y) for x in range(1, 5) for y in range(1, 5)}
 
 
 def test_that_sector_areas_match_their_angle() -> None:

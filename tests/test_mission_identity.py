@@ -16,11 +16,11 @@ from shared.world.mapspec import load_one
 
 
 def ident(**changes: object) -> MissionIdentity:
-    base: dict[str, object] = dict(mission="up", run_id="20261216-100000-aaaaaa", map_name="gen-0",
-                                   map_sha256="a" * 64, cell_m=0.4, fov_deg=120.0, range_m=10.0,
-                                   team=["cf1", "cf2"])
+    base: dict[str, object] = {"mission": "up", "run_id": "20261216-100000-aaaaaa", "map_name": "gen-0",
+                               "map_sha256": "a" * 64, "cell_m": 0.4, "fov_deg": 120.0, "range_m": 10.0,
+                               "team": ["cf1", "cf2"]}
     base.update(changes)
-    return MissionIdentity(**base)  # type: ignore[arg-type]
+    return MissionIdentity.model_validate(base)
 
 
 def test_that_only_the_same_run_resumes_without_asking() -> None:
@@ -31,9 +31,9 @@ def test_that_only_the_same_run_resumes_without_asking() -> None:
     assert resume_choice(other_run, ident(), resume_asked=True).choice is Resume.RESUME
 
 
-@pytest.mark.parametrize("change", [dict(map_sha256="b" * 64, map_name="gen-3"), dict(mission="lab1"),
-                                    dict(fov_deg=90.0), dict(range_m=12.0), dict(cell_m=0.2),
-                                    dict(team=["cf1", "cf2", "cf3"])])
+@pytest.mark.parametrize("change", [{"map_sha256": "b" * 64, "map_name": "gen-3"}, {"mission": "lab1"},
+                                    {"fov_deg": 90.0}, {"range_m": 12.0}, {"cell_m": 0.2},
+                                    {"team": ["cf1", "cf2", "cf3"]}])
 def test_that_a_snapshot_of_another_map_or_mission_is_refused_even_when_resume_is_asked(change: dict) -> None:
     stored = ident(run_id="20261216-110000-bbbbbb", **change)
     for asked in (False, True):

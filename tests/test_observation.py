@@ -61,7 +61,7 @@ def test_that_node_features_are_normalised_as_documented() -> None:
     assert np.allclose(f[:n, 2], w.graph.utility[:n] / 78.0)
     no_util = w.graph.utility[:n] == 0
     assert np.all(f[:n][no_util, 5] == -1)
-    assert 1 <= f[:n, 3].sum()
+    assert f[:n, 3].sum() >= 1
 
 
 def test_that_the_privileged_view_extends_the_policy_view_in_the_same_order() -> None:

@@ -30,7 +30,7 @@ def test_that_every_walk_is_4_connected_and_ends_next_to_its_end_cell() -> None:
         for dy in range(-8, 9):
             cells = sut.walk_cells(dx, dy)
             assert len(cells) == abs(dx) + abs(dy)
-            path = cells + [(dx, dy)]
+            path = [*cells, (dx, dy)]
             steps = np.abs(np.diff(np.asarray(path), axis=0)).sum(axis=1) if len(path) > 1 else np.zeros(0)
             assert np.all(steps == 1)
 

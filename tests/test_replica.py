@@ -23,9 +23,11 @@ def test_that_cell_lists_round_trip_and_compress() -> None:
     assert unpack_cells(b"", 10).size == 0
 
 
-@pytest.mark.parametrize("data", [b"not zlib", pack_cells(np.array([5, 20])), b"x" * 3])
-def test_that_bad_cell_lists_raise_value_error(data: bytes) -> None:
-    with pytest.raises(ValueError):
+@pytest.mark.parametrize(("data", "why"), [(b"not zlib", "corrupt compressed data"),
+                                          (pack_cells(np.array([5, 20])), "out of range"),
+                                          (b"x" * 3, "corrupt compressed data")])
+def test_that_bad_cell_lists_raise_value_error(data: bytes, why: str) -> None:
+    with pytest.raises(ValueError, match=why):
         unpack_cells(data, 10)
 
 
@@ -33,9 +35,9 @@ def test_that_a_compressed_bomb_is_refused() -> None:
     import zlib
 
     bomb = zlib.compress(b"\x01\x00\x00\x00" * (1 << 21))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="too long"):
         unpack_cells(bomb, 1 << 30)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="expected 4 cell values"):
         unpack_values(pack_values(np.ones(5, dtype=np.uint8)), 4)
 
 
@@ -67,9 +69,9 @@ def test_that_snapshots_round_trip_and_bad_ones_are_refused() -> None:
     b.load_snapshot(data, passes, 7)
     assert b.rev == 7 and np.array_equal(a.belief.belief_pad, b.belief.belief_pad)
     assert np.array_equal(a.belief.passes_pad, b.belief.passes_pad)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="expected 620"):
         MapReplica(20, 31, cfg).load_snapshot(data, passes, 1)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="FREE"):
         a.apply(np.array([1]), np.array([127], dtype=np.uint8), np.zeros(0, dtype=np.int64))
 
 

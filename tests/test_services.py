@@ -90,7 +90,7 @@ def start_up(tmp: Path, mission: str, agents: int, map_spec: str, *extra: str) -
     return proc, ep
 
 
-@pytest.fixture()
+@pytest.fixture
 def router() -> Iterator[tuple[Bus, str]]:
     ep = free_tcp_endpoint()
     bus = Bus(BusSettings(mission="t", listen=(ep,), mode="router"), "router", "test")
@@ -103,16 +103,17 @@ def test_that_marvel_up_explores_a_generated_map_to_99_percent_seen_through_subs
     proc, ep = start_up(tmp_path, "e2e", 4, "generated:0", "--speed", "20", "--max-time", "300")
     try:
         bus = client(ep, "e2e")
-        seen: dict[str, set[str] | float] = {"agents": set(), "coverage": 0.0}
+        agents: set[str] = set()
+        coverage = [0.0]  # the highest coverage published
         lock = threading.Lock()
 
         def on_mission(m: Mission, _k: str) -> None:
             with lock:
-                seen["coverage"] = max(float(seen["coverage"]), m.coverage)  # type: ignore[arg-type]
+                coverage[0] = max(coverage[0], m.coverage)
 
         def on_state(s: AgentState, _k: str) -> None:
             with lock:
-                seen["agents"].add(s.agent)  # type: ignore[union-attr]
+                agents.add(s.agent)
 
         bus.subscribe(Streams.MISSION, on_mission)
         bus.subscribe(Streams.STATE, on_state)
@@ -122,8 +123,8 @@ def test_that_marvel_up_explores_a_generated_map_to_99_percent_seen_through_subs
         stop([proc])
     log = (tmp_path / "up.log").read_text()
     assert rc == 0, log
-    assert seen["agents"] == {"cf1", "cf2", "cf3", "cf4"}
-    assert float(seen["coverage"]) > 0.99  # type: ignore[arg-type]
+    assert agents == {"cf1", "cf2", "cf3", "cf4"}
+    assert coverage[0] > 0.99
     run = tmp_path / "latest"
     report = json.loads((run / "report.json").read_text())
     assert report["end_reason"] == "coverage" and report["coverage"] > 0.99
@@ -201,7 +202,7 @@ def test_that_bad_messages_on_every_key_are_counted_and_change_nothing(router, t
         state = encode(AgentState(hdr=HDR, agent="cf1", x_m=0, y_m=0, z_m=0, yaw_rad=0))
         bad_obs = encode(Observation(hdr=HDR, agent="cf1", cells=b"not zlib", values=b""))
         targets = {
-            k.of(Streams.OBSERVATION, agent="cf1"): _bad_payloads(state) + [bad_obs],
+            k.of(Streams.OBSERVATION, agent="cf1"): [*_bad_payloads(state), bad_obs],
             k.of(Streams.STATE, agent="cf1"): _bad_payloads(intent),
             k.of(Streams.INTENT, agent="cf1"): _bad_payloads(state),
             k.of(Streams.GOAL, agent="cf1"): _bad_payloads(state),

@@ -42,7 +42,7 @@ def test_that_training_resumes_after_kill_9_with_the_same_curve(tmp_path: Path) 
     assert full.returncode == 0, err
     assert "trained 5 episodes" in out
     curve_full = json.loads((tmp_path / "full" / "curve.json").read_text())
-    assert [p["phase"] for p in curve_full][0] == "start" and curve_full[-1]["phase"] == "sac"
+    assert curve_full[0]["phase"] == "start" and curve_full[-1]["phase"] == "sac"
     assert (tmp_path / "full" / "tb").is_dir()
     # Test: a second run killed hard once its first checkpoint exists, then started again
     cfg = _config(tmp_path, "cut")

@@ -26,6 +26,7 @@ from cflib.crazyflie.log import LogConfig, LogTocElement
 from cflib.crazyflie.param import ParamTocElement
 from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
 
+from services.fleet.vehicle import Pose, Vehicle, VehicleSettings
 from services.virtual_cf.fleet import VirtualFleet
 from services.virtual_cf.protocol import (
     LOG_VARIABLES,
@@ -37,7 +38,6 @@ from services.virtual_cf.protocol import (
     toc_item,
 )
 from services.virtual_cf.udp_vehicle import VirtualCfSettings, VirtualCrazyflie
-from services.virtual_cf.vehicle import Pose, Vehicle, VehicleSettings
 
 REPO = Path(__file__).resolve().parents[1]
 POSE_LOG = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "stateEstimate.yaw", "pm.vbat")
@@ -120,8 +120,8 @@ def near(pose: dict[str, float], x: float, y: float, z: float, yaw: float | None
 
 
 # ---------------------------------------------------------------------------------------------- (a) connection
-def test_that_cflib_fully_connects_and_a_second_connection_uses_the_toc_cache(vcf: VirtualCrazyflie,
-                                                                              tmp_path: Path) -> None:
+def test_that_cflib_fully_connects_and_a_second_connection_uses_the_toc_cache(
+        vcf: VirtualCrazyflie, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # Fixture
     requests: list[bytes] = []
     handle = vcf.firmware.handle
@@ -130,7 +130,7 @@ def test_that_cflib_fully_connects_and_a_second_connection_uses_the_toc_cache(vc
         requests.append(bytes(data))
         return handle(data)
 
-    vcf.firmware.handle = spy  # type: ignore[method-assign]
+    monkeypatch.setattr(vcf.firmware, "handle", spy)
 
     def toc_item_requests() -> int:
         return sum(1 for r in requests if len(r) >= 2 and r[0] >> 4 in (Port.LOG, Port.PARAM)
@@ -422,7 +422,8 @@ def test_that_the_cli_serves_a_fleet_file_until_sigint(tmp_path: Path) -> None:
                              "--control-port", str(ports[2])], cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        lines = [proc.stdout.readline().strip() for _ in range(3)]  # type: ignore[union-attr]
+        assert proc.stdout is not None
+        lines = [proc.stdout.readline().strip() for _ in range(3)]
 
         # Test
         with connected(f"udp://127.0.0.1:{ports[1]}") as scf:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 from services.sensor_sim.service import SensorSettings, VirtualSensor
@@ -25,7 +26,7 @@ def test_that_scans_are_spaced_by_distance_whatever_the_state_rate() -> None:
             total += p
         assert len(total) == 6, n_states
         xs = [p[0] for p in total]
-        assert xs[-1] == __import__("pytest").approx(4.0) and all(b > a for a, b in zip(xs, xs[1:], strict=False))
+        assert xs[-1] == __import__("pytest").approx(4.0) and all(b > a for a, b in itertools.pairwise(xs))
 
 
 def test_that_an_arrival_is_marked_once_and_a_turn_alone_triggers_a_scan() -> None:

@@ -15,13 +15,26 @@ import json
 import re
 import time
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
 from services.bench.radio_mission import start_radio_mission, wait_for
 
 
-def trial(out: Path, map_spec: str, k: int) -> dict[str, object]:
+class Trial(TypedDict):
+    """Timings of one mission [s] (one row of radio_bench.json)."""
+
+    trial: int
+    lost_latency_s: float
+    resume_latency_s: float
+    estop_latency_s: dict[str, float]
+    estop_max_s: float
+    connect_s: float | None
+    coverage_at_estop: float
+
+
+def trial(out: Path, map_spec: str, k: int) -> Trial:
     """One mission; returns its timings [s]."""
     m = start_radio_mission(out, map_spec=map_spec, mission=f"radiobench{k}", extra=("--max-time", "200"))
     try:
@@ -30,13 +43,11 @@ def trial(out: Path, map_spec: str, k: int) -> dict[str, object]:
         victim = m.fleet.by_name("cf2")
         t_drop = time.monotonic()
         victim.drop_link(True)
-        wait_for(lambda: m.watch.first("cf2", "lost", t_drop) is not None, 10, "cf2 lost", m.proc)
-        lost_s = m.watch.first("cf2", "lost", t_drop) - t_drop  # type: ignore[operator]
+        lost_s = m.watch.wait_first("cf2", "lost", t_drop, 10, "cf2 lost", m.proc) - t_drop
         time.sleep(max(0.0, t_drop + 2.0 - time.monotonic()))
         t_back = time.monotonic()
         victim.drop_link(False)
-        wait_for(lambda: m.watch.first("cf2", "flying", t_back) is not None, 10, "cf2 back", m.proc)
-        back_s = m.watch.first("cf2", "flying", t_back) - t_back  # type: ignore[operator]
+        back_s = m.watch.wait_first("cf2", "flying", t_back, 10, "cf2 back", m.proc) - t_back
         wait_for(lambda: m.watch.coverage > 0.5, 120, "50 % coverage", m.proc)
         t0 = m.estop("radio bench")
         wait_for(lambda: all(any(e.kind == "estop" and e.t_s >= t0 for e in v.events()) for v in m.fleet), 5,
@@ -61,17 +72,17 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     out, work = Path(args.out), Path(args.work)
     out.mkdir(parents=True, exist_ok=True)
-    rows = []
+    rows: list[Trial] = []
     for k in range(args.trials):
         r = trial(work / f"trial{k}", args.map, k)
         rows.append(r)
-        print(f"trial {k}: lost after {1e3 * float(r['lost_latency_s']):.0f} ms, resumed after "
-              f"{1e3 * float(r['resume_latency_s']):.0f} ms, e-stop max {1e3 * float(r['estop_max_s']):.1f} ms, "
+        print(f"trial {k}: lost after {1e3 * r['lost_latency_s']:.0f} ms, resumed after "
+              f"{1e3 * r['resume_latency_s']:.0f} ms, e-stop max {1e3 * r['estop_max_s']:.1f} ms, "
               f"connect {r['connect_s']} s", flush=True)
         (out / "radio_bench.json").write_text(json.dumps(rows, indent=1))
-    lost = np.array([float(r["lost_latency_s"]) for r in rows]) * 1e3
-    estop = np.array([v for r in rows for v in r["estop_latency_s"].values()]) * 1e3  # type: ignore[union-attr]
-    conn = np.array([float(r["connect_s"]) for r in rows if r["connect_s"] is not None])
+    lost = np.array([r["lost_latency_s"] for r in rows]) * 1e3
+    estop = np.array([v for r in rows for v in r["estop_latency_s"].values()]) * 1e3
+    conn = np.array([r["connect_s"] for r in rows if r["connect_s"] is not None])
     lines = ["# Radio bridge timings (virtual Crazyflies over cflib udp://)", "",
              f"{len(rows)} missions on {args.map}, 4 drones, telemetry timeout 1.0 s, log period 50 ms", "",
              (f"* link loss -> `lost` state at a subscriber: p50 {np.percentile(lost, 50):.0f} ms, max "

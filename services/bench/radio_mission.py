@@ -69,6 +69,20 @@ class RadioWatch:
         with self.lock:
             return next((t for t, m in self.modes.get(agent, []) if m == mode and t >= after_s), None)
 
+    def wait_first(self, agent: str, mode: str, after_s: float, timeout_s: float, what: str,
+                   proc: subprocess.Popen[bytes] | None = None) -> float:
+        """Wait (as `wait_for`) for the first state of `agent` in `mode` at or after `after_s`; its receive time."""
+        seen: list[float] = []
+
+        def arrived() -> bool:
+            t = self.first(agent, mode, after_s)
+            if t is not None:
+                seen.append(t)
+            return t is not None
+
+        wait_for(arrived, timeout_s, what, proc)
+        return seen[-1]
+
 
 def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, proc: subprocess.Popen[bytes] | None = None,
              ) -> None:
@@ -146,7 +160,11 @@ def start_radio_mission(out: Path, map_spec: str = "generated:0", agents: int = 
     out.mkdir(parents=True, exist_ok=True)
     uris = [f"udp://127.0.0.1:{p}" for p in free_udp_ports(agents)]
     path = out / "crazyflies.yaml"
-    path.write_text(virtual_fleet_text(map_spec, agents, flight=flight or FAST_FLIGHT, link=link, uris=uris))
+    from services.bridge_cf.fleet import LinkSpec
+    from services.fleet.fsm import FlightSettings
+
+    path.write_text(virtual_fleet_text(map_spec, agents, flight=FlightSettings(**(flight or FAST_FLIGHT)),
+                                       link=LinkSpec.model_validate(link) if link else None, uris=uris))
     fleet = VirtualFleet(fleet_settings(path)).start()
     ep = free_tcp_endpoint()
     log = (out / "up.log").open("wb")

@@ -14,7 +14,7 @@ from collections.abc import Callable
 from cflib.crazyflie import Crazyflie
 from cflib.crazyflie.log import LogConfig
 
-from services.bridge_cf.fsm import Command
+from services.fleet.fsm import Command
 
 POSE_VARIABLES = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "stateEstimate.yaw")
 BATTERY_VARIABLE = "pm.vbat"

@@ -1,126 +1,268 @@
-"""The fleet file (`deploy/crazyflies.yaml`): radios, arena, map <-> arena transform, flight envelope, link-loss
-policy, battery thresholds. Loaded into typed, validated values; every error names the file and the field."""
+"""The fleet file (`deploy/crazyflies.yaml`, fileversion 1): radios, arena, map <-> arena transform, flight
+envelope, link-loss policy, battery thresholds.
+
+One pydantic model, `FleetFile`, describes the file; it both reads it (`load_fleet`, into the typed `Fleet` the
+bridge flies) and writes it (`FleetFile.to_yaml`, used by `placement.fleet_yaml`), so a written file always loads.
+Its defaults are taken from `Geofence`, `ArenaTransform`, `FlightSettings` and `Fleet` (written once, there). An
+unknown key, a wrong type or an out-of-range value is a `SwarmError` of one line naming the file and the field path.
+"""
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal, Self
 
 import yaml
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, Strict, ValidationError, model_validator
 
-from services.bridge_cf.fsm import FlightSettings
-from services.bridge_cf.safety import BatteryWatch, Geofence
-from services.bridge_cf.transform import ArenaTransform
+from services.fleet.fsm import FlightSettings
+from services.fleet.safety import Geofence
+from services.fleet.settings import DroneEntry, Fleet
+from services.fleet.transform import ArenaTransform
 from shared.bus.keys import check_id
 from shared.errors import SwarmError
 
-FILE_VERSION = 1
+FILE_VERSION: Literal[1] = 1
 
 
-@dataclass(frozen=True)
-class DroneEntry:
-    """One Crazyflie of the fleet."""
-
-    name: str
-    uri: str
-    initial_xyz_m: tuple[float, float, float]
-    initial_yaw_deg: float = 0.0
+Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+"""A finite number (an int is taken as a float; a bool, a string, NaN or an infinity is refused)."""
+Positive = Annotated[Finite, Field(gt=0)]
+NonNegative = Annotated[Finite, Field(ge=0)]
+OnLoss = Literal["hover", "emergency_stop_watchdog"]
 
 
-@dataclass(frozen=True)
-class Fleet:
-    """Everything the radio bridge needs to fly the fleet.
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
-    Attributes:
-        on_link_loss: `hover`: a running high-level go_to completes and the drone hovers (firmware default);
-            `emergency_stop_watchdog`: the bridge keeps refreshing the supervisor's e-stop watchdog, so a
-            drone whose link drops stops its motors (fail-stop; it falls, so only over a net or low).
+
+class ArenaSpec(_Section):
+    """`arena`: the geofence box [m, arena frame]; defaults and the margin rule are `Geofence`'s."""
+
+    x_min: Finite = Geofence.x_min
+    x_max: Finite = Geofence.x_max
+    y_min: Finite = Geofence.y_min
+    y_max: Finite = Geofence.y_max
+    z_max: Positive = Geofence.z_max
+    margin_m: NonNegative = Geofence.margin_m
+
+    @model_validator(mode="after")
+    def _fits_its_margins(self) -> Self:
+        self.geofence()  # Geofence checks the box against its margins (a ValueError pydantic reports)
+        return self
+
+    @classmethod
+    def from_geofence(cls, fence: Geofence) -> Self:
+        """The section of a geofence (its `tolerance_m` is not part of the file)."""
+        return cls(**{k: getattr(fence, k) for k in cls.model_fields})
+
+    def geofence(self) -> Geofence:
+        """The typed geofence."""
+        return Geofence(**self.model_dump())
+
+
+class TransformSpec(_Section):
+    """`transform`: map frame -> arena frame; defaults are `ArenaTransform`'s."""
+
+    scale: Positive = ArenaTransform.scale
+    origin_m: tuple[Finite, Finite] = ArenaTransform.origin_m
+    yaw_offset_deg: Finite = ArenaTransform.yaw_offset_deg
+
+    def arena_transform(self) -> ArenaTransform:
+        """The typed transform."""
+        return ArenaTransform(self.scale, self.origin_m, self.yaw_offset_deg)
+
+
+class FlightSpec(_Section):
+    """`flight`: the flight envelope; fields and defaults are `FlightSettings`'s (`height_m` is checked against
+    `arena.z_max` by `FleetFile`)."""
+
+    height_m: Positive = FlightSettings.height_m
+    speed_m_s: Positive = FlightSettings.speed_m_s
+    yaw_rate_deg_s: Positive = FlightSettings.yaw_rate_deg_s
+    takeoff_s: NonNegative = FlightSettings.takeoff_s
+    land_s: NonNegative = FlightSettings.land_s
+    min_goto_s: NonNegative = FlightSettings.min_goto_s
+
+    @classmethod
+    def from_settings(cls, settings: FlightSettings) -> Self:
+        """The section of typed flight settings."""
+        return cls(**asdict(settings))
+
+    def settings(self) -> FlightSettings:
+        """The typed flight settings."""
+        return FlightSettings(**self.model_dump())
+
+
+class LinkSpec(_Section):
+    """`link`: telemetry timeout [s] and link-loss policy (see `Fleet.on_link_loss`); defaults are `Fleet`'s."""
+
+    telemetry_timeout_s: Positive = Fleet.telemetry_timeout_s
+    on_loss: OnLoss = Fleet.on_link_loss
+
+
+class BatterySpec(_Section):
+    """`battery`: warning and landing voltages [V]; defaults are `Fleet`'s."""
+
+    warn_v: Positive = Fleet.battery_warn_v
+    land_v: Positive = Fleet.battery_land_v
+
+    @model_validator(mode="after")
+    def _land_below_warn(self) -> Self:
+        if self.land_v >= self.warn_v:
+            raise ValueError(f"land_v ({self.land_v:g}) must be below warn_v ({self.warn_v:g})")
+        return self
+
+
+class DroneSpec(_Section):
+    """One entry of `crazyflies`: the radio URI and the take-off pose [m, deg, arena frame]."""
+
+    uri: Annotated[str, Strict(), Field(min_length=1)]
+    initial_position: tuple[Finite, Finite, Finite] = (0.0, 0.0, 0.0)
+    initial_yaw_deg: Finite = DroneEntry.initial_yaw_deg
+
+
+def _drone_name(name: str) -> str:
+    try:
+        return check_id(name, "drone name")
+    except SwarmError as e:
+        raise ValueError(str(e)) from e
+
+
+def _some_drones(drones: dict[str, DroneSpec]) -> dict[str, DroneSpec]:
+    if not drones:
+        raise ValueError("no crazyflies listed")
+    return drones
+
+
+DroneName = Annotated[str, Strict(), AfterValidator(_drone_name)]
+_SECTIONS = ("arena", "transform", "flight", "link", "battery", "crazyflies")
+
+
+class FleetFile(_Section):
+    """The fleet file, fileversion 1: read by `load_fleet`, written by `placement.fleet_yaml` (`to_yaml`).
+
+    An absent or empty section takes its defaults; `crazyflies` maps drone names (`check_id`) to their entries.
     """
 
-    drones: tuple[DroneEntry, ...]
-    geofence: Geofence
-    transform: ArenaTransform
-    flight: FlightSettings
-    battery_warn_v: float = 3.5
-    battery_land_v: float = 3.3
-    telemetry_timeout_s: float = 1.0
-    on_link_loss: Literal["hover", "emergency_stop_watchdog"] = "hover"
-    log_period_ms: int = 50
+    fileversion: Literal[1]
+    arena: ArenaSpec = Field(default_factory=ArenaSpec)
+    transform: TransformSpec = Field(default_factory=TransformSpec)
+    flight: FlightSpec = Field(default_factory=FlightSpec)
+    link: LinkSpec = Field(default_factory=LinkSpec)
+    battery: BatterySpec = Field(default_factory=BatterySpec)
+    log_period_ms: Annotated[int, Strict(), Field(ge=10, le=2550)] = Fleet.log_period_ms
+    crazyflies: Annotated[dict[DroneName, DroneSpec], AfterValidator(_some_drones)] = Field(
+        default_factory=dict, validate_default=True)
 
-    def battery_watch(self) -> BatteryWatch:
-        """A fresh battery watch with this fleet's thresholds."""
-        return BatteryWatch(warn_v=self.battery_warn_v, land_v=self.battery_land_v)
+    @model_validator(mode="before")
+    @classmethod
+    def _empty_sections(cls, data: Any) -> Any:
+        # `arena:` with nothing under it (all commented out) means the defaults, as `arena: {}` does
+        if isinstance(data, dict):
+            return {k: v for k, v in data.items() if not (k in _SECTIONS and v is None)}
+        return data
+
+    @model_validator(mode="after")
+    def _under_the_ceiling(self) -> Self:
+        if self.flight.height_m > self.arena.z_max:
+            raise ValueError(f"flight.height_m: Input should be at most arena.z_max ({self.arena.z_max:g}), "
+                             f"got {self.flight.height_m:g}")
+        return self
+
+    @classmethod
+    def checked(cls, data: object, where: str) -> Self:
+        """Validate a mapping (a parsed file, or sections built in code).
+
+        Raises:
+            SwarmError: one line: `where`, the path of the first bad field and what is wrong with it.
+        """
+        if not isinstance(data, dict):
+            raise SwarmError(f"{where}: expected a mapping at the top level")
+        try:
+            return cls.model_validate(data)
+        except ValidationError as e:
+            raise SwarmError(_describe(e, where)) from None
+
+    @classmethod
+    def load(cls, path: str | Path) -> Self:
+        """Read and validate a fleet file.
+
+        Raises:
+            SwarmError: an unreadable file, or an invalid field (the message names the file and the field path).
+        """
+        p = Path(path)
+        try:
+            raw = yaml.safe_load(p.read_text())
+        except (OSError, yaml.YAMLError) as e:
+            mark = getattr(e, "problem_mark", None)
+            why = (f"{getattr(e, 'problem', None) or e} at line {mark.line + 1}, column {mark.column + 1}" if mark
+                   else " ".join(str(e).split()))
+            raise SwarmError(f"{p}: cannot read the fleet file: {why}") from e
+        return cls.checked(raw, str(p))
+
+    def to_yaml(self) -> str:
+        """The file text (yaml.safe_dump): every field written, in the model's order."""
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False, default_flow_style=None, width=200)
+
+    def to_fleet(self) -> Fleet:
+        """The typed fleet the bridge flies."""
+        drones = tuple(DroneEntry(name, d.uri, d.initial_position, d.initial_yaw_deg)
+                       for name, d in self.crazyflies.items())
+        return Fleet(drones=drones, geofence=self.arena.geofence(), transform=self.transform.arena_transform(),
+                     flight=self.flight.settings(), battery_warn_v=self.battery.warn_v,
+                     battery_land_v=self.battery.land_v, telemetry_timeout_s=self.link.telemetry_timeout_s,
+                     on_link_loss=self.link.on_loss, log_period_ms=self.log_period_ms)
 
 
-def _num(d: dict[str, Any], key: str, default: float, where: str) -> float:
-    v = d.get(key, default)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-        raise SwarmError(f"{where}: {key} must be a finite number, got {v!r}")
-    return float(v)
+def _known_keys(loc: tuple[int | str, ...]) -> list[str]:
+    """The keys allowed where the unknown key at `loc` stands."""
+    model: type[BaseModel] = FleetFile
+    parts = list(loc[:-1])
+    while parts:
+        head = parts.pop(0)
+        if model is FleetFile and head == "crazyflies":
+            if not parts:
+                return []
+            parts.pop(0)
+            model = DroneSpec
+            continue
+        field = model.model_fields.get(str(head))
+        ann = field.annotation if field else None
+        if not (isinstance(ann, type) and issubclass(ann, BaseModel)):
+            return []
+        model = ann
+    return list(model.model_fields)
+
+
+def _describe(err: ValidationError, where: str) -> str:
+    """One line for the first error: `where: field.path: what is wrong, got VALUE`."""
+    first = err.errors()[0]
+    loc = first["loc"]
+    # a list index is [i]; a mapping key (a drone name, even a number) is .name
+    path = "".join(f"[{part}]" if isinstance(part, int) and loc[i + 1:i + 2] != ("[key]",) else f".{part}"
+                   for i, part in enumerate(loc) if part != "[key]").lstrip(".")
+    kind, value = first["type"], first["input"]
+    if kind == "value_error":
+        msg = str(first["ctx"]["error"])
+    elif kind == "extra_forbidden":
+        known = _known_keys(loc)
+        msg = "unknown key" + (f" (known keys: {', '.join(known)})" if known else "")
+    elif kind == "missing":
+        msg = "too few items" if loc and isinstance(loc[-1], int) else first["msg"]
+    else:
+        msg = "Input should be a mapping" if kind == "model_type" else first["msg"]
+        if not isinstance(value, dict | list):
+            msg += f", got {value!r}"
+    more = err.error_count() - 1
+    return f"{where}: {path + ': ' if path else ''}{msg}" + (f" (and {more} more)" if more else "")
 
 
 def load_fleet(path: str | Path) -> Fleet:
-    """Read and validate a fleet file.
+    """Read and validate a fleet file into the typed `Fleet`.
 
     Raises:
-        SwarmError: unreadable file, wrong `fileversion`, or an invalid field (the message names it).
+        SwarmError: an unreadable file, or an invalid field (the message names the file and the field path).
     """
-    p = Path(path)
-    try:
-        raw = yaml.safe_load(p.read_text())
-    except (OSError, yaml.YAMLError) as e:
-        raise SwarmError(f"{p}: cannot read the fleet file: {e}") from e
-    if not isinstance(raw, dict):
-        raise SwarmError(f"{p}: expected a mapping at the top level")
-    if raw.get("fileversion") != FILE_VERSION:
-        raise SwarmError(f"{p}: fileversion must be {FILE_VERSION}, got {raw.get('fileversion')!r}")
-    try:
-        arena = raw.get("arena") or {}
-        fence = Geofence(x_min=_num(arena, "x_min", -2, f"{p} arena"), x_max=_num(arena, "x_max", 2, f"{p} arena"),
-                         y_min=_num(arena, "y_min", -2, f"{p} arena"), y_max=_num(arena, "y_max", 2, f"{p} arena"),
-                         z_max=_num(arena, "z_max", 2, f"{p} arena"),
-                         margin_m=_num(arena, "margin_m", 0.2, f"{p} arena"))
-        tr = raw.get("transform") or {}
-        origin = tr.get("origin_m", [0.0, 0.0])
-        if not (isinstance(origin, list) and len(origin) == 2):
-            raise SwarmError(f"{p} transform: origin_m must be [x, y]")
-        transform = ArenaTransform(scale=_num(tr, "scale", 0.04, f"{p} transform"),
-                                   origin_m=(float(origin[0]), float(origin[1])),
-                                   yaw_offset_deg=_num(tr, "yaw_offset_deg", 0.0, f"{p} transform"))
-        fl = raw.get("flight") or {}
-        w = f"{p} flight"
-        flight = FlightSettings(height_m=_num(fl, "height_m", 0.5, w), speed_m_s=_num(fl, "speed_m_s", 0.3, w),
-                                yaw_rate_deg_s=_num(fl, "yaw_rate_deg_s", 35.0, w),
-                                takeoff_s=_num(fl, "takeoff_s", 2.5, w), land_s=_num(fl, "land_s", 2.5, w),
-                                min_goto_s=_num(fl, "min_goto_s", 0.5, w))
-        if flight.height_m > fence.z_max or flight.speed_m_s <= 0 or flight.yaw_rate_deg_s <= 0:
-            raise SwarmError(f"{w}: need 0 < height_m <= arena z_max and positive speed and yaw rate")
-        link = raw.get("link") or {}
-        policy = link.get("on_loss", "hover")
-        if policy not in ("hover", "emergency_stop_watchdog"):
-            raise SwarmError(f"{p} link: on_loss must be hover or emergency_stop_watchdog, got {policy!r}")
-        bat = raw.get("battery") or {}
-        drones = []
-        for name, d in (raw.get("crazyflies") or {}).items():
-            check_id(str(name), "drone name")
-            if not isinstance(d, dict) or not isinstance(d.get("uri"), str):
-                raise SwarmError(f"{p} crazyflies.{name}: needs a uri")
-            pos = d.get("initial_position", [0.0, 0.0, 0.0])
-            if not (isinstance(pos, list) and len(pos) == 3):
-                raise SwarmError(f"{p} crazyflies.{name}: initial_position must be [x, y, z]")
-            drones.append(DroneEntry(str(name), d["uri"], (float(pos[0]), float(pos[1]), float(pos[2])),
-                                     _num(d, "initial_yaw_deg", 0.0, f"{p} crazyflies.{name}")))
-        if not drones:
-            raise SwarmError(f"{p}: no crazyflies listed")
-        period = int(_num(raw, "log_period_ms", 50, str(p)))
-        if not 10 <= period <= 2550:
-            raise SwarmError(f"{p}: log_period_ms must be within 10..2550")
-        return Fleet(drones=tuple(drones), geofence=fence, transform=transform, flight=flight,
-                     battery_warn_v=_num(bat, "warn_v", 3.5, f"{p} battery"),
-                     battery_land_v=_num(bat, "land_v", 3.3, f"{p} battery"),
-                     telemetry_timeout_s=_num(link, "telemetry_timeout_s", 1.0, f"{p} link"),
-                     on_link_loss=policy, log_period_ms=period)
-    except ValueError as e:
-        raise SwarmError(f"{p}: {e}") from e
+    return FleetFile.load(path).to_fleet()

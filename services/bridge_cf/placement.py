@@ -5,8 +5,19 @@ from __future__ import annotations
 
 import math
 
-from services.bridge_cf.fleet import Fleet
-from services.bridge_cf.transform import ArenaTransform
+from services.bridge_cf.fleet import (
+    FILE_VERSION,
+    ArenaSpec,
+    DroneSpec,
+    Fleet,
+    FleetFile,
+    FlightSpec,
+    LinkSpec,
+    TransformSpec,
+)
+from services.fleet.fsm import FlightSettings
+from services.fleet.safety import Geofence
+from services.fleet.transform import ArenaTransform
 from shared.errors import SwarmError
 from shared.world.maps import FREE, GridMap
 from shared.world.replica import MapFrame
@@ -73,23 +84,22 @@ def map_fence(fleet: Fleet, grid: GridMap, cell_m: float) -> tuple[float, float,
 
 
 def fleet_yaml(poses_arena: list[tuple[str, float, float, float]], uris: list[str], transform: ArenaTransform,
-               flight: dict[str, float] | None = None, link: dict[str, object] | None = None,
-               arena: dict[str, float] | None = None) -> str:
-    """A fleet file (fileversion 1) for drones at arena poses (name, x_m, y_m, yaw_deg) with the given URIs."""
-    fl = {"height_m": 0.5, "speed_m_s": 0.3, "yaw_rate_deg_s": 35.0, "takeoff_s": 2.5, "land_s": 2.5,
-          "min_goto_s": 0.5, **(flight or {})}
-    lk = {"telemetry_timeout_s": 1.0, "on_loss": "hover", **(link or {})}
-    ar = {"x_min": -2.0, "x_max": 2.0, "y_min": -2.0, "y_max": 2.0, "z_max": 1.5, "margin_m": 0.2, **(arena or {})}
+               flight: FlightSettings | None = None, link: LinkSpec | None = None,
+               arena: Geofence | None = None) -> str:
+    """A fleet file (fileversion 1) for drones at arena poses (name, x_m, y_m, yaw_deg) with the given URIs.
 
-    def inline(d: dict[str, object]) -> str:
-        return "{" + ", ".join(f"{k}: {v}" for k, v in d.items()) + "}"
+    Written from the `FleetFile` model (the fleet file's defaults where `flight`, `link` or `arena` is None), so
+    it loads back to these values; positions and origin are rounded to 0.1 mm, yaws to 0.01 deg.
 
-    lines = ["fileversion: 1", f"arena: {inline(ar)}",
-             f"transform: {{scale: {transform.scale:g}, origin_m: [{transform.origin_m[0]:.4f}, "
-             f"{transform.origin_m[1]:.4f}], yaw_offset_deg: {transform.yaw_offset_deg:g}}}",
-             f"flight: {inline(fl)}", f"link: {inline(lk)}", "battery: {warn_v: 3.5, land_v: 3.3}",
-             "log_period_ms: 50", "crazyflies:"]
-    for (name, x, y, yaw), uri in zip(poses_arena, uris, strict=True):
-        lines.append(f'  {name}: {{uri: "{uri}", initial_position: [{x:.4f}, {y:.4f}, 0.0], '
-                     f"initial_yaw_deg: {yaw:.2f}}}")
-    return "\n".join(lines) + "\n"
+    Raises:
+        SwarmError: the values make no valid fleet file (the message names the field).
+    """
+    drones = {name: DroneSpec(uri=uri, initial_position=(round(x, 4), round(y, 4), 0.0),
+                              initial_yaw_deg=round(yaw, 2))
+              for (name, x, y, yaw), uri in zip(poses_arena, uris, strict=True)}
+    tr = TransformSpec(scale=transform.scale, yaw_offset_deg=transform.yaw_offset_deg,
+                       origin_m=(round(transform.origin_m[0], 4), round(transform.origin_m[1], 4)))
+    spec = FleetFile.checked({"fileversion": FILE_VERSION, "arena": ArenaSpec.from_geofence(arena or Geofence()),
+                              "transform": tr, "flight": FlightSpec.from_settings(flight or FlightSettings()),
+                              "link": link or LinkSpec(), "crazyflies": drones}, "fleet_yaml")
+    return spec.to_yaml()

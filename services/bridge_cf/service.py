@@ -9,8 +9,8 @@ skips the TOC download), the high-level commander is enabled, the Kalman filter 
 does not connect within `connect_timeout_s` ends the service with exit code 2 and names it. On SIGINT/SIGTERM the
 bridge lands what is airborne (waiting up to the landing time plus a second) before it closes the links.
 
-The decisions (geofence, link loss, battery, at_goal) are in `services.bridge_cf.core`, the flight state machine
-in `services.bridge_cf.fsm`; this module only moves events between cflib, Zenoh and the core.
+The decisions (geofence, link loss, battery, at_goal) are in `services.fleet.core`, the flight state machine
+in `services.fleet.fsm`; this module only moves events between cflib, Zenoh and the core.
 """
 
 from __future__ import annotations
@@ -22,14 +22,15 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from services.bridge_cf.core import BridgeCore
-from services.bridge_cf.fleet import Fleet, load_fleet
-from services.bridge_cf.fsm import Command
+from services.bridge_cf.fleet import load_fleet
+from services.fleet.core import FleetCore
+from services.fleet.fsm import Command
+from services.fleet.settings import Fleet
 from services.runtime import Received, Runtime, service_runtime
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import SwarmError
-from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission
+from shared.msgs.models import EStop, Goal, LandAll, Mission
 
 log = logging.getLogger("marvel.bridge-cf")
 
@@ -137,7 +138,7 @@ def main(settings: BridgeCfSettings, bus_settings: BusSettings, stop: threading.
 
     logging.getLogger("cflib").setLevel(logging.WARNING)  # cflib logs every connection step at INFO
     fleet = load_fleet(settings.fleet_path)
-    core = BridgeCore(fleet, settings.agents)
+    core = FleetCore(fleet, settings.agents)
     uris = {d.name: d.uri for d in fleet.drones}
     links: dict[str, _Link] = {}
     unique = tuple(("drone", n) for n in core.names)
@@ -177,7 +178,7 @@ def _send(links: dict[str, _Link], name: str, cmds: list[Command]) -> None:
         links[name].drone.execute(c)
 
 
-def _handle(core: BridgeCore, links: dict[str, _Link], item: Received[object]) -> None:
+def _handle(core: FleetCore, links: dict[str, _Link], item: Received[object]) -> None:
     t = item.t_s
     match item.msg:
         case EStop():
@@ -196,10 +197,11 @@ def _handle(core: BridgeCore, links: dict[str, _Link], item: Received[object]) -
             for n, cmds in core.land_all(t).items():
                 _send(links, n, cmds)
         case Mission(state="complete"):
-            core.mission_complete()
+            for n, cmds in core.mission_complete(t).items():
+                _send(links, n, cmds)
 
 
-def _loop(core: BridgeCore, links: dict[str, _Link], bus: Bus, rt: Runtime, settings: BridgeCfSettings) -> None:
+def _loop(core: FleetCore, links: dict[str, _Link], bus: Bus, rt: Runtime, settings: BridgeCfSettings) -> None:
     tick, publish = 1.0 / settings.tick_hz, 1.0 / settings.state_hz
     next_tick = next_pub = time.monotonic()
     reported: dict[str, str] = {}
@@ -217,13 +219,13 @@ def _loop(core: BridgeCore, links: dict[str, _Link], bus: Bus, rt: Runtime, sett
                 st = core.state_of(n, now)
                 if st is None:
                     continue
-                if st["mode"] != reported.get(n):
-                    reported[n] = str(st["mode"])
-                    log.info("%s: %s", n, st["mode"])
-                bus.publish(Streams.STATE, AgentState(hdr=bus.stamp(), **st), agent=n)  # type: ignore[arg-type]
+                if st.mode != reported.get(n):
+                    reported[n] = st.mode
+                    log.info("%s: %s", n, st.mode)
+                bus.publish(Streams.STATE, st.agent_state(bus.stamp()), agent=n)
 
 
-def _land_before_exit(core: BridgeCore, links: dict[str, _Link], rt: Runtime, fleet: Fleet) -> None:
+def _land_before_exit(core: FleetCore, links: dict[str, _Link], rt: Runtime, fleet: Fleet) -> None:
     """Land whatever is airborne and wait for it (at most the landing time plus a second)."""
     now = time.monotonic()
     for n, cmds in core.land_all(now).items():

@@ -1,11 +1,15 @@
-"""bridge-sim: simulated drones that fly approved goals; the same contract as the Crazyflie bridge.
+"""bridge-sim: simulated Crazyflies behind the same fleet core as the radio bridge; the same bus contract.
 
-In: `agent/<id>/goal` (approved goals), `estop`, `land_all`. Out: `agent/<id>/state` at `state_hz`.
-Kinematics: straight line to the goal at `speed_m_s`, yaw toward the goal's yaw at most `yaw_rate_deg_s`, both in
-simulated time, which runs `time_scale` times faster than the wall clock (1 = real time). A drone reports
-`at_goal` once it holds the goal's position (1 cm) and yaw (0.5 deg). An e-stop stops every drone in place
-(mode `estop`, motors off); land-all lands them where they are; a complete mission makes them hover in place
-(mode `hovering`, no further goals), so path lengths stop at completion.
+In: `Streams.GOAL` (approved goals), `ESTOP`, `LAND_ALL`, `MISSION`. Out: `STATE` at `state_hz`, one liveliness
+token per drone.
+
+The decisions (goals into the fence, at-goal, e-stop, land-all, mission-complete hover) are the fleet core's
+(`services.fleet.core`), exactly as for real drones; this back-end only moves its drones: each is a kinematic
+Crazyflie (`services.fleet.vehicle`: take-off, straight-line go_to with position and yaw interpolated over the
+commanded duration, land, e-stop) that executes the core's high-level commands. Time: the core and the vehicles
+run on a simulated clock that goes `time_scale` times faster than the wall clock (1 = real time); a go_to lasts
+as long as the speed (`speed_m_s`) and yaw-rate (`yaw_rate_deg_s`) limits need. The drones are placed in the map
+frame through a unit-scale arena transform, so the geofence is effectively open (the arbiter fences the map).
 """
 
 from __future__ import annotations
@@ -14,12 +18,21 @@ import argparse
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-from services.runtime import service_runtime
+from services.fleet.core import FleetCore
+from services.fleet.fsm import Command, FlightSettings
+from services.fleet.safety import Geofence
+from services.fleet.settings import DroneEntry, Fleet
+from services.fleet.transform import ArenaTransform
+from services.fleet.vehicle import Vehicle, VehicleSettings
+from services.runtime import Received, service_runtime
 from shared.bus.streams import Streams
-from shared.bus.zenoh_bus import BusSettings
-from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission
+from shared.bus.zenoh_bus import Bus, BusSettings
+from shared.msgs.models import EStop, Goal, LandAll, Mission
+
+OPEN_FENCE_M = 1e6
+"""Half-width of the simulated arena [m]: no map comes near it."""
 
 
 @dataclass(frozen=True)
@@ -43,6 +56,8 @@ class BridgeSimSettings:
         state_hz: State publication rate, wall clock [Hz].
         time_scale: Simulated seconds per wall second.
         height_m: Flight height [m].
+        takeoff_s: Take-off duration, simulated time [s].
+        land_s: Landing duration, simulated time [s].
     """
 
     drones: tuple[SimDroneSpec, ...] = ()
@@ -51,103 +66,126 @@ class BridgeSimSettings:
     state_hz: float = 20.0
     time_scale: float = 1.0
     height_m: float = 1.0
+    takeoff_s: float = 0.5
+    land_s: float = 2.0
+
+    def fleet(self) -> Fleet:
+        """The simulated drones as a fleet for the fleet core: unit-scale transform, open fence, no battery or
+        link loss, go_tos as short as the limits allow."""
+        transform = ArenaTransform(scale=1.0)
+        drones = []
+        for d in self.drones:
+            x, y, yaw = transform.to_arena(d.x_m, d.y_m, d.yaw_rad)
+            drones.append(DroneEntry(d.agent, f"sim://{d.agent}", (x, y, 0.0), math.degrees(yaw)))
+        flight = FlightSettings(height_m=self.height_m, speed_m_s=self.speed_m_s, yaw_rate_deg_s=self.yaw_rate_deg_s,
+                                takeoff_s=self.takeoff_s, land_s=self.land_s, min_goto_s=0.0)
+        fence = Geofence(x_min=-OPEN_FENCE_M, x_max=OPEN_FENCE_M, y_min=-OPEN_FENCE_M, y_max=OPEN_FENCE_M,
+                         z_max=max(2.0, 2 * self.height_m), margin_m=0.0)
+        return Fleet(drones=tuple(drones), geofence=fence, transform=transform, flight=flight,
+                     battery_warn_v=0.0, battery_land_v=0.0, telemetry_timeout_s=math.inf)
 
 
-@dataclass
-class SimDrone:
-    """Kinematic state of one simulated drone."""
+class SimClock:
+    """Simulated seconds since start: the wall clock times `time_scale`."""
 
-    spec: SimDroneSpec
-    x: float
-    y: float
-    yaw: float
-    z: float = 0.0
-    mode: str = "flying"
-    goal: Goal | None = None
-    at_goal: bool = True
-    path_m: float = 0.0
-    vx: float = 0.0
-    vy: float = 0.0
-    extra: dict[str, float] = field(default_factory=dict)
+    def __init__(self, time_scale: float) -> None:
+        self.scale = time_scale
+        self.t0 = time.monotonic()
 
-    def step(self, dt_s: float, speed: float, yaw_rate_rad: float) -> None:
-        """Advance `dt_s` simulated seconds toward the goal."""
-        self.vx = self.vy = 0.0
-        if self.mode in ("estop", "landed"):
-            return
-        if self.mode == "landing":
-            self.z = max(0.0, self.z - 0.5 * dt_s)
-            if self.z == 0.0:
-                self.mode = "landed"
-            return
-        g = self.goal
-        if g is None:
-            return
-        dx, dy = g.x_m - self.x, g.y_m - self.y
-        d = math.hypot(dx, dy)
-        step = min(d, speed * dt_s)
-        if d > 0:
-            self.x += dx / d * step
-            self.y += dy / d * step
-            self.path_m += step
-            self.vx, self.vy = dx / d * speed, dy / d * speed
-        dyaw = (g.yaw_rad - self.yaw + math.pi) % (2 * math.pi) - math.pi
-        turn = max(-yaw_rate_rad * dt_s, min(yaw_rate_rad * dt_s, dyaw))
-        self.yaw = (self.yaw + turn) % (2 * math.pi)
-        self.z = g.z_m
-        left = math.hypot(g.x_m - self.x, g.y_m - self.y)
-        self.at_goal = left < 0.01 and abs(dyaw - turn) < math.radians(0.5)
-        if self.at_goal:
-            self.x, self.y = g.x_m, g.y_m
+    def __call__(self) -> float:
+        """Now [simulated s]."""
+        return (time.monotonic() - self.t0) * self.scale
+
+    def of(self, wall_s: float) -> float:
+        """A wall-clock monotonic time [s] in simulated seconds."""
+        return (wall_s - self.t0) * self.scale
+
+
+class SimBackend:
+    """The vehicles of the simulated fleet, executing the core's commands (arena frame)."""
+
+    def __init__(self, fleet: Fleet, clock: SimClock) -> None:
+        self.vehicles = {d.name: Vehicle(VehicleSettings(x_m=d.initial_xyz_m[0], y_m=d.initial_xyz_m[1],
+                                                         z_m=d.initial_xyz_m[2], yaw_deg=d.initial_yaw_deg),
+                                         clock=clock)
+                         for d in fleet.drones}
+
+    def execute(self, name: str, cmds: list[Command]) -> None:
+        """Play high-level commands on one vehicle."""
+        v = self.vehicles[name]
+        for c in cmds:
+            match c.kind:
+                case "arm":
+                    v.arm(True)
+                case "takeoff":
+                    v.takeoff(c.z_m, c.duration_s)
+                case "go_to":
+                    v.go_to(c.x_m, c.y_m, c.z_m, math.degrees(c.yaw_rad), c.duration_s)
+                case "land":
+                    v.land(c.z_m, c.duration_s)
+                case "stop":
+                    v.stop()
+                case "emergency_stop":
+                    v.emergency_stop()
+                case "watchdog":
+                    v.watchdog()
+
+    def execute_all(self, cmds: dict[str, list[Command]]) -> None:
+        """Play the commands of several vehicles."""
+        for name, c in cmds.items():
+            self.execute(name, c)
+
+
+def _handle(core: FleetCore, backend: SimBackend, item: Received[object], clock: SimClock) -> None:
+    now = clock.of(item.t_s)
+    match item.msg:
+        case Goal() as g if g.agent in core.drones:
+            core.on_goal(g.agent, g.x_m, g.y_m, g.yaw_rad, g.goal_id, now)
+        case EStop():
+            backend.execute_all(core.emergency_stop(now))
+        case LandAll():
+            backend.execute_all(core.land_all(now))
+        case Mission(state="complete"):
+            backend.execute_all(core.mission_complete(now))
+
+
+def _tick(core: FleetCore, backend: SimBackend, bus: Bus, now: float) -> None:
+    """Feed every vehicle's pose to the core, play what it decides, publish the states."""
+    for name, v in backend.vehicles.items():
+        p = v.pose()
+        backend.execute(name, core.on_sample(name, p.x_m, p.y_m, p.z_m, math.radians(p.yaw_deg), None, now))
+    backend.execute_all(core.tick(now))
+    for name in core.names:
+        st = core.state_of(name, now)
+        if st is not None:
+            bus.publish(Streams.STATE, st.agent_state(bus.stamp()), agent=name)
 
 
 def main(settings: BridgeSimSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
     """Fly the simulated drones until stopped."""
-    unique = tuple(("drone", d.agent) for d in settings.drones)
+    fleet = settings.fleet()
+    core = FleetCore(fleet)
+    unique = tuple(("drone", n) for n in core.names)
     with service_runtime(bus_settings, "bridge", "sim", stop, unique=unique) as rt:
         bus = rt.bus
-        drones = {d.agent: SimDrone(d, d.x_m, d.y_m, d.yaw_rad % (2 * math.pi), z=settings.height_m)
-                  for d in settings.drones}
+        clock = SimClock(settings.time_scale)
+        backend = SimBackend(fleet, clock)
         for stream in (Streams.GOAL, Streams.ESTOP, Streams.LAND_ALL, Streams.MISSION):
             rt.subscribe(stream)
+        now = clock()
+        for n in core.names:
+            backend.execute(n, core.on_connected(n, now))
         rt.announce()
-        for d in settings.drones:
-            bus.declare_alive("drone", d.agent)
+        for n in core.names:
+            bus.declare_alive("drone", n)
         period = 1.0 / settings.state_hz
-        yaw_rate = math.radians(settings.yaw_rate_deg_s)
-        last = time.monotonic()
-        next_tick = last
+        next_tick = time.monotonic()
         while not rt.stop.is_set():
-            item = rt.next(max(0.0, next_tick - time.monotonic()))
-            match item.msg if item is not None else None:
-                case Goal() as g if g.agent in drones:
-                    dr = drones[g.agent]
-                    if dr.mode == "flying":
-                        dr.goal, dr.at_goal = g, False
-                case EStop():
-                    for dr in drones.values():
-                        dr.mode, dr.goal = "estop", None
-                case Mission(state="complete"):
-                    for dr in drones.values():  # mission done: hold where they are until told to land
-                        if dr.mode == "flying":
-                            dr.mode, dr.goal = "hovering", None
-                case LandAll():
-                    for dr in drones.values():
-                        if dr.mode not in ("estop", "landed"):
-                            dr.mode, dr.goal = "landing", None
-            now = time.monotonic()
-            if now < next_tick:
-                continue
-            dt = (now - last) * settings.time_scale
-            last = now
-            next_tick = now + period
-            for dr in drones.values():
-                dr.step(dt, settings.speed_m_s, yaw_rate)
-                gid = dr.goal.goal_id if dr.goal is not None else -1
-                bus.publish(Streams.STATE, AgentState(
-                    hdr=bus.stamp(), agent=dr.spec.agent, x_m=dr.x, y_m=dr.y, z_m=dr.z, yaw_rad=dr.yaw,
-                    vx_m_s=dr.vx, vy_m_s=dr.vy, mode=dr.mode, goal_id=gid, at_goal=dr.at_goal, path_m=dr.path_m),
-                    agent=dr.spec.agent)
+            for item in rt.drain(max(0.0, next_tick - time.monotonic())):
+                _handle(core, backend, item, clock)
+            if time.monotonic() >= next_tick:
+                next_tick = time.monotonic() + period
+                _tick(core, backend, bus, clock())
     return 0
 
 
@@ -165,11 +203,12 @@ def parse_drones(text: str) -> tuple[SimDroneSpec, ...]:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """CLI options of the simulated bridge."""
+    d = BridgeSimSettings
     p.add_argument("--drones", required=True, help="id:x_m,y_m,yaw_deg;... take-off poses in the map frame")
-    p.add_argument("--speed", type=float, default=1.0, help="cruise speed [m/s]")
-    p.add_argument("--yaw-rate", type=float, default=35.0, help="largest yaw rate [deg/s]")
-    p.add_argument("--state-hz", type=float, default=20.0, help="state rate [Hz]")
-    p.add_argument("--time-scale", type=float, default=1.0, help="simulated seconds per wall second")
+    p.add_argument("--speed", type=float, default=d.speed_m_s, help="cruise speed [m/s]")
+    p.add_argument("--yaw-rate", type=float, default=d.yaw_rate_deg_s, help="largest yaw rate [deg/s]")
+    p.add_argument("--state-hz", type=float, default=d.state_hz, help="state rate [Hz]")
+    p.add_argument("--time-scale", type=float, default=d.time_scale, help="simulated seconds per wall second")
 
 
 def settings_from(args: argparse.Namespace) -> BridgeSimSettings:

@@ -5,7 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from services.bridge_cf.fleet import Fleet, load_fleet
+from services.bridge_cf.fleet import load_fleet
+from services.fleet.settings import Fleet
 from shared.bus.keys import check_id
 from shared.errors import ConfigError, SwarmError
 from shared.planning.registry import parse_planner_spec

@@ -5,8 +5,11 @@ placed at those poses.
 
 from __future__ import annotations
 
+from services.bridge_cf.fleet import LinkSpec
 from services.bridge_cf.placement import arena_placement, centred_origin, fleet_start_poses, fleet_yaml
-from services.bridge_cf.transform import ArenaTransform
+from services.fleet.fsm import FlightSettings
+from services.fleet.safety import Geofence
+from services.fleet.transform import ArenaTransform
 from services.launcher.settings import UpSettings
 from shared.world.config import WorldConfig
 from shared.world.mapspec import load_one
@@ -31,15 +34,20 @@ def start_poses(settings: UpSettings) -> list[tuple[str, float, float, float]]:
     return out
 
 
+VIRTUAL_ARENA = Geofence(z_max=1.5)
+"""The arena of a virtual fleet: the default 4 m square under a 1.5 m ceiling, as in `deploy/crazyflies.yaml`."""
+
+
 def virtual_fleet_text(map_spec: str, agents: int, base_port: int = 19850, seed: int = 0,
-                       flight: dict[str, float] | None = None, link: dict[str, object] | None = None,
-                       scale: float = 0.04, uris: list[str] | None = None) -> str:
+                       flight: FlightSettings | None = None, link: LinkSpec | None = None,
+                       scale: float = ArenaTransform.scale, uris: list[str] | None = None,
+                       arena: Geofence = VIRTUAL_ARENA) -> str:
     """A fleet file for `agents` virtual Crazyflies on `udp://127.0.0.1:base_port+i` (or `uris`): the map centred
-    in a 4 m arena, each drone at the benchmark's start pose for `seed`, so `--bridge crazyflie` starts like
-    `--bridge sim`."""
+    in `arena`, each drone at the benchmark's start pose for `seed`, so `--bridge crazyflie` starts like
+    `--bridge sim`. `flight` and `link` default to the fleet file's defaults."""
     grid = load_one(map_spec)
     cell = WorldConfig().cell_size_m
     tr = ArenaTransform(scale, centred_origin(grid, ArenaTransform(scale), cell))
     poses = start_poses(UpSettings(agents=agents, map=map_spec, seed=seed))
     uris = uris or [f"udp://127.0.0.1:{base_port + i}" for i in range(agents)]
-    return fleet_yaml(arena_placement(tr, poses), uris, tr, flight, link)
+    return fleet_yaml(arena_placement(tr, poses), uris, tr, flight, link, arena)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict, deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,7 +24,7 @@ def stream_of(key: str) -> str:
         return "?"
     if parts[0] == "agent" and len(parts) >= 3:
         return parts[2]
-    if parts[0] in ("map",) and len(parts) >= 2:
+    if parts[0] == "map" and len(parts) >= 2:
         return f"map/{parts[1]}"
     return parts[0]
 
@@ -156,7 +157,7 @@ class MissionView:
 
     def summary(self) -> dict[str, object]:
         """Figures of the mission so far (the report's numbers)."""
-        def pct(v: list[float], q: float) -> float | None:
+        def pct(v: Sequence[float], q: float) -> float | None:
             return float(np.percentile(v, q)) if v else None
 
         lengths = self.path_lengths_m()
@@ -185,8 +186,8 @@ class MissionView:
         """The terminal view."""
         now = time.monotonic_ns() if now_ns is None else now_ns
         m = self.mission
-        lines = [f"mission  coverage {100 * (m.coverage if m else 0):5.1f} %  state {m.state if m else '-'}  "
-                 f"rev {m.rev if m else 0}  t {((now - (self.t0_ns or now)) / 1e9):6.1f} s"]
+        lines = [(f"mission  coverage {100 * (m.coverage if m else 0):5.1f} %  state {m.state if m else '-'}  "
+                  f"rev {m.rev if m else 0}  t {((now - (self.t0_ns or now)) / 1e9):6.1f} s")]
         lines.append(f"{'drone':8} {'mode':9} {'x_m':>7} {'y_m':>7} {'yaw':>5} {'goal':>5} {'at':>3} {'path_m':>7} "
                      f"{'intents':>7} {'holds':>5} {'bat_V':>5}")
         for a, r in sorted(self.agents.items()):

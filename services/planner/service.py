@@ -409,9 +409,9 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
             core.map.track_frontiers()  # once per batch of deltas
             now = time.monotonic()
             if core.ready(now):
-                it = core.decide(bus.stamp, now)
-                if it is not None:
-                    bus.publish(Streams.INTENT, it, agent=settings.agent)
+                intent = core.decide(bus.stamp, now)
+                if intent is not None:
+                    bus.publish(Streams.INTENT, intent, agent=settings.agent)
     return 0
 
 

@@ -55,14 +55,18 @@ class Transition:
     """The same agent's next decision; None at the end of the episode."""
 
 
-def _critic_inputs(items: list[Decision_], world: WorldConfig, net: NetConfig, n_agents: int
-                   ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor]:
+CriticInputs = tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor]
+"""(privileged batch, policy batch, agent indices, agent next indices, own position)."""
+
+
+def _critic_inputs(items: list[Decision_], world: WorldConfig, net: NetConfig, n_agents: int) -> CriticInputs:
     """(privileged batch, policy batch, agent indices, agent next indices, own position)."""
     pol = policy_batch(items, world, net)
     k = pol["current_edge"].shape[1]
-    priv = collate([d.priv for d in items], [d.actions for d in items], world, k_size=k)  # type: ignore[misc]
-    team = torch.tensor(np.stack([d.team_nodes for d in items]), dtype=torch.long)
-    nxt = torch.tensor(np.stack([d.next_nodes for d in items]), dtype=torch.long)
+    views = [d.critic_view() for d in items]
+    priv = collate([p for p, _, _ in views], [d.actions for d in items], world, k_size=k)
+    team = torch.tensor(np.stack([t for _, t, _ in views]), dtype=torch.long)
+    nxt = torch.tensor(np.stack([n for _, _, n in views]), dtype=torch.long)
     own = torch.tensor([d.agent for d in items], dtype=torch.long)
     return priv, pol, team, nxt, own
 
@@ -120,10 +124,11 @@ class SACLearner:
         rewards = torch.tensor([t.now.reward for t in batch], dtype=torch.float32)
         dones = torch.tensor([float(t.nxt is None or t.now.done) for t in batch])
         v_next = torch.zeros(len(batch))
-        live = [i for i, t in enumerate(batch) if t.nxt is not None and not t.now.done]
+        following = [(i, t.nxt) for i, t in enumerate(batch) if t.nxt is not None and not t.now.done]
+        live = [i for i, _ in following]
         if live:
-            nxt = [batch[i].nxt for i in live]
-            p2, pol2, team2, nn2, own2 = _critic_inputs(nxt, self.world, self.net, self.n_agents)  # type: ignore[arg-type]
+            nxt = [d for _, d in following]
+            p2, pol2, team2, nn2, own2 = _critic_inputs(nxt, self.world, self.net, self.n_agents)
             with torch.no_grad():
                 lp2 = self.policy(pol2)
                 q2t = torch.min(self.q1_t(p2, pol2["neighbor_best_headings"], pol2["action_mask"], team2, nn2, own2),

@@ -65,6 +65,12 @@ class Decision_:
     team_nodes: np.ndarray | None = None
     next_nodes: np.ndarray | None = None
 
+    def critic_view(self) -> tuple[GraphRecord, np.ndarray, np.ndarray]:
+        """(privileged record, team nodes, team next nodes): the critic's inputs, recorded with `privileged`."""
+        if self.priv is None or self.team_nodes is None or self.next_nodes is None:
+            raise ValueError(f"agent {self.agent} step {self.step}: recorded without the privileged view")
+        return self.priv, self.team_nodes, self.next_nodes
+
 
 @dataclass
 class EpisodeResult:

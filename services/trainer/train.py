@@ -303,11 +303,12 @@ class Trainer:
 
     def export(self, path: Path) -> Path:
         """Write the policy `run.export_checkpoint` names (final or best validation point) as a weights file."""
-        best = self.cfg.run.export_checkpoint == "best" and self.best_policy is not None
+        best_policy = self.best_policy if self.cfg.run.export_checkpoint == "best" else None
+        best = best_policy is not None
         net = self.policy
-        if best:
+        if best_policy is not None:
             net = self.cfg.net.policy()
-            net.load_state_dict(self.best_policy)  # type: ignore[arg-type]
+            net.load_state_dict(best_policy)
         meta = {"name": self.cfg.run.name, "episodes": self.episode, "train_time_s": self.train_time_s,
                 "exported": "best" if best else "final",
                 "curve": self.best if best else (self.curve[-1] if self.curve else None)}

@@ -21,11 +21,11 @@ _EXPORTS = {
     "Faults": "services.virtual_cf.udp_vehicle",
     "CrtpFirmware": "services.virtual_cf.protocol",
     "Counters": "services.virtual_cf.protocol",
-    "Vehicle": "services.virtual_cf.vehicle",
-    "VehicleSettings": "services.virtual_cf.vehicle",
-    "VehicleEvent": "services.virtual_cf.vehicle",
-    "VehicleState": "services.virtual_cf.vehicle",
-    "Pose": "services.virtual_cf.vehicle",
+    "Vehicle": "services.fleet.vehicle",
+    "VehicleSettings": "services.fleet.vehicle",
+    "VehicleEvent": "services.fleet.vehicle",
+    "VehicleState": "services.fleet.vehicle",
+    "Pose": "services.fleet.vehicle",
 }
 
 __all__ = ["Counters", "CrtpFirmware", "Faults", "Pose", "Vehicle", "VehicleEvent", "VehicleSettings", "VehicleState",

@@ -18,9 +18,9 @@ import threading
 from dataclasses import asdict
 from typing import Any, Self
 
+from services.fleet.vehicle import VehicleEvent
 from services.virtual_cf.fleet import VirtualFleet
 from services.virtual_cf.udp_vehicle import VirtualCrazyflie
-from services.virtual_cf.vehicle import VehicleEvent
 
 
 def _event_json(e: VehicleEvent) -> dict[str, Any]:

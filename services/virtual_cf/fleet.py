@@ -9,8 +9,8 @@ from pathlib import Path
 from typing import Self
 from urllib.parse import urlparse
 
+from services.fleet.vehicle import VehicleSettings
 from services.virtual_cf.udp_vehicle import VirtualCfSettings, VirtualCrazyflie
-from services.virtual_cf.vehicle import VehicleSettings
 
 
 class VirtualFleet:

@@ -39,7 +39,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, fields
 from enum import IntEnum
 
-from services.virtual_cf.vehicle import Pose, Vehicle, VehicleState
+from services.fleet.vehicle import Pose, Vehicle, VehicleState
 
 PROTOCOL_VERSION = 12
 FIRMWARE_VERSION = "2025.02+virtual"

@@ -16,8 +16,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Self
 
+from services.fleet.vehicle import Pose, Vehicle, VehicleEvent, VehicleSettings, VehicleState
 from services.virtual_cf.protocol import Counters, CrtpFirmware
-from services.virtual_cf.vehicle import Pose, Vehicle, VehicleEvent, VehicleSettings, VehicleState
 
 _Addr = tuple[str, int]
 

@@ -13,7 +13,7 @@ import socket
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal, Self, TypeVar
 
 import zenoh
 from pydantic import BaseModel
@@ -119,11 +119,8 @@ class Bus:
     # ------------------------------------------------------------------ identity
     def live_instances(self, role: str, instance: str, timeout_s: float = 1.0) -> list[str]:
         """Session ids holding a liveliness token for a role and instance."""
-        out = []
-        for r in self.session.liveliness().get(self.keys.alive(role, instance), timeout=timeout_s):
-            if r.ok is not None:
-                out.append(str(r.ok.key_expr).rsplit("/", 1)[-1])
-        return out
+        replies = self.session.liveliness().get(self.keys.alive(role, instance), timeout=timeout_s)
+        return [str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None]
 
     def claim(self, unique: bool = True) -> None:
         """Declare this instance's liveliness token; with `unique`, refuse to start if the id is taken.
@@ -199,7 +196,8 @@ class Bus:
         def on_token(sample: zenoh.Sample) -> None:
             handler(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
-        self._decls.append(self.session.liveliness().declare_subscriber(f"{self.keys.root}/alive/**", on_token, history=True))
+        self._decls.append(self.session.liveliness().declare_subscriber(f"{self.keys.root}/alive/**", on_token,
+                                                                        history=True))
 
     # ------------------------------------------------------------------ query
     def serve(self, stream: Stream[M], answer: Callable[[dict[str, str]], M | None], **parts: str) -> None:
@@ -243,7 +241,7 @@ class Bus:
         t.join(deadline_s)
         return not t.is_alive()
 
-    def __enter__(self) -> Bus:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

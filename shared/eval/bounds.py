@@ -83,7 +83,7 @@ def lower_bounds(world: ExplorationWorld, seeds: int = 3) -> Bounds:
     unknown_free = np.flatnonzero(((belief == UNKNOWN) & (grid.gt == FREE)).ravel())
     n_free = world.belief.n_free_gt
     known_free = int(np.count_nonzero(belief == FREE))
-    must = int(math.floor(cfg.done_explored * n_free)) + 1 - known_free  # strictly above the threshold
+    must = math.floor(cfg.done_explored * n_free) + 1 - known_free  # strictly above the threshold
     if must <= 0 or unknown_free.size == 0:
         return Bounds(0.0, 0.0, 0.0)
     unseen_allowed = unknown_free.size - must

@@ -71,7 +71,7 @@ TABLE3: dict[float, dict[str, dict[str, tuple[float, float] | float]]] = {
 def paper_value(n_agents: int, fov_deg: float, range_m: float, planner: str, key: str
                 ) -> tuple[float, float] | float | None:
     """The paper's value of a metric for one of our planners and a setting, or None if the paper has none."""
-    name = PLANNER_TO_PAPER.get(planner.split(":")[0])
+    name = PLANNER_TO_PAPER.get(planner.split(":", maxsplit=1)[0])
     if name is None:
         return None
     if fov_deg == 120.0 and range_m == 10.0 and n_agents in TABLE1:

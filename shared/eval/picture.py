@@ -21,7 +21,7 @@ def draw_world(world: ExplorationWorld, path: str | Path, title: str = "") -> Pa
     import matplotlib.pyplot as plt
 
     b, gt = world.belief.belief, world.belief.gt
-    img = np.zeros(b.shape + (3,), dtype=np.float32)
+    img = np.zeros((*b.shape, 3), dtype=np.float32)
     img[(b == UNKNOWN) & (gt == FREE)] = (1.0, 0.82, 0.82)
     img[(b == UNKNOWN) & (gt == OCCUPIED)] = (0.62, 0.62, 0.62)
     img[b == FREE] = (1.0, 1.0, 1.0)

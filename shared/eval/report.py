@@ -7,11 +7,16 @@ from __future__ import annotations
 import json
 from collections import defaultdict
 from pathlib import Path
-from typing import Any
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from shared.eval.paper import paper_value
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 Key = tuple[str, int, float, float]
 """(planner, agents, FoV [deg], range [m])."""
@@ -135,7 +140,7 @@ def _block(title: str, rows: list[dict[str, Any]], setting_of: Any, label: str) 
         for name, fn in extra:
             out.append(f"| {st:g} | {name} | " + " | ".join(fn(cell[p]) if p in cell else "-" for p in planners)
                        + " | |")
-    return out + [""]
+    return [*out, ""]
 
 
 def _ratio(stat: dict[str, float | None]) -> str:
@@ -171,7 +176,8 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
 
 
 # ---------------------------------------------------------------------- plots
-def _plt():  # type: ignore[no-untyped-def]
+def _plt() -> ModuleType:
+    """`matplotlib.pyplot` on the Agg backend, imported on first use."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -188,14 +194,15 @@ def _label(s: tuple[int, float, float]) -> str:
     return f"{s[0]} agents, {s[1]:g}°, {s[2]:g} m"
 
 
-def _grid(n: int):  # type: ignore[no-untyped-def]
+def _grid(n: int) -> tuple[ModuleType, Figure, list[Axes]]:
     plt = _plt()
     cols = min(n, 3)
     rows = (n + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.8 * rows), squeeze=False)
-    for ax in axes.ravel()[n:]:
+    flat: list[Axes] = list(axes.ravel())
+    for ax in flat[n:]:
         ax.set_visible(False)
-    return plt, fig, axes.ravel()
+    return plt, fig, flat
 
 
 def coverage_curves(episodes: list[dict[str, Any]], path: Path) -> Path:
@@ -285,7 +292,7 @@ def decision_times(rows: list[dict[str, Any]], path: Path) -> Path:
     return _save(plt, fig, path)
 
 
-def _save(plt: Any, fig: Any, path: Path) -> Path:
+def _save(plt: ModuleType, fig: Figure, path: Path) -> Path:
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -9,6 +9,7 @@ include the comparison).
 
 from __future__ import annotations
 
+import functools
 import json
 import sys
 import time
@@ -69,19 +70,19 @@ def run(sizes: tuple[tuple[int, int], ...] = ((6, 4), (50, 4), (50, 8)), seeds: 
         for s in range(seeds):
             start, between = instance(n_views, n_agents, s)
             base = np.zeros(n_agents)
-            for name, fn in (("insertion", lambda: minmax_tours(start, between, tie_weight=0.0)),
-                             ("insertion+20 restarts", lambda: minmax_tours(start, between, tie_weight=0.0,
-                                                                            restarts=20))):
+            insertion = functools.partial(minmax_tours, start, between, tie_weight=0.0)
+            for name, fn in (("insertion", insertion),
+                             ("insertion+20 restarts", functools.partial(insertion, restarts=20))):
                 t0 = time.perf_counter()
                 tours = fn()
                 res.setdefault(f"{name} s", []).append(time.perf_counter() - t0)
                 res.setdefault(f"{name} m", []).append(objective(start, between, base, tours, 0.0))
             for limit in (0.2, 1.0):
                 t0 = time.perf_counter()
-                tours = ortools_tours(start, between, limit)
-                if tours is not None:
+                solved = ortools_tours(start, between, limit)
+                if solved is not None:
                     res.setdefault(f"ortools {limit:g}s s", []).append(time.perf_counter() - t0)
-                    res.setdefault(f"ortools {limit:g}s m", []).append(objective(start, between, base, tours, 0.0))
+                    res.setdefault(f"ortools {limit:g}s m", []).append(objective(start, between, base, solved, 0.0))
         rows.append({"views": n_views, "agents": n_agents, **{k: float(np.mean(v)) for k, v in res.items()}})
     return rows
 

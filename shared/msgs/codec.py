@@ -11,7 +11,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from typing import TypeVar
+from typing import TypeVar, overload
 
 import msgpack
 from pydantic import BaseModel, TypeAdapter, ValidationError
@@ -51,11 +51,18 @@ class Rejections:
 
 def encode(msg: BaseModel) -> bytes:
     """msgpack bytes of a message."""
-    return msgpack.packb(msg.model_dump(mode="python"), use_bin_type=True)
+    packed: bytes = msgpack.packb(msg.model_dump(mode="python"), use_bin_type=True)  # msgpack has no type hints
+    return packed
 
 
-def decode(payload: bytes, expect: type[T] | tuple[type[BaseModel], ...] | None = None,
-           rejections: Rejections | None = None, max_bytes: int = MAX_PAYLOAD) -> T | None:
+@overload
+def decode(payload: bytes, expect: type[T], rejections: Rejections | None = None,
+           max_bytes: int = MAX_PAYLOAD) -> T | None: ...
+@overload
+def decode(payload: bytes, expect: tuple[type[BaseModel], ...] | None = None, rejections: Rejections | None = None,
+           max_bytes: int = MAX_PAYLOAD) -> Message | None: ...
+def decode(payload: bytes, expect: type[BaseModel] | tuple[type[BaseModel], ...] | None = None,
+           rejections: Rejections | None = None, max_bytes: int = MAX_PAYLOAD) -> BaseModel | None:
     """Validate a payload into a message, or return None and count why not.
 
     Args:
@@ -64,8 +71,8 @@ def decode(payload: bytes, expect: type[T] | tuple[type[BaseModel], ...] | None 
         rejections: Counters to update.
         max_bytes: Size limit.
     """
-    reason = None
-    msg = None
+    reason: str | None = None
+    msg: Message | None = None
     if len(payload) > max_bytes:
         reason = "oversize"
     else:
@@ -82,7 +89,7 @@ def decode(payload: bytes, expect: type[T] | tuple[type[BaseModel], ...] | None 
         if rejections is not None:
             rejections.add(reason)
         return None
-    return msg  # type: ignore[return-value]
+    return msg
 
 
 class HeaderStamper:

@@ -9,6 +9,8 @@ this is the benchmark's metric (the longest agent path) with a small preference 
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 
@@ -17,7 +19,7 @@ def tour_length(start_cost: np.ndarray, between: np.ndarray, agent: int, tour: l
     if not tour:
         return 0.0
     total = float(start_cost[agent, tour[0]])
-    for u, v in zip(tour[:-1], tour[1:], strict=True):
+    for u, v in itertools.pairwise(tour):
         total += float(between[u, v])
     return total
 
@@ -101,7 +103,7 @@ def _improve(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray, tie_
                 _, pos = _best_insertion(start_cost, between, a, tours[a], v)
                 trial = [list(t) for t in tours]
                 trial[worst] = trial_src
-                trial[a] = _two_opt(start_cost, between, a, tours[a][:pos] + [v] + tours[a][pos:])
+                trial[a] = _two_opt(start_cost, between, a, [*tours[a][:pos], v, *tours[a][pos:]])
                 value = objective(start_cost, between, base, trial, tie_weight)
                 if value < current - 1e-6:
                     tours, current, moved = trial, value, True

@@ -181,7 +181,7 @@ class ExplorerPlanner:
             goal_node = options[0]
         self._prev_goal[view.agent_id] = int(goal_node)
         best: tuple[float, int, float, np.ndarray] | None = None
-        for rank, nxt in enumerate(options):
+        for nxt in options:
             arriving = goal if goal is not None and goal.node == nxt else None
             heading, gain, seen = self._heading(view, team, nxt, arriving)
             if best is None or gain > best[0] + 1e-9:
@@ -229,8 +229,7 @@ class ExplorerPlanner:
                  ) -> tuple[float, float, np.ndarray]:
         """Best reachable final heading of the move to `nxt`: (heading, its gain, the cells it could reveal)."""
         g, cfg = view.graph, view.cfg
-        start_xy = tuple(int(v) for v in g.xy[view.node])
-        end_xy = tuple(int(v) for v in g.xy[nxt])
+        start_xy, end_xy = g.cell_of(view.node), g.cell_of(nxt)
         move = MoveGain(view.belief, cfg, start_xy, end_xy, view.heading_deg)
         preferred = arriving.heading_deg if arriving is not None else bearing_deg(g.xy[view.node], g.xy[nxt])
         cands = move.feasible_headings([preferred])

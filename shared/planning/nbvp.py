@@ -60,8 +60,8 @@ class NBVPPlanner:
 
     def _gain(self, view: AgentView, node: int, heading: float) -> float:
         cfg = view.cfg
-        cells = view.belief.visible_unknown(tuple(int(v) for v in view.graph.xy[node]), heading, cfg.fov_deg,
-                                            cfg.range_cells, cfg.ray_step_deg)
+        cells = view.belief.visible_unknown(view.graph.cell_of(node), heading, cfg.fov_deg, cfg.range_cells,
+                                            cfg.ray_step_deg)
         return float(cells.size)
 
     def plan(self, view: AgentView) -> Decision:

@@ -211,8 +211,9 @@ class OraclePlanner:
             if self._plan is not None:
                 self._prune(view)
                 self._plan.claimed = {}
-            stale = self._plan is None or view.step - self._plan.made_at >= self.settings.replan_every
-            if stale or any(not t for t in self._plan.tours):
+            plan = self._plan
+            if (plan is None or view.step - plan.made_at >= self.settings.replan_every
+                    or any(not t for t in plan.tours)):
                 self._plan = self._make_plan(view)
             else:
                 self._improve(view)
@@ -259,8 +260,7 @@ class OraclePlanner:
             cells = b.scan_cells(c, 0.0, 360.0, cfg.range_cells, cfg.ray_step_deg)
             return cells[unknown_free[cells]]
 
-        start_xy = tuple(int(v) for v in g.xy[view.node])
-        end_xy = tuple(int(v) for v in g.xy[nxt])
+        start_xy, end_xy = g.cell_of(view.node), g.cell_of(nxt)
         move = MoveGain(b, cfg, start_xy, end_xy, view.heading_deg, visible)
         preferred = arriving.heading_deg if arriving is not None else view.heading_deg
         cands = move.feasible_headings([preferred])

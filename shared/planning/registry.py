@@ -7,6 +7,7 @@ are fields of the planner's settings dataclass, converted to the field's type.
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from collections.abc import Callable
 from typing import Any
@@ -76,7 +77,7 @@ def _convert(kind: Any, raw: str) -> Any:
             raise ValueError(raw)
         return low in ("1", "true", "yes")
     value = kind(raw)
-    if isinstance(value, float) and value != value:
+    if isinstance(value, float) and math.isnan(value):
         raise ValueError("NaN")
     return value
 

@@ -156,10 +156,7 @@ class ActionEncoder(nn.Module):
         b, k, c, _ = neighbor_best_headings.shape
         nbr = _gather_nodes(g, current_edge)[:, :, None].expand(-1, -1, c, -1)
         vis = _gather_nodes(self.visited(heading_visited), current_edge)[:, :, None].expand(-1, -1, c, -1)
-        if self.use_headings:
-            parts = (nbr, vis, self.headings(neighbor_best_headings))
-        else:
-            parts = (nbr, vis)
+        parts = (nbr, vis, self.headings(neighbor_best_headings)) if self.use_headings else (nbr, vis)
         act = self.action(torch.cat(parts, dim=-1))
         return state, act.reshape(b, k * c, -1)
 
@@ -225,10 +222,7 @@ class QNet(nn.Module):
                                           dim=-1))
         n_agents = agent_indices.shape[1]
         hide = torch.arange(n_agents, device=g.device)[None, :] == self_index.reshape(-1, 1)
-        if n_agents > 1:
-            ctx = self.agent_attn(state, feats, hide[:, None, :])
-        else:
-            ctx = torch.zeros_like(state)
+        ctx = self.agent_attn(state, feats, hide[:, None, :]) if n_agents > 1 else torch.zeros_like(state)
         kc = act.shape[1]
         q = self.q(torch.cat((state.expand(-1, kc, -1), act, ctx.expand(-1, kc, -1)), dim=-1)).squeeze(-1)
         return q.masked_fill(~action_mask.bool(), 0.0)

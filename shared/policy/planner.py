@@ -58,8 +58,9 @@ class LearnedPlanner:
         else:
             chosen = torch.argmax(logp, dim=1).tolist()
         out = []
-        for a, acts in zip(chosen, sets, strict=True):
+        for choice, acts in zip(chosen, sets, strict=True):
+            a = int(choice)
             if a >= len(acts.mask) or not acts.mask[a]:  # cannot happen with a valid mask; keep the contract
                 a = int(np.flatnonzero(acts.mask)[0])
-            out.append(acts.decode(int(a)))
+            out.append(acts.decode(a))
         return out

@@ -15,7 +15,7 @@ An invalid action (masked, or out of range) is replaced by the agent's lowest va
 from __future__ import annotations
 
 import functools
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
@@ -45,13 +45,14 @@ class ExplorationEnv(ParallelEnv):
         render_mode: None or "rgb_array".
     """
 
-    metadata = {"name": "marvel_explore_v0", "render_modes": ["rgb_array"], "is_parallelizable": True}
+    metadata: ClassVar[dict[str, Any]] = {"name": "marvel_explore_v0", "render_modes": ["rgb_array"],
+                                          "is_parallelizable": True}
 
     def __init__(self, maps: list[MapSource] | list[GridMap], n_agents: int = 4, cfg: WorldConfig | None = None,
                  privileged: bool = False, render_mode: str | None = None) -> None:
         if not maps:
             raise ValueError("need at least one map")
-        self.maps = list(maps)
+        self.maps: list[MapSource | GridMap] = list(maps)
         self.n_agents = int(n_agents)
         self.cfg = cfg or WorldConfig(initial_heading="random")
         self.privileged = privileged
@@ -65,7 +66,7 @@ class ExplorationEnv(ParallelEnv):
         self._cache: dict[int, GridMap] = {}
 
     # ------------------------------------------------------------------ spaces
-    @functools.lru_cache(maxsize=None)  # noqa: B019 - one space object per agent, as the API test demands
+    @functools.cache  # noqa: B019 - one space object per agent, as the API test demands
     def observation_space(self, agent: str) -> spaces.Dict:
         """Padded policy observation (+ privileged view) of one agent."""
         c = self.cfg
@@ -80,7 +81,7 @@ class ExplorationEnv(ParallelEnv):
             obs["privileged"] = spaces.Dict(priv)
         return spaces.Dict(obs)
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
+    @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Discrete:
         """Flat pruned action: slot * candidates + candidate."""
         return spaces.Discrete(self.cfg.k_size * self.cfg.n_heading_candidates)
@@ -120,9 +121,10 @@ class ExplorationEnv(ParallelEnv):
         for i, name in enumerate(self.possible_agents):
             obs, acts = w.observe(i, pad=True)
             self._actions.append(acts)
+            entry: dict[str, Any] = dict(obs)  # arrays, and the privileged view as a nested dict
             if self.privileged:
-                obs["privileged"] = _int8_masks(w.observe_privileged(i, obs))
-            out[name] = _int8_masks(obs)
+                entry["privileged"] = _int8_masks(w.observe_privileged(i, obs))
+            out[name] = _int8_masks(entry)
         return out
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
@@ -133,13 +135,14 @@ class ExplorationEnv(ParallelEnv):
         decisions, invalid = [], []
         for i, name in enumerate(self.possible_agents):
             acts = self._actions[i]
-            a = actions.get(name)
-            ok = a is not None and 0 <= int(a) < len(acts.mask) and bool(acts.mask[int(a)])
+            raw = actions.get(name)
+            a = -1 if raw is None else int(raw)
+            ok = 0 <= a < len(acts.mask) and bool(acts.mask[a])
             if not ok:
                 self.invalid_actions += 1
                 a = acts.first_valid()
             invalid.append(not ok)
-            decisions.append(acts.decode(int(a)))
+            decisions.append(acts.decode(a))
         out = apply_step(w, decisions)
         info, terminated, truncated = out.info, out.terminated, out.truncated
         names = list(self.possible_agents)
@@ -158,7 +161,7 @@ class ExplorationEnv(ParallelEnv):
         if self.render_mode != "rgb_array" or self.world is None:
             return None
         b = self.world.belief.belief
-        img = np.full(b.shape + (3,), 160, dtype=np.uint8)
+        img = np.full((*b.shape, 3), 160, dtype=np.uint8)
         img[b == FREE] = 255
         img[b == OCCUPIED] = 40
         for x, y in self.world.graph.xy[self.world.nodes]:

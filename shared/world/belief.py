@@ -6,6 +6,8 @@ line-of-sight walk leaves the array, so the hot paths index flat arrays without 
 
 from __future__ import annotations
 
+from typing import overload
+
 import numpy as np
 
 from shared.world.cells import FREE, OCCUPIED, OUTSIDE, UNKNOWN
@@ -45,8 +47,12 @@ class Belief:
         self.n_free_gt = int(np.count_nonzero(gt == FREE))
         self.table = RayTable(max_ray_cells, self.padded_width)
 
+    @overload
+    def flat_index(self, x: int, y: int) -> int: ...
+    @overload
+    def flat_index(self, x: np.ndarray, y: np.ndarray) -> np.ndarray: ...
     def flat_index(self, x: int | np.ndarray, y: int | np.ndarray) -> int | np.ndarray:
-        """Flat index into the padded grids of interior cell (x, y)."""
+        """Flat index into the padded grids of interior cell (x, y) (ints give an int, arrays an array)."""
         return (y + self.pad) * self.padded_width + (x + self.pad)
 
     def scan(self, cell_xy: tuple[int, int], heading_deg: float, fov_deg: float, range_cells: float,

@@ -7,7 +7,7 @@ passed in; nothing in the world reads a global.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Literal
+from typing import Any, Literal
 
 from shared.errors import ConfigError
 
@@ -94,12 +94,12 @@ class WorldConfig:
     @property
     def node_cells(self) -> int:
         """Lattice spacing in cells (4 m -> 10)."""
-        return int(round(self.node_resolution_m / self.cell_size_m))
+        return round(self.node_resolution_m / self.cell_size_m)
 
     @property
     def frontier_voxel_cells(self) -> int:
         """Frontier downsampling voxel in cells (0.8 m -> 2)."""
-        return int(round(self.frontier_cell_m / self.cell_size_m))
+        return round(self.frontier_cell_m / self.cell_size_m)
 
     @property
     def yaw_per_m_deg(self) -> float:
@@ -116,6 +116,6 @@ class WorldConfig:
         """The reference's team-reward normaliser `R * 3.14 // 0.8` (39 at 10 m)."""
         return float((self.range_m * 3.14) // self.frontier_cell_m)
 
-    def with_(self, **changes: object) -> WorldConfig:
-        """A copy with some fields replaced."""
-        return replace(self, **changes)  # type: ignore[arg-type]
+    def with_(self, **changes: Any) -> WorldConfig:
+        """A copy with some fields replaced (an unknown name is a TypeError, a bad value a ConfigError)."""
+        return replace(self, **changes)

@@ -93,7 +93,7 @@ class ViewpointGraph:
         iy, ix = np.divmod(np.arange(self.n_slots), nx)
         a_list, b_list, w_list, l_list = [], [], [], []
         table = self.belief.table
-        for dj in range(0, span + 1):
+        for dj in range(span + 1):
             for di in range(-span, span + 1):
                 if dj == 0 and di <= 0:
                     continue
@@ -226,12 +226,16 @@ class ViewpointGraph:
     @property
     def min_separation_bins(self) -> int:
         """Non-maximum-suppression distance of heading candidates [bins]."""
-        return int(round(self.cfg.heading_min_separation_deg / 10.0))
+        return round(self.cfg.heading_min_separation_deg / 10.0)
 
     # ------------------------------------------------------------------ queries
     def neighbours(self, node: int) -> np.ndarray:
         """Sorted graph neighbours of a node (the node itself excluded)."""
         return self._neighbours[node] if node < len(self._neighbours) else np.zeros(0, dtype=np.int64)
+
+    def cell_of(self, node: int) -> tuple[int, int]:
+        """Lattice cell (x, y) of a node."""
+        return int(self.xy[node, 0]), int(self.xy[node, 1])
 
     def node_at(self, cell_xy: tuple[int, int]) -> int:
         """Node index at a lattice cell, or -1."""

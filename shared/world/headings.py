@@ -8,6 +8,8 @@ removes the reference's -5 degree bias; a wedge is the set of bins whose centre 
 
 from __future__ import annotations
 
+from typing import overload
+
 import numpy as np
 
 N_BINS = 36
@@ -15,8 +17,12 @@ BIN_DEG = 360.0 / N_BINS
 BIN_CENTRES_DEG = np.arange(N_BINS) * BIN_DEG + BIN_DEG / 2.0
 
 
+@overload
+def wrap_deg(a: float) -> float: ...
+@overload
+def wrap_deg(a: np.ndarray) -> np.ndarray: ...
 def wrap_deg(a: np.ndarray | float) -> np.ndarray | float:
-    """Signed angle difference wrapped to [-180, 180) [deg]."""
+    """Signed angle difference wrapped to [-180, 180) [deg] (a number gives a numpy float, an array an array)."""
     return (np.asarray(a) + 180.0) % 360.0 - 180.0
 
 

@@ -66,7 +66,8 @@ def pool_pixels(img: np.ndarray) -> np.ndarray:
     return np.minimum(np.minimum(a[0::2, 0::2], a[0::2, 1::2]), np.minimum(a[1::2, 0::2], a[1::2, 1::2]))
 
 
-def grid_from_pixels(img: np.ndarray, name: str, expected_shape: tuple[int, int] | None = REFERENCE_SHAPE_PX) -> GridMap:
+def grid_from_pixels(img: np.ndarray, name: str,
+                     expected_shape: tuple[int, int] | None = REFERENCE_SHAPE_PX) -> GridMap:
     """Validate a reference-format pixel array and turn it into a `GridMap`.
 
     Args:
@@ -80,7 +81,8 @@ def grid_from_pixels(img: np.ndarray, name: str, expected_shape: tuple[int, int]
     if img.ndim != 2:
         raise MapError(f"{name}: expected a single-channel image, got shape {img.shape}")
     if expected_shape is not None and tuple(img.shape) != tuple(expected_shape):
-        raise MapError(f"{name}: expected {expected_shape[0]}x{expected_shape[1]} pixels, got {img.shape[0]}x{img.shape[1]}")
+        raise MapError(f"{name}: expected {expected_shape[0]}x{expected_shape[1]} pixels, "
+                       f"got {img.shape[0]}x{img.shape[1]}")
     if img.shape[0] % 2 or img.shape[1] % 2 or min(img.shape) < 4:
         raise MapError(f"{name}: pixel dimensions must be even and at least 4, got {img.shape}")
     values = np.unique(img)

@@ -42,7 +42,7 @@ def _node_features(graph: ViewpointGraph, node: int, team_nodes: np.ndarray, pat
     rel = (graph.xy[:n] - graph.xy[node]) * cfg.cell_size_m / (2.0 * cfg.feature_window_m)
     f[:, 0:2] = rel
     f[:, 2] = graph.utility[:n] / cfg.utility_norm
-    f[path if path else [node], 3] = 1.0
+    f[path or [node], 3] = 1.0
     f[team_nodes, 4] = 1.0
     f[node, 4] = -1.0
     ib = graph.informative_bin[:n]

@@ -46,7 +46,7 @@ class MapFrame:
 
     def to_cell(self, x_m: float, y_m: float) -> tuple[int, int]:
         """Cell (x, y) containing a map-frame position (rounded to the nearest cell centre)."""
-        return (int(round(x_m / self.cell_m)) + self.start[0], int(round(y_m / self.cell_m)) + self.start[1])
+        return (round(x_m / self.cell_m) + self.start[0], round(y_m / self.cell_m) + self.start[1])
 
 
 class MapReplica:

@@ -76,4 +76,4 @@ class AgentView:
     @property
     def n_agents(self) -> int:
         """Team size."""
-        return int(len(self.team_nodes))
+        return len(self.team_nodes)

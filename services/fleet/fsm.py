@@ -12,9 +12,36 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from enum import StrEnum
 
-State = Literal["disconnected", "connected", "armed", "takeoff", "flying", "landing", "landed", "estop", "lost"]
+
+class State(StrEnum):
+    """Where one drone's flight stands (the diagram above)."""
+
+    DISCONNECTED = "disconnected"
+    CONNECTED = "connected"
+    ARMED = "armed"
+    TAKEOFF = "takeoff"
+    FLYING = "flying"
+    LANDING = "landing"
+    LANDED = "landed"
+    ESTOP = "estop"
+    """Motors off; terminal."""
+    LOST = "lost"
+    """The link is gone; no command can be sent."""
+
+
+class CommandKind(StrEnum):
+    """A high-level command of the Crazyflie (supervisor and high-level commander)."""
+
+    ARM = "arm"
+    TAKEOFF = "takeoff"
+    GO_TO = "go_to"
+    LAND = "land"
+    STOP = "stop"
+    EMERGENCY_STOP = "emergency_stop"
+    WATCHDOG = "watchdog"
+    """Renews the firmware's e-stop watchdog (link-loss policy `emergency_stop_watchdog`)."""
 
 
 @dataclass(frozen=True)
@@ -27,6 +54,9 @@ class FlightSettings:
         yaw_rate_deg_s: Largest yaw rate [deg/s].
         takeoff_s, land_s: Durations of take-off and landing [s].
         min_goto_s: Shortest go_to [s].
+
+    These defaults are the fleet file's `flight` defaults (`services.bridge_cf.fleet.FlightSpec` takes them from
+    here).
     """
 
     height_m: float = 0.5
@@ -41,8 +71,7 @@ class FlightSettings:
 class Command:
     """One high-level command for the Crazyflie (arena frame, yaw in radians)."""
 
-    kind: Literal["arm", "takeoff", "go_to", "land", "stop", "emergency_stop", "watchdog"]
-    """`watchdog` renews the firmware's e-stop watchdog (link-loss policy `emergency_stop_watchdog`)."""
+    kind: CommandKind
     x_m: float = 0.0
     y_m: float = 0.0
     z_m: float = 0.0
@@ -55,7 +84,7 @@ class FlightFsm:
     """State of one drone's flight."""
 
     settings: FlightSettings = field(default_factory=FlightSettings)
-    state: State = "disconnected"
+    state: State = State.DISCONNECTED
     pose: tuple[float, float, float, float] | None = None
     """Last estimated pose (x, y, z, yaw_rad)."""
     pending: tuple[float, float, float, float, int] | None = None
@@ -68,22 +97,22 @@ class FlightFsm:
 
     def on_connected(self) -> list[Command]:
         """The link is up and the TOCs are in: arm."""
-        if self.state != "disconnected":
+        if self.state != State.DISCONNECTED:
             return []
-        self.state = "armed"
-        return [Command("arm")]
+        self.state = State.ARMED
+        return [Command(CommandKind.ARM)]
 
     def take_off(self, now: float) -> list[Command]:
         """Start the take-off (only from `armed`)."""
-        if self.state != "armed":
+        if self.state != State.ARMED:
             return []
         s = self.settings
-        self.state, self.busy_until = "takeoff", now + s.takeoff_s
-        return [Command("takeoff", z_m=s.height_m, duration_s=s.takeoff_s)]
+        self.state, self.busy_until = State.TAKEOFF, now + s.takeoff_s
+        return [Command(CommandKind.TAKEOFF, z_m=s.height_m, duration_s=s.takeoff_s)]
 
     def on_goal(self, x: float, y: float, z: float, yaw_rad: float, goal_id: int) -> bool:
         """Queue an approved goal; False when the drone cannot take goals now (landing, landed, e-stop, lost)."""
-        if self.state not in ("armed", "takeoff", "flying"):
+        if self.state not in (State.ARMED, State.TAKEOFF, State.FLYING):
             return False
         self.pending = (x, y, z, yaw_rad, goal_id)
         return True
@@ -94,17 +123,17 @@ class FlightFsm:
 
     def tick(self, now: float) -> list[Command]:
         """Commands due at time `now` [s]: finish take-off / landing, send the waiting goal."""
-        if self.state == "takeoff" and now >= self.busy_until:
-            self.state = "flying"
-        if self.state == "landing" and now >= self.busy_until:
-            self.state = "landed"
-        if self.state != "flying" or self.pending is None or now < self.busy_until:
+        if self.state == State.TAKEOFF and now >= self.busy_until:
+            self.state = State.FLYING
+        if self.state == State.LANDING and now >= self.busy_until:
+            self.state = State.LANDED
+        if self.state != State.FLYING or self.pending is None or now < self.busy_until:
             return []
         x, y, z, yaw, gid = self.pending
         self.pending = None
         dur = self.goto_duration(x, y, yaw)
         self.current_goal, self.busy_until, self.goal_pose = gid, now + dur, (x, y, yaw)
-        return [Command("go_to", x, y, z, yaw, dur)]
+        return [Command(CommandKind.GO_TO, x, y, z, yaw, dur)]
 
     def goto_duration(self, x: float, y: float, yaw_rad: float) -> float:
         """How long a go_to from the last pose must take for the speed and yaw-rate limits [s]."""
@@ -116,33 +145,44 @@ class FlightFsm:
         turn = abs((yaw_rad - pyaw + math.pi) % (2 * math.pi) - math.pi)
         return max(s.min_goto_s, dist / s.speed_m_s, math.degrees(turn) / s.yaw_rate_deg_s)
 
+    def hold_here(self, now: float) -> list[Command]:
+        """Stop where the drone is: drop the waiting goal, and cut a running go_to with a go_to to the current
+        pose (never the firmware's `stop`, which would drop a real Crazyflie)."""
+        self.pending = None
+        if self.state != State.FLYING or self.pose is None or now >= self.busy_until:
+            return []
+        x, y, _z, yaw = self.pose
+        dur = self.settings.min_goto_s
+        self.busy_until, self.goal_pose = now + dur, (x, y, yaw)
+        return [Command(CommandKind.GO_TO, x, y, self.settings.height_m, yaw, dur)]
+
     def land(self, now: float) -> list[Command]:
         """Land where the drone is (from any airborne state)."""
-        if self.state in ("armed", "connected"):
-            self.state = "landed"
+        if self.state in (State.ARMED, State.CONNECTED):
+            self.state = State.LANDED
             return []
-        if self.state not in ("takeoff", "flying"):
+        if self.state not in (State.TAKEOFF, State.FLYING):
             return []
         self.pending = None
-        self.state, self.busy_until = "landing", now + self.settings.land_s
-        return [Command("land", z_m=0.0, duration_s=self.settings.land_s)]
+        self.state, self.busy_until = State.LANDING, now + self.settings.land_s
+        return [Command(CommandKind.LAND, z_m=0.0, duration_s=self.settings.land_s)]
 
     def emergency_stop(self) -> list[Command]:
         """Motors off now; terminal."""
-        if self.state == "estop":
+        if self.state == State.ESTOP:
             return []
         self.pending = None
-        self.state = "estop"
-        return [Command("emergency_stop")]
+        self.state = State.ESTOP
+        return [Command(CommandKind.EMERGENCY_STOP)]
 
     def on_link_lost(self) -> None:
         """The radio link is gone: nothing can be sent; what the firmware does is its link-loss policy."""
-        if self.state not in ("estop", "landed"):
-            self.state, self.pending = "lost", None
+        if self.state not in (State.ESTOP, State.LANDED):
+            self.state, self.pending = State.LOST, None
 
     def at_goal(self, tol_m: float = 0.05, tol_deg: float = 5.0) -> bool:
         """True once the last sent goal is reached (position and yaw) and nothing waits."""
-        return self.state == "flying" and self.pending is None and self.current_goal >= 0 and self._near(tol_m,
+        return self.state == State.FLYING and self.pending is None and self.current_goal >= 0 and self._near(tol_m,
                                                                                                           tol_deg)
 
     def _near(self, tol_m: float, tol_deg: float) -> bool:

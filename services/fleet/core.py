@@ -1,5 +1,7 @@
-"""The radio bridge's decisions for the whole fleet, pure: bus events, telemetry and time in, high-level commands
-and agent states out. No cflib and no Zenoh here (services/bridge_cf/service.py does the I/O).
+"""The decisions of a drone back-end for its whole fleet, pure: bus events, telemetry and time in, high-level
+commands and drone states out. No cflib, no Zenoh and no kinematics here: the radio bridge
+(`services/bridge_cf/service.py`) sends the commands over cflib, the simulated bridge (`services/bridge_sim/`)
+plays them on kinematic vehicles; both publish `state_of`.
 
 Frames: goals and published states are in the map frame; commands, samples, the geofence and the flight envelope
 are in the arena frame (`Fleet.transform` converts).
@@ -14,8 +16,8 @@ Decisions recorded here:
   back on a link that was never closed, the drone is `flying` again (hover policy: the firmware finished its go_to
   and hovers) or `estop` (watchdog policy: the firmware cut the motors when the watchdog ran out).
 * Battery: `warn` is published; `land` lands that drone and refuses its goals.
-* Mission complete: drones hover where they are and take no more goals; land-all (sent by the launcher at the
-  end) lands them.
+* Mission complete: drones hover where they are (a running go_to is cut by one to the current pose) and take no
+  more goals; land-all (sent by the launcher at the end) lands them.
 """
 
 from __future__ import annotations
@@ -23,15 +25,39 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from services.bridge_cf.fleet import Fleet
-from services.bridge_cf.fsm import Command, FlightFsm
-from services.bridge_cf.safety import BatteryWatch
+from services.fleet.fsm import Command, CommandKind, FlightFsm, State
+from services.fleet.safety import BatteryWatch
+from services.fleet.settings import Fleet
+from shared.msgs.models import AgentState, Header, Mode
 
 WATCHDOG_PERIOD_S = 0.25
 """How often the e-stop watchdog is renewed under the `emergency_stop_watchdog` link-loss policy [s]."""
 
-MODE = {"disconnected": "idle", "connected": "idle", "armed": "idle", "takeoff": "takeoff", "flying": "flying",
-        "landing": "landing", "landed": "landed", "estop": "estop", "lost": "lost"}
+@dataclass(frozen=True)
+class DroneStatus:
+    """What a back-end publishes of one drone [map frame, m / rad]."""
+
+    name: str
+    x_m: float
+    y_m: float
+    z_m: float
+    yaw_rad: float
+    mode: Mode
+    goal_id: int
+    at_goal: bool
+    battery_v: float | None
+    path_m: float
+
+    def agent_state(self, hdr: Header) -> AgentState:
+        """The `AgentState` message of this status."""
+        return AgentState(hdr=hdr, agent=self.name, x_m=self.x_m, y_m=self.y_m, z_m=self.z_m, yaw_rad=self.yaw_rad,
+                          mode=self.mode, goal_id=self.goal_id, at_goal=self.at_goal, battery_v=self.battery_v,
+                          path_m=self.path_m)
+
+
+MODE: dict[State, Mode] = {State.DISCONNECTED: "idle", State.CONNECTED: "idle", State.ARMED: "idle",
+                           State.TAKEOFF: "takeoff", State.FLYING: "flying", State.LANDING: "landing",
+                           State.LANDED: "landed", State.ESTOP: "estop", State.LOST: "lost"}
 """Flight-state-machine state -> the `mode` of the published agent state."""
 
 
@@ -57,7 +83,7 @@ class DroneSlot:
 
 
 @dataclass
-class BridgeCore:
+class FleetCore:
     """Decisions of the bridge for every drone of a fleet.
 
     Args:
@@ -103,16 +129,16 @@ class BridgeCore:
         d.last_sample_s = now
         d.fsm.on_pose(x_m, y_m, z_m, yaw_rad)
         mx, my, myaw = self.fleet.transform.to_map(x_m, y_m, yaw_rad)
-        if d.map_pose is not None and d.fsm.state in ("flying", "takeoff", "landing"):
+        if d.map_pose is not None and d.fsm.state in (State.FLYING, State.TAKEOFF, State.LANDING):
             d.path_m += math.hypot(mx - d.map_pose[0], my - d.map_pose[1])
         d.map_pose = (mx, my, z_m / self.fleet.transform.scale, myaw)
         out: list[Command] = []
-        if d.fsm.state == "lost" and not d.link_closed:
+        if d.fsm.state == State.LOST and not d.link_closed:
             if self.fleet.on_link_loss == "hover":
-                d.fsm.state = "flying"
+                d.fsm.state = State.FLYING
                 self._event(now, name, "telemetry back: flying")
             else:
-                d.fsm.state = "estop"
+                d.fsm.state = State.ESTOP
                 self._event(now, name, "telemetry back after the watchdog ran out: estop")
         if vbat_v is not None and math.isfinite(vbat_v):
             before = d.battery.level
@@ -148,7 +174,7 @@ class BridgeCore:
     def on_link_lost(self, name: str, reason: str, now: float, closed: bool = True) -> None:
         """The link is gone (`closed`: cflib closed it; else the telemetry timeout)."""
         d = self.drones[name]
-        if d.fsm.state in ("estop", "landed", "lost"):
+        if d.fsm.state in (State.ESTOP, State.LANDED, State.LOST):
             d.link_closed = d.link_closed or closed
             return
         d.fsm.on_link_lost()
@@ -158,17 +184,21 @@ class BridgeCore:
     def emergency_stop(self, now: float) -> dict[str, list[Command]]:
         """Motors off on every drone."""
         self._event(now, "*", "emergency stop")
-        return {n: d.fsm.emergency_stop() for n, d in self.drones.items() if d.fsm.state != "lost"}
+        return {n: d.fsm.emergency_stop() for n, d in self.drones.items() if d.fsm.state != State.LOST}
 
     def land_all(self, now: float) -> dict[str, list[Command]]:
         """Land every airborne drone where it is."""
         return {n: d.fsm.land(now) for n, d in self.drones.items()}
 
-    def mission_complete(self) -> None:
-        """Hold every drone where it is; no more goals."""
-        for d in self.drones.values():
+    def mission_complete(self, now: float) -> dict[str, list[Command]]:
+        """Hold every drone where it is (a go_to to its current pose cuts the running one); no more goals."""
+        out: dict[str, list[Command]] = {}
+        for n, d in self.drones.items():
             d.hovering = True
-            d.fsm.pending = None
+            cmds = d.fsm.hold_here(now)
+            if cmds:
+                out[n] = cmds
+        return out
 
     # ------------------------------------------------------------------ time
     def tick(self, now: float) -> dict[str, list[Command]]:
@@ -178,35 +208,34 @@ class BridgeCore:
         for n, d in self.drones.items():
             cmds: list[Command] = []
             if (d.last_sample_s is not None and now - d.last_sample_s > timeout
-                    and d.fsm.state not in ("disconnected", "estop", "landed", "lost")):
+                    and d.fsm.state not in (State.DISCONNECTED, State.ESTOP, State.LANDED, State.LOST)):
                 self.on_link_lost(n, f"no telemetry for {now - d.last_sample_s:.2f} s", now, closed=False)
             cmds += d.fsm.tick(now)  # a hovering drone has no waiting goal: this only ends landings
-            if (self.fleet.on_link_loss == "emergency_stop_watchdog" and d.fsm.state in ("takeoff", "flying", "landing")
+            if (self.fleet.on_link_loss == "emergency_stop_watchdog" and d.fsm.state in (State.TAKEOFF, State.FLYING, State.LANDING)
                     and now - d.last_watchdog_s >= WATCHDOG_PERIOD_S):
                 d.last_watchdog_s = now
-                cmds.append(Command("watchdog"))
+                cmds.append(Command(CommandKind.WATCHDOG))
             if cmds:
                 out[n] = cmds
         return out
 
     # ------------------------------------------------------------------ out
-    def state_of(self, name: str, now: float) -> dict[str, object] | None:
-        """Fields of the drone's AgentState [map frame], or None before its first sample."""
+    def state_of(self, name: str, now: float) -> DroneStatus | None:
+        """The drone's published state [map frame], or None before its first sample."""
         d = self.drones[name]
         if d.map_pose is None:
             return None
         f = d.fsm
-        mode = MODE[f.state]
-        if d.hovering and f.state == "flying":
+        mode: Mode = MODE[f.state]
+        if d.hovering and f.state == State.FLYING:
             mode = "hovering"
         at_goal = (f.at_goal(self.arrive_tol_m, self.arrive_tol_deg) and now >= f.busy_until)
         x, y, z, yaw = d.map_pose
-        return {"agent": name, "x_m": x, "y_m": y, "z_m": z, "yaw_rad": yaw, "mode": mode,
-                "goal_id": f.current_goal, "at_goal": at_goal, "battery_v": d.vbat_v, "path_m": d.path_m}
+        return DroneStatus(name, x, y, z, yaw, mode, f.current_goal, at_goal, d.vbat_v, d.path_m)
 
     def airborne(self) -> list[str]:
         """Drones in the air (or on the way up or down)."""
-        return [n for n, d in self.drones.items() if d.fsm.state in ("takeoff", "flying", "landing")]
+        return [n for n, d in self.drones.items() if d.fsm.state in (State.TAKEOFF, State.FLYING, State.LANDING)]
 
     def _event(self, now: float, name: str, what: str) -> None:
         self.events.append((now, name, what))
