@@ -63,8 +63,8 @@ def _floats(text: str) -> tuple[float, ...]:
 def _planner_list(text: str) -> tuple[str, ...]:
     """Planner specs separated by spaces or by commas that are not inside a spec's settings."""
     out: list[str] = []
-    for part in text.replace(" ", ",").split(","):
-        part = part.strip()
+    for raw in text.replace(" ", ",").split(","):
+        part = raw.strip()
         if not part:
             continue
         if "=" in part and ":" not in part and out:
@@ -296,7 +296,7 @@ def _print_placement(s: UpSettings) -> int:
     """Where the map lies in the arena and where each drone should stand before take-off."""
     from services.bridge_cf.fleet import load_fleet
     from services.bridge_cf.placement import arena_placement, centred_origin
-    from services.launcher.settings import UpSettings  # noqa: F811 - the runtime import of the annotation
+    from services.launcher.settings import UpSettings
     from services.launcher.team import start_poses
     from shared.world.config import WorldConfig
     from shared.world.mapspec import load_one

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import time
 from pathlib import Path
@@ -73,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     out, work = Path(args.out), Path(args.work)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[Trial] = []
+    t_start = time.monotonic()
     for k in range(args.trials):
         r = trial(work / f"trial{k}", args.map, k)
         rows.append(r)
@@ -84,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     estop = np.array([v for r in rows for v in r["estop_latency_s"].values()]) * 1e3
     conn = np.array([r["connect_s"] for r in rows if r["connect_s"] is not None])
     lines = ["# Radio bridge timings (virtual Crazyflies over cflib udp://)", "",
-             f"{len(rows)} missions on {args.map}, 4 drones, telemetry timeout 1.0 s, log period 50 ms", "",
+             (f"{len(rows)} missions on {args.map}, 4 drones, telemetry timeout 1.0 s, log period 50 ms; "
+              f"{time.monotonic() - t_start:.0f} s wall time on {os.cpu_count()} CPUs"), "",
              (f"* link loss -> `lost` state at a subscriber: p50 {np.percentile(lost, 50):.0f} ms, max "
               f"{lost.max():.0f} ms (target <= 1500 ms)"),
              (f"* e-stop command -> packet at the virtual Crazyflie ({estop.size} drone-stops): p50 "

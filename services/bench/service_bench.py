@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -41,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     pooled: dict[str, list[float]] = {}
+    t_start = time.monotonic()
     for src in resolve_maps(args.maps, limit=args.limit):
         grid = src.load()
         seed = episode_seed(grid.name)
@@ -71,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     serv_m = np.array([r["service_m"] for r in rows])
     lines = ["# Service mode vs lockstep", "",
              (f"{len(rows)} maps from {args.maps}, {args.agents} drones, planner {args.planner}, time scale "
-              f"{args.speed:g}"), "",
+              f"{args.speed:g}; {time.monotonic() - t_start:.0f} s wall time in all on {os.cpu_count()} CPUs"), "",
              (f"* lockstep longest path {lock_m.mean():.1f} ± {lock_m.std():.1f} m; service mode "
               f"{serv_m.mean():.1f} ± {serv_m.std():.1f} m ({100 * (serv_m.mean() / lock_m.mean() - 1):+.1f} %)"),
              f"* service missions reaching > 99 %: {sum(r['service_coverage'] > 0.99 for r in rows)}/{len(rows)}",

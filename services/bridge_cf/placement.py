@@ -28,7 +28,7 @@ def centred_origin(grid: GridMap, transform: ArenaTransform, cell_m: float,
     """The `origin_m` that puts the map's centre on `arena_centre_m` (same scale and rotation) [m, arena]."""
     frame = MapFrame(grid.start_cell, cell_m)
     h, w = grid.shape
-    cx, cy = frame.to_m(((w - 1) / 2.0, (h - 1) / 2.0))  # type: ignore[arg-type]
+    cx, cy = frame.to_m(((w - 1) / 2.0, (h - 1) / 2.0))
     zero = ArenaTransform(transform.scale, (0.0, 0.0), transform.yaw_offset_deg)
     ax, ay, _ = zero.to_arena(cx, cy, 0.0)
     return arena_centre_m[0] - ax, arena_centre_m[1] - ay

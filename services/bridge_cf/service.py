@@ -121,10 +121,9 @@ def _connect_all(links: dict[str, _Link], fleet: Fleet, settings: BridgeCfSettin
     for lk in links.values():
         lk.open()
     deadline = time.monotonic() + settings.connect_timeout_s
-    bad = []
-    for lk in links.values():
-        if not lk.connected.wait(max(0.0, deadline - time.monotonic())) or lk.failed:
-            bad.append(f"{lk.name} ({lk.uri}): {lk.failed or f'no connection within {settings.connect_timeout_s:g} s'}")
+    late = f"no connection within {settings.connect_timeout_s:g} s"
+    bad = [f"{lk.name} ({lk.uri}): {lk.failed or late}" for lk in links.values()
+           if not lk.connected.wait(max(0.0, deadline - time.monotonic())) or lk.failed]
     if bad:
         raise SwarmError("could not connect: " + "; ".join(bad))
     for lk in links.values():

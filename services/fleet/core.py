@@ -211,7 +211,8 @@ class FleetCore:
                     and d.fsm.state not in (State.DISCONNECTED, State.ESTOP, State.LANDED, State.LOST)):
                 self.on_link_lost(n, f"no telemetry for {now - d.last_sample_s:.2f} s", now, closed=False)
             cmds += d.fsm.tick(now)  # a hovering drone has no waiting goal: this only ends landings
-            if (self.fleet.on_link_loss == "emergency_stop_watchdog" and d.fsm.state in (State.TAKEOFF, State.FLYING, State.LANDING)
+            airborne = d.fsm.state in (State.TAKEOFF, State.FLYING, State.LANDING)
+            if (self.fleet.on_link_loss == "emergency_stop_watchdog" and airborne
                     and now - d.last_watchdog_s >= WATCHDOG_PERIOD_S):
                 d.last_watchdog_s = now
                 cmds.append(Command(CommandKind.WATCHDOG))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import zlib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -14,7 +15,7 @@ from shared.world.cells import FREE, OCCUPIED, UNKNOWN
 
 
 def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSnapshot | None,
-                 extra: dict[str, object]) -> dict[str, object]:
+                 extra: dict[str, Any]) -> dict[str, Any]:
     """Write report.json, report.md, coverage.png and map.png into `out`; returns the figures."""
     import matplotlib
 
@@ -39,7 +40,7 @@ def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSn
         plt.close(fig)
     if info is not None and snap is not None:
         grid = np.frombuffer(zlib.decompress(snap.data), dtype=np.uint8).reshape(snap.height, snap.width)
-        img = np.full(grid.shape + (3,), 0.62, dtype=np.float32)
+        img = np.full((*grid.shape, 3), 0.62, dtype=np.float32)
         img[grid == FREE] = 1.0
         img[grid == OCCUPIED] = 0.1
         img[grid == UNKNOWN] = (0.62, 0.62, 0.62)
@@ -63,17 +64,17 @@ def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSn
         fig.savefig(out / "map.png", dpi=110)
         plt.close(fig)
     lines = [f"# Mission {extra.get('mission', '')}", "",
-             f"map {extra.get('map', '')}, {extra.get('agents', '')} drones, planner {extra.get('planner', '')}, "
-             f"end: {extra.get('end_reason', '')}", "",
+             (f"map {extra.get('map', '')}, {extra.get('agents', '')} drones, planner {extra.get('planner', '')}, "
+              f"end: {extra.get('end_reason', '')}"), "",
              f"run {extra.get('run_id', '')}, "
              + (f"resumed from {extra['resumed_from']}" if extra.get("resumed_from") else "from an empty belief"),
              "",
              f"* coverage {100 * float(figures['coverage']):.2f} % after {figures['duration_s']:.1f} s wall",
              f"* longest path {figures['max_path_m']:.1f} m, total {figures['sum_path_m']:.1f} m",
-             *(f"  * {a}: {v:.1f} m" for a, v in figures["path_lengths_m"].items()),  # type: ignore[union-attr]
+             *(f"  * {a}: {v:.1f} m" for a, v in figures["path_lengths_m"].items()),
              f"* intents {figures['intents']}, holds {figures['holds']}",
-             f"* state -> approved goal minus planning: p50 {_ms(figures['loop_ms_p50'])} ms, "
-             f"p99 {_ms(figures['loop_ms_p99'])} ms",
+             (f"* state -> approved goal minus planning: p50 {_ms(figures['loop_ms_p50'])} ms, "
+              f"p99 {_ms(figures['loop_ms_p99'])} ms"),
              f"* planner decision p50 {_ms(figures['plan_ms_p50'])} ms, p95 {_ms(figures['plan_ms_p95'])} ms",
              f"* map delta median {figures['delta_bytes_median']} B over {figures['n_deltas']} deltas",
              f"* rejected at the monitor: {figures['rejected']}; by services: {figures['service_rejections']}", ""]

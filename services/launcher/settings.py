@@ -53,8 +53,8 @@ class UpSettings:
     agents: int = 4
     map: str = "generated:0"
     planner: str = "explorer"
-    fov_deg: float = 120.0
-    range_m: float = 10.0
+    fov_deg: float = WorldConfig.fov_deg
+    range_m: float = WorldConfig.range_m
     seed: int = 0
     time_scale: float = 1.0
     mission: str = "up"

@@ -10,6 +10,7 @@ import time
 from collections import defaultdict, deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -155,8 +156,8 @@ class MissionView:
         """Distance flown by each drone (the bridges' odometers) [m]."""
         return {a: (r.state.path_m if r.state else 0.0) for a, r in sorted(self.agents.items())}
 
-    def summary(self) -> dict[str, object]:
-        """Figures of the mission so far (the report's numbers)."""
+    def summary(self) -> dict[str, Any]:
+        """Figures of the mission so far (the report's numbers, JSON-ready)."""
         def pct(v: Sequence[float], q: float) -> float | None:
             return float(np.percentile(v, q)) if v else None
 

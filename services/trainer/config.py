@@ -19,6 +19,7 @@ from pydantic import ConfigDict, Field, Strict, TypeAdapter, ValidationError, fi
 
 from shared.errors import ConfigError, SwarmError
 from shared.policy.checkpoint import NetConfig
+from shared.world.config import WorldConfig
 
 # Every section is a frozen pydantic dataclass: validated on construction (also by `dataclasses.replace`), and
 # still a dataclass, so `dataclasses.replace` and `dataclasses.asdict` keep working on the configuration.
@@ -70,9 +71,9 @@ class EnvConfig:
     """Maps to use where `maps` does not exist (for example on a user's machine without ../shared)."""
     n_agents: Positive = 4
     """Team size."""
-    fov_deg: Degrees = 120.0
+    fov_deg: Degrees = WorldConfig.fov_deg
     """Field of view [deg]."""
-    range_m: Rate = 10.0
+    range_m: Rate = WorldConfig.range_m
     """Sensor range [m]."""
     max_steps: Positive = 128
     """Decision steps per episode."""

@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
 import threading
@@ -120,7 +121,5 @@ class ControlServer:
                 events: list[Any] = reply["events"]
                 reply["events"] = events[len(events) // 2 + 1:]  # keep the newest half
                 raw = json.dumps(reply).encode("utf-8")
-            try:
+            with contextlib.suppress(OSError):
                 self._sock.sendto(raw[:self.MAX_REPLY_BYTES], addr)
-            except OSError:
-                pass

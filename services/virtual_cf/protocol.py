@@ -204,7 +204,8 @@ LOG_VARIABLES: tuple[LogVariable, ...] = (
 
 def default_params(initial: Pose) -> tuple[ParamSpec, ...]:
     """The parameter TOC (as in firmware 2024-25, plus the deprecated `commander.enHighLevel` that older firmware
-    still has); the Kalman initial pose defaults to the vehicle's initial pose (initialYaw in rad) and is stored only."""
+    still has); the Kalman initial pose defaults to the vehicle's initial pose (initialYaw in rad) and is stored
+    only."""
     return (
         ParamSpec("commander", "enHighLevel", PARAM_UINT8, 0),
         ParamSpec("stabilizer", "estimator", PARAM_UINT8, 2),

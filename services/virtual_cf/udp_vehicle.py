@@ -13,7 +13,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Self
 
 from services.fleet.vehicle import Pose, Vehicle, VehicleEvent, VehicleSettings, VehicleState
@@ -42,7 +42,7 @@ class VirtualCfSettings:
     host: str = "127.0.0.1"
     port: int = 0
     tick_hz: float = 100.0
-    vehicle: VehicleSettings = VehicleSettings()
+    vehicle: VehicleSettings = field(default_factory=VehicleSettings)
 
 
 @dataclass(frozen=True)

@@ -54,9 +54,9 @@ class BenchSettings:
     """Map specification: a folder of reference PNGs, a file, or generated:N."""
     agents: tuple[int, ...] = (4,)
     """Team sizes (crossed with fov_deg and range_m unless a suite is given)."""
-    fov_deg: tuple[float, ...] = (120.0,)
+    fov_deg: tuple[float, ...] = (WorldConfig.fov_deg,)
     """Sensor fields of view [deg]."""
-    range_m: tuple[float, ...] = (10.0,)
+    range_m: tuple[float, ...] = (WorldConfig.range_m,)
     """Sensor ranges [m]."""
     suite: str | None = None
     """A named suite of settings (see SUITES) instead of agents x fov x range."""

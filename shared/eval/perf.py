@@ -31,7 +31,7 @@ def _stats(ms: list[float]) -> dict[str, float]:
             "max_ms": float(a.max()), "n": int(a.size)}
 
 
-def bench_scan(grid: GridMap, n: int = 3000, fov_deg: float = 120.0) -> dict[str, float]:
+def bench_scan(grid: GridMap, n: int = 3000, fov_deg: float = WorldConfig.fov_deg) -> dict[str, float]:
     """Time single sector scans from random free cells with random headings (10 m range)."""
     world = ExplorationWorld(grid, 1, WorldConfig(fov_deg=fov_deg), seed=0)
     ys, xs = np.nonzero(grid.gt == FREE)

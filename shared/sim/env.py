@@ -81,7 +81,7 @@ class ExplorationEnv(ParallelEnv):
             obs["privileged"] = spaces.Dict(priv)
         return spaces.Dict(obs)
 
-    @functools.cache  # noqa: B019
+    @functools.cache  # noqa: B019 - one space object per agent, as the API test demands
     def action_space(self, agent: str) -> spaces.Discrete:
         """Flat pruned action: slot * candidates + candidate."""
         return spaces.Discrete(self.cfg.k_size * self.cfg.n_heading_candidates)

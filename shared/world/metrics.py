@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shared.world.config import WorldConfig
+
 
 def sector_polygon(cell_xy: tuple[int, int], heading_deg: float, fov_deg: float, radius_cells: float,
                    n_arc: int = 20) -> np.ndarray:
@@ -81,8 +83,8 @@ class EpisodeMetrics:
     n_agents: int
     seed: int
     planner: str = ""
-    fov_deg: float = 120.0
-    range_m: float = 10.0
+    fov_deg: float = WorldConfig.fov_deg
+    range_m: float = WorldConfig.range_m
     steps: int = 0
     success: bool = False
     explored_rate: float = 0.0

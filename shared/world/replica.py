@@ -40,8 +40,8 @@ class MapFrame:
         self.start = (int(start_cell[0]), int(start_cell[1]))
         self.cell_m = float(cell_m)
 
-    def to_m(self, cell_xy: tuple[int, int] | np.ndarray) -> tuple[float, float]:
-        """Map-frame position [m] of a cell."""
+    def to_m(self, cell_xy: tuple[float, float] | np.ndarray) -> tuple[float, float]:
+        """Map-frame position [m] of a cell (fractional cells give points between cell centres)."""
         return ((float(cell_xy[0]) - self.start[0]) * self.cell_m, (float(cell_xy[1]) - self.start[1]) * self.cell_m)
 
     def to_cell(self, x_m: float, y_m: float) -> tuple[int, int]:
