@@ -227,7 +227,8 @@ def _add_bus_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable), e.g. "
                    "tcp/192.168.1.10:7447")
     p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable)")
-    p.add_argument("--mode", default="client", choices=("client", "peer", "router"), help="Zenoh session mode")
+    p.add_argument("--mode", default=None, choices=("client", "peer", "router"),
+                   help="Zenoh session mode (default: the --zenoh-config file's, else client)")
     p.add_argument("--mission", default="up", help="mission id: scopes every key")
     p.add_argument("--lease-ms", type=int, default=2000, help="Zenoh transport lease [ms]")
     p.add_argument("--zenoh-config", default=None, help="JSON5 Zenoh config file (multicast scouting is forced off)")
@@ -269,18 +270,22 @@ def cmd_up(args: argparse.Namespace) -> int:
     s = UpSettings(agents=agents, map=args.map, planner=args.planner, fov_deg=args.fov, range_m=args.range,
                    seed=args.seed, time_scale=speed, mission=args.mission, endpoint=args.listen,
                    out=args.out, max_time_s=args.max_time, monitor=not args.no_monitor, record=not args.no_record,
-                   bridge=args.bridge, crazyflies=args.crazyflies, resume=args.resume)
+                   bridge=args.bridge, crazyflies=args.crazyflies, resume=args.resume, insecure=args.insecure)
     if args.placement:
         return _print_placement(s)
     if args.print_commands:
         from pathlib import Path
 
+        from shared.bus.exposure import is_exposed
         from shared.msgs.identity import new_run_id
 
         ep = args.listen or "tcp/127.0.0.1:7447"
         run_id = new_run_id()
         snapshot = str(Path(s.out) / f"{run_id}-{s.mission}" / "map.snapshot")
-        print(f"# router (base station):\nmarvel router --listen {ep.replace('127.0.0.1', '0.0.0.0')}")
+        router = ep.replace('127.0.0.1', '0.0.0.0')
+        flag = " --insecure" if is_exposed(router) else ""
+        print(f"# router (base station; --insecure: no TLS or authentication yet, use a network you trust):\n"
+              f"marvel router --listen {router}{flag}")
         print(f"# mission run {run_id}: restarting the map server with the same command resumes its snapshot")
         for name, cmd in service_commands(s, ep, run_id, snapshot):
             print(f"# {name}:\nmarvel service {shlex.join(cmd)}")
@@ -346,15 +351,22 @@ def cmd_router(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from shared.bus.zenoh_bus import Bus, BusSettings
+    from shared.bus.exposure import check_exposure
+    from shared.bus.zenoh_bus import Bus, BusSettings, zenoh_config
 
-    listen = tuple(args.listen or ["tcp/0.0.0.0:7447"])
+    default = () if args.zenoh_config else ("tcp/127.0.0.1:7447",)  # a config file's own endpoints stay
+    settings = BusSettings(mission=args.mission, listen=tuple(args.listen or default),
+                           connect=tuple(args.connect or ()), mode="router", config_file=args.zenoh_config)
+    listen = json.loads(zenoh_config(settings).get_json("listen/endpoints"))
+    exposed = check_exposure(listen, args.insecure)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    with Bus(BusSettings(mission=args.mission, listen=listen, connect=tuple(args.connect or ()), mode="router",
-                         config_file=args.zenoh_config), "router", args.name):
+    with Bus(settings, "router", args.name):
         print(f"zenoh router listening on {', '.join(listen)} (multicast scouting off); Ctrl-C to stop", flush=True)
+        if exposed:
+            print(f"INSECURE: {', '.join(exposed)} is reachable from other hosts with no TLS, authentication or "
+                  "access control", flush=True)
         stop.wait()
     return 0
 
@@ -490,6 +502,8 @@ def add_up_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, default=U.time_scale, help="simulated seconds per wall second")
     p.add_argument("--mission", default=U.mission, help="mission id")
     p.add_argument("--listen", default=U.endpoint, help="router endpoint (default: a free loopback port)")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow a router endpoint on a non-loopback address without TLS or authentication")
     p.add_argument("--out", default=U.out, help="parent of the run folders: each run writes its logs, "
                    "snapshot, recording and report to OUT/<time>-<mission>/ (OUT/latest points at the newest)")
     p.add_argument("--resume", nargs="?", const="latest", default=U.resume, metavar="RUN",
@@ -524,7 +538,9 @@ def add_virtual_cf_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_router_arguments(p: argparse.ArgumentParser) -> None:
     """Options of `marvel router`."""
-    p.add_argument("--listen", action="append", help="endpoint (repeatable; default tcp/0.0.0.0:7447)")
+    p.add_argument("--listen", action="append", help="endpoint (repeatable; default tcp/127.0.0.1:7447)")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow listening on a non-loopback address without TLS or authentication")
     p.add_argument("--connect", action="append", help="another router to connect to (repeatable)")
     p.add_argument("--mission", default="up")
     p.add_argument("--name", default="base", help="instance id of this router")

@@ -82,6 +82,8 @@ def test_that_a_bad_mission_setting_stops_marvel_up_before_any_process(tmp_path:
     (("bench", "--workers", "2"), ("--agents", "2,x"), "whole numbers"),
     (("up", "--print-commands"), ("--fov", "400"), "field of view"),
     (("service", "map-server", "--connect", "tcp/127.0.0.1:9"), ("--fov", "0"), "field of view"),
+    (("router",), ("--listen", "tcp/0.0.0.0:7447"), "--insecure"),
+    (("up", "--no-monitor"), ("--listen", "tcp/0.0.0.0:7447"), "--insecure"),
 ])
 def test_that_other_commands_refuse_bad_settings_on_one_line(tmp_path: Path, cmd: tuple[str, ...],
                                                             extra: tuple[str, ...], says: str) -> None:

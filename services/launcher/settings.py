@@ -31,6 +31,7 @@ class UpSettings:
         endpoint: Router endpoint (None: a free loopback port).
         out: Parent of the run folders: each run writes logs, snapshot, recording and report to its own
             `out/<time>-<mission>/`, and `out/latest` points at the newest.
+        insecure: Allow a router endpoint on a non-loopback address (no TLS or authentication yet).
         resume: Continue the belief of an earlier run of the same mission and map: its run folder (a path, a
             folder name under `out`, or `latest`) or its `map.snapshot` file. None: start from an empty belief.
         max_time_s: Wall-time limit [s].
@@ -72,6 +73,7 @@ class UpSettings:
     bridge: Literal["sim", "crazyflie"] = "sim"
     crazyflies: str | None = None
     resume: str | None = None
+    insecure: bool = False
 
     def __post_init__(self) -> None:
         """Check every value that needs no file: team size, sensor, planner spec, mission id, times.

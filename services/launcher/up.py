@@ -31,6 +31,7 @@ from services.launcher.team import start_poses
 from services.monitor.record import Recorder
 from services.monitor.service import attach
 from services.monitor.view import MissionView
+from shared.bus.exposure import check_exposure
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.errors import SwarmError
@@ -124,6 +125,9 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     start_poses(settings)  # the map loads, the fleet file reads, the team fits on the map
     source = resume_source(settings)
     endpoint = settings.endpoint or free_tcp_endpoint()
+    if check_exposure([endpoint], settings.insecure):
+        print(f"INSECURE: the mission's router listens on {endpoint}, reachable from other hosts with no TLS, "
+              "authentication or access control", file=sys.stderr, flush=True)
     run_id = new_run_id()
     out = make_run_folder(Path(settings.out), settings.mission)
     snapshot = out / SNAPSHOT_FILE

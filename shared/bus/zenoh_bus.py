@@ -39,17 +39,18 @@ class BusSettings:
         mission: Mission id; every key lives under `marvel/<mission>/`.
         connect: Endpoints to connect to (e.g. `tcp/127.0.0.1:7447`, a router on a base station).
         listen: Endpoints to listen on (a router lists its own; peers usually none).
-        mode: Zenoh session mode.
+        mode: Zenoh session mode; None: the config file's, or `client` without one.
         lease_ms: Transport lease: a hung peer is declared gone after about this long.
         connect_timeout_ms: How long `open()` may try the connect endpoints before failing.
-        config_file: Optional JSON5 Zenoh config loaded first (the fields above then override it).
+        config_file: Optional JSON5 Zenoh config loaded first; the fields above override it only where they are
+            given (a `tls/` listen endpoint or the mode in the file stays unless `listen` / `mode` are set).
         extra: Further `key: json5-value` config entries (like zenoh's `--cfg KEY:VALUE`).
     """
 
     mission: str = "default"
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
-    mode: Literal["peer", "client", "router"] = "client"
+    mode: Literal["peer", "client", "router"] | None = None
     lease_ms: int = 2000
     connect_timeout_ms: int = 5000
     config_file: str | None = None
@@ -62,7 +63,8 @@ class BusSettings:
 def zenoh_config(s: BusSettings) -> zenoh.Config:
     """The Zenoh config of a settings value (multicast scouting always off)."""
     c = zenoh.Config.from_file(s.config_file) if s.config_file else zenoh.Config()
-    c.insert_json5("mode", json.dumps(s.mode))
+    if s.mode is not None or not s.config_file:
+        c.insert_json5("mode", json.dumps(s.mode or "client"))
     c.insert_json5("scouting/multicast/enabled", "false")
     if s.connect:
         c.insert_json5("connect/endpoints", json.dumps(list(s.connect)))
@@ -70,7 +72,8 @@ def zenoh_config(s: BusSettings) -> zenoh.Config:
         c.insert_json5("connect/exit_on_failure", "true")
         c.insert_json5("connect/retry", json.dumps({"period_init_ms": 100, "period_max_ms": 1000,
                                                     "period_increase_factor": 2}))
-    c.insert_json5("listen/endpoints", json.dumps(list(s.listen)))
+    if s.listen or not s.config_file:
+        c.insert_json5("listen/endpoints", json.dumps(list(s.listen)))
     c.insert_json5("transport/link/tx/lease", str(int(s.lease_ms)))
     c.insert_json5("transport/shared_memory/enabled", "false")
     for key, value in s.extra:
