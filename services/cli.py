@@ -476,8 +476,9 @@ def add_planners_arguments(p: argparse.ArgumentParser) -> None:
     """`marvel planners` takes no options."""
 
 
-def add_service_arguments(p: argparse.ArgumentParser) -> None:
-    """`marvel service NAME`: the bus options, then each service module's own `add_arguments`."""
+def add_service_arguments(p: argparse.ArgumentParser, service: str | None = None) -> None:
+    """`marvel service NAME`: the bus options, then each service module's own `add_arguments` (with `service`,
+    only that one's module is imported)."""
     import importlib
 
     from services import SERVICES
@@ -485,8 +486,9 @@ def add_service_arguments(p: argparse.ArgumentParser) -> None:
     svs = p.add_subparsers(dest="service", required=True)
     for name, module in SERVICES.items():
         sp = svs.add_parser(name, help=f"the {name} service")
-        _add_bus_arguments(sp)
-        importlib.import_module(module).add_arguments(sp)
+        if service is None or name == service:
+            _add_bus_arguments(sp)
+            importlib.import_module(module).add_arguments(sp)
 
 
 def add_up_arguments(p: argparse.ArgumentParser) -> None:
@@ -580,14 +582,16 @@ COMMANDS: dict[str, tuple[str, typing.Callable[[argparse.ArgumentParser], None],
 """Subcommand -> (help, options, handler)."""
 
 
-def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    """The argument parser of `marvel` (with `only`, just that subcommand's options are built: a service child
-    does not import every other service to parse its own command line)."""
+def build_parser(only: str | None = None, service: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser of `marvel`. With `only`, just that subcommand's options are built, and with `service`
+    just that service's, so a service child does not import every other service to parse its command line."""
     p = _Parser(prog="marvel", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     for name, (help_text, add_arguments, handler) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_text)
-        if only is None or name == only:
+        if name == "service" and (only is None or only == name):
+            add_service_arguments(sp, service)
+        elif only is None or name == only:
             add_arguments(sp)
         sp.set_defaults(func=handler)
     return p
@@ -608,7 +612,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["service"]:
         _stop_quietly_while_starting()
-    args = build_parser(only=argv[0] if argv and argv[0] in COMMANDS else None).parse_args(argv)
+    only = argv[0] if argv and argv[0] in COMMANDS else None
+    service = argv[1] if only == "service" and len(argv) > 1 else None
+    args = build_parser(only, service).parse_args(argv)
     try:
         return int(args.func(args))
     except SwarmError as exc:

@@ -13,17 +13,18 @@ from shared.world.mapspec import load_one
 
 
 def service_commands(settings: UpSettings, endpoint: str, run_id: str, snapshot: str | None = None,
-                     resume: bool = False) -> list[tuple[str, list[str]]]:
+                     resume: bool = False, drones: list[tuple[str, float, float, float]] | None = None
+                     ) -> list[tuple[str, list[str]]]:
     """Every service of a mission as `marvel service ...` arguments, in start-up order (name, args).
 
     The sensor settings and the team go to the map server only; it publishes them in `MapInfo`, and the sensor and
     the planners take them from there.
 
-    Loads the map and places the team on it, so a map that cannot be read or a team that does not fit fails
-    here, before any process starts.
+    Loads the map and places the team on it (unless `drones`, the team's `start_poses`, are given), so a map that
+    cannot be read or a team that does not fit fails here, before any process starts.
     """
     grid = load_one(settings.map)
-    drones = start_poses(settings)
+    drones = drones if drones is not None else start_poses(settings)
     cell = WorldConfig().cell_size_m
     (h, w), (sc, sr) = grid.shape, grid.start_cell
     fence = f"{-sc * cell:g},{-sr * cell:g},{(w - 1 - sc) * cell:g},{(h - 1 - sr) * cell:g}"

@@ -87,7 +87,7 @@ def up(settings: UpSettings, stop: threading.Event | None = None) -> MissionResu
             signal.signal(sig, handler)
 
 
-def resume_source(settings: UpSettings) -> Path | None:
+def resume_source(settings: UpSettings, team: tuple[str, ...]) -> Path | None:
     """The snapshot file `settings.resume` names (a run folder, `latest`, or a file), checked to belong to the same
     mission, map and sensor settings; None without `resume`.
 
@@ -111,7 +111,6 @@ def resume_source(settings: UpSettings) -> Path | None:
         raise SwarmError(f"--resume: {path} is not a readable map snapshot")
     grid = load_one(settings.map)
     cfg = settings.world_config()
-    team = tuple(d[0] for d in start_poses(settings))
     current = MissionIdentity(mission=settings.mission, run_id="new", map_name=grid.name, map_sha256=grid.sha256(),
                               cell_m=cfg.cell_size_m, fov_deg=cfg.fov_deg, range_m=cfg.range_m, team=list(team))
     decision = resume_choice(snap.identity, current, resume_asked=True, path=str(path))
@@ -122,8 +121,8 @@ def resume_source(settings: UpSettings) -> Path | None:
 
 def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     # everything that can be wrong is found before a folder is made or a process starts
-    start_poses(settings)  # the map loads, the fleet file reads, the team fits on the map
-    source = resume_source(settings)
+    drones = start_poses(settings)  # the map loads, the fleet file reads, the team fits on the map
+    source = resume_source(settings, tuple(d[0] for d in drones))
     endpoint = settings.endpoint or free_tcp_endpoint()
     if check_exposure([endpoint], settings.insecure):
         print(f"INSECURE: the mission's router listens on {endpoint}, reachable from other hosts with no TLS, "
@@ -133,7 +132,8 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     snapshot = out / SNAPSHOT_FILE
     if source is not None:
         shutil.copyfile(source, snapshot)
-    cmds = dict(service_commands(settings, endpoint, run_id, str(snapshot), resume=source is not None))
+    cmds = dict(service_commands(settings, endpoint, run_id, str(snapshot), resume=source is not None,
+                                 drones=drones))
     fleet = settings.fleet()
     bus = Bus(BusSettings(mission=settings.mission, listen=(endpoint,), mode="router"), "launcher", "main")
     view, lock = MissionView(), threading.Lock()
