@@ -220,7 +220,8 @@ def _bus_settings(args: argparse.Namespace) -> BusSettings:
             raise SwarmError(f"--cfg {kv!r}: use KEY:JSON5")
         extra.append((key, value))
     return BusSettings(mission=args.mission, connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
-                       mode=args.mode, lease_ms=args.lease_ms, config_file=args.zenoh_config, extra=tuple(extra))
+                       mode=args.mode, lease_ms=args.lease_ms, config_file=args.zenoh_config, extra=tuple(extra),
+                       run_id=getattr(args, "run_id", None) or None)
 
 
 def _add_bus_arguments(p: argparse.ArgumentParser) -> None:
@@ -233,6 +234,8 @@ def _add_bus_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lease-ms", type=int, default=2000, help="Zenoh transport lease [ms]")
     p.add_argument("--zenoh-config", default=None, help="JSON5 Zenoh config file (multicast scouting is forced off)")
     p.add_argument("--cfg", action="append", metavar="KEY:JSON5", help="extra Zenoh config entry (repeatable)")
+    p.add_argument("--run-id", default=None, help="the mission run this process belongs to: it stops on that run's "
+                   "mission end (default: on any run's); the map server resumes only this run's snapshot")
     p.add_argument("--nice", type=int, default=0, help="lower this process's priority by N (CPU-heavy services)")
 
 

@@ -11,7 +11,8 @@ heartbeats and close, in one context manager.
                         case Intent() as it: ...
         return 0
 
-`stop` lets tests and the launcher end a service; SIGINT and SIGTERM set it too.
+`stop` lets tests and the launcher end a service; SIGINT, SIGTERM and the run's `MissionEnd` (sent by the launcher
+that ends the mission, on any host) set it too.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from typing import Any, Generic, TypeVar
 
 from shared.bus.streams import Stream, Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
-from shared.msgs.models import Heartbeat
+from shared.msgs.models import Heartbeat, MissionEnd
 
 INBOX_SIZE = 10_000
 GIL_SWITCH_S = 0.0005
@@ -68,6 +69,8 @@ class Runtime:
         self.clock = clock
         self.inbox: queue.Queue[Received[Any]] = queue.Queue(INBOX_SIZE)
         self.dropped = 0
+        self.ended: MissionEnd | None = None
+        """The `MissionEnd` that stopped this service, if one did."""
         self._loops = 0
         self._last_hb = -1e9
         self._hb_loops = 0
@@ -84,6 +87,12 @@ class Runtime:
             self.inbox.put_nowait(Received(msg, self.clock()))
         except queue.Full:
             self.dropped += 1
+
+    def on_mission_end(self, msg: MissionEnd, run_id: str | None) -> None:
+        """Stop when this service's run ended (any run of the mission when `run_id` is None)."""
+        if run_id is None or msg.run_id == run_id:
+            self.ended = msg
+            self.stop.set()
 
     def subscribe(self, stream: Stream[Any], **parts: str) -> None:
         """Post every valid message of `stream` (key parts not given: all) into the inbox."""
@@ -142,6 +151,7 @@ def service_runtime(bus_settings: BusSettings, role: str, instance: str, stop: t
     try:
         rt = Runtime(bus, stop, clock)
         rt.install_signals()
+        bus.subscribe(Streams.MISSION_END, lambda msg, _key: rt.on_mission_end(msg, bus_settings.run_id))
         for r, i in ((role, instance), *unique):
             bus.ensure_unique(r, i)
         yield rt

@@ -28,7 +28,7 @@ def service_commands(settings: UpSettings, endpoint: str, run_id: str, snapshot:
     cell = WorldConfig().cell_size_m
     (h, w), (sc, sr) = grid.shape, grid.start_cell
     fence = f"{-sc * cell:g},{-sr * cell:g},{(w - 1 - sc) * cell:g},{(h - 1 - sr) * cell:g}"
-    common = ["--connect", endpoint, "--mission", settings.mission]
+    common = ["--connect", endpoint, "--mission", settings.mission, "--run-id", run_id]
     team = ",".join(d[0] for d in drones)
     fleet = settings.fleet()
     if fleet is not None and settings.crazyflies:
@@ -39,7 +39,7 @@ def service_commands(settings: UpSettings, endpoint: str, run_id: str, snapshot:
         bridge = ("bridge-sim", ["bridge-sim", *common, "--time-scale", f"{settings.time_scale:g}",
                                  "--drones=" + ";".join(f"{a}:{x:g},{y:g},{yaw:g}" for a, x, y, yaw in drones)])
     cmds: list[tuple[str, list[str]]] = [
-        ("map-server", ["map-server", *common, "--map", settings.map, "--run-id", run_id, "--team", team,
+        ("map-server", ["map-server", *common, "--map", settings.map, "--team", team,
                         "--fov", f"{settings.fov_deg:g}", "--range", f"{settings.range_m:g}",
                         *(["--snapshot", snapshot] if snapshot else []), *(["--resume"] if resume else [])]),
         ("sensor-sim", ["sensor-sim", *common, "--map", settings.map]),  # its sensor: the map server's

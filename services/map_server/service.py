@@ -229,8 +229,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--map", default="generated:0", help="map file, folder (first map) or generated:SEED")
     p.add_argument("--snapshot", default=None, help="snapshot file (this run's is resumed on restart)")
     p.add_argument("--snapshot-every", type=float, default=2.0, help="snapshot period [s]")
-    p.add_argument("--run-id", default="", help="mission run id (a restart with the same id resumes its snapshot; "
-                   "default: a new one)")
     p.add_argument("--resume", action="store_true",
                    help="continue the belief of another run of the same mission and map found at --snapshot")
     p.add_argument("--fov", type=float, default=WorldConfig.fov_deg, help="the mission's field of view [deg]")
@@ -241,5 +239,5 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def settings_from(args: argparse.Namespace) -> MapServerSettings:
     """Settings from parsed CLI options."""
     return MapServerSettings(map=args.map, snapshot_path=args.snapshot, snapshot_every_s=args.snapshot_every,
-                             run_id=args.run_id, resume=args.resume, fov_deg=args.fov, range_m=args.range,
+                             run_id=args.run_id or "", resume=args.resume, fov_deg=args.fov, range_m=args.range,
                              team=tuple(a for a in args.team.split(",") if a))

@@ -33,6 +33,7 @@ from shared.msgs.models import (
     MapInfo,
     MapSnapshot,
     Mission,
+    MissionEnd,
     Observation,
 )
 
@@ -61,6 +62,10 @@ class Stream(Generic[M]):
         model: The message model it carries.
         qos: How it is delivered.
         queryable: Served as a query answer (`Bus.serve` / `Bus.query`) rather than published.
+        writers: Service roles that may write it (publish, or answer its queries); `*`: every role. The secure
+            profile's access-control list is generated from this column.
+        scoped: Of `writers`, the roles that may write only their own instance's keys (a planner `cf1` writes
+            `agent/cf1/intent`, never `agent/cf2/intent`): the `agent` or `role`/`instance` part is theirs.
         doc: Who writes it and who reads it.
     """
 
@@ -69,6 +74,8 @@ class Stream(Generic[M]):
     model: type[M]
     qos: QoS
     queryable: bool = False
+    writers: tuple[str, ...] = ()
+    scoped: tuple[str, ...] = ()
     doc: str = ""
 
     @property
@@ -95,27 +102,36 @@ class Stream(Generic[M]):
 class Streams:
     """Every stream of a mission (the architecture table of the README lists the same)."""
 
-    STATE = Stream("state", "agent/{agent}/state", AgentState, QoS("data", "drop"),
+    STATE = Stream("state", "agent/{agent}/state", AgentState, QoS("data", "drop"), writers=("bridge",),
                    doc="drone pose, mode and goal progress; bridge -> everyone, 20 Hz per drone")
     INTENT = Stream("intent", "agent/{agent}/intent", Intent, QoS("interactive_high", "block"),
+                    writers=("planner",), scoped=("planner",),
                     doc="the viewpoint a planner wants next; planner -> arbiter and teammates")
-    GOAL = Stream("goal", "agent/{agent}/goal", Goal, QoS("real_time", "block", express=True),
+    GOAL = Stream("goal", "agent/{agent}/goal", Goal, QoS("real_time", "block", express=True), writers=("arbiter",),
                   doc="approved (or held) goal; arbiter -> bridge and planner")
     OBSERVATION = Stream("observation", "agent/{agent}/observation", Observation, QoS("data_high", "block"),
+                         writers=("sensor-sim", "planner"), scoped=("planner",),
                          doc="cells a scan revealed; sensor (and re-syncing planners) -> map server")
-    MAP_DELTA = Stream("map_delta", "map/delta", MapDelta, QoS("data_high", "block"),
+    MAP_DELTA = Stream("map_delta", "map/delta", MapDelta, QoS("data_high", "block"), writers=("map-server",),
                        doc="cells that changed in the shared belief; map server -> planners, monitors")
     MAP_INFO = Stream("map_info", "map/info", MapInfo, QoS("data", "block"), queryable=True,
+                      writers=("map-server",),
                       doc="the mission's map, identity and sensor settings; map server, queried at start")
     MAP_SNAPSHOT = Stream("map_snapshot", "map/snapshot", MapSnapshot, QoS("data", "block"), queryable=True,
+                          writers=("map-server",),
                           doc="the whole belief; map server, queried by late joiners and after a restart")
-    MISSION = Stream("mission", "mission", Mission, QoS("data", "drop"),
+    MISSION = Stream("mission", "mission", Mission, QoS("data", "drop"), writers=("map-server",),
                      doc="coverage and mission state; map server -> everyone, 2 Hz and on completion")
+    MISSION_END = Stream("mission_end", "mission/end", MissionEnd, QoS("real_time", "block", express=True),
+                         writers=("launcher",),
+                         doc="the run is over; the deciding launcher -> every launcher and service, which stop")
     HEARTBEAT = Stream("heartbeat", "heartbeat/{role}/{instance}", Heartbeat, QoS("background", "drop"),
-                       doc="application heartbeat of every service, 1 Hz")
+                       writers=("*",), scoped=("*",), doc="application heartbeat of every service, 1 Hz")
     ESTOP = Stream("estop", "estop", EStop, QoS("real_time", "block", express=True),
+                   writers=("operator", "launcher", "arbiter"),
                    doc="emergency stop of every drone; operator, launcher, arbiter relay -> bridges")
     LAND_ALL = Stream("land_all", "land_all", LandAll, QoS("real_time", "block", express=True),
+                      writers=("operator", "launcher", "arbiter"),
                       doc="land every drone; operator, launcher, arbiter relay -> bridges")
 
     @classmethod

@@ -9,6 +9,7 @@ because a frozen peer can block it for ~12 s.
 from __future__ import annotations
 
 import json
+import re
 import socket
 import threading
 from collections.abc import Callable
@@ -28,6 +29,7 @@ M = TypeVar("M", bound=BaseModel)
 _PRIORITY = {"real_time": zenoh.Priority.REAL_TIME, "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
              "data_high": zenoh.Priority.DATA_HIGH, "data": zenoh.Priority.DATA,
              "background": zenoh.Priority.BACKGROUND}
+RUN_ID_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 _CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionControl.BLOCK}
 
 
@@ -45,6 +47,8 @@ class BusSettings:
         config_file: Optional JSON5 Zenoh config loaded first; the fields above override it only where they are
             given (a `tls/` listen endpoint or the mode in the file stays unless `listen` / `mode` are set).
         extra: Further `key: json5-value` config entries (like zenoh's `--cfg KEY:VALUE`).
+        run_id: The mission run this process belongs to: a service stops on that run's `MissionEnd` and ignores
+            another run's. None: it stops on any `MissionEnd` of its mission.
     """
 
     mission: str = "default"
@@ -55,9 +59,12 @@ class BusSettings:
     connect_timeout_ms: int = 5000
     config_file: str | None = None
     extra: tuple[tuple[str, str], ...] = field(default_factory=tuple)
+    run_id: str | None = None
 
     def __post_init__(self) -> None:
         check_id(self.mission, "mission id")
+        if self.run_id is not None and not RUN_ID_RE.match(self.run_id):
+            raise SwarmError(f"invalid run id {self.run_id!r}: use 1-64 characters of A-Z, a-z, 0-9, '_', '.', '-'")
 
 
 def zenoh_config(s: BusSettings) -> zenoh.Config:

@@ -226,9 +226,21 @@ class LandAll(_Msg):
     reason: str = ""
 
 
+class MissionEnd(_Msg):
+    """A mission run is over: every launcher and service of that run stops (the bridges land their drones).
+
+    Sent by the launcher that decides the end (the one running the map server) a few times, so a host that
+    misses one still hears it; services ignore it for another `run_id`."""
+
+    kind: Literal["mission_end_v1"] = "mission_end_v1"
+    hdr: Header
+    run_id: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
+    reason: str = ""
+
+
 Message = Annotated[
     AgentState | Intent | Goal | Observation | MapDelta | MapSnapshot | MapInfo | Mission | Heartbeat | EStop
-    | LandAll,
+    | LandAll | MissionEnd,
     Field(discriminator="kind"),
 ]
 """Any message, tagged by `kind`."""
