@@ -151,6 +151,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         import dataclasses
 
         cfg = dataclasses.replace(cfg, ray_address=args.ray)
+    if args.idle:
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, idle=True))
     res = train_main(cfg, progress=not args.quiet)
     last = res["curve"][-1] if res["curve"] else {}
     c = res["counters"]
@@ -221,7 +225,7 @@ def _bus_settings(args: argparse.Namespace) -> BusSettings:
         extra.append((key, value))
     return BusSettings(mission=args.mission, connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
                        mode=args.mode, lease_ms=args.lease_ms, config_file=args.zenoh_config, extra=tuple(extra),
-                       run_id=getattr(args, "run_id", None) or None)
+                       run_id=getattr(args, "run_id", None) or None, security=getattr(args, "security", None))
 
 
 def _add_bus_arguments(p: argparse.ArgumentParser) -> None:
@@ -237,6 +241,8 @@ def _add_bus_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run-id", default=None, help="the mission run this process belongs to: it stops on that run's "
                    "mission end (default: on any run's); the map server resumes only this run's snapshot")
     p.add_argument("--nice", type=int, default=0, help="lower this process's priority by N (CPU-heavy services)")
+    p.add_argument("--security", default=None, metavar="DIR", help="secure profile (marvel security init): mutual "
+                   "TLS with this instance's certificate and credential from DIR; tls/ endpoints only")
 
 
 def cmd_service(args: argparse.Namespace) -> int:
@@ -256,9 +262,7 @@ def cmd_service(args: argparse.Namespace) -> int:
 
 def cmd_up(args: argparse.Namespace) -> int:
     """Run a whole mission on this machine (or print its service commands for several machines)."""
-    import shlex
 
-    from services.launcher.commands import service_commands
     from services.launcher.settings import UpSettings
     from services.launcher.up import up
 
@@ -273,31 +277,65 @@ def cmd_up(args: argparse.Namespace) -> int:
     s = UpSettings(agents=agents, map=args.map, planner=args.planner, fov_deg=args.fov, range_m=args.range,
                    seed=args.seed, time_scale=speed, mission=args.mission, endpoint=args.listen,
                    out=args.out, max_time_s=args.max_time, monitor=not args.no_monitor, record=not args.no_record,
-                   bridge=args.bridge, crazyflies=args.crazyflies, resume=args.resume, insecure=args.insecure)
+                   bridge=args.bridge, crazyflies=args.crazyflies, resume=args.resume, insecure=args.insecure,
+                   services=tuple(x for x in (args.services or "").split(",") if x), connect=args.connect,
+                   run_id=args.run_id, host=args.host or _host_name(), join_timeout_s=args.join_timeout)
     if args.placement:
         return _print_placement(s)
     if args.print_commands:
-        from pathlib import Path
-
-        from shared.bus.exposure import is_exposed
-        from shared.msgs.identity import new_run_id
-
-        ep = args.listen or "tcp/127.0.0.1:7447"
-        run_id = new_run_id()
-        snapshot = str(Path(s.out) / f"{run_id}-{s.mission}" / "map.snapshot")
-        router = ep.replace('127.0.0.1', '0.0.0.0')
-        flag = " --insecure" if is_exposed(router) else ""
-        print(f"# router (base station; --insecure: no TLS or authentication yet, use a network you trust):\n"
-              f"marvel router --listen {router}{flag}")
-        print(f"# mission run {run_id}: restarting the map server with the same command resumes its snapshot")
-        for name, cmd in service_commands(s, ep, run_id, snapshot):
-            print(f"# {name}:\nmarvel service {shlex.join(cmd)}")
-        print(f"# monitor (any machine):\nmarvel service monitor --connect {ep} --mission {s.mission}")
-        return 0
+        return _print_commands(s, args)
     fig = up(s)
     print(f"mission {s.mission}: {fig.end_reason}, coverage {100 * fig.coverage:.2f} %, longest path "
           f"{fig.max_path_m:.1f} m, report {fig.run_dir}/report.md")
     return 0 if fig.ok else 1
+
+
+def _host_name() -> str:
+    """This machine's name as a key chunk (`marvel up --host` default)."""
+    import re
+    import socket
+
+    return re.sub(r"[^a-z0-9_-]", "-", socket.gethostname().lower())[:32] or "main"
+
+
+HOSTS = (("base", "map-server,arbiter,monitor", "base station: the router, map server, arbiter and monitor"),
+         ("fleet", "bridge,sensor-sim", "fleet host: the drone bridge (radios) and the virtual sensor"),
+         ("planning", "planners", "planning host: one planner per drone"))
+"""The lab split `--print-commands` prints: host name, its services, what it is."""
+
+
+def _print_commands(s: UpSettings, args: argparse.Namespace) -> int:
+    """Print a mission split over three hosts (one `marvel up --services` line each, sharing one run id), then
+    the same as one `marvel service` line per process for those who start services by hand."""
+    import shlex
+    from pathlib import Path
+
+    from services.launcher.commands import service_commands
+    from shared.bus.exposure import is_exposed
+    from shared.msgs.identity import new_run_id
+
+    ep = args.listen or "tcp/127.0.0.1:7447"
+    run_id = s.run_id or new_run_id()
+    mission = ["--map", s.map, "--agents", str(s.agents), "--planner", s.planner, "--fov", f"{s.fov_deg:g}",
+               "--range", f"{s.range_m:g}", "--seed", str(s.seed), "--speed", f"{s.time_scale:g}",
+               "--mission", s.mission, "--out", s.out, "--run-id", run_id]
+    if s.bridge == "crazyflie" and s.crazyflies:
+        mission += ["--bridge", "crazyflie", "--crazyflies", s.crazyflies]
+    insecure = ["--insecure"] if is_exposed(ep) else []
+    print(f"# mission run {run_id} over three hosts; start the base station first. Every host needs the map "
+          f"({s.map}){' and the fleet file' if s.crazyflies else ''}.")
+    for host, services, what in HOSTS:
+        net = ["--listen", ep, *insecure] if host == "base" else ["--connect", ep]
+        print(f"# {what}:\nmarvel up --host {host} --services {services} {shlex.join([*net, *mission])}")
+    snapshot = str(Path(s.out) / f"{run_id}-{s.mission}" / "map.snapshot")
+    print(f"\n# or one process at a time: the router (base station"
+          f"{'; --insecure: no TLS or authentication, use a network you trust' if insecure else ''}):\n"
+          f"marvel router --listen {ep}{' --insecure' if insecure else ''}")
+    print("# restarting the map server with the same command resumes its snapshot")
+    for name, cmd in service_commands(s, ep, run_id, snapshot):
+        print(f"# {name}:\nmarvel service {shlex.join(cmd)}")
+    print(f"# monitor (any machine):\nmarvel service monitor --connect {ep} --mission {s.mission}")
+    return 0
 
 
 def _print_placement(s: UpSettings) -> int:
@@ -357,11 +395,12 @@ def cmd_router(args: argparse.Namespace) -> int:
     from shared.bus.exposure import check_exposure
     from shared.bus.zenoh_bus import Bus, BusSettings, zenoh_config
 
-    default = () if args.zenoh_config else ("tcp/127.0.0.1:7447",)  # a config file's own endpoints stay
+    default = () if args.zenoh_config else ("tls/127.0.0.1:7447" if args.security else "tcp/127.0.0.1:7447",)
     settings = BusSettings(mission=args.mission, listen=tuple(args.listen or default),
-                           connect=tuple(args.connect or ()), mode="router", config_file=args.zenoh_config)
-    listen = json.loads(zenoh_config(settings).get_json("listen/endpoints"))
-    exposed = check_exposure(listen, args.insecure)
+                           connect=tuple(args.connect or ()), mode="router", config_file=args.zenoh_config,
+                           security=args.security)
+    listen = json.loads(zenoh_config(settings, ("router", args.name)).get_json("listen/endpoints"))
+    exposed = check_exposure(listen, args.insecure, secured=args.security is not None)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -370,6 +409,9 @@ def cmd_router(args: argparse.Namespace) -> int:
         if exposed:
             print(f"INSECURE: {', '.join(exposed)} is reachable from other hosts with no TLS, authentication or "
                   "access control", flush=True)
+        if args.security:
+            print(f"secure profile {args.security}: mutual TLS, credentials and the access-control list of "
+                  f"router/{args.name}; ACL decisions go to the log (RUST_LOG overrides)", flush=True)
         stop.wait()
     return 0
 
@@ -447,6 +489,8 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--ray", default=None, metavar="ADDRESS",
                    help="run the rollout workers on an existing Ray cluster (e.g. HEAD_IP:6379)")
+    p.add_argument("--idle", action="store_true", help="idle scheduling (run.idle): SCHED_IDLE, and the session's "
+                   "autogroup at nice 19 when the session runs only the training; for a machine that also flies")
 
 
 def add_report_arguments(p: argparse.ArgumentParser) -> None:
@@ -524,7 +568,16 @@ def add_up_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--placement", action="store_true",
                    help="with --crazyflies: print where the map lies in the arena and where to put each drone")
     p.add_argument("--print-commands", action="store_true",
-                   help="print the router and service commands of this mission (for several machines) and exit")
+                   help="print this mission's commands for three hosts (and one per service) and exit")
+    p.add_argument("--services", default=None, metavar="LIST",
+                   help="run only these services on this host, comma-separated: map-server, sensor-sim, arbiter, "
+                   "bridge, planners, planner-<agent>, monitor (default: all, with the router)")
+    p.add_argument("--connect", default=None, metavar="ENDPOINT",
+                   help="join the router at ENDPOINT (the base station's) instead of running one here")
+    p.add_argument("--run-id", default=None, help="the mission run's id, the same on every host (default: new)")
+    p.add_argument("--host", default=None, help="this host's name, unique in the mission (default: hostname)")
+    p.add_argument("--join-timeout", type=float, default=U.join_timeout_s,
+                   help="how long to wait for services on other hosts [s]")
 
 
 def add_virtual_cf_arguments(p: argparse.ArgumentParser) -> None:
@@ -550,6 +603,9 @@ def add_router_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mission", default="up")
     p.add_argument("--name", default="base", help="instance id of this router")
     p.add_argument("--zenoh-config", default=None, help="JSON5 Zenoh config file (multicast forced off)")
+    p.add_argument("--security", default=None, metavar="DIR", help="secure profile (marvel security init): mutual "
+                   "TLS, credentials and the access-control list of DIR/router/NAME; tls/ endpoints only, may "
+                   "listen on non-loopback addresses; logs every ACL decision unless RUST_LOG is set")
 
 
 def add_estop_arguments(p: argparse.ArgumentParser) -> None:
@@ -562,6 +618,20 @@ def add_estop_arguments(p: argparse.ArgumentParser) -> None:
 def add_replay_arguments(p: argparse.ArgumentParser) -> None:
     """Options of `marvel replay`."""
     p.add_argument("file")
+
+
+def _add_security_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel security init|add` (services/security_cli.py)."""
+    from services.security_cli import add_security_arguments
+
+    add_security_arguments(p)
+
+
+def _cmd_security(args: argparse.Namespace) -> int:
+    """`marvel security init|add` (services/security_cli.py)."""
+    from services.security_cli import cmd_security
+
+    return cmd_security(args)
 
 
 Handler = typing.Callable[[argparse.Namespace], int]
@@ -581,6 +651,8 @@ COMMANDS: dict[str, tuple[str, typing.Callable[[argparse.ArgumentParser], None],
     "router": ("a Zenoh router for a base station (services connect to it)", add_router_arguments, cmd_router),
     "estop": ("emergency-stop (or --land) every drone of a mission", add_estop_arguments, cmd_estop),
     "replay": ("summarise a mission recording", add_replay_arguments, cmd_replay),
+    "security": ("the secure profile: make a CA, certificates, credentials and the router's ACL (init, add)",
+                 _add_security_arguments, _cmd_security),
 }
 """Subcommand -> (help, options, handler)."""
 

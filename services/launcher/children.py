@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -74,14 +75,17 @@ class Children:
         return {n: p.returncode for n, p in self.procs.items()}
 
 
-def wait_alive(bus: Bus, role: str, instance: str, timeout_s: float, children: Children) -> None:
-    """Wait until `role`/`instance` holds a liveliness token.
+def wait_alive(bus: Bus, role: str, instance: str, timeout_s: float, children: Children,
+               stop: threading.Event | None = None) -> None:
+    """Wait until `role`/`instance` (`*`: any instance) holds a liveliness token.
 
     Raises:
-        SwarmError: it did not come up within `timeout_s`, or a child exited meanwhile.
+        SwarmError: it did not come up within `timeout_s`, a child exited meanwhile, or `stop` was set.
     """
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
+        if stop is not None and stop.is_set():
+            raise SwarmError(f"interrupted while waiting for {role}")
         if bus.live_instances(role, instance, timeout_s=0.5):
             return
         if children.dead():

@@ -7,13 +7,16 @@ from typing import Literal
 
 from services.bridge_cf.fleet import load_fleet
 from services.fleet.settings import Fleet
-from shared.bus.keys import check_id
+from shared.bus.keys import ID_RE, RUN_ID_RE, check_id
 from shared.errors import ConfigError, SwarmError
 from shared.planning.registry import parse_planner_spec
 from shared.world.config import WorldConfig
 
 SNAPSHOT_FILE = "map.snapshot"
 """The map server's snapshot in a run folder."""
+
+SERVICE_NAMES = ("map-server", "sensor-sim", "arbiter", "bridge", "planners", "monitor")
+"""What `services` may name (also `planner-<agent>` for one drone's planner)."""
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,15 @@ class UpSettings:
         bridge: `sim` (simulated drones) or `crazyflie` (the fleet of `crazyflies` over cflib; real time, the
             drones' count, names and take-off poses come from the fleet file).
         crazyflies: Fleet file for `bridge = crazyflie`.
+        services: The part of the mission this host runs (empty: all of it, with the router): names of
+            `SERVICE_NAMES` or `planner-<agent>`. The host that runs the map server leads: it decides the end and
+            tells every host (`MissionEnd`); the others wait for the services they need from other hosts, then
+            start theirs, and stop when the lead says so.
+        connect: Router to join instead of running one here (a host other than the base station's).
+        run_id: The mission run's id, the same on every host of one mission (None: a new one; `--print-commands`
+            prints one for all hosts).
+        host: This host's name (its launcher's instance id and run-folder suffix; unique per mission).
+        join_timeout_s: How long to wait for services of other hosts to come up [s].
     """
 
     agents: int = 4
@@ -74,6 +86,11 @@ class UpSettings:
     crazyflies: str | None = None
     resume: str | None = None
     insecure: bool = False
+    services: tuple[str, ...] = ()
+    connect: str | None = None
+    run_id: str | None = None
+    host: str = "main"
+    join_timeout_s: float = 600.0
 
     def __post_init__(self) -> None:
         """Check every value that needs no file: team size, sensor, planner spec, mission id, times.
@@ -98,6 +115,32 @@ class UpSettings:
             raise ConfigError(f"done_coverage must be within (0, 1], got {self.done_coverage:g}")
         if self.max_restarts < 0:
             raise ConfigError(f"max_restarts must be >= 0, got {self.max_restarts}")
+        check_id(self.host, "host name")
+        for name in self.services:
+            if name not in SERVICE_NAMES and not (name.startswith("planner-") and ID_RE.match(name[8:])):
+                raise ConfigError(f"unknown service {name!r} in --services (use {', '.join(SERVICE_NAMES)} or "
+                                  "planner-<agent>)")
+        if self.connect and self.endpoint:
+            raise ConfigError("give --listen (this host runs the router) or --connect (join another host's), "
+                              "not both")
+        if self.run_id is not None and not RUN_ID_RE.match(self.run_id):
+            raise ConfigError(f"invalid run id {self.run_id!r}")
+
+    @property
+    def leads(self) -> bool:
+        """Whether this host decides the mission's end (it runs the map server, or the whole mission)."""
+        return self.runs("map-server")
+
+    def runs(self, name: str) -> bool:
+        """Whether this host runs the service `name` (as `service_commands` names them: `bridge-sim`,
+        `planner-cf1`, ...), or the monitor."""
+        if not self.services:
+            return True
+        if name in self.services:
+            return True
+        if name.startswith("bridge-"):
+            return "bridge" in self.services
+        return name.startswith("planner-") and "planners" in self.services
 
     def world_config(self) -> WorldConfig:
         """The world settings of this mission's sensor."""

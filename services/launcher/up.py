@@ -1,6 +1,13 @@
-"""`marvel up`: the whole swarm on one machine. Opens a router-mode Zenoh session in this process, starts every
-service as a child process connected to it, shows the monitor, stops at coverage > 99 % (or Ctrl-C, or the time
+"""`marvel up`: the whole swarm on one machine, or this host's part of a mission spread over several. Opens a
+router-mode Zenoh session in this process (or, with `connect`, joins the base station's router), starts the
+services as child processes connected to it, shows the monitor, stops at coverage > 99 % (or Ctrl-C, or the time
 limit) and writes a mission report.
+
+Several hosts: each runs `marvel up --services ...` with the same run id (`--print-commands` prints the lines).
+The host that runs the map server leads: it decides the end, lands the drones and sends `MissionEnd`, on which the
+other hosts' launchers and every service stop. A host waits for the services it needs from other hosts (map server,
+then sensor, arbiter and bridge) before it starts its own of the next stage. Every host supervises (restarts) its
+own children, and writes its own run folder `out/<time>-<mission>-<host>/`.
 
 Every setting is checked before any process starts (a bad one is a `SwarmError`). Each run writes to its own
 folder `out/<time>-<mission>/` (`out/latest` points at it) and has a unique run id; its map server resumes only its
@@ -37,8 +44,11 @@ from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.errors import SwarmError
 from shared.msgs.codec import decode
 from shared.msgs.identity import Resume, new_run_id, resume_choice
-from shared.msgs.models import LandAll, MapInfo, MapSnapshot, MissionIdentity
+from shared.msgs.models import LandAll, MapInfo, MapSnapshot, MissionEnd, MissionIdentity
 from shared.world.mapspec import load_one
+
+MISSION_END_REPEATS = 3
+"""The lead sends `MissionEnd` this many times, 0.2 s apart."""
 
 
 @dataclass(frozen=True)
@@ -119,26 +129,57 @@ def resume_source(settings: UpSettings, team: tuple[str, ...]) -> Path | None:
     return path
 
 
+STAGES: tuple[tuple[tuple[str, str], ...], ...] = (
+    (("map-server", "main"),),
+    (("sensor-sim", "main"), ("arbiter", "main"), ("bridge", "*")),
+)
+"""Start-up order: every service of a stage is up (on this host or another) before the next stage starts; the
+planners come last."""
+
+
+def _stage_of(name: str) -> int:
+    """The start-up stage of a service command name (`bridge-sim`, `planner-cf1`, ...)."""
+    role = "bridge" if name.startswith("bridge-") else name
+    for i, stage in enumerate(STAGES):
+        if any(r == role for r, _ in stage):
+            return i
+    return len(STAGES)
+
+
+def _child_endpoint(endpoint: str) -> str:
+    """Where this host's children connect to a router that listens on `endpoint` (a wildcard address: loopback)."""
+    return endpoint.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
+
+
 def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     # everything that can be wrong is found before a folder is made or a process starts
     drones = start_poses(settings)  # the map loads, the fleet file reads, the team fits on the map
-    source = resume_source(settings, tuple(d[0] for d in drones))
-    endpoint = settings.endpoint or free_tcp_endpoint()
-    if check_exposure([endpoint], settings.insecure):
-        print(f"INSECURE: the mission's router listens on {endpoint}, reachable from other hosts with no TLS, "
-              "authentication or access control", file=sys.stderr, flush=True)
-    run_id = new_run_id()
-    out = make_run_folder(Path(settings.out), settings.mission)
+    source = resume_source(settings, tuple(d[0] for d in drones)) if settings.leads else None
+    if settings.connect:
+        endpoint = settings.connect
+        bus_settings = BusSettings(mission=settings.mission, connect=(endpoint,), run_id=settings.run_id)
+    else:
+        endpoint = settings.endpoint or free_tcp_endpoint()
+        if check_exposure([endpoint], settings.insecure):
+            print(f"INSECURE: the mission's router listens on {endpoint}, reachable from other hosts with no TLS, "
+                  "authentication or access control", file=sys.stderr, flush=True)
+        bus_settings = BusSettings(mission=settings.mission, listen=(endpoint,), mode="router",
+                                   run_id=settings.run_id)
+    run_id = settings.run_id or new_run_id()
+    out = make_run_folder(Path(settings.out), settings.mission if not settings.services
+                          else f"{settings.mission}-{settings.host}")
     snapshot = out / SNAPSHOT_FILE
     if source is not None:
         shutil.copyfile(source, snapshot)
-    cmds = dict(service_commands(settings, endpoint, run_id, str(snapshot), resume=source is not None,
-                                 drones=drones))
+    cmds = {n: c for n, c in service_commands(settings, _child_endpoint(endpoint), run_id, str(snapshot),
+                                              resume=source is not None, drones=drones)
+            if settings.runs(n)}
     fleet = settings.fleet()
-    bus = Bus(BusSettings(mission=settings.mission, listen=(endpoint,), mode="router"), "launcher", "main")
+    bus = Bus(bus_settings, "launcher", settings.host)
     view, lock = MissionView(), threading.Lock()
-    rec = Recorder(out / "mission.rec") if settings.record else None
+    rec = Recorder(out / "mission.rec") if settings.record and settings.runs("monitor") else None
     children = Children(out / "logs")
+    ended: list[MissionEnd] = []
     end_reason = "error"
     info: MapInfo | None = None
     snap: MapSnapshot | None = None
@@ -146,20 +187,22 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     try:
         bus.claim()
         attach(bus, view, lock, rec)
-        children.start("map-server", cmds.pop("map-server"))
-        wait_alive(bus, "map-server", "main", 60.0, children)
-        info = bus.query(Streams.MAP_INFO, timeout_s=5.0)
-        if info is None:
-            raise SwarmError("the map server does not answer map-info queries")
-        planners = {n: c for n, c in cmds.items() if n.startswith("planner-")}
-        for name, args in cmds.items():
-            if name not in planners:
-                children.start(name, args)
+        bus.subscribe(Streams.MISSION_END, lambda m, _k: ended.append(m) if m.run_id == run_id else None)
         radio = fleet is not None
-        for name, inst in (("sensor-sim", "main"), ("arbiter", "main"), ("bridge", "crazyflie" if radio else "sim")):
-            wait_alive(bus, name, inst, 90.0 if radio else 60.0, children)
-        for name, args in planners.items():
-            children.start(name, args, nice=settings.planner_nice)
+        for i, stage in enumerate((*STAGES, ())):
+            for name, args in cmds.items():
+                if _stage_of(name) == i:
+                    children.start(name, args, nice=settings.planner_nice if name.startswith("planner-") else 0)
+            for role, inst in stage:
+                here = any(_stage_of(n) == i and (n == role or n.startswith(f"{role}-")) for n in cmds)
+                if not here:
+                    print(f"waiting for {role} (another host)", file=sys.stderr, flush=True)
+                timeout = (90.0 if radio else 60.0) if here else settings.join_timeout_s
+                wait_alive(bus, role, inst, timeout, children, stop)
+            if i == 0:
+                info = bus.query(Streams.MAP_INFO, timeout_s=5.0)
+                if info is None:
+                    raise SwarmError("the map server does not answer map-info queries")
         t_start = time.monotonic()
         best_cov, last_change = -1.0, time.monotonic()
         next_draw = 0.0
@@ -167,20 +210,25 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
             if stop.wait(0.2):
                 end_reason = "interrupted"
                 break
+            if ended:
+                end_reason = ended[0].reason  # the lead's
+                print(f"mission ended by {ended[0].hdr.sender}: {end_reason}", file=sys.stderr, flush=True)
+                break
             now = time.monotonic()
             with lock:
                 m = view.mission
-                text = view.render() if settings.monitor and now >= next_draw else None
+                draw = settings.monitor and settings.runs("monitor") and now >= next_draw
+                text = view.render() if draw else None
             if text is not None:
                 sys.stdout.write(("\x1b[H\x1b[2J" if sys.stdout.isatty() else "") + text + "\n\n")
                 sys.stdout.flush()
                 next_draw = now + 1.0
-            if m is not None and m.coverage > settings.done_coverage:
+            if settings.leads and m is not None and m.coverage > settings.done_coverage:
                 end_reason = "coverage"
                 break
             if m is not None and m.coverage > best_cov:
                 best_cov, last_change = m.coverage, now
-            elif now - last_change > settings.stall_s:
+            elif settings.leads and now - last_change > settings.stall_s:
                 end_reason = "stalled"
                 break
             if now - t_start > settings.max_time_s:
@@ -190,8 +238,12 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
             if gone:
                 end_reason = f"service exited: {','.join(gone)}"
                 break
-        bus.publish(Streams.LAND_ALL, LandAll(hdr=bus.stamp(), reason=f"mission end: {end_reason}"))
-        snap = bus.query(Streams.MAP_SNAPSHOT, timeout_s=2.0)
+        if settings.leads:
+            bus.publish(Streams.LAND_ALL, LandAll(hdr=bus.stamp(), reason=f"mission end: {end_reason}"))
+            snap = bus.query(Streams.MAP_SNAPSHOT, timeout_s=2.0)
+            for _ in range(MISSION_END_REPEATS):  # a host that misses one still hears the next
+                bus.publish(Streams.MISSION_END, MissionEnd(hdr=bus.stamp(), run_id=run_id, reason=end_reason))
+                time.sleep(0.2)
     finally:
         # the radio bridge lands its drones before it exits: give it the landing time
         grace = settings.grace_s + (fleet.flight.land_s + 3.0 if fleet is not None else 0.0)
@@ -207,5 +259,6 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
             "restarts": children.restarts,
             "fov_deg": settings.fov_deg, "range_m": settings.range_m, "bridge": settings.bridge,
             "run_id": run_id, "run_dir": str(out), "resumed_from": str(source) if source is not None else None,
+            "host": settings.host, "services": list(settings.services) or "all",
         })
     return MissionResult(end_reason, run_id, out, figures)

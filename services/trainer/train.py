@@ -170,6 +170,11 @@ class Trainer:
         torch.set_num_threads(cfg.run.torch_threads)
         if cfg.run.nice > 0:
             os.nice(cfg.run.nice)
+        if cfg.run.idle:
+            from services.trainer.priority import apply_idle_scheduling
+
+            for line in apply_idle_scheduling():
+                print(f"marvel train: {line}", file=sys.stderr, flush=True)
         resumed = self.load()
         writer = SummaryWriter(str(self.out / "tb"))
         total = cfg.imitation.episodes + cfg.sac.episodes

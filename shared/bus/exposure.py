@@ -1,6 +1,8 @@
-"""Which endpoints expose a mission beyond this host. The bus has no TLS, authentication or access control yet, so
-anyone who reaches an exposed port can publish goals, states or an e-stop: listening anywhere but on loopback
-must be asked for explicitly (`--insecure`)."""
+"""Which endpoints expose a mission beyond this host. Without the secure profile (`--security DIR`, see
+`shared.bus.security`) the bus has no TLS, authentication or access control, so anyone who reaches an exposed port
+can publish goals, states or an e-stop: listening anywhere but on loopback must be asked for explicitly
+(`--insecure`). A `tls/` endpoint of a secured router is not insecure: only holders of the CA's certificates join,
+and the router's access-control list limits what each may write."""
 
 from __future__ import annotations
 
@@ -27,15 +29,20 @@ def is_exposed(endpoint: str) -> bool:
         return True  # a host name: it resolves to whatever it resolves to
 
 
-def check_exposure(endpoints: Iterable[str], insecure: bool) -> list[str]:
-    """The exposed endpoints among `endpoints` (to be logged as insecure).
+def check_exposure(endpoints: Iterable[str], insecure: bool, secured: bool = False) -> list[str]:
+    """The insecurely exposed endpoints among `endpoints` (to be logged as insecure).
+
+    Args:
+        endpoints: Listen endpoints.
+        insecure: Exposure was asked for (`--insecure`).
+        secured: The secure profile is on (mutual TLS, credentials, ACL): its `tls/` endpoints do not count.
 
     Raises:
         SwarmError: an endpoint is exposed and `insecure` was not given.
     """
-    exposed = [e for e in endpoints if is_exposed(e)]
+    exposed = [e for e in endpoints if is_exposed(e) and not (secured and e.strip().startswith("tls/"))]
     if exposed and not insecure:
         raise SwarmError(f"listening on {', '.join(exposed)} would let any host that reaches it publish goals, "
-                         "states and e-stops (no TLS or authentication yet): listen on 127.0.0.1 for one host, or "
-                         "pass --insecure on a network you trust")
+                         "states and e-stops (no TLS or authentication): listen on 127.0.0.1 for one host, use the secure "
+                         "profile (--security DIR, tls/ endpoints), or pass --insecure on a network you trust")
     return exposed

@@ -12,6 +12,8 @@ from shared.bus.streams import Stream
 from shared.errors import SwarmError
 
 ID_RE = re.compile(r"^[a-z0-9_-]{1,32}$")
+RUN_ID_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+"""Mission run ids (`20261216-154500-3fa2c1`)."""
 
 
 def check_id(value: str, what: str = "id") -> str:

@@ -9,7 +9,6 @@ because a frozen peer can block it for ~12 s.
 from __future__ import annotations
 
 import json
-import re
 import socket
 import threading
 from collections.abc import Callable
@@ -19,7 +18,7 @@ from typing import Any, Literal, Self, TypeVar
 import zenoh
 from pydantic import BaseModel
 
-from shared.bus.keys import Keys, check_id
+from shared.bus.keys import RUN_ID_RE, Keys, check_id
 from shared.bus.streams import Stream
 from shared.errors import SwarmError
 from shared.msgs.codec import HeaderStamper, Rejections, decode, encode
@@ -29,7 +28,6 @@ M = TypeVar("M", bound=BaseModel)
 _PRIORITY = {"real_time": zenoh.Priority.REAL_TIME, "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
              "data_high": zenoh.Priority.DATA_HIGH, "data": zenoh.Priority.DATA,
              "background": zenoh.Priority.BACKGROUND}
-RUN_ID_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 _CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionControl.BLOCK}
 
 
@@ -49,6 +47,10 @@ class BusSettings:
         extra: Further `key: json5-value` config entries (like zenoh's `--cfg KEY:VALUE`).
         run_id: The mission run this process belongs to: a service stops on that run's `MissionEnd` and ignores
             another run's. None: it stops on any `MissionEnd` of its mission.
+        security: The secure profile's folder (`marvel security init DIR`, layout in `shared.bus.security`), or
+            None for plain links. With it, every link is mutual TLS with this instance's certificate and
+            user/password, a router also enforces the folder's access-control list and logs its decisions, every
+            endpoint must be `tls/`, and the mode must be client or router (peer links would bypass the router).
     """
 
     mission: str = "default"
@@ -60,6 +62,7 @@ class BusSettings:
     config_file: str | None = None
     extra: tuple[tuple[str, str], ...] = field(default_factory=tuple)
     run_id: str | None = None
+    security: str | None = None
 
     def __post_init__(self) -> None:
         check_id(self.mission, "mission id")
@@ -67,8 +70,17 @@ class BusSettings:
             raise SwarmError(f"invalid run id {self.run_id!r}: use 1-64 characters of A-Z, a-z, 0-9, '_', '.', '-'")
 
 
-def zenoh_config(s: BusSettings) -> zenoh.Config:
-    """The Zenoh config of a settings value (multicast scouting always off)."""
+def zenoh_config(s: BusSettings, identity: tuple[str, str] | None = None) -> zenoh.Config:
+    """The Zenoh config of a settings value (multicast scouting always off).
+
+    Args:
+        s: The settings.
+        identity: (role, instance) of the session: with `s.security`, whose certificate and credential it uses.
+
+    Raises:
+        SwarmError: with `s.security`: no identity, a non-`tls/` endpoint, a peer, or a missing certificate
+            (`shared.errors.ConfigError`).
+    """
     c = zenoh.Config.from_file(s.config_file) if s.config_file else zenoh.Config()
     if s.mode is not None or not s.config_file:
         c.insert_json5("mode", json.dumps(s.mode or "client"))
@@ -85,7 +97,46 @@ def zenoh_config(s: BusSettings) -> zenoh.Config:
     c.insert_json5("transport/shared_memory/enabled", "false")
     for key, value in s.extra:
         c.insert_json5(key, value)
+    if s.security is not None:
+        _secure(c, s.security, identity)
     return c
+
+
+def _endpoints(c: zenoh.Config, key: str) -> list[str]:
+    value = json.loads(c.get_json(key))
+    if isinstance(value, dict):  # per-mode lists: {router: [...], peer: [...]}
+        return [e for v in value.values() for e in (v or [])]
+    return list(value or [])
+
+
+def _secure(c: zenoh.Config, directory: str, identity: tuple[str, str] | None) -> None:
+    """Apply the secure profile of `directory` to a config (see `BusSettings.security`)."""
+    from shared.bus.security import secure_config_entries
+
+    if identity is None:
+        raise SwarmError("the secure profile needs the session's role and instance (its certificate)")
+    mode = json.loads(c.get_json("mode"))
+    if mode not in ("client", "router"):
+        raise SwarmError(f"--security: mode {mode!r} is not allowed (client or router): a peer's direct links "
+                         "would bypass the router's access control")
+    for key in ("listen/endpoints", "connect/endpoints"):
+        for ep in _endpoints(c, key):
+            if not ep.startswith("tls/"):
+                raise SwarmError(f"--security: endpoint {ep} is not TLS: use tls/{ep.partition('/')[2] or 'HOST:PORT'}")
+    if mode != "router" and _endpoints(c, "listen/endpoints"):
+        raise SwarmError("--security: only a router listens (a client connects to it)")
+    for key, value in secure_config_entries(directory, identity[0], identity[1], router=mode == "router"):
+        c.insert_json5(key, value)
+
+
+def log_filter(s: BusSettings) -> str:
+    """The zenoh log filter used when RUST_LOG is not set: errors, and on a secured router every access-control
+    decision (`shared.bus.security.ROUTER_LOG_FILTER`: denials are logged at TRACE only)."""
+    if s.security is not None and s.mode == "router":
+        from shared.bus.security import ROUTER_LOG_FILTER
+
+        return ROUTER_LOG_FILTER
+    return "error"
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
@@ -109,16 +160,18 @@ class Bus:
     """
 
     def __init__(self, settings: BusSettings, role: str, instance: str) -> None:
-        zenoh.init_log_from_env_or("error")
+        zenoh.init_log_from_env_or(log_filter(settings))
         self.settings = settings
         self.role, self.instance = check_id(role, "role"), check_id(instance, "instance id")
         self.keys = Keys(settings.mission)
         self.rejections = Rejections()
         self.stamp = HeaderStamper(f"{role}-{instance}"[:32])
         try:
-            self.session = zenoh.open(zenoh_config(settings))
+            self.session = zenoh.open(zenoh_config(settings, (role, instance)))
         except zenoh.ZError as e:
-            raise SwarmError(f"cannot join the Zenoh network at {list(settings.connect) or 'no endpoint'}: {e}"
+            hint = (" (secure profile: is this a certificate of the router's CA, and the credential the router's "
+                    "users.txt lists?)" if settings.security else "")
+            raise SwarmError(f"cannot join the Zenoh network at {list(settings.connect) or 'no endpoint'}: {e}{hint}"
                              ) from e
         self.zid = str(self.session.zid())
         self._pubs: dict[str, Any] = {}
