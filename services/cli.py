@@ -14,6 +14,7 @@
     marvel virtual-cf  virtual Crazyflies over udp:// for `marvel up --bridge crazyflie` without hardware
     marvel estop    emergency-stop every drone of a mission (or land them: --land)
     marvel replay   summarise a mission recording
+    marvel security the secure profile's CA, certificates, credentials and router ACL (init, add; deploy/security.md)
 """
 
 from __future__ import annotations

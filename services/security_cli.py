@@ -36,8 +36,8 @@ def add_security_arguments(p: argparse.ArgumentParser) -> None:
     i.add_argument("--hosts", type=_list, default=[],
                    help="host names / IPs the router is reached at (its certificate's SANs; localhost and "
                    "127.0.0.1 are always added), e.g. 10.0.0.1,base.local")
-    i.add_argument("--launchers", type=_list, default=["main"],
-                   help="launcher instance ids, one per host that runs `marvel up` parts (default main)")
+    i.add_argument("--launchers", type=_list, default=["main", "base", "fleet", "planning"],
+                   help="launcher instance ids: `marvel up --host NAME` (default main,base,fleet,planning)")
     i.add_argument("--monitors", type=_list, default=["main"], help="monitor instance ids (default main)")
     i.add_argument("--days", type=int, default=365, help="validity of the instance certificates [days]")
     i.add_argument("--force", action="store_true",

@@ -59,7 +59,7 @@ def test_that_after_arrival_it_waits_for_the_arrival_scan_then_decides() -> None
     it = core.decide(lambda: hdr(5), now=0.0)
     assert it is not None
     core.on_goal(Goal(hdr=hdr(), agent="cf1", goal_id=0, x_m=it.x_m, y_m=it.y_m, z_m=1, yaw_rad=it.yaw_rad,
-                      intent_seq=5))
+                      intent_seq=5), now=0.0)
     assert core.phase == "flying" and not core.ready(now=0.5)
     core.on_state(state("cf1", it.x_m, it.y_m, goal=0, at=True, seq=9), now=1.0)
     assert core.phase == "arrived" and not core.ready(now=1.01)
@@ -67,6 +67,36 @@ def test_that_after_arrival_it_waits_for_the_arrival_scan_then_decides() -> None
     assert core.ready(now=1.02)
     it2 = core.decide(lambda: hdr(6), now=1.02)
     assert it2 is not None and it2.trigger_t_mono_ns == 9  # traced from the arrival state
+
+
+def test_that_a_pending_intent_is_sent_again_as_soon_as_states_come_back_after_a_gap() -> None:
+    core, _ = setup()
+    core.on_state(state("cf1", 0.0, 0.0), now=0.0)
+    core.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    it = core.decide(lambda: hdr(5), now=0.0)
+    assert it is not None and core.phase == "wait_goal"
+    core.on_state(state("cf1", 0.0, 0.0, seq=2), now=0.5)  # no gap: still waiting out goal_timeout_s
+    assert not core.ready(now=0.6)
+    core.on_state(state("cf1", 0.0, 0.0, seq=3), now=0.5 + core.s.link_gap_s + 0.2)  # link was down
+    t = 0.5 + core.s.link_gap_s + 0.21
+    assert t - 0.0 < core.s.goal_timeout_s and core.ready(now=t)
+    again = core.decide(lambda: hdr(6), now=t)
+    assert again is not None and (again.x_m, again.y_m) == (it.x_m, it.y_m) and again.hdr.seq == 6
+
+
+def test_that_a_goal_the_drone_never_took_up_is_asked_for_again() -> None:
+    core, _ = setup()
+    core.on_state(state("cf1", 0.0, 0.0), now=0.0)
+    core.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    it = core.decide(lambda: hdr(5), now=0.0)
+    assert it is not None
+    core.on_goal(Goal(hdr=hdr(), agent="cf1", goal_id=4, x_m=it.x_m, y_m=it.y_m, z_m=1, yaw_rad=it.yaw_rad,
+                      intent_seq=5), now=0.1)
+    core.on_state(state("cf1", 0.0, 0.0, goal=3, seq=2), now=0.1 + core.s.goal_timeout_s / 2)
+    assert core.phase == "flying"  # the goal may still be on its way
+    core.on_state(state("cf1", 0.0, 0.0, goal=3, seq=3), now=0.2 + core.s.goal_timeout_s)
+    assert core.phase == "wait_goal" and core.ready(now=0.3 + core.s.goal_timeout_s)
+    assert core.decide(lambda: hdr(7), now=0.3 + core.s.goal_timeout_s) is not None
 
 
 def test_that_a_target_where_a_teammate_stands_is_replaced_by_a_free_neighbour() -> None:
@@ -94,7 +124,7 @@ def test_that_a_refused_target_is_avoided_for_the_next_decisions() -> None:
     assert it is not None
     target = core.sent_node
     core.on_goal(Goal(hdr=hdr(), agent="cf1", goal_id=0, x_m=0.0, y_m=0.0, z_m=1, yaw_rad=0.0, intent_seq=5,
-                      hold=True, reason="crossing"))
+                      hold=True, reason="crossing"), now=0.0)
     assert target in core.blocked_nodes(core.view())
 
 
@@ -106,7 +136,7 @@ def test_that_a_flying_teammates_view_is_claimed() -> None:
     gx, gy = frame.to_m(v.graph.xy[nb])
     core.on_state(state("cf2", 0.0, 0.0, goal=3, at=False), now=0.0)
     core.on_goal(Goal(hdr=hdr(), agent="cf2", goal_id=3, x_m=gx, y_m=gy, z_m=1, yaw_rad=math.radians(90),
-                      intent_seq=1))
+                      intent_seq=1), now=0.0)
     v = core.view()
     assert v.claimed_cells is not None and v.claimed_cells.size > 0
     assert v.team_nodes[1] == nb and np.isclose(v.team_headings_deg[1], 90.0) and 1 in v.claims
@@ -120,7 +150,7 @@ def test_that_a_lost_teammate_keeps_its_last_pose_but_loses_its_target_claim_and
     nb = int(v.graph.neighbours(v.node)[0])
     gx, gy = frame.to_m(v.graph.xy[nb])
     core.on_goal(Goal(hdr=hdr(), agent="cf2", goal_id=3, x_m=gx, y_m=gy, z_m=1, yaw_rad=math.radians(90),
-                      intent_seq=1))
+                      intent_seq=1), now=0.0)
     lost = state("cf2", 0.0, 0.0, goal=3, at=False).model_copy(update={"mode": "lost"})
     # Test
     core.on_state(lost, now=0.0)

@@ -9,15 +9,16 @@ planner's decision-loop latency with a training run on the same cores; each with
 
 The load:
 * `--hogs N`: N processes `python -c "while True: pass"` at nice 0 (normal priority), started before the first
-  mission and stopped after the last. `--hog-sessions each` (default) starts each in a session of its own, as
-  separate programs would be (with the kernel's autogroup scheduling, every session is a scheduling group that
-  gets an equal share of the CPU, whatever its processes' nice); `one` puts both in one new session; `bench`
-  keeps them in this process's session.
+  mission and stopped after the last.
 * `--train idle|nice|none`: a `marvel train` run (the shipped configs' two rollout workers and two torch threads,
-  so it can use both cores) in a session of its own, as if started from another terminal: `idle` with
-  `--idle` (SCHED_IDLE, its session's autogroup at nice 19), `nice` with `run.nice` `--train-nice` (15: the
-  earlier measurement's), and no training with `none`. It is started before the first mission, given
-  `--warmup` seconds, and killed after the last.
+  so it can use both cores): `idle` with `--idle` (SCHED_IDLE; its session's autogroup at nice 19 where it runs
+  alone in its session), `nice` with `run.nice` `--train-nice` (15: the earlier measurement's), and no training
+  with `none`. It is started before the first mission, given `--warmup` seconds, and killed after the last.
+* `--sessions flat` (default): the mission, the load and this process share one session, so every process
+  competes with every other by its own priority, as on a machine without the kernel's autogroup scheduling or
+  with everything in one cgroup (one terminal; a desktop's terminal app). `separate`: the load and the mission
+  each in sessions of their own, as from separate terminals with autogroup scheduling on (each session then is a
+  scheduling group with an equal share of the CPU, whatever the nice of its processes).
 
 What is measured:
 * `estop --bridge crazyflie`: `services.bench.radio_mission` missions (`marvel up --bridge crazyflie` as a real
@@ -199,22 +200,20 @@ def _stop(p: subprocess.Popen[bytes], group: bool) -> None:
         p.wait(5)
 
 
+def _session(separate: bool) -> dict[str, Any]:
+    """Popen arguments: a session of its own (`separate`), else a process group of its own in this session."""
+    return {"start_new_session": True} if separate else {"process_group": 0}
+
+
 @contextmanager
-def busy_loops(n: int, sessions: str) -> Iterator[Load]:
-    """`n` processes spinning in Python at nice 0, each in its own session (`each`), all in one new session
-    (`one`) or in this process's (`bench`)."""
-    load = Load(f"{n} busy loops (nice 0, sessions: {sessions})" if n else "no load", groups=False)
-    leader: int | None = None
+def busy_loops(n: int, separate: bool) -> Iterator[Load]:
+    """`n` processes spinning in Python at nice 0, each in a session of its own (`separate`) or in this one's."""
+    load = Load(f"{n} busy loops at nice 0 ({'own sessions' if separate else 'same session'})" if n else "no load",
+                groups=False)
     try:
         for _ in range(n):
-            kw: dict[str, Any] = {}
-            if sessions == "each" or (sessions == "one" and leader is None):
-                kw = {"start_new_session": True}
-            elif sessions == "one":
-                kw = {"process_group": leader}
-            p = subprocess.Popen([sys.executable, "-c", HOG], stdin=subprocess.DEVNULL, **kw)
-            leader = p.pid if leader is None else leader
-            load.procs.append(p)
+            load.procs.append(subprocess.Popen([sys.executable, "-c", HOG], stdin=subprocess.DEVNULL,
+                                               **_session(separate)))
         load.start_clock()
         yield load
     finally:
@@ -224,9 +223,9 @@ def busy_loops(n: int, sessions: str) -> Iterator[Load]:
 
 
 @contextmanager
-def training_run(mode: str, work: Path, nice: int, warmup_s: float) -> Iterator[Load]:
-    """A `marvel train` run in a session of its own (`idle`: with `--idle`; `nice`: `run.nice = nice`), killed at
-    the end with its workers; `none`: nothing."""
+def training_run(mode: str, work: Path, nice: int, warmup_s: float, separate: bool) -> Iterator[Load]:
+    """A `marvel train` run (`idle`: with `--idle`; `nice`: `run.nice = nice`) in a process group of its own, in
+    its own session with `separate`, killed at the end with its workers; `none`: nothing."""
     if mode == "none":
         load = Load("no load")
         load.start_clock()
@@ -239,11 +238,11 @@ def training_run(mode: str, work: Path, nice: int, warmup_s: float) -> Iterator[
     args = [sys.executable, "-m", "services.cli", "train", "--config", str(cfg), "--quiet",
             *(["--idle"] if mode == "idle" else [])]
     log = (work / "train.log").open("ab")
-    p = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                         start_new_session=True)
+    p = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, **_session(separate))
     log.close()
     what = "--idle" if mode == "idle" else f"run.nice {nice}"
-    load = Load(f"marvel train ({what}; 2 rollout workers, 2 torch threads; own session)", [p])
+    load = Load(f"marvel train ({what}; 2 rollout workers, 2 torch threads; "
+                f"{'own session' if separate else 'same session'})", [p])
     try:
         deadline = time.monotonic() + warmup_s
         while time.monotonic() < deadline:
@@ -304,10 +303,11 @@ def _bridge_line(log: Path) -> tuple[str, float] | None:
     return (found.group(2), float(found.group(3))) if found else None
 
 
-def radio_trial(work: Path, map_spec: str, k: int, estop_at: float) -> dict[str, Any]:
+def radio_trial(work: Path, map_spec: str, k: int, estop_at: float, separate: bool) -> dict[str, Any]:
     """One radio mission: e-stop at `estop_at` coverage; per drone, packet-at-the-virtual-Crazyflie and
     state-at-a-subscriber latencies [s]."""
-    m = start_radio_mission(work, map_spec=map_spec, mission=f"loadbench{k}", extra=("--max-time", "300"))
+    m = start_radio_mission(work, map_spec=map_spec, mission=f"loadbench{k}", extra=("--max-time", "300"),
+                            new_session=separate)
     try:
         m.connect(60.0)
         wait_for(lambda: m.watch.coverage > estop_at, 240, f"{100 * estop_at:.0f} % coverage", m.proc)
@@ -324,7 +324,7 @@ def radio_trial(work: Path, map_spec: str, k: int, estop_at: float) -> dict[str,
             "bridge_where": line[0] if line else None, "bridge_ms": line[1] if line else None}
 
 
-def sim_trial(work: Path, map_spec: str, k: int, estop_at: float, speed: float) -> dict[str, Any]:
+def sim_trial(work: Path, map_spec: str, k: int, estop_at: float, speed: float, separate: bool) -> dict[str, Any]:
     """One `marvel up --bridge sim` mission: e-stop at `estop_at` coverage; per drone, state-at-a-subscriber
     latency [s]."""
     work.mkdir(parents=True, exist_ok=True)
@@ -333,7 +333,7 @@ def sim_trial(work: Path, map_spec: str, k: int, estop_at: float, speed: float) 
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--bridge", "sim", "--agents", "4",
                              "--map", map_spec, "--speed", f"{speed:g}", "--listen", ep, "--mission", mission,
                              "--no-monitor", "--no-record", "--out", str(work), "--max-time", "300"],
-                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+                            stdout=log, stderr=subprocess.STDOUT, **_session(separate))
     log.close()
     watch, bus = RadioWatch(), None
     try:
@@ -370,17 +370,18 @@ def sim_trial(work: Path, map_spec: str, k: int, estop_at: float, speed: float) 
 
 def run_estop(args: argparse.Namespace) -> int:
     """E-stop trials under `--hogs` busy loops; writes `<label>.json` / `.md`."""
-    label = args.label or f"estop_{args.bridge}_hogs{args.hogs}"
+    separate = args.sessions == "separate"
+    label = args.label or f"estop_{args.bridge}_hogs{args.hogs}_{args.sessions}"
     work = Path(args.work) / label
     before = machine()
     t_start = time.monotonic()
     rows: list[dict[str, Any]] = []
-    with busy_loops(args.hogs, args.hog_sessions) as load:
+    with busy_loops(args.hogs, separate) as load:
         for k in range(args.trials):
             if args.bridge == "crazyflie":
-                r = radio_trial(work / f"trial{k}", args.map, k, args.estop_at)
+                r = radio_trial(work / f"trial{k}", args.map, k, args.estop_at, separate)
             else:
-                r = sim_trial(work / f"trial{k}", args.map, k, args.estop_at, args.speed)
+                r = sim_trial(work / f"trial{k}", args.map, k, args.estop_at, args.speed, separate)
             rows.append(r)
             worst = max((r.get("packet_s") or r["state_s"]).values())
             print(f"trial {k}: worst drone {1e3 * worst:.1f} ms, bridge {r['bridge_where']} {r['bridge_ms']} ms",
@@ -390,7 +391,7 @@ def run_estop(args: argparse.Namespace) -> int:
     state = [v for r in rows for v in r["state_s"].values()]
     bridge = [r["bridge_ms"] / 1e3 for r in rows if r["bridge_ms"] is not None]
     figures = {"packet": stats_ms(packet), "state": stats_ms(state), "bridge": stats_ms(bridge)}
-    doc = {"label": label, "bridge": args.bridge, "trials": rows, "figures": figures, "load": load.summary(),
+    doc = {"label": label, "bridge": args.bridge, "sessions": args.sessions, "trials": rows, "figures": figures, "load": load.summary(),
            "machine_before": before, "machine_after": machine(), "wall_s": round(wall, 1),
            "command": " ".join(["python -m services.bench.load_bench", *sys.argv[1:]])}
     what = ("e-stop published -> e-stop packet at each virtual Crazyflie" if args.bridge == "crazyflie"
@@ -422,13 +423,13 @@ def run_loop(args: argparse.Namespace) -> int:
     from shared.eval.bench import episode_seed
     from shared.world.mapspec import resolve_maps
 
-    label = args.label or f"loop_train_{args.train}"
+    label = args.label or f"loop_train_{args.train}_{args.sessions}"
     work = Path(args.work) / label
     before = machine()
     t_start = time.monotonic()
     rows: list[dict[str, Any]] = []
     pooled: dict[str, list[float]] = {}
-    with training_run(args.train, work / "train", args.train_nice, args.warmup) as load:
+    with training_run(args.train, work / "train", args.train_nice, args.warmup, args.sessions == "separate") as load:
         t_missions = time.monotonic()
         for src in resolve_maps(args.maps):
             grid = src.load()
@@ -448,7 +449,7 @@ def run_loop(args: argparse.Namespace) -> int:
         missions_s = time.monotonic() - t_missions
     wall = time.monotonic() - t_start
     figures = {k: stats_ms([x / 1e3 for x in v]) for k, v in pooled.items()}
-    doc = {"label": label, "missions": rows, "figures": figures, "load": load.summary(), "machine_before": before,
+    doc = {"label": label, "sessions": args.sessions, "missions": rows, "figures": figures, "load": load.summary(), "machine_before": before,
            "machine_after": machine(), "wall_s": round(wall, 1), "missions_s": round(missions_s, 1),
            "command": " ".join(["python -m services.bench.load_bench", *sys.argv[1:]])}
     ls = load.summary()
@@ -476,7 +477,6 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--bridge", choices=("crazyflie", "sim"), default="crazyflie")
     e.add_argument("--trials", type=int, default=10, help="missions (4 drone-stops each)")
     e.add_argument("--hogs", type=int, default=2, help="busy loops at nice 0")
-    e.add_argument("--hog-sessions", choices=("each", "one", "bench"), default="each")
     e.add_argument("--estop-at", type=float, default=0.2, help="coverage at which the e-stop is sent")
     e.add_argument("--map", default="generated:0")
     e.add_argument("--speed", type=float, default=10.0, help="time scale of the simulated bridge")
@@ -487,6 +487,8 @@ def main(argv: list[str] | None = None) -> int:
     lp.add_argument("--maps", default="generated:3")
     lp.add_argument("--speed", type=float, default=10.0, help="simulated seconds per wall second")
     for sp in (e, lp):
+        sp.add_argument("--sessions", choices=("flat", "separate"), default="flat",
+                        help="flat: mission and load in this session; separate: each in a session of its own")
         sp.add_argument("--label", default=None, help="result file name (default from the load)")
         sp.add_argument("--out", default="deploy/results/load")
         sp.add_argument("--work", default="runs/load_bench", help="folder for the missions' logs")

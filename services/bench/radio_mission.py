@@ -155,8 +155,9 @@ class RadioMission:
 
 def start_radio_mission(out: Path, map_spec: str = "generated:0", agents: int = 4, mission: str = "radio",
                         flight: dict[str, float] | None = None, link: dict[str, object] | None = None,
-                        extra: tuple[str, ...] = ()) -> RadioMission:
-    """Start the virtual fleet (drones at the benchmark's start poses) and `marvel up --bridge crazyflie`."""
+                        extra: tuple[str, ...] = (), new_session: bool = True) -> RadioMission:
+    """Start the virtual fleet (drones at the benchmark's start poses) and `marvel up --bridge crazyflie` (in a
+    session of its own, or with `new_session=False` in this process's session: one scheduling group with it)."""
     out.mkdir(parents=True, exist_ok=True)
     uris = [f"udp://127.0.0.1:{p}" for p in free_udp_ports(agents)]
     path = out / "crazyflies.yaml"
@@ -170,6 +171,7 @@ def start_radio_mission(out: Path, map_spec: str = "generated:0", agents: int = 
     log = (out / "up.log").open("wb")
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--bridge", "crazyflie", "--crazyflies",
                              str(path), "--map", map_spec, "--listen", ep, "--mission", mission, "--no-monitor",
-                             "--out", str(out), *extra], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+                             "--out", str(out), *extra], stdout=log, stderr=subprocess.STDOUT,
+                            **({"start_new_session": True} if new_session else {"process_group": 0}))
     log.close()
     return RadioMission(out, fleet, proc, ep, mission, path)

@@ -71,7 +71,10 @@ class PlannerSettings:
         seed: Seed of the planner's own randomness.
         arrival_wait_s: Longest wait for the arrival scan before deciding anyway [s].
         hold_backoff_s: Wait after a refused intent before deciding again [s].
-        goal_timeout_s: Re-send the intent if no goal answers it within this time [s].
+        goal_timeout_s: Re-send the intent if no goal answers it within this time, or if the drone has not taken
+            up its approved goal within it (the goal was lost on the way to the bridge) [s].
+        link_gap_s: Our drone's states missing for longer than this mean a link was down (a partition): a
+            pending intent is re-sent as soon as states come back, instead of after `goal_timeout_s` [s].
     """
 
     agent: str
@@ -83,6 +86,7 @@ class PlannerSettings:
     arrival_wait_s: float = 1.0
     hold_backoff_s: float = 0.3
     goal_timeout_s: float = 2.0
+    link_gap_s: float = 1.0
 
     def __post_init__(self) -> None:
         if self.agent not in self.team:
@@ -134,6 +138,8 @@ class DronePlanner:
         self.sent_node = -1
         self.sent_at = 0.0
         self.goal: Goal | None = None
+        self.goal_at = 0.0
+        self.own_state_at: float | None = None
         self.arrived_at = 0.0
         self.trigger: AgentState | None = None
         self.seen_arrival: set[int] = set()
@@ -187,6 +193,16 @@ class DronePlanner:
         self.states[st.agent] = st
         if st.agent != self.s.agent:
             return
+        gap = None if self.own_state_at is None else now - self.own_state_at
+        self.own_state_at = now
+        if self.phase == Phase.WAIT_GOAL and gap is not None and gap > self.s.link_gap_s:
+            log.info("%s: states back after %.1f s: re-sending the pending intent", self.s.agent, gap)
+            self.sent_at = -math.inf
+        if self.phase == Phase.FLYING and self.goal is not None and st.goal_id != self.goal.goal_id \
+                and now - self.goal_at > self.s.goal_timeout_s and st.mode in FLYING:
+            log.info("%s: the drone never took up goal %d: asking again", self.s.agent, self.goal.goal_id)
+            self.phase, self.sent_at = Phase.WAIT_GOAL, -math.inf
+            return
         if self.phase == Phase.FLYING and self.goal is not None and st.at_goal and st.goal_id == self.goal.goal_id:
             self.phase, self.arrived_at, self.trigger = Phase.ARRIVED, now, st
             if self.goal.hold:  # randomised, so that drones refused against each other do not retry in step
@@ -194,12 +210,12 @@ class DronePlanner:
         elif self.phase == Phase.START and self.trigger is None:
             self.trigger, self.arrived_at = st, now
 
-    def on_goal(self, g: Goal) -> None:
+    def on_goal(self, g: Goal, now: float) -> None:
         """Record an approved goal; ours moves the cycle on (a refused target is avoided for a while)."""
         self.goals[g.agent] = g
         if g.agent == self.s.agent and self.phase == Phase.WAIT_GOAL and self.sent is not None \
                 and g.intent_seq == self.sent.hdr.seq:
-            self.goal, self.phase = g, Phase.FLYING
+            self.goal, self.phase, self.goal_at = g, Phase.FLYING, now
             if g.hold and self.sent_node >= 0:
                 self.refused[self.sent_node] = self.n_decisions + 3
 
@@ -403,7 +419,7 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
                     case AgentState() as st:
                         core.on_state(st, item.t_s)
                     case Goal() as g:
-                        core.on_goal(g)
+                        core.on_goal(g, item.t_s)
                     case Intent() as it if it.agent != settings.agent:
                         core.on_intent(it)
             core.map.track_frontiers()  # once per batch of deltas

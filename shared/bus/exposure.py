@@ -43,6 +43,6 @@ def check_exposure(endpoints: Iterable[str], insecure: bool, secured: bool = Fal
     exposed = [e for e in endpoints if is_exposed(e) and not (secured and e.strip().startswith("tls/"))]
     if exposed and not insecure:
         raise SwarmError(f"listening on {', '.join(exposed)} would let any host that reaches it publish goals, "
-                         "states and e-stops (no TLS or authentication): listen on 127.0.0.1 for one host, use the secure "
-                         "profile (--security DIR, tls/ endpoints), or pass --insecure on a network you trust")
+                         "states and e-stops (no TLS or authentication): listen on 127.0.0.1 for one host, use the "
+                         "secure profile (--security DIR, tls/ endpoints), or pass --insecure on a network you trust")
     return exposed

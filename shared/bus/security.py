@@ -519,8 +519,9 @@ def _read_credential(root: Path, role: str, instance: str) -> dict[str, str]:
 
 def _need(path: Path, what: str, role: str, instance: str, root: Path) -> str:
     if not path.is_file():
-        raise ConfigError(f"{what} for {role}/{instance} is missing in {root} ({path}): issue it with "
-                          f"`marvel security add {root} {role}/{instance}` and copy its folder here")
+        fix = ("copy it from the folder where certificates are issued" if path.name == "ca.pem" else
+               f"issue it with `marvel security add {root} {role}/{instance}` and copy its folder here")
+        raise ConfigError(f"{what} for {role}/{instance} is missing in {root} ({path}): {fix}")
     return str(path.resolve())
 
 

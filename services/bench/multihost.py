@@ -1,0 +1,295 @@
+"""Missions over three hosts made of network namespaces (base station, fleet host, planning host), each host
+started from the line `marvel up --print-commands` prints for it, optionally with the network cut mid-mission;
+and the figure: longest path over three hosts against the same mission on one host.
+
+    sudo python -m services.bench.multihost --runs 3 --out deploy/results/multihost
+
+A cut takes both the fleet and the planning host's switch ports down (every host is cut from every other) once the
+map server's snapshot shows a third of the free cells known, for `cut_s`, then up again. Measured from the base
+station's recording (its clock is the test's: namespaces share CLOCK_MONOTONIC): when drone states and the first
+approved goal come back after the heal, and whether a drone moved past its last approved goal while cut off.
+The map server's snapshot before the cut is compared cell by cell with the final one (a known cell must stay known).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import shlex
+import statistics
+import subprocess
+import sys
+import time
+import zlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from services.bench.netns import NetHosts
+from services.monitor.record import read_recording
+from shared.msgs.codec import decode
+from shared.msgs.models import AgentState, Goal, MapSnapshot
+from shared.world.cells import FREE, UNKNOWN
+from shared.world.mapspec import load_one
+
+HOSTS = ("base", "fleet", "planning")
+PY = [sys.executable, "-m", "services.cli"]
+
+
+@dataclass(frozen=True)
+class MissionSpec:
+    """One mission of the campaign (the `marvel up` options every host gets)."""
+
+    map: str = "generated:3"
+    agents: int = 4
+    speed: float = 10.0
+    seed: int = 0
+    mission: str = "mh"
+    max_time_s: float = 240.0
+
+    def args(self) -> list[str]:
+        return ["--map", self.map, "--agents", str(self.agents), "--speed", f"{self.speed:g}", "--seed",
+                str(self.seed), "--mission", self.mission]
+
+
+@dataclass
+class HostRun:
+    """What one multi-host mission did."""
+
+    exit_codes: dict[str, int | None]
+    reports: dict[str, dict[str, object]]
+    logs: dict[str, str]
+    wall_s: float
+    cut_s: float | None = None
+    regressed_cells: int | None = None
+    states_back_s: float | None = None
+    goal_back_s: float | None = None
+    held_violations: list[str] = field(default_factory=list)
+    held_checked: int = 0
+    states_during_cut: int = 0
+
+    @property
+    def base(self) -> dict[str, object]:
+        return self.reports.get("base", {})
+
+    @property
+    def resume_s(self) -> float | None:
+        """Heal -> drone states and an approved goal both back at the base station [s]."""
+        if self.states_back_s is None or self.goal_back_s is None:
+            return None
+        return max(self.states_back_s, self.goal_back_s)
+
+
+@dataclass(frozen=True)
+class Row:
+    """One mission of the path comparison."""
+
+    coverage: float
+    max_path_m: float
+    end_reason: str
+    exit_codes: str
+    wall_s: float
+
+    @classmethod
+    def of(cls, report: dict[str, object], exit_codes: str, wall_s: float) -> Row:
+        """From a mission report."""
+        return cls(float(str(report.get("coverage", 0.0))), float(str(report.get("max_path_m", "nan"))),
+                   str(report.get("end_reason")), exit_codes, wall_s)
+
+
+def host_commands(spec: MissionSpec, base_addr: str) -> dict[str, list[str]]:
+    """The `marvel up --host H ...` arguments `--print-commands` prints, by host (without the leading `marvel`)."""
+    r = subprocess.run([*PY, "up", "--print-commands", "--listen", f"tcp/{base_addr}:7447", *spec.args()],
+                       capture_output=True, text=True, timeout=60, check=False)
+    if r.returncode != 0:
+        raise RuntimeError(f"marvel up --print-commands failed: {r.stderr}")
+    cmds = {}
+    for line in r.stdout.splitlines():
+        if line.startswith("marvel up --host "):
+            argv = shlex.split(line)
+            cmds[argv[3]] = argv[1:]
+    return cmds
+
+
+def _snapshot(path: Path) -> MapSnapshot | None:
+    try:
+        return decode(path.read_bytes(), MapSnapshot)
+    except OSError:
+        return None
+
+
+def _grid(snap: MapSnapshot) -> np.ndarray:
+    return np.frombuffer(zlib.decompress(snap.data), dtype=np.uint8)
+
+
+def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cut_s: float | None = None,
+                  cut_at_coverage: float = 0.3) -> HostRun:
+    """Run `spec` over three namespace hosts (logs and run folders under `out/<host>`), cutting the network for
+    `cut_s` once `cut_at_coverage` of the free cells are known."""
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    with NetHosts(HOSTS, subnet=subnet) as hosts:
+        cmds = host_commands(spec, hosts.addr("base"))
+        procs = {}
+        for host in HOSTS:  # the base station first, as the printed note says
+            argv = [*PY, *cmds[host], "--out", str(out / host), "--max-time", f"{spec.max_time_s:g}",
+                    "--join-timeout", "120"]
+            procs[host] = hosts.popen(host, argv, log=out / f"{host}.out")
+            time.sleep(0.5)
+        snap_file = out / "base" / "latest" / "map.snapshot"
+        before, t_cut, t_heal = None, 0, 0
+        if cut_s is not None:
+            n_free = load_one(spec.map).n_free
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline:
+                before = _snapshot(snap_file)
+                if before is not None and (_grid(before) == FREE).sum() > cut_at_coverage * n_free:
+                    break
+                time.sleep(0.2)
+            t_cut = time.monotonic_ns()
+            hosts.cut("fleet")
+            hosts.cut("planning")
+            time.sleep(cut_s)
+            t_heal = time.monotonic_ns()
+            hosts.heal("fleet")
+            hosts.heal("planning")
+        deadline = time.monotonic() + spec.max_time_s + 60
+        for p in procs.values():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                p.wait(max(0.0, deadline - time.monotonic()))
+        codes = {h: p.poll() for h, p in procs.items()}
+    reports = {}
+    for host in HOSTS:
+        with contextlib.suppress(OSError, ValueError):
+            reports[host] = json.loads((out / host / "latest" / "report.json").read_text())
+    logs = {h: (out / f"{h}.out").read_text(errors="replace") for h in HOSTS}
+    run = HostRun(codes, reports, logs, time.monotonic() - t0, cut_s)
+    if cut_s is not None and before is not None:
+        after = _snapshot(snap_file)
+        if after is not None:
+            run.regressed_cells = int(((_grid(before) != UNKNOWN) & (_grid(after) == UNKNOWN)).sum())
+        _analyse_cut(run, out / "base" / "latest" / "mission.rec", t_cut, t_heal)
+    return run
+
+
+def _analyse_cut(run: HostRun, recording: Path, t_cut: int, t_heal: int) -> None:
+    """Resume times and the hold check from the base station's recording."""
+    states: dict[str, list[tuple[int, AgentState]]] = {}
+    goals: list[tuple[int, Goal]] = []
+    for t, _w, key, payload in read_recording(recording):
+        if key.endswith("/state"):
+            st = decode(payload, AgentState)
+            if st is not None:
+                states.setdefault(st.agent, []).append((t, st))
+        elif key.endswith("/goal"):
+            g = decode(payload, Goal)
+            if g is not None and not g.hold:
+                goals.append((t, g))
+    run.states_during_cut = sum(1 for seq in states.values() for t, _ in seq if t_cut + 2.5e9 < t < t_heal)
+    back = [t for seq in states.values() for t, _ in seq if t > t_heal]
+    gback = [t for t, _ in goals if t > t_heal]
+    run.states_back_s = (min(back) - t_heal) / 1e9 if back else None
+    run.goal_back_s = (min(gback) - t_heal) / 1e9 if gback else None
+    # a drone cut off flies at most to its last approved goal, then hovers: every state heard after the heal
+    # and before its next goal lies on the segment from where it was to that goal
+    for agent, seq in states.items():
+        last = [st for t, st in seq if t < t_cut]
+        goal = [g for t, g in goals if t < t_cut and g.agent == agent]
+        new_goal = min((t for t, g in goals if t > t_heal and g.agent == agent), default=None)
+        held = [st for t, st in seq if t > t_heal and (new_goal is None or t < new_goal)]
+        if not (last and goal and held):
+            continue
+        p0 = np.array([last[-1].x_m, last[-1].y_m])
+        seg = np.array([goal[-1].x_m, goal[-1].y_m]) - p0
+        for st in held:
+            p1 = np.array([st.x_m, st.y_m])
+            u = 0.0 if not seg.any() else float(np.clip(np.dot(p1 - p0, seg) / np.dot(seg, seg), 0.0, 1.0))
+            off = float(np.linalg.norm(p1 - (p0 + u * seg)))
+            if off > 0.6:
+                run.held_violations.append(f"{agent} at ({p1[0]:.1f}, {p1[1]:.1f}) is {off:.1f} m off its path")
+        run.held_checked += 1
+
+
+def run_one_host(spec: MissionSpec, out: Path) -> dict[str, object]:
+    """The same mission with `marvel up` on this host (loopback); its report."""
+    t0 = time.monotonic()
+    r = subprocess.run([*PY, "up", *spec.args(), "--out", str(out), "--no-monitor", "--max-time",
+                        f"{spec.max_time_s:g}"], capture_output=True, text=True,
+                       timeout=spec.max_time_s + 120, check=False)
+    rep: dict[str, object] = json.loads((out / "latest" / "report.json").read_text())
+    rep["exit_code"] = r.returncode
+    rep["bench_wall_s"] = time.monotonic() - t0
+    return rep
+
+
+def _f(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Longest path over three namespace hosts against one host (same seed, `--runs` each), and the partitions."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--runs", type=int, default=3)
+    p.add_argument("--map", default="generated:3")
+    p.add_argument("--speed", type=float, default=10.0)
+    p.add_argument("--cuts", default="3,15", help="partition lengths [s], comma-separated ('' for none)")
+    p.add_argument("--work", default="/tmp/marvel-multihost")
+    p.add_argument("--out", default="deploy/results/multihost")
+    a = p.parse_args(argv)
+    t0 = time.monotonic()
+    spec = MissionSpec(map=a.map, speed=a.speed)
+    work = Path(a.work)
+    rows: dict[str, list[Row]] = {"three_hosts": [], "one_host": []}
+    for i in range(a.runs):
+        mh = run_multihost(spec, work / f"multi-{i}", subnet=80 + i)
+        rows["three_hosts"].append(Row.of(mh.base, str(mh.exit_codes), mh.wall_s))
+        one = run_one_host(spec, work / f"one-{i}")
+        rows["one_host"].append(Row.of(one, str(one.get("exit_code")), float(str(one.get("bench_wall_s")))))
+        print(f"run {i}: three hosts {rows['three_hosts'][-1].max_path_m:.1f} m, one host "
+              f"{rows['one_host'][-1].max_path_m:.1f} m", flush=True)
+    cuts: list[HostRun] = []
+    for j, cut_s in enumerate(float(x) for x in a.cuts.split(",") if x):
+        cuts.append(run_multihost(spec, work / f"cut-{cut_s:g}", subnet=90 + j, cut_s=cut_s))
+        print(f"cut {cut_s:g} s: coverage {cuts[-1].base.get('coverage')}, resume {cuts[-1].resume_s} s, regressed "
+              f"{cuts[-1].regressed_cells}", flush=True)
+    multi = [r.max_path_m for r in rows["three_hosts"]]
+    single = [r.max_path_m for r in rows["one_host"]]
+    result = {"map": a.map, "agents": spec.agents, "speed": a.speed, "seed": spec.seed,
+              "runs": {k: [asdict(r) for r in v] for k, v in rows.items()},
+              "three_hosts_mean_m": statistics.mean(multi), "one_host_mean_m": statistics.mean(single),
+              "delta_pct": 100 * (statistics.mean(multi) / statistics.mean(single) - 1),
+              "cuts": [{**{k: v for k, v in asdict(c).items() if k not in ("logs", "reports")},
+                        "coverage": c.base.get("coverage"), "end_reason": c.base.get("end_reason"),
+                        "resume_s": c.resume_s} for c in cuts],
+              "wall_time_s": time.monotonic() - t0}
+    outdir = Path(a.out)
+    outdir.mkdir(parents=True, exist_ok=True)
+    (outdir / "multihost.json").write_text(json.dumps(result, indent=1))
+    lines = [f"# Multi-host missions ({a.map}, 4 drones, explorer, --speed {a.speed:g}, seed 0)", "",
+             (f"Three network-namespace hosts (base: router, map server, arbiter, monitor; fleet: bridge, sensor; "
+             f"planning: 4 planners) started from `marvel up --print-commands`, against `marvel up` on one host. "
+             f"Wall time of this report: {result['wall_time_s']:.0f} s on 2 cores."), "",
+             "| run | three hosts: coverage | longest path [m] | one host: coverage | longest path [m] |",
+             "|---|---|---|---|---|"]
+    for i, (m_, o_) in enumerate(zip(rows["three_hosts"], rows["one_host"], strict=True)):
+        lines.append(f"| {i} | {100 * m_.coverage:.2f} % | {m_.max_path_m:.1f} | {100 * o_.coverage:.2f} % | "
+                     f"{o_.max_path_m:.1f} |")
+    lines += ["", (f"Mean longest path: three hosts {result['three_hosts_mean_m']:.1f} m, one host "
+              f"{result['one_host_mean_m']:.1f} m ({result['delta_pct']:+.1f} %; target within 10 %)."), "",
+              "## Partitions (fleet and planning hosts cut from the base station at ~30 % of the free cells)", "",
+              ("| cut [s] | coverage | end | states back [s] | first approved goal [s] | resume [s] | "
+              "cells regressed | drones checked held | off-path states |"), "|---|---|---|---|---|---|---|---|---|"]
+    for c in cuts:
+        cov = float(str(c.base.get("coverage", 0.0)))
+        lines.append(f"| {c.cut_s:g} | {100 * cov:.2f} % | {c.base.get('end_reason')} | {_f(c.states_back_s)} | "
+                     f"{_f(c.goal_back_s)} | {_f(c.resume_s)} | {c.regressed_cells} | {c.held_checked} | "
+                     f"{len(c.held_violations)} |")
+    (outdir / "multihost.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
