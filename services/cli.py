@@ -280,7 +280,9 @@ def cmd_up(args: argparse.Namespace) -> int:
                    out=args.out, max_time_s=args.max_time, monitor=not args.no_monitor, record=not args.no_record,
                    bridge=args.bridge, crazyflies=args.crazyflies, resume=args.resume, insecure=args.insecure,
                    services=tuple(x for x in (args.services or "").split(",") if x), connect=args.connect,
-                   run_id=args.run_id, host=args.host or _host_name(), join_timeout_s=args.join_timeout)
+                   run_id=args.run_id, host=args.host or (_host_name() if args.services else "main"),
+                   join_timeout_s=args.join_timeout,
+                   security=args.security)
     if args.placement:
         return _print_placement(s)
     if args.print_commands:
@@ -315,14 +317,21 @@ def _print_commands(s: UpSettings, args: argparse.Namespace) -> int:
     from shared.bus.exposure import is_exposed
     from shared.msgs.identity import new_run_id
 
-    ep = args.listen or "tcp/127.0.0.1:7447"
+    ep = args.listen or ("tls/127.0.0.1:7447" if s.security else "tcp/127.0.0.1:7447")
     run_id = s.run_id or new_run_id()
     mission = ["--map", s.map, "--agents", str(s.agents), "--planner", s.planner, "--fov", f"{s.fov_deg:g}",
                "--range", f"{s.range_m:g}", "--seed", str(s.seed), "--speed", f"{s.time_scale:g}",
                "--mission", s.mission, "--out", s.out, "--run-id", run_id]
     if s.bridge == "crazyflie" and s.crazyflies:
         mission += ["--bridge", "crazyflie", "--crazyflies", s.crazyflies]
-    insecure = ["--insecure"] if is_exposed(ep) else []
+    if s.security:
+        mission += ["--security", s.security]
+    insecure = ["--insecure"] if is_exposed(ep) and not (s.security and ep.startswith("tls/")) else []
+    if s.security:
+        addr = ep.partition("/")[2].rpartition(":")[0]
+        print(f"# secure profile: made once where certificates are issued, then each host gets ca.pem and its own "
+              f"folders (deploy/security.md):\n# marvel security init {s.security} --team "
+              f"{','.join(f'cf{i + 1}' for i in range(s.agents))} --hosts {addr} --launchers base,fleet,planning")
     print(f"# mission run {run_id} over three hosts; start the base station first. Every host needs the map "
           f"({s.map}){' and the fleet file' if s.crazyflies else ''}.")
     for host, services, what in HOSTS:
@@ -331,7 +340,8 @@ def _print_commands(s: UpSettings, args: argparse.Namespace) -> int:
     snapshot = str(Path(s.out) / f"{run_id}-{s.mission}" / "map.snapshot")
     print(f"\n# or one process at a time: the router (base station"
           f"{'; --insecure: no TLS or authentication, use a network you trust' if insecure else ''}):\n"
-          f"marvel router --listen {ep}{' --insecure' if insecure else ''}")
+          f"marvel router --listen {ep}{' --insecure' if insecure else ''}"
+          f"{f' --security {s.security}' if s.security else ''}")
     print("# restarting the map server with the same command resumes its snapshot")
     for name, cmd in service_commands(s, ep, run_id, snapshot):
         print(f"# {name}:\nmarvel service {shlex.join(cmd)}")
@@ -405,6 +415,8 @@ def cmd_router(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    if args.security and "RUST_LOG" not in os.environ:
+        _keep_acl_denials_only()
     with Bus(settings, "router", args.name):
         print(f"zenoh router listening on {', '.join(listen)} (multicast scouting off); Ctrl-C to stop", flush=True)
         if exposed:
@@ -412,9 +424,29 @@ def cmd_router(args: argparse.Namespace) -> int:
                   "access control", flush=True)
         if args.security:
             print(f"secure profile {args.security}: mutual TLS, credentials and the access-control list of "
-                  f"router/{args.name}; ACL decisions go to the log (RUST_LOG overrides)", flush=True)
+                  f"router/{args.name}; access-control denials go to the log (RUST_LOG=... for more)", flush=True)
         stop.wait()
     return 0
+
+
+def _keep_acl_denials_only() -> None:
+    """Filter this process's stdout (where zenoh's log goes): zenoh logs every access-control decision at TRACE,
+    the allowed ones too (one line per message); keep the denials (and everything else), drop `is authorized`."""
+    import threading
+
+    sys.stdout.flush()
+    read_fd, write_fd = os.pipe()
+    original = os.dup(1)
+    os.dup2(write_fd, 1)
+    os.close(write_fd)
+
+    def pump() -> None:
+        with os.fdopen(read_fd, "rb") as src, os.fdopen(original, "wb", buffering=0) as dst:
+            for line in src:
+                if b" is authorized to " not in line:
+                    dst.write(line)
+
+    threading.Thread(target=pump, daemon=True, name="acl-log").start()
 
 
 def cmd_estop(args: argparse.Namespace) -> int:
@@ -577,6 +609,9 @@ def add_up_arguments(p: argparse.ArgumentParser) -> None:
                    help="join the router at ENDPOINT (the base station's) instead of running one here")
     p.add_argument("--run-id", default=None, help="the mission run's id, the same on every host (default: new)")
     p.add_argument("--host", default=None, help="this host's name, unique in the mission (default: hostname)")
+    p.add_argument("--security", default=None, metavar="DIR",
+                   help="the secure profile (marvel security init DIR): mutual TLS, a credential per service, the "
+                   "router's access-control list; endpoints tls/")
     p.add_argument("--join-timeout", type=float, default=U.join_timeout_s,
                    help="how long to wait for services on other hosts [s]")
 

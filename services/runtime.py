@@ -13,11 +13,30 @@ heartbeats and close, in one context manager.
 
 `stop` lets tests and the launcher end a service; SIGINT, SIGTERM and the run's `MissionEnd` (sent by the launcher
 that ends the mission, on any host) set it too.
+
+The safety path (optional): `rt.subscribe_urgent(Streams.ESTOP, handler)` runs `handler` on the Zenoh callback
+thread the moment the message arrives, instead of queueing it behind the service loop; `raise_priority()` (called
+before the runtime opens the bus, so Zenoh's threads inherit it) puts the process under SCHED_RR where that is
+permitted.
+
+Decisions (the urgent path):
+* The handler runs on Zenoh's thread, so it must be short and take its own lock on whatever the loop also
+  touches; an item it does not handle (returns False), or whose handler raises, goes into the inbox as with
+  `subscribe`: the loop is the fallback, never bypassed.
+* Real-time priority for the whole process, not only the callback thread: with the GIL, a callback thread at
+  real-time priority still waits for a loop thread that a busy process has pushed off the CPU. SCHED_RR at a low
+  real-time priority (`RT_PRIORITY`), inherited by the threads started later (Zenoh's, cflib's; the reset-on-fork
+  flag would reset those too, so it is not set); meant for light, mostly sleeping processes (the bridges), and
+  the kernel's real-time throttling (95 % of a second by default) bounds a runaway. Not permitted (no root,
+  CAP_SYS_NICE or rtprio limit): the process keeps its priority and says so in its log.
 """
 
 from __future__ import annotations
 
+import logging
+import os
 import queue
+import resource
 import signal
 import sys
 import threading
@@ -32,6 +51,9 @@ from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.msgs.models import Heartbeat, MissionEnd
 
 INBOX_SIZE = 10_000
+RT_PRIORITY = 10
+"""SCHED_RR priority of `raise_priority` (1..99; the kernel's own interrupt threads run at 50)."""
+log = logging.getLogger("marvel.runtime")
 GIL_SWITCH_S = 0.0005
 """Python's GIL hand-over interval in services (default 5 ms): a message's callback thread must not wait a whole
 default interval behind the busy service loop."""
@@ -98,6 +120,24 @@ class Runtime:
         """Post every valid message of `stream` (key parts not given: all) into the inbox."""
         self.bus.subscribe(stream, lambda msg, _key: self.post(msg), **parts)
 
+    def subscribe_urgent(self, stream: Stream[Any], handler: Callable[[Received[Any]], bool], **parts: str) -> None:
+        """Call `handler(item)` on the Zenoh callback thread as soon as a valid message of `stream` arrives (the
+        safety path: it does not wait for the service loop). Items the handler returns False for, and items whose
+        handler raised (logged), are posted into the inbox as `subscribe` does."""
+        def on_msg(msg: Any, _key: str) -> None:
+            item = Received(msg, self.clock())
+            try:
+                if handler(item):
+                    return
+            except Exception:  # logged, and the loop still gets the message: it is the fallback
+                log.exception("urgent handler of %s failed; the service loop takes the message", stream.name)
+            try:
+                self.inbox.put_nowait(item)
+            except queue.Full:
+                self.dropped += 1
+
+        self.bus.subscribe(stream, on_msg, **parts)
+
     def announce(self) -> None:
         """Declare this instance's liveliness token (once it listens; others wait for it)."""
         self.bus.claim(unique=False)
@@ -135,6 +175,33 @@ class Runtime:
         b.publish(Streams.HEARTBEAT, Heartbeat(hdr=b.stamp(), role=b.role, ok=True, loop_hz=float(hz),
                                                rejected=b.rejections.total + self.dropped),
                   role=b.role, instance=b.instance)
+
+
+def raise_priority(rt_priority: int = RT_PRIORITY) -> str:
+    """Put every thread of this process under SCHED_RR at `rt_priority` (threads and processes started later
+    inherit it); returns the line to log. Where real-time scheduling is not permitted, uses the rtprio limit
+    if it allows any, else keeps the priority (no privilege needed to call this).
+
+    Call it before `service_runtime`, so the bus's threads start with it.
+    """
+    limit = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
+    tries = [rt_priority] + ([min(rt_priority, int(limit))] if 0 < limit < rt_priority else [])
+    error = ""
+    for prio in tries:
+        done = 0
+        for task in sorted(os.listdir("/proc/self/task"), key=int):
+            try:
+                os.sched_setscheduler(int(task), os.SCHED_RR, os.sched_param(prio))
+                done += 1
+            except ProcessLookupError:
+                continue
+            except OSError as e:
+                error = e.strerror or str(e)
+                break
+        else:
+            return f"real-time priority: SCHED_RR {prio} on {done} threads"
+    return (f"real-time priority not permitted ({error}; needs root, CAP_SYS_NICE or an rtprio limit): normal "
+            "priority, so busy processes on the same cores can delay the e-stop")
 
 
 @contextmanager

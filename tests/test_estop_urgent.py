@@ -7,14 +7,17 @@ urgent path, the e-stop waited in the inbox behind it.
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
+import resource
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -25,6 +28,7 @@ from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.msgs.models import AgentState, EStop, Goal
 
 ROOT = Path(__file__).resolve().parents[1]
+PR_CAPBSET_DROP, CAP_SYS_NICE = 24, 23
 BLOCK_S = 3.0
 """How long the patched service loop sleeps on a goal [s]."""
 BLOCKING_BRIDGE = """
@@ -195,28 +199,33 @@ print(json.dumps({"line": line, "tasks": tasks, "later": later[0] & 0xFF, "prio"
 """
 
 
-def _probe(preexec: Callable[[], None] | None = None) -> dict[str, object]:
-    out = subprocess.run([sys.executable, "-c", PRIORITY_PROBE], capture_output=True, text=True, cwd=ROOT,
-                         timeout=20, preexec_fn=preexec, env=dict(os.environ, PYTHONDONTWRITEBYTECODE="1"))
+def _probe(preexec: Callable[[], None] | None = None) -> dict[str, Any]:
+    out = subprocess.run([sys.executable, "-c", PRIORITY_PROBE], check=False, capture_output=True, text=True,
+                         cwd=ROOT, timeout=20, preexec_fn=preexec, env=dict(os.environ, PYTHONDONTWRITEBYTECODE="1"))
     assert out.returncode == 0, out.stderr
-    return dict(json.loads(out.stdout))
+    r: dict[str, Any] = json.loads(out.stdout)
+    return r
 
 
 @pytest.mark.timeout(30)
 @pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0, reason="needs root (CAP_SYS_NICE)")
 def test_that_raise_priority_puts_every_thread_under_sched_rr_where_permitted() -> None:
     r = _probe()
-    assert r["line"] == f"real-time priority: SCHED_RR 7 on {len(r['tasks'])} threads"  # type: ignore[arg-type]
-    assert set(r["tasks"]) == {r["RR"]} and r["later"] == r["RR"] and r["prio"] == 7  # type: ignore[arg-type]
+    assert r["line"] == f"real-time priority: SCHED_RR 7 on {len(r['tasks'])} threads"
+    assert set(r["tasks"]) == {r["RR"]} and r["later"] == r["RR"] and r["prio"] == 7
+
+
+def _without_sys_nice() -> None:
+    """In the child before exec: no rtprio limit, and CAP_SYS_NICE dropped from the bounding set (so the exec'd
+    process lacks it even as root)."""
+    resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+    if ctypes.CDLL(None, use_errno=True).prctl(PR_CAPBSET_DROP, CAP_SYS_NICE, 0, 0, 0) != 0:
+        os._exit(97)
 
 
 @pytest.mark.timeout(30)
-@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0, reason="drops root to a plain user")
+@pytest.mark.skipif(sys.platform != "linux", reason="Linux scheduling")
 def test_that_raise_priority_keeps_normal_priority_and_says_so_when_not_permitted() -> None:
-    def as_nobody() -> None:
-        os.setgid(65534)
-        os.setuid(65534)
-
-    r = _probe(as_nobody)
+    r = _probe(_without_sys_nice if os.geteuid() == 0 else None)
     assert "real-time priority not permitted" in str(r["line"]) and "CAP_SYS_NICE" in str(r["line"])
-    assert set(r["tasks"]) == {r["OTHER"]} and r["later"] == r["OTHER"]  # type: ignore[arg-type]
+    assert set(r["tasks"]) == {r["OTHER"]} and r["later"] == r["OTHER"]

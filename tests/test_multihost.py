@@ -8,6 +8,7 @@ Needs root and iproute2 (CI has both); skipped elsewhere. The figures (3 runs ag
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -44,3 +45,29 @@ def test_partition_heals_without_map_regression(tmp_path: Path, cut_s: float) ->
     assert run.resume_s is not None and run.resume_s < 10.0  # the <= 2 s target is the benchmark's figure
     assert run.held_checked >= 1 and not run.held_violations, run.held_violations  # drones held while cut off
     assert "GONE" in run.logs["base"] and "STALE" in run.logs["base"]  # the monitor showed the partition
+
+
+def test_secure_mission_over_three_namespace_hosts_refuses_a_planner_that_writes_as_another(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    subnet = 74
+    sec = tmp_path / "sec"
+    made = subprocess.run([sys.executable, "-m", "services.cli", "security", "init", str(sec), "--hosts",
+                           f"10.77.{subnet}.1", "--launchers", "base,fleet,planning"], capture_output=True, text=True,
+                          timeout=60, check=False)
+    assert made.returncode == 0, made.stderr
+    run = run_multihost(MissionSpec(mission="ms", security=str(sec)), tmp_path / "run", subnet=subnet,
+                        cut_at_coverage=0.15, hostile=True)
+    assert run.exit_codes == {"base": 0, "fleet": 0, "planning": 0}, {h: run.logs[h][-800:] for h in HOSTS}
+    assert run.base["end_reason"] == "coverage" and float(str(run.base["coverage"])) > 0.99
+    assert run.forged_sent == {"intent": 1000, "goal": 1000, "estop": 1000}
+    assert run.forged_received == {"intent": 0, "goal": 0, "estop": 0}
+    router_log = (tmp_path / "run" / "base" / "latest" / "logs" / "router.log").read_text(errors="replace")
+    # the router logs each denied put: "Using cached result: <zid> is unauthorized to Put (ingress) on KEY", the
+    # zid being the session that the first decision on that key named by certificate and user
+    zids = set(re.findall(r"([0-9a-f]{16,32}) on [^ ]*CertCommonName\(planner/cf1\)", router_log))
+    denied = re.findall(r"Using cached result: ([0-9a-f]+) is unauthorized to Put \(ingress\) on marvel/ms/"
+                        r"(agent/cf2/intent|agent/cf2/goal|estop)", router_log)
+    assert zids and len([k for z, k in denied if z in zids]) >= 2997, (zids, len(denied))
+    assert "INSECURE" not in run.logs["base"]

@@ -203,12 +203,14 @@ class Router:
 
     def __init__(self, sec: Path, log: Path) -> None:
         self.endpoint = free_tcp_endpoint().replace("tcp/", "tls/")
+        self.unnamed = free_tcp_endpoint("127.0.0.2").replace("tcp/", "tls/")  # not in the certificate's SANs
         self.log = log
         env = {k: v for k, v in os.environ.items() if k != "RUST_LOG"}  # the router's own default filter
         with log.open("w") as out:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "services.cli", "router", "--security", str(sec), "--listen", self.endpoint,
-                 "--mission", MISSION], cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
+                 "--listen", self.unnamed, "--mission", MISSION],
+                cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + 30
         while "zenoh router listening" not in self.text():
             if self.proc.poll() is not None or time.monotonic() > deadline:
@@ -283,6 +285,10 @@ def test_that_clients_without_a_certificate_of_the_ca_or_with_a_wrong_password_c
     (forged / "planner/cf1/credential.json").write_text(json.dumps({"user": "planner/cf1", "password": "guess"}))
     with pytest.raises(SwarmError, match="cannot join"):
         Bus(_settings(router, forged), "planner", "cf1").close()
+    # 4. everything right, but the router dialled at an address its certificate does not name
+    unnamed = BusSettings(mission=MISSION, connect=(router.unnamed,), security=str(sec_dir), connect_timeout_ms=1500)
+    with pytest.raises(SwarmError, match="cannot join"):
+        Bus(unnamed, "planner", "cf1").close()
 
 
 # ------------------------------------------------------------------------------------------ (c) forged writes

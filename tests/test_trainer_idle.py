@@ -4,10 +4,10 @@ session's autogroup at nice 19 only when the session holds nothing else."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -29,10 +29,12 @@ print(json.dumps({"lines": lines, "me": os.sched_getscheduler(0), "thread": late
 """
 
 
-def _run(args: list[str]) -> dict[str, object]:
-    out = subprocess.run(args, capture_output=True, text=True, cwd=ROOT, timeout=30, start_new_session=True)
+def _run(args: list[str]) -> dict[str, Any]:
+    out = subprocess.run(args, check=False, capture_output=True, text=True, cwd=ROOT, timeout=30,
+                         start_new_session=True)
     assert out.returncode == 0, out.stderr
-    return dict(json.loads(out.stdout.strip().splitlines()[-1]))
+    r: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
+    return r
 
 
 @pytest.mark.timeout(30)
@@ -43,7 +45,7 @@ def test_that_idle_scheduling_covers_the_process_its_later_threads_and_children_
     # Assert
     assert r["me"] == r["IDLE"] and r["thread"] == r["IDLE"] and r["child"] == r["IDLE"]
     assert str(r["autogroup"]).endswith("nice 19")
-    lines = [str(x) for x in r["lines"]]  # type: ignore[attr-defined]
+    lines = [str(x) for x in r["lines"]]
     assert lines[0].startswith("SCHED_IDLE on") and "at nice 19" in lines[1]
 
 
@@ -69,10 +71,9 @@ def test_that_marvel_train_idle_applies_idle_scheduling_before_training(tmp_path
                    .replace("episodes = 3", "episodes = 0").replace("episodes = 2", "episodes = 0"))
     # Test
     out = subprocess.run([sys.executable, "-m", "services.cli", "train", "--config", str(cfg), "--quiet", "--idle"],
-                         capture_output=True, text=True, cwd=ROOT, timeout=50, start_new_session=True)
+                         check=False, capture_output=True, text=True, cwd=ROOT, timeout=50, start_new_session=True)
     # Assert
     assert out.returncode == 0, out.stderr
     assert "marvel train: SCHED_IDLE on" in out.stderr
     assert "marvel train: " in out.stderr.split("SCHED_IDLE on", 1)[1]  # the autogroup line follows
     assert "trained 0 episodes" in out.stdout
-    os.sync()

@@ -371,7 +371,7 @@ def sim_trial(work: Path, map_spec: str, k: int, estop_at: float, speed: float, 
 def run_estop(args: argparse.Namespace) -> int:
     """E-stop trials under `--hogs` busy loops; writes `<label>.json` / `.md`."""
     separate = args.sessions == "separate"
-    label = args.label or f"estop_{args.bridge}_hogs{args.hogs}_{args.sessions}"
+    label = args.label or f"estop_{args.bridge}_hogs{args.hogs}_{args.sessions}{'_noprio' if args.no_priority else ''}"
     work = Path(args.work) / label
     before = machine()
     t_start = time.monotonic()
@@ -391,7 +391,9 @@ def run_estop(args: argparse.Namespace) -> int:
     state = [v for r in rows for v in r["state_s"].values()]
     bridge = [r["bridge_ms"] / 1e3 for r in rows if r["bridge_ms"] is not None]
     figures = {"packet": stats_ms(packet), "state": stats_ms(state), "bridge": stats_ms(bridge)}
-    doc = {"label": label, "bridge": args.bridge, "sessions": args.sessions, "trials": rows, "figures": figures, "load": load.summary(),
+    doc = {"label": label, "bridge": args.bridge, "sessions": args.sessions, "priority_levers": not args.no_priority,
+           "trials": rows, "figures": figures,
+           "load": load.summary(),
            "machine_before": before, "machine_after": machine(), "wall_s": round(wall, 1),
            "command": " ".join(["python -m services.bench.load_bench", *sys.argv[1:]])}
     what = ("e-stop published -> e-stop packet at each virtual Crazyflie" if args.bridge == "crazyflie"
@@ -401,8 +403,8 @@ def run_estop(args: argparse.Namespace) -> int:
              (f"{len(rows)} missions on {args.map}, 4 drones, e-stop at {100 * args.estop_at:.0f} % coverage; "
               f"{wall:.0f} s wall time on {before['cpus']} CPUs (autogroup {'on' if before['autogroup'] else 'off'}); "
               f"load average before {before['loadavg']}, after {doc['machine_after']['loadavg']}"), "",
-             f"* {what}: {_fmt(figures['packet'] if args.bridge == 'crazyflie' else figures['state'])} "
-             f"(target p99 <= 100 ms)"]
+             (f"* {what}: {_fmt(figures['packet'] if args.bridge == 'crazyflie' else figures['state'])} "
+              "(target p99 <= 100 ms)")]
     if args.bridge == "crazyflie":
         lines.append(f"* e-stop published -> `estop` state at a subscriber: {_fmt(figures['state'])}")
     lines.append(f"* the bridge's own figure (e-stop stamp -> packets sent, from its log): {_fmt(figures['bridge'])}"
@@ -423,7 +425,7 @@ def run_loop(args: argparse.Namespace) -> int:
     from shared.eval.bench import episode_seed
     from shared.world.mapspec import resolve_maps
 
-    label = args.label or f"loop_train_{args.train}_{args.sessions}"
+    label = args.label or f"loop_train_{args.train}_{args.sessions}{'_noprio' if args.no_priority else ''}"
     work = Path(args.work) / label
     before = machine()
     t_start = time.monotonic()
@@ -446,10 +448,15 @@ def run_loop(args: argparse.Namespace) -> int:
                 pooled.setdefault(name, []).extend(f["samples"].get(name, []))
             print(f"{grid.name}: {res.end_reason}, coverage {100 * res.coverage:.2f} %, loop p99 {f.get('loop_ms_p99')}"
                   f" ms", flush=True)
+            if res.end_reason == "interrupted":
+                print("interrupted: stopping the benchmark", flush=True)
+                break
         missions_s = time.monotonic() - t_missions
     wall = time.monotonic() - t_start
     figures = {k: stats_ms([x / 1e3 for x in v]) for k, v in pooled.items()}
-    doc = {"label": label, "sessions": args.sessions, "missions": rows, "figures": figures, "load": load.summary(), "machine_before": before,
+    doc = {"label": label, "sessions": args.sessions, "priority_levers": not args.no_priority, "missions": rows,
+           "figures": figures, "load": load.summary(),
+           "machine_before": before,
            "machine_after": machine(), "wall_s": round(wall, 1), "missions_s": round(missions_s, 1),
            "command": " ".join(["python -m services.bench.load_bench", *sys.argv[1:]])}
     ls = load.summary()
@@ -458,8 +465,8 @@ def run_loop(args: argparse.Namespace) -> int:
               f" of missions, {wall:.0f} s wall time in all on {before['cpus']} CPUs (autogroup "
               f"{'on' if before['autogroup'] else 'off'}); load average before {before['loadavg']}, after "
               f"{doc['machine_after']['loadavg']}"), "",
-             f"* decision loop (arrival state -> approved goal, minus planning): {_fmt(figures.get('loop_ms', {}))} "
-             f"(target p99 <= 20 ms)",
+             (f"* decision loop (arrival state -> approved goal, minus planning): {_fmt(figures.get('loop_ms', {}))} "
+              "(target p99 <= 20 ms)"),
              f"* the same with planning: {_fmt(figures.get('loop_total_ms', {}))}",
              f"* planner decision (compute): {_fmt(figures.get('plan_ms', {}))}",
              "* missions: " + ", ".join(f"{r['map']} {r['end']} {100 * r['coverage']:.1f} %" for r in rows),
@@ -489,10 +496,15 @@ def main(argv: list[str] | None = None) -> int:
     for sp in (e, lp):
         sp.add_argument("--sessions", choices=("flat", "separate"), default="flat",
                         help="flat: mission and load in this session; separate: each in a session of its own")
+        sp.add_argument("--no-priority", action="store_true",
+                        help="no priority levers in the missions (MARVEL_PRIORITY=0: no SCHED_RR bridges, no nice "
+                        "boosts by the launcher), to measure them")
         sp.add_argument("--label", default=None, help="result file name (default from the load)")
         sp.add_argument("--out", default="deploy/results/load")
         sp.add_argument("--work", default="runs/load_bench", help="folder for the missions' logs")
     args = p.parse_args(argv)
+    if args.no_priority:
+        os.environ["MARVEL_PRIORITY"] = "0"  # inherited by `marvel up` and its children
     threading.current_thread().name = "load-bench"
     return run_estop(args) if args.what == "estop" else run_loop(args)
 

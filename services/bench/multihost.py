@@ -48,10 +48,16 @@ class MissionSpec:
     seed: int = 0
     mission: str = "mh"
     max_time_s: float = 240.0
+    security: str | None = None
+    """The secure profile's folder (made for the base station's address), or None for plain TCP."""
 
     def args(self) -> list[str]:
         return ["--map", self.map, "--agents", str(self.agents), "--speed", f"{self.speed:g}", "--seed",
-                str(self.seed), "--mission", self.mission]
+                str(self.seed), "--mission", self.mission, *(["--security", self.security] if self.security else [])]
+
+    @property
+    def proto(self) -> str:
+        return "tls" if self.security else "tcp"
 
 
 @dataclass
@@ -69,6 +75,8 @@ class HostRun:
     held_violations: list[str] = field(default_factory=list)
     held_checked: int = 0
     states_during_cut: int = 0
+    forged_sent: dict[str, int] = field(default_factory=dict)
+    forged_received: dict[str, int] = field(default_factory=dict)
 
     @property
     def base(self) -> dict[str, object]:
@@ -101,7 +109,7 @@ class Row:
 
 def host_commands(spec: MissionSpec, base_addr: str) -> dict[str, list[str]]:
     """The `marvel up --host H ...` arguments `--print-commands` prints, by host (without the leading `marvel`)."""
-    r = subprocess.run([*PY, "up", "--print-commands", "--listen", f"tcp/{base_addr}:7447", *spec.args()],
+    r = subprocess.run([*PY, "up", "--print-commands", "--listen", f"{spec.proto}/{base_addr}:7447", *spec.args()],
                        capture_output=True, text=True, timeout=60, check=False)
     if r.returncode != 0:
         raise RuntimeError(f"marvel up --print-commands failed: {r.stderr}")
@@ -125,9 +133,11 @@ def _grid(snap: MapSnapshot) -> np.ndarray:
 
 
 def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cut_s: float | None = None,
-                  cut_at_coverage: float = 0.3) -> HostRun:
+                  cut_at_coverage: float = 0.3, hostile: bool = False) -> HostRun:
     """Run `spec` over three namespace hosts (logs and run folders under `out/<host>`), cutting the network for
-    `cut_s` once `cut_at_coverage` of the free cells are known."""
+    `cut_s` once `cut_at_coverage` of the free cells are known. With `hostile` (and the secure profile), a
+    planner `cf1` on the planning host writes 1,000 intents and goals as `cf2` and 1,000 e-stops mid-mission while a
+    witness on the base station counts what arrives (`services.bench.hostile`)."""
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     with NetHosts(HOSTS, subnet=subnet) as hosts:
@@ -140,7 +150,8 @@ def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cut_s: float |
             time.sleep(0.5)
         snap_file = out / "base" / "latest" / "map.snapshot"
         before, t_cut, t_heal = None, 0, 0
-        if cut_s is not None:
+        witness = forger = None
+        if cut_s is not None or hostile:
             n_free = load_one(spec.map).n_free
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline:
@@ -148,6 +159,18 @@ def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cut_s: float |
                 if before is not None and (_grid(before) == FREE).sum() > cut_at_coverage * n_free:
                     break
                 time.sleep(0.2)
+        if hostile:
+            ep = f"{spec.proto}/{hosts.addr('base')}:7447"
+            sec = ["--security", spec.security] if spec.security else []
+            hostile_cmd = [sys.executable, "-m", "services.bench.hostile"]
+            witness = hosts.popen("base", [*hostile_cmd, "count", "--connect", ep, "--mission", spec.mission,
+                                           *sec, "--identity", "monitor/main", "--seconds", "20"],
+                                  log=out / "witness.out")
+            time.sleep(2.0)
+            forger = hosts.popen("planning", [*hostile_cmd, "forge", "--connect", ep, "--mission", spec.mission,
+                                              *sec, "--identity", "planner/cf1", "--victim", "cf2"],
+                                 log=out / "forger.out")
+        if cut_s is not None:
             t_cut = time.monotonic_ns()
             hosts.cut("fleet")
             hosts.cut("planning")
@@ -156,6 +179,10 @@ def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cut_s: float |
             hosts.heal("fleet")
             hosts.heal("planning")
         deadline = time.monotonic() + spec.max_time_s + 60
+        for helper in (witness, forger):
+            if helper is not None:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    helper.wait(60)
         for p in procs.values():
             with contextlib.suppress(subprocess.TimeoutExpired):
                 p.wait(max(0.0, deadline - time.monotonic()))
@@ -166,6 +193,11 @@ def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cut_s: float |
             reports[host] = json.loads((out / host / "latest" / "report.json").read_text())
     logs = {h: (out / f"{h}.out").read_text(errors="replace") for h in HOSTS}
     run = HostRun(codes, reports, logs, time.monotonic() - t0, cut_s)
+    if hostile:
+        for name, attr, key in (("forger", "forged_sent", "sent"), ("witness", "forged_received", "received")):
+            for line in (out / f"{name}.out").read_text(errors="replace").splitlines():
+                if line.startswith("{"):
+                    setattr(run, attr, json.loads(line).get(key, {}))
     if cut_s is not None and before is not None:
         after = _snapshot(snap_file)
         if after is not None:

@@ -27,7 +27,7 @@ from shared.errors import SwarmError
 
 def _ip(*args: str) -> None:
     """Run `ip ARGS`, raising with its stderr on failure."""
-    r = subprocess.run(["ip", *args], capture_output=True, text=True)
+    r = subprocess.run(["ip", *args], capture_output=True, text=True, check=False)
     if r.returncode != 0:
         raise SwarmError(f"ip {' '.join(args)}: {r.stderr.strip()}")
 
@@ -37,7 +37,7 @@ def netns_available() -> str | None:
     if os.geteuid() != 0:
         return "needs root (network namespaces)"
     try:
-        r = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True)
+        r = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, check=False)
     except FileNotFoundError:
         return "needs iproute2 (`ip`)"
     return None if r.returncode == 0 else f"ip netns: {r.stderr.strip()}"
@@ -119,7 +119,7 @@ class NetHosts:
     def run(self, host: str, argv: Sequence[str], timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:
         """Run `argv` inside `host`'s namespace to completion."""
         return subprocess.run(["ip", "netns", "exec", self.ns(host), *argv], capture_output=True, text=True,
-                              timeout=timeout_s)
+                              timeout=timeout_s, check=False)
 
     def stop_all(self, grace_s: float = 15.0) -> None:
         """SIGINT the processes started here, SIGKILL those still running after `grace_s`."""
@@ -138,7 +138,7 @@ class NetHosts:
         """End the processes started here and delete the namespaces (their links go with them)."""
         self.stop_all()
         for ns in reversed(self._made):
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True, check=False)
         self._made.clear()
 
     def __enter__(self) -> Self:

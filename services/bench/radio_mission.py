@@ -172,6 +172,6 @@ def start_radio_mission(out: Path, map_spec: str = "generated:0", agents: int = 
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--bridge", "crazyflie", "--crazyflies",
                              str(path), "--map", map_spec, "--listen", ep, "--mission", mission, "--no-monitor",
                              "--out", str(out), *extra], stdout=log, stderr=subprocess.STDOUT,
-                            **({"start_new_session": True} if new_session else {"process_group": 0}))
+                            start_new_session=new_session, process_group=None if new_session else 0)
     log.close()
     return RadioMission(out, fleet, proc, ep, mission, path)

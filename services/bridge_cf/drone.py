@@ -3,6 +3,10 @@ supervisor, the pose log block to callbacks, and the link callbacks to a lost-li
 
 Units at this boundary: cflib's high-level commander takes yaw in radians; the `stateEstimate.yaw` log variable
 is in degrees (converted here, once).
+
+Decisions: `stop_motors` (the bridge's e-stop callback, on a Zenoh thread) sends the supervisor e-stop at once and
+latches the adapter: from then on only e-stops are sent, so a command the service loop had still in hand cannot
+follow it. cflib's `send_packet` takes its own lock, so the two threads may send concurrently.
 """
 
 from __future__ import annotations
@@ -38,6 +42,8 @@ class CflibDrone:
         self._on_lost = on_lost
         self._on_battery = on_battery
         self.lost = threading.Event()
+        self.estopped = threading.Event()
+        """Latched by `stop_motors`: every command but an e-stop is dropped."""
         self.log_config: LogConfig | None = None
         cf.connection_lost.add_callback(self._link_lost)
 
@@ -83,9 +89,19 @@ class CflibDrone:
         self._on_pose(float(data["stateEstimate.x"]), float(data["stateEstimate.y"]), float(data["stateEstimate.z"]),
                       math.radians(float(data["stateEstimate.yaw"])), int(timestamp))
 
-    def execute(self, cmd: Command) -> None:
-        """Send one command (nothing once the link is lost)."""
+    def stop_motors(self) -> bool:
+        """E-stop now (any thread) and latch: later commands other than an e-stop are dropped. Returns whether the
+        packets went out (not once the link is lost)."""
+        self.estopped.set()
         if self.lost.is_set():
+            return False
+        for _ in range(ESTOP_REPEATS):
+            self.cf.supervisor.send_emergency_stop()
+        return True
+
+    def execute(self, cmd: Command) -> None:
+        """Send one command (nothing once the link is lost; only e-stops once `stop_motors` latched)."""
+        if self.lost.is_set() or (self.estopped.is_set() and cmd.kind != "emergency_stop"):
             return
         hlc = self.cf.high_level_commander
         if cmd.kind == "arm":

@@ -11,26 +11,41 @@ bridge lands what is airborne (waiting up to the landing time plus a second) bef
 
 The decisions (geofence, link loss, battery, at_goal) are in `services.fleet.core`, the flight state machine
 in `services.fleet.fsm`; this module only moves events between cflib, Zenoh and the core.
+
+Decisions (the e-stop path):
+* An e-stop is handled on the Zenoh callback thread that receives it (`Runtime.subscribe_urgent`), without the
+  core and without a lock: the supervisor e-stop packets go to every drone whose link cflib has not closed (the
+  core's own choice, `FleetCore.emergency_stop`), each drone's adapter latches (no later command but an e-stop
+  is sent), and the drones' last states go out again as `estop`. Nothing the service loop does (a long event, a
+  blocked publish, a thread pushed off the CPU) can delay it. The message then also goes into the inbox, so the
+  loop brings the core to the same state (its FSM, one more round of packets); the loop also catches up as soon
+  as it sees the callback's flag, before its next tick or publication. Repeated e-stops (the arbiter relays a
+  latched one every second) send the packets again but are logged and published once.
+* The bridge runs under SCHED_RR (`runtime.raise_priority`) where that is permitted (root, CAP_SYS_NICE or an
+  rtprio limit), so busy processes at normal priority on the same cores do not delay it; otherwise it logs that
+  it kept normal priority. `--no-realtime` (or MARVEL_PRIORITY=0 in its environment) keeps normal priority.
+* Each e-stop is logged with how long after its sender's wall-clock stamp the packets were out.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.bridge_cf.fleet import load_fleet
 from services.fleet.core import FleetCore
 from services.fleet.fsm import Command
 from services.fleet.settings import Fleet
-from services.runtime import Received, Runtime, service_runtime
+from services.runtime import RT_PRIORITY, Received, Runtime, raise_priority, service_runtime
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import SwarmError
-from shared.msgs.models import EStop, Goal, LandAll, Mission
+from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission
 
 log = logging.getLogger("marvel.bridge-cf")
 
@@ -67,6 +82,8 @@ class BridgeCfSettings:
         state_hz: Agent-state publication rate [Hz].
         tick_hz: Rate of the decision loop (timeouts, waiting goals) [Hz].
         reset_estimator: Reset the Kalman filter after connecting (positioning decks).
+        realtime: Run under SCHED_RR where permitted (default: on unless MARVEL_PRIORITY=0).
+        rt_priority: Its real-time priority (1..99).
     """
 
     fleet_path: str
@@ -76,6 +93,8 @@ class BridgeCfSettings:
     state_hz: float = 20.0
     tick_hz: float = 50.0
     reset_estimator: bool = True
+    realtime: bool = field(default_factory=lambda: os.environ.get("MARVEL_PRIORITY", "1") != "0")
+    rt_priority: int = RT_PRIORITY
 
 
 class _Link:
@@ -116,6 +135,37 @@ class _Link:
             log.warning("%s: close failed: %s", self.name, e)
 
 
+@dataclass
+class EStopPath:
+    """What the e-stop callback and the service loop share: the callback's flag and the states last published.
+
+    Attributes:
+        seen: Set by the callback; the loop applies the core's e-stop when it sees it.
+        published: The last state published per drone (written by the loop, read by the callback).
+    """
+
+    seen: threading.Event = field(default_factory=threading.Event)
+    published: dict[str, AgentState] = field(default_factory=dict)
+
+
+def estop_now(links: dict[str, _Link], path: EStopPath, bus: Bus, item: Received[EStop]) -> bool:
+    """The e-stop callback: supervisor e-stop packets to every drone whose link is up, now, and their `estop`
+    states published (once); returns False, so the loop also applies it to the core."""
+    first = not path.seen.is_set()
+    path.seen.set()
+    sent = [n for n, lk in links.items() if lk.drone.stop_motors()]
+    if first:
+        age_ms = (time.time_ns() - item.msg.hdr.t_wall_ns) / 1e6
+        for n in sent:
+            st = path.published.get(n)
+            if st is not None:
+                estop = st.model_copy(update={"hdr": bus.stamp(), "mode": "estop", "at_goal": False})
+                bus.publish(Streams.STATE, estop, agent=n)
+        log.warning("e-stop: %d drones stopped in the callback %.1f ms after it was sent (%s: %s)", len(sent), age_ms,
+                    item.msg.hdr.sender, item.msg.reason)
+    return False
+
+
 def _connect_all(links: dict[str, _Link], fleet: Fleet, settings: BridgeCfSettings) -> None:
     """Open every link in parallel and start each pose log; raises SwarmError naming the drones that failed."""
     for lk in links.values():
@@ -136,10 +186,12 @@ def main(settings: BridgeCfSettings, bus_settings: BusSettings, stop: threading.
     import cflib.crtp
 
     logging.getLogger("cflib").setLevel(logging.WARNING)  # cflib logs every connection step at INFO
+    log.info("%s", raise_priority(settings.rt_priority) if settings.realtime else "real-time priority off")
     fleet = load_fleet(settings.fleet_path)
     core = FleetCore(fleet, settings.agents)
     uris = {d.name: d.uri for d in fleet.drones}
     links: dict[str, _Link] = {}
+    path = EStopPath()
     unique = tuple(("drone", n) for n in core.names)
     with service_runtime(bus_settings, "bridge", "crazyflie", stop, unique=unique) as rt:
         bus = rt.bus
@@ -150,7 +202,8 @@ def main(settings: BridgeCfSettings, bus_settings: BusSettings, stop: threading.
             t0 = time.monotonic()
             _connect_all(links, fleet, settings)
             log.info("connected %d drones in %.2f s", len(links), time.monotonic() - t0)
-            for stream in (Streams.GOAL, Streams.ESTOP, Streams.LAND_ALL, Streams.MISSION):
+            rt.subscribe_urgent(Streams.ESTOP, lambda item: estop_now(links, path, bus, item))
+            for stream in (Streams.GOAL, Streams.LAND_ALL, Streams.MISSION):
                 rt.subscribe(stream)
             now = time.monotonic()
             for n in core.names:
@@ -158,7 +211,7 @@ def main(settings: BridgeCfSettings, bus_settings: BusSettings, stop: threading.
             rt.announce()
             for n in core.names:
                 bus.declare_alive("drone", n)
-            _loop(core, links, bus, rt, settings)
+            _loop(core, links, bus, rt, settings, path)
             _land_before_exit(core, links, rt, fleet)
             return 0
         except SwarmError as e:
@@ -200,14 +253,20 @@ def _handle(core: FleetCore, links: dict[str, _Link], item: Received[object]) ->
                 _send(links, n, cmds)
 
 
-def _loop(core: FleetCore, links: dict[str, _Link], bus: Bus, rt: Runtime, settings: BridgeCfSettings) -> None:
+def _loop(core: FleetCore, links: dict[str, _Link], bus: Bus, rt: Runtime, settings: BridgeCfSettings,
+          path: EStopPath) -> None:
     tick, publish = 1.0 / settings.tick_hz, 1.0 / settings.state_hz
     next_tick = next_pub = time.monotonic()
     reported: dict[str, str] = {}
+    caught_up = False
     while not rt.stop.is_set():
         for item in rt.drain(max(0.0, min(next_tick, next_pub) - time.monotonic())):
             _handle(core, links, item)
         now = time.monotonic()
+        if path.seen.is_set() and not caught_up:  # the callback stopped the drones: the core follows at once
+            caught_up = True
+            for n, cmds in core.emergency_stop(now).items():
+                _send(links, n, cmds)
         if now >= next_tick:
             next_tick = now + tick
             for n, cmds in core.tick(now).items():
@@ -221,7 +280,9 @@ def _loop(core: FleetCore, links: dict[str, _Link], bus: Bus, rt: Runtime, setti
                 if st.mode != reported.get(n):
                     reported[n] = st.mode
                     log.info("%s: %s", n, st.mode)
-                bus.publish(Streams.STATE, st.agent_state(bus.stamp()), agent=n)
+                msg = st.agent_state(bus.stamp())
+                path.published[n] = msg
+                bus.publish(Streams.STATE, msg, agent=n)
 
 
 def _land_before_exit(core: FleetCore, links: dict[str, _Link], rt: Runtime, fleet: Fleet) -> None:
@@ -246,10 +307,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect-timeout", type=float, default=20.0, help="longest wait for one link [s]")
     p.add_argument("--state-hz", type=float, default=20.0, help="agent-state rate [Hz]")
     p.add_argument("--no-estimator-reset", action="store_true", help="skip the Kalman reset after connecting")
+    p.add_argument("--no-realtime", action="store_true", help="keep normal priority (default: SCHED_RR where "
+                   "permitted, unless MARVEL_PRIORITY=0)")
+    p.add_argument("--rt-priority", type=int, default=RT_PRIORITY, help="SCHED_RR priority (1..99)")
 
 
 def settings_from(args: argparse.Namespace) -> BridgeCfSettings:
     """Settings from parsed CLI options."""
     return BridgeCfSettings(fleet_path=args.crazyflies, agents=tuple(a for a in args.agents.split(",") if a),
                             cache_dir=args.cache_dir, connect_timeout_s=args.connect_timeout,
-                            state_hz=args.state_hz, reset_estimator=not args.no_estimator_reset)
+                            state_hz=args.state_hz, reset_estimator=not args.no_estimator_reset,
+                            **({"realtime": False} if args.no_realtime else {}), rt_priority=args.rt_priority)

@@ -10,15 +10,26 @@ commanded duration, land, e-stop) that executes the core's high-level commands. 
 run on a simulated clock that goes `time_scale` times faster than the wall clock (1 = real time); a go_to lasts
 as long as the speed (`speed_m_s`) and yaw-rate (`yaw_rate_deg_s`) limits need. The drones are placed in the map
 frame through a unit-scale arena transform, so the geofence is effectively open (the arbiter fences the map).
+
+Decisions (the e-stop path, as in the radio bridge):
+* An e-stop is handled on the Zenoh callback thread that receives it (`Runtime.subscribe_urgent`), without the
+  core: every vehicle is stopped at once (`Vehicle` is thread-safe; a stopped one refuses every later motion
+  command) and the drones' `estop` states are published from the vehicles' poses, not at the next state tick.
+  The loop then brings the core to the same state, as soon as it sees the callback's flag or the message in its
+  inbox (the fallback if the callback fails).
+* SCHED_RR where permitted (`runtime.raise_priority`), else normal priority and a log line; `--no-realtime` or
+  MARVEL_PRIORITY=0 keeps normal priority.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import math
+import os
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from services.fleet.core import FleetCore
 from services.fleet.fsm import Command, FlightSettings
@@ -26,11 +37,12 @@ from services.fleet.safety import Geofence
 from services.fleet.settings import DroneEntry, Fleet
 from services.fleet.transform import ArenaTransform
 from services.fleet.vehicle import Vehicle, VehicleSettings
-from services.runtime import Received, service_runtime
+from services.runtime import RT_PRIORITY, Received, raise_priority, service_runtime
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
-from shared.msgs.models import EStop, Goal, LandAll, Mission
+from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission
 
+log = logging.getLogger("marvel.bridge-sim")
 OPEN_FENCE_M = 1e6
 """Half-width of the simulated arena [m]: no map comes near it."""
 
@@ -58,6 +70,8 @@ class BridgeSimSettings:
         height_m: Flight height [m].
         takeoff_s: Take-off duration, simulated time [s].
         land_s: Landing duration, simulated time [s].
+        realtime: Run under SCHED_RR where permitted (default: on unless MARVEL_PRIORITY=0).
+        rt_priority: Its real-time priority (1..99).
     """
 
     drones: tuple[SimDroneSpec, ...] = ()
@@ -68,6 +82,8 @@ class BridgeSimSettings:
     height_m: float = 1.0
     takeoff_s: float = 0.5
     land_s: float = 2.0
+    realtime: bool = field(default_factory=lambda: os.environ.get("MARVEL_PRIORITY", "1") != "0")
+    rt_priority: int = RT_PRIORITY
 
     def fleet(self) -> Fleet:
         """The simulated drones as a fleet for the fleet core: unit-scale transform, open fence, no battery or
@@ -136,6 +152,42 @@ class SimBackend:
             self.execute(name, c)
 
 
+@dataclass
+class EStopPath:
+    """What the e-stop callback and the service loop share: the callback's flag and the states last published.
+
+    Attributes:
+        seen: Set by the callback; the loop applies the core's e-stop when it sees it.
+        published: The last state published per drone (written by the loop, read by the callback).
+    """
+
+    seen: threading.Event = field(default_factory=threading.Event)
+    published: dict[str, AgentState] = field(default_factory=dict)
+
+
+def estop_now(backend: SimBackend, fleet: Fleet, path: EStopPath, bus: Bus, item: Received[EStop]) -> bool:
+    """The e-stop callback: every vehicle stopped now and its `estop` state published (once); returns False, so
+    the loop also applies it to the core."""
+    first = not path.seen.is_set()
+    path.seen.set()
+    for v in backend.vehicles.values():
+        v.emergency_stop()
+    if first:
+        age_ms = (time.time_ns() - item.msg.hdr.t_wall_ns) / 1e6
+        for name, v in backend.vehicles.items():
+            st = path.published.get(name)
+            if st is None:
+                continue
+            p = v.pose()
+            x, y, yaw = fleet.transform.to_map(p.x_m, p.y_m, math.radians(p.yaw_deg))
+            bus.publish(Streams.STATE, st.model_copy(update={
+                "hdr": bus.stamp(), "mode": "estop", "at_goal": False, "x_m": x, "y_m": y,
+                "z_m": p.z_m / fleet.transform.scale, "yaw_rad": yaw}), agent=name)
+        log.warning("e-stop: %d drones stopped in the callback %.1f ms after it was sent (%s: %s)",
+                    len(backend.vehicles), age_ms, item.msg.hdr.sender, item.msg.reason)
+    return False
+
+
 def _handle(core: FleetCore, backend: SimBackend, item: Received[object], clock: SimClock) -> None:
     now = clock.of(item.t_s)
     match item.msg:
@@ -149,7 +201,7 @@ def _handle(core: FleetCore, backend: SimBackend, item: Received[object], clock:
             backend.execute_all(core.mission_complete(now))
 
 
-def _tick(core: FleetCore, backend: SimBackend, bus: Bus, now: float) -> None:
+def _tick(core: FleetCore, backend: SimBackend, bus: Bus, now: float, path: EStopPath) -> None:
     """Feed every vehicle's pose to the core, play what it decides, publish the states."""
     for name, v in backend.vehicles.items():
         p = v.pose()
@@ -158,11 +210,14 @@ def _tick(core: FleetCore, backend: SimBackend, bus: Bus, now: float) -> None:
     for name in core.names:
         st = core.state_of(name, now)
         if st is not None:
-            bus.publish(Streams.STATE, st.agent_state(bus.stamp()), agent=name)
+            msg = st.agent_state(bus.stamp())
+            path.published[name] = msg
+            bus.publish(Streams.STATE, msg, agent=name)
 
 
 def main(settings: BridgeSimSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
     """Fly the simulated drones until stopped."""
+    log.info("%s", raise_priority(settings.rt_priority) if settings.realtime else "real-time priority off")
     fleet = settings.fleet()
     core = FleetCore(fleet)
     unique = tuple(("drone", n) for n in core.names)
@@ -170,7 +225,9 @@ def main(settings: BridgeSimSettings, bus_settings: BusSettings, stop: threading
         bus = rt.bus
         clock = SimClock(settings.time_scale)
         backend = SimBackend(fleet, clock)
-        for stream in (Streams.GOAL, Streams.ESTOP, Streams.LAND_ALL, Streams.MISSION):
+        path = EStopPath()
+        rt.subscribe_urgent(Streams.ESTOP, lambda item: estop_now(backend, fleet, path, bus, item))
+        for stream in (Streams.GOAL, Streams.LAND_ALL, Streams.MISSION):
             rt.subscribe(stream)
         now = clock()
         for n in core.names:
@@ -180,12 +237,16 @@ def main(settings: BridgeSimSettings, bus_settings: BusSettings, stop: threading
             bus.declare_alive("drone", n)
         period = 1.0 / settings.state_hz
         next_tick = time.monotonic()
+        caught_up = False
         while not rt.stop.is_set():
             for item in rt.drain(max(0.0, next_tick - time.monotonic())):
                 _handle(core, backend, item, clock)
+            if path.seen.is_set() and not caught_up:  # the callback stopped the vehicles: the core follows at once
+                caught_up = True
+                backend.execute_all(core.emergency_stop(clock()))
             if time.monotonic() >= next_tick:
                 next_tick = time.monotonic() + period
-                _tick(core, backend, bus, clock())
+                _tick(core, backend, bus, clock(), path)
     return 0
 
 
@@ -209,9 +270,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--yaw-rate", type=float, default=d.yaw_rate_deg_s, help="largest yaw rate [deg/s]")
     p.add_argument("--state-hz", type=float, default=d.state_hz, help="state rate [Hz]")
     p.add_argument("--time-scale", type=float, default=d.time_scale, help="simulated seconds per wall second")
+    p.add_argument("--no-realtime", action="store_true", help="keep normal priority (default: SCHED_RR where "
+                   "permitted, unless MARVEL_PRIORITY=0)")
+    p.add_argument("--rt-priority", type=int, default=RT_PRIORITY, help="SCHED_RR priority (1..99)")
 
 
 def settings_from(args: argparse.Namespace) -> BridgeSimSettings:
     """Settings from parsed CLI options."""
     return BridgeSimSettings(drones=parse_drones(args.drones), speed_m_s=args.speed, yaw_rate_deg_s=args.yaw_rate,
-                             state_hz=args.state_hz, time_scale=args.time_scale)
+                             state_hz=args.state_hz, time_scale=args.time_scale,
+                             **({"realtime": False} if args.no_realtime else {}), rt_priority=args.rt_priority)

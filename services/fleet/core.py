@@ -18,6 +18,8 @@ Decisions recorded here:
 * Battery: `warn` is published; `land` lands that drone and refuses its goals.
 * Mission complete: drones hover where they are (a running go_to is cut by one to the current pose) and take no
   more goals; land-all (sent by the launcher at the end) lands them.
+* E-stop: every drone whose link is not closed, a drone lost by the telemetry timeout included (the radio may
+  still carry it); the bridges' e-stop callbacks stop the same drones before the core hears of it.
 """
 
 from __future__ import annotations
@@ -182,9 +184,11 @@ class FleetCore:
         self._event(now, name, f"link lost: {reason}")
 
     def emergency_stop(self, now: float) -> dict[str, list[Command]]:
-        """Motors off on every drone."""
+        """Motors off on every drone whose link is not closed (a drone lost by the telemetry timeout may still
+        hear it); terminal, so a drone whose telemetry comes back stays `estop`."""
         self._event(now, "*", "emergency stop")
-        return {n: d.fsm.emergency_stop() for n, d in self.drones.items() if d.fsm.state != State.LOST}
+        return {n: d.fsm.emergency_stop() for n, d in self.drones.items()
+                if not (d.fsm.state == State.LOST and d.link_closed)}
 
     def land_all(self, now: float) -> dict[str, list[Command]]:
         """Land every airborne drone where it is."""

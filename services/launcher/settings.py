@@ -61,6 +61,9 @@ class UpSettings:
             prints one for all hosts).
         host: This host's name (its launcher's instance id and run-folder suffix; unique per mission).
         join_timeout_s: How long to wait for services of other hosts to come up [s].
+        security: The secure profile's folder (`marvel security init`): every link mutual TLS with each
+            service's own certificate and credential, the router (here, as `router/base`) enforcing the access-
+            control list; endpoints are `tls/`. None: plain TCP, loopback only unless `insecure`.
     """
 
     agents: int = 4
@@ -91,6 +94,7 @@ class UpSettings:
     run_id: str | None = None
     host: str = "main"
     join_timeout_s: float = 600.0
+    security: str | None = None
 
     def __post_init__(self) -> None:
         """Check every value that needs no file: team size, sensor, planner spec, mission id, times.
@@ -123,6 +127,10 @@ class UpSettings:
         if self.connect and self.endpoint:
             raise ConfigError("give --listen (this host runs the router) or --connect (join another host's), "
                               "not both")
+        if self.security is not None:
+            for ep in (self.endpoint, self.connect):
+                if ep is not None and not ep.startswith("tls/"):
+                    raise ConfigError(f"--security: endpoint {ep} is not TLS: use tls/{ep.partition('/')[2]}")
         if self.run_id is not None and not RUN_ID_RE.match(self.run_id):
             raise ConfigError(f"invalid run id {self.run_id!r}")
 

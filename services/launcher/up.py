@@ -49,6 +49,8 @@ from shared.world.mapspec import load_one
 
 MISSION_END_REPEATS = 3
 """The lead sends `MissionEnd` this many times, 0.2 s apart."""
+END_SETTLE_S = 5.0
+"""After the mission end, services get this long to stop by themselves before the launcher signals them [s]."""
 
 
 @dataclass(frozen=True)
@@ -151,20 +153,57 @@ def _child_endpoint(endpoint: str) -> str:
     return endpoint.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
 
 
+def _identities(settings: UpSettings, team: list[str]) -> list[tuple[str, str]]:
+    """The (role, instance) of every session this host opens: its launcher, the router it hosts, its services."""
+    out = [("launcher", settings.host)]
+    if not settings.connect:
+        out.append(("router", "base"))
+    fixed = {"map-server": ("map-server", "main"), "sensor-sim": ("sensor-sim", "main"),
+             "arbiter": ("arbiter", "main"),
+             "bridge-sim" if settings.bridge == "sim" else "bridge-crazyflie": ("bridge", settings.bridge)}
+    out += [ident for name, ident in fixed.items() if settings.runs(name)]
+    return out + [("planner", a) for a in team if settings.runs(f"planner-{a}")]
+
+
+def _check_credentials(settings: UpSettings, team: list[str]) -> None:
+    """Every certificate, key and credential this host needs is in the security folder (before anything starts).
+
+    Raises:
+        ConfigError: the first one missing, named with the command that issues it.
+    """
+    from shared.bus.security import secure_config_entries
+
+    assert settings.security is not None
+    for role, inst in _identities(settings, team):
+        secure_config_entries(settings.security, role, inst, router=role == "router")
+
+
 def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     # everything that can be wrong is found before a folder is made or a process starts
     drones = start_poses(settings)  # the map loads, the fleet file reads, the team fits on the map
     source = resume_source(settings, tuple(d[0] for d in drones)) if settings.leads else None
+    sec = settings.security
+    if sec is not None:
+        _check_credentials(settings, [d[0] for d in drones])
+    router: list[str] | None = None  # the router as a child process (secure profile)
     if settings.connect:
         endpoint = settings.connect
-        bus_settings = BusSettings(mission=settings.mission, connect=(endpoint,), run_id=settings.run_id)
+        bus_settings = BusSettings(mission=settings.mission, connect=(endpoint,), run_id=settings.run_id,
+                                   security=sec)
     else:
         endpoint = settings.endpoint or free_tcp_endpoint()
-        if check_exposure([endpoint], settings.insecure):
+        if sec is not None and endpoint.startswith("tcp/"):
+            endpoint = "tls/" + endpoint[4:]
+        if check_exposure([endpoint], settings.insecure, secured=sec is not None):
             print(f"INSECURE: the mission's router listens on {endpoint}, reachable from other hosts with no TLS, "
                   "authentication or access control", file=sys.stderr, flush=True)
-        bus_settings = BusSettings(mission=settings.mission, listen=(endpoint,), mode="router",
-                                   run_id=settings.run_id)
+        if sec is None:
+            bus_settings = BusSettings(mission=settings.mission, listen=(endpoint,), mode="router",
+                                       run_id=settings.run_id)
+        else:  # its own process, as router/base, logging its access-control decisions to logs/router.log
+            router = ["--listen", endpoint, "--security", sec, "--mission", settings.mission, "--name", "base"]
+            bus_settings = BusSettings(mission=settings.mission, connect=(_child_endpoint(endpoint),),
+                                       run_id=settings.run_id, security=sec, connect_timeout_ms=15000)
     run_id = settings.run_id or new_run_id()
     out = make_run_folder(Path(settings.out), settings.mission if not settings.services
                           else f"{settings.mission}-{settings.host}")
@@ -175,11 +214,18 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
                                               resume=source is not None, drones=drones)
             if settings.runs(n)}
     fleet = settings.fleet()
-    bus = Bus(bus_settings, "launcher", settings.host)
+    children = Children(out / "logs")
+    if router is not None:
+        children.start("router", router, command="router")
+    try:
+        bus = Bus(bus_settings, "launcher", settings.host)
+    except SwarmError:
+        children.stop(2.0)
+        raise
     view, lock = MissionView(), threading.Lock()
     rec = Recorder(out / "mission.rec") if settings.record and settings.runs("monitor") else None
-    children = Children(out / "logs")
     ended: list[MissionEnd] = []
+    end_sent = False
     end_reason = "error"
     info: MapInfo | None = None
     snap: MapSnapshot | None = None
@@ -243,11 +289,12 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
             snap = bus.query(Streams.MAP_SNAPSHOT, timeout_s=2.0)
             for _ in range(MISSION_END_REPEATS):  # a host that misses one still hears the next
                 bus.publish(Streams.MISSION_END, MissionEnd(hdr=bus.stamp(), run_id=run_id, reason=end_reason))
+                end_sent = True
                 time.sleep(0.2)
     finally:
         # the radio bridge lands its drones before it exits: give it the landing time
         grace = settings.grace_s + (fleet.flight.land_s + 3.0 if fleet is not None else 0.0)
-        codes = children.stop(grace)
+        codes = children.stop(grace, settle_s=END_SETTLE_S if (ended or end_sent) else 0.0)
         bus.close()
         if rec is not None:
             rec.close()
