@@ -21,7 +21,7 @@ LAYERS: list[set[str]] = [
     {"services.arbiter", "services.bridge_cf", "services.bridge_sim", "services.map_server", "services.monitor",
      "services.planner", "services.sensor_sim", "services.trainer"},
     {"services.virtual_cf"},
-    {"services.launcher"},
+    {"services.launcher", "services.security_cli"},  # marvel up; marvel security
     {"services.bench"},
     {"services"},  # its __init__: the table of service modules
     {"services.cli"},
