@@ -23,6 +23,7 @@ def test_mission_over_three_namespace_hosts(tmp_path: Path) -> None:
     run = run_multihost(MissionSpec(mission="mh"), tmp_path, subnet=71)
     assert run.exit_codes == {"base": 0, "fleet": 0, "planning": 0}, {h: run.logs[h][-800:] for h in HOSTS}
     assert run.base["end_reason"] == "coverage" and float(str(run.base["coverage"])) > 0.99
+    assert "INSECURE: the mission's router listens on tcp/10.77.71.1:7447" in run.logs["base"]  # --insecure, said
     for host in ("fleet", "planning"):  # they heard the lead's mission end and stopped their services
         rep = run.reports[host]
         assert rep["end_reason"] == "coverage", rep["end_reason"]
@@ -70,4 +71,4 @@ def test_secure_mission_over_three_namespace_hosts_refuses_a_planner_that_writes
     denied = re.findall(r"Using cached result: ([0-9a-f]+) is unauthorized to Put \(ingress\) on marvel/ms/"
                         r"(agent/cf2/intent|agent/cf2/goal|estop)", router_log)
     assert zids and len([k for z, k in denied if z in zids]) >= 2997, (zids, len(denied))
-    assert "INSECURE" not in run.logs["base"]
+    assert "INSECURE" not in run.logs["base"] and "insecure bus" not in run.logs["base"]

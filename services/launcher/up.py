@@ -197,6 +197,9 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
         if check_exposure([endpoint], settings.insecure, secured=sec is not None):
             print(f"INSECURE: the mission's router listens on {endpoint}, reachable from other hosts with no TLS, "
                   "authentication or access control", file=sys.stderr, flush=True)
+        elif sec is None:
+            print(f"insecure bus (no TLS, authentication or access control) on loopback only ({endpoint}); "
+                  "--security DIR for the secure profile", file=sys.stderr, flush=True)
         if sec is None:
             bus_settings = BusSettings(mission=settings.mission, listen=(endpoint,), mode="router",
                                        run_id=settings.run_id)
