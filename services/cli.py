@@ -226,7 +226,8 @@ def _bus_settings(args: argparse.Namespace) -> BusSettings:
         extra.append((key, value))
     return BusSettings(mission=args.mission, connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
                        mode=args.mode, lease_ms=args.lease_ms, config_file=args.zenoh_config, extra=tuple(extra),
-                       run_id=getattr(args, "run_id", None) or None, security=getattr(args, "security", None))
+                       run_id=getattr(args, "run_id", None) or None, security=getattr(args, "security", None),
+                       faults=getattr(args, "faults", None))
 
 
 def _add_bus_arguments(p: argparse.ArgumentParser) -> None:
@@ -242,6 +243,8 @@ def _add_bus_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run-id", default=None, help="the mission run this process belongs to: it stops on that run's "
                    "mission end (default: on any run's); the map server resumes only this run's snapshot")
     p.add_argument("--nice", type=int, default=0, help="lower this process's priority by N (CPU-heavy services)")
+    p.add_argument("--faults", default=None, metavar="SPEC", help="tests only: inject message faults on receive, "
+                   "e.g. drop=0.05,duplicate=0.05,reorder=0.1,seed=1 (shared/bus/faults.py)")
     p.add_argument("--security", default=None, metavar="DIR", help="secure profile (marvel security init): mutual "
                    "TLS with this instance's certificate and credential from DIR; tls/ endpoints only")
 
@@ -282,7 +285,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                    services=tuple(x for x in (args.services or "").split(",") if x), connect=args.connect,
                    run_id=args.run_id, host=args.host or (_host_name() if args.services else "main"),
                    join_timeout_s=args.join_timeout,
-                   security=args.security)
+                   security=args.security, faults=args.faults)
     if args.placement:
         return _print_placement(s)
     if args.print_commands:
@@ -612,6 +615,8 @@ def add_up_arguments(p: argparse.ArgumentParser) -> None:
                    help="join the router at ENDPOINT (the base station's) instead of running one here")
     p.add_argument("--run-id", default=None, help="the mission run's id, the same on every host (default: new)")
     p.add_argument("--host", default=None, help="this host's name, unique in the mission (default: hostname)")
+    p.add_argument("--faults", default=None, metavar="SPEC",
+                   help="tests only: every service injects these message faults on receive (shared/bus/faults.py)")
     p.add_argument("--security", default=None, metavar="DIR",
                    help="the secure profile (marvel security init DIR): mutual TLS, a credential per service, the "
                    "router's access-control list; endpoints tls/")

@@ -158,3 +158,26 @@ def test_that_a_lost_teammate_keeps_its_last_pose_but_loses_its_target_claim_and
     # Assert: cf2 stands where it was last seen, claims nothing, and its flight reveals nothing for cf1's gains
     assert v.team_nodes[1] == v.node and 1 not in v.claims
     assert v.claimed_cells is not None and v.claimed_cells.size == 0
+
+
+def test_that_deltas_arriving_out_of_order_wait_for_the_missing_one_and_a_lost_one_re_syncs() -> None:
+    from services.planner.service import REORDER_WINDOW
+    from shared.msgs.cells import pack_cells, pack_values
+
+    core, _ = setup()
+    cell = int(core.map.n_cells // 2)  # any cell index
+
+    def delta(base: int, c: int) -> MapDelta:
+        return MapDelta(hdr=hdr(base + 10), rev=base + 1, base_rev=base, cells=pack_cells(np.array([c])),
+                        values=pack_values(np.array([255], dtype=np.uint8)), source="cf2")
+
+    core.on_delta(delta(2, cell + 1))  # early: rev 1 -> 2 has not come yet
+    core.on_delta(delta(3, cell + 2))
+    assert core.map.rev == 1 and core.synced
+    core.on_delta(delta(1, cell))  # the missing one: all three apply, in order
+    assert core.map.rev == 4 and not core.early
+    core.on_delta(delta(2, cell))  # a late copy of an applied one changes nothing
+    assert core.map.rev == 4
+    for i in range(REORDER_WINDOW + 1):  # rev 4 -> 5 is lost: the gap stays open, the replica re-syncs
+        core.on_delta(delta(5 + i, cell))
+    assert not core.synced and core.need_snapshot

@@ -29,7 +29,8 @@ def service_commands(settings: UpSettings, endpoint: str, run_id: str, snapshot:
     (h, w), (sc, sr) = grid.shape, grid.start_cell
     fence = f"{-sc * cell:g},{-sr * cell:g},{(w - 1 - sc) * cell:g},{(h - 1 - sr) * cell:g}"
     common = ["--connect", endpoint, "--mission", settings.mission, "--run-id", run_id,
-              *(["--security", settings.security] if settings.security else [])]
+              *(["--security", settings.security] if settings.security else []),
+              *(["--faults", settings.faults] if settings.faults else [])]
     team = ",".join(d[0] for d in drones)
     fleet = settings.fleet()
     if fleet is not None and settings.crazyflies:

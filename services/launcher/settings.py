@@ -64,6 +64,7 @@ class UpSettings:
         security: The secure profile's folder (`marvel security init`): every link mutual TLS with each
             service's own certificate and credential, the router (here, as `router/base`) enforcing the access-
             control list; endpoints are `tls/`. None: plain TCP, loopback only unless `insecure`.
+        faults: Tests only: every service injects these message faults on receive (`shared.bus.faults`).
     """
 
     agents: int = 4
@@ -95,6 +96,7 @@ class UpSettings:
     host: str = "main"
     join_timeout_s: float = 600.0
     security: str | None = None
+    faults: str | None = None
 
     def __post_init__(self) -> None:
         """Check every value that needs no file: team size, sensor, planner spec, mission id, times.
@@ -127,6 +129,10 @@ class UpSettings:
         if self.connect and self.endpoint:
             raise ConfigError("give --listen (this host runs the router) or --connect (join another host's), "
                               "not both")
+        if self.faults is not None:
+            from shared.bus.faults import FaultSettings
+
+            FaultSettings.parse(self.faults)
         if self.security is not None:
             for ep in (self.endpoint, self.connect):
                 if ep is not None and not ep.startswith("tls/"):

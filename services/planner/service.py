@@ -38,6 +38,8 @@ from shared.world.replica import MapFrame, PlanningMap
 from shared.world.view import AgentView, Decision
 
 log = logging.getLogger("marvel.planner")
+REORDER_WINDOW = 8
+"""Deltas that may arrive ahead of a missing one before the gap counts as a loss (and the replica re-syncs)."""
 FLYING = ("flying",)
 
 
@@ -130,6 +132,8 @@ class DronePlanner:
         self.intents: dict[str, Intent] = {}
         self.synced = False
         self.need_snapshot = True
+        self.early: dict[int, MapDelta] = {}
+        """Deltas that arrived before their base revision, by base revision."""
         self.epoch: int | None = None
         """The map server epoch our replica follows (None before the first snapshot)."""
         self.phase = Phase.START
@@ -163,23 +167,40 @@ class DronePlanner:
         else:
             lost = self.map.merge_snapshot(snap.data, snap.rev)
         self.epoch = snap.epoch
+        while self.map.rev in self.early:  # deltas that came after the snapshot's revision
+            self._apply(self.early.pop(self.map.rev))
+        self.early.clear()
         self.map.track_frontiers()
         self.synced, self.need_snapshot = True, False
         return lost
 
     def on_delta(self, d: MapDelta) -> None:
-        """Apply a delta in revision order; a gap asks for a snapshot."""
+        """Apply a delta in revision order: one that arrives early (its base revision not reached yet) waits for
+        the missing ones, up to `REORDER_WINDOW` deltas; a gap that stays open asks for a snapshot."""
         m = self.map
         if self.epoch is not None and d.epoch != self.epoch:
             log.warning("%s: the map server restarted (new epoch); re-syncing", self.s.agent)
             self.synced, self.need_snapshot = False, True
+            self.early.clear()
             return
         if not self.synced or d.rev <= m.rev:
             return
         if d.base_rev != m.rev:
-            log.warning("%s: map delta gap (have %d, got base %d); re-syncing", self.s.agent, m.rev, d.base_rev)
-            self.synced, self.need_snapshot = False, True
+            self.early[d.base_rev] = d
+            if len(self.early) > REORDER_WINDOW:
+                log.warning("%s: map delta gap (have %d, next base %d); re-syncing", self.s.agent, m.rev,
+                            min(self.early))
+                self.synced, self.need_snapshot = False, True
+                self.early.clear()
             return
+        self._apply(d)
+        while m.rev in self.early:
+            self._apply(self.early.pop(m.rev))
+        for stale in [r for r in self.early if r < m.rev]:
+            del self.early[stale]
+
+    def _apply(self, d: MapDelta) -> None:
+        m = self.map
         cells = unpack_cells(d.cells, m.n_cells)
         m.apply(cells, unpack_values(d.values, int(cells.size)), unpack_cells(d.passed, m.n_cells))
         m.rev = d.rev

@@ -64,6 +64,9 @@ class Stream(Generic[M]):
         queryable: Served as a query answer (`Bus.serve` / `Bus.query`) rather than published.
         writers: Service roles that may write it (publish, or answer its queries); `*`: every role. The secure
             profile's access-control list is generated from this column.
+        order: `latest`: only a sender's newest message per key counts, an older one arriving late is stale and
+            dropped (states, intents, goals: a late goal is never flown); `all`: every message counts, exact
+            duplicates are dropped (`shared.bus.faults.Arrivals`).
         scoped: Of `writers`, the roles that may write only their own instance's keys (a planner `cf1` writes
             `agent/cf1/intent`, never `agent/cf2/intent`): the `agent` or `role`/`instance` part is theirs.
         doc: Who writes it and who reads it.
@@ -76,6 +79,7 @@ class Stream(Generic[M]):
     queryable: bool = False
     writers: tuple[str, ...] = ()
     scoped: tuple[str, ...] = ()
+    order: Literal["latest", "all"] = "all"
     doc: str = ""
 
     @property
@@ -102,12 +106,13 @@ class Stream(Generic[M]):
 class Streams:
     """Every stream of a mission (the architecture table of the README lists the same)."""
 
-    STATE = Stream("state", "agent/{agent}/state", AgentState, QoS("data", "drop"), writers=("bridge",),
+    STATE = Stream("state", "agent/{agent}/state", AgentState, QoS("data", "drop"), writers=("bridge",), order="latest",
                    doc="drone pose, mode and goal progress; bridge -> everyone, 20 Hz per drone")
     INTENT = Stream("intent", "agent/{agent}/intent", Intent, QoS("interactive_high", "block"),
-                    writers=("planner",), scoped=("planner",),
+                    writers=("planner",), scoped=("planner",), order="latest",
                     doc="the viewpoint a planner wants next; planner -> arbiter and teammates")
     GOAL = Stream("goal", "agent/{agent}/goal", Goal, QoS("real_time", "block", express=True), writers=("arbiter",),
+                  order="latest",
                   doc="approved (or held) goal; arbiter -> bridge and planner")
     OBSERVATION = Stream("observation", "agent/{agent}/observation", Observation, QoS("data_high", "block"),
                          writers=("sensor-sim", "planner"), scoped=("planner",),
@@ -120,13 +125,14 @@ class Streams:
     MAP_SNAPSHOT = Stream("map_snapshot", "map/snapshot", MapSnapshot, QoS("data", "block"), queryable=True,
                           writers=("map-server",),
                           doc="the whole belief; map server, queried by late joiners and after a restart")
-    MISSION = Stream("mission", "mission", Mission, QoS("data", "drop"), writers=("map-server",),
+    MISSION = Stream("mission", "mission", Mission, QoS("data", "drop"), writers=("map-server",), order="latest",
                      doc="coverage and mission state; map server -> everyone, 2 Hz and on completion")
     MISSION_END = Stream("mission_end", "mission/end", MissionEnd, QoS("real_time", "block", express=True),
                          writers=("launcher",),
                          doc="the run is over; the deciding launcher -> every launcher and service, which stop")
     HEARTBEAT = Stream("heartbeat", "heartbeat/{role}/{instance}", Heartbeat, QoS("background", "drop"),
-                       writers=("*",), scoped=("*",), doc="application heartbeat of every service, 1 Hz")
+                       writers=("*",), scoped=("*",), order="latest",
+                       doc="application heartbeat of every service, 1 Hz")
     ESTOP = Stream("estop", "estop", EStop, QoS("real_time", "block", express=True),
                    writers=("operator", "launcher", "arbiter"),
                    doc="emergency stop of every drone; operator, launcher, arbiter relay -> bridges")

@@ -18,10 +18,12 @@ from typing import Any, Literal, Self, TypeVar
 import zenoh
 from pydantic import BaseModel
 
+from shared.bus.faults import Arrivals, FaultInjector, FaultSettings
 from shared.bus.keys import RUN_ID_RE, Keys, check_id
 from shared.bus.streams import Stream
 from shared.errors import SwarmError
 from shared.msgs.codec import HeaderStamper, Rejections, decode, encode
+from shared.msgs.models import Header
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -47,6 +49,8 @@ class BusSettings:
         extra: Further `key: json5-value` config entries (like zenoh's `--cfg KEY:VALUE`).
         run_id: The mission run this process belongs to: a service stops on that run's `MissionEnd` and ignores
             another run's. None: it stops on any `MissionEnd` of its mission.
+        faults: Message faults injected on receive, for tests (`shared.bus.faults.FaultSettings.parse` spec, e.g.
+            `drop=0.05,duplicate=0.05,reorder=0.1,seed=1`); None (production): no faults.
         security: The secure profile's folder (`marvel security init DIR`, layout in `shared.bus.security`), or
             None for plain links. With it, every link is mutual TLS with this instance's certificate and
             user/password, a router also enforces the folder's access-control list and logs its decisions, every
@@ -63,6 +67,7 @@ class BusSettings:
     extra: tuple[tuple[str, str], ...] = field(default_factory=tuple)
     run_id: str | None = None
     security: str | None = None
+    faults: str | None = None
 
     def __post_init__(self) -> None:
         check_id(self.mission, "mission id")
@@ -174,6 +179,8 @@ class Bus:
             raise SwarmError(f"cannot join the Zenoh network at {list(settings.connect) or 'no endpoint'}: {e}{hint}"
                              ) from e
         self.zid = str(self.session.zid())
+        self.faults = FaultSettings.parse(settings.faults) if settings.faults else None
+        self.injectors: list[FaultInjector] = []
         self._pubs: dict[str, Any] = {}
         self._decls: list[Any] = []
         self._token: Any = None
@@ -239,11 +246,38 @@ class Bus:
         The handler runs on a Zenoh callback thread: it must only store or enqueue.
         """
         model = stream.model
+        arrivals = Arrivals(latest=stream.order == "latest")
+        lock = threading.Lock()
+
+        def deliver(payload: bytes, key: str) -> None:
+            msg = decode(payload, model, self.rejections)
+            if msg is None:
+                return
+            hdr = getattr(msg, "hdr", None)
+            with lock:
+                why = arrivals.accept(hdr, key) if isinstance(hdr, Header) else None
+            if why is not None:
+                self.rejections.add(why)
+                return
+            handler(msg, key)
+
+        faults = self.faults if self.faults is not None and self.faults.applies_to(stream.name) else None
+        injector = FaultInjector(faults, f"{self.role}/{self.instance}/{stream.name}") if faults is not None else None
+        if injector is not None:
+            self.injectors.append(injector)
 
         def on_sample(sample: zenoh.Sample) -> None:
-            msg = decode(sample.payload.to_bytes(), model, self.rejections)
-            if msg is not None:
-                handler(msg, str(sample.key_expr))
+            payload, key = sample.payload.to_bytes(), str(sample.key_expr)
+            if injector is None:
+                deliver(payload, key)
+                return
+            for delay_s, p in injector.deliveries(payload):
+                if delay_s <= 0:
+                    deliver(p, key)
+                else:
+                    t = threading.Timer(delay_s, deliver, (p, key))
+                    t.daemon = True
+                    t.start()
 
         key = self.keys.of(stream, **parts)
 

@@ -1,0 +1,101 @@
+"""The message fault layer (tests only) and the order every subscriber restores (stale and duplicate drops)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from shared.bus.faults import RESTART_WINDOW_S, Arrivals, FaultInjector, FaultSettings
+from shared.bus.streams import Streams
+from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
+from shared.errors import ConfigError
+from shared.msgs.models import AgentState, Header, Observation
+
+
+def hdr(seq: int, t_s: float, sender: str = "bridge-sim") -> Header:
+    return Header(sender=sender, seq=seq, t_mono_ns=int(t_s * 1e9), t_wall_ns=0)
+
+
+def test_that_a_fault_spec_parses_and_bad_ones_are_named() -> None:
+    f = FaultSettings.parse("drop=0.05,duplicate=0.05,reorder=0.1,delay_ms=5,seed=3,streams=state+goal")
+    assert (f.drop, f.duplicate, f.reorder, f.delay_ms, f.seed, f.streams) == (0.05, 0.05, 0.1, 5.0, 3,
+                                                                              ("state", "goal"))
+    assert f.applies_to("goal") and not f.applies_to("observation")
+    assert FaultSettings.parse("drop=0.1").applies_to("observation")
+    with pytest.raises(ConfigError, match="lose"):
+        FaultSettings.parse("lose=0.1")
+    with pytest.raises(ConfigError, match="probability"):
+        FaultSettings.parse("drop=1.5")
+    with pytest.raises(ConfigError, match="bad value"):
+        FaultSettings.parse("seed=x")
+
+
+def test_that_injected_faults_happen_at_their_rates_and_repeat_with_the_seed() -> None:
+    s = FaultSettings(drop=0.05, duplicate=0.05, reorder=0.1, seed=7)
+    a, b = FaultInjector(s, "cf1/state"), FaultInjector(s, "cf1/state")
+    n = 20_000
+    runs = [[a.deliveries(b"x") for _ in range(n)], [b.deliveries(b"x") for _ in range(n)]]
+    assert runs[0] == runs[1]  # same seed and subscription: the same faults
+    assert abs(a.counts["dropped"] / n - 0.05) < 0.01
+    assert abs(a.counts["duplicated"] / (n - a.counts["dropped"]) - 0.05) < 0.01
+    assert abs(a.counts["reordered"] / (n - a.counts["dropped"]) - 0.1) < 0.01
+    assert all(d >= 0.03 for out in runs[0] for d, _ in out[:1] if len(out) and d > 0.02)
+    other = FaultInjector(s, "cf2/state")  # another subscriber gets faults of its own
+    assert [other.deliveries(b"x") for _ in range(200)] != runs[0][:200]
+
+
+def test_that_a_latest_stream_drops_older_and_repeated_messages_but_takes_a_restarted_sender() -> None:
+    arr = Arrivals(latest=True)
+    key = "marvel/m/agent/cf1/state"
+    assert arr.accept(hdr(2, 100.0), key) is None
+    assert arr.accept(hdr(2, 100.0), key) == "duplicate"
+    assert arr.accept(hdr(1, 99.9), key) == "stale"  # overtaken
+    assert arr.accept(hdr(1, 99.9), "marvel/m/agent/cf2/state") is None  # another key has its own newest
+    assert arr.accept(hdr(3, 100.1), key) is None
+    assert arr.accept(hdr(1, 100.1 - RESTART_WINDOW_S - 1), key) is None  # a restart on another clock
+    every = Arrivals(latest=False)
+    assert every.accept(hdr(5, 1.0), key) is None and every.accept(hdr(4, 0.9), key) is None  # order kept
+    assert every.accept(hdr(5, 1.0), key) == "duplicate"
+
+
+def test_that_subscribers_over_real_zenoh_see_each_message_once_and_never_an_older_state_after_a_newer() -> None:
+    ep = free_tcp_endpoint()
+    with Bus(BusSettings(mission="flt", listen=(ep,), mode="router"), "router", "t"):
+        faults = "duplicate=0.5,reorder=0.3,reorder_ms=20,seed=2"
+        sub = Bus(BusSettings(mission="flt", connect=(ep,), faults=faults), "arbiter", "main")
+        pub = Bus(BusSettings(mission="flt", connect=(ep,)), "bridge", "sim")
+        states: list[int] = []
+        obs: list[int] = []
+        lock = threading.Lock()
+
+        def on_state(m: AgentState, _k: str) -> None:
+            with lock:
+                states.append(m.hdr.seq)
+
+        def on_obs(m: Observation, _k: str) -> None:
+            with lock:
+                obs.append(m.hdr.seq)
+
+        sub.subscribe(Streams.STATE, on_state)
+        sub.subscribe(Streams.OBSERVATION, on_obs)
+        time.sleep(0.5)
+        n = 300
+        for _ in range(n):
+            h = pub.stamp()
+            pub.publish(Streams.STATE, AgentState(hdr=h, agent="cf1", x_m=0, y_m=0, z_m=1, yaw_rad=0),
+                        agent="cf1")
+            pub.publish(Streams.OBSERVATION, Observation(hdr=h, agent="cf1", cells=b"", values=b""), agent="cf1")
+            time.sleep(0.002)
+        time.sleep(0.5)
+        with lock:
+            got_states, got_obs = list(states), list(obs)
+        rej = sub.rejections.snapshot()
+        sub.close()
+        pub.close()
+    assert got_states == sorted(got_states) and len(set(got_states)) == len(got_states)  # newest only, once
+    assert sorted(got_obs) == list(range(1, n + 1))  # every observation exactly once, in some order
+    assert got_obs != sorted(got_obs)  # (the reorder happened)
+    assert rej.get("duplicate", 0) > 0.3 * n and rej.get("stale", 0) > 0
+    assert len(got_states) + rej.get("stale", 0) == n  # every state delivered or counted stale
