@@ -293,6 +293,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     fig = up(s)
     print(f"mission {s.mission}: {fig.end_reason}, coverage {100 * fig.coverage:.2f} %, longest path "
           f"{fig.max_path_m:.1f} m, report {fig.run_dir}/report.md")
+    if fig.failing:
+        print(f"marvel up: planners failed more than {100 * s.max_error_share:g} % of their decisions: "
+              f"{', '.join(fig.failing)}", file=sys.stderr)
     return 0 if fig.ok else 1
 
 

@@ -91,6 +91,10 @@ class Runtime:
         self.clock = clock
         self.inbox: queue.Queue[Received[Any]] = queue.Queue(INBOX_SIZE)
         self.dropped = 0
+        self.errors = 0
+        """Failures of the service's own work (counted by the service; sent in every heartbeat)."""
+        self.decisions = 0
+        """Units of work done (counted by the service; sent in every heartbeat)."""
         self.ended: MissionEnd | None = None
         """The `MissionEnd` that stopped this service, if one did."""
         self._loops = 0
@@ -173,7 +177,8 @@ class Runtime:
         self._last_hb, self._hb_loops = now, self._loops
         b = self.bus
         b.publish(Streams.HEARTBEAT, Heartbeat(hdr=b.stamp(), role=b.role, ok=True, loop_hz=float(hz),
-                                               rejected=b.rejections.total + self.dropped),
+                                               rejected=b.rejections.total + self.dropped, progress=self._loops,
+                                               errors=self.errors, decisions=self.decisions),
                   role=b.role, instance=b.instance)
 
 

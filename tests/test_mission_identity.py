@@ -76,3 +76,15 @@ def test_that_each_run_gets_its_own_folder_and_latest_follows(tmp_path: Path) ->
     assert resolve_run(tmp_path, a.name) == a.resolve()
     with pytest.raises(FileNotFoundError):
         resolve_run(tmp_path, "nope")
+
+
+def test_that_a_planner_failing_more_than_the_share_of_its_decisions_fails_the_mission() -> None:
+    from services.launcher.up import MissionResult, failing_planners
+
+    counts = {"planner-cf1": {"errors": 1, "decisions": 40}, "planner-cf2": {"errors": 12, "decisions": 40},
+              "planner-cf3": {"errors": 3, "decisions": 0}}
+    assert failing_planners(counts, 0.1) == ("planner-cf2: 12/40", "planner-cf3: 3/0")
+    assert failing_planners(counts, 0.5) == ("planner-cf3: 3/0",)
+    ok = MissionResult("coverage", "r", Path("."), {}, ())
+    bad = MissionResult("coverage", "r", Path("."), {}, failing_planners(counts, 0.1))
+    assert ok.ok and not bad.ok

@@ -77,7 +77,8 @@ def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSn
               f"p99 {_ms(figures['loop_ms_p99'])} ms"),
              f"* planner decision p50 {_ms(figures['plan_ms_p50'])} ms, p95 {_ms(figures['plan_ms_p95'])} ms",
              f"* map delta median {figures['delta_bytes_median']} B over {figures['n_deltas']} deltas",
-             f"* rejected at the monitor: {figures['rejected']}; by services: {figures['service_rejections']}", ""]
+             f"* rejected at the monitor: {figures['rejected']}; by services: {figures['service_rejections']}",
+             f"* planner failures (errors / decisions): {figures.get('planner_errors', {})}", ""]
     (out / "report.md").write_text("\n".join(lines))
     return figures
 

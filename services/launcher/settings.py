@@ -45,6 +45,8 @@ class UpSettings:
         max_restarts: A service that exits is restarted after `restart_delay_s`, at most this many times (the
             map server resumes from its snapshot file, planners re-sync); then the mission ends.
         restart_delay_s: Wait before a restart [s].
+        max_error_share: A mission in which a planner's decisions failed (exceptions; the drone stepped to a
+            neighbour instead) more often than this share ends with a non-zero exit, naming the planner.
         planner_nice: Planners run this many nice steps below the other services: they are the CPU-heavy ones,
             the map, sensor, arbiter and bridge carry the latency-critical message loop.
         stall_s: Stop when the coverage has not grown for this long [s] (nothing left the team can reach, or
@@ -85,6 +87,7 @@ class UpSettings:
     stall_s: float = 60.0
     planner_nice: int = 5
     max_restarts: int = 3
+    max_error_share: float = 0.1
     restart_delay_s: float = 1.0
     bridge: Literal["sim", "crazyflie"] = "sim"
     crazyflies: str | None = None

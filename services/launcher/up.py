@@ -68,6 +68,8 @@ class MissionResult:
     run_id: str
     run_dir: Path
     figures: dict[str, Any]
+    failing: tuple[str, ...] = ()
+    """Planners whose decisions failed more often than `UpSettings.max_error_share` (`cf1: 12/40`)."""
 
     @property
     def coverage(self) -> float:
@@ -81,8 +83,16 @@ class MissionResult:
 
     @property
     def ok(self) -> bool:
-        """Whether the mission ended as asked (coverage reached, or interrupted by the user)."""
-        return self.end_reason in ("coverage", "interrupted")
+        """Whether the mission ended as asked (coverage reached, or interrupted by the user) with no failing
+        planner."""
+        return self.end_reason in ("coverage", "interrupted") and not self.failing
+
+
+def failing_planners(errors: dict[str, dict[str, int]], max_share: float) -> tuple[str, ...]:
+    """The planners (`sender: errors/decisions`) whose decisions failed more often than `max_share`, from the
+    counts of their last heartbeats (`MissionView.summary()["planner_errors"]`)."""
+    return tuple(f"{who}: {e['errors']}/{e['decisions']}" for who, e in sorted(errors.items())
+                 if e["errors"] > max_share * max(e["decisions"], 1))
 
 
 def up(settings: UpSettings, stop: threading.Event | None = None) -> MissionResult:
@@ -311,4 +321,5 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
             "run_id": run_id, "run_dir": str(out), "resumed_from": str(source) if source is not None else None,
             "host": settings.host, "services": list(settings.services) or "all",
         })
-    return MissionResult(end_reason, run_id, out, figures)
+    return MissionResult(end_reason, run_id, out, figures,
+                         failing_planners(figures["planner_errors"], settings.max_error_share))

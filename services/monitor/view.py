@@ -181,6 +181,8 @@ class MissionView:
             "messages": dict(self.counts),
             "rejected": self.rejections.snapshot(),
             "service_rejections": {s: hb.rejected for s, (hb, _) in self.heartbeats.items()},
+            "planner_errors": {s: {"errors": hb.errors, "decisions": hb.decisions}
+                               for s, (hb, _) in self.heartbeats.items() if hb.role == "planner"},
         }
 
     def render(self, now_ns: int | None = None) -> str:
@@ -208,7 +210,8 @@ class MissionView:
         health = []
         for sender, (hb, t) in sorted(self.heartbeats.items()):
             age = (now - t) / 1e9
-            health.append(f"{sender}{'' if age < 3 else ' STALE'}{'' if hb.rejected == 0 else f' rej={hb.rejected}'}")
+            health.append(f"{sender}{'' if age < 3 else ' STALE'}{'' if hb.rejected == 0 else f' rej={hb.rejected}'}"
+                          f"{'' if hb.errors == 0 else f' ERR={hb.errors}/{hb.decisions}'}")
         lines.append("services " + ", ".join(health))
         gone = sorted(k for k, up in self.alive.items() if not up)
         lines.append(f"alive    {sum(self.alive.values())} tokens" + (f"; GONE: {', '.join(gone)}" if gone else ""))

@@ -449,6 +449,7 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
                 intent = core.decide(bus.stamp, now)
                 if intent is not None:
                     bus.publish(Streams.INTENT, intent, agent=settings.agent)
+                rt.errors, rt.decisions = core.errors, core.n_decisions  # in the next heartbeat
     return 0
 
 

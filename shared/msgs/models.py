@@ -208,6 +208,13 @@ class Heartbeat(_Msg):
     loop_hz: Finite = 0.0
     rejected: Annotated[int, Field(ge=0)] = 0
     """Messages this service has refused at its decode boundary so far."""
+    progress: Annotated[int, Field(ge=0)] = 0
+    """Turns of the service's loop so far: a heartbeat is sent from the loop, so a hung loop sends none, and a
+    progress that stops growing between heartbeats means a loop that turns without work."""
+    errors: Annotated[int, Field(ge=0)] = 0
+    """Failures of the service's own work so far (a planner's exceptions in deciding)."""
+    decisions: Annotated[int, Field(ge=0)] = 0
+    """Work done so far (a planner's decisions; 0 where the service has no such unit)."""
 
 
 class EStop(_Msg):
