@@ -285,7 +285,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                    services=tuple(x for x in (args.services or "").split(",") if x), connect=args.connect,
                    run_id=args.run_id, host=args.host or (_host_name() if args.services else "main"),
                    join_timeout_s=args.join_timeout,
-                   security=args.security, faults=args.faults)
+                   security=args.security, faults=args.faults, max_restarts=args.max_restarts)
     if args.placement:
         return _print_placement(s)
     if args.print_commands:
@@ -618,6 +618,9 @@ def add_up_arguments(p: argparse.ArgumentParser) -> None:
                    help="join the router at ENDPOINT (the base station's) instead of running one here")
     p.add_argument("--run-id", default=None, help="the mission run's id, the same on every host (default: new)")
     p.add_argument("--host", default=None, help="this host's name, unique in the mission (default: hostname)")
+    p.add_argument("--max-restarts", type=int, default=U.max_restarts,
+                   help="restarts of a service that exits (then a planner is left out, another service ends the "
+                   "mission)")
     p.add_argument("--faults", default=None, metavar="SPEC",
                    help="tests only: every service injects these message faults on receive (shared/bus/faults.py)")
     p.add_argument("--security", default=None, metavar="DIR",

@@ -44,3 +44,21 @@ def val_dir() -> Path:
     if SHARED_VAL is None:
         pytest.skip("../shared/maps/marvel_val not present")
     return SHARED_VAL
+
+
+# Hypothesis profiles of the fuzz tests (tests/test_fuzz.py, RL-07), chosen by $HYPOTHESIS_PROFILE: `ci` (the
+# default: 200 examples per test, the same ones every run, so CI is reproducible) and `campaign` (10,000 per test,
+# new ones every run: deploy/campaigns/fuzz.sh). No example database (it would leave .hypothesis/ in the checkout);
+# a failure prints the blob that replays it (@reproduce_failure).
+try:
+    from hypothesis import HealthCheck
+    from hypothesis import settings as _hypothesis_settings
+except ImportError:  # the test extra is not installed: only test_fuzz.py needs it
+    pass
+else:
+    _slow = [HealthCheck.too_slow, HealthCheck.data_too_large]
+    _hypothesis_settings.register_profile("ci", max_examples=200, deadline=None, database=None, derandomize=True,
+                                          print_blob=True, suppress_health_check=_slow)
+    _hypothesis_settings.register_profile("campaign", max_examples=10_000, deadline=None, database=None,
+                                          print_blob=True, suppress_health_check=_slow)
+    _hypothesis_settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))

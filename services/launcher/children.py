@@ -43,6 +43,8 @@ class Children:
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.specs: dict[str, tuple[list[str], int, str]] = {}
         self.restarts: dict[str, int] = {}
+        self.gone: dict[str, int | None] = {}
+        """Children that exited for good and are no longer supervised, with their exit codes."""
         self._died_at: dict[str, float] = {}
         self.priorities: dict[str, int] = {}
         """The nice each child was started at."""
@@ -96,6 +98,14 @@ class Children:
                             "needs root or CAP_SYS_NICE: %s); CPU hogs at normal priority will slow the mission",
                             nice, e)
 
+    def forget(self, name: str) -> int | None:
+        """Stop supervising an exited child; its exit code."""
+        p = self.procs.pop(name)
+        self.specs.pop(name, None)
+        self._died_at.pop(name, None)
+        self.gone[name] = p.returncode
+        return p.returncode
+
     def dead(self) -> list[str]:
         """Children that exited."""
         return [n for n, p in self.procs.items() if p.poll() is not None]
@@ -119,7 +129,7 @@ class Children:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(2.0)
-        return {n: p.returncode for n, p in self.procs.items()}
+        return {**self.gone, **{n: p.returncode for n, p in self.procs.items()}}
 
 
 def wait_alive(bus: Bus, role: str, instance: str, timeout_s: float, children: Children,

@@ -294,6 +294,14 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
                 end_reason = "time_limit"
                 break
             gone = children.supervise(now, settings.max_restarts, settings.restart_delay_s)
+            planners_left = [n for n in children.procs if n.startswith("planner-") and n not in gone]
+            left_out = [g for g in gone if g.startswith("planner-")] if planners_left else []
+            for name in left_out:
+                # the team goes on without it: its drone holds (the arbiter lands it after a while unless a
+                # standby planner takes it over) and the teammates re-plan its area
+                print(f"{name} exited for good (code {children.forget(name)}): the mission goes on without it",
+                      file=sys.stderr, flush=True)
+                gone.remove(name)
             if gone:
                 end_reason = f"service exited: {','.join(gone)}"
                 break

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -22,13 +23,24 @@ from enum import StrEnum
 
 import numpy as np
 
-from services.runtime import service_runtime
+from services.runtime import Runtime, service_runtime
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import BusSettings
-from shared.errors import SwarmError
+from shared.coord.liveness import PeerWatch
+from shared.errors import ConfigError, SwarmError
 from shared.msgs.cells import pack_cells, pack_values, unpack_cells, unpack_values
 from shared.msgs.identity import mission_sensor
-from shared.msgs.models import AgentState, Goal, Header, Intent, MapDelta, MapInfo, MapSnapshot, Observation
+from shared.msgs.models import (
+    AgentState,
+    Goal,
+    Header,
+    Heartbeat,
+    Intent,
+    MapDelta,
+    MapInfo,
+    MapSnapshot,
+    Observation,
+)
 from shared.planning.gain import MoveGain
 from shared.planning.protocol import Planner
 from shared.planning.registry import make_planner, parse_planner_spec
@@ -75,6 +87,9 @@ class PlannerSettings:
         hold_backoff_s: Wait after a refused intent before deciding again [s].
         goal_timeout_s: Re-send the intent if no goal answers it within this time, or if the drone has not taken
             up its approved goal within it (the goal was lost on the way to the bridge) [s].
+        standby: Wait, on any host, for a drone of the team whose planner is lost (its liveliness token gone, or
+            its heartbeat stale, while the rest of the swarm is heard) and that still flies, then take it over:
+            claim its planner id and plan for it from the shared map. `agent` is then empty.
         link_gap_s: Our drone's states missing for longer than this mean a link was down (a partition): a
             pending intent is re-sent as soon as states come back, instead of after `goal_timeout_s` [s].
     """
@@ -89,8 +104,12 @@ class PlannerSettings:
     hold_backoff_s: float = 0.3
     goal_timeout_s: float = 2.0
     link_gap_s: float = 1.0
+    standby: bool = False
 
     def __post_init__(self) -> None:
+        if self.standby and not self.agent:
+            parse_planner_spec(self.planner)
+            return
         if self.agent not in self.team:
             raise SwarmError(f"agent {self.agent!r} is not in the team {list(self.team)}")
         self.world_config()  # checks the sensor
@@ -130,6 +149,9 @@ class DronePlanner:
         self.states: dict[str, AgentState] = {}
         self.goals: dict[str, Goal] = {}
         self.intents: dict[str, Intent] = {}
+        self.orphans: set[str] = set()
+        """Teammates whose planner is lost: their drones hold where they are; their targets, claims and expected
+        views are dropped so that this planner re-plans their area."""
         self.synced = False
         self.need_snapshot = True
         self.early: dict[int, MapDelta] = {}
@@ -265,12 +287,18 @@ class DronePlanner:
         return False
 
     def _goal_of(self, agent: str) -> Goal | None:
-        """A drone's approved goal, None once its link is lost (state mode `lost`): a lost teammate stays where it
-        was last seen and its target and area are free for the others to re-plan."""
+        """A drone's approved goal, None once its link is lost (state mode `lost`) or its planner is (`orphans`):
+        such a teammate stays where it was last seen and its target and area are free for the others to re-plan."""
         st = self.states.get(agent)
-        if st is not None and st.mode == "lost":
+        if (st is not None and st.mode == "lost") or agent in self.orphans:
             return None
         return self.goals.get(agent)
+
+    def set_orphans(self, orphans: set[str]) -> set[str]:
+        """The teammates whose planner is lost now; returns those newly lost."""
+        new = orphans - self.orphans
+        self.orphans = set(orphans)
+        return new
 
     def _node_of(self, agent: str) -> int:
         """Where a drone will be: its approved target while it flies there, else where it is."""
@@ -403,9 +431,85 @@ class DronePlanner:
         return Decision(best, d.heading_deg, d.goal_node)
 
 
+@dataclass(frozen=True)
+class _Token:
+    """A liveliness token event (posted from the Zenoh callback into the service inbox)."""
+
+    role: str
+    instance: str
+    zid: str
+    alive: bool
+
+
+class TeamWatch:
+    """Which planners of the team are there, from their liveliness tokens (every session of an instance) and
+    heartbeats (`shared.coord.liveness.PeerWatch` decides)."""
+
+    def __init__(self, team: tuple[str, ...]) -> None:
+        self.team = team
+        self.watch = PeerWatch()
+        self._zids: dict[str, set[str]] = {}
+
+    def attach(self, rt: Runtime) -> None:
+        """Feed the watch from `rt`'s bus through its inbox."""
+        def on_token(key: str, alive: bool) -> None:
+            parts = key.split("/")  # marvel/<mission>/alive/<role>/<instance>/<zid>
+            if len(parts) == 6:
+                rt.post(_Token(parts[3], parts[4], parts[5], alive))
+
+        rt.bus.watch_alive(on_token)
+        rt.subscribe(Streams.HEARTBEAT, role="planner")
+
+    def on_item(self, msg: object, t_s: float) -> bool:
+        """Take an inbox item if it is the watch's (a token or a planner heartbeat)."""
+        if isinstance(msg, _Token):
+            peer = f"{msg.role}/{msg.instance}"
+            zids = self._zids.setdefault(peer, set())
+            (zids.add if msg.alive else zids.discard)(msg.zid)
+            self.watch.on_token(peer, bool(zids), t_s)
+            return True
+        if isinstance(msg, Heartbeat) and msg.role == "planner":
+            self.watch.on_heartbeat(f"planner/{msg.hdr.sender.removeprefix('planner-')}", msg.progress, t_s)
+            return True
+        return False
+
+    def lost(self, now: float) -> dict[str, str]:
+        """Team drones whose planner is lost, with why."""
+        return {p.removeprefix("planner/"): why for p, why in self.watch.lost(now, "planner/").items()
+                if p.removeprefix("planner/") in self.team}
+
+
+def wait_for_orphan(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.Event | None) -> str | None:
+    """A standby planner: wait until a drone of the team has lost its planner while the drone still flies, and
+    return its id (None if stopped first)."""
+    with service_runtime(bus_settings, "planner", f"standby-{os.getpid() % 1_000_000}", stop) as rt:
+        watch = TeamWatch(settings.team)
+        watch.attach(rt)
+        rt.subscribe(Streams.STATE)
+        rt.announce()
+        flying: dict[str, float] = {}
+        while not rt.stop.is_set():
+            for item in rt.drain(0.1):
+                msg = item.msg
+                if not watch.on_item(msg, item.t_s) and isinstance(msg, AgentState) and msg.mode in FLYING:
+                    flying[msg.agent] = item.t_s
+            now = time.monotonic()
+            for agent, why in watch.lost(now).items():
+                if now - flying.get(agent, -1e9) < 1.0 and not rt.bus.live_instances("planner", agent, 0.3):
+                    log.warning("standby: taking over %s (its planner: %s)", agent, why)
+                    return agent
+    return None
+
+
 def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
-    """Plan for one drone until stopped."""
+    """Plan for one drone until stopped (a standby first waits for a drone whose planner is lost)."""
     planner = make_planner(settings.planner)
+    took_over = settings.standby
+    if settings.standby:
+        agent = wait_for_orphan(settings, bus_settings, stop)
+        if agent is None:
+            return 0
+        settings = replace(settings, agent=agent, standby=False)
     with service_runtime(bus_settings, "planner", settings.agent, stop) as rt:
         bus = rt.bus
         rt.announce()
@@ -417,6 +521,9 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
             return 0
         settings = settings.for_mission(info)
         core = DronePlanner(settings, info, planner)
+        core.own_scan_seen = took_over  # the drone's surroundings are in the map already: decide at once
+        team = TeamWatch(settings.team)
+        team.attach(rt)
         for stream in (Streams.MAP_DELTA, Streams.STATE, Streams.GOAL, Streams.INTENT):
             rt.subscribe(stream)
         while not rt.stop.is_set():
@@ -430,6 +537,8 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
                             values=pack_values(values)), agent=settings.agent)
                         log.info("%s: sent %d cells the map server had lost", settings.agent, cells.size)
             for item in rt.drain(0.02):
+                if team.on_item(item.msg, item.t_s):
+                    continue
                 match item.msg:
                     case MapDelta() as delta:
                         try:
@@ -445,6 +554,8 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
                         core.on_intent(it)
             core.map.track_frontiers()  # once per batch of deltas
             now = time.monotonic()
+            for agent in core.set_orphans(set(team.lost(now)) - {settings.agent}):
+                log.warning("%s: the planner of %s is lost: its area is free to re-plan", settings.agent, agent)
             if core.ready(now):
                 intent = core.decide(bus.stamp, now)
                 if intent is not None:
@@ -455,7 +566,9 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """CLI options of a drone's planner."""
-    p.add_argument("--agent", required=True, help="drone id")
+    p.add_argument("--agent", default="", help="drone id (required unless --standby)")
+    p.add_argument("--standby", action="store_true",
+                   help="wait for a drone of --team whose planner is lost, then take it over")
     p.add_argument("--team", required=True, help="all drone ids, comma-separated, same order for every planner")
     p.add_argument("--planner", default="explorer", help="planner spec (see `marvel planners`)")
     p.add_argument("--fov", type=float, default=None, help="sensor field of view [deg] (default: the mission's, "
@@ -466,5 +579,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def settings_from(args: argparse.Namespace) -> PlannerSettings:
     """Settings from parsed CLI options."""
+    if not args.agent and not args.standby:
+        raise ConfigError("planner: --agent AGENT is required (or --standby)")
     return PlannerSettings(agent=args.agent, team=tuple(a for a in args.team.split(",") if a),
-                           planner=args.planner, fov_deg=args.fov, range_m=args.range, seed=args.seed)
+                           planner=args.planner, fov_deg=args.fov, range_m=args.range, seed=args.seed,
+                           standby=args.standby)

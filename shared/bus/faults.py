@@ -25,8 +25,9 @@ from dataclasses import dataclass, fields
 from shared.errors import ConfigError
 from shared.msgs.models import Header
 
-RESTART_WINDOW_S = 10.0
-"""A message this much older than a sender's newest is from a restarted sender, not a late one [s]."""
+RESTART_WINDOW_S = 1.0
+"""A message this much older than a sender's newest is from a restarted sender (or its stand-in on another host,
+whose clock differs), not a late one [s]; messages later than that are refused by their lifespan instead."""
 
 
 @dataclass(frozen=True)

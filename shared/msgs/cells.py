@@ -13,13 +13,22 @@ import numpy as np
 
 MAX_CELLS = 1 << 20
 """Most cells one message may carry (a 1024 x 1024 map)."""
+_MAX_INDEX = int(np.iinfo(np.uint32).max)
+"""Largest flat index a cell list can hold (deltas are uint32; a 4096 x 4096 map needs 2^24)."""
 
 
 def pack_cells(flat: np.ndarray) -> bytes:
-    """Bytes of a set of flat cell indices (duplicates are dropped, order is not kept)."""
+    """Bytes of a set of flat cell indices (duplicates are dropped, order is not kept).
+
+    Raises:
+        ValueError: a negative index, or one past the uint32 range the deltas are stored in (it used to wrap
+            silently: [0, 2**32 + 5] came back as [0, 5]; found by tests/test_fuzz.py).
+    """
     idx = np.unique(np.asarray(flat, dtype=np.int64))
     if idx.size and idx[0] < 0:
         raise ValueError("cell indices must be non-negative")
+    if idx.size and idx[-1] > _MAX_INDEX:
+        raise ValueError(f"cell index {int(idx[-1])} does not fit a uint32 cell list")
     d = np.diff(idx, prepend=0).astype(np.uint32)
     return zlib.compress(d.tobytes(), 6)
 

@@ -1,0 +1,85 @@
+"""Who is still there: liveliness tokens plus heartbeats, debounced, as a pure function of events and time.
+
+A peer (`planner/cf1`) is lost when
+
+* its liveliness token has been gone for `confirm_s` (a SIGKILLed or partitioned process: Zenoh drops the token
+  when the link closes or its lease runs out), or
+* its heartbeat is older than `heartbeat_timeout_s` (a connected process whose loop hangs, is stopped or starves:
+  the heartbeat is sent from the service loop), or has not shown progress for that long,
+
+but only while some other peer is still heard: when every token goes at once, or no heartbeat is fresh, the
+watcher itself is cut off (a router restart, our own link down), and nobody is declared lost for that.
+
+    >>> w = PeerWatch()
+    >>> w.on_token("planner/cf1", True, now=0.0); w.on_token("map-server/main", True, now=0.0)
+    >>> w.on_token("planner/cf1", False, now=1.0)
+    >>> w.lost(now=1.1), w.lost(now=1.4)
+    ({}, {'planner/cf1': 'liveliness token gone'})
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class _Peer:
+    token: bool = False
+    token_change_s: float = 0.0
+    heartbeat_s: float | None = None
+    progress: int = -1
+    progress_s: float = 0.0
+
+
+@dataclass
+class PeerWatch:
+    """Liveness of the peers a service depends on.
+
+    Attributes:
+        confirm_s: A token must stay gone this long before its peer counts as lost [s] (debounces a token that is
+            re-declared at once, e.g. across a reconnect).
+        heartbeat_timeout_s: A heartbeat older than this, or no progress in it for this long, is a lost peer [s]
+            (3 periods of the 1 Hz heartbeat).
+    """
+
+    confirm_s: float = 0.3
+    heartbeat_timeout_s: float = 3.0
+    peers: dict[str, _Peer] = field(default_factory=dict)
+
+    def on_token(self, peer: str, alive: bool, now: float) -> None:
+        """A liveliness token of `peer` appeared (`alive`) or went."""
+        p = self.peers.setdefault(peer, _Peer())
+        if p.token != alive:
+            p.token, p.token_change_s = alive, now
+
+    def on_heartbeat(self, peer: str, progress: int, now: float) -> None:
+        """A heartbeat of `peer` with its loop progress counter."""
+        p = self.peers.setdefault(peer, _Peer())
+        p.heartbeat_s = now
+        if progress != p.progress:
+            p.progress, p.progress_s = progress, now
+
+    def _fresh(self, p: _Peer, now: float) -> bool:
+        return p.heartbeat_s is not None and now - p.heartbeat_s <= self.heartbeat_timeout_s
+
+    def lost(self, now: float, among: str = "") -> dict[str, str]:
+        """The lost peers whose name starts with `among` (`planner/`), each with why."""
+        tokens_heard = any(p.token for p in self.peers.values())
+        heartbeats_heard = any(self._fresh(p, now) for p in self.peers.values())
+        out = {}
+        for name, p in self.peers.items():
+            if not name.startswith(among):
+                continue
+            if not p.token and now - p.token_change_s >= self.confirm_s and tokens_heard:
+                out[name] = "liveliness token gone"
+            elif p.heartbeat_s is not None and not self._fresh(p, now) and heartbeats_heard:
+                out[name] = f"no heartbeat for {now - p.heartbeat_s:.1f} s"
+            elif p.heartbeat_s is not None and now - p.progress_s > self.heartbeat_timeout_s and heartbeats_heard:
+                out[name] = f"no progress for {now - p.progress_s:.1f} s"
+        return out
+
+    def alive(self, now: float, among: str = "") -> list[str]:
+        """Peers starting with `among` that are not lost (and hold a token or sent a heartbeat)."""
+        gone = self.lost(now, among)
+        return sorted(n for n, p in self.peers.items() if n.startswith(among) and n not in gone
+                      and (p.token or p.heartbeat_s is not None))

@@ -1,0 +1,94 @@
+"""Failover (RL-01): a planner SIGKILLed mid-mission and not restarted. Its teammates see it lost within 0.5 s
+and finish the map; with a standby planner on the bus, the standby takes the drone over and it flies again."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import threading
+import time
+from datetime import datetime
+from pathlib import Path
+
+import pytest
+from test_services import _child_pid, await_for, client, spawn, start_up, stop
+
+from shared.bus.streams import Streams
+from shared.msgs.models import Goal, Intent, Mission
+
+TEAM = "cf1,cf2,cf3,cf4"
+
+
+def _lost_lines(run: Path) -> list[float]:
+    """Wall times [s] at which teammates logged the loss of cf2's planner."""
+    out = []
+    for f in (run / "logs").glob("planner-*.log"):
+        for line in f.read_text().splitlines():
+            if "the planner of cf2 is lost" in line:
+                stamp = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3})", line)
+                if stamp:
+                    out.append(datetime.strptime(stamp.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp())
+    return out
+
+
+@pytest.mark.timeout(400)
+@pytest.mark.parametrize("standby", [False, True])
+def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path, standby: bool) -> None:
+    mission = "fo1" if standby else "fo0"
+    proc, ep = start_up(tmp_path, mission, 4, "generated:3", "--speed", "10", "--max-time", "300",
+                        "--max-restarts", "0")
+    procs = [proc]
+    try:
+        bus = client(ep, mission)
+        cov: list[float] = []
+        intents: list[tuple[float, Intent]] = []
+        goals: list[tuple[float, Goal]] = []
+        lock = threading.Lock()
+
+        def on_mission(m: Mission, _k: str) -> None:
+            cov.append(m.coverage)
+
+        def on_intent(m: Intent, _k: str) -> None:
+            with lock:
+                intents.append((time.monotonic(), m))
+
+        def on_goal(m: Goal, _k: str) -> None:
+            with lock:
+                goals.append((time.monotonic(), m))
+
+        bus.subscribe(Streams.MISSION, on_mission)
+        bus.subscribe(Streams.INTENT, on_intent)
+        bus.subscribe(Streams.GOAL, on_goal)
+        if standby:
+            procs.append(spawn("service", "planner", "--standby", "--team", TEAM, "--connect", ep, "--mission",
+                               mission, log=tmp_path / "standby.log"))
+        await_for(lambda: bool(cov) and cov[-1] > 0.3, 200, "a third of the map")
+        pid = _child_pid(proc.pid, "--agent cf2")
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        t_kill, wall_kill = time.monotonic(), time.time()
+        rc = proc.wait(300)
+        bus.close()
+    finally:
+        stop(procs)
+    run = tmp_path / "latest"
+    report = json.loads((run / "report.json").read_text())
+    assert rc == 0, (tmp_path / "up.log").read_text()[-2000:]
+    assert report["end_reason"] == "coverage" and report["coverage"] > 0.99
+    assert report["exit_codes"]["planner-cf2"] == -signal.SIGKILL
+    seen = _lost_lines(run)
+    assert len(seen) == 3, seen  # each teammate noticed it, once
+    detect_s = max(seen) - wall_kill
+    assert detect_s <= 0.5 + 0.01, detect_s  # (log stamps have 1 ms resolution)
+    after = [t - t_kill for t, it in intents if t > t_kill and it.agent != "cf2"]
+    print(f"detected after {detect_s:.3f} s (latest teammate); first teammate intent {min(after):.2f} s after the kill")
+    if standby:
+        new_seqs = {it.hdr.seq for t, it in intents if t > t_kill and it.agent == "cf2"}  # the standby's
+        taken = [t - t_kill for t, g in goals if t > t_kill and g.agent == "cf2" and not g.hold
+                 and g.intent_seq in new_seqs]
+        assert "standby: taking over cf2" in (tmp_path / "standby.log").read_text()
+        assert taken, "cf2 never flew again"
+        print(f"standby: cf2's first approved goal {min(taken):.2f} s after the kill")
+        assert min(taken) <= 2.0 + 1.0  # target 2 s; measured figure in the campaign
