@@ -152,11 +152,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         import dataclasses
 
         cfg = dataclasses.replace(cfg, ray_address=args.ray)
-    if args.idle:
-        import dataclasses
-
-        cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, idle=True))
-    res = train_main(cfg, progress=not args.quiet)
+    res = train_main(cfg, progress=not args.quiet, idle=args.idle)
     last = res["curve"][-1] if res["curve"] else {}
     c = res["counters"]
     print(f"trained {res['episodes']} episodes in {res['train_time_s']:.0f} s; last validation: "
@@ -285,7 +281,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                    services=tuple(x for x in (args.services or "").split(",") if x), connect=args.connect,
                    run_id=args.run_id, host=args.host or (_host_name() if args.services else "main"),
                    join_timeout_s=args.join_timeout,
-                   security=args.security, faults=args.faults, max_restarts=args.max_restarts)
+                   security=args.security, faults=args.faults, max_restarts=args.max_restarts,
+                   orphan_land_s=args.orphan_land)
     if args.placement:
         return _print_placement(s)
     if args.print_commands:
@@ -531,8 +528,8 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--ray", default=None, metavar="ADDRESS",
                    help="run the rollout workers on an existing Ray cluster (e.g. HEAD_IP:6379)")
-    p.add_argument("--idle", action="store_true", help="idle scheduling (run.idle): SCHED_IDLE, and the session's "
-                   "autogroup at nice 19 when the session runs only the training; for a machine that also flies")
+    p.add_argument("--idle", action="store_true", help="idle scheduling: SCHED_IDLE, and the session's autogroup at "
+                   "nice 19 when the session runs only the training (for a machine that also flies missions)")
 
 
 def add_report_arguments(p: argparse.ArgumentParser) -> None:
@@ -618,6 +615,8 @@ def add_up_arguments(p: argparse.ArgumentParser) -> None:
                    help="join the router at ENDPOINT (the base station's) instead of running one here")
     p.add_argument("--run-id", default=None, help="the mission run's id, the same on every host (default: new)")
     p.add_argument("--host", default=None, help="this host's name, unique in the mission (default: hostname)")
+    p.add_argument("--orphan-land", type=float, default=U.orphan_land_s,
+                   help="land a drone whose planner has been lost this long, unless a standby takes it over [s]")
     p.add_argument("--max-restarts", type=int, default=U.max_restarts,
                    help="restarts of a service that exits (then a planner is left out, another service ends the "
                    "mission)")

@@ -20,9 +20,10 @@ before the runtime opens the bus, so Zenoh's threads inherit it) puts the proces
 permitted.
 
 Decisions (the urgent path):
-* The handler runs on Zenoh's thread, so it must be short and take its own lock on whatever the loop also
-  touches; an item it does not handle (returns False), or whose handler raises, goes into the inbox as with
-  `subscribe`: the loop is the fallback, never bypassed.
+* The handler runs on Zenoh's thread, so it must be short and touch only what is safe from another thread (the
+  bridges: thread-safe drone adapters and a flag, never the fleet core, and no lock the loop may hold); an item
+  it does not handle (returns False), or whose handler raises, goes into the inbox as with `subscribe`: the
+  loop is the fallback, never bypassed.
 * Real-time priority for the whole process, not only the callback thread: with the GIL, a callback thread at
   real-time priority still waits for a loop thread that a busy process has pushed off the CPU. SCHED_RR at a low
   real-time priority (`RT_PRIORITY`), inherited by the threads started later (Zenoh's, cflib's; the reset-on-fork
@@ -48,6 +49,7 @@ from typing import Any, Generic, TypeVar
 
 from shared.bus.streams import Stream, Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
+from shared.coord.liveness import PeerWatch
 from shared.msgs.models import Heartbeat, MissionEnd
 
 INBOX_SIZE = 10_000
@@ -230,3 +232,51 @@ def service_runtime(bus_settings: BusSettings, role: str, instance: str, stop: t
     finally:
         bus.close()
 
+
+@dataclass(frozen=True)
+class _Token:
+    """A liveliness token event (posted from the Zenoh callback into the service inbox)."""
+
+    role: str
+    instance: str
+    zid: str
+    alive: bool
+
+
+class TeamWatch:
+    """Which planners of the team are there (planners watch their teammates', a standby planner the team's, the
+    arbiter the drones whose planner is gone), from their liveliness tokens (every session of an instance) and
+    heartbeats (`shared.coord.liveness.PeerWatch` decides)."""
+
+    def __init__(self, team: tuple[str, ...]) -> None:
+        self.team = team
+        self.watch = PeerWatch()
+        self._zids: dict[str, set[str]] = {}
+
+    def attach(self, rt: Runtime) -> None:
+        """Feed the watch from `rt`'s bus through its inbox."""
+        def on_token(key: str, alive: bool) -> None:
+            parts = key.split("/")  # marvel/<mission>/alive/<role>/<instance>/<zid>
+            if len(parts) == 6:
+                rt.post(_Token(parts[3], parts[4], parts[5], alive))
+
+        rt.bus.watch_alive(on_token)
+        rt.subscribe(Streams.HEARTBEAT, role="planner")
+
+    def on_item(self, msg: object, t_s: float) -> bool:
+        """Take an inbox item if it is the watch's (a token or a planner heartbeat)."""
+        if isinstance(msg, _Token):
+            peer = f"{msg.role}/{msg.instance}"
+            zids = self._zids.setdefault(peer, set())
+            (zids.add if msg.alive else zids.discard)(msg.zid)
+            self.watch.on_token(peer, bool(zids), t_s)
+            return True
+        if isinstance(msg, Heartbeat) and msg.role == "planner":
+            self.watch.on_heartbeat(f"planner/{msg.hdr.sender.removeprefix('planner-')}", msg.progress, t_s)
+            return True
+        return False
+
+    def lost(self, now: float) -> dict[str, str]:
+        """Team drones (every drone with an empty team) whose planner is lost, with why."""
+        return {p.removeprefix("planner/"): why for p, why in self.watch.lost(now, "planner/").items()
+                if not self.team or p.removeprefix("planner/") in self.team}

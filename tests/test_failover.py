@@ -38,7 +38,7 @@ def _lost_lines(run: Path) -> list[float]:
 def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path, standby: bool) -> None:
     mission = "fo1" if standby else "fo0"
     proc, ep = start_up(tmp_path, mission, 4, "generated:3", "--speed", "10", "--max-time", "300",
-                        "--max-restarts", "0")
+                        "--max-restarts", "0", "--orphan-land", "3")
     procs = [proc]
     try:
         bus = client(ep, mission)
@@ -61,6 +61,9 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path,
         bus.subscribe(Streams.MISSION, on_mission)
         bus.subscribe(Streams.INTENT, on_intent)
         bus.subscribe(Streams.GOAL, on_goal)
+        modes: dict[str, set[str]] = {}
+        bus.subscribe(Streams.STATE, lambda m, _k: modes.setdefault(m.agent, set()).add(m.mode)
+                      if not cov or cov[-1] < 0.99 else None)  # until the mission's own landing
         if standby:
             procs.append(spawn("service", "planner", "--standby", "--team", TEAM, "--connect", ep, "--mission",
                                mission, log=tmp_path / "standby.log"))
@@ -84,7 +87,12 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path,
     assert detect_s <= 0.5 + 0.01, detect_s  # (log stamps have 1 ms resolution)
     after = [t - t_kill for t, it in intents if t > t_kill and it.agent != "cf2"]
     print(f"detected after {detect_s:.3f} s (latest teammate); first teammate intent {min(after):.2f} s after the kill")
+    arbiter_log = (run / "logs" / "arbiter.log").read_text()
+    if not standby:  # held, then landed by the arbiter after --orphan-land 3 s; the others never
+        assert "cf2: landing it (planner lost" in arbiter_log and "landed" in modes["cf2"]
+        assert all("landed" not in modes[a] for a in ("cf1", "cf3", "cf4")), modes
     if standby:
+        assert "landing it" not in arbiter_log
         new_seqs = {it.hdr.seq for t, it in intents if t > t_kill and it.agent == "cf2"}  # the standby's
         taken = [t - t_kill for t, g in goals if t > t_kill and g.agent == "cf2" and not g.hold
                  and g.intent_seq in new_seqs]

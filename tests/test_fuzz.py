@@ -566,10 +566,13 @@ def test_that_the_map_server_merge_never_raises_never_regresses_and_its_deltas_r
         assert 0.0 <= srv.mission().coverage <= 1.0
 
 
-def _planner_cores() -> tuple[DronePlanner, DronePlanner, tuple[float, float, float, float]]:
+PlannerCores = tuple[DronePlanner, DronePlanner, tuple[float, float, float, float], MapSnapshot]
+
+
+def _planner_cores() -> PlannerCores:
     """Two planner cores for cf1 of (cf1, cf2) on `generated:0`, seeded with the start scan as in
     tests/test_planner_core.py: one that has decided nothing yet, one waiting for the arbiter's answer to its first
-    intent; and the map's extent (x_min, y_min, x_max, y_max) [m, map frame]."""
+    intent; the map's extent (x_min, y_min, x_max, y_max) [m, map frame]; the map server's snapshot."""
     grid = generate_map(0)
     cfg = WorldConfig()
     sensor = Belief(grid.gt, reach_cells(cfg))
@@ -583,18 +586,19 @@ def _planner_cores() -> tuple[DronePlanner, DronePlanner, tuple[float, float, fl
                    start_row=grid.start_cell[1], n_free=grid.n_free)
     fresh = DronePlanner(PlannerSettings(agent="cf1", team=("cf1", "cf2"), planner="explorer"), info,
                          make_planner("explorer"))
-    fresh.load_snapshot(MapSnapshot(hdr=hdr, rev=1, height=h, width=w, data=data, passes=passes))
+    snap = MapSnapshot(hdr=hdr, rev=1, height=h, width=w, data=data, passes=passes)
+    fresh.load_snapshot(snap)
     waiting = copy.deepcopy(fresh)
     waiting.on_state(AgentState(hdr=hdr, agent="cf1", x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0), now=0.0)
     waiting.on_delta(MapDelta(hdr=hdr, rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
     assert waiting.decide(HeaderStamper("planner-cf1"), now=0.0) is not None
     sc, sr = grid.start_cell
     c = cfg.cell_size_m
-    return fresh, waiting, (-sc * c, -sr * c, (w - 1 - sc) * c, (h - 1 - sr) * c)
+    return fresh, waiting, (-sc * c, -sr * c, (w - 1 - sc) * c, (h - 1 - sr) * c), snap
 
 
 @pytest.fixture(scope="module")
-def planner_cores() -> tuple[DronePlanner, DronePlanner, tuple[float, float, float, float]]:
+def planner_cores() -> PlannerCores:
     return _planner_cores()
 
 
@@ -608,27 +612,29 @@ def positions(extent: tuple[float, float, float, float]) -> tuple[st.SearchStrat
 
 @given(st.data())
 def test_that_the_planner_core_takes_hostile_messages_without_crashing_or_forgetting_the_map(
-        planner_cores: tuple[DronePlanner, DronePlanner, tuple[float, float, float, float]],
-        data: st.DataObject) -> None:
-    fresh, waiting, extent = planner_cores
+        planner_cores: PlannerCores, data: st.DataObject) -> None:
+    fresh, waiting, extent, snap = planner_cores
     core = copy.deepcopy(data.draw(st.sampled_from([fresh, waiting])))
     xs, ys = positions(extent)
     agents = st.one_of(st.sampled_from(["cf1", "cf1", "cf2", "cf2"]), ids)
+    modes = st.one_of(st.just("flying"), st.sampled_from(typing.get_args(AgentState.model_fields["mode"].annotation)))
+    often = st.integers(0, 9).map(bool)  # True 9 times in 10
     angles = st.floats(-1e6, 1e6)
+    stamp = HeaderStamper("planner-cf1")
     now = 1.0
     n = core.map.n_cells
-    for _ in range(data.draw(st.integers(1, 8))):
+    for _ in range(data.draw(st.integers(1, 10))):
         now += data.draw(st.floats(0.0, 3.0))
         what = data.draw(st.sampled_from(["delta", "delta", "state", "state", "goal", "intent"]))
         m = core.map
         before, passes, rev = m.belief.belief.copy(), m.belief.passes_pad.copy(), m.rev
         if what == "delta":
-            base = m.rev if data.draw(st.booleans()) else data.draw(st.integers(0, 2**63))
+            base = m.rev if data.draw(often) else data.draw(st.integers(0, 2**63))
             cells = data.draw(cell_bytes(n))
             d = MapDelta(hdr=data.draw(headers), rev=base + data.draw(st.integers(1, 3)), base_rev=base, cells=cells,
                          values=data.draw(value_bytes(n_of(cells, n))), passed=data.draw(cell_bytes(n)),
                          source=data.draw(agents), arrival_goal_id=data.draw(goal_ids),
-                         epoch=core.epoch if data.draw(st.booleans()) and core.epoch is not None
+                         epoch=core.epoch if data.draw(often) and core.epoch is not None
                          else data.draw(st.integers(0, 2**63)))
             try:
                 core.on_delta(d)
@@ -638,12 +644,12 @@ def test_that_the_planner_core_takes_hostile_messages_without_crashing_or_forget
                 assert m.rev == rev and np.array_equal(m.belief.belief, before)
                 assert np.array_equal(m.belief.passes_pad, passes)
         elif what == "state":
+            mine = core.goal.goal_id if core.goal is not None and data.draw(st.booleans()) else None
             core.on_state(AgentState(hdr=data.draw(headers), agent=data.draw(agents), x_m=data.draw(xs),
                                      y_m=data.draw(ys), z_m=data.draw(st.floats(-1e308, 1e308)),
-                                     yaw_rad=data.draw(angles), mode=data.draw(st.sampled_from(
-                                         typing.get_args(AgentState.model_fields["mode"].annotation))),
-                                     goal_id=data.draw(goal_ids), at_goal=data.draw(st.booleans()),
-                                     path_m=data.draw(st.floats(0, 1e308))), now)
+                                     yaw_rad=data.draw(angles), mode=data.draw(modes),
+                                     goal_id=mine if mine is not None else data.draw(goal_ids),
+                                     at_goal=data.draw(st.booleans()), path_m=data.draw(st.floats(0, 1e308))), now)
         elif what == "goal":
             seq = core.sent.hdr.seq if core.sent is not None and data.draw(st.booleans()) else data.draw(
                 st.integers(0, 2**64 - 1))
@@ -657,13 +663,18 @@ def test_that_the_planner_core_takes_hostile_messages_without_crashing_or_forget
                                   goal_y_m=None if gx is None else data.draw(ys)))
         assert np.all(core.map.belief.belief[before != UNKNOWN] != UNKNOWN)  # the map never regresses
         assert core.map.rev >= rev
-        core.ready(now)
-    core.map.track_frontiers()
-    if core.ready(now):  # the service loop's next step: decide, and publish the intent
-        it = core.decide(HeaderStamper("planner-cf1"), now)
-        event(f"planner decided: {'intent' if it is not None else 'nothing left'}, {core.errors} planner errors")
-        if it is not None:
-            assert decode(encode(it), Intent) == it
+        if core.need_snapshot and data.draw(often):  # the service loop re-syncs from the map server's snapshot
+            known = core.map.belief.belief != UNKNOWN
+            core.load_snapshot(snap)
+            event("planner re-synced")
+            assert np.all(core.map.belief.belief[known] != UNKNOWN)
+        core.map.track_frontiers()  # the service loop's next steps: decide when ready, publish the intent
+        if core.ready(now):
+            it = core.decide(stamp, now)
+            event(f"planner decided: {'intent' if it is not None else 'nothing left'}")
+            if it is not None:
+                assert decode(encode(it), Intent) == it
+    assert core.errors == 0  # the policy never failed on what it was sent (a failure is caught and only counted)
 
 
 FENCE = (-20.0, -15.0, 25.0, 30.0)
@@ -676,16 +687,22 @@ def coordinates(draw: st.DrawFn) -> float:
                           st.floats(allow_nan=False, allow_infinity=False)))
 
 
-@given(ops=st.lists(st.tuples(st.sampled_from(["state", "state", "intent", "intent", "intent", "latch"]),
-                              st.sampled_from(["cf1", "cf2", "cf3", "cf4"]) | ids, coordinates(), coordinates(),
-                              st.sampled_from(typing.get_args(AgentState.model_fields["mode"].annotation)),
-                              goal_ids, st.booleans(), headers),
-                    min_size=1, max_size=40),
+TEAM4 = ("cf1", "cf2", "cf3", "cf4")
+MODES = typing.get_args(AgentState.model_fields["mode"].annotation)
+
+
+@given(ops=st.lists(st.tuples(st.sampled_from(["state"] * 8 + ["intent"] * 10 + ["latch"]),
+                              st.sampled_from(TEAM4 * 4) | ids, coordinates(), coordinates(),
+                              st.sampled_from(("flying", "hovering") * 4 + MODES), goal_ids, st.booleans(), headers),
+                    min_size=1, max_size=60),
+       start=st.lists(st.tuples(coordinates(), coordinates()), min_size=4, max_size=4),
        fence=st.sampled_from([FENCE, None]), sep=st.sampled_from([1.0, 0.5, 3.0]))
 def test_that_the_arbiter_never_reserves_two_goals_closer_than_its_separation_or_outside_the_fence(
-        ops: list[tuple[str, str, float, float, str, int, bool, Header]],
+        ops: list[tuple[str, str, float, float, str, int, bool, Header]], start: list[tuple[float, float]],
         fence: tuple[float, float, float, float] | None, sep: float) -> None:
     core = Arbiter(ArbiterSettings(min_separation_m=sep, fence_m=fence))
+    for a, (x, y) in zip(TEAM4, start, strict=True):  # four drones flying, then anything
+        core.update_pose(a, x, y, 0.0, True)
     last_goal: dict[str, int] = {}
     for what, agent, x, y, mode, goal_id, flag, hdr in ops:
         if what == "state":  # as services/arbiter/service.py feeds it
@@ -729,8 +746,8 @@ f32 = st.floats(width=32)
 """Telemetry values: the Crazyflie logs float32 (NaN and infinities included: a bad estimate)."""
 
 
-@given(ops=st.lists(st.tuples(st.sampled_from(["goal", "goal", "sample", "sample", "tick", "lost", "land"]),
-                              st.sampled_from(["cf1", "cf1", "cf2"]) | ids, coordinates(), coordinates(),
+@given(ops=st.lists(st.tuples(st.sampled_from(["goal"] * 4 + ["sample"] * 4 + ["tick"] * 3 + ["lost", "land"]),
+                              st.sampled_from(["cf1"] * 6 + ["cf2"]) | ids, coordinates(), coordinates(),
                               coordinates(), st.tuples(f32, f32, f32, f32), st.one_of(st.none(), f32),
                               st.integers(0, 2**63), st.floats(0.0, 5.0), st.booleans()),
                     min_size=1, max_size=30))
@@ -780,8 +797,7 @@ def test_that_the_fleet_core_flies_only_finite_goals_inside_the_arena_whatever_i
     "planner crash (services/planner/service.py, DronePlanner.view -> _node_of -> MapFrame.to_cell -> "
     "ViewpointGraph.node_at): a teammate state with |x_m| or |y_m| above ~3.7e18 m passes the decoder (any finite "
     "float) and makes every other planner's next decide() raise OverflowError (Python int too large for int64)"))
-def test_that_a_planner_survives_a_teammate_state_of_absurd_size(
-        planner_cores: tuple[DronePlanner, DronePlanner, tuple[float, float, float, float]]) -> None:
+def test_that_a_planner_survives_a_teammate_state_of_absurd_size(planner_cores: PlannerCores) -> None:
     core = copy.deepcopy(planner_cores[0])
     hdr = Header(sender="bridge-sim", seq=2, t_mono_ns=2, t_wall_ns=2)
     core.on_state(AgentState(hdr=hdr, agent="cf1", x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0), now=0.0)
@@ -796,8 +812,7 @@ def test_that_a_planner_survives_a_teammate_state_of_absurd_size(
     "Belief.visible_unknown): a teammate flying to an approved goal from 2 m or more past the map's +y edge makes "
     "every other planner's next decide() raise IndexError: the ray cast from an off-map cell reaches past the "
     "padded belief (range 25 cells, padding 26); past the x edges it wraps into the next row silently instead"))
-def test_that_a_planner_survives_a_teammate_flying_off_the_map(
-        planner_cores: tuple[DronePlanner, DronePlanner, tuple[float, float, float, float]]) -> None:
+def test_that_a_planner_survives_a_teammate_flying_off_the_map(planner_cores: PlannerCores) -> None:
     core = copy.deepcopy(planner_cores[0])
     _x0, _y0, _x1, y1 = planner_cores[2]
     hdr = Header(sender="bridge-sim", seq=2, t_mono_ns=2, t_wall_ns=2)

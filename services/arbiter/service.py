@@ -4,22 +4,32 @@ emergency stop and land-all.
 In: `Streams.INTENT`, `STATE`, `ESTOP`, `LAND_ALL`. Out: `GOAL` (one per intent: the intent
 itself or a hold at the drone's pose, with the reason), and, once latched, the e-stop or land-all again every
 second so a bridge that missed it still stops. The decisions are `shared.coord.arbiter.Arbiter`'s.
+
+Restart (RL-14): while no arbiter runs, no goal is approved, so drones finish the goal in flight and hold; a
+(re)started arbiter approves nothing until it knows where every drone will be (`StartupGate`: it hears their
+states, and waits for drones still flying an earlier goal to arrive), continues their goal numbers, and then
+decides the intents that waited (planners re-send unanswered ones).
+Planner loss: the arbiter watches the planners (`TeamWatch`); a drone whose planner is lost holds, and is landed
+after `orphan_land_s` unless a planner (a standby) takes it over.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import threading
 import time
 from dataclasses import dataclass, field
 
-from services.runtime import service_runtime
+from services.runtime import TeamWatch, service_runtime
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import BusSettings
-from shared.coord.arbiter import Arbiter, ArbiterSettings
+from shared.coord.arbiter import Arbiter, ArbiterSettings, StartupGate
 from shared.msgs.models import AgentState, EStop, Goal, Intent, LandAll
 
 FLYING = ("flying", "hovering")
+AIRBORNE = ("takeoff", "flying", "hovering", "landing")
+log = logging.getLogger("marvel.arbiter")
 
 
 @dataclass(frozen=True)
@@ -28,6 +38,8 @@ class ArbiterServiceSettings:
 
     rules: ArbiterSettings = field(default_factory=ArbiterSettings)
     relay_every_s: float = 1.0
+    orphan_land_s: float = 20.0
+    """A drone whose planner has been lost this long (and no standby took it over) is landed where it is [s]."""
 
 
 def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
@@ -40,22 +52,64 @@ def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: thre
         rt.announce()
         latched_msg: EStop | LandAll | None = None
         next_relay = 0.0
+        gate = StartupGate()
+        waiting: dict[str, Intent] = {}  # intents that came before the gate opened, newest per drone
+        team = TeamWatch(())
+        team.attach(rt)
+        orphaned: dict[str, float] = {}  # drone -> since when its planner is lost
+        airborne: dict[str, bool] = {}
+        retired: set[str] = set()
+
+        def answer(it: Intent) -> None:
+            v = core.decide(it.agent, it.x_m, it.y_m, it.yaw_rad)
+            bus.publish(Streams.GOAL, Goal(
+                hdr=bus.stamp(), agent=it.agent, goal_id=v.goal_id, x_m=v.x_m, y_m=v.y_m,
+                z_m=settings.rules.flight_height_m, yaw_rad=v.yaw_rad, intent_seq=it.hdr.seq,
+                hold=not v.approved, reason=v.reason), agent=it.agent)
+
         while not rt.stop.is_set():
             item = rt.next(0.2)
+            if item is not None and team.on_item(item.msg, item.t_s):
+                continue
             match item.msg if item is not None else None:
                 case AgentState() as st:
                     core.update_pose(st.agent, st.x_m, st.y_m, st.yaw_rad, st.mode in FLYING,
                                      st.goal_id if st.at_goal else None, lost=st.mode == "lost")
+                    core.seen_goal(st.agent, st.goal_id)
+                    airborne[st.agent] = st.mode in AIRBORNE
+                    gate.on_state(st.agent, st.mode in AIRBORNE, st.at_goal, item.t_s if item else 0.0)
+                case Intent() as it if not gate.check(time.monotonic()):
+                    waiting[it.agent] = it
                 case Intent() as it:
-                    v = core.decide(it.agent, it.x_m, it.y_m, it.yaw_rad)
-                    bus.publish(Streams.GOAL, Goal(
-                        hdr=bus.stamp(), agent=it.agent, goal_id=v.goal_id, x_m=v.x_m, y_m=v.y_m,
-                        z_m=settings.rules.flight_height_m, yaw_rad=v.yaw_rad, intent_seq=it.hdr.seq,
-                        hold=not v.approved, reason=v.reason), agent=it.agent)
+                    answer(it)
                 case EStop() | LandAll() as cmd if cmd.hdr.sender != bus.stamp.sender:  # not our own relay
                     core.latch("estop" if isinstance(cmd, EStop) else "landing")
                     if isinstance(cmd, EStop) or not isinstance(latched_msg, EStop):
                         latched_msg = cmd
+            if waiting and gate.check(time.monotonic()):
+                log.info("knows where every drone will be: deciding %d waiting intents", len(waiting))
+                for it in waiting.values():
+                    answer(it)
+                waiting.clear()
+            now = time.monotonic()
+            lost = team.lost(now)
+            for agent in list(orphaned):
+                if agent not in lost:
+                    del orphaned[agent]
+            for agent, why in lost.items():
+                if agent not in orphaned:
+                    orphaned[agent] = now
+                    log.warning("%s: its planner is lost (%s): it holds; landing in %.0f s unless a planner "
+                                "takes it over", agent, why, settings.orphan_land_s)
+                if (now - orphaned[agent] >= settings.orphan_land_s and airborne.get(agent)
+                        and agent not in retired):
+                    retired.add(agent)
+                    p = core.poses.get(agent)
+                    x, y, yaw = (p.x_m, p.y_m, p.yaw_rad) if p else (0.0, 0.0, 0.0)
+                    bus.publish(Streams.GOAL, Goal(hdr=bus.stamp(), agent=agent, goal_id=0, x_m=x, y_m=y,
+                                                   z_m=0.0, yaw_rad=yaw, intent_seq=0, hold=True, land=True,
+                                                   reason=f"planner lost ({why})"), agent=agent)
+                    log.warning("%s: landing it (planner lost for %.0f s)", agent, now - orphaned[agent])
             now = time.monotonic()
             if latched_msg is not None and now >= next_relay:
                 next_relay = now + settings.relay_every_s
@@ -71,6 +125,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-separation", type=float, default=1.0, help="minimum separation [m]")
     p.add_argument("--fence", default=None, help="geofence x_min,y_min,x_max,y_max [m, map frame]")
     p.add_argument("--height", type=float, default=1.0, help="flight height of goals [m]")
+    p.add_argument("--orphan-land", type=float, default=20.0,
+                   help="land a drone whose planner has been lost this long [s]")
 
 
 def settings_from(args: argparse.Namespace) -> ArbiterServiceSettings:
@@ -79,4 +135,5 @@ def settings_from(args: argparse.Namespace) -> ArbiterServiceSettings:
     if fence is not None and len(fence) != 4:
         raise SystemExit("--fence needs x_min,y_min,x_max,y_max")
     return ArbiterServiceSettings(rules=ArbiterSettings(min_separation_m=args.min_separation, fence_m=fence,
-                                                        flight_height_m=args.height))
+                                                        flight_height_m=args.height),
+                                  orphan_land_s=args.orphan_land)

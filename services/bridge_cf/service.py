@@ -238,6 +238,9 @@ def _handle(core: FleetCore, links: dict[str, _Link], item: Received[object]) ->
                 _send(links, n, cmds)
         case PoseSample() as p:
             _send(links, p.name, core.on_sample(p.name, p.x_m, p.y_m, p.z_m, p.yaw_rad, p.vbat_v, t))
+        case Goal(land=True) as g if g.agent in core.drones:
+            log.warning("%s: landing on the arbiter's order (%s)", g.agent, g.reason)
+            _send(links, g.agent, core.land(g.agent, t))
         case Goal() as g if g.agent in core.drones:
             reason = core.on_goal(g.agent, g.x_m, g.y_m, g.yaw_rad, g.goal_id, t)
             if reason:

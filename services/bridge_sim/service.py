@@ -191,6 +191,8 @@ def estop_now(backend: SimBackend, fleet: Fleet, path: EStopPath, bus: Bus, item
 def _handle(core: FleetCore, backend: SimBackend, item: Received[object], clock: SimClock) -> None:
     now = clock.of(item.t_s)
     match item.msg:
+        case Goal(land=True) as g if g.agent in core.drones:
+            backend.execute(g.agent, core.land(g.agent, now))
         case Goal() as g if g.agent in core.drones:
             core.on_goal(g.agent, g.x_m, g.y_m, g.yaw_rad, g.goal_id, now)
         case EStop():

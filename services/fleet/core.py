@@ -76,6 +76,8 @@ class DroneSlot:
     link_closed: bool = False
     hovering: bool = False
     """Mission complete: hold here, no more goals."""
+    retired: bool = False
+    """Landed on the arbiter's order (its planner was lost): no more goals."""
     path_m: float = 0.0
     """Map-frame distance flown since take-off [m]."""
     map_pose: tuple[float, float, float, float] | None = None
@@ -157,8 +159,8 @@ class FleetCore:
         d = self.drones.get(name)
         if d is None:
             return "not this bridge's drone"
-        if d.hovering or d.battery.level == "land":
-            reason = "mission complete" if d.hovering else "battery low"
+        if d.hovering or d.retired or d.battery.level == "land":
+            reason = "retired" if d.retired else "mission complete" if d.hovering else "battery low"
         elif not all(math.isfinite(v) for v in (x_m, y_m, yaw_rad)):
             reason = "not finite"
         else:
@@ -189,6 +191,15 @@ class FleetCore:
         self._event(now, "*", "emergency stop")
         return {n: d.fsm.emergency_stop() for n, d in self.drones.items()
                 if not (d.fsm.state == State.LOST and d.link_closed)}
+
+    def land(self, name: str, now: float) -> list[Command]:
+        """Land one drone where it is (its goals are refused from then on)."""
+        d = self.drones.get(name)
+        if d is None:
+            return []
+        d.retired = True
+        self._event(now, name, "landing on the arbiter's order")
+        return d.fsm.land(now)
 
     def land_all(self, now: float) -> dict[str, list[Command]]:
         """Land every airborne drone where it is."""

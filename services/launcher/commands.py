@@ -45,7 +45,7 @@ def service_commands(settings: UpSettings, endpoint: str, run_id: str, snapshot:
                         "--fov", f"{settings.fov_deg:g}", "--range", f"{settings.range_m:g}",
                         *(["--snapshot", snapshot] if snapshot else []), *(["--resume"] if resume else [])]),
         ("sensor-sim", ["sensor-sim", *common, "--map", settings.map]),  # its sensor: the map server's
-        ("arbiter", ["arbiter", *common, f"--fence={fence}"]),
+        ("arbiter", ["arbiter", *common, f"--fence={fence}", "--orphan-land", f"{settings.orphan_land_s:g}"]),
         bridge,
     ]
     for i, (a, *_pose) in enumerate(drones):

@@ -45,6 +45,7 @@ class UpSettings:
         max_restarts: A service that exits is restarted after `restart_delay_s`, at most this many times (the
             map server resumes from its snapshot file, planners re-sync); then the mission ends.
         restart_delay_s: Wait before a restart [s].
+        orphan_land_s: The arbiter lands a drone whose planner has been lost this long (no standby took it over).
         max_error_share: A mission in which a planner's decisions failed (exceptions; the drone stepped to a
             neighbour instead) more often than this share ends with a non-zero exit, naming the planner.
         planner_nice: Planners run this many nice steps below the other services: they are the CPU-heavy ones,
@@ -88,6 +89,7 @@ class UpSettings:
     planner_nice: int = 5
     max_restarts: int = 3
     max_error_share: float = 0.1
+    orphan_land_s: float = 20.0
     restart_delay_s: float = 1.0
     bridge: Literal["sim", "crazyflie"] = "sim"
     crazyflies: str | None = None

@@ -23,10 +23,9 @@ from enum import StrEnum
 
 import numpy as np
 
-from services.runtime import Runtime, service_runtime
+from services.runtime import TeamWatch, service_runtime
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import BusSettings
-from shared.coord.liveness import PeerWatch
 from shared.errors import ConfigError, SwarmError
 from shared.msgs.cells import pack_cells, pack_values, unpack_cells, unpack_values
 from shared.msgs.identity import mission_sensor
@@ -34,7 +33,6 @@ from shared.msgs.models import (
     AgentState,
     Goal,
     Header,
-    Heartbeat,
     Intent,
     MapDelta,
     MapInfo,
@@ -429,54 +427,6 @@ class DronePlanner:
         cost = edge + to_aim[0][opts]
         best = int(opts[int(np.lexsort((opts, cost))[0])])
         return Decision(best, d.heading_deg, d.goal_node)
-
-
-@dataclass(frozen=True)
-class _Token:
-    """A liveliness token event (posted from the Zenoh callback into the service inbox)."""
-
-    role: str
-    instance: str
-    zid: str
-    alive: bool
-
-
-class TeamWatch:
-    """Which planners of the team are there, from their liveliness tokens (every session of an instance) and
-    heartbeats (`shared.coord.liveness.PeerWatch` decides)."""
-
-    def __init__(self, team: tuple[str, ...]) -> None:
-        self.team = team
-        self.watch = PeerWatch()
-        self._zids: dict[str, set[str]] = {}
-
-    def attach(self, rt: Runtime) -> None:
-        """Feed the watch from `rt`'s bus through its inbox."""
-        def on_token(key: str, alive: bool) -> None:
-            parts = key.split("/")  # marvel/<mission>/alive/<role>/<instance>/<zid>
-            if len(parts) == 6:
-                rt.post(_Token(parts[3], parts[4], parts[5], alive))
-
-        rt.bus.watch_alive(on_token)
-        rt.subscribe(Streams.HEARTBEAT, role="planner")
-
-    def on_item(self, msg: object, t_s: float) -> bool:
-        """Take an inbox item if it is the watch's (a token or a planner heartbeat)."""
-        if isinstance(msg, _Token):
-            peer = f"{msg.role}/{msg.instance}"
-            zids = self._zids.setdefault(peer, set())
-            (zids.add if msg.alive else zids.discard)(msg.zid)
-            self.watch.on_token(peer, bool(zids), t_s)
-            return True
-        if isinstance(msg, Heartbeat) and msg.role == "planner":
-            self.watch.on_heartbeat(f"planner/{msg.hdr.sender.removeprefix('planner-')}", msg.progress, t_s)
-            return True
-        return False
-
-    def lost(self, now: float) -> dict[str, str]:
-        """Team drones whose planner is lost, with why."""
-        return {p.removeprefix("planner/"): why for p, why in self.watch.lost(now, "planner/").items()
-                if p.removeprefix("planner/") in self.team}
 
 
 def wait_for_orphan(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.Event | None) -> str | None:

@@ -59,10 +59,6 @@ class RunConfig:
     nice: Count = 10
     """Raise the process niceness by this much (rollout workers inherit it): training is a batch job and must
     not delay the swarm services that may share the machine. 0 keeps the priority."""
-    idle: Flag = False
-    """Run under SCHED_IDLE, and put the session's autogroup at nice 19 when the session holds only the training
-    (`services.trainer.priority`): the run then gets the CPU only when the machine's other work leaves it some.
-    `marvel train --idle` sets it."""
 
 
 @pydantic.dataclasses.dataclass(frozen=True, config=_SECTION)

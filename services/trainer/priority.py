@@ -1,5 +1,6 @@
-"""Idle scheduling of a training run (`marvel train --idle`, `run.idle = true`): the run gets the CPU only when
-nothing else wants it, so a mission on the same cores keeps its latencies.
+"""Idle scheduling of a training run (`marvel train --idle`): the run gets the CPU only when nothing else wants
+it, so a mission on the same cores keeps its latencies. Not a config field: it is how this run is started on this
+machine, not part of what is trained (a resumed run may use it or not).
 
 Decisions:
 * SCHED_IDLE for every thread of the process; threads and rollout workers started later inherit it. Within one

@@ -5,6 +5,11 @@ weights of the round's start and are consumed in episode order; every random dra
 state is checkpointed with the networks, the optimisers and the data, atomically (write, then rename). After any
 interruption (kill -9 included) the same command continues from the last checkpoint and reproduces the same
 curve from there. Logs: TensorBoard under `<out>/tb`, the learning curve in `<out>/curve.json`.
+
+Decisions: `run.nice` (default 10) only orders the run against processes of its own scheduling group;
+`marvel train --idle` adds SCHED_IDLE and, where the kernel groups by session (autogroup), its session's group at
+nice 19 (`services.trainer.priority`), so a mission sharing the cores keeps its latencies. It is a start-up
+option, not a config field: it changes nothing that is trained.
 """
 
 from __future__ import annotations
@@ -162,15 +167,16 @@ class Trainer:
         return out
 
     # ------------------------------------------------------------------ the loop
-    def run(self, progress: bool = True) -> dict[str, Any]:
-        """Train to the end of both phases (resuming if a checkpoint exists)."""
+    def run(self, progress: bool = True, idle: bool = False) -> dict[str, Any]:
+        """Train to the end of both phases (resuming if a checkpoint exists); `idle`: under idle scheduling
+        (`services.trainer.priority`: SCHED_IDLE, and the session's autogroup at nice 19 when it runs alone)."""
         from torch.utils.tensorboard import SummaryWriter
 
         cfg = self.cfg
         torch.set_num_threads(cfg.run.torch_threads)
         if cfg.run.nice > 0:
             os.nice(cfg.run.nice)
-        if cfg.run.idle:
+        if idle:  # before the rollout workers start: they inherit it
             from services.trainer.priority import apply_idle_scheduling
 
             for line in apply_idle_scheduling():
@@ -345,9 +351,9 @@ class RayRollouts:
         self._ray.shutdown()
 
 
-def main(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
-    """Train (or resume) a run and return its summary."""
-    return Trainer(cfg).run(progress=progress)
+def main(cfg: TrainConfig, progress: bool = True, idle: bool = False) -> dict[str, Any]:
+    """Train (or resume) a run and return its summary; `idle`: under idle scheduling (see `Trainer.run`)."""
+    return Trainer(cfg).run(progress=progress, idle=idle)
 
 
 if __name__ == "__main__":  # pragma: no cover - use `marvel train`

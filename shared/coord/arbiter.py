@@ -91,6 +91,12 @@ class Arbiter:
         if not flying or lost:
             self.targets.pop(agent, None)
 
+    def seen_goal(self, agent: str, goal_id: int) -> None:
+        """A drone reports flying (or having reached) goal `goal_id`: number later goals above it (a restarted
+        arbiter continues the drone's goal numbers instead of reusing them)."""
+        if goal_id >= self._next_goal.get(agent, 0):
+            self._next_goal[agent] = goal_id + 1
+
     def latch(self, what: str) -> None:
         """Stop approving anything ("estop" or "landing"); an e-stop overrides a landing."""
         if what not in ("estop", "landing"):
@@ -164,3 +170,37 @@ def segment_intersection(a0: tuple[float, float], a1: tuple[float, float], b0: t
     if eps < t <= 1.0 and eps < u <= 1.0:
         return (a0[0] + t * rx, a0[1] + t * ry)
     return None
+
+
+@dataclass
+class StartupGate:
+    """A (re)started arbiter approves nothing until it knows where every drone will be: it listens `settle_s` for
+    the drones' states, then until each drone it heard is at its goal or not airborne (a drone flying a goal
+    approved before the restart has a target this arbiter never saw), at most `max_wait_s`. Intents that arrive
+    meanwhile wait (the newest per drone) and are decided when the gate opens.
+
+    Attributes:
+        settle_s: Shortest listening time [s] (several state periods).
+        max_wait_s: Longest wait for in-flight drones to arrive [s].
+    """
+
+    settle_s: float = 1.0
+    max_wait_s: float = 10.0
+    started_s: float | None = None
+    settled: dict[str, bool] = field(default_factory=dict)
+    is_open: bool = False
+
+    def on_state(self, agent: str, airborne: bool, at_goal: bool, now: float) -> None:
+        """A drone's state: whether it is in the air and at its goal."""
+        if self.started_s is None:
+            self.started_s = now
+        self.settled[agent] = at_goal or not airborne
+
+    def check(self, now: float) -> bool:
+        """Whether the gate is open now (once open, it stays open)."""
+        if self.started_s is None:
+            self.started_s = now
+        waited = now - self.started_s
+        if not self.is_open and waited >= self.settle_s and (all(self.settled.values()) or waited >= self.max_wait_s):
+            self.is_open = True
+        return self.is_open

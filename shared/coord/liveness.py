@@ -13,7 +13,7 @@ watcher itself is cut off (a router restart, our own link down), and nobody is d
     >>> w = PeerWatch()
     >>> w.on_token("planner/cf1", True, now=0.0); w.on_token("map-server/main", True, now=0.0)
     >>> w.on_token("planner/cf1", False, now=1.0)
-    >>> w.lost(now=1.1), w.lost(now=1.4)
+    >>> w.lost(now=1.1), w.lost(now=1.3)
     ({}, {'planner/cf1': 'liveliness token gone'})
 """
 
@@ -42,7 +42,7 @@ class PeerWatch:
             (3 periods of the 1 Hz heartbeat).
     """
 
-    confirm_s: float = 0.3
+    confirm_s: float = 0.2
     heartbeat_timeout_s: float = 3.0
     peers: dict[str, _Peer] = field(default_factory=dict)
 

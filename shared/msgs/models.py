@@ -94,6 +94,8 @@ class Goal(_Msg):
     """Sequence number of the intent this goal answers."""
     hold: bool = False
     """True when the arbiter refused the intent and the drone is to hold where it is (see `reason`)."""
+    land: bool = False
+    """Land this drone where it is (the arbiter's answer for a drone whose planner has been lost too long)."""
     reason: str = ""
 
 
