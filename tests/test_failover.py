@@ -100,3 +100,36 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path,
         assert taken, "cf2 never flew again"
         print(f"standby: cf2's first approved goal {min(taken):.2f} s after the kill")
         assert min(taken) <= 2.0 + 1.0  # target 2 s; measured figure in the campaign
+
+
+@pytest.mark.timeout(400)
+def test_that_a_killed_arbiter_is_restarted_and_approves_nothing_until_it_knows_where_the_drones_are(
+        tmp_path: Path) -> None:
+    proc, ep = start_up(tmp_path, "fa", 4, "generated:3", "--speed", "10", "--max-time", "300")
+    try:
+        bus = client(ep, "fa")
+        cov: list[float] = []
+        goals: list[tuple[float, Goal]] = []
+        bus.subscribe(Streams.MISSION, lambda m, _k: cov.append(m.coverage))
+        bus.subscribe(Streams.GOAL, lambda m, _k: goals.append((time.monotonic(), m)))
+        await_for(lambda: bool(cov) and cov[-1] > 0.4, 200, "mission under way")
+        pid = _child_pid(proc.pid, "service arbiter")
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        await_for(lambda: _child_pid(proc.pid, "service arbiter") not in (None, pid), 10, "arbiter restarted")
+        t_back = time.monotonic()
+        rc = proc.wait(300)
+        bus.close()
+    finally:
+        stop([proc])
+    run = tmp_path / "latest"
+    report = json.loads((run / "report.json").read_text())
+    assert rc == 0, (tmp_path / "up.log").read_text()[-2000:]
+    assert report["end_reason"] == "coverage" and report["restarts"] == {"arbiter": 1}
+    assert not [g for t, g in goals if t_kill + 0.05 < t < t_back], "a goal was approved while no arbiter ran"
+    after = [t - t_back for t, g in goals if t > t_back and not g.hold]
+    assert after, "no goal after the restart"
+    log = (run / "logs" / "arbiter.log").read_text()
+    print(f"first approved goal {min(after):.2f} s after the restarted arbiter's process appeared")
+    assert "knows where every drone will be" in log  # the intents that came meanwhile waited for its gate
