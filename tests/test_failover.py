@@ -133,3 +133,34 @@ def test_that_a_killed_arbiter_is_restarted_and_approves_nothing_until_it_knows_
     log = (run / "logs" / "arbiter.log").read_text()
     print(f"first approved goal {min(after):.2f} s after the restarted arbiter's process appeared")
     assert "knows where every drone will be" in log  # the intents that came meanwhile waited for its gate
+
+
+@pytest.mark.timeout(400)
+def test_that_a_stopped_planner_is_detected_within_3_heartbeat_periods_and_rejoins(tmp_path: Path) -> None:
+    proc, ep = start_up(tmp_path, "fs", 4, "generated:3", "--speed", "10", "--max-time", "300")
+    try:
+        bus = client(ep, "fs")
+        cov: list[float] = []
+        bus.subscribe(Streams.MISSION, lambda m, _k: cov.append(m.coverage))
+        await_for(lambda: bool(cov) and cov[-1] > 0.3, 200, "a third of the map")
+        pid = _child_pid(proc.pid, "--agent cf2")
+        assert pid is not None
+        os.kill(pid, signal.SIGSTOP)  # connected, but its loop (and its heartbeats) stop
+        wall_stop = time.time()
+        time.sleep(5.0)
+        os.kill(pid, signal.SIGCONT)
+        rc = proc.wait(300)
+        bus.close()
+    finally:
+        stop([proc])
+    run = tmp_path / "latest"
+    report = json.loads((run / "report.json").read_text())
+    assert rc == 0 and report["end_reason"] == "coverage", (tmp_path / "up.log").read_text()[-2000:]
+    assert report["restarts"] == {}  # it was never restarted: it came back by itself
+    seen = _lost_lines(run)
+    assert len(seen) == 3, seen
+    detect_s = max(seen) - wall_stop
+    print(f"a SIGSTOPped planner: detected by every teammate within {detect_s:.2f} s")
+    assert detect_s <= 3.0 + 0.1  # 3 periods of the 1 Hz heartbeat
+    logs = "".join(f.read_text() for f in (run / "logs").glob("planner-cf[134].log"))
+    assert logs.count("the planner of cf2 is back") == 3

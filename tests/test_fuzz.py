@@ -1,11 +1,11 @@
 """Fuzzed input (RL-07): property-based tests of every decoder and of the message handlers of the pure cores.
 
 Decoders: `shared.msgs.codec.decode` for every model of the `Message` union, the cell lists of `shared.msgs.cells`,
-and the decode boundary of `Bus.subscribe` on a real Zenoh session. They get arbitrary bytes, valid msgpack of the
-wrong shape, deep nesting, oversized payloads, out-of-range numbers (NaN, inf, huge ints, negative sequence numbers),
-wrong `kind` tags and mutated valid messages (strategies built from the pydantic models' own fields and
-constraints). Property: nothing raises; the answer is a valid model, or None with exactly one rejection counted, under
-the reason of the stage that refused it.
+and the decode boundaries of `Bus.subscribe` and `Bus.query` on a real Zenoh session. They get arbitrary bytes,
+valid msgpack of the wrong shape, deep nesting, oversized payloads, out-of-range numbers (NaN, inf, huge ints,
+negative sequence numbers), wrong `kind` tags and mutated valid messages (strategies built from the pydantic models'
+own fields and constraints). Property: nothing raises; the answer is a valid model, or None with exactly one
+rejection counted, under the reason of the stage that refused it.
 
 Handlers: the map server's merge, the planner core, the arbiter core and the fleet core get decoded-but-hostile
 content (every message below passed the decoder). Property: no exception escapes except the documented ones (the
@@ -507,6 +507,36 @@ def test_that_the_bus_delivers_a_valid_message_of_the_stream_or_counts_exactly_o
         assert name == stream.name and isinstance(msg, stream.model) and k == key
     if len(new) == 2:  # the payload was delivered: it is what decode makes of it
         assert new[0][1] == decode(payload, stream.model)
+
+
+QUERIED = [s for s in vars(Streams).values() if isinstance(s, Stream) and s.queryable]
+
+
+@pytest.fixture(scope="module")
+def fuzz_queryable() -> Iterator[tuple[Bus, list[bytes]]]:
+    """A real Zenoh session whose queryables on the queried streams (map info, snapshot) answer whatever payload
+    the test puts in the list (the raw-bytes counterpart of `Bus.serve`)."""
+    bus = Bus(BusSettings(mission="fuzz", mode="peer"), "tester", "query")
+    reply: list[bytes] = [b""]
+    decls = [bus.session.declare_queryable(k, lambda q, k=k: q.reply(k, reply[0]))
+             for k in (s.key(bus.keys.root) for s in QUERIED)]
+    time.sleep(0.2)
+    yield bus, reply
+    for d in decls:
+        d.undeclare()
+    bus.close()
+
+
+@given(data=st.data(), stream=st.sampled_from(QUERIED))
+def test_that_a_query_answer_is_a_valid_message_of_the_stream_or_one_counted_rejection(
+        fuzz_queryable: tuple[Bus, list[bytes]], data: st.DataObject, stream: Stream[Any]) -> None:
+    bus, reply = fuzz_queryable
+    reply[0] = data.draw(st.one_of(st.binary(max_size=2048), msgpack_values.map(msgpack.packb), mutated_payloads(),
+                                   valid_messages().map(encode), valid_messages(stream.model).map(encode)))
+    r0 = bus.rejections.total
+    got = bus.query(stream, timeout_s=5.0)
+    want = decode(reply[0], stream.model)
+    assert got == want and bus.rejections.total - r0 == (got is None)
 
 
 # ---------------------------------------------------------------------------------------------------- handlers

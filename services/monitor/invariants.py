@@ -14,7 +14,15 @@ from pathlib import Path
 from typing import Literal
 
 from services.monitor.record import read_recording
-from shared.coord.invariants import Approach, Fence, FenceViolation, TimedState, fence_violations, parse_fence, separation
+from shared.coord.invariants import (
+    Approach,
+    Fence,
+    FenceViolation,
+    TimedState,
+    fence_violations,
+    parse_fence,
+    separation,
+)
 from shared.msgs.codec import Rejections, decode
 from shared.msgs.models import AgentState
 
