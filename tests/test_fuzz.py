@@ -853,3 +853,21 @@ def test_that_a_planner_survives_a_teammate_flying_off_the_map(planner_cores: Pl
     core.on_goal(Goal(hdr=hdr, agent="cf2", goal_id=3, x_m=0.0, y_m=y1, z_m=1.0, yaw_rad=0.0, intent_seq=1), now=0.1)
     assert core.ready(0.2)
     core.decide(HeaderStamper("planner-cf1"), 0.2)
+
+
+@pytest.mark.xfail(strict=True, raises=ValidationError, reason=(
+    "schema gap in shared/msgs/models.py: MapInfo.cell_m is `gt=0` without `allow_inf_nan=False`, so a map-info "
+    "answer with cell_m=inf passes the decoder; a planner built on it (services/planner/service.py) computes inf/NaN "
+    "targets and its first decide() raises pydantic ValidationError building the Intent"))
+def test_that_a_planner_refuses_or_survives_a_map_info_with_an_infinite_cell_size(planner_cores: PlannerCores) -> None:
+    fresh, _waiting, _extent, snap = planner_cores
+    hdr = Header(sender="map-server-main", seq=1, t_mono_ns=1, t_wall_ns=1)
+    info = MapInfo(hdr=hdr, name="generated-0", height=snap.height, width=snap.width, cell_m=math.inf,
+                   start_col=fresh.map.start_cell[0], start_row=fresh.map.start_cell[1], n_free=1)
+    assert decode(encode(info), MapInfo) == info  # accepted at the decode boundary
+    core = DronePlanner(PlannerSettings(agent="cf1", team=("cf1", "cf2")), info, make_planner("explorer"))
+    core.load_snapshot(snap)
+    core.on_state(AgentState(hdr=hdr, agent="cf1", x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0), now=0.0)
+    core.on_delta(MapDelta(hdr=hdr, rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    assert core.ready(0.1)
+    core.decide(HeaderStamper("planner-cf1"), 0.1)

@@ -99,9 +99,10 @@ lines += [
     "Failing tests: " + (", ".join(f"`{c}`" for c in crashes) if crashes else "none") + ".",
     "",
     "The `xfail (known crash)` rows are strict-xfail reproductions of the planner crashes the fuzzing found "
-    "(services/planner/service.py, reported, not fixed here): a teammate state of absurd size (OverflowError), and "
-    "a teammate flying 2 m or more past the map's +y edge (IndexError). The property tests keep drone positions on "
-    "the map so that they test everything else.",
+    "(services/planner/service.py and shared/msgs/models.py, reported, not fixed here; their reasons are in "
+    "pytest's summary below): a teammate state of absurd size (OverflowError), a teammate flying 2 m or more past "
+    "the map's +y edge (IndexError), a map info with an infinite cell size (ValidationError). The property tests "
+    "keep drone positions on the map and map infos valid so that they test everything else.",
     "",
 ]
 summary = re.search(r"=+ short test summary info =+\n(.*)", log, re.S)

@@ -16,9 +16,11 @@ from typing import Literal
 from services.monitor.record import read_recording
 from shared.coord.invariants import (
     Approach,
+    Encounter,
     Fence,
     FenceViolation,
     TimedState,
+    encounters,
     fence_violations,
     parse_fence,
     separation,
@@ -59,6 +61,11 @@ class InvariantReport:
     unknown: int
 
     @property
+    def close_encounters(self) -> tuple[Encounter, ...]:
+        """The separation violations grouped into close encounters (one pair, no gap over 0.5 s)."""
+        return encounters(self.separation_violations)
+
+    @property
     def ok(self) -> bool:
         """No separation or geofence violation."""
         return not self.separation_violations and not self.fence_violations
@@ -69,7 +76,8 @@ class InvariantReport:
                  if self.closest is not None else "")
         dist = f"{self.min_distance_m:.3f} m" if math.isfinite(self.min_distance_m) else "never two airborne"
         return (f"{self.samples} states of {len(self.drones)} drones: min separation {dist}{where}, "
-                f"{len(self.separation_violations)} samples below {self.min_separation_m:g} m, "
+                f"{len(self.separation_violations)} samples below {self.min_separation_m:g} m "
+                f"({len(self.close_encounters)} encounters), "
                 f"{len(self.fence_violations)} outside the fence" + ("" if self.ok else " - VIOLATED"))
 
 

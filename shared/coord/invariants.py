@@ -84,6 +84,20 @@ class Separation:
     series: tuple[tuple[float, float], ...]
 
 
+@dataclass(frozen=True)
+class Encounter:
+    """One close encounter of two drones: their violations with no gap longer than the grouping's [s, m]."""
+
+    a: str
+    b: str
+    """The pair, in name order."""
+    t_start_s: float
+    t_end_s: float
+    min_distance_m: float
+    t_min_s: float
+    samples: int
+
+
 def is_airborne(state: AgentState) -> bool:
     """Whether a state counts for separation and the geofence (see the module docstring)."""
     return state.mode in AIRBORNE
@@ -193,3 +207,26 @@ def fence_violations(samples: Iterable[TimedState], fence: Fence, tolerance_m: f
         if outside > tolerance_m:
             out.append(FenceViolation(s.t_s, st.agent, st.x_m, st.y_m, outside))
     return tuple(sorted(out, key=lambda v: (v.t_s, v.agent)))
+
+
+def encounters(violations: Iterable[Approach], gap_s: float = 0.5) -> tuple[Encounter, ...]:
+    """Separation violations grouped into close encounters: the violations of one pair of drones (either way
+    round) with no gap longer than `gap_s` [s] between them, in time order."""
+    open_: dict[tuple[str, str], list[Approach]] = {}
+    done: list[list[Approach]] = []
+    for v in sorted(violations, key=lambda v: v.t_s):
+        pair = (min(v.a, v.b), max(v.a, v.b))
+        cur = open_.get(pair)
+        if cur is not None and v.t_s - cur[-1].t_s > gap_s:
+            done.append(cur)
+            cur = None
+        if cur is None:
+            cur = open_[pair] = []
+        cur.append(v)
+    done.extend(open_.values())
+    out = []
+    for group in done:
+        closest = min(group, key=lambda v: v.distance_m)
+        a, b = sorted((group[0].a, group[0].b))
+        out.append(Encounter(a, b, group[0].t_s, group[-1].t_s, closest.distance_m, closest.t_s, len(group)))
+    return tuple(sorted(out, key=lambda e: (e.t_start_s, e.a, e.b)))
