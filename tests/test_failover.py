@@ -7,6 +7,8 @@ import json
 import os
 import re
 import signal
+import subprocess
+import sys
 import threading
 import time
 from datetime import datetime
@@ -19,6 +21,12 @@ from shared.bus.streams import Streams
 from shared.msgs.models import Goal, Intent, Mission
 
 TEAM = "cf1,cf2,cf3,cf4"
+
+
+def spawn_module(module: str, *args: str, log: Path) -> subprocess.Popen[bytes]:
+    with log.open("wb") as f:
+        return subprocess.Popen([sys.executable, "-m", module, *args], stdout=f, stderr=subprocess.STDOUT,
+                                start_new_session=True)
 
 
 def _lost_lines(run: Path) -> list[float]:
@@ -164,3 +172,30 @@ def test_that_a_stopped_planner_is_detected_within_3_heartbeat_periods_and_rejoi
     assert detect_s <= 3.0 + 0.1  # 3 periods of the 1 Hz heartbeat
     logs = "".join(f.read_text() for f in (run / "logs").glob("planner-cf[134].log"))
     assert logs.count("the planner of cf2 is back") == 3
+
+
+@pytest.mark.timeout(400)
+def test_that_a_flood_of_bad_input_on_every_key_changes_nothing_and_is_counted(tmp_path: Path) -> None:
+    proc, ep = start_up(tmp_path, "ff", 4, "generated:3", "--speed", "10", "--max-time", "300")
+    procs = [proc]
+    try:
+        bus = client(ep, "ff")
+        cov: list[float] = []
+        bus.subscribe(Streams.MISSION, lambda m, _k: cov.append(m.coverage))
+        await_for(lambda: bool(cov) and cov[-1] > 0.1, 200, "mission under way")
+        bus.close()
+        flood = spawn_module("services.bench.hostile", "flood", "--connect", ep, "--mission", "ff", "--identity",
+                             "monitor/hostile", "--rate", "1000", "--seconds", "10", log=tmp_path / "flood.log")
+        procs.append(flood)
+        assert flood.wait(60) == 0, (tmp_path / "flood.log").read_text()
+        rc = proc.wait(300)
+    finally:
+        stop(procs)
+    sent = json.loads((tmp_path / "flood.log").read_text().strip().splitlines()[-1])["sent"]
+    assert sum(sent.values()) > 5000 and sent.get("replay", 0) > 0 and sent.get("oversize", 0) > 0, sent
+    report = json.loads((tmp_path / "latest" / "report.json").read_text())
+    assert rc == 0 and report["end_reason"] == "coverage", (tmp_path / "up.log").read_text()[-2000:]
+    assert report["restarts"] == {} and all(c == 0 for c in report["exit_codes"].values()), report["exit_codes"]
+    rejected = report["service_rejections"]
+    print(f"flood sent {sent}; rejected by services {rejected}")
+    assert all(rejected[s] > 0 for s in ("map-server-main", "arbiter-main", "planner-cf1", "bridge-sim")), rejected
