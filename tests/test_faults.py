@@ -99,3 +99,12 @@ def test_that_subscribers_over_real_zenoh_see_each_message_once_and_never_an_old
     assert got_obs != sorted(got_obs)  # (the reorder happened)
     assert rej.get("duplicate", 0) > 0.3 * n and rej.get("stale", 0) > 0
     assert len(got_states) + rej.get("stale", 0) == n  # every state delivered or counted stale
+
+
+def test_that_a_goal_past_its_lifespan_is_expired() -> None:
+    from shared.msgs.models import Goal, goal_expired
+
+    g = Goal(hdr=Header(sender="arbiter-main", seq=1, t_mono_ns=0, t_wall_ns=10**12), agent="cf1", goal_id=1,
+             x_m=0, y_m=0, z_m=1, yaw_rad=0, intent_seq=1, lifespan_s=2.0)
+    assert not goal_expired(g, 10**12 + int(1.9e9))
+    assert goal_expired(g, 10**12 + int(2.1e9))

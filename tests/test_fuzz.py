@@ -20,6 +20,7 @@ test) in deploy/campaigns/fuzz.sh. The crashes found are reproduced by the stric
 from __future__ import annotations
 
 import copy
+import logging
 import math
 import threading
 import time
@@ -72,6 +73,19 @@ KINDS = [m.model_fields["kind"].default for m in MODELS]
 MESSAGE_ADAPTER: TypeAdapter[Any] = TypeAdapter(Message)
 REASONS = {"oversize", "msgpack", "schema", "unexpected"}
 FLEET_FILE = Path(__file__).parents[1] / "deploy" / "crazyflies.yaml"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _quiet_service_logs() -> Iterator[None]:
+    """The services log every input they refuse, with its exception; pytest's log capture keeps every record of a
+    test, and with it the exception's traceback and the frames' arrays (a 4 MiB bomb each): 10,000 examples of them
+    ran a campaign out of memory (23 GB). Warnings are off here; errors still show."""
+    root = logging.getLogger("marvel")
+    level = root.level
+    root.setLevel(logging.ERROR)
+    yield
+    root.setLevel(level)
+
 
 # ---------------------------------------------------------------------------------------------------- strategies
 

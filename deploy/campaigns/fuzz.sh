@@ -19,6 +19,8 @@ rc=$?
 set -e
 end=$(date +%s)
 mkdir -p "$(dirname "$out")"
+cp "$work/pytest.log" "${out%.md}.pytest.log"  # pytest's own output (statistics per test), kept with the figures
+[ -f "$work/junit.xml" ] || echo '<testsuites/>' >"$work/junit.xml"  # pytest died (killed): the log says where
 "$py" - "$work/pytest.log" "$work/junit.xml" "$out" "$rc" "$start" "$end" "$profile" <<'EOF'
 """Write the campaign's markdown from pytest's junit XML (outcome and time per test) and Hypothesis' statistics
 (examples per phase)."""

@@ -455,7 +455,8 @@ def run_loop(args: argparse.Namespace) -> int:
     wall = time.monotonic() - t_start
     figures = {k: stats_ms([x / 1e3 for x in v]) for k, v in pooled.items()}
     doc = {"label": label, "sessions": args.sessions, "priority_levers": not args.no_priority, "missions": rows,
-           "figures": figures, "load": load.summary(),
+           "figures": figures, "samples_ms": {k: [round(x, 3) for x in v] for k, v in pooled.items()},
+           "load": load.summary(),
            "machine_before": before,
            "machine_after": machine(), "wall_s": round(wall, 1), "missions_s": round(missions_s, 1),
            "command": " ".join(["python -m services.bench.load_bench", *sys.argv[1:]])}

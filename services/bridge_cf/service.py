@@ -45,7 +45,7 @@ from services.runtime import RT_PRIORITY, Received, Runtime, raise_priority, ser
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import SwarmError
-from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission
+from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission, goal_expired
 
 log = logging.getLogger("marvel.bridge-cf")
 
@@ -238,6 +238,9 @@ def _handle(core: FleetCore, links: dict[str, _Link], item: Received[object]) ->
                 _send(links, n, cmds)
         case PoseSample() as p:
             _send(links, p.name, core.on_sample(p.name, p.x_m, p.y_m, p.z_m, p.yaw_rad, p.vbat_v, t))
+        case Goal() as g if g.agent in core.drones and goal_expired(g, time.time_ns()):
+            log.warning("%s: goal %d refused: stale (%.1f s old)", g.agent, g.goal_id,
+                        (time.time_ns() - g.hdr.t_wall_ns) / 1e9)
         case Goal(land=True) as g if g.agent in core.drones:
             log.warning("%s: landing on the arbiter's order (%s)", g.agent, g.reason)
             _send(links, g.agent, core.land(g.agent, t))

@@ -40,7 +40,7 @@ from services.fleet.vehicle import Vehicle, VehicleSettings
 from services.runtime import RT_PRIORITY, Received, raise_priority, service_runtime
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
-from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission
+from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission, goal_expired
 
 log = logging.getLogger("marvel.bridge-sim")
 OPEN_FENCE_M = 1e6
@@ -191,6 +191,9 @@ def estop_now(backend: SimBackend, fleet: Fleet, path: EStopPath, bus: Bus, item
 def _handle(core: FleetCore, backend: SimBackend, item: Received[object], clock: SimClock) -> None:
     now = clock.of(item.t_s)
     match item.msg:
+        case Goal() as g if g.agent in core.drones and goal_expired(g, time.time_ns()):
+            log.warning("%s: goal %d refused: stale (%.1f s old)", g.agent, g.goal_id,
+                        (time.time_ns() - g.hdr.t_wall_ns) / 1e9)
         case Goal(land=True) as g if g.agent in core.drones:
             backend.execute(g.agent, core.land(g.agent, now))
         case Goal() as g if g.agent in core.drones:

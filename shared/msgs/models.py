@@ -94,9 +94,17 @@ class Goal(_Msg):
     """Sequence number of the intent this goal answers."""
     hold: bool = False
     """True when the arbiter refused the intent and the drone is to hold where it is (see `reason`)."""
+    lifespan_s: Annotated[float, Field(gt=0.0, allow_inf_nan=False)] = 2.0
+    """A goal older than this (its sender's wall clock against the bridge's; hosts keep NTP time to well under
+    it) is stale and never flown: the drone holds and the planner asks again."""
     land: bool = False
     """Land this drone where it is (the arbiter's answer for a drone whose planner has been lost too long)."""
     reason: str = ""
+
+
+def goal_expired(goal: Goal, wall_now_ns: int) -> bool:
+    """Whether `goal` is past its lifespan at the receiver's wall time `wall_now_ns`."""
+    return wall_now_ns - goal.hdr.t_wall_ns > goal.lifespan_s * 1e9
 
 
 class Observation(_Msg):
