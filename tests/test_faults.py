@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -108,3 +109,47 @@ def test_that_a_goal_past_its_lifespan_is_expired() -> None:
              x_m=0, y_m=0, z_m=1, yaw_rad=0, intent_seq=1, lifespan_s=2.0)
     assert not goal_expired(g, 10**12 + int(1.9e9))
     assert goal_expired(g, 10**12 + int(2.1e9))
+
+
+def test_that_a_missions_observations_merged_with_duplicates_give_the_same_map(tmp_path: Path) -> None:
+    """RL-04: the observations of a real mission, each delivered twice (and neighbours swapped), through the
+    subscriber's duplicate filter into a map server: the same final map, cell by cell, as each once. Without the
+    filter the sticky-frontier pass counts would differ (the negative control)."""
+    import random
+
+    from test_services import start_up, stop
+
+    from services.map_server.service import MapServer, MapServerSettings
+    from services.monitor.record import read_recording
+    from shared.msgs.codec import decode
+
+    proc, _ep = start_up(tmp_path, "dup", 2, "generated:0", "--speed", "20", "--max-time", "200")
+    try:
+        assert proc.wait(240) == 0, (tmp_path / "up.log").read_text()[-2000:]
+    finally:
+        stop([proc])
+    obs = [(key, o) for _t, _w, key, p in read_recording(tmp_path / "latest" / "mission.rec")
+           if key.endswith("/observation") and (o := decode(p, Observation)) is not None]
+    assert len(obs) > 50
+    rng = random.Random(0)
+    doubled = [x for pair in obs for x in (pair, pair)]
+    for i in range(0, len(doubled) - 1, 7):  # some neighbours swapped
+        doubled[i], doubled[i + 1] = doubled[i + 1], doubled[i]
+    rng.shuffle(doubled[-20:])
+
+    def final_map(stream: list[tuple[str, Observation]], dedupe: bool) -> tuple[bytes, bytes]:
+        bus = Bus(BusSettings(mission="dup", mode="peer"), "map-server", "main")
+        try:
+            srv = MapServer(MapServerSettings(map="generated:0"), bus)
+            arr = Arrivals(latest=False)
+            for key, o in stream:
+                if not dedupe or arr.accept(o.hdr, key) is None:
+                    srv.on_observation(o)
+            snap = srv.snapshot()
+            return snap.data, snap.passes
+        finally:
+            bus.close()
+
+    once = final_map(obs, dedupe=True)
+    assert final_map(doubled, dedupe=True) == once
+    assert final_map(doubled, dedupe=False) != once  # duplicates that got through would count passes twice
