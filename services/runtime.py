@@ -248,8 +248,10 @@ class TeamWatch:
     arbiter the drones whose planner is gone), from their liveliness tokens (every session of an instance) and
     heartbeats (`shared.coord.liveness.PeerWatch` decides)."""
 
-    def __init__(self, team: tuple[str, ...]) -> None:
+    def __init__(self, team: tuple[str, ...], me: str = "") -> None:
+        """`me`: the watching instance (`planner/cf1`), whose own token and heartbeat prove nothing."""
         self.team = team
+        self.me = me
         self.watch = PeerWatch()
         self._zids: dict[str, set[str]] = {}
 
@@ -278,5 +280,5 @@ class TeamWatch:
 
     def lost(self, now: float) -> dict[str, str]:
         """Team drones (every drone with an empty team) whose planner is lost, with why."""
-        return {p.removeprefix("planner/"): why for p, why in self.watch.lost(now, "planner/").items()
+        return {p.removeprefix("planner/"): why for p, why in self.watch.lost(now, "planner/", self.me).items()
                 if not self.team or p.removeprefix("planner/") in self.team}

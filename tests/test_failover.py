@@ -199,3 +199,17 @@ def test_that_a_flood_of_bad_input_on_every_key_changes_nothing_and_is_counted(t
     rejected = report["service_rejections"]
     print(f"flood sent {sent}; rejected by services {rejected}")
     assert all(rejected[s] > 0 for s in ("map-server-main", "arbiter-main", "planner-cf1", "bridge-sim")), rejected
+
+
+def test_that_a_cut_off_watcher_declares_nobody_lost() -> None:
+    from shared.coord.liveness import PeerWatch
+
+    w = PeerWatch()
+    for peer in ("planner/cf1", "planner/cf2", "map-server/main"):
+        w.on_token(peer, True, now=0.0)
+        w.on_heartbeat(peer, 1, now=0.0)
+    w.on_token("planner/cf2", False, now=1.0)  # cf2 goes, the rest is still heard
+    assert w.lost(now=1.3, among="planner/", me="planner/cf1") == {"planner/cf2": "liveliness token gone"}
+    w.on_token("map-server/main", False, now=1.0)  # our link goes: everyone else vanishes at once
+    assert w.lost(now=1.3, among="planner/", me="planner/cf1") == {}  # our own token proves nothing
+    assert w.lost(now=5.0, among="planner/", me="planner/cf1") == {}  # nor our own heartbeats

@@ -54,7 +54,7 @@ def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: thre
         next_relay = 0.0
         gate = StartupGate()
         waiting: dict[str, Intent] = {}  # intents that came before the gate opened, newest per drone
-        team = TeamWatch(())
+        team = TeamWatch((), me="arbiter/main")
         team.attach(rt)
         orphaned: dict[str, float] = {}  # drone -> since when its planner is lost
         airborne: dict[str, bool] = {}

@@ -6,6 +6,7 @@ planner's decision-loop latency with a training run on the same cores; each with
     python -m services.bench.load_bench estop --bridge sim --trials 10 --hogs 2         # e-stop, simulated bridge
     python -m services.bench.load_bench loop --train idle                               # decision loop + training
     python -m services.bench.load_bench loop --train none                               # its baseline
+    python -m services.bench.load_bench pool --label pairs_before deploy/results/load/pairs/before_*.json
 
 The load:
 * `--hogs N`: N processes `python -c "while True: pass"` at nice 0 (normal priority), started before the first
@@ -477,6 +478,33 @@ def run_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_pool(args: argparse.Namespace) -> int:
+    """Pool the decision-loop samples of several `loop` result files (interleaved runs of two configurations, so
+    that the other load on a shared machine falls on both alike); writes `<label>.json` / `.md`."""
+    docs = [json.loads(Path(f).read_text()) for f in args.files]
+    pooled: dict[str, list[float]] = {}
+    for d in docs:
+        for k, v in d["samples_ms"].items():
+            pooled.setdefault(k, []).extend(v)
+    figures = {k: stats_ms([x / 1e3 for x in v]) for k, v in pooled.items()}
+    loads = [d["machine_before"]["loadavg"][0] for d in docs] + [d["machine_after"]["loadavg"][0] for d in docs]
+    doc = {"label": args.label, "files": [str(f) for f in args.files], "figures": figures,
+           "runs": [{"label": d["label"], "command": d["command"], "loop_ms": d["figures"]["loop_ms"],
+                     "load": d["load"]["what"], "load_cores": d["load"]["cpu_share"],
+                     "loadavg": [d["machine_before"]["loadavg"], d["machine_after"]["loadavg"]]} for d in docs],
+           "wall_s": round(sum(d["wall_s"] for d in docs), 1)}
+    lines = [f"# Decision loop, pooled over {len(docs)} runs: {docs[0]['load']['what']}", "",
+             f"`python -m services.bench.load_bench pool --label {args.label} {' '.join(map(str, args.files))}`", "",
+             (f"{doc['wall_s']:.0f} s wall time in all on {docs[0]['machine_before']['cpus']} CPUs; load average "
+              f"{min(loads):.1f} to {max(loads):.1f} at the runs' starts and ends"), "",
+             (f"* decision loop (arrival state -> approved goal, minus planning): {_fmt(figures.get('loop_ms', {}))} "
+              "(target p99 <= 20 ms)"),
+             f"* per run p99 [ms]: {', '.join(str(r['loop_ms'].get('p99_ms')) for r in doc['runs'])}",
+             f"* load cores per run: {', '.join(str(r['load_cores']) for r in doc['runs'])}"]
+    _write(Path(args.out), args.label, doc, lines)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Parse the command line and run one benchmark."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -494,16 +522,22 @@ def main(argv: list[str] | None = None) -> int:
     lp.add_argument("--warmup", type=float, default=20.0, help="seconds the training runs before the missions")
     lp.add_argument("--maps", default="generated:3")
     lp.add_argument("--speed", type=float, default=10.0, help="simulated seconds per wall second")
+    pp = sub.add_parser("pool", help="pool the decision-loop samples of several `loop` result files")
+    pp.add_argument("files", nargs="+", type=Path)
+    pp.add_argument("--label", required=True)
+    pp.add_argument("--out", default="deploy/results/load")
     for sp in (e, lp):
         sp.add_argument("--sessions", choices=("flat", "separate"), default="flat",
                         help="flat: mission and load in this session; separate: each in a session of its own")
         sp.add_argument("--no-priority", action="store_true",
-                        help="no priority levers in the missions (MARVEL_PRIORITY=0: no SCHED_RR bridges, no nice "
-                        "boosts by the launcher), to measure them")
+                        help="the missions' bridges keep normal priority (MARVEL_PRIORITY=0: no SCHED_RR), to "
+                        "measure that lever")
         sp.add_argument("--label", default=None, help="result file name (default from the load)")
         sp.add_argument("--out", default="deploy/results/load")
         sp.add_argument("--work", default="runs/load_bench", help="folder for the missions' logs")
     args = p.parse_args(argv)
+    if args.what == "pool":
+        return run_pool(args)
     if args.no_priority:
         os.environ["MARVEL_PRIORITY"] = "0"  # inherited by `marvel up` and its children
     threading.current_thread().name = "load-bench"

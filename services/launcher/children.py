@@ -1,22 +1,8 @@
 """The service processes of a one-machine mission: start (as `python -m services.cli service ...`, niced where
-asked, logging to a file each), restart after an exit, wait for their liveliness, stop.
-
-Decisions (priorities):
-* The children on the decision loop's and the safety path's critical chain (`LATENCY_CRITICAL`: the router when
-  it is a child, map server, sensor, arbiter, bridge) start `URGENT_NICE` (10) steps above this process where
-  that is permitted (root or CAP_SYS_NICE, or an RLIMIT_NICE that allows it); the planners, the CPU-heavy ones,
-  run niced below it as asked. Not permitted: they keep this process's priority and the launcher says so once.
-  MARVEL_PRIORITY=0 in the environment turns this off (and the bridges' SCHED_RR: they inherit it).
-  The bridges also put themselves under SCHED_RR (`services.runtime.raise_priority`); nothing else gets a
-  real-time policy: a busy map server at real-time priority could delay the e-stop callback on its core.
-* Nice only orders processes of one scheduling group: under the kernel's autogroup scheduling a CPU hog started
-  from another terminal is in a group of its own with a fair share, whatever the nice here (hence
-  `marvel train --idle`, which lowers its own session's group).
-"""
+asked, logging to a file each), restart after an exit, wait for their liveliness, stop."""
 
 from __future__ import annotations
 
-import logging
 import os
 import signal
 import subprocess
@@ -27,12 +13,6 @@ from pathlib import Path
 
 from shared.bus.zenoh_bus import Bus
 from shared.errors import SwarmError
-
-LATENCY_CRITICAL = ("router", "map-server", "sensor-sim", "arbiter", "bridge-sim", "bridge-crazyflie")
-"""Children started above this process's priority (by the names the launcher gives them)."""
-URGENT_NICE = 10
-"""How many nice steps above this process the `LATENCY_CRITICAL` children start, where permitted."""
-log = logging.getLogger("marvel.launcher")
 
 
 class Children:
@@ -46,9 +26,6 @@ class Children:
         self.gone: dict[str, int | None] = {}
         """Children that exited for good and are no longer supervised, with their exit codes."""
         self._died_at: dict[str, float] = {}
-        self.priorities: dict[str, int] = {}
-        """The nice each child was started at."""
-        self._warned = False
 
     def supervise(self, now: float, max_restarts: int, delay_s: float) -> list[str]:
         """Restart children that exited, `delay_s` after they did, at most `max_restarts` times each; returns the
@@ -81,22 +58,6 @@ class Children:
                                             stderr=subprocess.STDOUT,
                                             stdin=subprocess.DEVNULL, env=env)
         log.close()
-        base = os.getpriority(os.PRIO_PROCESS, 0)
-        self.priorities[name] = min(19, base + max(nice, 0))
-        if nice <= 0 and name in LATENCY_CRITICAL and os.environ.get("MARVEL_PRIORITY", "1") != "0":
-            self._raise(name, max(-20, base - URGENT_NICE))
-
-    def _raise(self, name: str, nice: int) -> None:
-        """Set a just-started child's nice (before it starts threads: they inherit it), or say once why not."""
-        try:
-            os.setpriority(os.PRIO_PROCESS, self.procs[name].pid, nice)
-            self.priorities[name] = nice
-        except OSError as e:
-            if not self._warned:
-                self._warned = True
-                log.warning("launcher: router, map server, sensor, arbiter and bridge keep normal priority (nice %d "
-                            "needs root or CAP_SYS_NICE: %s); CPU hogs at normal priority will slow the mission",
-                            nice, e)
 
     def forget(self, name: str) -> int | None:
         """Stop supervising an exited child; its exit code."""

@@ -433,7 +433,7 @@ def wait_for_orphan(settings: PlannerSettings, bus_settings: BusSettings, stop: 
     """A standby planner: wait until a drone of the team has lost its planner while the drone still flies, and
     return its id (None if stopped first)."""
     with service_runtime(bus_settings, "planner", f"standby-{os.getpid() % 1_000_000}", stop) as rt:
-        watch = TeamWatch(settings.team)
+        watch = TeamWatch(settings.team, me=f"planner/{rt.bus.instance}")
         watch.attach(rt)
         rt.subscribe(Streams.STATE)
         rt.announce()
@@ -472,7 +472,7 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
         settings = settings.for_mission(info)
         core = DronePlanner(settings, info, planner)
         core.own_scan_seen = took_over  # the drone's surroundings are in the map already: decide at once
-        team = TeamWatch(settings.team)
+        team = TeamWatch(settings.team, me=f"planner/{settings.agent}")
         team.attach(rt)
         for stream in (Streams.MAP_DELTA, Streams.STATE, Streams.GOAL, Streams.INTENT):
             rt.subscribe(stream)

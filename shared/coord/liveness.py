@@ -7,8 +7,8 @@ A peer (`planner/cf1`) is lost when
 * its heartbeat is older than `heartbeat_timeout_s` (a connected process whose loop hangs, is stopped or starves:
   the heartbeat is sent from the service loop), or has not shown progress for that long,
 
-but only while some other peer is still heard: when every token goes at once, or no heartbeat is fresh, the
-watcher itself is cut off (a router restart, our own link down), and nobody is declared lost for that.
+but only while some other peer is still heard (the watcher's own token and heartbeat do not count): when every
+token goes at once, or no heartbeat is fresh, the watcher itself is cut off (a router restart, our own link down), and nobody is declared lost for that.
 
     >>> w = PeerWatch()
     >>> w.on_token("planner/cf1", True, now=0.0); w.on_token("map-server/main", True, now=0.0)
@@ -62,10 +62,12 @@ class PeerWatch:
     def _fresh(self, p: _Peer, now: float) -> bool:
         return p.heartbeat_s is not None and now - p.heartbeat_s <= self.heartbeat_timeout_s
 
-    def lost(self, now: float, among: str = "") -> dict[str, str]:
-        """The lost peers whose name starts with `among` (`planner/`), each with why."""
-        tokens_heard = any(p.token for p in self.peers.values())
-        heartbeats_heard = any(self._fresh(p, now) for p in self.peers.values())
+    def lost(self, now: float, among: str = "", me: str = "") -> dict[str, str]:
+        """The lost peers whose name starts with `among` (`planner/`), each with why; `me`, the watcher's own
+        name, is no evidence that the network is there (a session always hears itself)."""
+        others = [p for n, p in self.peers.items() if n != me]
+        tokens_heard = any(p.token for p in others)
+        heartbeats_heard = any(self._fresh(p, now) for p in others)
         out = {}
         for name, p in self.peers.items():
             if not name.startswith(among):
@@ -78,8 +80,8 @@ class PeerWatch:
                 out[name] = f"no progress for {now - p.progress_s:.1f} s"
         return out
 
-    def alive(self, now: float, among: str = "") -> list[str]:
+    def alive(self, now: float, among: str = "", me: str = "") -> list[str]:
         """Peers starting with `among` that are not lost (and hold a token or sent a heartbeat)."""
-        gone = self.lost(now, among)
+        gone = self.lost(now, among, me)
         return sorted(n for n, p in self.peers.items() if n.startswith(among) and n not in gone
                       and (p.token or p.heartbeat_s is not None))
