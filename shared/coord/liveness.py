@@ -8,7 +8,8 @@ A peer (`planner/cf1`) is lost when
   the heartbeat is sent from the service loop), or has not shown progress for that long,
 
 but only while some other peer is still heard (the watcher's own token and heartbeat do not count): when every
-token goes at once, or no heartbeat is fresh, the watcher itself is cut off (a router restart, our own link down), and nobody is declared lost for that.
+token goes at once, or no heartbeat is fresh, the watcher itself is cut off (a router restart, our own link
+down), and nobody is declared lost for that.
 
     >>> w = PeerWatch()
     >>> w.on_token("planner/cf1", True, now=0.0); w.on_token("map-server/main", True, now=0.0)
