@@ -610,6 +610,17 @@ def test_that_the_map_server_merge_never_raises_never_regresses_and_its_deltas_r
         assert 0.0 <= srv.mission().coverage <= 1.0
 
 
+def delta_content_ok(d: MapDelta, n_cells: int) -> bool:
+    """Whether a delta's cell lists unpack for the map and its values are FREE or OCCUPIED."""
+    try:
+        cells = unpack_cells(d.cells, n_cells)
+        values = unpack_values(d.values, int(cells.size))
+        unpack_cells(d.passed, n_cells)
+    except ValueError:
+        return False
+    return bool(np.all((values == FREE) | (values == OCCUPIED)))
+
+
 PlannerCores = tuple[DronePlanner, DronePlanner, tuple[float, float, float, float], MapSnapshot]
 
 
@@ -665,6 +676,7 @@ def test_that_the_planner_core_takes_hostile_messages_without_crashing_or_forget
     often = st.integers(0, 9).map(bool)  # True 9 times in 10
     angles = st.floats(-1e6, 1e6)
     stamp = HeaderStamper("planner-cf1")
+    sent: dict[int, MapDelta] = {}
     now = 1.0
     n = core.map.n_cells
     for _ in range(data.draw(st.integers(1, 10))):
@@ -672,21 +684,28 @@ def test_that_the_planner_core_takes_hostile_messages_without_crashing_or_forget
         what = data.draw(st.sampled_from(["delta", "delta", "state", "state", "goal", "intent"]))
         m = core.map
         before, passes, rev = m.belief.belief.copy(), m.belief.passes_pad.copy(), m.rev
-        if what == "delta":
-            base = m.rev if data.draw(often) else data.draw(st.integers(0, 2**63))
+        if what == "delta":  # in order (mostly), early (a reorder: buffered), or any revision
+            when = data.draw(st.sampled_from(["next"] * 6 + ["early"] * 3 + ["any"]))
+            base = m.rev + (when == "early") * data.draw(st.integers(1, 3)) if when != "any" else data.draw(
+                st.integers(0, 2**63))
             cells = data.draw(cell_bytes(n))
             d = MapDelta(hdr=data.draw(headers), rev=base + data.draw(st.integers(1, 3)), base_rev=base, cells=cells,
                          values=data.draw(value_bytes(n_of(cells, n))), passed=data.draw(cell_bytes(n)),
                          source=data.draw(agents), arrival_goal_id=data.draw(goal_ids),
                          epoch=core.epoch if data.draw(often) and core.epoch is not None
                          else data.draw(st.integers(0, 2**63)))
+            if core.synced and d.rev > m.rev and d.epoch == core.epoch:
+                sent[d.base_rev] = d  # what the core applies now or buffers until its base revision is reached
             try:
                 core.on_delta(d)
-                event("delta: " + ("applied" if m.rev > rev else "ignored or re-sync"))
+                event("delta: " + ("applied" if m.rev > rev else "ignored, buffered or re-sync"))
             except ValueError:  # the service loop catches it and counts the delta as `content`
                 event("delta: ValueError")
-                assert m.rev == rev and np.array_equal(m.belief.belief, before)
-                assert np.array_equal(m.belief.passes_pad, passes)
+                # the replica stops right before a delta whose content is bad (the in-order ones before it, this
+                # one or buffered ones, are applied), and is untouched when that is the first
+                assert m.rev in sent and not delta_content_ok(sent[m.rev], n)
+                if m.rev == rev:
+                    assert np.array_equal(m.belief.belief, before) and np.array_equal(m.belief.passes_pad, passes)
         elif what == "state":
             mine = core.goal.goal_id if core.goal is not None and data.draw(st.booleans()) else None
             core.on_state(AgentState(hdr=data.draw(headers), agent=data.draw(agents), x_m=data.draw(xs),
