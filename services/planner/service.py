@@ -229,11 +229,14 @@ class DronePlanner:
             if d.arrival_goal_id >= 0:
                 self.seen_arrival.add(d.arrival_goal_id)
 
-    def on_state(self, st: AgentState, now: float) -> None:
-        """Record a drone state; for our drone, notice arrivals."""
+    def on_state(self, st: AgentState, now: float) -> bool:
+        """Record a drone state; for our drone, notice arrivals. A state of a drone outside the team, or at a
+        position off the map (a corrupt or hostile one: it would index the map out of range), is refused (False)."""
+        if st.agent not in self.s.team or not self.on_map(st.x_m, st.y_m):
+            return False
         self.states[st.agent] = st
         if st.agent != self.s.agent:
-            return
+            return True
         gap = None if self.own_state_at is None else now - self.own_state_at
         self.own_state_at = now
         if self.phase == Phase.WAIT_GOAL and gap is not None and gap > self.s.link_gap_s:
@@ -243,26 +246,41 @@ class DronePlanner:
                 and now - self.goal_at > self.s.goal_timeout_s and st.mode in FLYING:
             log.info("%s: the drone never took up goal %d: asking again", self.s.agent, self.goal.goal_id)
             self.phase, self.sent_at = Phase.WAIT_GOAL, -math.inf
-            return
+            return True
         if self.phase == Phase.FLYING and self.goal is not None and st.at_goal and st.goal_id == self.goal.goal_id:
             self.phase, self.arrived_at, self.trigger = Phase.ARRIVED, now, st
             if self.goal.hold:  # randomised, so that drones refused against each other do not retry in step
                 self.hold_until = now + self.s.hold_backoff_s * float(self.rng.uniform(0.5, 1.5))
         elif self.phase == Phase.START and self.trigger is None:
             self.trigger, self.arrived_at = st, now
+        return True
 
-    def on_goal(self, g: Goal, now: float) -> None:
-        """Record an approved goal; ours moves the cycle on (a refused target is avoided for a while)."""
+    def on_map(self, x_m: float, y_m: float) -> bool:
+        """Whether a map-frame position lies on this mission's map."""
+        col, row = self.frame.to_cell(x_m, y_m)
+        return 0 <= col < self.map.width and 0 <= row < self.map.height
+
+    def on_goal(self, g: Goal, now: float) -> bool:
+        """Record an approved goal; ours moves the cycle on (a refused target is avoided for a while). A goal off
+        the map or for a drone outside the team is refused (False)."""
+        if g.agent not in self.s.team or not self.on_map(g.x_m, g.y_m):
+            return False
         self.goals[g.agent] = g
         if g.agent == self.s.agent and self.phase == Phase.WAIT_GOAL and self.sent is not None \
                 and g.intent_seq == self.sent.hdr.seq:
             self.goal, self.phase, self.goal_at = g, Phase.FLYING, now
             if g.hold and self.sent_node >= 0:
                 self.refused[self.sent_node] = self.n_decisions + 3
+        return True
 
-    def on_intent(self, it: Intent) -> None:
-        """Record a teammate's intent (its long-term goal shows in the claims)."""
+    def on_intent(self, it: Intent) -> bool:
+        """Record a teammate's intent (its long-term goal shows in the claims); one off the map, or of a drone
+        outside the team, is refused (False)."""
+        far = it.goal_x_m is not None and it.goal_y_m is not None and not self.on_map(it.goal_x_m, it.goal_y_m)
+        if it.agent not in self.s.team or not self.on_map(it.x_m, it.y_m) or far:
+            return False
         self.intents[it.agent] = it
+        return True
 
     # ------------------------------------------------------------------ decisions
     def ready(self, now: float) -> bool:
@@ -496,12 +514,12 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
                         except ValueError as e:
                             bus.rejections.add("content")
                             log.warning("%s: bad map delta refused: %s", settings.agent, e)
-                    case AgentState() as st:
-                        core.on_state(st, item.t_s)
-                    case Goal() as g:
-                        core.on_goal(g, item.t_s)
-                    case Intent() as it if it.agent != settings.agent:
-                        core.on_intent(it)
+                    case AgentState() as st if not core.on_state(st, item.t_s):
+                        bus.rejections.add("content")
+                    case Goal() as g if not core.on_goal(g, item.t_s):
+                        bus.rejections.add("content")
+                    case Intent() as it if it.agent != settings.agent and not core.on_intent(it):
+                        bus.rejections.add("content")
             core.map.track_frontiers()  # once per batch of deltas
             now = time.monotonic()
             before = set(core.orphans)

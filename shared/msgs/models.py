@@ -189,7 +189,7 @@ class MapInfo(_Msg):
     name: str
     height: Annotated[int, Field(ge=1, le=4096)]
     width: Annotated[int, Field(ge=1, le=4096)]
-    cell_m: Annotated[float, Field(gt=0)]
+    cell_m: Annotated[float, Field(gt=0, allow_inf_nan=False)]
     start_col: Annotated[int, Field(ge=0)]
     start_row: Annotated[int, Field(ge=0)]
     n_free: Annotated[int, Field(ge=1)]
