@@ -256,9 +256,11 @@ class DronePlanner:
         return True
 
     def on_map(self, x_m: float, y_m: float) -> bool:
-        """Whether a map-frame position lies on this mission's map."""
-        col, row = self.frame.to_cell(x_m, y_m)
-        return 0 <= col < self.map.width and 0 <= row < self.map.height
+        """Whether a map-frame position lies on this mission's map (compared in cells as floats: a huge finite
+        position must not overflow the rounding to a cell)."""
+        col = x_m / self.frame.cell_m + self.frame.start[0]
+        row = y_m / self.frame.cell_m + self.frame.start[1]
+        return -0.5 <= col < self.map.width - 0.5 and -0.5 <= row < self.map.height - 0.5
 
     def on_goal(self, g: Goal, now: float) -> bool:
         """Record an approved goal; ours moves the cycle on (a refused target is avoided for a while). A goal off
