@@ -14,7 +14,8 @@ planner's `on_delta` raises ValueError, which its service loop catches and count
 separation and the fence, the drones fly only finite goals inside the arena).
 
 Examples per test come from the Hypothesis profile (tests/conftest.py): `ci` by default, `campaign` (10,000 per
-test) in deploy/campaigns/fuzz.sh. The crashes found are reproduced by the strict xfail tests at the end.
+test) in deploy/campaigns/fuzz.sh. The crashes found are at the end: regression tests of those fixed since, strict
+xfail tests of the others.
 """
 
 from __future__ import annotations
@@ -658,11 +659,15 @@ def planner_cores() -> PlannerCores:
 
 
 def positions(extent: tuple[float, float, float, float]) -> tuple[st.SearchStrategy[float], st.SearchStrategy[float]]:
-    """x and y inside the map's extent [m], edges and the start included (off-map positions crash the planner: see
-    the xfail tests below)."""
+    """x and y [m]: inside the map's extent mostly (edges and the start included), just off it, or far off, up to
+    1e307 m (off-map positions used to crash the planner, which refuses them now; beyond ~7.2e307 m its off-map check
+    itself overflows: the xfail test below)."""
     x0, y0, x1, y1 = extent
-    return (st.one_of(st.floats(x0, x1), st.sampled_from([x0, x1, 0.0, -0.0])),
-            st.one_of(st.floats(y0, y1), st.sampled_from([y0, y1, 0.0, -0.0])))
+    anywhere = st.one_of(st.floats(-1e307, 1e307), st.sampled_from([1e300, -1e300, 1e307, -1e307, 5e-324]))
+    return (st.one_of(st.floats(x0, x1), st.floats(x0, x1), st.sampled_from([x0, x1, 0.0, -0.0, x0 - 3, x1 + 3]),
+                      anywhere),
+            st.one_of(st.floats(y0, y1), st.floats(y0, y1), st.sampled_from([y0, y1, 0.0, -0.0, y0 - 3, y1 + 3]),
+                      anywhere))
 
 
 @given(st.data())
@@ -708,22 +713,29 @@ def test_that_the_planner_core_takes_hostile_messages_without_crashing_or_forget
                     assert np.array_equal(m.belief.belief, before) and np.array_equal(m.belief.passes_pad, passes)
         elif what == "state":
             mine = core.goal.goal_id if core.goal is not None and data.draw(st.booleans()) else None
-            core.on_state(AgentState(hdr=data.draw(headers), agent=data.draw(agents), x_m=data.draw(xs),
-                                     y_m=data.draw(ys), z_m=data.draw(st.floats(-1e308, 1e308)),
-                                     yaw_rad=data.draw(angles), mode=data.draw(modes),
-                                     goal_id=mine if mine is not None else data.draw(goal_ids),
-                                     at_goal=data.draw(st.booleans()), path_m=data.draw(st.floats(0, 1e308))), now)
+            st_ = AgentState(hdr=data.draw(headers), agent=data.draw(agents), x_m=data.draw(xs), y_m=data.draw(ys),
+                             z_m=data.draw(st.floats(-1e308, 1e308)), yaw_rad=data.draw(angles), mode=data.draw(modes),
+                             goal_id=mine if mine is not None else data.draw(goal_ids),
+                             at_goal=data.draw(st.booleans()), path_m=data.draw(st.floats(0, 1e308)))
+            kept = dict(core.states)
+            if not core.on_state(st_, now):  # refused (off the map, not of the team): nothing recorded
+                event("planner: state refused")
+                assert core.states == kept
         elif what == "goal":
             seq = core.sent.hdr.seq if core.sent is not None and data.draw(st.booleans()) else data.draw(
                 st.integers(0, 2**64 - 1))
-            core.on_goal(Goal(hdr=data.draw(headers), agent=data.draw(agents), goal_id=data.draw(
-                st.integers(0, 2**63)), x_m=data.draw(xs), y_m=data.draw(ys), z_m=1.0, yaw_rad=data.draw(angles),
-                intent_seq=seq, hold=data.draw(st.booleans()), reason=data.draw(st.text(max_size=10))), now)
+            kept_goals, phase = dict(core.goals), core.phase
+            if not core.on_goal(Goal(hdr=data.draw(headers), agent=data.draw(agents), goal_id=data.draw(
+                    st.integers(0, 2**63)), x_m=data.draw(xs), y_m=data.draw(ys), z_m=1.0, yaw_rad=data.draw(angles),
+                    intent_seq=seq, hold=data.draw(st.booleans()), reason=data.draw(st.text(max_size=10))), now):
+                assert core.goals == kept_goals and core.phase == phase
         else:
             gx = data.draw(st.one_of(st.none(), xs))
-            core.on_intent(Intent(hdr=data.draw(headers), agent=data.draw(agents), x_m=data.draw(xs),
-                                  y_m=data.draw(ys), yaw_rad=data.draw(angles), goal_x_m=gx,
-                                  goal_y_m=None if gx is None else data.draw(ys)))
+            kept_intents = dict(core.intents)
+            if not core.on_intent(Intent(hdr=data.draw(headers), agent=data.draw(agents), x_m=data.draw(xs),
+                                         y_m=data.draw(ys), yaw_rad=data.draw(angles), goal_x_m=gx,
+                                         goal_y_m=None if gx is None else data.draw(ys))):
+                assert core.intents == kept_intents
         assert np.all(core.map.belief.belief[before != UNKNOWN] != UNKNOWN)  # the map never regresses
         assert core.map.rev >= rev
         if core.need_snapshot and data.draw(often):  # the service loop re-syncs from the map server's snapshot
@@ -856,51 +868,60 @@ def test_that_the_fleet_core_flies_only_finite_goals_inside_the_arena_whatever_i
 # ---------------------------------------------------------------------------------------------------- crashes found
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError, reason=(
-    "planner crash (services/planner/service.py, DronePlanner.view -> _node_of -> MapFrame.to_cell -> "
-    "ViewpointGraph.node_at): a teammate state with |x_m| or |y_m| above ~3.7e18 m passes the decoder (any finite "
-    "float) and makes every other planner's next decide() raise OverflowError (Python int too large for int64)"))
-def test_that_a_planner_survives_a_teammate_state_of_absurd_size(planner_cores: PlannerCores) -> None:
+def test_that_a_planner_refuses_a_teammate_state_of_absurd_size_and_decides_on(planner_cores: PlannerCores) -> None:
+    # found by this file: a teammate state with |x_m| above ~3.7e18 m (any finite float passes the decoder) made
+    # every other planner's next decide() raise OverflowError (DronePlanner.view -> _node_of -> MapFrame.to_cell ->
+    # ViewpointGraph.node_at: a Python int too large for int64); the planner refuses off-map states now
     core = copy.deepcopy(planner_cores[0])
     hdr = Header(sender="bridge-sim", seq=2, t_mono_ns=2, t_wall_ns=2)
     core.on_state(AgentState(hdr=hdr, agent="cf1", x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0), now=0.0)
     core.on_delta(MapDelta(hdr=hdr, rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
-    core.on_state(AgentState(hdr=hdr, agent="cf2", x_m=1e300, y_m=0.0, z_m=1.0, yaw_rad=0.0), now=0.1)
-    assert core.ready(0.2)
-    core.decide(HeaderStamper("planner-cf1"), 0.2)
+    assert not core.on_state(AgentState(hdr=hdr, agent="cf2", x_m=1e300, y_m=0.0, z_m=1.0, yaw_rad=0.0), now=0.1)
+    assert "cf2" not in core.states and core.ready(0.2)
+    assert core.decide(HeaderStamper("planner-cf1"), 0.2) is not None
 
 
-@pytest.mark.xfail(strict=True, raises=IndexError, reason=(
-    "planner crash (services/planner/service.py, DronePlanner._teammates_view -> MoveGain -> "
-    "Belief.visible_unknown): a teammate flying to an approved goal from 2 m or more past the map's +y edge makes "
-    "every other planner's next decide() raise IndexError: the ray cast from an off-map cell reaches past the "
-    "padded belief (range 25 cells, padding 26); past the x edges it wraps into the next row silently instead"))
-def test_that_a_planner_survives_a_teammate_flying_off_the_map(planner_cores: PlannerCores) -> None:
+def test_that_a_planner_refuses_a_teammate_flying_off_the_map_and_decides_on(planner_cores: PlannerCores) -> None:
+    # found by this file: a teammate flying to an approved goal from 2 m or more past the map's +y edge made every
+    # other planner's next decide() raise IndexError (DronePlanner._teammates_view -> MoveGain ->
+    # Belief.visible_unknown: the ray cast from an off-map cell reached past the padded belief; past the x edges it
+    # wrapped into the next row silently); the planner refuses off-map states now
     core = copy.deepcopy(planner_cores[0])
     _x0, _y0, _x1, y1 = planner_cores[2]
     hdr = Header(sender="bridge-sim", seq=2, t_mono_ns=2, t_wall_ns=2)
     core.on_state(AgentState(hdr=hdr, agent="cf1", x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0), now=0.0)
     core.on_delta(MapDelta(hdr=hdr, rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
-    core.on_state(AgentState(hdr=hdr, agent="cf2", x_m=0.0, y_m=y1 + 3.0, z_m=1.0, yaw_rad=0.0, goal_id=3,
-                             at_goal=False), now=0.1)  # 3 m past the bottom edge, flying back to it
-    core.on_goal(Goal(hdr=hdr, agent="cf2", goal_id=3, x_m=0.0, y_m=y1, z_m=1.0, yaw_rad=0.0, intent_seq=1), now=0.1)
-    assert core.ready(0.2)
-    core.decide(HeaderStamper("planner-cf1"), 0.2)
+    assert not core.on_state(AgentState(hdr=hdr, agent="cf2", x_m=0.0, y_m=y1 + 3.0, z_m=1.0, yaw_rad=0.0,
+                                        goal_id=3, at_goal=False), now=0.1)  # 3 m past the bottom edge
+    assert core.on_goal(Goal(hdr=hdr, agent="cf2", goal_id=3, x_m=0.0, y_m=y1, z_m=1.0, yaw_rad=0.0, intent_seq=1),
+                        now=0.1)  # flying back to the edge: a goal on the map is kept
+    assert core.ready(0.2) and core.decide(HeaderStamper("planner-cf1"), 0.2) is not None
 
 
-@pytest.mark.xfail(strict=True, raises=ValidationError, reason=(
-    "schema gap in shared/msgs/models.py: MapInfo.cell_m is `gt=0` without `allow_inf_nan=False`, so a map-info "
-    "answer with cell_m=inf passes the decoder; a planner built on it (services/planner/service.py) computes inf/NaN "
-    "targets and its first decide() raises pydantic ValidationError building the Intent"))
-def test_that_a_planner_refuses_or_survives_a_map_info_with_an_infinite_cell_size(planner_cores: PlannerCores) -> None:
+@pytest.mark.parametrize("handler", ["state", "goal", "intent"])
+def test_that_a_planner_refuses_a_message_at_the_largest_finite_positions(planner_cores: PlannerCores,
+                                                                          handler: str) -> None:
+    core = copy.deepcopy(planner_cores[0])
+    hdr = Header(sender="bridge-sim", seq=2, t_mono_ns=2, t_wall_ns=2)
+    far = 7.2e307  # finite: the decoder accepts it
+    if handler == "state":
+        assert not core.on_state(AgentState(hdr=hdr, agent="cf2", x_m=far, y_m=0.0, z_m=1.0, yaw_rad=0.0), now=0.1)
+    elif handler == "goal":
+        assert not core.on_goal(Goal(hdr=hdr, agent="cf2", goal_id=3, x_m=far, y_m=0.0, z_m=1.0, yaw_rad=0.0,
+                                     intent_seq=1), now=0.1)
+    else:
+        assert not core.on_intent(Intent(hdr=hdr, agent="cf2", x_m=0.0, y_m=0.0, yaw_rad=0.0, goal_x_m=far,
+                                         goal_y_m=0.0))
+
+
+def test_that_a_map_info_with_an_infinite_cell_size_is_refused_at_the_decode_boundary(
+        planner_cores: PlannerCores) -> None:
+    """(Found here: `MapInfo.cell_m` accepted inf, and a planner built on it crashed in its first decision.)"""
     fresh, _waiting, _extent, snap = planner_cores
     hdr = Header(sender="map-server-main", seq=1, t_mono_ns=1, t_wall_ns=1)
-    info = MapInfo(hdr=hdr, name="generated-0", height=snap.height, width=snap.width, cell_m=math.inf,
+    info = MapInfo(hdr=hdr, name="generated-0", height=snap.height, width=snap.width, cell_m=0.4,
                    start_col=fresh.map.start_cell[0], start_row=fresh.map.start_cell[1], n_free=1)
-    assert decode(encode(info), MapInfo) == info  # accepted at the decode boundary
-    core = DronePlanner(PlannerSettings(agent="cf1", team=("cf1", "cf2")), info, make_planner("explorer"))
-    core.load_snapshot(snap)
-    core.on_state(AgentState(hdr=hdr, agent="cf1", x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0), now=0.0)
-    core.on_delta(MapDelta(hdr=hdr, rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
-    assert core.ready(0.1)
-    core.decide(HeaderStamper("planner-cf1"), 0.1)
+    raw = msgpack.unpackb(encode(info))
+    raw["cell_m"] = math.inf
+    rej = Rejections()
+    assert decode(msgpack.packb(raw), MapInfo, rej) is None and rej.total == 1

@@ -100,16 +100,16 @@ lines += [
     "",
     "Failing tests: " + (", ".join(f"`{c}`" for c in crashes) if crashes else "none") + ".",
     "",
-    "The `xfail (known crash)` rows are strict-xfail reproductions of the planner crashes the fuzzing found "
-    "(services/planner/service.py and shared/msgs/models.py, reported, not fixed here; their reasons are in "
-    "pytest's summary below): a teammate state of absurd size (OverflowError), a teammate flying 2 m or more past "
-    "the map's +y edge (IndexError), a map info with an infinite cell size (ValidationError). The property tests "
-    "keep drone positions on the map and map infos valid so that they test everything else.",
+    "The `xfail (known crash)` rows are strict-xfail reproductions of crashes the fuzzing found and that are not "
+    "fixed yet (in services/ or shared/msgs/models.py: reported, not fixed by the fuzz work; the reason of each is "
+    "in pytest's summary below). Crashes fixed since have plain regression tests. The property tests keep their "
+    "inputs out of the known crashes' way (positions up to 1e307 m, valid map infos) so that they test everything "
+    "else.",
     "",
 ]
 summary = re.search(r"=+ short test summary info =+\n(.*)", log, re.S)
 if summary:
-    lines += ["pytest's summary:", "", "```", summary.group(1).strip()[-4000:], "```", ""]
+    lines += ["pytest's summary:", "", "```", summary.group(1).strip()[-8000:], "```", ""]
 open(out_path, "w", encoding="utf-8").write("\n".join(lines))
 print("\n".join(lines[5:]))
 EOF
