@@ -14,8 +14,8 @@ planner's `on_delta` raises ValueError, which its service loop catches and count
 separation and the fence, the drones fly only finite goals inside the arena).
 
 Examples per test come from the Hypothesis profile (tests/conftest.py): `ci` by default, `campaign` (10,000 per
-test) in deploy/campaigns/fuzz.sh. The crashes found are at the end: regression tests of those fixed since, strict
-xfail tests of the others.
+test) in deploy/campaigns/fuzz.sh. The crashes found are at the end, as regression tests (all fixed since; a crash
+found and not fixed yet goes there as a strict xfail test).
 """
 
 from __future__ import annotations
@@ -659,11 +659,11 @@ def planner_cores() -> PlannerCores:
 
 
 def positions(extent: tuple[float, float, float, float]) -> tuple[st.SearchStrategy[float], st.SearchStrategy[float]]:
-    """x and y [m]: inside the map's extent mostly (edges and the start included), just off it, or far off, up to
-    1e307 m (off-map positions used to crash the planner, which refuses them now; beyond ~7.2e307 m its off-map check
-    itself overflows: the xfail test below)."""
+    """x and y [m]: inside the map's extent mostly (edges and the start included), just off it, or anywhere finite
+    (off-map positions used to crash the planner, which refuses them now: the regression tests at the end)."""
     x0, y0, x1, y1 = extent
-    anywhere = st.one_of(st.floats(-1e307, 1e307), st.sampled_from([1e300, -1e300, 1e307, -1e307, 5e-324]))
+    anywhere = st.one_of(st.floats(allow_nan=False, allow_infinity=False),
+                         st.sampled_from([1e300, -1e300, 7.2e307, -1.7976931348623157e308, 5e-324]))
     return (st.one_of(st.floats(x0, x1), st.floats(x0, x1), st.sampled_from([x0, x1, 0.0, -0.0, x0 - 3, x1 + 3]),
                       anywhere),
             st.one_of(st.floats(y0, y1), st.floats(y0, y1), st.sampled_from([y0, y1, 0.0, -0.0, y0 - 3, y1 + 3]),
@@ -901,6 +901,8 @@ def test_that_a_planner_refuses_a_teammate_flying_off_the_map_and_decides_on(pla
 @pytest.mark.parametrize("handler", ["state", "goal", "intent"])
 def test_that_a_planner_refuses_a_message_at_the_largest_finite_positions(planner_cores: PlannerCores,
                                                                           handler: str) -> None:
+    # found by this file: the planner's first off-map check divided x_m above ~7.2e307 m by the cell size, got inf,
+    # and round(inf) raised OverflowError out of on_state / on_goal / on_intent (MapFrame.to_cell)
     core = copy.deepcopy(planner_cores[0])
     hdr = Header(sender="bridge-sim", seq=2, t_mono_ns=2, t_wall_ns=2)
     far = 7.2e307  # finite: the decoder accepts it

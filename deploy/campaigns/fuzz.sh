@@ -102,9 +102,8 @@ lines += [
     "",
     "The `xfail (known crash)` rows are strict-xfail reproductions of crashes the fuzzing found and that are not "
     "fixed yet (in services/ or shared/msgs/models.py: reported, not fixed by the fuzz work; the reason of each is "
-    "in pytest's summary below). Crashes fixed since have plain regression tests. The property tests keep their "
-    "inputs out of the known crashes' way (positions up to 1e307 m, valid map infos) so that they test everything "
-    "else.",
+    "in pytest's summary below); crashes fixed since have plain regression tests (the last rows). A property test "
+    "keeps its inputs out of a known crash's way only while that crash is not fixed (see its strategy's docstring).",
     "",
 ]
 summary = re.search(r"=+ short test summary info =+\n(.*)", log, re.S)
