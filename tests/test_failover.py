@@ -5,18 +5,17 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
 import threading
 import time
-from datetime import datetime
 from pathlib import Path
 
 import pytest
 from test_services import _child_pid, await_for, client, spawn, start_up, stop
 
+from services.bench.failover_bench import lost_times
 from shared.bus.streams import Streams
 from shared.msgs.models import Goal, Intent, Mission
 
@@ -27,18 +26,6 @@ def spawn_module(module: str, *args: str, log: Path) -> subprocess.Popen[bytes]:
     with log.open("wb") as f:
         return subprocess.Popen([sys.executable, "-m", module, *args], stdout=f, stderr=subprocess.STDOUT,
                                 start_new_session=True)
-
-
-def _lost_lines(run: Path) -> list[float]:
-    """Wall times [s] at which teammates logged the loss of cf2's planner."""
-    out = []
-    for f in (run / "logs").glob("planner-*.log"):
-        for line in f.read_text().splitlines():
-            if "the planner of cf2 is lost" in line:
-                stamp = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3})", line)
-                if stamp:
-                    out.append(datetime.strptime(stamp.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp())
-    return out
 
 
 @pytest.mark.timeout(400)
@@ -89,7 +76,7 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path,
     assert rc == 0, (tmp_path / "up.log").read_text()[-2000:]
     assert report["end_reason"] == "coverage" and report["coverage"] > 0.99
     assert report["exit_codes"]["planner-cf2"] == -signal.SIGKILL
-    seen = _lost_lines(run)
+    seen = lost_times(run, "cf2")
     assert len(seen) == 3, seen  # each teammate noticed it, once
     detect_s = max(seen) - wall_kill
     assert detect_s <= 0.5 + 0.01, detect_s  # (log stamps have 1 ms resolution)
@@ -165,7 +152,7 @@ def test_that_a_stopped_planner_is_detected_within_3_heartbeat_periods_and_rejoi
     report = json.loads((run / "report.json").read_text())
     assert rc == 0 and report["end_reason"] == "coverage", (tmp_path / "up.log").read_text()[-2000:]
     assert report["restarts"] == {}  # it was never restarted: it came back by itself
-    seen = _lost_lines(run)
+    seen = lost_times(run, "cf2")
     assert len(seen) == 3, seen
     detect_s = max(seen) - wall_stop
     print(f"a SIGSTOPped planner: detected by every teammate within {detect_s:.2f} s")

@@ -75,7 +75,7 @@ def _planner_pid(launcher: int, agent: str) -> int | None:
     return None
 
 
-def _lost_times(run: Path, agent: str) -> list[float]:
+def lost_times(run: Path, agent: str) -> list[float]:
     """Wall times [s] of the teammates' "the planner of AGENT is lost" log lines."""
     out = []
     for f in (run / "logs").glob("planner-*.log"):
@@ -153,7 +153,7 @@ def run_mission(map_path: str, out: Path, speed: float, kill_at: float | None, s
     fig = Run(Path(map_path).stem, float(report["coverage"]), float(report["max_path_m"]), str(report["end_reason"]),
               proc.returncode)
     if t_kill is not None and wall_kill is not None:
-        seen = _lost_times(out / "latest", "cf2")
+        seen = lost_times(out / "latest", "cf2")
         fig.detected_by = len(seen)
         fig.detect_s = max(seen) - wall_kill if seen else None
         t_detect = t_kill + (fig.detect_s or 0.0)
