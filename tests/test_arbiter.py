@@ -112,3 +112,32 @@ def test_that_a_lost_drone_frees_its_target_stays_an_obstacle_and_gets_no_goal()
     assert a.decide("cf2", 5.0, 4.0, 0.0).approved
     assert a.decide("cf2", 0.5, 0.0, 0.0).reason == "occupied"
     assert a.decide("cf1", 2.0, 0.0, 0.0).reason == "lost"
+
+
+def test_that_a_path_over_a_hovering_or_arriving_teammate_is_blocked_but_one_leaving_it_is_not() -> None:
+    a = Arbiter(ArbiterSettings(min_separation_m=1.0))
+    a.update_pose("cf1", 0.0, 0.0, 0.0, True)
+    a.update_pose("cf2", 4.0, 0.5, 0.0, True)  # hovers with no reservation, 0.5 m off cf1's line
+    assert a.decide("cf1", 8.0, 0.0, 0.0).reason == "path_blocked"
+    assert a.decide("cf1", 8.0, -1.5, 0.0).approved  # passes it 1.3 m away
+    b = Arbiter(ArbiterSettings(min_separation_m=1.0))
+    b.update_pose("cf1", 0.0, 0.0, 0.0, True)
+    b.update_pose("cf2", 4.0, -4.0, 0.0, True)
+    assert b.decide("cf2", 4.0, 0.2, 0.0).approved  # cf2 will hold 0.2 m from cf1's line
+    assert b.decide("cf1", 8.0, 0.0, 0.0).reason == "path_blocked"
+    c = Arbiter(ArbiterSettings(min_separation_m=1.0))
+    c.update_pose("cf1", 0.0, 0.0, 0.0, True)
+    c.update_pose("cf2", 0.5, 0.5, 0.0, True)  # already too close: moving apart is allowed, closer is not
+    assert c.decide("cf1", -4.0, -4.0, 0.0).approved
+    c.targets.clear()
+    assert c.decide("cf1", 4.0, 0.0, 0.0).reason == "path_blocked"
+
+
+def test_closest_approach_of_a_path_to_a_point() -> None:
+    from shared.coord.arbiter import passes_closer
+
+    assert passes_closer((0.0, 0.0), (8.0, 0.0), (4.0, 0.9), 1.0)
+    assert not passes_closer((0.0, 0.0), (8.0, 0.0), (4.0, 1.1), 1.0)
+    assert not passes_closer((0.0, 0.0), (8.0, 0.0), (-0.5, 0.0), 1.0)  # behind the start
+    assert passes_closer((0.0, 0.0), (8.0, 0.0), (8.5, 0.0), 1.0)  # ends 0.5 m from it
+    assert not passes_closer((0.0, 0.0), (0.0, 0.0), (0.0, 0.0), 1.0)  # no move

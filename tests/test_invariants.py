@@ -10,7 +10,7 @@ import pytest
 
 from services.launcher.commands import service_commands
 from services.launcher.settings import UpSettings
-from services.monitor.invariants import check_recording, recorded_states
+from services.monitor.invariants import check_recording
 from services.monitor.record import Recorder
 from shared.coord.arbiter import Arbiter, ArbiterSettings
 from shared.coord.invariants import TimedState, encounters, fence_violations, parse_fence, separation
@@ -123,24 +123,19 @@ def test_that_a_recording_is_checked_like_the_states_it_holds(tmp_path: Path) ->
     assert sent.min_distance_m == pytest.approx(0.0, abs=1e-9) and sent.fence_violations == ()
 
 
-GAP = ("safety gap in shared/coord/arbiter.py: the arbiter checks an intent's end point against the teammates' "
-       "positions and targets, and its path only against teammates' remaining paths, timed as if they flew on "
-       "(`crossing`, 2 s window). Nothing keeps a path clear of a teammate that holds at its goal (no reservation) "
-       "or will hold at its target: on the viewpoint lattice (4 m, edges up to 2 nodes long) a drone flies straight "
-       "over it. Seen in real missions on generated:0 (tests below): 0.005 m and 0.028 m")
-
-
-@pytest.mark.xfail(strict=True, reason=GAP)
 def test_that_the_arbiter_never_approves_a_move_over_a_hovering_teammate() -> None:
+    # seen in a real mission on generated:0 before the `path_blocked` rule: 0.005 m between two drones leapfrogging
+    # along a corridor (the lattice's 2-node edges pass straight over the middle node)
     core = Arbiter(ArbiterSettings(min_separation_m=1.0))
     core.update_pose("cfa", 4.0, 0.0, 0.0, True)  # holds at the middle node, at its goal
     core.update_pose("cfb", 0.0, 0.0, 0.0, True)
     v = core.decide("cfb", 8.0, 0.0, 0.0)  # a 2-node edge through (4, 0)
     flight = fly("cfa", (4.0, 0.0), (4.0, 0.0), 0.0, 8.0) + fly("cfb", (0.0, 0.0), (8.0, 0.0), 0.0, 8.0, 0.01)
-    assert not v.approved or separation(flight, 1.0).violations == ()
+    assert separation(flight, 1.0).violations != ()  # the move asked for would fly through cfa
+    assert not v.approved and v.reason == "path_blocked"
+    assert core.decide("cfb", 4.0, 4.0, 0.0).approved  # beside it is fine
 
 
-@pytest.mark.xfail(strict=True, reason=GAP)
 def test_that_the_arbiter_never_approves_a_move_through_a_target_where_a_teammate_will_hold() -> None:
     # the mission of tests/test_invariants.py that failed: cf1 is 1 m from its target (0, 8); cf3 at (-4, 8) asks
     # for (4, 8) through it. cf1 gets there 3 s before cf3 (more than the 2 s crossing window), then holds there
@@ -152,7 +147,8 @@ def test_that_the_arbiter_never_approves_a_move_through_a_target_where_a_teammat
     v = core.decide("cf3", 4.0, 8.0, 0.0)
     flight = (fly("cf1", (0.0, 7.0), (0.0, 8.0), 0.0, 1.0) + fly("cf1", (0.0, 8.0), (0.0, 8.0), 1.05, 8.0)
               + fly("cf3", (-4.0, 8.0), (4.0, 8.0), 0.0, 8.0, 0.01))
-    assert not v.approved or separation(flight, 1.0).violations == ()
+    assert separation(flight, 1.0).violations != ()
+    assert not v.approved and v.reason == "path_blocked"
 
 
 @pytest.mark.timeout(400)
@@ -177,19 +173,4 @@ def test_that_a_real_mission_keeps_its_separation_and_fence(tmp_path: Path) -> N
     assert report.fence_violations == (), report.fence_violations[:5]
     sent = check_recording(rec, 1.0, fence, clock="sent")  # one bridge, one clock: the same answer
     assert sent.fence_violations == () and abs(sent.min_distance_m - report.min_distance_m) < 0.2
-    if report.ok:
-        return
-    # Under the arbiter's current rules a drone may fly over a teammate that holds at its goal or target (GAP, the
-    # xfail tests above): in 2 missions of 7 on this map one drone passed within centimetres of a holding one (two
-    # leapfrogging along a corridor, or one crossing a teammate's just-reached target). Any other violation fails.
-    states: dict[str, list[TimedState]] = {}
-    for s in recorded_states(rec)[0]:
-        states.setdefault(s.state.agent, []).append(s)
-
-    def holding(agent: str, t_s: float) -> bool:
-        before = [s for s in states[agent] if s.t_s <= t_s]
-        return bool(before) and before[-1].state.at_goal
-
-    other = [e for e in report.close_encounters if not (holding(e.a, e.t_start_s) or holding(e.b, e.t_start_s))]
-    assert not other, f"separation violations other than flying over a holding teammate: {other}"
-    pytest.xfail(f"{GAP}. This mission: {report.summary()}; encounters {report.close_encounters}")
+    assert report.ok, f"{report.summary()}; encounters {report.close_encounters}"

@@ -149,7 +149,7 @@ def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cut_s: float |
             procs[host] = hosts.popen(host, argv, log=out / f"{host}.out")
             time.sleep(0.5)
         snap_file = out / "base" / "latest" / "map.snapshot"
-        before, t_cut, t_heal = None, 0, 0
+        before, t_cut, t_heal, fleet_cut_wall_ns = None, 0, 0, 0
         witness = forger = None
         if cut_s is not None or hostile:
             n_free = load_one(spec.map).n_free
@@ -173,6 +173,7 @@ def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cut_s: float |
         if cut_s is not None:
             t_cut = time.monotonic_ns()
             hosts.cut("fleet")
+            fleet_cut_wall_ns = time.time_ns()  # no goal published after this reaches the drones in time
             hosts.cut("planning")
             time.sleep(cut_s)
             t_heal = time.monotonic_ns()
@@ -202,12 +203,17 @@ def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cut_s: float |
         after = _snapshot(snap_file)
         if after is not None:
             run.regressed_cells = int(((_grid(before) != UNKNOWN) & (_grid(after) == UNKNOWN)).sum())
-        _analyse_cut(run, out / "base" / "latest" / "mission.rec", t_cut, t_heal)
+        _analyse_cut(run, out / "base" / "latest" / "mission.rec", t_cut, t_heal, fleet_cut_wall_ns)
     return run
 
 
-def _analyse_cut(run: HostRun, recording: Path, t_cut: int, t_heal: int) -> None:
-    """Resume times and the hold check from the base station's recording."""
+def _analyse_cut(run: HostRun, recording: Path, t_cut: int, t_heal: int, fleet_cut_wall_ns: int) -> None:
+    """Resume times and the hold check from the base station's recording.
+
+    `t_cut`/`t_heal` are this process's monotonic clock (the recording's receive times); `fleet_cut_wall_ns` is the
+    wall time just after the fleet's link went down. Which goals the drones could have had is decided by the goals'
+    own send stamps, not by when the base station's recorder got them: a loaded recorder may log a goal after the
+    cut that the bridge received before it."""
     states: dict[str, list[tuple[int, AgentState]]] = {}
     goals: list[tuple[int, Goal]] = []
     for t, _w, key, payload in read_recording(recording):
@@ -227,14 +233,16 @@ def _analyse_cut(run: HostRun, recording: Path, t_cut: int, t_heal: int) -> None
     # a drone cut off flies at most to its last approved goal, then hovers: every state heard after the heal
     # and before its next goal lies on the segment from where it was to that goal
     for agent, seq in states.items():
-        last = [st for t, st in seq if t < t_cut]
-        goal = [g for t, g in goals if t < t_cut and g.agent == agent]
-        new_goal = min((t for t, g in goals if t > t_heal and g.agent == agent), default=None)
-        held = [st for t, st in seq if t > t_heal and (new_goal is None or t < new_goal)]
+        last = [st for t, st in seq if st.hdr.t_wall_ns < fleet_cut_wall_ns]
+        goal = [g for t, g in goals if g.hdr.t_wall_ns < fleet_cut_wall_ns and g.agent == agent]
+        new_goal = min((g.hdr.t_wall_ns for t, g in goals if t > t_heal and g.agent == agent), default=None)
+        held = [st for t, st in seq if t > t_heal and (new_goal is None or st.hdr.t_wall_ns < new_goal)]
         if not (last and goal and held):
             continue
-        p0 = np.array([last[-1].x_m, last[-1].y_m])
-        seg = np.array([goal[-1].x_m, goal[-1].y_m]) - p0
+        s_last = max(last, key=lambda st: st.hdr.t_wall_ns)
+        p0 = np.array([s_last.x_m, s_last.y_m])
+        g_last = max(goal, key=lambda g: g.hdr.t_wall_ns)
+        seg = np.array([g_last.x_m, g_last.y_m]) - p0
         for st in held:
             p1 = np.array([st.x_m, st.y_m])
             u = 0.0 if not seg.any() else float(np.clip(np.dot(p1 - p0, seg) / np.dot(seg, seg), 0.0, 1.0))

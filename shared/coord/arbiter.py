@@ -6,7 +6,11 @@ Rules, checked in this order for an intent of agent A to fly to point P:
 3. `geofence`: P lies outside the fence rectangle.
 4. `occupied`: P is within `min_separation_m` of another drone's position or of its reserved target (same
    viewpoint, or too close to one).
-5. `crossing`: A's straight path crosses another drone's remaining path and both would reach the crossing point
+5. `path_blocked`: A's straight path passes closer than `min_separation_m` to a point where another drone is or
+   will be hovering: the position of a drone with no reservation (it holds at its goal, is lost, or waits), or
+   the reserved target of a drone flying to it (it will hold there). A move that only takes A further from such a
+   point (its closest approach is where A starts) is not blocked, so two drones that start too close can part.
+6. `crossing`: A's straight path crosses another drone's remaining path and both would reach the crossing point
    within `crossing_window_s` of each other at the cruise speed.
 An approved intent becomes A's reservation until A reaches it; a refused one gets a hold goal at A's current
 pose, so the planner re-plans from there with the teammates' reservations in view.
@@ -140,6 +144,13 @@ class Arbiter:
             t = self.targets.get(other)
             if t is not None and math.hypot(x - t[0], y - t[1]) < s.min_separation_m:
                 return "occupied"
+        for other, p in self.poses.items():
+            if other == agent or not p.flying:
+                continue
+            t = self.targets.get(other)
+            hover = t if t is not None else (p.x_m, p.y_m)
+            if passes_closer((me.x_m, me.y_m), (x, y), hover, s.min_separation_m):
+                return "path_blocked"
             if t is not None and self._crossing((me.x_m, me.y_m), (x, y), (p.x_m, p.y_m), t):
                 return "crossing"
         return ""
@@ -153,6 +164,21 @@ class Arbiter:
         ta = math.hypot(hit[0] - a0[0], hit[1] - a0[1]) / v
         tb = math.hypot(hit[0] - b0[0], hit[1] - b0[1]) / v
         return abs(ta - tb) < self.settings.crossing_window_s
+
+
+def passes_closer(a0: tuple[float, float], a1: tuple[float, float], q: tuple[float, float], dist_m: float) -> bool:
+    """Whether flying straight a0 -> a1 comes closer than `dist_m` to point q at some point after the start and
+    closer than the start already is [m, map frame]."""
+    dx, dy = a1[0] - a0[0], a1[1] - a0[1]
+    len2 = dx * dx + dy * dy
+    if len2 < 1e-18:
+        return False
+    u = ((q[0] - a0[0]) * dx + (q[1] - a0[1]) * dy) / len2
+    if u <= 1e-9:
+        return False  # q is behind the start: every step goes away from it
+    u = min(u, 1.0)
+    closest = math.hypot(a0[0] + u * dx - q[0], a0[1] + u * dy - q[1])
+    return closest < dist_m and closest < math.hypot(a0[0] - q[0], a0[1] - q[1]) - 1e-9
 
 
 def segment_intersection(a0: tuple[float, float], a1: tuple[float, float], b0: tuple[float, float],
