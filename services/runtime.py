@@ -34,6 +34,7 @@ Decisions (the urgent path):
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import queue
@@ -211,6 +212,14 @@ def raise_priority(rt_priority: int = RT_PRIORITY) -> str:
             "priority, so busy processes on the same cores can delay the e-stop")
 
 
+def freeze_startup_objects() -> None:
+    """Move every object alive now (modules, classes, the libraries' tables: tens of thousands) out of the garbage
+    collector's reach. Otherwise each full collection walks them all, a pause of about 10 ms at a random moment
+    in every service (measured on the CI machine's CPU), which lands in the decision loop's tail."""
+    gc.collect()
+    gc.freeze()
+
+
 @contextmanager
 def service_runtime(bus_settings: BusSettings, role: str, instance: str, stop: threading.Event | None = None,
                     unique: tuple[tuple[str, str], ...] = (),
@@ -228,6 +237,7 @@ def service_runtime(bus_settings: BusSettings, role: str, instance: str, stop: t
         bus.subscribe(Streams.MISSION_END, lambda msg, _key: rt.on_mission_end(msg, bus_settings.run_id))
         for r, i in ((role, instance), *unique):
             bus.ensure_unique(r, i)
+        freeze_startup_objects()
         yield rt
     finally:
         bus.close()

@@ -92,3 +92,35 @@ def test_that_merging_a_stale_snapshot_keeps_our_knowledge_and_returns_what_the_
     assert mine.rev == 4
     assert list(lost) == [7, 8] and list(values) == [255, 255]  # known here, unknown at the server
     assert list(mine.values_at(np.array([0, 1, 7, 8]))) == [255, 1, 255, 255]  # nothing forgotten, cell 0 gained
+
+
+def test_that_tracking_frontiers_around_the_changes_equals_recomputing_the_whole_map() -> None:
+    # two replicas fed the same scans (batches of 1-3, as deltas arrive): one tracks frontiers only around what
+    # changed, the other recomputes the whole belief; frontiers, retired cells and the sticky rule's pass resets
+    # must agree after every batch
+    grid = generate_map(3)
+    cfg = WorldConfig()
+    sensor = Belief(grid.gt, reach_cells(cfg))
+    local = PlanningMap(*grid.shape, grid.start_cell, cfg)
+    whole = PlanningMap(*grid.shape, grid.start_cell, cfg)
+    rng = np.random.default_rng(1)
+    free = np.argwhere(grid.gt == 255)
+    sx, sy = grid.start_cell
+    poses = [((int(c[1]), int(c[0])), float(rng.uniform(0, 360)), 120.0) for c in free[rng.choice(len(free), 30)]]
+    scans = [((sx, sy), 0.0, 360.0)] + [poses[k] for k in rng.integers(0, len(poses), 150)]  # repeats: passes
+    i, n_retired_seen = 0, 0
+    while i < len(scans):
+        for cell, yaw, fov in scans[i: i + int(rng.integers(1, 4))]:
+            written, passed = sensor.footprint(cell, yaw, fov, cfg.range_cells)
+            for rep in (local, whole):
+                rep.apply(local.interior(written), sensor.gt_pad.ravel()[written], local.interior(passed))
+            i += 1
+        local.track_frontiers()
+        a, b = local.frontiers, whole.tracker.update()
+        assert np.array_equal(a.mask, b.mask) and np.array_equal(a.reps, b.reps)
+        assert np.array_equal(a.voxel_keys, b.voxel_keys) and a.n_retired == b.n_retired
+        assert np.array_equal(local.belief.passes_pad, whole.belief.passes_pad)
+        n_retired_seen = max(n_retired_seen, a.n_retired)
+    assert n_retired_seen > 0  # the sticky rule was exercised
+    local.track_frontiers()  # nothing changed: the same frontiers
+    assert np.array_equal(local.frontiers.mask, b.mask)

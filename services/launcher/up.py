@@ -38,6 +38,7 @@ from services.launcher.team import start_poses
 from services.monitor.record import Recorder
 from services.monitor.service import attach
 from services.monitor.view import MissionView
+from services.runtime import freeze_startup_objects
 from shared.bus.exposure import check_exposure
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
@@ -235,6 +236,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     except SwarmError:
         children.stop(2.0)
         raise
+    freeze_startup_objects()  # this process routes every message (its router) and runs the monitor
     view, lock = MissionView(), threading.Lock()
     rec = Recorder(out / "mission.rec") if settings.record and settings.runs("monitor") else None
     ended: list[MissionEnd] = []

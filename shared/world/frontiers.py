@@ -18,6 +18,7 @@ reference's map 3805 at 70.5 %). A retired cell comes back as soon as its neighb
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,8 +94,17 @@ class FrontierSet:
     n_retired: int
 
 
+Region = tuple[int, int, int, int]
+"""(y0, y1, x0, x1): interior cells y0 <= y < y1, x0 <= x < x1 whose belief or pass count changed."""
+
+
 class FrontierTracker:
-    """Keeps the per-cell state that the sticky-frontier rule needs between updates."""
+    """Keeps the per-cell state that the sticky-frontier rule needs between updates.
+
+    `update()` recomputes the whole belief; `update(regions)` only the cells within one cell of the given changed
+    regions (a cell's frontier state depends on itself, its 8 neighbours and its pass count, so no cell further away
+    can change): the same result for a fraction of the work when a scan changed a small part of a large map.
+    """
 
     def __init__(self, belief: Belief, origin_xy: tuple[int, int], voxel: int, sticky_passes: int) -> None:
         self._b = belief
@@ -104,22 +114,54 @@ class FrontierTracker:
         self._state = np.full((belief.height, belief.width), _NO_STATE, dtype=np.uint8)
         p = belief.pad
         self._passes = belief.passes_pad[p : p + belief.height, p : p + belief.width]
+        self._mask = np.zeros((belief.height, belief.width), dtype=bool)
+        """Frontier cells in play as of the last `track()`."""
+        self._tracked_once = False
+        """Whether `track()` ran once over the whole belief (the first always does)."""
+        self._retired = np.zeros((belief.height, belief.width), dtype=bool)
 
-    def update(self) -> FrontierSet:
-        """Recompute the frontiers of the whole belief (call after the sensing of a step)."""
+    def update(self, regions: Sequence[Region] | None = None) -> FrontierSet:
+        """The frontiers after the sensing of a step: `track(regions)`, then `current()`."""
+        self.track(regions)
+        return self.current()
+
+    def track(self, regions: Sequence[Region] | None = None) -> None:
+        """Bring the frontier cells and the sticky rule's state up to date with the belief: over the whole belief,
+        or only around `regions` when every change since the last call lies inside them."""
         b = self._b
-        counts = unknown_neighbour_counts(b.belief_pad, b.pad, b.height, b.width)
-        mask = frontier_mask(b.belief, counts)
-        n_retired = 0
-        if self._sticky > 0:
-            state = np.where(b.belief == FREE, counts, _NO_STATE)
-            changed = state != self._state
-            self._passes[changed] = 0
-            self._state = state
-            retired = mask & (self._passes >= self._sticky)
-            n_retired = int(np.count_nonzero(retired))
-            if n_retired:
-                mask &= ~retired
+        if not self._tracked_once or regions is None:
+            self._update_window(self._mask, 0, b.height, 0, b.width)
+            self._tracked_once = True
+            return
+        for y0, y1, x0, x1 in regions:
+            ya, yb = max(0, int(y0) - 1), min(b.height, int(y1) + 1)
+            xa, xb = max(0, int(x0) - 1), min(b.width, int(x1) + 1)
+            if ya < yb and xa < xb:
+                self._update_window(self._mask, ya, yb, xa, xb)
+
+    def current(self) -> FrontierSet:
+        """The frontiers as of the last `track()` (a new set: later tracking does not change it)."""
+        if not self._tracked_once:
+            self.track()
+        mask = self._mask.copy()
         ys, xs = np.nonzero(mask)
         reps, keys = downsample(xs, ys, self._origin, self._voxel)
+        n_retired = int(np.count_nonzero(self._retired)) if self._sticky > 0 else 0
         return FrontierSet(mask=mask, reps=reps, voxel_keys=keys, n_retired=n_retired)
+
+    def _update_window(self, out: np.ndarray, ya: int, yb: int, xa: int, xb: int) -> None:
+        """Recompute counts, sticky state and frontier cells of one window into `out` (the frontier mask)."""
+        b, p = self._b, self._b.pad
+        counts = unknown_neighbour_counts(b.belief_pad[ya:, xa:], p, yb - ya, xb - xa)
+        belief = b.belief[ya:yb, xa:xb]
+        mask = frontier_mask(belief, counts)
+        if self._sticky > 0:
+            state = np.where(belief == FREE, counts, _NO_STATE)
+            old = self._state[ya:yb, xa:xb]
+            passes = self._passes[ya:yb, xa:xb]
+            passes[state != old] = 0
+            old[...] = state
+            retired = mask & (passes >= self._sticky)
+            self._retired[ya:yb, xa:xb] = retired
+            mask &= ~retired
+        out[ya:yb, xa:xb] = mask

@@ -18,7 +18,7 @@ from scipy import ndimage
 from shared.world.belief import Belief
 from shared.world.cells import FREE, OCCUPIED, UNKNOWN
 from shared.world.config import WorldConfig
-from shared.world.frontiers import FrontierSet, FrontierTracker
+from shared.world.frontiers import FrontierSet, FrontierTracker, Region
 from shared.world.graph import EIGHT, ViewpointGraph
 
 
@@ -171,33 +171,47 @@ class PlanningMap(MapReplica):
         self.tracker = FrontierTracker(self.belief, self.start_cell, cfg.frontier_voxel_cells,
                                        cfg.sticky_frontier_passes)
         self.graph = ViewpointGraph(cfg, self.belief, self.start_cell)
-        self.frontiers: FrontierSet = self.tracker.update()
+        self._frontiers: FrontierSet | None = self.tracker.update()
         self.dirty = True
         self._tracked = True
+        self._regions: list[Region] | None = []
+        """Where the belief or pass counts changed since the frontiers were tracked; None: anywhere."""
 
     def apply(self, cells: np.ndarray, values: np.ndarray, passed: np.ndarray) -> np.ndarray:
         """`MapReplica.apply`, marking frontiers and graph stale."""
         changed = super().apply(cells, values, passed)
-        self.dirty, self._tracked = True, False
+        touched = np.concatenate((changed, passed)) if passed.size else changed
+        if touched.size:
+            ys, xs = np.divmod(touched, self.width)
+            if self._regions is not None:
+                self._regions.append((int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1))
+            self.dirty, self._tracked = True, False
         return changed
 
     def load_snapshot(self, data: bytes, passes: bytes, rev: int) -> None:
         """`MapReplica.load_snapshot`, marking frontiers and graph stale."""
         super().load_snapshot(data, passes, rev)
-        self.dirty, self._tracked = True, False
+        self.dirty, self._tracked, self._regions = True, False, None
 
     def merge_snapshot(self, data: bytes, rev: int) -> tuple[np.ndarray, np.ndarray]:
         """`MapReplica.merge_snapshot`, marking frontiers and graph stale."""
         out = super().merge_snapshot(data, rev)
-        self.dirty, self._tracked = True, False
+        self.dirty, self._tracked, self._regions = True, False, None
         return out
 
+    @property
+    def frontiers(self) -> FrontierSet:
+        """The frontiers as of the last `track_frontiers()` (built when first read after it)."""
+        if self._frontiers is None:
+            self._frontiers = self.tracker.current()
+        return self._frontiers
+
     def track_frontiers(self) -> None:
-        """Update the frontier cells' sticky state after a batch of deltas (cheap; keeps the pass resets close to
-        the lockstep world's once-per-step update)."""
+        """Update the frontier cells' sticky state after a batch of deltas, around what the deltas changed (cheap;
+        keeps the pass resets close to the lockstep world's once-per-step update)."""
         if not self._tracked:
-            self.frontiers = self.tracker.update()
-            self._tracked = True
+            self.tracker.track(self._regions)
+            self._tracked, self._regions, self._frontiers = True, [], None
 
     def refresh(self) -> None:
         """Bring frontiers, labels and graph up to date (call before planning; no-op when nothing changed)."""
