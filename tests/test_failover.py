@@ -131,8 +131,13 @@ def test_that_a_killed_arbiter_is_restarted_and_approves_nothing_until_it_knows_
 
 
 @pytest.mark.timeout(400)
-def test_that_a_stopped_planner_is_detected_within_3_heartbeat_periods_and_rejoins(tmp_path: Path) -> None:
-    proc, ep = start_up(tmp_path, "fs", 4, "generated:3", "--speed", "10", "--max-time", "300")
+def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_and_rejoins(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # two faults in one mission (RL-02): cf4's planner busy-loops for 8 s early on (`fault_planners`: connected,
+    # token alive, no heartbeats), and cf2's is SIGSTOPped for 5 s at a third of the map
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]))
+    proc, ep = start_up(tmp_path, "fs", 4, "generated:3", "--speed", "10", "--max-time", "300",
+                        "--planner", "fault_planners:HangingExplorer")
     try:
         bus = client(ep, "fs")
         cov: list[float] = []
@@ -151,14 +156,23 @@ def test_that_a_stopped_planner_is_detected_within_3_heartbeat_periods_and_rejoi
     run = tmp_path / "latest"
     report = json.loads((run / "report.json").read_text())
     assert rc == 0 and report["end_reason"] == "coverage", (tmp_path / "up.log").read_text()[-2000:]
-    assert report["restarts"] == {}  # it was never restarted: it came back by itself
+    assert report["restarts"] == {}  # neither was restarted: both came back by themselves
     seen = lost_times(run, "cf2")
     assert len(seen) == 3, seen
     detect_s = max(seen) - wall_stop
     print(f"a SIGSTOPped planner: detected by every teammate within {detect_s:.2f} s")
     assert detect_s <= 3.0 + 0.1  # 3 periods of the 1 Hz heartbeat
-    logs = "".join(f.read_text() for f in (run / "logs").glob("planner-cf[134].log"))
-    assert logs.count("the planner of cf2 is back") == 3
+    logs = {a: (run / "logs" / f"planner-{a}.log").read_text() for a in ("cf1", "cf2", "cf3", "cf4")}
+    assert sum(logs[a].count("the planner of cf2 is back") for a in ("cf1", "cf3", "cf4")) == 3
+    hang = [float(line.rsplit(" ", 1)[1]) for line in logs["cf4"].splitlines() if "hanging at wall time" in line]
+    assert len(hang) == 1, "cf4's planner did not hang"
+    # cf2 may have been stopped itself while cf4 hung: cf1 and cf3 are the witnesses of the hang
+    seen = lost_times(run, "cf4", watchers=("cf1", "cf3"))
+    assert len(seen) == 2, seen
+    hang_s = max(seen) - hang[0]
+    print(f"a busy-looping planner: detected within {hang_s:.2f} s")
+    assert hang_s <= 3.0 + 0.1
+    assert all(logs[a].count("the planner of cf4 is back") == 1 for a in ("cf1", "cf3"))
 
 
 @pytest.mark.timeout(400)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from pathlib import Path
@@ -153,3 +154,39 @@ def test_that_a_missions_observations_merged_with_duplicates_give_the_same_map(t
     once = final_map(obs, dedupe=True)
     assert final_map(doubled, dedupe=True) == once
     assert final_map(doubled, dedupe=False) != once  # duplicates that got through would count passes twice
+
+
+@pytest.mark.timeout(400)
+def test_that_a_mission_with_lossy_links_everywhere_recovers_its_scans_and_keeps_its_invariants(
+        tmp_path: Path) -> None:
+    """RL-04 on one map: 5 % drops, 5 % duplicates and 10 % reorders on every stream of every service. The team
+    reaches 99 %, the map server asks the sensor again for every scan it missed and gives none up, and the recorded
+    flight keeps the separation and the fence (the campaign on val maps has the path-length figure)."""
+    import re
+
+    from test_services import start_up, stop
+
+    from services.launcher.commands import service_commands
+    from services.launcher.settings import UpSettings
+    from services.monitor.invariants import check_recording
+
+    proc, _ep = start_up(tmp_path, "lossy", 4, "generated:0", "--speed", "20", "--max-time", "250",
+                         "--faults", "drop=0.05,duplicate=0.05,reorder=0.1,seed=4")
+    try:
+        rc = proc.wait(300)
+    finally:
+        stop([proc])
+    run = tmp_path / "latest"
+    report = json.loads((run / "report.json").read_text())
+    assert rc == 0 and report["end_reason"] == "coverage", (tmp_path / "up.log").read_text()[-2000:]
+    log = (run / "logs" / "map-server.log").read_text()
+    m = re.search(r"scans: (\d+) asked for again and merged, (\d+) given up, (\d+) copies ignored", log)
+    assert m is not None, log[-2000:]
+    recovered, lost, copies = (int(x) for x in m.groups())
+    print(f"lossy mission: {recovered} scans recovered, {lost} given up, {copies} copies ignored; "
+          f"longest path {report['max_path_m']:.1f} m")
+    assert recovered > 0 and lost == 0
+    args = dict(service_commands(UpSettings(map="generated:0", agents=4), "tcp/127.0.0.1:7447", "run"))["arbiter"]
+    fence = next(a.split("=", 1)[1] for a in args if a.startswith("--fence="))
+    inv = check_recording(run / "mission.rec", 1.0, fence)
+    assert inv.ok, f"{inv.summary()}; encounters {inv.close_encounters}"

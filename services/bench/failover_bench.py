@@ -75,10 +75,12 @@ def _planner_pid(launcher: int, agent: str) -> int | None:
     return None
 
 
-def lost_times(run: Path, agent: str) -> list[float]:
-    """Wall times [s] of the teammates' "the planner of AGENT is lost" log lines."""
+def lost_times(run: Path, agent: str, watchers: tuple[str, ...] = ()) -> list[float]:
+    """Wall times [s] of the teammates' (or only `watchers'`) "the planner of AGENT is lost" log lines."""
     out = []
     for f in (run / "logs").glob("planner-*.log"):
+        if watchers and f.stem.removeprefix("planner-") not in watchers:
+            continue
         for line in f.read_text(errors="replace").splitlines():
             m = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) .*the planner of " + agent + " is lost", line)
             if m:

@@ -20,18 +20,27 @@ import os
 import re
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.runtime import service_runtime
 from shared.bus.keys import check_id
+from shared.bus.recovery import GapTracker, RecoverySettings
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import ConfigError, SwarmError
 from shared.msgs.cells import pack_cells, pack_values, unpack_cells, unpack_values
 from shared.msgs.codec import decode, encode
 from shared.msgs.identity import Resume, describe, new_run_id, resume_choice
-from shared.msgs.models import MapDelta, MapInfo, MapSnapshot, Mission, MissionIdentity, Observation
+from shared.msgs.models import (
+    MapDelta,
+    MapInfo,
+    MapSnapshot,
+    Mission,
+    MissionIdentity,
+    Observation,
+    ObservationNack,
+)
 from shared.world.config import WorldConfig
 from shared.world.mapspec import load_one
 from shared.world.replica import MapReplica
@@ -54,6 +63,7 @@ class MapServerSettings:
         resume: Continue the belief of another run of the same mission and map found at `snapshot_path`.
         fov_deg, range_m: The mission's sensor (part of its identity, published in `MapInfo`).
         team: The mission's drone ids (part of its identity).
+        recovery: When to ask a sensor again for scans it numbered that never arrived.
     """
 
     map: str = "generated:0"
@@ -66,6 +76,7 @@ class MapServerSettings:
     fov_deg: float = WorldConfig.fov_deg
     range_m: float = WorldConfig.range_m
     team: tuple[str, ...] = ()
+    recovery: RecoverySettings = field(default_factory=RecoverySettings)
 
     def __post_init__(self) -> None:
         WorldConfig(fov_deg=self.fov_deg, range_m=self.range_m)  # checks the sensor
@@ -203,14 +214,21 @@ def main(settings: MapServerSettings, bus_settings: BusSettings, stop: threading
         rt.announce()  # alive only once it listens: the sensor's first scan waits for this token
         period = 1.0 / settings.mission_hz
         next_mission = next_snap = time.monotonic()
+        gaps = GapTracker(settings.recovery)
         while not rt.stop.is_set():
-            batch = [it.msg for it in rt.drain(min(period, max(0.0, next_mission - time.monotonic())))]
+            wait = min(period, max(0.0, next_mission - time.monotonic()))
+            batch = [it.msg for it in rt.drain(min(wait, settings.recovery.wait_s) if gaps.pending() else wait)]
+            now = time.monotonic()
             # arrival scans first: a planner waits for each of them before it decides
             for obs in sorted(batch, key=lambda o: o.arrival_goal_id < 0):
+                if obs.scan_seq >= 0 and not gaps.on_seq(obs.hdr.sender, obs.scan_epoch, obs.scan_seq, now):
+                    continue  # merged already (a copy, or asked for twice and both came)
                 delta = srv.on_observation(obs)
                 if delta is not None:
                     srv.delta_bytes.append(bus.publish(Streams.MAP_DELTA, delta))
-            now = time.monotonic()
+            for (sensor, epoch), seqs in gaps.due(now).items():
+                bus.publish(Streams.OBSERVATION_NACK, ObservationNack(hdr=bus.stamp(), sensor=sensor,
+                                                                      scan_epoch=epoch, seqs=seqs))
             if now >= next_mission or (not srv.complete and srv.coverage() > settings.done_coverage):
                 was = srv.complete
                 bus.publish(Streams.MISSION, srv.mission())
@@ -221,6 +239,8 @@ def main(settings: MapServerSettings, bus_settings: BusSettings, stop: threading
                 srv.write_snapshot()
                 next_snap = now + settings.snapshot_every_s
         srv.write_snapshot()
+        log.info("scans: %d asked for again and merged, %d given up, %d copies ignored", gaps.recovered, gaps.lost,
+                 gaps.duplicates)
     return 0
 
 

@@ -13,15 +13,17 @@ import argparse
 import logging
 import math
 import threading
+import time
 from dataclasses import dataclass, replace
 
 from services.runtime import service_runtime
+from shared.bus.recovery import SentHistory
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import ConfigError, SwarmError
 from shared.msgs.cells import pack_cells, pack_values
 from shared.msgs.identity import mission_sensor
-from shared.msgs.models import AgentState, MapInfo, Observation
+from shared.msgs.models import AgentState, MapInfo, Observation, ObservationNack
 from shared.world.belief import Belief
 from shared.world.config import WorldConfig
 from shared.world.maps import GridMap
@@ -30,6 +32,8 @@ from shared.world.replica import MapFrame, reach_cells
 
 log = logging.getLogger("marvel.sensor-sim")
 SENSING_MODES = ("flying", "hovering", "takeoff")
+HISTORY_SCANS = 2048
+"""Scans kept to send again (about 30 s of four drones at time scale 10)."""
 
 
 @dataclass(frozen=True)
@@ -92,6 +96,23 @@ class VirtualSensor:
         self.frame = MapFrame(grid.start_cell, self.cfg.cell_size_m)
         self.tracks: dict[str, _Track] = {}
         self.n_scans = 0
+        self.epoch_ns = time.time_ns()
+        """Start of this sensor's scan numbering (`Observation.scan_epoch`)."""
+        self.history: SentHistory[Observation] = SentHistory(HISTORY_SCANS)
+        self._next_seq = 0
+
+    def numbered(self, obs: Observation) -> Observation:
+        """`obs` with the next scan number, kept to be sent again if the map server misses it."""
+        out = obs.model_copy(update={"scan_seq": self._next_seq, "scan_epoch": self.epoch_ns})
+        self.history.add(self._next_seq, out)
+        self._next_seq += 1
+        return out
+
+    def resend(self, nack: ObservationNack, me: str) -> list[Observation]:
+        """The kept scans a nack addressed to this sensor (`me`, its header's sender) asks for again."""
+        if nack.sensor != me or nack.scan_epoch != self.epoch_ns:
+            return []
+        return self.history.get(nack.seqs)
 
     def poses_for(self, st: AgentState) -> tuple[list[tuple[float, float, float]], bool]:
         """Scan poses (x_m, y_m, yaw_deg) that a new state calls for, and whether it marks an arrival (the last
@@ -135,10 +156,10 @@ class VirtualSensor:
         written, passed = b.footprint((cx, cy), pose[2], fov_deg, self.cfg.range_cells, self.cfg.ray_step_deg)
         cells = b.interior_index(written)
         self.n_scans += 1
-        return Observation(hdr=bus.stamp(), agent=agent, cells=pack_cells(cells),
-                           values=pack_values(b.gt_pad.ravel()[written]), passed=pack_cells(b.interior_index(passed)),
-                           x_m=pose[0], y_m=pose[1], yaw_rad=math.radians(pose[2]),
-                           arrival_goal_id=arrival_goal_id)
+        return self.numbered(Observation(
+            hdr=bus.stamp(), agent=agent, cells=pack_cells(cells), values=pack_values(b.gt_pad.ravel()[written]),
+            passed=pack_cells(b.interior_index(passed)), x_m=pose[0], y_m=pose[1], yaw_rad=math.radians(pose[2]),
+            arrival_goal_id=arrival_goal_id))
 
 
 def _sense(bus: Bus, sensor: VirtualSensor, st: AgentState) -> None:
@@ -150,9 +171,9 @@ def _sense(bus: Bus, sensor: VirtualSensor, st: AgentState) -> None:
         if obs is not None:
             bus.publish(Streams.OBSERVATION, obs, agent=st.agent)
     if arrival and not poses:
-        bus.publish(Streams.OBSERVATION, Observation(
+        bus.publish(Streams.OBSERVATION, sensor.numbered(Observation(
             hdr=bus.stamp(), agent=st.agent, cells=b"", values=b"", x_m=st.x_m, y_m=st.y_m, yaw_rad=st.yaw_rad,
-            arrival_goal_id=st.goal_id), agent=st.agent)
+            arrival_goal_id=st.goal_id)), agent=st.agent)
 
 
 def mission_settings(settings: SensorSettings, info: MapInfo, grid: GridMap) -> SensorSettings:
@@ -176,6 +197,7 @@ def main(settings: SensorSettings, bus_settings: BusSettings, stop: threading.Ev
     with service_runtime(bus_settings, "sensor-sim", "main", stop) as rt:
         bus = rt.bus
         rt.subscribe(Streams.STATE)  # states queue up in the inbox while the map server comes up
+        rt.subscribe(Streams.OBSERVATION_NACK)
         info = None
         while info is None and not rt.stop.is_set():
             if bus.live_instances("map-server", "main", timeout_s=0.5):
@@ -190,14 +212,21 @@ def main(settings: SensorSettings, bus_settings: BusSettings, stop: threading.Ev
             obs = sensor.observe(bus, "base", (0.0, 0.0, 0.0), sensor.cfg.initial_scan_fov_deg)
             if obs is not None and not rt.stop.is_set():
                 bus.publish(Streams.OBSERVATION, obs, agent="base")
+        me = bus.stamp.sender
         while not rt.stop.is_set():
-            batch = [it.msg for it in rt.drain(0.2) if it.msg.mode in SENSING_MODES]
+            items = [it.msg for it in rt.drain(0.2)]
+            for nack in (m for m in items if isinstance(m, ObservationNack)):
+                for obs in sensor.resend(nack, me):
+                    bus.publish(Streams.OBSERVATION, obs, agent=obs.agent)
+            batch = [m for m in items if isinstance(m, AgentState) and m.mode in SENSING_MODES]
             # drones that just arrived first (their planners wait for that scan), each drone's states in order
             agents = sorted({m.agent for m in batch}, key=lambda a: not any(m.agent == a and m.at_goal
                                                                                for m in batch))
             for agent in agents:
                 for st in (m for m in batch if m.agent == agent):
                     _sense(bus, sensor, st)
+        log.info("scans: %d sent again when the map server asked, %d asked for that were no longer kept",
+                 sensor.history.resent, sensor.history.too_old)
     return 0
 
 

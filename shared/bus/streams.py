@@ -35,6 +35,7 @@ from shared.msgs.models import (
     Mission,
     MissionEnd,
     Observation,
+    ObservationNack,
 )
 
 M = TypeVar("M", bound=BaseModel)
@@ -117,6 +118,9 @@ class Streams:
     OBSERVATION = Stream("observation", "agent/{agent}/observation", Observation, QoS("data_high", "block"),
                          writers=("sensor-sim", "planner"), scoped=("planner",),
                          doc="cells a scan revealed; sensor (and re-syncing planners) -> map server")
+    OBSERVATION_NACK = Stream("observation_nack", "map/nack", ObservationNack, QoS("data_high", "block"),
+                              writers=("map-server",),
+                              doc="scan numbers the map server missed; map server -> the sensor, which re-sends")
     MAP_DELTA = Stream("map_delta", "map/delta", MapDelta, QoS("data_high", "block"), writers=("map-server",),
                        doc="cells that changed in the shared belief; map server -> planners, monitors")
     MAP_INFO = Stream("map_info", "map/info", MapInfo, QoS("data", "block"), queryable=True,

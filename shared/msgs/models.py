@@ -125,6 +125,22 @@ class Observation(_Msg):
     arrival_goal_id: Annotated[int, Field(ge=-1)] = -1
     """The goal whose arrival this scan marks (-1: a scan on the way). Sent even when the pose did not change
     (then with no cells), so the drone's planner knows its map holds everything seen on arrival."""
+    scan_seq: Annotated[int, Field(ge=-1)] = -1
+    """The sensor's scan number, consecutive from 0 within one `scan_epoch` (-1: not numbered, e.g. cells a
+    re-syncing planner gives back): the map server asks again for a number it missed (`ObservationNack`)."""
+    scan_epoch: Annotated[int, Field(ge=0)] = 0
+    """When the numbering started (the sensor's start, wall clock [ns]): a restarted sensor numbers anew."""
+
+
+class ObservationNack(_Msg):
+    """Scans the map server is missing from one sensor (map server -> that sensor, which sends them again)."""
+
+    kind: Literal["observation_nack_v1"] = "observation_nack_v1"
+    hdr: Header
+    sensor: AgentId
+    """The `hdr.sender` of the sensor asked."""
+    scan_epoch: Annotated[int, Field(ge=0)]
+    seqs: Annotated[list[Annotated[int, Field(ge=0)]], Field(max_length=256)]
 
 
 class MapDelta(_Msg):
@@ -256,8 +272,8 @@ class MissionEnd(_Msg):
 
 
 Message = Annotated[
-    AgentState | Intent | Goal | Observation | MapDelta | MapSnapshot | MapInfo | Mission | Heartbeat | EStop
-    | LandAll | MissionEnd,
+    AgentState | Intent | Goal | Observation | ObservationNack | MapDelta | MapSnapshot | MapInfo | Mission
+    | Heartbeat | EStop | LandAll | MissionEnd,
     Field(discriminator="kind"),
 ]
 """Any message, tagged by `kind`."""

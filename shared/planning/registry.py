@@ -1,12 +1,17 @@
 """Planners by name: every place that accepts a planner resolves it here.
 
-A planner spec is a name, optionally followed by settings: `explorer:hysteresis_m=8,tie_weight=0.2`. Settings
+A planner spec is a name, optionally followed by settings: `explorer:hysteresis=8,tie_weight=0.2`. Settings
 are fields of the planner's settings dataclass, converted to the field's type.
+
+A planner of your own: `MODULE:FACTORY` (`mylab.planners:FrontierPlus`), where `MODULE` is importable (on
+`PYTHONPATH`) and `FACTORY()` returns an object with the `Planner` protocol (a class with no required
+arguments will do). Every service and benchmark that takes a planner spec takes such a one.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import math
 import typing
 from collections.abc import Callable
@@ -86,6 +91,28 @@ def _type_name(kind: Any) -> str:
     return getattr(kind, "__name__", str(kind))
 
 
+def _is_import_spec(module: str, attr: str) -> bool:
+    """Whether `module:attr` names a planner of the user's own (`pkg.mod:Factory`) rather than settings."""
+    return bool(attr) and attr.isidentifier() and all(part.isidentifier() for part in module.split("."))
+
+
+def _import_factory(module: str, attr: str) -> Callable[[], Planner]:
+    """The factory `attr` of `module`.
+
+    Raises:
+        UnknownPlanner: the module cannot be imported or has no such callable.
+    """
+    try:
+        factory = getattr(importlib.import_module(module), attr)
+    except ImportError as e:
+        raise UnknownPlanner(f"planner {module}:{attr}: cannot import {module} ({e})") from e
+    except AttributeError as e:
+        raise UnknownPlanner(f"planner {module}:{attr}: {module} has no {attr}") from e
+    if not callable(factory):
+        raise UnknownPlanner(f"planner {module}:{attr}: {attr} is not callable")
+    return typing.cast(Callable[[], Planner], factory)
+
+
 def parse_planner_spec(spec: str) -> tuple[str, Any]:
     """Check a spec `name` or `name:key=value,...` without making the planner: (name, settings or None).
 
@@ -97,6 +124,9 @@ def parse_planner_spec(spec: str) -> tuple[str, Any]:
             learned planner are missing; the message lists the known names or settings.
     """
     name, _, text = spec.strip().partition(":")
+    if name not in _FACTORIES and _is_import_spec(name, text):
+        _import_factory(name, text)
+        return spec.strip(), None
     if name not in _FACTORIES:
         raise UnknownPlanner(f"unknown planner {name!r}; known: {', '.join(planner_names())}")
     settings_cls = _FACTORIES[name][1]
@@ -115,5 +145,8 @@ def make_planner(spec: str) -> Planner:
         UnknownPlanner: as `parse_planner_spec`.
     """
     name, settings = parse_planner_spec(spec)
+    if name not in _FACTORIES:
+        module, _, attr = name.partition(":")
+        return _import_factory(module, attr)()
     factory = _FACTORIES[name][0]
     return factory() if settings is None else factory(settings)
