@@ -134,7 +134,7 @@ def test_that_a_killed_arbiter_is_restarted_and_approves_nothing_until_it_knows_
 def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_and_rejoins(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # two faults in one mission (RL-02): cf4's planner busy-loops for 8 s early on (`fault_planners`: connected,
-    # token alive, no heartbeats), and cf2's is SIGSTOPped for 5 s at a third of the map
+    # token alive, no heartbeats), and once it is back, cf2's is SIGSTOPped for 5 s (at a third of the map at least)
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]))
     proc, ep = start_up(tmp_path, "fs", 4, "generated:3", "--speed", "10", "--max-time", "300",
                         "--planner", "fault_planners:HangingExplorer")
@@ -142,6 +142,9 @@ def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_a
         bus = client(ep, "fs")
         cov: list[float] = []
         bus.subscribe(Streams.MISSION, lambda m, _k: cov.append(m.coverage))
+        cf1_log = tmp_path / "latest" / "logs" / "planner-cf1.log"
+        await_for(lambda: cf1_log.is_file() and "the planner of cf4 is back" in cf1_log.read_text(), 200,
+                  "cf4's planner back from its hang")
         await_for(lambda: bool(cov) and cov[-1] > 0.3, 200, "a third of the map")
         pid = _child_pid(proc.pid, "--agent cf2")
         assert pid is not None
@@ -166,13 +169,12 @@ def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_a
     assert sum(logs[a].count("the planner of cf2 is back") for a in ("cf1", "cf3", "cf4")) == 3
     hang = [float(line.rsplit(" ", 1)[1]) for line in logs["cf4"].splitlines() if "hanging at wall time" in line]
     assert len(hang) == 1, "cf4's planner did not hang"
-    # cf2 may have been stopped itself while cf4 hung: cf1 and cf3 are the witnesses of the hang
-    seen = lost_times(run, "cf4", watchers=("cf1", "cf3"))
-    assert len(seen) == 2, seen
+    seen = lost_times(run, "cf4")
+    assert len(seen) == 3, seen
     hang_s = max(seen) - hang[0]
     print(f"a busy-looping planner: detected within {hang_s:.2f} s")
     assert hang_s <= 3.0 + 0.1
-    assert all(logs[a].count("the planner of cf4 is back") == 1 for a in ("cf1", "cf3"))
+    assert all(logs[a].count("the planner of cf4 is back") == 1 for a in ("cf1", "cf2", "cf3"))
 
 
 @pytest.mark.timeout(400)
@@ -214,3 +216,27 @@ def test_that_a_cut_off_watcher_declares_nobody_lost() -> None:
     w.on_token("map-server/main", False, now=1.0)  # our link goes: everyone else vanishes at once
     assert w.lost(now=1.3, among="planner/", me="planner/cf1") == {}  # our own token proves nothing
     assert w.lost(now=5.0, among="planner/", me="planner/cf1") == {}  # nor our own heartbeats
+
+
+def test_that_a_watcher_that_was_stopped_itself_blames_nobody_for_its_own_pause() -> None:
+    from shared.coord.liveness import PeerWatch
+
+    w = PeerWatch(heartbeat_timeout_s=3.0, stall_s=1.0)
+    for peer in ("planner/cf1", "planner/cf3", "planner/cf4"):
+        w.on_token(peer, True, now=0.0)
+        w.on_heartbeat(peer, 1, now=0.0)
+    for t in (0.5, 1.0, 1.5):
+        assert w.lost(now=t, among="planner/", me="planner/cf2") == {}
+    # cf2 (the watcher) is SIGSTOPped from 1.5 s to 6.5 s; on waking, cf1's and cf3's queued heartbeats come in
+    # first and cf4's is still on its way: without the stall rule cf4 would be declared lost (6.5 s old)
+    w.on_heartbeat("planner/cf1", 2, now=6.5)
+    w.on_heartbeat("planner/cf3", 2, now=6.5)
+    assert w.lost(now=6.5, among="planner/", me="planner/cf2") == {}
+    w.on_heartbeat("planner/cf4", 2, now=6.6)
+    assert w.lost(now=6.7, among="planner/", me="planner/cf2") == {}
+    # a peer that really stops after that is still found out on time
+    for t in (7.0, 8.0, 9.0, 9.5):
+        w.on_heartbeat("planner/cf1", int(t), now=t)
+        w.on_heartbeat("planner/cf3", int(t), now=t)
+        assert w.lost(now=t, among="planner/", me="planner/cf2") == {}
+    assert w.lost(now=9.8, among="planner/", me="planner/cf2") == {"planner/cf4": "no heartbeat for 3.2 s"}

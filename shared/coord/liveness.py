@@ -9,7 +9,9 @@ A peer (`planner/cf1`) is lost when
 
 but only while some other peer is still heard (the watcher's own token and heartbeat do not count): when every
 token goes at once, or no heartbeat is fresh, the watcher itself is cut off (a router restart, our own link
-down), and nobody is declared lost for that.
+down), and nobody is declared lost for that. Nor does the watcher's own stall count against anyone: when `lost()`
+was not asked for longer than `stall_s` (the watcher was stopped, starved or busy), that time is added to every
+peer's clock, so the heartbeats that queued up meanwhile can arrive before anyone is judged.
 
     >>> w = PeerWatch()
     >>> w.on_token("planner/cf1", True, now=0.0); w.on_token("map-server/main", True, now=0.0)
@@ -41,11 +43,14 @@ class PeerWatch:
             re-declared at once, e.g. across a reconnect).
         heartbeat_timeout_s: A heartbeat older than this, or no progress in it for this long, is a lost peer [s]
             (3 periods of the 1 Hz heartbeat).
+        stall_s: A pause of the watcher's own checks longer than this is its own stall, not its peers' [s].
     """
 
     confirm_s: float = 0.2
     heartbeat_timeout_s: float = 3.0
+    stall_s: float = 1.0
     peers: dict[str, _Peer] = field(default_factory=dict)
+    last_check_s: float | None = None
 
     def on_token(self, peer: str, alive: bool, now: float) -> None:
         """A liveliness token of `peer` appeared (`alive`) or went."""
@@ -66,6 +71,14 @@ class PeerWatch:
     def lost(self, now: float, among: str = "", me: str = "") -> dict[str, str]:
         """The lost peers whose name starts with `among` (`planner/`), each with why; `me`, the watcher's own
         name, is no evidence that the network is there (a session always hears itself)."""
+        if self.last_check_s is not None and now - self.last_check_s > self.stall_s:
+            gap = now - self.last_check_s
+            for p in self.peers.values():
+                p.token_change_s += gap
+                p.progress_s += gap
+                if p.heartbeat_s is not None:
+                    p.heartbeat_s += gap
+        self.last_check_s = now
         others = [p for n, p in self.peers.items() if n != me]
         tokens_heard = any(p.token for p in others)
         heartbeats_heard = any(self._fresh(p, now) for p in others)
