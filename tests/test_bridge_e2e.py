@@ -47,19 +47,29 @@ def test_that_four_virtual_crazyflies_explore_a_generated_map_to_99_percent_and_
 
 
 @pytest.mark.timeout(300)
-def test_that_a_dropped_link_is_published_lost_within_1_5_s_and_the_others_finish_the_map(tmp_path: Path) -> None:
+def test_that_a_dropped_link_is_lost_within_1_5_s_a_drained_battery_lands_and_the_other_two_finish(
+        tmp_path: Path) -> None:
     # Fixture
     m = start_radio_mission(tmp_path, mission="cfloss", extra=("--max-time", "200"))
     try:
         m.connect()
         wait_for(lambda: m.watch.coverage > 0.2, 120, "20 % coverage", m.proc)
-        # Test: cf2's radio goes silent mid-mission
+        # Test 1: cf2's radio goes silent mid-mission
         t0 = time.monotonic()
         m.fleet.by_name("cf2").drop_link(True)
         latency = m.watch.wait_first("cf2", "lost", t0, 5, "cf2 published lost", m.proc) - t0
+        # Test 2: then cf3's battery falls below the fleet file's land_v (3.3 V) and stays there
+        t1 = time.monotonic()
+        m.fleet.by_name("cf3").set_vbat(3.2)
+        wait_for(lambda: any(e.kind == "land" and e.t_s >= t1 for e in m.fleet.by_name("cf3").events()), 10,
+                 "cf3 told to land")
+        t_land = min(e.t_s for e in m.fleet.by_name("cf3").events() if e.kind == "land" and e.t_s >= t1)
         m.proc.wait(240)
-        # Assert: detected and published within 1.5 s; the other three completed the mission
+        # Assert: the link loss detected and published within 1.5 s; cf3 landed after the 2 s the voltage must
+        # stay low (motor-load dips do not count); cf1 and cf4 completed the mission
         assert latency <= 1.5, latency
+        assert 2.0 <= t_land - t1 <= 3.0, t_land - t1
+        assert m.watch.first("cf3", "landed", t1) is not None
         assert m.proc.returncode == 0, (tmp_path / "up.log").read_text()
         rep = _report(m.run_dir)
         assert rep["end_reason"] == "coverage" and rep["coverage"] > 0.99
@@ -87,27 +97,5 @@ def test_that_an_emergency_stop_reaches_every_virtual_crazyflie_within_100_ms(tm
         assert max(latencies.values()) <= 0.100, latencies
         assert all(v.state().locked and not v.state().flying for v in m.fleet)
         wait_for(lambda: all(m.watch.mode(n) == "estop" for n in NAMES), 5, "estop states", m.proc)
-    finally:
-        m.close()
-
-
-@pytest.mark.timeout(300)
-def test_that_a_drained_battery_lands_that_drone_and_the_others_finish(tmp_path: Path) -> None:
-    # Fixture
-    m = start_radio_mission(tmp_path, mission="cfbat", extra=("--max-time", "200"))
-    try:
-        m.connect()
-        wait_for(lambda: m.watch.coverage > 0.2, 120, "20 % coverage", m.proc)
-        # Test: cf3's battery falls below the fleet file's land_v (3.3 V) and stays there
-        t0 = time.monotonic()
-        m.fleet.by_name("cf3").set_vbat(3.2)
-        wait_for(lambda: any(e.kind == "land" and e.t_s >= t0 for e in m.fleet.by_name("cf3").events()), 10,
-                 "cf3 told to land")
-        t_land = min(e.t_s for e in m.fleet.by_name("cf3").events() if e.kind == "land" and e.t_s >= t0)
-        m.proc.wait(240)
-        # Assert: landed after the 2 s the voltage must stay low (motor-load dips do not count), others finished
-        assert 2.0 <= t_land - t0 <= 3.0, t_land - t0
-        assert m.watch.first("cf3", "landed", t0) is not None
-        assert m.proc.returncode == 0 and _report(m.run_dir)["coverage"] > 0.99
     finally:
         m.close()

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from safety import assert_safe
 from test_services import _child_pid, await_for, client, spawn, start_up, stop
 
 from services.bench.failover_bench import lost_times
@@ -73,6 +74,7 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path,
         stop(procs)
     run = tmp_path / "latest"
     report = json.loads((run / "report.json").read_text())
+    assert_safe(run, "generated:3", 4)  # whatever failed, no drone came too close to another or left the fence
     assert rc == 0, (tmp_path / "up.log").read_text()[-2000:]
     assert report["end_reason"] == "coverage" and report["coverage"] > 0.99
     assert report["exit_codes"]["planner-cf2"] == -signal.SIGKILL
@@ -120,6 +122,7 @@ def test_that_a_killed_arbiter_is_restarted_and_approves_nothing_until_it_knows_
         stop([proc])
     run = tmp_path / "latest"
     report = json.loads((run / "report.json").read_text())
+    assert_safe(run, "generated:3", 4)  # whatever failed, no drone came too close to another or left the fence
     assert rc == 0, (tmp_path / "up.log").read_text()[-2000:]
     assert report["end_reason"] == "coverage" and report["restarts"] == {"arbiter": 1}
     assert not [g for t, g in goals if t_kill + 0.05 < t < t_back], "a goal was approved while no arbiter ran"
@@ -158,6 +161,7 @@ def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_a
         stop([proc])
     run = tmp_path / "latest"
     report = json.loads((run / "report.json").read_text())
+    assert_safe(run, "generated:3", 4)  # whatever failed, no drone came too close to another or left the fence
     assert rc == 0 and report["end_reason"] == "coverage", (tmp_path / "up.log").read_text()[-2000:]
     assert report["restarts"] == {}  # neither was restarted: both came back by themselves
     seen = lost_times(run, "cf2")
@@ -197,6 +201,7 @@ def test_that_a_flood_of_bad_input_on_every_key_changes_nothing_and_is_counted(t
     sent = json.loads((tmp_path / "flood.log").read_text().strip().splitlines()[-1])["sent"]
     assert sum(sent.values()) > 5000 and sent.get("replay", 0) > 0 and sent.get("oversize", 0) > 0, sent
     report = json.loads((tmp_path / "latest" / "report.json").read_text())
+    assert_safe(tmp_path / "latest", "generated:3", 4)
     assert rc == 0 and report["end_reason"] == "coverage", (tmp_path / "up.log").read_text()[-2000:]
     assert report["restarts"] == {} and all(c == 0 for c in report["exit_codes"].values()), report["exit_codes"]
     rejected = report["service_rejections"]

@@ -112,24 +112,17 @@ def test_that_a_goal_past_its_lifespan_is_expired() -> None:
     assert goal_expired(g, 10**12 + int(2.1e9))
 
 
-def test_that_a_missions_observations_merged_with_duplicates_give_the_same_map(tmp_path: Path) -> None:
-    """RL-04: the observations of a real mission, each delivered twice (and neighbours swapped), through the
+def check_duplicates_change_nothing(recording: Path, map_spec: str) -> None:
+    """RL-04: a mission's recorded observations, each delivered twice (and neighbours swapped), through the
     subscriber's duplicate filter into a map server: the same final map, cell by cell, as each once. Without the
     filter the sticky-frontier pass counts would differ (the negative control)."""
     import random
-
-    from test_services import start_up, stop
 
     from services.map_server.service import MapServer, MapServerSettings
     from services.monitor.record import read_recording
     from shared.msgs.codec import decode
 
-    proc, _ep = start_up(tmp_path, "dup", 2, "generated:0", "--speed", "20", "--max-time", "200")
-    try:
-        assert proc.wait(240) == 0, (tmp_path / "up.log").read_text()[-2000:]
-    finally:
-        stop([proc])
-    obs = [(key, o) for _t, _w, key, p in read_recording(tmp_path / "latest" / "mission.rec")
+    obs = [(key, o) for _t, _w, key, p in read_recording(recording)
            if key.endswith("/observation") and (o := decode(p, Observation)) is not None]
     assert len(obs) > 50
     rng = random.Random(0)
@@ -141,7 +134,7 @@ def test_that_a_missions_observations_merged_with_duplicates_give_the_same_map(t
     def final_map(stream: list[tuple[str, Observation]], dedupe: bool) -> tuple[bytes, bytes]:
         bus = Bus(BusSettings(mission="dup", mode="peer"), "map-server", "main")
         try:
-            srv = MapServer(MapServerSettings(map="generated:0"), bus)
+            srv = MapServer(MapServerSettings(map=map_spec), bus)
             arr = Arrivals(latest=False)
             for key, o in stream:
                 if not dedupe or arr.accept(o.hdr, key) is None:
@@ -160,15 +153,13 @@ def test_that_a_missions_observations_merged_with_duplicates_give_the_same_map(t
 def test_that_a_mission_with_lossy_links_everywhere_recovers_its_scans_and_keeps_its_invariants(
         tmp_path: Path) -> None:
     """RL-04 on one map: 5 % drops, 5 % duplicates and 10 % reorders on every stream of every service. The team
-    reaches 99 %, the map server asks the sensor again for every scan it missed and gives none up, and the recorded
-    flight keeps the separation and the fence (the campaign on val maps has the path-length figure)."""
+    reaches 99 %, the map server asks the sensor again for every scan it missed and gives none up, the recorded
+    flight keeps the separation and the fence, and its observations merged twice give the same map (the campaign on
+    val maps has the path-length figure)."""
     import re
 
+    from safety import assert_safe
     from test_services import start_up, stop
-
-    from services.launcher.commands import service_commands
-    from services.launcher.settings import UpSettings
-    from services.monitor.invariants import check_recording
 
     proc, _ep = start_up(tmp_path, "lossy", 4, "generated:0", "--speed", "20", "--max-time", "250",
                          "--faults", "drop=0.05,duplicate=0.05,reorder=0.1,seed=4")
@@ -186,7 +177,5 @@ def test_that_a_mission_with_lossy_links_everywhere_recovers_its_scans_and_keeps
     print(f"lossy mission: {recovered} scans recovered, {lost} given up, {copies} copies ignored; "
           f"longest path {report['max_path_m']:.1f} m")
     assert recovered > 0 and lost == 0
-    args = dict(service_commands(UpSettings(map="generated:0", agents=4), "tcp/127.0.0.1:7447", "run"))["arbiter"]
-    fence = next(a.split("=", 1)[1] for a in args if a.startswith("--fence="))
-    inv = check_recording(run / "mission.rec", 1.0, fence)
-    assert inv.ok, f"{inv.summary()}; encounters {inv.close_encounters}"
+    assert_safe(run, "generated:0", 4)
+    check_duplicates_change_nothing(run / "mission.rec", "generated:0")

@@ -1,5 +1,6 @@
-"""Safety invariants from recorded states (issue 13 part 6): minimum separation between airborne drones and the
-geofence, on hand-computed flights, on a hand-written recording, and on a real `marvel up` mission."""
+"""The safety invariants: separation and geofence from recorded states (the checker, on hand-computed flights and
+a hand-written recording) and the arbiter rules that keep them; every mission test checks its own recording with
+`tests/safety.py`."""
 
 from __future__ import annotations
 
@@ -8,8 +9,6 @@ from pathlib import Path
 
 import pytest
 
-from services.launcher.commands import service_commands
-from services.launcher.settings import UpSettings
 from services.monitor.invariants import check_recording
 from services.monitor.record import Recorder
 from shared.coord.arbiter import Arbiter, ArbiterSettings
@@ -149,28 +148,3 @@ def test_that_the_arbiter_never_approves_a_move_through_a_target_where_a_teammat
               + fly("cf3", (-4.0, 8.0), (4.0, 8.0), 0.0, 8.0, 0.01))
     assert separation(flight, 1.0).violations != ()
     assert not v.approved and v.reason == "path_blocked"
-
-
-@pytest.mark.timeout(400)
-def test_that_a_real_mission_keeps_its_separation_and_fence(tmp_path: Path) -> None:
-    from test_services import start_up, stop  # the services suite's launcher helpers (marvel up as a process)
-
-    proc, _ep = start_up(tmp_path, "inv", 4, "generated:0", "--speed", "20", "--max-time", "200")
-    try:
-        rc = proc.wait(300)
-    finally:
-        stop([proc])
-    assert rc == 0, (tmp_path / "up.log").read_text()
-    # the fence the launcher gives the arbiter for this map, and the arbiter's default separation (1.0 m)
-    args = dict(service_commands(UpSettings(map="generated:0", agents=4), "tcp/127.0.0.1:7447", "run"))["arbiter"]
-    fence = next(a.split("=", 1)[1] for a in args if a.startswith("--fence="))
-    rec = tmp_path / "latest" / "mission.rec"
-    report = check_recording(rec, 1.0, fence)
-    print(report.summary())  # the measured minimum separation, in the test log (-s)
-    assert report.drones == ("cf1", "cf2", "cf3", "cf4") and report.rejected == 0
-    assert report.samples > 4 * 20 * 5  # at least 5 s of 20 Hz states per drone
-    assert report.unknown < 0.05 * report.comparisons  # states come without long gaps
-    assert report.fence_violations == (), report.fence_violations[:5]
-    sent = check_recording(rec, 1.0, fence, clock="sent")  # one bridge, one clock: the same answer
-    assert sent.fence_violations == () and abs(sent.min_distance_m - report.min_distance_m) < 0.2
-    assert report.ok, f"{report.summary()}; encounters {report.close_encounters}"

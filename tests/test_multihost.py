@@ -1,6 +1,6 @@
 """A mission over three hosts made of network namespaces, each host started from the line `marvel up
 --print-commands` prints for it: base station (router, map server, arbiter, monitor), fleet host (bridge, sensor),
-planning host (planners). Then the same with the network cut for 3 s and 15 s mid-mission (RL-03).
+planning host (planners), with the network cut for 3 s and 15 s mid-mission (RL-03), and in the secure profile.
 
 Needs root and iproute2 (CI has both); skipped elsewhere. The figures (3 runs against one host, resume times) are
 `python -m services.bench.multihost`'s.
@@ -13,17 +13,17 @@ from pathlib import Path
 
 import pytest
 
-from services.bench.multihost import HOSTS, MissionSpec, run_multihost
+from services.bench.multihost import HOSTS, HostRun, MissionSpec, run_multihost
 from services.bench.netns import netns_available
 
 pytestmark = pytest.mark.skipif(netns_available() is not None, reason=str(netns_available()))
 
 
-def test_mission_over_three_namespace_hosts(tmp_path: Path) -> None:
-    run = run_multihost(MissionSpec(mission="mh"), tmp_path, subnet=71)
+def _check_split_mission(run: HostRun) -> None:
+    """What every three-host mission must show: each host exits 0, the team reaches 99 %, the hosts that do not
+    lead heard the lead's mission end and stopped their services, and each host ran its own part."""
     assert run.exit_codes == {"base": 0, "fleet": 0, "planning": 0}, {h: run.logs[h][-800:] for h in HOSTS}
     assert run.base["end_reason"] == "coverage" and float(str(run.base["coverage"])) > 0.99
-    assert "INSECURE: the mission's router listens on tcp/10.77.71.1:7447" in run.logs["base"]  # --insecure, said
     for host in ("fleet", "planning"):  # they heard the lead's mission end and stopped their services
         rep = run.reports[host]
         assert rep["end_reason"] == "coverage", rep["end_reason"]
@@ -36,9 +36,10 @@ def test_mission_over_three_namespace_hosts(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("cut_s", [3.0, 15.0])
 def test_partition_heals_without_map_regression(tmp_path: Path, cut_s: float) -> None:
+    # the 3 s cut is also the plain three-host mission's test (a cut that heals leaves it the same mission)
     run = run_multihost(MissionSpec(mission="mp"), tmp_path, subnet=72 if cut_s < 5 else 73, cut_s=cut_s)
-    assert run.exit_codes == {"base": 0, "fleet": 0, "planning": 0}, {h: run.logs[h][-800:] for h in HOSTS}
-    assert run.base["end_reason"] == "coverage" and float(str(run.base["coverage"])) > 0.99
+    _check_split_mission(run)
+    assert "INSECURE: the mission's router listens on tcp/10.77.7" in run.logs["base"]  # --insecure, said
     assert run.regressed_cells == 0, f"{run.regressed_cells} cells known before the cut are unknown after it"
     assert run.states_during_cut == 0, "states crossed a cut link"
     print(f"cut {cut_s:g} s: states back {run.states_back_s} s, first approved goal {run.goal_back_s} s; "
@@ -60,8 +61,7 @@ def test_secure_mission_over_three_namespace_hosts_refuses_a_planner_that_writes
     assert made.returncode == 0, made.stderr
     run = run_multihost(MissionSpec(mission="ms", security=str(sec)), tmp_path / "run", subnet=subnet,
                         cut_at_coverage=0.15, hostile=True)
-    assert run.exit_codes == {"base": 0, "fleet": 0, "planning": 0}, {h: run.logs[h][-800:] for h in HOSTS}
-    assert run.base["end_reason"] == "coverage" and float(str(run.base["coverage"])) > 0.99
+    _check_split_mission(run)
     assert run.forged_sent == {"intent": 1000, "goal": 1000, "estop": 1000}
     assert run.forged_received == {"intent": 0, "goal": 0, "estop": 0}
     router_log = (tmp_path / "run" / "base" / "latest" / "logs" / "router.log").read_text(errors="replace")

@@ -132,6 +132,15 @@ def test_that_marvel_up_explores_a_generated_map_to_99_percent_seen_through_subs
     assert all(code == 0 for code in report["exit_codes"].values()), report["exit_codes"]
     assert (run / "map.png").stat().st_size > 0 and (run / "coverage.png").stat().st_size > 0
     assert report["n_deltas"] > 0 and report["intents"] > 0
+    # the safety invariants from the recorded states; the recording's two clocks give the same answer
+    from safety import assert_safe
+
+    from services.monitor.invariants import check_recording
+
+    inv = assert_safe(run, "generated:0", 4, min_samples=4 * 20 * 5)  # at least 5 s of 20 Hz states per drone
+    assert inv.rejected == 0 and inv.unknown < 0.05 * inv.comparisons  # states came without long gaps
+    sent = check_recording(run / "mission.rec", 1.0, None, clock="sent")
+    assert abs(sent.min_distance_m - inv.min_distance_m) < 0.2
 
 
 @pytest.mark.timeout(500)

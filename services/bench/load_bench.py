@@ -66,13 +66,13 @@ NAMES = ("cf1", "cf2", "cf3", "cf4")
 HOG = "while True: pass"
 POLICY_NAMES = {os.SCHED_OTHER: "SCHED_OTHER", os.SCHED_IDLE: "SCHED_IDLE", os.SCHED_BATCH: "SCHED_BATCH",
                 os.SCHED_RR: "SCHED_RR", os.SCHED_FIFO: "SCHED_FIFO"}
-TRAIN_TOML = """# load_bench's training load: the shipped configs' parallelism (two workers, two torch threads)
-workers = 2
+TRAIN_TOML = """# load_bench's training load: the shipped configs' parallelism (two workers, two torch threads) by default
+workers = {cores}
 
 [run]
 out = "{out}"
 seed = 0
-torch_threads = 2
+torch_threads = {cores}
 checkpoint_every = 1000
 nice = {nice}
 
@@ -224,9 +224,11 @@ def busy_loops(n: int, separate: bool) -> Iterator[Load]:
 
 
 @contextmanager
-def training_run(mode: str, work: Path, nice: int, warmup_s: float, separate: bool) -> Iterator[Load]:
-    """A `marvel train` run (`idle`: with `--idle`; `nice`: `run.nice = nice`) in a process group of its own, in
-    its own session with `separate`, killed at the end with its workers; `none`: nothing."""
+def training_run(mode: str, work: Path, nice: int, warmup_s: float, separate: bool, cores: int = 2
+                 ) -> Iterator[Load]:
+    """A `marvel train` run (`idle`: with `--idle`; `nice`: `run.nice = nice`) with `cores` rollout workers and
+    torch threads, in a process group of its own, in its own session with `separate`, killed at the end with its
+    workers; `none`: nothing."""
     if mode == "none":
         load = Load("no load")
         load.start_clock()
@@ -235,14 +237,14 @@ def training_run(mode: str, work: Path, nice: int, warmup_s: float, separate: bo
         return
     work.mkdir(parents=True, exist_ok=True)
     cfg = work / "train.toml"
-    cfg.write_text(TRAIN_TOML.format(out=(work / "run").as_posix(), nice=nice))
+    cfg.write_text(TRAIN_TOML.format(out=(work / "run").as_posix(), nice=nice, cores=cores))
     args = [sys.executable, "-m", "services.cli", "train", "--config", str(cfg), "--quiet",
             *(["--idle"] if mode == "idle" else [])]
     log = (work / "train.log").open("ab")
     p = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, **_session(separate))
     log.close()
     what = "--idle" if mode == "idle" else f"run.nice {nice}"
-    load = Load(f"marvel train ({what}; 2 rollout workers, 2 torch threads; "
+    load = Load(f"marvel train ({what}; {cores} rollout workers, {cores} torch threads; "
                 f"{'own session' if separate else 'same session'})", [p])
     try:
         deadline = time.monotonic() + warmup_s
@@ -432,7 +434,8 @@ def run_loop(args: argparse.Namespace) -> int:
     t_start = time.monotonic()
     rows: list[dict[str, Any]] = []
     pooled: dict[str, list[float]] = {}
-    with training_run(args.train, work / "train", args.train_nice, args.warmup, args.sessions == "separate") as load:
+    with training_run(args.train, work / "train", args.train_nice, args.warmup, args.sessions == "separate",
+                      args.train_cores) as load:
         t_missions = time.monotonic()
         for src in resolve_maps(args.maps):
             grid = src.load()
@@ -520,6 +523,8 @@ def main(argv: list[str] | None = None) -> int:
     lp.add_argument("--train", choices=("idle", "nice", "none"), default="idle")
     lp.add_argument("--train-nice", type=int, default=15, help="run.nice of `--train nice`")
     lp.add_argument("--warmup", type=float, default=20.0, help="seconds the training runs before the missions")
+    lp.add_argument("--train-cores", type=int, default=2, choices=(1, 2),
+                    help="rollout workers and torch threads of the training run (2: the shipped configs')")
     lp.add_argument("--maps", default="generated:3")
     lp.add_argument("--speed", type=float, default=10.0, help="simulated seconds per wall second")
     pp = sub.add_parser("pool", help="pool the decision-loop samples of several `loop` result files")
