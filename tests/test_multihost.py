@@ -19,7 +19,7 @@ from services.bench.netns import netns_available
 pytestmark = pytest.mark.skipif(netns_available() is not None, reason=str(netns_available()))
 
 
-def _check_split_mission(run: HostRun) -> None:
+def _check_split_mission(run: HostRun, secure: bool = False) -> None:
     """What every three-host mission must show: each host exits 0, the team reaches 99 %, the hosts that do not
     lead heard the lead's mission end and stopped their services, and each host ran its own part."""
     assert run.exit_codes == {"base": 0, "fleet": 0, "planning": 0}, {h: run.logs[h][-800:] for h in HOSTS}
@@ -31,7 +31,8 @@ def _check_split_mission(run: HostRun) -> None:
         assert all(c is not None for c in rep["exit_codes"].values()), rep["exit_codes"]
     assert sorted(run.reports["fleet"]["exit_codes"]) == ["bridge-sim", "sensor-sim"]
     assert sorted(run.reports["planning"]["exit_codes"]) == [f"planner-cf{i}" for i in range(1, 5)]
-    assert sorted(run.reports["base"]["exit_codes"]) == ["arbiter", "map-server"]
+    # the secure profile runs the base station's router as a process of its own (its denial log)
+    assert sorted(run.reports["base"]["exit_codes"]) == ["arbiter", "map-server", *(["router"] if secure else [])]
 
 
 @pytest.mark.parametrize("cut_s", [3.0, 15.0])
@@ -61,7 +62,7 @@ def test_secure_mission_over_three_namespace_hosts_refuses_a_planner_that_writes
     assert made.returncode == 0, made.stderr
     run = run_multihost(MissionSpec(mission="ms", security=str(sec)), tmp_path / "run", subnet=subnet,
                         cut_at_coverage=0.15, hostile=True)
-    _check_split_mission(run)
+    _check_split_mission(run, secure=True)
     assert run.forged_sent == {"intent": 1000, "goal": 1000, "estop": 1000}
     assert run.forged_received == {"intent": 0, "goal": 0, "estop": 0}
     router_log = (tmp_path / "run" / "base" / "latest" / "logs" / "router.log").read_text(errors="replace")

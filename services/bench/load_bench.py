@@ -66,7 +66,7 @@ NAMES = ("cf1", "cf2", "cf3", "cf4")
 HOG = "while True: pass"
 POLICY_NAMES = {os.SCHED_OTHER: "SCHED_OTHER", os.SCHED_IDLE: "SCHED_IDLE", os.SCHED_BATCH: "SCHED_BATCH",
                 os.SCHED_RR: "SCHED_RR", os.SCHED_FIFO: "SCHED_FIFO"}
-TRAIN_TOML = """# load_bench's training load: the shipped configs' parallelism (two workers, two torch threads) by default
+TRAIN_TOML = """# load_bench's training load: by default the shipped configs' parallelism (2 workers, 2 threads)
 workers = {cores}
 
 [run]
