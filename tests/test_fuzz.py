@@ -927,3 +927,23 @@ def test_that_a_map_info_with_an_infinite_cell_size_is_refused_at_the_decode_bou
     raw["cell_m"] = math.inf
     rej = Rejections()
     assert decode(msgpack.packb(raw), MapInfo, rej) is None and rej.total == 1
+
+
+@given(events=st.lists(st.tuples(st.sampled_from(["sensor-sim-main", "sensor-sim-b"]), st.integers(0, 3),
+                                 st.integers(0, 2**40), st.floats(0.0, 100.0)), max_size=300))
+def test_that_the_scan_gap_tracker_stays_bounded_and_never_takes_a_number_twice(
+        events: list[tuple[str, int, int, float]]) -> None:
+    from shared.bus.recovery import GapTracker, RecoverySettings
+
+    s = RecoverySettings(max_gap=50, max_ask=8)
+    g = GapTracker(s)
+    taken: set[tuple[str, int, int]] = set()
+    now = 0.0
+    for sender, epoch, seq, dt in events:
+        now += dt
+        if g.on_seq(sender, epoch, seq, now):
+            assert (sender, epoch, seq) not in taken  # a number is merged once at most
+            taken.add((sender, epoch, seq))
+        assert g.pending() <= 2 * s.max_gap  # two senders; hostile numbers cannot grow it without bound
+        for asked in g.due(now).values():
+            assert len(asked) <= s.max_ask

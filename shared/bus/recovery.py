@@ -30,7 +30,8 @@ class RecoverySettings:
         give_up_s: Stop asking (and count it lost) this long after it was noticed [s].
         max_ask: Most numbers asked for in one request.
         max_gap: A jump forward larger than this is not a gap to fill (a sender that skipped on purpose or a
-            corrupt number); only its last `max_gap` numbers are asked for.
+            corrupt number); only its last `max_gap` numbers are asked for, and at most `max_gap` numbers per
+            sender are missing at once (the oldest are given up first).
     """
 
     wait_s: float = 0.1
@@ -72,6 +73,9 @@ class GapTracker:
             first = max(st.high + 1, seq - self.settings.max_gap)
             for s in range(first, seq):
                 st.missing[s] = [now_s, -1e18]
+            while len(st.missing) > self.settings.max_gap:  # the oldest go first: at most max_gap per sender
+                del st.missing[min(st.missing)]
+                self.lost += 1
             st.high = seq
             return True
         if st.missing.pop(seq, None) is not None:
