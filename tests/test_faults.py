@@ -13,11 +13,12 @@ from shared.bus.faults import RESTART_WINDOW_S, Arrivals, FaultInjector, FaultSe
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.errors import ConfigError
+from shared.msgs.codec import encode
 from shared.msgs.models import AgentState, Header, Observation
 
 
-def hdr(seq: int, t_s: float, sender: str = "bridge-sim") -> Header:
-    return Header(sender=sender, seq=seq, t_mono_ns=int(t_s * 1e9), t_wall_ns=0)
+def hdr(seq: int, t_s: float, sender: str = "bridge-sim", wall_s: float = 0.0) -> Header:
+    return Header(sender=sender, seq=seq, t_mono_ns=int(t_s * 1e9), t_wall_ns=int(wall_s * 1e9))
 
 
 def test_that_a_fault_spec_parses_and_bad_ones_are_named() -> None:
@@ -101,6 +102,40 @@ def test_that_subscribers_over_real_zenoh_see_each_message_once_and_never_an_old
     assert got_obs != sorted(got_obs)  # (the reorder happened)
     assert rej.get("duplicate", 0) > 0.3 * n and rej.get("stale", 0) > 0
     assert len(got_states) + rej.get("stale", 0) == n  # every state delivered or counted stale
+
+
+def test_that_a_replayed_old_message_stays_stale_while_a_restarted_sender_is_taken() -> None:
+    arr = Arrivals(latest=True)
+    key = "marvel/m/agent/cf1/state"
+    assert arr.accept(hdr(500, 100.0, wall_s=5000.0), key) is None
+    # a copy of a message recorded 30 s ago (the hostile flood's replay): old by both clocks
+    assert arr.accept(hdr(20, 70.0, wall_s=4970.0), key) == "stale"
+    # the sender restarted (a new process: its monotonic clock and seq start anew, its wall clock goes on)
+    assert arr.accept(hdr(1, 3.0, wall_s=5000.5), key) is None
+    assert arr.accept(hdr(2, 3.05, wall_s=5000.55), key) is None
+
+
+def test_that_a_drones_message_on_another_drones_key_is_refused_and_counted() -> None:
+    ep = free_tcp_endpoint()
+    router = Bus(BusSettings(mission="wk", listen=(ep,), mode="router"), "router", "t")
+    sub = Bus(BusSettings(mission="wk", connect=(ep,)), "monitor", "t")
+    pub = Bus(BusSettings(mission="wk", connect=(ep,)), "bridge", "sim")
+    try:
+        got: list[tuple[str, str]] = []
+        sub.subscribe(Streams.STATE, lambda m, k: got.append((m.agent, k)))
+        time.sleep(0.5)
+        st = AgentState(hdr=pub.stamp(), agent="cf1", x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0, mode="flying")
+        pub.put_raw(pub.keys.of(Streams.STATE, agent="cf3"), encode(st))  # cf1's state on cf3's key
+        pub.publish(Streams.STATE, st.model_copy(update={"hdr": pub.stamp()}), agent="cf1")
+        deadline = time.monotonic() + 5
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)
+        assert got == [("cf1", "marvel/wk/agent/cf1/state")]
+        assert sub.rejections.snapshot().get("wrong_key") == 1
+    finally:
+        for b in (pub, sub, router):
+            b.close()
 
 
 def test_that_a_goal_past_its_lifespan_is_expired() -> None:

@@ -507,8 +507,10 @@ def test_that_the_bus_delivers_a_valid_message_of_the_stream_or_counts_exactly_o
     key = stream.key(bus.keys.root, **dict.fromkeys(stream.parts, "cf1"))
     # a sentinel after it, on the same key from the same session (delivered in order), shows the payload was handled
     _sentinel_seq[0] += 1
+    own_key = {"agent": "cf1"} if "agent" in stream.model.model_fields else {}  # a drone's message on its own key
     sentinel = data.draw(valid_messages(stream.model)).model_copy(update={"hdr": Header(
-        sender="zz-fuzz-sentinel", seq=_sentinel_seq[0], t_mono_ns=time.monotonic_ns(), t_wall_ns=time.time_ns())})
+        sender="zz-fuzz-sentinel", seq=_sentinel_seq[0], t_mono_ns=time.monotonic_ns(), t_wall_ns=time.time_ns()),
+        **own_key})
     with got.cond:
         n0, r0 = len(got.got), bus.rejections.total
     bus.put_raw(key, payload)

@@ -11,9 +11,10 @@ that later samples overtake it (reordered), with seeded randomness per subscript
 What every subscriber does with what arrives (`Arrivals`), faults or not: on streams whose `Stream.order` is
 `latest` (states, intents, goals, mission, heartbeats) a message older than the newest one from the same sender on
 the same key is dropped as stale (counted), so a late goal is never flown and a late state never moves a drone back;
-on the other streams an exact copy (same key, sender, seq and send time) is dropped as a duplicate. A sender whose send
-time jumps back by more than `RESTART_WINDOW_S` is taken for a restart (another process, maybe another host's
-clock), not for a reorder.
+on the other streams an exact copy (same key, sender, seq and send time) is dropped as a duplicate. A sender whose
+monotonic send time jumps back by more than `RESTART_WINDOW_S` while its wall-clock send time does not is taken for
+a restart (another process, maybe another host's clock), not for a reorder; a message old by both clocks (a replay
+of a recorded one) stays stale.
 """
 
 from __future__ import annotations
@@ -131,7 +132,7 @@ class Arrivals:
     def __init__(self, latest: bool, memory: int = 4096) -> None:
         self.latest = latest
         self.memory = memory
-        self._newest: dict[tuple[str, str], tuple[int, int]] = {}
+        self._newest: dict[tuple[str, str], tuple[int, int, int]] = {}
         self._seen: OrderedDict[tuple[str, str, int, int], None] = OrderedDict()
 
     def accept(self, hdr: Header, key: str) -> str | None:
@@ -146,9 +147,12 @@ class Arrivals:
             slot = (hdr.sender, key)
             newest = self._newest.get(slot)
             if newest is not None:
-                t, seq = newest
-                restarted = hdr.t_mono_ns < t - RESTART_WINDOW_S * 1e9
+                t, seq, wall = newest
+                window_ns = RESTART_WINDOW_S * 1e9
+                # a restarted sender's clocks: its monotonic one starts anew, its wall clock goes on; a replayed
+                # old message has both in the past
+                restarted = hdr.t_mono_ns < t - window_ns and hdr.t_wall_ns >= wall - window_ns
                 if not restarted and (hdr.t_mono_ns, hdr.seq) < (t, seq):
                     return "stale"
-            self._newest[slot] = (hdr.t_mono_ns, hdr.seq)
+            self._newest[slot] = (hdr.t_mono_ns, hdr.seq, hdr.t_wall_ns)
         return None

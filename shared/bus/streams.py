@@ -88,6 +88,16 @@ class Stream(Generic[M]):
         """The `{part}` field names of the pattern, in order."""
         return tuple(f for _, f, _, _ in string.Formatter().parse(self.pattern) if f)
 
+    def part_of(self, root: str, key: str, name: str) -> str | None:
+        """The value of part `name` in a concrete `key` of this stream under `root` (None if the key does not fit
+        the pattern or the stream has no such part)."""
+        chunks = self.pattern.split("/")
+        field = "{" + name + "}"
+        if field not in chunks or not key.startswith(root + "/"):
+            return None
+        got = key[len(root) + 1:].split("/")
+        return got[chunks.index(field)] if len(got) == len(chunks) else None
+
     def key(self, root: str, **parts: str) -> str:
         """The key under `root` with `parts` filled in (missing parts: `*`).
 

@@ -241,17 +241,21 @@ class Bus:
     # ------------------------------------------------------------------ subscribe
     def subscribe(self, stream: Stream[M], handler: Callable[[M, str], None], **parts: str) -> None:
         """Call `handler(msg, key)` for every valid message of `stream` (parts not given: every one); payloads
-        that are not the stream's model are counted and dropped.
+        that are not the stream's model, and a drone's message on another drone's key, are counted and dropped.
 
         The handler runs on a Zenoh callback thread: it must only store or enqueue.
         """
         model = stream.model
         arrivals = Arrivals(latest=stream.order == "latest")
+        by_agent = "agent" in stream.parts and "agent" in model.model_fields
         lock = threading.Lock()
 
         def deliver(payload: bytes, key: str) -> None:
             msg = decode(payload, model, self.rejections)
             if msg is None:
+                return
+            if by_agent and getattr(msg, "agent", None) != stream.part_of(self.keys.root, key, "agent"):
+                self.rejections.add("wrong_key")  # a drone's message on another drone's key
                 return
             hdr = getattr(msg, "hdr", None)
             with lock:
