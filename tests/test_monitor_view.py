@@ -36,3 +36,23 @@ def test_that_the_view_matches_goals_to_intents_and_their_triggers() -> None:
     assert s["rejected"] == {"msgpack": 1} and s["intents"] == 1
     assert stream_of(f"{K}/agent/cf1/state") == "state" and stream_of(f"{K}/map/delta") == "map/delta"
     assert "cf1" in v.render(int(120e6))
+
+
+def test_that_the_view_takes_no_replayed_or_misplaced_state() -> None:
+    from services.monitor.view import MissionView
+    from shared.msgs.codec import encode
+    from shared.msgs.models import AgentState, Header
+
+    def st(seq: int, t_s: float, x: float) -> bytes:
+        return encode(AgentState(hdr=Header(sender="bridge-sim", seq=seq, t_mono_ns=int(t_s * 1e9),
+                                            t_wall_ns=int((1000 + t_s) * 1e9)),
+                                 agent="cf1", x_m=x, y_m=0.0, z_m=1.0, yaw_rad=0.0, mode="flying", path_m=x))
+    v = MissionView()
+    v.feed("marvel/m/agent/cf1/state", st(1, 10.0, 1.0))
+    v.feed("marvel/m/agent/cf1/state", st(500, 40.0, 9.0))
+    v.feed("marvel/m/agent/cf1/state", st(1, 10.0, 1.0))  # the first one replayed 30 s later
+    v.feed("marvel/m/agent/cf2/state", st(501, 40.1, 2.0))  # cf1's state on cf2's key
+    v.feed("marvel/m/agent/cf1/goal", st(502, 40.2, 3.0))  # a state on a goal key
+    row = v.agents["cf1"].state
+    assert row is not None and row.x_m == 9.0 and v.path_lengths_m() == {"cf1": 9.0}
+    assert v.rejections.snapshot() == {"duplicate": 1, "wrong_key": 1, "unexpected": 1}

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Literal
 
 from services.monitor.record import read_recording
+from shared.bus.admission import Admission
 from shared.coord.invariants import (
     Approach,
     Encounter,
@@ -84,14 +85,16 @@ class InvariantReport:
 def recorded_states(path: str | Path, clock: Literal["received", "sent"] = "received"
                     ) -> tuple[list[TimedState], int]:
     """Every drone state of a recording (keys ending in `/state`) with its time [s] on `clock`, and how many
-    state payloads did not decode."""
+    state payloads did not decode. States no service would have taken (on another drone's key, or older than one
+    already heard from that sender: a replay) are left out, as the bus leaves them out (`shared.bus.admission`)."""
     rej = Rejections()
+    admission = Admission()
     out: list[TimedState] = []
     for t_mono_ns, _t_wall_ns, key, payload in read_recording(path):
         if not key.endswith("/state"):
             continue
         st = decode(payload, AgentState, rej)
-        if st is not None:
+        if st is not None and admission.check(key, st) is None:
             t_ns = t_mono_ns if clock == "received" else st.hdr.t_mono_ns
             out.append(TimedState(t_ns / 1e9, st))
     return out, rej.total

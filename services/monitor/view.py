@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.bus.admission import Admission
 from shared.msgs.codec import Rejections, decode
 from shared.msgs.models import AgentState, Goal, Heartbeat, Intent, MapDelta, Mission, Observation
 
@@ -50,6 +51,7 @@ class MissionView:
     coverage: list[tuple[float, float]] = field(default_factory=list)
     mission: Mission | None = None
     rejections: Rejections = field(default_factory=Rejections)
+    admission: Admission = field(default_factory=Admission)
     counts: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     recent: dict[str, deque] = field(default_factory=lambda: defaultdict(lambda: deque(maxlen=2000)))
     heartbeats: dict[str, tuple[Heartbeat, int]] = field(default_factory=dict)
@@ -81,6 +83,10 @@ class MissionView:
         self.recent[stream].append(t)
         msg = decode(payload, None, self.rejections)
         if msg is None:
+            return
+        why = self.admission.check(key, msg)
+        if why is not None:  # what no service would have taken (a replay, a message on another key)
+            self.rejections.add(why)
             return
         if isinstance(msg, AgentState):
             row = self.agents[msg.agent]
