@@ -95,6 +95,18 @@ def lost_times(run: Path, agent: str, watchers: tuple[str, ...] = ()) -> list[fl
     return out
 
 
+def join_when_up(ep: str, mission: str, instance: str, timeout_s: float = 60.0) -> Bus:
+    """A monitor session on the router `marvel up` is starting at `ep`, retried until it listens."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return Bus(BusSettings(mission=mission, connect=(ep,)), "monitor", instance)
+        except Exception:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.3)
+
+
 def run_mission(map_path: str, out: Path, speed: float, kill_at: float | None, standby: bool,
                 faults: str | None = None) -> Run:
     """One mission (killing `cf2`'s planner at coverage `kill_at`, with a standby if asked, with message `faults`
@@ -115,14 +127,7 @@ def run_mission(map_path: str, out: Path, speed: float, kill_at: float | None, s
     t_kill = wall_kill = None
     bus = None
     try:
-        deadline = time.monotonic() + 60
-        while bus is None:
-            try:
-                bus = Bus(BusSettings(mission=mission, connect=(ep,)), "monitor", "failover")
-            except Exception:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.3)
+        bus = join_when_up(ep, mission, "failover")
 
         def on_intent(m: Intent, _k: str) -> None:
             with lock:

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from shared.bus.streams import Streams
-from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
+from shared.bus.zenoh_bus import free_tcp_endpoint
 from shared.msgs.models import Mission
 
 PY = [sys.executable, "-m", "services.cli"]
@@ -31,7 +31,7 @@ PY = [sys.executable, "-m", "services.cli"]
 
 def run(map_spec: str, out: Path, speed: float, flood_s: float, rate_hz: float) -> dict[str, object]:
     """One mission (flooded for `flood_s` from 10 % coverage when `flood_s` > 0); its report's figures."""
-    from services.bench.failover_bench import Run, _safety
+    from services.bench.failover_bench import Run, _safety, join_when_up
 
     ep, mission = free_tcp_endpoint(), "fl"
     out.mkdir(parents=True, exist_ok=True)
@@ -43,15 +43,7 @@ def run(map_spec: str, out: Path, speed: float, flood_s: float, rate_hz: float) 
     try:
         if flood_s > 0:
             cov: list[float] = []
-            bus = None
-            deadline = time.monotonic() + 60
-            while bus is None:
-                try:
-                    bus = Bus(BusSettings(mission=mission, connect=(ep,)), "monitor", "flood-bench")
-                except Exception:
-                    if time.monotonic() > deadline:
-                        raise
-                    time.sleep(0.3)
+            bus = join_when_up(ep, mission, "flood-bench")
             bus.subscribe(Streams.MISSION, lambda m, _k: cov.append(m.coverage) if isinstance(m, Mission) else None)
             while proc.poll() is None and not (cov and cov[-1] > 0.1):
                 time.sleep(0.1)
