@@ -57,6 +57,8 @@ class Run:
     min_separation_m: float | None = None
     separation_violations: int | None = None
     fence_violations: int | None = None
+    false_alarms: int = 0
+    """Teammates' "the planner of X is lost" lines for a planner that was there (every line, without a kill)."""
 
 
 def _children(pid: int) -> list[int]:
@@ -82,16 +84,24 @@ def _planner_pid(launcher: int, agent: str) -> int | None:
     return None
 
 
+def lost_lines(run: Path, agent: str, watchers: tuple[str, ...] = ()) -> list[str]:
+    """The teammates' (or only `watchers'`) "the planner of AGENT is lost (why)" log lines."""
+    out = []
+    for f in sorted((run / "logs").glob("planner-*.log")):
+        if watchers and f.stem.removeprefix("planner-") not in watchers:
+            continue
+        out += [line for line in f.read_text(errors="replace").splitlines()
+                if f"the planner of {agent} is lost" in line]
+    return out
+
+
 def lost_times(run: Path, agent: str, watchers: tuple[str, ...] = ()) -> list[float]:
     """Wall times [s] of the teammates' (or only `watchers'`) "the planner of AGENT is lost" log lines."""
     out = []
-    for f in (run / "logs").glob("planner-*.log"):
-        if watchers and f.stem.removeprefix("planner-") not in watchers:
-            continue
-        for line in f.read_text(errors="replace").splitlines():
-            m = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) .*the planner of " + agent + " is lost", line)
-            if m:
-                out.append(datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp())
+    for line in lost_lines(run, agent, watchers):
+        m = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ", line)
+        if m:
+            out.append(datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp())
     return out
 
 
@@ -174,8 +184,11 @@ def run_mission(map_path: str, out: Path, speed: float, kill_at: float | None, s
                   (out / "latest" / "logs" / "map-server.log").read_text(errors="replace"))
     if m is not None:
         fig.scans_recovered, fig.scans_lost = int(m.group(1)), int(m.group(2))
+    fig.false_alarms = sum(len(lost_times(out / "latest", a)) for a in TEAM if a != "cf2" or wall_kill is None)
     if t_kill is not None and wall_kill is not None:
-        seen = lost_times(out / "latest", "cf2")
+        every = lost_times(out / "latest", "cf2")
+        seen = [t for t in every if t >= wall_kill - 0.01]
+        fig.false_alarms += len(every) - len(seen)
         fig.detected_by = len(seen)
         fig.detect_s = max(seen) - wall_kill if seen else None
         t_detect = t_kill + (fig.detect_s or 0.0)
@@ -206,60 +219,127 @@ FAULTS = "drop=0.05,duplicate=0.05,reorder=0.1"
 """RL-04's faults, on every stream of every service."""
 
 
+@dataclass
+class MapRuns:
+    """Every mission of one map: `repeats` untouched baselines and lossy missions, one kill and one standby."""
+
+    baselines: list[Run]
+    kill: Run | None
+    standby: Run | None
+    faults: list[Run]
+
+    def baseline_m(self) -> float:
+        """Mean longest path of the baselines [m]."""
+        return float(np.mean([b.max_path_m for b in self.baselines]))
+
+    def bound_m(self) -> float:
+        """RL-01's bound on the kill mission's longest path: mean baseline x N/(N-1) x 1.15 [m]."""
+        return self.baseline_m() * 4 / 3 * 1.15
+
+    def faults_ratio(self) -> float:
+        """Mean longest path of the lossy missions over the baselines' mean."""
+        return float(np.mean([f.max_path_m for f in self.faults])) / self.baseline_m()
+
+    def all(self) -> list[Run]:
+        """Every mission of the map."""
+        return [*self.baselines, *([self.kill] if self.kill else []), *([self.standby] if self.standby else []),
+                *self.faults]
+
+
+def _run(d: dict[str, object] | None) -> Run | None:
+    return None if d is None else Run(**{k: v for k, v in d.items() if k in Run.__dataclass_fields__})  # type: ignore[arg-type]
+
+
+def load_results(path: Path) -> dict[str, MapRuns]:
+    """The maps a previous campaign finished, from its `failover.json` (a file of one baseline and one lossy
+    mission per map, the first format, too)."""
+    if not path.is_file():
+        return {}
+    out = {}
+    def many(v: object) -> list[Run]:
+        return [r for r in map(_run, v if isinstance(v, list) else [v]) if r is not None]
+
+    for row in json.loads(path.read_text())["rows"]:
+        runs = MapRuns(many(row.get("baselines", row.get("baseline"))), _run(row.get("kill")),
+                       _run(row.get("standby")), many(row.get("faults")))
+        out[(runs.baselines or runs.faults)[0].map] = runs
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the campaign and write `failover.json` / `.md` (rewritten after every map)."""
+    """Run the campaign and write `failover.json` / `.md` (rewritten after every mission)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--maps", default="../shared/maps/marvel_val")
     p.add_argument("--limit", type=int, default=20)
     p.add_argument("--speed", type=float, default=10.0)
+    p.add_argument("--repeats", type=int, default=2, help="baseline and lossy missions per map (the noise)")
+    p.add_argument("--resume", action="store_true", help="keep the missions of --out's failover.json, run the rest")
     p.add_argument("--work", default="/tmp/marvel-failover")
     p.add_argument("--out", default="deploy/results/failover")
     a = p.parse_args(argv)
     t0 = time.monotonic()
-    rows: list[tuple[Run, Run, Run, Run]] = []
+    done = load_results(Path(a.out) / "failover.json") if a.resume else {}
+    wall0 = float(json.loads((Path(a.out) / "failover.json").read_text()).get("wall_time_s", 0.0)) if done else 0.0
+    rows: dict[str, MapRuns] = {}
     for i, src in enumerate(resolve_maps(a.maps, a.limit)):
         spec = src.path if src.path is not None else f"generated:{src.seed}"
-        name = src.name
-        base = run_mission(spec, Path(a.work) / name / "base", a.speed, None, False)
-        kill = run_mission(spec, Path(a.work) / name / "kill", a.speed, 0.3, False)
-        stand = run_mission(spec, Path(a.work) / name / "standby", a.speed, 0.3, True)
-        lossy = run_mission(spec, Path(a.work) / name / "faults", a.speed, None, False, f"{FAULTS},seed={i}")
-        rows.append((base, kill, stand, lossy))
-        print(json.dumps([asdict(base), asdict(kill), asdict(stand), asdict(lossy)]), flush=True)
-        write_results(rows, a, time.monotonic() - t0)
+        work = Path(a.work) / src.name
+        runs = rows[src.name] = done.get(src.name, MapRuns([], None, None, []))
+
+        def save() -> None:
+            write_results(list(rows.values()), a, wall0 + time.monotonic() - t0)
+
+        while len(runs.baselines) < a.repeats:
+            runs.baselines.append(run_mission(spec, work / f"base{len(runs.baselines)}", a.speed, None, False))
+            save()
+        if runs.kill is None:
+            runs.kill = run_mission(spec, work / "kill", a.speed, 0.3, False)
+            save()
+        if runs.standby is None:
+            runs.standby = run_mission(spec, work / "standby", a.speed, 0.3, True)
+            save()
+        while len(runs.faults) < a.repeats:
+            k = len(runs.faults)
+            runs.faults.append(run_mission(spec, work / f"faults{k}", a.speed, None, False,
+                                           f"{FAULTS},seed={i + 1000 * k}"))
+            save()
+        print(json.dumps({src.name: [asdict(r) for r in runs.all()]}), flush=True)
     return 0
 
 
-def write_results(rows: list[tuple[Run, Run, Run, Run]], a: argparse.Namespace, wall: float) -> None:
-    """`failover.json` and `failover.md` for the maps done so far."""
-
-    def bound(base: Run) -> float:
-        return base.max_path_m * 4 / 3 * 1.15
-
-    kills = [k for _, k, _, _ in rows] + [s for _, _, s, _ in rows]
+def write_results(rows: list[MapRuns], a: argparse.Namespace, wall: float) -> None:
+    """`failover.json` and `failover.md` for the missions done so far (maps with every mission done count)."""
+    full = [r for r in rows if len(r.baselines) >= a.repeats and r.kill and r.standby and len(r.faults) >= a.repeats]
+    kills = [r for m in full for r in (m.kill, m.standby) if r is not None]
     detect = [r.detect_s for r in kills if r.detect_s is not None]
-    replan = [k.replan_s for _, k, _, _ in rows if k.replan_s is not None]
-    flies = [s.standby_flies_s for _, _, s, _ in rows if s.standby_flies_s is not None]
-    within = sum(k.max_path_m <= bound(b) for b, k, _, _ in rows)
+    replan = [m.kill.replan_s for m in full if m.kill and m.kill.replan_s is not None]
+    flies = [m.standby.standby_flies_s for m in full if m.standby and m.standby.standby_flies_s is not None]
+    within = sum(m.kill.max_path_m <= m.bound_m() for m in full if m.kill)
     detect_p99 = float(np.percentile(detect, 99)) if detect else None
     missed_detect = sum(r.detect_s is None for r in kills)
-    missed_standby = sum(s.standby_flies_s is None for _, _, s, _ in rows)
+    missed_standby = sum(m.standby.standby_flies_s is None for m in full if m.standby)
     cov_min = min((r.coverage for r in kills), default=None)
-    lossy = [f for *_, f in rows]
-    lossy_ratio = [f.max_path_m / b.max_path_m for b, *_, f in rows if b.max_path_m > 0]
-    everything = [r for row in rows for r in row]
+    lossy = [f for m in full for f in m.faults]
+    ratios = [m.faults_ratio() for m in full]
+    runs_over = sum(f.max_path_m > 1.1 * m.baseline_m() for m in full for f in m.faults)
+    spread = [max(b.max_path_m for b in m.baselines) / min(b.max_path_m for b in m.baselines) for m in full]
+    everything = [r for m in full for r in m.all()]
     sep_bad = sum(r.separation_violations or 0 for r in everything)
     fence_bad = sum(r.fence_violations or 0 for r in everything)
+    false_alarms = sum(r.false_alarms for r in everything)
     min_sep = min((r.min_separation_m for r in everything if r.min_separation_m is not None), default=None)
-    result = {"rows": [{"baseline": asdict(b), "kill": asdict(k), "standby": asdict(s), "faults": asdict(f),
-                        "bound_m": bound(b)} for b, k, s, f in rows],
-              "speed": a.speed, "wall_time_s": wall, "maps": a.maps, "faults": FAULTS, "detect_p99_s": detect_p99,
+    result = {"rows": [{"baselines": [asdict(b) for b in m.baselines], "kill": m.kill and asdict(m.kill),
+                        "standby": m.standby and asdict(m.standby), "faults": [asdict(f) for f in m.faults],
+                        "bound_m": m.bound_m() if m.baselines else None} for m in rows],
+              "speed": a.speed, "repeats": a.repeats, "wall_time_s": wall, "maps": a.maps, "faults": FAULTS,
+              "maps_done": len(full), "detect_p99_s": detect_p99,
               "replan_max_s": max(replan, default=None), "standby_flies_max_s": max(flies, default=None),
               "coverage_min": cov_min, "within_bound": within,
               "faults_coverage_min": min((f.coverage for f in lossy), default=None),
-              "faults_path_ratio_max": max(lossy_ratio, default=None),
-              "faults_path_ratio_mean": float(np.mean(lossy_ratio)) if lossy_ratio else None,
-              "faults_scans_lost": sum(f.scans_lost or 0 for f in lossy),
+              "faults_path_ratio_max": max(ratios, default=None),
+              "faults_path_ratio_mean": float(np.mean(ratios)) if ratios else None,
+              "faults_runs_over_10pct": runs_over, "baseline_spread_mean": float(np.mean(spread)) if spread else None,
+              "faults_scans_lost": sum(f.scans_lost or 0 for f in lossy), "false_alarms": false_alarms,
               "separation_violations": sep_bad, "fence_violations": fence_bad, "min_separation_m": min_sep,
               "missed": {"detections": missed_detect, "standby": missed_standby}}
     out = Path(a.out)
@@ -272,33 +352,43 @@ def write_results(rows: list[tuple[Run, Run, Run, Run]], a: argparse.Namespace, 
     def pct(v: float | None) -> str:
         return "-" if v is None else f"{100 * (v - 1):+.1f} %"
 
-    lines = [(f"# RL-01 and RL-04: a planner SIGKILLed at 30 %, and lossy links ({len(rows)} maps of {a.maps}, "
+    def paths(rs: list[Run]) -> str:
+        return " / ".join(f"{r.max_path_m:.1f}" for r in rs)
+
+    lines = [(f"# RL-01 and RL-04: a planner SIGKILLed at 30 %, and lossy links ({len(full)} maps of {a.maps}, "
               f"4 drones, explorer, --speed {a.speed:g})"), "",
-             f"`python -m services.bench.failover_bench --maps {a.maps} --limit {a.limit} --speed {a.speed:g}`", "",
-             f"{wall:.0f} s wall time on {os.cpu_count()} CPUs.", "",
+             (f"`python -m services.bench.failover_bench --maps {a.maps} --limit {a.limit} --speed {a.speed:g} "
+              f"--repeats {a.repeats}` (`--resume` keeps the missions already in failover.json)"), "",
+             f"{wall:.0f} s wall time on {os.cpu_count()} CPUs, {len(everything)} missions.", "",
              (f"* detection (kill -> the last teammate's log line): p99 {f(detect_p99)} s over {len(detect)} kills, "
-             f"{missed_detect} missed (target <= 0.5 s)"),
+              f"{missed_detect} missed (target <= 0.5 s); {false_alarms} false alarms (a live planner taken for "
+              "lost) in all missions"),
              (f"* first teammate intent after the detection: at most {f(max(replan, default=None))} s after the "
-             "kill (target: the area re-planned within 1 s)"),
+              "kill (target: the area re-planned within 1 s)"),
              f"* lowest coverage of a kill mission: {f(cov_min)} (target 0.99 on every run)",
-             f"* longest path within baseline x 4/3 x 1.15: {within} of {len(rows)} maps",
+             f"* longest path within the baselines' mean x 4/3 x 1.15: {within} of {len(full)} maps",
              (f"* standby: cf2 flies again at most {f(max(flies, default=None))} s after the kill, "
-             f"{missed_standby} never (target 2 s)"),
-             (f"* RL-04, `{FAULTS}` on every stream: lowest coverage {f(result['faults_coverage_min'])}, longest path "
-              f"against the baseline {pct(result['faults_path_ratio_mean'])} on average, "
-              f"{pct(result['faults_path_ratio_max'])} at worst (target <= +10 %), "
-              f"{result['faults_scans_lost']} scans given up"),
+              f"{missed_standby} never (target 2 s)"),
+             (f"* RL-04, `{FAULTS}` on every stream: lowest coverage {f(result['faults_coverage_min'])}; longest "
+              f"path, lossy mean against the baselines' mean: {pct(result['faults_path_ratio_mean'])} on average, "
+              f"{pct(result['faults_path_ratio_max'])} on the worst map (target <= +10 %); {runs_over} of "
+              f"{len(lossy)} lossy runs over +10 %; {result['faults_scans_lost']} scans given up"),
+             (f"* noise: the longer of a map's {a.repeats} untouched baselines is "
+              f"{pct(result['baseline_spread_mean'])} over the shorter on average"),
              (f"* safety over all {len(everything)} missions: {sep_bad} separation encounters below 1 m, "
               f"{fence_bad} states outside the fence, minimum separation {f(min_sep)} m"), "",
-             ("| map | baseline [m] | kill [m] | bound [m] | kill coverage | detect [s] | re-plan [s] | "
-              "standby [m] | standby flies [s] | faults [m] | faults coverage | scans recovered / lost |"),
+             ("| map | baselines [m] | kill [m] | bound [m] | kill coverage | detect [s] | re-plan [s] | "
+              "standby [m] | standby flies [s] | faults [m] | faults / baselines | scans recovered / lost |"),
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for b, k, s, x in rows:
-        lines.append(f"| {b.map} | {b.max_path_m:.1f} | {k.max_path_m:.1f} | {bound(b):.1f} | {k.coverage:.4f} | "
-                     f"{f(k.detect_s)} | {f(k.replan_s)} | {s.max_path_m:.1f} | {f(s.standby_flies_s)} | "
-                     f"{x.max_path_m:.1f} | {x.coverage:.4f} | {x.scans_recovered} / {x.scans_lost} |")
+    for m in full:
+        k, s = m.kill, m.standby
+        assert k is not None and s is not None
+        lines.append(f"| {m.baselines[0].map} | {paths(m.baselines)} | {k.max_path_m:.1f} | {m.bound_m():.1f} | "
+                     f"{k.coverage:.4f} | {f(k.detect_s)} | {f(k.replan_s)} | {s.max_path_m:.1f} | "
+                     f"{f(s.standby_flies_s)} | {paths(m.faults)} | {pct(m.faults_ratio())} | "
+                     f"{' / '.join(f'{x.scans_recovered}-{x.scans_lost}' for x in m.faults)} |")
     (out / "failover.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines[:12]), flush=True)
+    print("\n".join(lines[:14]), flush=True)
 
 
 if __name__ == "__main__":

@@ -525,8 +525,10 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
             core.map.track_frontiers()  # once per batch of deltas
             now = time.monotonic()
             before = set(core.orphans)
-            for agent in core.set_orphans(set(team.lost(now)) - {settings.agent}):
-                log.warning("%s: the planner of %s is lost: its area is free to re-plan", settings.agent, agent)
+            gone = team.lost(now)
+            for agent in core.set_orphans(set(gone) - {settings.agent}):
+                log.warning("%s: the planner of %s is lost (%s): its area is free to re-plan", settings.agent, agent,
+                            gone[agent])
             for agent in before - core.orphans:
                 log.info("%s: the planner of %s is back", settings.agent, agent)
             if core.ready(now):
