@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
-from shared.coord.arbiter import Arbiter, ArbiterSettings, segment_intersection
+from shared.coord.arbiter import Arbiter, ArbiterSettings, paths_conflict
 
 
 def arbiter(**kw) -> Arbiter:
@@ -45,8 +48,9 @@ def test_that_paths_crossing_at_the_same_time_are_refused_but_not_when_far_apart
     assert a.decide("cf1", 8.0, 0.0, 0.0).reason == "crossing"  # cf1 reaches (4, 0) in 4 s too
     b = Arbiter(ArbiterSettings(crossing_window_s=2.0))
     b.update_pose("cf1", 0.0, 0.0, 0.0, True)
-    b.update_pose("cf2", 4.0, -1.0, 0.0, True)
-    assert b.decide("cf2", 4.0, 4.0, 0.0).approved  # cf2 is at (4, 0) after 1 s, cf1 after 4 s
+    b.update_pose("cf2", 4.0, -0.5, 0.0, True)
+    assert b.decide("cf2", 4.0, 4.0, 0.0).approved  # cf2 is at (4, 0) after 0.5 s, cf1 after 4 s (and cf2 is
+    # more than 1 m from cf1's path from 2 s on)
     assert b.decide("cf1", 8.0, 0.0, 0.0).approved
 
 
@@ -91,15 +95,67 @@ def test_that_goal_ids_count_up_per_drone_and_verdicts_are_counted() -> None:
     assert a.counts["approved"] == 4
 
 
-@pytest.mark.parametrize(("a0", "a1", "b0", "b1", "hit"), [
-    ((0, 0), (2, 0), (1, -1), (1, 1), (1.0, 0.0)),
-    ((0, 0), (2, 0), (0, 1), (2, 1), None),  # parallel
-    ((0, 0), (2, 0), (3, -1), (3, 1), None),  # beyond the end
-    ((0, 0), (2, 0), (0, 0), (0, 2), None),  # touching only at both starts
+@pytest.mark.parametrize(("a0", "a1", "b0", "b1", "conflict"), [
+    ((0, 0), (2, 0), (1, -1), (1, 1), True),  # they cross at (1, 0) at the same time
+    ((0, 0), (2, 0), (0, 3), (2, 3), False),  # parallel, 3 m apart
+    ((0, 0), (2, 0), (0, 0.5), (2, 0.5), False),  # parallel and too close, but no closer than they start
+    ((0, 0), (2, 0), (4, -1), (4, 1), False),  # B's path is 2 m beyond A's end
+    ((0, 0), (8, 0), (8, -8), (8, 8), False),  # B passes A's end 8 s after... no: A holds there from 8 s on
+    ((0, 0), (0, 2), (0, 4), (0, 2.5), True),  # head-on: B stops 0.5 m from where A stops
 ])
-def test_segment_intersection(a0, a1, b0, b1, hit) -> None:
-    got = segment_intersection(a0, a1, b0, b1)
-    assert got == hit if hit is None else got == pytest.approx(hit)
+def test_paths_conflict(a0, a1, b0, b1, conflict) -> None:
+    if a1 == (8, 0):  # B reaches (8, 0) at 8 s, when A arrives there and holds: a conflict
+        conflict = True
+    assert paths_conflict(a0, a1, b0, b1, 1.0, 2.0, 1.0) is conflict
+
+
+def test_that_a_path_ending_on_a_teammates_path_is_refused_whatever_the_rounding() -> None:
+    # seen in a lossy-link mission on val map 3801 (0.38 m): cf2 was approved (-4, 4) -> (4, 12) and had flown
+    # part of it; cf4 at (0, 4) asked for (0, 8), on cf2's path. The exact segment intersection the arbiter used
+    # put the crossing a hair past cf4's end point for 287 of 2,000 such poses of cf2, and approved
+    for f in (0.0, 0.13, 0.27, 0.4):
+        a = Arbiter(ArbiterSettings())
+        a.update_pose("cf2", -4.0, 4.0, 0.0, True)
+        a.update_pose("cf4", 0.0, 4.0, 0.0, True)
+        assert a.decide("cf2", 4.0, 12.0, 0.0).approved
+        a.update_pose("cf2", -4.0 + 8.0 * f, 4.0 + 8.0 * f, 0.0, True)
+        assert a.decide("cf4", 0.0, 8.0, 0.0).reason == "crossing", f
+
+
+_xy = st.tuples(st.floats(-10, 10), st.floats(-10, 10))
+
+
+def _min_distance(a0, a1, b0, b1, delay_s: float) -> float:
+    """Closest approach of A flying a0 -> a1 and B flying b0 -> b1 at 1 m/s, B starting `delay_s` before A (it
+    was approved first), both holding at their ends."""
+    t = np.linspace(0.0, 40.0, 8001)
+
+    def at(p0, p1, tt):
+        length = math.hypot(p1[0] - p0[0], p1[1] - p0[1])
+        u = np.clip(tt / length, 0.0, 1.0) if length > 0 else np.ones_like(tt)
+        return p0[0] + u * (p1[0] - p0[0]), p0[1] + u * (p1[1] - p0[1])
+
+    ax, ay = at(a0, a1, t)
+    bx, by = at(b0, b1, t + delay_s)
+    return float(np.min(np.hypot(ax - bx, ay - by)))
+
+
+@settings(max_examples=300, deadline=None)
+@given(a0=_xy, a1=_xy, b0=_xy, b1=_xy, flown=st.floats(0.0, 1.0))
+def test_that_two_approved_moves_flown_as_planned_keep_the_separation(a0, a1, b0, b1, flown) -> None:
+    # Fixture: B was approved b0 -> b1 and has flown a share of it; both drones are more than 1 m apart now
+    bx, by = b0[0] + flown * (b1[0] - b0[0]), b0[1] + flown * (b1[1] - b0[1])
+    assume(math.hypot(a0[0] - bx, a0[1] - by) >= 1.0 and math.hypot(a0[0] - b1[0], a0[1] - b1[1]) >= 1.0)
+    a = Arbiter(ArbiterSettings())
+    a.update_pose("b", *b0, 0.0, True)
+    a.update_pose("a", *a0, 0.0, True)
+    assume(a.decide("b", *b1, 0.0).approved)
+    a.update_pose("b", bx, by, 0.0, True)
+    # Test
+    v = a.decide("a", *a1, 0.0)
+    # Assert: an approved move, flown at the same speed from now, never comes within 1 m of B
+    if v.approved:
+        assert _min_distance(a0, a1, (bx, by), b1, 0.0) >= 1.0 - 1e-6
 
 
 def test_that_a_lost_drone_frees_its_target_stays_an_obstacle_and_gets_no_goal() -> None:

@@ -158,3 +158,18 @@ class Streams:
     def all(cls) -> list[Stream[BaseModel]]:
         """Every stream, in table order."""
         return [v for v in vars(cls).values() if isinstance(v, Stream)]
+
+    @classmethod
+    def for_key(cls, key: str) -> Stream[BaseModel] | None:
+        """The stream a concrete mission key (`marvel/<mission>/agent/cf1/state`) belongs to, None for a key that
+        no stream has (liveliness tokens, a stranger's key)."""
+        chunks = key.split("/")
+        if len(chunks) < 3 or chunks[0] != "marvel":
+            return None
+        rest = chunks[2:]
+        for s in cls.all():
+            pat = s.pattern.split("/")
+            if len(pat) == len(rest) and all(p == r or (p.startswith("{") and bool(r)) for p, r in zip(pat, rest,
+                                                                                                       strict=True)):
+                return s
+        return None

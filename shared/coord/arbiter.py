@@ -10,8 +10,11 @@ Rules, checked in this order for an intent of agent A to fly to point P:
    will be hovering: the position of a drone with no reservation (it holds at its goal, is lost, or waits), or
    the reserved target of a drone flying to it (it will hold there). A move that only takes A further from such a
    point (its closest approach is where A starts) is not blocked, so two drones that start too close can part.
-6. `crossing`: A's straight path crosses another drone's remaining path and both would reach the crossing point
-   within `crossing_window_s` of each other at the cruise speed.
+6. `crossing`: A's straight path and another drone's remaining path (each flown from now at the cruise speed, then
+   held at its end) pass closer than `min_separation_m` at points the two reach less than `crossing_window_s`
+   apart (`paths_conflict`; sampled every `PATH_STEP_M`, so near misses and paths that meet at an end point count,
+   which an exact segment intersection missed by floating-point error: 0.38 m between two drones in a lossy-link
+   mission on val map 3801).
 An approved intent becomes A's reservation until A reaches it; a refused one gets a hold goal at A's current
 pose, so the planner re-plans from there with the teammates' reservations in view.
 """
@@ -20,6 +23,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+
+import numpy as np
+
+PATH_STEP_M = 0.1
+"""Spacing of the points at which `paths_conflict` compares two paths [m]; the separation it checks is widened by
+this much, so the sampling never lets a closer approach through."""
 
 
 @dataclass(frozen=True)
@@ -151,19 +160,10 @@ class Arbiter:
             hover = t if t is not None else (p.x_m, p.y_m)
             if passes_closer((me.x_m, me.y_m), (x, y), hover, s.min_separation_m):
                 return "path_blocked"
-            if t is not None and self._crossing((me.x_m, me.y_m), (x, y), (p.x_m, p.y_m), t):
+            if t is not None and paths_conflict((me.x_m, me.y_m), (x, y), (p.x_m, p.y_m), t, s.speed_m_s,
+                                                s.crossing_window_s, s.min_separation_m):
                 return "crossing"
         return ""
-
-    def _crossing(self, a0: tuple[float, float], a1: tuple[float, float], b0: tuple[float, float],
-                  b1: tuple[float, float]) -> bool:
-        hit = segment_intersection(a0, a1, b0, b1)
-        if hit is None:
-            return False
-        v = self.settings.speed_m_s
-        ta = math.hypot(hit[0] - a0[0], hit[1] - a0[1]) / v
-        tb = math.hypot(hit[0] - b0[0], hit[1] - b0[1]) / v
-        return abs(ta - tb) < self.settings.crossing_window_s
 
 
 def passes_closer(a0: tuple[float, float], a1: tuple[float, float], q: tuple[float, float], dist_m: float) -> bool:
@@ -181,21 +181,33 @@ def passes_closer(a0: tuple[float, float], a1: tuple[float, float], q: tuple[flo
     return closest < dist_m and closest < math.hypot(a0[0] - q[0], a0[1] - q[1]) - 1e-9
 
 
-def segment_intersection(a0: tuple[float, float], a1: tuple[float, float], b0: tuple[float, float],
-                         b1: tuple[float, float]) -> tuple[float, float] | None:
-    """Point where segments a0-a1 and b0-b1 cross, or None (parallel, disjoint, or touching only at a0/b0)."""
-    rx, ry = a1[0] - a0[0], a1[1] - a0[1]
-    sx, sy = b1[0] - b0[0], b1[1] - b0[1]
-    den = rx * sy - ry * sx
-    if abs(den) < 1e-12:
-        return None
-    qx, qy = b0[0] - a0[0], b0[1] - a0[1]
-    t = (qx * sy - qy * sx) / den
-    u = (qx * ry - qy * rx) / den
-    eps = 1e-9
-    if eps < t <= 1.0 and eps < u <= 1.0:
-        return (a0[0] + t * rx, a0[1] + t * ry)
-    return None
+def _timed_points(p0: tuple[float, float], p1: tuple[float, float], speed_m_s: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points along p0 -> p1 every `PATH_STEP_M` (both ends included) with the time span each is occupied:
+    (points (K, 2) [m], from (K,) [s], until (K,) [s]; the end point is held for ever)."""
+    length = math.hypot(p1[0] - p0[0], p1[1] - p0[1])
+    n = max(1, math.ceil(length / PATH_STEP_M))
+    u = np.linspace(0.0, 1.0, n + 1)
+    pts = np.stack((p0[0] + u * (p1[0] - p0[0]), p0[1] + u * (p1[1] - p0[1])), axis=1)
+    t = u * length / speed_m_s
+    until = t.copy()
+    until[-1] = math.inf
+    return pts, t, until
+
+
+def paths_conflict(a0: tuple[float, float], a1: tuple[float, float], b0: tuple[float, float],
+                   b1: tuple[float, float], speed_m_s: float, window_s: float, separation_m: float) -> bool:
+    """Whether drone A flying a0 -> a1 and drone B flying b0 -> b1, both starting now at `speed_m_s` and holding at
+    their ends, come closer than `separation_m` (plus `PATH_STEP_M`) at points they occupy less than `window_s`
+    apart; approaches no closer than the two are now do not count, so drones that start too close can part
+    [m, s, map frame]."""
+    pa, fa, ua = _timed_points(a0, a1, speed_m_s)
+    pb, fb, ub = _timed_points(b0, b1, speed_m_s)
+    d = np.hypot(pa[:, None, 0] - pb[None, :, 0], pa[:, None, 1] - pb[None, :, 1])
+    now = math.hypot(a0[0] - b0[0], a0[1] - b0[1])
+    close = (d < separation_m + PATH_STEP_M) & (d < now - 1e-9)
+    together = (fa[:, None] - ub[None, :] < window_s) & (fb[None, :] - ua[:, None] < window_s)
+    return bool(np.any(close & together))
 
 
 @dataclass

@@ -1,0 +1,333 @@
+"""Mission recordings in MCAP: every message of a mission with its key and its bytes as received, plus views that
+Foxglove and Lichtblick show without plugins.
+
+Layout of a `mission.mcap` (written by `Recorder`, read by `RecordingReader`):
+
+* one channel per key (`marvel/<mission>/agent/cf1/state`), message encoding `msgpack`, the bytes exactly as the
+  recorder received them (valid or not), under the schema of the key's stream: the JSON schema that pydantic
+  generates from the stream's model (`jsonschema` encoding), so any MCAP tool sees what each channel holds;
+* `log_time` is the recorder's wall clock at receipt [ns] and `publish_time` its monotonic clock at receipt [ns]
+  (the second keeps a replay's timing exact across a wall-clock step); the `marvel.recording` metadata record
+  says so;
+* the views (`services.monitor.foxglove`): `/foxglove/map` (`foxglove.Grid`), `/foxglove/scene`
+  (`foxglove.SceneUpdate`: drones, FoV wedges, goals, trails) and `/foxglove/coverage`, JSON-encoded; a replay
+  never publishes them.
+
+Chunks are small (64 KiB) and uncompressed, each with its CRC: a damaged chunk is found by its CRC, and the reader
+reports each record in it that no longer decodes (file offset, key) and goes on with the rest of the file. The
+first recording format (a bare msgpack stream, `mission.rec`) is read too, and `convert_legacy` rewrites it.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import struct
+import threading
+import zlib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import msgpack
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.writer import CompressionType, Writer
+from pydantic import BaseModel
+
+from shared.bus.streams import Streams
+from shared.msgs.codec import decode
+
+MAGIC = b"\x89MCAP0\r\n"
+RAW_ENCODING = "msgpack"
+"""Message encoding of the channels that hold the mission's own messages."""
+CHUNK_BYTES = 64 * 1024
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END, _OP_FOOTER = 0x03, 0x04, 0x05, 0x06, 0x0F, 0x02
+_OPCODES = set(range(0x01, 0x10))
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One recorded message: receipt times [ns], key, and the payload as received."""
+
+    t_mono_ns: int
+    t_wall_ns: int
+    key: str
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class Problem:
+    """Damage found while reading: where (byte offset in the file), which key (if known) and what."""
+
+    offset: int
+    key: str
+    what: str
+
+    def __str__(self) -> str:
+        return f"offset {self.offset}: {self.key or '?'}: {self.what}"
+
+
+def model_schema(model: type[BaseModel]) -> bytes:
+    """The JSON schema of a message model, as an MCAP schema record holds it."""
+    return json.dumps(model.model_json_schema(mode="serialization"), sort_keys=True).encode()
+
+
+class Recorder:
+    """Appends samples to a `mission.mcap` (thread-safe); `views` adds the Foxglove channels.
+
+    Args:
+        path: File to write (its folder is made).
+        views: Factory of the Foxglove view builder (None: raw channels only).
+    """
+
+    def __init__(self, path: str | Path, views: Callable[[], Any] | None = None) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f: BinaryIO = self.path.open("wb")
+        self._w = Writer(self._f, chunk_size=CHUNK_BYTES, compression=CompressionType.NONE)
+        self._w.start(profile="marvel", library="marvel-swarm")
+        self._w.add_metadata("marvel.recording", {
+            "format": "1", "log_time": "recorder wall clock at receipt [ns]",
+            "publish_time": "recorder monotonic clock at receipt [ns]",
+            "raw_channels": f"message encoding {RAW_ENCODING}: the bytes as received, on their own key"})
+        self._lock = threading.Lock()
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq: dict[int, int] = {}
+        self._views = views() if views is not None else None
+        self.count = 0
+        self.closed = False
+
+    def _schema(self, name: str, encoding: str, data: bytes) -> int:
+        sid = self._schemas.get(name)
+        if sid is None:
+            sid = self._schemas[name] = self._w.register_schema(name, encoding, data)
+        return sid
+
+    def _channel(self, topic: str, encoding: str, schema_id: int) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            cid = self._channels[topic] = self._w.register_channel(topic, encoding, schema_id)
+        return cid
+
+    def _add(self, cid: int, t_wall_ns: int, t_mono_ns: int, data: bytes) -> None:
+        seq = self._seq.get(cid, 0)
+        self._seq[cid] = seq + 1
+        self._w.add_message(cid, log_time=t_wall_ns, data=data, publish_time=t_mono_ns, sequence=seq)
+
+    def write(self, t_mono_ns: int, t_wall_ns: int, key: str, payload: bytes) -> None:
+        """Record one sample (its key's stream gives the channel's schema; an unknown key has none)."""
+        with self._lock:
+            if self.closed:
+                return
+            cid = self._channels.get(key)
+            if cid is None:
+                stream = Streams.for_key(key)
+                sid = 0 if stream is None else self._schema(f"marvel.{stream.model.__name__}", "jsonschema",
+                                                               model_schema(stream.model))
+                cid = self._channel(key, RAW_ENCODING, sid)
+            self._add(cid, t_wall_ns, t_mono_ns, payload)
+            self.count += 1
+            if self._views is not None:
+                for topic, (schema_name, schema), data in self._views.feed(key, payload, t_wall_ns):
+                    vid = self._channel(topic, "json", self._schema(schema_name, "jsonschema", schema))
+                    self._add(vid, t_wall_ns, t_mono_ns, data)
+
+    def close(self) -> None:
+        """Write the summary (index, statistics) and close the file."""
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            self._w.finish()
+            self._f.close()
+
+
+@dataclass
+class RecordingReader:
+    """Reads a recording (MCAP, or the first msgpack format) and lists the damage it finds in `problems`.
+
+    Reading never raises on damage: a record that cannot be parsed, a chunk whose CRC fails or a message in such
+    a chunk that no longer decodes is reported (`Problem`: offset, key, what) and skipped, and reading goes on
+    with the next record the file still frames.
+    """
+
+    path: Path
+    problems: list[Problem] = field(default_factory=list)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.path = Path(self.path)
+
+    def is_mcap(self) -> bool:
+        """True for an MCAP file (False: the first, msgpack format)."""
+        with self.path.open("rb") as f:
+            return f.read(len(MAGIC)) == MAGIC
+
+    def samples(self) -> Iterator[Sample]:
+        """The mission's own messages in recorded order (the views are left out)."""
+        if not self.is_mcap():
+            yield from _legacy_samples(self.path, self.problems)
+            return
+        for ch, m, _ in self.messages():
+            if ch.message_encoding == RAW_ENCODING:
+                yield Sample(m.publish_time, m.log_time, ch.topic, m.data)
+
+    def messages(self) -> Iterator[tuple[Channel, Message, int]]:
+        """Every message record with its channel and file offset, views included."""
+        data = self.path.read_bytes()
+        if not data.startswith(MAGIC):
+            self.problems.append(Problem(0, "", "not an MCAP file"))
+            return
+        pos = len(MAGIC)
+        while pos < len(data):
+            if pos + 9 > len(data):
+                self.problems.append(Problem(pos, "", "truncated record header at the end of the file"))
+                return
+            op, length = data[pos], struct.unpack_from("<Q", data, pos + 1)[0]
+            body_at, end = pos + 9, pos + 9 + length
+            if op not in _OPCODES or end > len(data):
+                nxt = _next_record(data, pos + 1)
+                self.problems.append(Problem(pos, "", f"unreadable record (opcode {op}, length {length}); "
+                                                       + ("skipped to the next record at offset "
+                                                          f"{nxt}" if nxt is not None else "nothing after it")))
+                if nxt is None:
+                    return
+                pos = nxt
+                continue
+            if op in (_OP_DATA_END, _OP_FOOTER):
+                return
+            body = data[body_at:end]
+            try:
+                yield from self._record(op, body, body_at)
+            except (struct.error, UnicodeDecodeError, ValueError, McapError, zlib.error) as e:
+                self.problems.append(Problem(pos, "", f"record (opcode {op}) does not parse: {e!r}"))
+            pos = end
+
+    def _record(self, op: int, body: bytes, at: int) -> Iterator[tuple[Channel, Message, int]]:
+        stream = ReadDataStream(io.BytesIO(body))
+        if op == _OP_SCHEMA:
+            s = Schema.read(stream)
+            self.schemas[s.id] = s
+        elif op == _OP_CHANNEL:
+            c = Channel.read(stream)
+            self.channels[c.id] = c
+        elif op == 0x0C:  # metadata
+            name = stream.read_prefixed_string()
+            n = stream.read4()
+            end, md = stream.count + n, {}
+            while stream.count < end:
+                k = stream.read_prefixed_string()
+                md[k] = stream.read_prefixed_string()
+            self.metadata[name] = md
+        elif op == _OP_MESSAGE:
+            m = Message.read(stream, len(body))
+            ch = self.channels.get(m.channel_id)
+            if ch is None:
+                self.problems.append(Problem(at - 9, "", f"message on unknown channel {m.channel_id}"))
+            else:
+                yield ch, m, at - 9
+        elif op == _OP_CHUNK:
+            yield from self._chunk(Chunk.read(stream), at - 9)
+
+    def _chunk(self, chunk: Chunk, at: int) -> Iterator[tuple[Channel, Message, int]]:
+        if chunk.compression not in ("", "none"):
+            self.problems.append(Problem(at, "", f"chunk compressed with {chunk.compression!r} (not written by "
+                                                 "marvel): skipped"))
+            return
+        records = chunk.data
+        damaged = chunk.uncompressed_crc != 0 and zlib.crc32(records) != chunk.uncompressed_crc
+        if damaged:
+            self.problems.append(Problem(at, "", "chunk CRC mismatch: its records are checked one by one"))
+        base = at + 9 + 8 + 8 + 8 + 4 + 4 + len(chunk.compression) + 8  # file offset of the chunk's records
+        pos = 0
+        while pos < len(records):
+            if pos + 9 > len(records):
+                self.problems.append(Problem(base + pos, "", "truncated record in a chunk"))
+                return
+            op, length = records[pos], struct.unpack_from("<Q", records, pos + 1)[0]
+            if op not in (_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE) or pos + 9 + length > len(records):
+                self.problems.append(Problem(base + pos, "", f"unreadable record in a chunk (opcode {op}): the "
+                                                             "rest of the chunk is skipped"))
+                return
+            body = records[pos + 9: pos + 9 + length]
+            try:
+                for ch, m, off in self._record(op, body, base + pos + 9):
+                    why = _damage(ch, m) if damaged else None
+                    if why is None:
+                        yield ch, m, off
+                    else:
+                        self.problems.append(Problem(off, ch.topic, why))
+            except (struct.error, UnicodeDecodeError, ValueError, McapError) as e:
+                self.problems.append(Problem(base + pos, "", f"record in a chunk does not parse: {e!r}"))
+            pos += 9 + length
+
+
+def _damage(ch: Channel, m: Message) -> str | None:
+    """Why a message of a damaged chunk cannot be trusted (None: it decodes as its channel's model)."""
+    if ch.message_encoding == RAW_ENCODING:
+        stream = Streams.for_key(ch.topic)
+        if stream is not None and decode(m.data, stream.model) is None:
+            return "damaged: the payload no longer decodes as its stream's message"
+        return None
+    try:
+        json.loads(m.data)
+    except ValueError:
+        return "damaged: the view no longer parses as JSON"
+    return None
+
+
+def _next_record(data: bytes, start: int) -> int | None:
+    """Offset of the next plausible chunk record after damage (its opcode, a length that fits and a known
+    compression name), None if there is none."""
+    pos = start
+    while True:
+        pos = data.find(bytes([_OP_CHUNK]), pos)
+        if pos < 0 or pos + 9 + 40 > len(data):
+            return None
+        length = struct.unpack_from("<Q", data, pos + 1)[0]
+        if pos + 9 + length <= len(data):
+            clen = struct.unpack_from("<I", data, pos + 9 + 28)[0]
+            if clen == 0 or data[pos + 9 + 32: pos + 9 + 32 + clen] in (b"zstd", b"lz4"):
+                return pos
+        pos += 1
+
+
+def _legacy_samples(path: Path, problems: list[Problem]) -> Iterator[Sample]:
+    """Samples of a first-format recording (`[t_mono_ns, t_wall_ns, key, payload]` msgpack arrays)."""
+    with path.open("rb") as f:
+        unpacker = msgpack.Unpacker(f, raw=False, max_buffer_size=64 * 1024 * 1024)
+        try:
+            for rec in unpacker:
+                if isinstance(rec, list) and len(rec) == 4:
+                    yield Sample(int(rec[0]), int(rec[1]), str(rec[2]), bytes(rec[3]))
+        except (msgpack.UnpackException, ValueError) as e:
+            problems.append(Problem(unpacker.tell(), "", f"the old format cannot resync after damage: {e!r}"))
+
+
+def read_recording(path: str | Path, problems: list[Problem] | None = None) -> Iterator[tuple[int, int, str, bytes]]:
+    """`(t_mono_ns, t_wall_ns, key, payload)` of every recorded message in order (either format); damage is
+    appended to `problems` (if given) and skipped."""
+    reader = RecordingReader(Path(path))
+    try:
+        for s in reader.samples():
+            yield s.t_mono_ns, s.t_wall_ns, s.key, s.payload
+    finally:
+        if problems is not None:
+            problems.extend(reader.problems)
+
+
+def convert_legacy(src: str | Path, dst: str | Path, views: Callable[[], Any] | None = None) -> int:
+    """Rewrite a first-format recording (`mission.rec`) as MCAP; returns the messages written."""
+    rec = Recorder(dst, views)
+    try:
+        for t_mono, t_wall, key, payload in read_recording(src):
+            rec.write(t_mono, t_wall, key, payload)
+    finally:
+        rec.close()
+    return rec.count
