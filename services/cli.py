@@ -13,7 +13,8 @@
                     monitor)
     marvel virtual-cf  virtual Crazyflies over udp:// for `marvel up --bridge crazyflie` without hardware
     marvel estop    emergency-stop every drone of a mission (or land them: --land)
-    marvel replay   summarise a mission recording
+    marvel replay   summarise a mission recording, or publish it back into Zenoh at any speed
+    marvel recording  check a recording for damage, convert the first format to MCAP
     marvel security the secure profile's CA, certificates, credentials and router ACL (init, add; deploy/security.md)
 """
 
@@ -26,6 +27,7 @@ import sys
 import threading
 import typing
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -473,17 +475,52 @@ def cmd_estop(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    """Print the figures of a mission recording."""
-    from services.monitor.record import read_recording
+    """Print the figures of a mission recording, or (with --connect/--listen) publish it into a mission."""
+    from services.monitor.recording import RecordingReader
     from services.monitor.view import MissionView
 
+    if args.connect or args.listen:
+        from services.monitor.replay import replay
+
+        settings = _bus_settings(args)
+        if args.listen and args.mode is None:
+            settings = replace(settings, mode="router")
+        st = replay(args.file, settings, args.speed)
+        for problem in st.problems:
+            print(f"damaged recording: {problem}", file=sys.stderr)
+        print(f"replayed {st.messages} messages of {st.recorded_s:.1f} s in {st.replayed_s:.1f} s "
+              f"(x{args.speed:g}) into mission {args.mission}; latest message {st.late_s_max * 1e3:.0f} ms late")
+        return 0
     view = MissionView()
-    for t_mono, _wall, key, payload in read_recording(args.file):
-        view.feed(key, payload, t_mono)
-    s = view.summary()
-    print(view.render(view.t0_ns + int(1e9 * float(s["duration_s"])) if view.t0_ns else None))
-    print(json.dumps({k: v for k, v in s.items() if k != "messages"}, indent=1, default=float))
+    reader = RecordingReader(Path(args.file))
+    for s in reader.samples():
+        view.feed(s.key, s.payload, s.t_mono_ns)
+    for problem in reader.problems:
+        print(f"damaged recording: {problem}", file=sys.stderr)
+    sm = view.summary()
+    print(view.render(view.t0_ns + int(1e9 * float(sm["duration_s"])) if view.t0_ns else None))
+    print(json.dumps({k: v for k, v in sm.items() if k != "messages"}, indent=1, default=float))
     return 0
+
+
+def cmd_recording(args: argparse.Namespace) -> int:
+    """Check a recording for damage, or convert a first-format recording to MCAP."""
+    from services.monitor.foxglove import FoxgloveViews
+    from services.monitor.recording import RecordingReader, convert_legacy
+
+    if args.action == "convert":
+        if args.out is None:
+            raise SwarmError("marvel recording convert SRC --out DST.mcap")
+        n = convert_legacy(args.file, args.out, FoxgloveViews)
+        print(f"{args.out}: {n} messages")
+        return 0
+    reader = RecordingReader(Path(args.file))
+    n = sum(1 for _ in reader.samples())
+    for problem in reader.problems:
+        print(f"damaged: {problem}")
+    print(f"{args.file}: {'MCAP' if reader.is_mcap() else 'first format (msgpack)'}, {n} messages, "
+          f"{len(reader.problems)} problems")
+    return 1 if reader.problems else 0
 
 
 def add_sim_arguments(p: argparse.ArgumentParser) -> None:
@@ -666,7 +703,16 @@ def add_estop_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_replay_arguments(p: argparse.ArgumentParser) -> None:
     """Options of `marvel replay`."""
+    p.add_argument("file", help="mission recording (mission.mcap, or a first-format mission.rec)")
+    p.add_argument("--speed", type=float, default=1.0, help="replay pace against the recorded one (with --connect)")
+    _add_bus_arguments(p)
+
+
+def add_recording_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel recording`."""
+    p.add_argument("action", choices=("check", "convert"), help="check: report damage; convert: old format -> MCAP")
     p.add_argument("file")
+    p.add_argument("--out", default=None, help="the MCAP file to write (convert)")
 
 
 def _add_security_arguments(p: argparse.ArgumentParser) -> None:
@@ -699,7 +745,10 @@ COMMANDS: dict[str, tuple[str, typing.Callable[[argparse.ArgumentParser], None],
                    add_virtual_cf_arguments, cmd_virtual_cf),
     "router": ("a Zenoh router for a base station (services connect to it)", add_router_arguments, cmd_router),
     "estop": ("emergency-stop (or --land) every drone of a mission", add_estop_arguments, cmd_estop),
-    "replay": ("summarise a mission recording", add_replay_arguments, cmd_replay),
+    "replay": ("summarise a mission recording, or publish it into a mission (--connect/--listen, --speed)",
+               add_replay_arguments, cmd_replay),
+    "recording": ("check a recording for damage, or convert the first format to MCAP", add_recording_arguments,
+                  cmd_recording),
     "security": ("the secure profile: make a CA, certificates, credentials and the router's ACL (init, add)",
                  _add_security_arguments, _cmd_security),
 }

@@ -15,11 +15,11 @@ MIN_SEPARATION_M = 1.0
 
 
 def assert_safe(run: Path, map_spec: str, agents: int, min_samples: int = 100) -> InvariantReport:
-    """Check the recording of the `marvel up` run folder `run` (its `mission.rec`) on `map_spec` with `agents`
+    """Check the recording of the `marvel up` run folder `run` (its `mission.mcap`) on `map_spec` with `agents`
     drones: no two drones closer than the separation, none outside the fence the launcher gave the arbiter."""
     args = dict(service_commands(UpSettings(map=map_spec, agents=agents), "tcp/127.0.0.1:7447", "run"))["arbiter"]
     fence = next(a.split("=", 1)[1] for a in args if a.startswith("--fence="))
-    report = check_recording(run / "mission.rec", MIN_SEPARATION_M, fence)
+    report = check_recording(run / "mission.mcap", MIN_SEPARATION_M, fence)
     print(report.summary())  # the measured minimum separation, in the test log (-s)
     assert len(report.drones) == agents and report.samples >= min_samples, report.summary()
     assert report.fence_violations == (), report.fence_violations[:5]

@@ -154,7 +154,7 @@ def check_duplicates_change_nothing(recording: Path, map_spec: str) -> None:
     import random
 
     from services.map_server.service import MapServer, MapServerSettings
-    from services.monitor.record import read_recording
+    from services.monitor.recording import read_recording
     from shared.msgs.codec import decode
 
     obs = [(key, o) for _t, _w, key, p in read_recording(recording)
@@ -213,4 +213,4 @@ def test_that_a_mission_with_lossy_links_everywhere_recovers_its_scans_and_keeps
           f"longest path {report['max_path_m']:.1f} m")
     assert recovered > 0 and lost == 0
     assert_safe(run, "generated:0", 4)
-    check_duplicates_change_nothing(run / "mission.rec", "generated:0")
+    check_duplicates_change_nothing(run / "mission.mcap", "generated:0")

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from services.monitor.invariants import check_recording
-from services.monitor.record import Recorder
+from services.monitor.recording import Recorder
 from shared.coord.arbiter import Arbiter, ArbiterSettings
 from shared.coord.invariants import TimedState, encounters, fence_violations, parse_fence, separation
 from shared.msgs.codec import encode
@@ -107,18 +107,18 @@ def test_that_a_drone_leaving_the_fence_is_reported_while_it_is_outside() -> Non
 def test_that_a_recording_is_checked_like_the_states_it_holds(tmp_path: Path) -> None:
     a = fly("cfa", (-5.0, 0.0), (5.0, 0.0), 0.0, 10.0)
     b = fly("cfb", (0.0, -5.0), (0.0, 5.0), 0.0, 10.0, phase_s=0.025)
-    rec = Recorder(tmp_path / "mission.rec")
+    rec = Recorder(tmp_path / "mission.mcap")
     for s in sorted(a + b, key=lambda s: s.t_s):
         rec.write(int(s.t_s * 1e9), 0, f"marvel/m/agent/{s.state.agent}/state", encode(s.state))
     rec.write(1, 0, "marvel/m/agent/cfa/state", b"\xc1 not msgpack")  # refused, counted, not checked
     rec.write(2, 0, "marvel/m/mission", b"\x80")  # not a state key: ignored
     rec.close()
-    report = check_recording(tmp_path / "mission.rec", 1.0, "-5,-4,5,4")
+    report = check_recording(tmp_path / "mission.mcap", 1.0, "-5,-4,5,4")
     assert report.samples == len(a) + len(b) and report.rejected == 1 and report.drones == ("cfa", "cfb")
     assert report.min_distance_m == pytest.approx(0.0, abs=1e-9) and len(report.separation_violations) == 57
     assert [v.agent for v in report.fence_violations] == ["cfb"] * 40  # |y| > 4: the first and last second of B
     assert not report.ok and "VIOLATED" in report.summary()
-    sent = check_recording(tmp_path / "mission.rec", 1.0, None, clock="sent")  # the states' own stamps
+    sent = check_recording(tmp_path / "mission.mcap", 1.0, None, clock="sent")  # the states' own stamps
     assert sent.min_distance_m == pytest.approx(0.0, abs=1e-9) and sent.fence_violations == ()
 
 

@@ -139,7 +139,7 @@ def test_that_marvel_up_explores_a_generated_map_to_99_percent_seen_through_subs
 
     inv = assert_safe(run, "generated:0", 4, min_samples=4 * 20 * 5)  # at least 5 s of 20 Hz states per drone
     assert inv.rejected == 0 and inv.unknown < 0.05 * inv.comparisons  # states came without long gaps
-    sent = check_recording(run / "mission.rec", 1.0, None, clock="sent")
+    sent = check_recording(run / "mission.mcap", 1.0, None, clock="sent")
     assert abs(sent.min_distance_m - inv.min_distance_m) < 0.2
 
 
@@ -291,14 +291,14 @@ def test_that_ctrl_c_stops_every_process_within_5_s(tmp_path: Path) -> None:
 
 
 def test_that_decode_of_the_recorded_stream_matches(tmp_path: Path) -> None:
-    from services.monitor.record import Recorder, read_recording
+    from services.monitor.recording import Recorder, read_recording
 
-    r = Recorder(tmp_path / "m.rec")
+    r = Recorder(tmp_path / "m.mcap")
     msg = encode(Mission(hdr=HDR, rev=1, coverage=0.5, state="running"))
     r.write(1, 2, "marvel/t/mission", msg)
     r.write(3, 4, "marvel/t/mission", b"\xc1")
     r.close()
-    recs = list(read_recording(tmp_path / "m.rec"))
+    recs = list(read_recording(tmp_path / "m.mcap"))
     assert [(a, b, c) for a, b, c, _ in recs] == [(1, 2, "marvel/t/mission"), (3, 4, "marvel/t/mission")]
     assert decode(recs[0][3]) is not None and recs[1][3] == b"\xc1"
 

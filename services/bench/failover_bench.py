@@ -209,7 +209,7 @@ def _safety(fig: Run, run: Path, map_path: str) -> None:
 
     args = dict(service_commands(UpSettings(map=map_path, agents=4), "tcp/127.0.0.1:7447", "run"))["arbiter"]
     fence = next(a.split("=", 1)[1] for a in args if a.startswith("--fence="))
-    rep = check_recording(run / "mission.rec", 1.0, fence)
+    rep = check_recording(run / "mission.mcap", 1.0, fence)
     fig.min_separation_m = rep.min_distance_m
     fig.separation_violations = len(rep.close_encounters)
     fig.fence_violations = len(rep.fence_violations)

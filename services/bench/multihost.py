@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from services.bench.netns import NetHosts
-from services.monitor.record import read_recording
+from services.monitor.recording import read_recording
 from shared.msgs.codec import decode
 from shared.msgs.models import AgentState, Goal, MapSnapshot
 from shared.world.cells import FREE, UNKNOWN
@@ -203,7 +203,7 @@ def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cut_s: float |
         after = _snapshot(snap_file)
         if after is not None:
             run.regressed_cells = int(((_grid(before) != UNKNOWN) & (_grid(after) == UNKNOWN)).sum())
-        _analyse_cut(run, out / "base" / "latest" / "mission.rec", t_cut, t_heal, fleet_cut_wall_ns)
+        _analyse_cut(run, out / "base" / "latest" / "mission.mcap", t_cut, t_heal, fleet_cut_wall_ns)
     return run
 
 

@@ -39,7 +39,7 @@ class UpSettings:
             folder name under `out`, or `latest`) or its `map.snapshot` file. None: start from an empty belief.
         max_time_s: Wall-time limit [s].
         monitor: Redraw the live view on stdout.
-        record: Record every message to `out/mission.rec`.
+        record: Record every message to `out/mission.mcap`.
         done_coverage: Stop once coverage is above this.
         grace_s: Time children get to exit after SIGINT before SIGKILL [s].
         max_restarts: A service that exits is restarted after `restart_delay_s`, at most this many times (the

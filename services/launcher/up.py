@@ -35,8 +35,7 @@ from services.launcher.report import write_report
 from services.launcher.run_folder import make_run_folder, resolve_run
 from services.launcher.settings import SNAPSHOT_FILE, UpSettings
 from services.launcher.team import start_poses
-from services.monitor.record import Recorder
-from services.monitor.service import attach
+from services.monitor.service import attach, open_recording, record_map_info
 from services.monitor.view import MissionView
 from services.runtime import freeze_startup_objects
 from shared.bus.exposure import check_exposure
@@ -238,7 +237,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
         raise
     freeze_startup_objects()  # this process routes every message (its router) and runs the monitor
     view, lock = MissionView(), threading.Lock()
-    rec = Recorder(out / "mission.rec") if settings.record and settings.runs("monitor") else None
+    rec = open_recording(out / "mission.mcap") if settings.record and settings.runs("monitor") else None
     ended: list[MissionEnd] = []
     end_sent = False
     end_reason = "error"
@@ -264,6 +263,8 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
                 info = bus.query(Streams.MAP_INFO, timeout_s=5.0)
                 if info is None:
                     raise SwarmError("the map server does not answer map-info queries")
+                if rec is not None:
+                    record_map_info(bus, rec, info)
         t_start = time.monotonic()
         best_cov, last_change = -1.0, time.monotonic()
         next_draw = 0.0

@@ -1,4 +1,4 @@
-"""The safety invariants of a recorded mission (`mission.rec`): minimum separation between airborne drones and the
+"""The safety invariants of a recorded mission (`mission.mcap`): minimum separation between airborne drones and the
 geofence, from every drone state the recorder heard (`shared.coord.invariants` computes them).
 
 Times: the recorder's receive clock (`clock="received"`, one clock for every drone, on any number of hosts) or the
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from services.monitor.record import read_recording
+from services.monitor.recording import read_recording
 from shared.bus.admission import Admission
 from shared.coord.invariants import (
     Approach,
@@ -105,7 +105,7 @@ def check_recording(path: str | Path, min_separation_m: float = 1.0, fence: Fenc
     """Check the separation and geofence invariants of a mission recording.
 
     Args:
-        path: A `mission.rec` (`services.monitor.record`).
+        path: A `mission.mcap` (`services.monitor.recording`).
         min_separation_m: Separation between airborne drones [m] (the arbiter's `--min-separation`, 1.0 m).
         fence: (x_min, y_min, x_max, y_max) [m, map frame], or the arbiter's `--fence` string; None: not checked.
         clock: Which times to compare drones at (see the module docstring).
