@@ -1,5 +1,5 @@
 """The marvel-swarm processes, one sub-package per service (map server, planner, arbiter, bridges, sensor
-simulator, monitor). They talk over Zenoh and import everything else from `shared`."""
+simulator, monitor, dashboard). They talk over Zenoh and import everything else from `shared`."""
 
 SERVICES: dict[str, str] = {
     "map-server": "services.map_server.service",
@@ -9,5 +9,6 @@ SERVICES: dict[str, str] = {
     "bridge-crazyflie": "services.bridge_cf.service",
     "sensor-sim": "services.sensor_sim.service",
     "monitor": "services.monitor.service",
+    "dashboard": "services.dashboard.server",
 }
 """Service name -> module with `main(settings, bus_settings, stop)`, `add_arguments(parser)`, `settings_from(args)`."""

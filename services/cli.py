@@ -12,6 +12,7 @@
     marvel service  one service process (map-server, planner, arbiter, bridge-sim, bridge-crazyflie, sensor-sim,
                     monitor)
     marvel virtual-cf  virtual Crazyflies over udp:// for `marvel up --bridge crazyflie` without hardware
+    marvel dashboard  the live web dashboard of a mission (map, drones, coverage, health, e-stop)
     marvel estop    emergency-stop every drone of a mission (or land them: --land)
     marvel replay   summarise a mission recording, or publish it back into Zenoh at any speed
     marvel recording  check a recording for damage, convert the first format to MCAP
@@ -284,7 +285,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                    run_id=args.run_id, host=args.host or (_host_name() if args.services else "main"),
                    join_timeout_s=args.join_timeout,
                    security=args.security, faults=args.faults, max_restarts=args.max_restarts,
-                   orphan_land_s=args.orphan_land)
+                   orphan_land_s=args.orphan_land, dashboard_port=_dashboard_port(args))
     if args.placement:
         return _print_placement(s)
     if args.print_commands:
@@ -474,6 +475,37 @@ def cmd_estop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dashboard_port(args: argparse.Namespace) -> int | None:
+    """`marvel up --dashboard [--dashboard-port N]`: the port (0: a free one), or None."""
+    if not args.dashboard:
+        return None
+    if args.dashboard_port:
+        return int(args.dashboard_port)
+    from shared.bus.zenoh_bus import free_tcp_endpoint
+
+    return int(free_tcp_endpoint().rsplit(":", 1)[1])
+
+
+def cmd_dashboard(args: argparse.Namespace) -> int:
+    """Serve the live dashboard of a mission (the `dashboard` service, from any host)."""
+    import logging
+
+    from services.dashboard.server import main as dashboard_main
+    from services.dashboard.server import settings_from
+
+    logging.basicConfig(level=os.environ.get("MARVEL_LOG", "INFO"),
+                        format="%(asctime)s dashboard %(levelname)s %(message)s")
+    return dashboard_main(settings_from(args), _bus_settings(args))
+
+
+def add_dashboard_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel dashboard`."""
+    from services.dashboard.server import add_arguments
+
+    _add_bus_arguments(p)
+    add_arguments(p)
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     """Print the figures of a mission recording, or (with --connect/--listen) publish it into a mission."""
     from services.monitor.recording import RecordingReader
@@ -637,6 +669,9 @@ def add_up_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-time", type=float, default=U.max_time_s, help="wall-time limit [s]")
     p.add_argument("--no-monitor", action="store_true", help="do not draw the live view")
     p.add_argument("--no-record", action="store_true", help="do not record the mission's messages")
+    p.add_argument("--dashboard", action="store_true", help="serve the live web dashboard on a loopback port "
+                   "(printed)")
+    p.add_argument("--dashboard-port", type=int, default=0, help="the dashboard's port (default: a free one)")
     p.add_argument("--bridge", choices=("sim", "crazyflie"), default=U.bridge,
                    help="simulated drones, or the Crazyflies of --crazyflies over cflib (real time)")
     p.add_argument("--crazyflies", default=U.crazyflies,
@@ -747,6 +782,8 @@ COMMANDS: dict[str, tuple[str, typing.Callable[[argparse.ArgumentParser], None],
     "estop": ("emergency-stop (or --land) every drone of a mission", add_estop_arguments, cmd_estop),
     "replay": ("summarise a mission recording, or publish it into a mission (--connect/--listen, --speed)",
                add_replay_arguments, cmd_replay),
+    "dashboard": ("serve the live web dashboard of a mission (connects to its router)", add_dashboard_arguments,
+                  cmd_dashboard),
     "recording": ("check a recording for damage, or convert the first format to MCAP", add_recording_arguments,
                   cmd_recording),
     "security": ("the secure profile: make a CA, certificates, credentials and the router's ACL (init, add)",

@@ -48,6 +48,8 @@ def service_commands(settings: UpSettings, endpoint: str, run_id: str, snapshot:
         ("arbiter", ["arbiter", *common, f"--fence={fence}", "--orphan-land", f"{settings.orphan_land_s:g}"]),
         bridge,
     ]
+    if settings.dashboard_port is not None:
+        cmds.append(("dashboard", ["dashboard", *common, "--port", str(settings.dashboard_port)]))
     for i, (a, *_pose) in enumerate(drones):
         cmds.append((f"planner-{a}", ["planner", *common, "--agent", a, "--team", team, "--planner",
                                       settings.planner, "--seed", str(settings.seed + i)]))

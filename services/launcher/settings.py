@@ -15,7 +15,7 @@ from shared.world.config import WorldConfig
 SNAPSHOT_FILE = "map.snapshot"
 """The map server's snapshot in a run folder."""
 
-SERVICE_NAMES = ("map-server", "sensor-sim", "arbiter", "bridge", "planners", "monitor")
+SERVICE_NAMES = ("map-server", "sensor-sim", "arbiter", "bridge", "planners", "monitor", "dashboard")
 """What `services` may name (also `planner-<agent>` for one drone's planner)."""
 
 
@@ -68,6 +68,7 @@ class UpSettings:
             service's own certificate and credential, the router (here, as `router/base`) enforcing the access-
             control list; endpoints are `tls/`. None: plain TCP, loopback only unless `insecure`.
         faults: Tests only: every service injects these message faults on receive (`shared.bus.faults`).
+        dashboard_port: Serve the live web dashboard (`services.dashboard`) on this loopback port; None: none.
     """
 
     agents: int = 4
@@ -102,6 +103,7 @@ class UpSettings:
     join_timeout_s: float = 600.0
     security: str | None = None
     faults: str | None = None
+    dashboard_port: int | None = None
 
     def __post_init__(self) -> None:
         """Check every value that needs no file: team size, sensor, planner spec, mission id, times.
@@ -144,6 +146,11 @@ class UpSettings:
                     raise ConfigError(f"--security: endpoint {ep} is not TLS: use tls/{ep.partition('/')[2]}")
         if self.run_id is not None and not RUN_ID_RE.match(self.run_id):
             raise ConfigError(f"invalid run id {self.run_id!r}")
+        if self.dashboard_port is not None and not 0 < self.dashboard_port < 65536:
+            raise ConfigError(f"dashboard port must be within 1-65535, got {self.dashboard_port}")
+        if self.dashboard_port is not None and self.security is not None:
+            raise ConfigError("--dashboard with --security: run `marvel dashboard --security DIR` with an operator "
+                              "credential instead")
 
     @property
     def leads(self) -> bool:

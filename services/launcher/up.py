@@ -151,6 +151,8 @@ planners come last."""
 
 def _stage_of(name: str) -> int:
     """The start-up stage of a service command name (`bridge-sim`, `planner-cf1`, ...)."""
+    if name == "dashboard":
+        return 0  # with the map server: the page shows the mission from its start
     role = "bridge" if name.startswith("bridge-") else name
     for i, stage in enumerate(STAGES):
         if any(r == role for r, _ in stage):
@@ -253,6 +255,8 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
             for name, args in cmds.items():
                 if _stage_of(name) == i:
                     children.start(name, args, nice=settings.planner_nice if name.startswith("planner-") else 0)
+                    if name == "dashboard":
+                        print(f"dashboard: http://127.0.0.1:{settings.dashboard_port}/", file=sys.stderr, flush=True)
             for role, inst in stage:
                 here = any(_stage_of(n) == i and (n == role or n.startswith(f"{role}-")) for n in cmds)
                 if not here:

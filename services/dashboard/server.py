@@ -1,0 +1,315 @@
+"""dashboard: a live web view of a mission, fed only by Zenoh subscriptions (so it runs on any host that reaches the
+router), served by Starlette + uvicorn on a loopback port by default.
+
+The page (`static/`, bundled, no build step, nothing fetched at run time) opens one WebSocket and gets:
+* `init`: the map (size, cell, start, the whole belief once, base64 uint8) and the sensor;
+* `tick`, `rate_hz` times a second: drones (pose, heading, mode, goal, battery, path; the page keeps trails), the
+  cells changed since the last tick (base64 uint32 flat indices + uint8 values: deltas, never whole images),
+  new coverage points, per-service health (liveliness, heartbeat age, message rates, rejections, planner
+  errors) and, when the page asks, the frontiers and viewpoint graph (at most once a second).
+The e-stop and land-all buttons POST to `/api/estop` and `/api/land` with the page's token (after the page's own
+confirmation); the server publishes the same `EStop` / `LandAll` as `marvel estop`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import base64
+import json
+import logging
+import secrets
+import threading
+import time
+from collections import defaultdict, deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import uvicorn
+from starlette.applications import Starlette
+from starlette.requests import Request
+from starlette.responses import FileResponse, JSONResponse, Response
+from starlette.routing import Mount, Route, WebSocketRoute
+from starlette.staticfiles import StaticFiles
+from starlette.websockets import WebSocket, WebSocketDisconnect
+
+from services.monitor.scene import MissionScene
+from services.runtime import freeze_startup_objects
+from shared.bus.streams import Streams
+from shared.bus.zenoh_bus import Bus, BusSettings
+from shared.msgs.codec import Rejections, decode
+from shared.msgs.models import EStop, Heartbeat, LandAll
+
+log = logging.getLogger("dashboard")
+STATIC = Path(__file__).with_name("static")
+DELTA_HISTORY = 200
+"""Map deltas kept for pages that fall behind (older: the page gets the whole map again)."""
+
+
+@dataclass(frozen=True)
+class DashboardSettings:
+    """Settings of the dashboard.
+
+    Attributes:
+        host: Address to serve on (loopback by default: the buttons command the fleet).
+        port: TCP port (0: any free one, printed).
+        rate_hz: Page updates per second.
+        layers_period_s: Shortest time between two frontier/graph layers [s].
+        instance: Instance id on the bus (several dashboards may watch one mission).
+    """
+
+    host: str = "127.0.0.1"
+    port: int = 8050
+    rate_hz: float = 10.0
+    layers_period_s: float = 1.0
+    instance: str = "dashboard"
+
+
+@dataclass
+class Health:
+    """Per-service health from heartbeats and liveliness, and message rates per stream (no decode but the
+    heartbeats')."""
+
+    heartbeats: dict[str, tuple[Heartbeat, float]] = field(default_factory=dict)
+    alive: dict[str, bool] = field(default_factory=dict)
+    arrivals: dict[str, deque[float]] = field(default_factory=lambda: defaultdict(lambda: deque(maxlen=4000)))
+    rejections: Rejections = field(default_factory=Rejections)
+
+    def on_sample(self, key: str, payload: bytes, now: float) -> None:
+        """Count one sample; read it if it is a heartbeat."""
+        stream = Streams.for_key(key)
+        self.arrivals[stream.name if stream else "unknown"].append(now)
+        if stream is Streams.HEARTBEAT:
+            hb = decode(payload, Heartbeat, self.rejections)
+            if hb is not None:
+                self.heartbeats[hb.hdr.sender] = (hb, now)
+
+    def rows(self, now: float) -> dict[str, Any]:
+        """Services (heartbeat age, loop rate, rejections, errors, token) and stream rates [1/s over 5 s]."""
+        services = []
+        for sender, (hb, t) in sorted(self.heartbeats.items()):
+            token = self.alive.get(f"{hb.role}/{sender.removeprefix(hb.role + '-')}")
+            services.append({"name": sender, "age_s": round(now - t, 2), "loop_hz": round(hb.loop_hz, 1),
+                             "rejected": hb.rejected, "errors": hb.errors, "decisions": hb.decisions,
+                             "token": token})
+        rates = {k: round(sum(1 for t in q if now - t <= 5.0) / 5.0, 1) for k, q in sorted(self.arrivals.items())}
+        gone = sorted(k for k, up in self.alive.items() if not up)
+        return {"services": services, "rates": rates, "tokens_gone": gone,
+                "rejected_here": self.rejections.snapshot()}
+
+
+class Dashboard:
+    """The dashboard's state: the bus, the mission scene and health, and the map deltas sent to pages."""
+
+    def __init__(self, settings: DashboardSettings, bus: Bus) -> None:
+        self.settings = settings
+        self.bus = bus
+        self.scene = MissionScene()
+        self.health = Health()
+        self.lock = threading.Lock()
+        self.token = secrets.token_urlsafe(16)
+        self.deltas: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=DELTA_HISTORY)
+        self.delta_seq = 0
+        self.coverage_seq = 0
+        self.commands: list[str] = []
+        self.frames = 0
+
+    # ------------------------------------------------------------------ bus side
+    def attach(self) -> None:
+        """Subscribe to everything of the mission and to its liveliness tokens."""
+        def on_sample(payload: bytes, key: str) -> None:
+            now = time.monotonic()
+            with self.lock:
+                self.health.on_sample(key, payload, now)
+                self.scene.feed(key, payload, time.monotonic_ns())
+
+        def on_alive(key: str, alive: bool) -> None:
+            parts = key.split("/")
+            if len(parts) >= 5:
+                with self.lock:
+                    self.health.alive["/".join(parts[3:5])] = alive
+
+        self.bus.subscribe_raw(self.bus.keys.everything(), on_sample)
+        self.bus.watch_alive(on_alive)
+
+    def sync_map(self) -> bool:
+        """Ask the map server for the map and its current belief (once the map is known: True)."""
+        if self.scene.map is not None:
+            return True
+        info = self.bus.query(Streams.MAP_INFO, timeout_s=1.0)
+        if info is None:
+            return False
+        snap = self.bus.query(Streams.MAP_SNAPSHOT, timeout_s=2.0)
+        with self.lock:
+            self.scene.set_info(info)
+            if snap is not None:
+                self.scene.load_snapshot(snap)
+            self.scene.changed = []  # the pages get the whole map in their init
+        return True
+
+    def command(self, what: str) -> None:
+        """Publish an e-stop (`estop`) or land-all (`land`), as `marvel estop [--land]` does."""
+        reason = f"dashboard {self.settings.instance}"
+        if what == "estop":
+            self.bus.publish(Streams.ESTOP, EStop(hdr=self.bus.stamp(), reason=reason))
+        else:
+            self.bus.publish(Streams.LAND_ALL, LandAll(hdr=self.bus.stamp(), reason=reason))
+        self.commands.append(what)
+        log.warning("%s sent from the dashboard", "emergency stop" if what == "estop" else "land-all")
+
+    # ------------------------------------------------------------------ page side
+    def init_frame(self) -> dict[str, Any]:
+        """What a page needs first: the map and the whole belief (None until the map is known)."""
+        with self.lock:
+            s = self.scene
+            info, grid = s.info, s.grid
+            fov, rng = s.sensor()
+            return {"type": "init", "token": self.token, "mission": self.bus.keys.mission,
+                    "map": None if info is None or grid is None else {
+                        "name": info.name, "width": info.width, "height": info.height, "cell_m": info.cell_m,
+                        "start": [info.start_col, info.start_row],
+                        "belief": base64.b64encode(grid.tobytes()).decode()},
+                    "fov_deg": fov, "range_m": rng, "delta_seq": self.delta_seq,
+                    "coverage": [list(c) for c in s.coverage]}
+
+    def advance(self) -> None:
+        """Move this tick's changed cells into the numbered delta history."""
+        with self.lock:
+            cells, values = self.scene.take_changes()
+        if cells.size:
+            self.delta_seq += 1
+            self.deltas.append((self.delta_seq, cells.astype("<u4"), values.astype(np.uint8)))
+
+    def tick_frame(self, since_delta: int, since_coverage: int, layers: bool) -> dict[str, Any]:
+        """The update for a page that has deltas up to `since_delta` and `since_coverage` coverage points."""
+        now = time.monotonic()
+        with self.lock:
+            s = self.scene
+            drones = [{"id": d.agent, "x": round(d.x_m, 3), "y": round(d.y_m, 3), "yaw": round(d.yaw_rad, 4),
+                       "mode": d.mode, "path_m": round(d.path_m, 2), "battery_v": d.battery_v,
+                       "age_s": round((time.monotonic_ns() - d.t_ns) / 1e9, 2),
+                       "goal": None if d.goal is None else [round(v, 3) for v in d.goal]}
+                      for d in sorted(s.drones.values(), key=lambda d: d.agent)]
+            coverage = [list(c) for c in s.coverage[since_coverage:]]
+            health = self.health.rows(now)
+            state, map_known = s.mission_state, s.info is not None
+            planning = s.planning_layers() if layers else None
+        pending = [d for d in self.deltas if d[0] > since_delta]
+        frame: dict[str, Any] = {"type": "tick", "drones": drones, "coverage": coverage, "health": health,
+                                 "mission_state": state, "delta_seq": self.delta_seq, "map_known": map_known,
+                                 "commands": list(self.commands)}
+        if pending and pending[0][0] != since_delta + 1:
+            frame["resync"] = True  # the page fell behind the kept history: it asks for init again
+        elif pending:
+            cells = np.concatenate([d[1] for d in pending])
+            values = np.concatenate([d[2] for d in pending])
+            frame["cells"] = base64.b64encode(cells.tobytes()).decode()
+            frame["values"] = base64.b64encode(values.tobytes()).decode()
+        if planning is not None:
+            f, nodes, edges = planning
+            frame["layers"] = {"frontiers": f.tolist(), "nodes": nodes.tolist(), "edges": edges.tolist()}
+        self.frames += 1
+        return frame
+
+
+def make_app(dash: Dashboard) -> Starlette:
+    """The Starlette app of a dashboard: the page, its files, the WebSocket and the two command endpoints."""
+    period = 1.0 / dash.settings.rate_hz
+
+    async def index(_request: Request) -> Response:
+        return FileResponse(STATIC / "index.html")
+
+    async def command(request: Request) -> Response:
+        try:
+            body = await request.json()
+        except ValueError:
+            return JSONResponse({"error": "a JSON body is required"}, status_code=400)
+        if not isinstance(body, dict) or body.get("token") != dash.token or body.get("confirm") is not True:
+            return JSONResponse({"error": "token and confirmation required"}, status_code=403)
+        what = request.path_params["what"]
+        await asyncio.to_thread(dash.command, what)
+        return JSONResponse({"sent": what})
+
+    async def stream(ws: WebSocket) -> None:
+        await ws.accept()
+        await ws.send_text(json.dumps(await asyncio.to_thread(dash.init_frame)))
+        state = {"delta": dash.delta_seq, "coverage": len(dash.scene.coverage), "layers": False}
+        next_layers = 0.0
+
+        async def listen() -> None:
+            while True:
+                msg = json.loads(await ws.receive_text())
+                if isinstance(msg, dict) and "layers" in msg:
+                    state["layers"] = bool(msg["layers"])
+                if isinstance(msg, dict) and msg.get("resync"):
+                    init = await asyncio.to_thread(dash.init_frame)
+                    state["delta"], state["coverage"] = init["delta_seq"], len(init["coverage"])
+                    await ws.send_text(json.dumps(init))
+
+        reader = asyncio.create_task(listen())
+        try:
+            while not reader.done():
+                t = time.monotonic()
+                layers = bool(state["layers"]) and t >= next_layers
+                if layers:
+                    next_layers = t + dash.settings.layers_period_s
+                frame = await asyncio.to_thread(dash.tick_frame, int(state["delta"]), int(state["coverage"]),
+                                                layers)
+                state["delta"] = frame["delta_seq"]
+                state["coverage"] += len(frame["coverage"])
+                await ws.send_text(json.dumps(frame))
+                await asyncio.sleep(max(0.0, period - (time.monotonic() - t)))
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+        finally:
+            reader.cancel()
+
+    return Starlette(routes=[Route("/", index), Route("/api/{what:str}", command, methods=["POST"]),
+                             WebSocketRoute("/ws", stream), Mount("/static", StaticFiles(directory=STATIC))])
+
+
+def main(settings: DashboardSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
+    """Serve the dashboard until stopped (Ctrl-C, or the mission's end)."""
+    from services.runtime import service_runtime
+
+    with service_runtime(bus_settings, "operator", settings.instance, stop) as rt:
+        dash = Dashboard(settings, rt.bus)
+        dash.attach()
+        rt.announce()
+        config = uvicorn.Config(make_app(dash), host=settings.host, port=settings.port, log_level="warning",
+                                lifespan="off", ws="websockets-sansio")
+        server = uvicorn.Server(config)
+        thread = threading.Thread(target=server.run, name="http", daemon=True)
+        thread.start()
+        while not server.started and thread.is_alive():
+            time.sleep(0.05)
+        if not server.started:
+            log.error("cannot serve on %s:%d", settings.host, settings.port)
+            return 1
+        port = server.servers[0].sockets[0].getsockname()[1]
+        print(f"dashboard: http://{settings.host}:{port}/ (mission {bus_settings.mission})", flush=True)
+        freeze_startup_objects()
+        period = 1.0 / settings.rate_hz
+        while not rt.stop.wait(period):
+            rt.heartbeat()
+            dash.sync_map()
+            dash.advance()
+        server.should_exit = True
+        thread.join(5.0)
+    return 0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """CLI options of the dashboard."""
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default loopback: the page can "
+                   "e-stop the fleet, so serve it further only on a trusted network)")
+    p.add_argument("--port", type=int, default=8050, help="TCP port (0: any free one)")
+    p.add_argument("--rate", type=float, default=10.0, help="page updates per second")
+    p.add_argument("--instance", default="dashboard", help="instance id (several dashboards may watch a mission)")
+
+
+def settings_from(args: argparse.Namespace) -> DashboardSettings:
+    """Settings from parsed CLI options."""
+    return DashboardSettings(host=args.host, port=args.port, rate_hz=args.rate, instance=args.instance)

@@ -1,0 +1,221 @@
+// marvel-swarm live dashboard: one WebSocket, the belief map kept from deltas, drones drawn on top.
+// Frames: cells are (x=col, y=row) of the map grid; drone positions are map-frame metres from the start cell.
+"use strict";
+
+const FREE = 255, OCC = 1;
+const PALETTE = ["#2f8cff", "#19b37a", "#b05cff", "#ff7a1a", "#00b8c4", "#d6336c", "#8bc34a", "#f2c200"];
+const MODE_MARK = { lost: "#ff9a2e", estop: "#ff2d2d", landed: "#8a8f98", landing: "#c9a0ff" };
+
+const dash = {
+  frames: 0, frameTimes: [], drones: {}, coverage: [], trails: {}, map: null, token: "", layers: null,
+  commands: [], mission: "", state: "-",
+  updatesPerSecond() {  // over the last 5 s, counted here in the page
+    const now = performance.now();
+    return this.frameTimes.filter((t) => now - t <= 5000).length / 5;
+  },
+};
+window.marvelDash = dash;
+
+const mapCanvas = document.getElementById("map");
+const ctx = mapCanvas.getContext("2d");
+const off = document.createElement("canvas");
+const offCtx = off.getContext("2d");
+let img = null, belief = null, scale = 4;
+
+function b64bytes(s) {
+  const bin = atob(s);
+  const out = new Uint8Array(bin.length);
+  for (let i = 0; i < bin.length; i++) out[i] = bin.charCodeAt(i);
+  return out;
+}
+
+function paintCell(i, v) {
+  const p = i * 4;
+  const c = v === FREE ? [244, 246, 248] : v === OCC ? [29, 32, 38] : [138, 143, 152];
+  img.data[p] = c[0]; img.data[p + 1] = c[1]; img.data[p + 2] = c[2]; img.data[p + 3] = 255;
+}
+
+function onInit(f) {
+  dash.token = f.token;
+  dash.mission = f.mission;
+  dash.fov = f.fov_deg; dash.range = f.range_m;
+  document.getElementById("mission").textContent = f.mission;
+  dash.coverage = f.coverage || [];
+  if (!f.map) { dash.map = null; return; }
+  const m = f.map;
+  dash.map = m;
+  belief = b64bytes(m.belief);
+  off.width = m.width; off.height = m.height;
+  img = offCtx.createImageData(m.width, m.height);
+  for (let i = 0; i < belief.length; i++) paintCell(i, belief[i]);
+  offCtx.putImageData(img, 0, 0);
+  scale = Math.max(1, Math.min(6, Math.floor(900 / Math.max(m.width, m.height))));
+  mapCanvas.width = m.width * scale; mapCanvas.height = m.height * scale;
+}
+
+function onTick(f) {
+  dash.frames += 1;
+  dash.frameTimes.push(performance.now());
+  if (dash.frameTimes.length > 200) dash.frameTimes.shift();
+  if (f.resync || (!dash.map && f.map_known)) { ws.send(JSON.stringify({ resync: true })); return; }
+  if (f.cells && dash.map) {
+    const cells = new Uint32Array(b64bytes(f.cells).buffer);
+    const values = b64bytes(f.values);
+    for (let k = 0; k < cells.length; k++) { belief[cells[k]] = values[k]; paintCell(cells[k], values[k]); }
+    offCtx.putImageData(img, 0, 0);
+  }
+  for (const d of f.drones) {
+    dash.drones[d.id] = d;
+    const t = dash.trails[d.id] || (dash.trails[d.id] = []);
+    const last = t[t.length - 1];
+    if (!last || Math.hypot(last[0] - d.x, last[1] - d.y) > 0.2) t.push([d.x, d.y]);
+    if (t.length > 3000) t.shift();
+  }
+  for (const c of f.coverage) dash.coverage.push(c);
+  if (f.layers) dash.layers = f.layers;
+  dash.commands = f.commands;
+  dash.state = f.mission_state;
+  drawMap();
+  drawCharts();
+  drawTables(f);
+}
+
+function toPx(x_m, y_m) {  // map-frame metres -> canvas pixels (cell centres)
+  const m = dash.map;
+  return [(x_m / m.cell_m + m.start[0] + 0.5) * scale, (y_m / m.cell_m + m.start[1] + 0.5) * scale];
+}
+
+function drawMap() {
+  ctx.imageSmoothingEnabled = false;
+  ctx.clearRect(0, 0, mapCanvas.width, mapCanvas.height);
+  if (!dash.map) return;
+  ctx.drawImage(off, 0, 0, mapCanvas.width, mapCanvas.height);
+  const m = dash.map;
+  if (document.getElementById("layers").checked && dash.layers) {
+    const L = dash.layers;
+    ctx.strokeStyle = "rgba(60, 140, 255, 0.35)"; ctx.lineWidth = 1;
+    ctx.beginPath();
+    for (const [a, b] of L.edges) {
+      const na = L.nodes[a], nb = L.nodes[b];
+      ctx.moveTo((na[0] + 0.5) * scale, (na[1] + 0.5) * scale); ctx.lineTo((nb[0] + 0.5) * scale, (nb[1] + 0.5) * scale);
+    }
+    ctx.stroke();
+    ctx.fillStyle = "rgba(60, 140, 255, 0.8)";
+    for (const n of L.nodes) ctx.fillRect((n[0] + 0.5) * scale - 2, (n[1] + 0.5) * scale - 2, 4, 4);
+    ctx.fillStyle = "#ffb300";
+    for (const c of L.frontiers) ctx.fillRect(c[0] * scale, c[1] * scale, scale, scale);
+  }
+  const ids = Object.keys(dash.drones).sort();
+  ids.forEach((id, i) => {
+    const d = dash.drones[id];
+    const color = PALETTE[i % PALETTE.length];
+    const trail = dash.trails[id] || [];
+    ctx.strokeStyle = color; ctx.globalAlpha = 0.55; ctx.lineWidth = 1.5;
+    ctx.beginPath();
+    trail.forEach(([x, y], k) => { const [px, py] = toPx(x, y); if (k) ctx.lineTo(px, py); else ctx.moveTo(px, py); });
+    ctx.stroke();
+    ctx.globalAlpha = 1;
+    const [px, py] = toPx(d.x, d.y);
+    const r = (dash.range / m.cell_m) * scale, half = (dash.fov * Math.PI) / 360;
+    ctx.fillStyle = color; ctx.globalAlpha = 0.18;
+    ctx.beginPath(); ctx.moveTo(px, py); ctx.arc(px, py, r, d.yaw - half, d.yaw + half); ctx.closePath(); ctx.fill();
+    ctx.globalAlpha = 1;
+    if (d.goal) {
+      const [gx, gy] = toPx(d.goal[0], d.goal[1]);
+      ctx.setLineDash([4, 3]); ctx.strokeStyle = color; ctx.beginPath(); ctx.moveTo(px, py); ctx.lineTo(gx, gy);
+      ctx.stroke(); ctx.setLineDash([]);
+      ctx.beginPath(); ctx.arc(gx, gy, 5, 0, 2 * Math.PI); ctx.stroke();
+    }
+    const mark = MODE_MARK[d.mode];
+    ctx.fillStyle = mark || color;
+    ctx.beginPath(); ctx.arc(px, py, 7, 0, 2 * Math.PI); ctx.fill();
+    if (mark) { ctx.strokeStyle = mark; ctx.lineWidth = 3; ctx.beginPath(); ctx.arc(px, py, 12, 0, 2 * Math.PI); ctx.stroke(); }
+    ctx.strokeStyle = "#fff"; ctx.lineWidth = 2;
+    ctx.beginPath(); ctx.moveTo(px, py); ctx.lineTo(px + 14 * Math.cos(d.yaw), py + 14 * Math.sin(d.yaw)); ctx.stroke();
+    ctx.fillStyle = "#111"; ctx.font = "bold 12px system-ui";
+    ctx.fillText(`${id}${mark ? " " + d.mode.toUpperCase() : ""}`, px + 10, py - 10);
+  });
+}
+
+function chart(canvas, points, xOf, xLabel) {
+  const c = canvas.getContext("2d"), W = canvas.width, H = canvas.height, pad = 30;
+  c.clearRect(0, 0, W, H);
+  c.strokeStyle = "#3a424d"; c.fillStyle = "#93a1b0"; c.font = "10px system-ui";
+  c.strokeRect(pad, 6, W - pad - 6, H - pad);
+  const xmax = Math.max(1, ...points.map(xOf));
+  c.fillText("100 %", 2, 12); c.fillText("0", 18, H - pad + 6);
+  c.textAlign = "right"; c.fillText(xLabel, W - 8, H - 6); c.fillText(xmax.toFixed(0), W - 8, H - pad + 12);
+  c.textAlign = "left";
+  c.strokeStyle = "#7cc4ff"; c.lineWidth = 2; c.beginPath();
+  points.forEach((p, k) => {
+    const x = pad + ((W - pad - 6) * xOf(p)) / xmax, y = 6 + (H - pad) * (1 - p[1]);
+    if (k) c.lineTo(x, y); else c.moveTo(x, y);
+  });
+  c.stroke();
+}
+
+function drawCharts() {
+  const pts = dash.coverage;
+  chart(document.getElementById("cov_path"), pts, (p) => p[2], "longest path [m]");
+  chart(document.getElementById("cov_time"), pts, (p) => p[0], "time [s]");
+  const last = pts[pts.length - 1];
+  document.getElementById("coverage").textContent = last ? `${(100 * last[1]).toFixed(1)} %` : "0.0 %";
+  document.getElementById("path").textContent = last ? `${last[2].toFixed(1)} m` : "0.0 m";
+  document.getElementById("state").textContent = dash.state;
+}
+
+function cell(tr, text) { const td = document.createElement("td"); td.textContent = text; tr.appendChild(td); }
+
+function drawTables(f) {
+  const tb = document.querySelector("#drones tbody");
+  tb.replaceChildren();
+  for (const d of f.drones) {
+    const tr = document.createElement("tr");
+    tr.dataset.drone = d.id;
+    if (d.mode === "lost" || d.mode === "estop") tr.className = d.mode;
+    const yaw = ((d.yaw * 180) / Math.PI + 360) % 360;
+    [d.id, d.mode, d.x.toFixed(1), d.y.toFixed(1), yaw.toFixed(0), d.goal ? `${d.goal[0].toFixed(1)}, ${d.goal[1].toFixed(1)}` : "-",
+      d.path_m.toFixed(1), d.battery_v == null ? "-" : d.battery_v.toFixed(2)].forEach((v) => cell(tr, v));
+    tb.appendChild(tr);
+  }
+  const sb = document.querySelector("#services tbody");
+  sb.replaceChildren();
+  for (const s of f.health.services) {
+    const tr = document.createElement("tr");
+    if (s.age_s > 3 || s.token === false) tr.className = "stale";
+    [s.name, s.token === null ? "?" : s.token ? "yes" : "GONE", `${s.age_s.toFixed(1)} s ago`, s.loop_hz, s.rejected,
+      s.decisions ? `${s.errors}/${s.decisions}` : s.errors].forEach((v) => cell(tr, v));
+    sb.appendChild(tr);
+  }
+  document.getElementById("rates").textContent = "messages/s: " +
+    Object.entries(f.health.rates).map(([k, v]) => `${k} ${v}`).join(", ");
+  const gone = f.health.tokens_gone;
+  document.getElementById("gone").textContent = gone.length ? `liveliness gone: ${gone.join(", ")}` : "";
+}
+
+async function command(what, question) {
+  if (!window.confirm(question)) return;
+  const r = await fetch(`/api/${what}`, {
+    method: "POST", headers: { "content-type": "application/json" },
+    body: JSON.stringify({ token: dash.token, confirm: true }),
+  });
+  if (!r.ok) window.alert(`${what} failed: ${r.status}`);
+}
+
+document.getElementById("estop").onclick = () =>
+  command("estop", "EMERGENCY STOP: cut the motors of every drone of this mission now?");
+document.getElementById("land").onclick = () => command("land", "Land every drone of this mission where it is?");
+document.getElementById("layers").onchange = (e) => ws.send(JSON.stringify({ layers: e.target.checked }));
+
+let ws = null;
+function connect() {
+  ws = new WebSocket(`ws://${location.host}/ws`);
+  const link = document.getElementById("link");
+  ws.onopen = () => { link.textContent = "live"; link.className = "ok"; };
+  ws.onclose = () => { link.textContent = "disconnected: retrying"; link.className = "bad"; setTimeout(connect, 1000); };
+  ws.onmessage = (ev) => {
+    const f = JSON.parse(ev.data);
+    if (f.type === "init") onInit(f); else onTick(f);
+  };
+}
+connect();
