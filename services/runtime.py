@@ -170,8 +170,10 @@ class Runtime:
             except queue.Empty:
                 return items
 
-    def heartbeat(self, period_s: float = 1.0) -> None:
-        """Publish the application heartbeat once per period."""
+    def heartbeat(self, period_s: float = 0.5) -> None:
+        """Publish the application heartbeat once per period. Watchers call a peer lost after 2.5 s without one
+        (`shared.coord.liveness.PeerWatch`): at 2 Hz a lossy link must drop 4 in a row to fake a loss (with a 1 Hz
+        heartbeat and a 3 s timeout 2 drops did: 2-4 false alarms per mission with 5 % drops on every stream)."""
         now = self.clock()
         if now - self._last_hb < period_s:
             return

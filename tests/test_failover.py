@@ -171,7 +171,7 @@ def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_a
     assert len(seen) == 3, lost_lines(run, "cf2")
     detect_s = max(seen) - wall_stop
     print(f"a SIGSTOPped planner: detected by every teammate within {detect_s:.2f} s")
-    assert detect_s <= 3.0 + 0.1  # 3 periods of the 1 Hz heartbeat
+    assert detect_s <= 3.0 + 0.1  # RL-02: 3 periods of a 1 Hz heartbeat (ours is 2 Hz, timeout 3 s)
     logs = {a: (run / "logs" / f"planner-{a}.log").read_text() for a in ("cf1", "cf2", "cf3", "cf4")}
     assert sum(logs[a].count("the planner of cf2 is back") for a in ("cf1", "cf3", "cf4")) == 3
     hang = [float(line.rsplit(" ", 1)[1]) for line in logs["cf4"].splitlines() if "hanging at wall time" in line]

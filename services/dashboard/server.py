@@ -249,6 +249,7 @@ def make_app(dash: Dashboard) -> Starlette:
                     await ws.send_text(json.dumps(init))
 
         reader = asyncio.create_task(listen())
+        due = time.monotonic()
         try:
             while not reader.done():
                 t = time.monotonic()
@@ -260,7 +261,8 @@ def make_app(dash: Dashboard) -> Starlette:
                 state["delta"] = frame["delta_seq"]
                 state["coverage"] += len(frame["coverage"])
                 await ws.send_text(json.dumps(frame))
-                await asyncio.sleep(max(0.0, period - (time.monotonic() - t)))
+                due = max(due + period, time.monotonic() - period)  # a fixed pace; no burst after a stall
+                await asyncio.sleep(max(0.0, due - time.monotonic()))
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:

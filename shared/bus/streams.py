@@ -146,7 +146,7 @@ class Streams:
                          doc="the run is over; the deciding launcher -> every launcher and service, which stop")
     HEARTBEAT = Stream("heartbeat", "heartbeat/{role}/{instance}", Heartbeat, QoS("background", "drop"),
                        writers=("*",), scoped=("*",), order="latest",
-                       doc="application heartbeat of every service, 1 Hz")
+                       doc="application heartbeat of every service, 2 Hz")
     ESTOP = Stream("estop", "estop", EStop, QoS("real_time", "block", express=True),
                    writers=("operator", "launcher", "arbiter"),
                    doc="emergency stop of every drone; operator, launcher, arbiter relay -> bridges")

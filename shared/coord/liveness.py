@@ -42,12 +42,12 @@ class PeerWatch:
         confirm_s: A token must stay gone this long before its peer counts as lost [s] (debounces a token that is
             re-declared at once, e.g. across a reconnect).
         heartbeat_timeout_s: A heartbeat older than this, or no progress in it for this long, is a lost peer [s]
-            (3 periods of the 1 Hz heartbeat).
+            (5 periods of the 2 Hz heartbeat, within RL-02's 3 periods of a 1 Hz one).
         stall_s: A pause of the watcher's own checks longer than this is its own stall, not its peers' [s].
     """
 
     confirm_s: float = 0.2
-    heartbeat_timeout_s: float = 3.0
+    heartbeat_timeout_s: float = 2.5
     stall_s: float = 1.0
     peers: dict[str, _Peer] = field(default_factory=dict)
     last_check_s: float | None = None

@@ -225,7 +225,7 @@ class Mission(_Msg):
 
 
 class Heartbeat(_Msg):
-    """Application health of a service (1 Hz): the process is alive and its loop is turning."""
+    """Application health of a service (2 Hz): the process is alive and its loop is turning."""
 
     kind: Literal["heartbeat_v1"] = "heartbeat_v1"
     hdr: Header
