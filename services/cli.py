@@ -16,6 +16,7 @@
     marvel estop    emergency-stop every drone of a mission (or land them: --land)
     marvel replay   summarise a mission recording, or publish it back into Zenoh at any speed
     marvel recording  check a recording for damage, convert the first format to MCAP
+    marvel render   pictures of a run: a recording's GIF/MP4, final map and coverage, or re-run episodes as GIFs
     marvel security the secure profile's CA, certificates, credentials and router ACL (init, add; deploy/security.md)
 """
 
@@ -555,6 +556,21 @@ def cmd_recording(args: argparse.Namespace) -> int:
     return 1 if reader.problems else 0
 
 
+def cmd_render(args: argparse.Namespace) -> int:
+    """Draw a mission recording (GIF, MP4 with ffmpeg, final map, coverage) or re-run a results folder's episodes
+    as GIFs; damage and mismatches go to stderr."""
+    from services.monitor.render import RenderSettings, render
+
+    s = RenderSettings(fps=args.fps, speed=args.speed, max_frames=args.max_frames, limit=args.limit,
+                       maps=None if args.maps is None else Path(args.maps))
+    result = render(Path(args.target), None if args.out is None else Path(args.out), s)
+    for f in result.files:
+        frames = result.frames.get(f.name)
+        note = f", {frames} frames" if frames is not None else ""
+        print(f"wrote {f} ({f.stat().st_size / 1e3:.0f} kB{note})")
+    return 0
+
+
 def add_sim_arguments(p: argparse.ArgumentParser) -> None:
     """Options of `marvel sim`."""
     from shared.world.config import WorldConfig
@@ -750,6 +766,25 @@ def add_recording_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="the MCAP file to write (convert)")
 
 
+def add_render_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel render` (defaults: `RenderSettings`'s)."""
+    from services.monitor.render import RenderSettings
+
+    d = RenderSettings()
+    p.add_argument("target", metavar="FILE|RESULTS_DIR",
+                   help="mission recording (mission.mcap / .rec), or a `marvel sim` / `marvel bench` output folder")
+    p.add_argument("--out", default=None, help="folder for the pictures (default: render/ beside the recording, "
+                                               "or inside RESULTS_DIR)")
+    p.add_argument("--fps", type=float, default=d.fps, help="frames per second of the animation")
+    p.add_argument("--speed", type=float, default=d.speed,
+                   help="recorded seconds per animation second (a frame each speed/fps s of a recording)")
+    p.add_argument("--max-frames", type=int, default=d.max_frames,
+                   help="most frames of one animation (subsampled evenly)")
+    p.add_argument("--maps", default=None, help="folder of the episodes' map files (<map_name>.png)")
+    p.add_argument("--limit", type=int, default=d.limit,
+                   help="episodes of a results folder to re-run (the first ones)")
+
+
 def _add_security_arguments(p: argparse.ArgumentParser) -> None:
     """Options of `marvel security init|add` (services/security_cli.py)."""
     from services.security_cli import add_security_arguments
@@ -786,6 +821,8 @@ COMMANDS: dict[str, tuple[str, typing.Callable[[argparse.ArgumentParser], None],
                   cmd_dashboard),
     "recording": ("check a recording for damage, or convert the first format to MCAP", add_recording_arguments,
                   cmd_recording),
+    "render": ("pictures of a run: a recording's GIF, final map and coverage, or episodes re-run as GIFs",
+               add_render_arguments, cmd_render),
     "security": ("the secure profile: make a CA, certificates, credentials and the router's ACL (init, add)",
                  _add_security_arguments, _cmd_security),
 }

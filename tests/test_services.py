@@ -144,25 +144,28 @@ def test_that_marvel_up_explores_a_generated_map_to_99_percent_seen_through_subs
 
 
 @pytest.mark.timeout(500)
-def test_that_the_readme_main_command_twice_in_one_folder_gives_two_full_missions(tmp_path: Path) -> None:
-    # the README's main command (faster drones, no drawing), twice in the same working folder
+def test_that_the_readme_main_command_twice_in_one_folder_gives_two_missions_from_an_empty_map(
+        tmp_path: Path) -> None:
+    # the README's main command (faster drones, no drawing), twice in the same working folder: the first to the
+    # end, the second for 8 s (enough to show it starts from an empty map of its own)
     reports = []
-    for k in range(2):
-        proc = spawn("up", "--speed", "20", "--no-monitor", "--max-time", "200", log=tmp_path / f"up{k}.log",
+    for k, limit in enumerate(("200", "8")):
+        proc = spawn("up", "--speed", "20", "--no-monitor", "--max-time", limit, log=tmp_path / f"up{k}.log",
                      cwd=tmp_path)
         try:
             rc = proc.wait(240)
         finally:
             stop([proc])
         out = (tmp_path / f"up{k}.log").read_text()
-        assert rc == 0, out
+        assert rc == (0 if k == 0 else 1), out  # a mission stopped by its time limit exits 1
         run = (tmp_path / "runs" / "up" / "latest").resolve()
         reports.append((run, json.loads((run / "report.json").read_text())))
         assert str(run.relative_to(tmp_path)) + "/report.md" in out  # the command names its own run folder
     (run_a, a), (run_b, b) = reports
     assert run_a != run_b and a["run_id"] != b["run_id"]
-    for r in (a, b):  # coverage reached by flying, from an empty map
-        assert r["end_reason"] == "coverage" and r["coverage"] > 0.99 and r["max_path_m"] > 20, r["max_path_m"]
+    assert a["end_reason"] == "coverage" and a["coverage"] > 0.99 and a["max_path_m"] > 20, a["max_path_m"]
+    assert b["end_reason"] == "time_limit" and b["coverage"] < a["coverage"]
+    for r in (a, b):
         assert r["resumed_from"] is None
     log_b = (run_b / "logs" / "map-server.log").read_text()
     assert "starting from an empty belief" in log_b and "resum" not in log_b

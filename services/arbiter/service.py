@@ -38,8 +38,10 @@ class ArbiterServiceSettings:
 
     rules: ArbiterSettings = field(default_factory=ArbiterSettings)
     relay_every_s: float = 1.0
-    orphan_land_s: float = 20.0
-    """A drone whose planner has been lost this long (and no standby took it over) is landed where it is [s]."""
+    orphan_land_s: float = 2.0
+    """A drone whose planner has been lost this long (and no standby took it over) is landed where it is [s]; 2 s
+    as RL-01 asks (the PX4 / Crazyflie hold-then-land pattern): a hovering orphan is an obstacle its teammates
+    must fly round (at 20 s the kill missions flew 1.57x the baseline on val 3801)."""
 
 
 def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
@@ -125,7 +127,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-separation", type=float, default=1.0, help="minimum separation [m]")
     p.add_argument("--fence", default=None, help="geofence x_min,y_min,x_max,y_max [m, map frame]")
     p.add_argument("--height", type=float, default=1.0, help="flight height of goals [m]")
-    p.add_argument("--orphan-land", type=float, default=20.0,
+    p.add_argument("--orphan-land", type=float, default=2.0,
                    help="land a drone whose planner has been lost this long [s]")
 
 

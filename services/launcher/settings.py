@@ -90,7 +90,7 @@ class UpSettings:
     planner_nice: int = 5
     max_restarts: int = 3
     max_error_share: float = 0.1
-    orphan_land_s: float = 20.0
+    orphan_land_s: float = 2.0
     restart_delay_s: float = 1.0
     bridge: Literal["sim", "crazyflie"] = "sim"
     crazyflies: str | None = None
