@@ -21,6 +21,9 @@ const ctx = mapCanvas.getContext("2d");
 const off = document.createElement("canvas");
 const offCtx = off.getContext("2d");
 let img = null, belief = null, scale = 4;
+const base = document.createElement("canvas");  // the scaled map and layers, redrawn only when they change
+const baseCtx = base.getContext("2d");
+let baseDirty = true, lastTables = 0, lastCoverageDrawn = -1;
 
 function b64bytes(s) {
   const bin = atob(s);
@@ -50,7 +53,8 @@ function onInit(f) {
   for (let i = 0; i < belief.length; i++) paintCell(i, belief[i]);
   offCtx.putImageData(img, 0, 0);
   scale = Math.max(1, Math.min(6, Math.floor(900 / Math.max(m.width, m.height))));
-  mapCanvas.width = m.width * scale; mapCanvas.height = m.height * scale;
+  mapCanvas.width = base.width = m.width * scale; mapCanvas.height = base.height = m.height * scale;
+  baseDirty = true;
 }
 
 function onTick(f) {
@@ -63,6 +67,7 @@ function onTick(f) {
     const values = b64bytes(f.values);
     for (let k = 0; k < cells.length; k++) { belief[cells[k]] = values[k]; paintCell(cells[k], values[k]); }
     offCtx.putImageData(img, 0, 0);
+    baseDirty = true;
   }
   for (const d of f.drones) {
     dash.drones[d.id] = d;
@@ -72,12 +77,14 @@ function onTick(f) {
     if (t.length > 3000) t.shift();
   }
   for (const c of f.coverage) dash.coverage.push(c);
-  if (f.layers) dash.layers = f.layers;
+  if (f.layers) { dash.layers = f.layers; baseDirty = true; }
   dash.commands = f.commands;
   dash.state = f.mission_state;
   drawMap();
-  drawCharts();
-  drawTables(f);
+  if (dash.coverage.length !== lastCoverageDrawn) { drawCharts(); lastCoverageDrawn = dash.coverage.length; }
+  const now = performance.now();
+  const urgent = f.drones.some((d) => d.mode === "estop" || d.mode === "lost");
+  if (now - lastTables > 500 || urgent) { drawTables(f); lastTables = now; }  // tables at 2 Hz, at once on alarm
 }
 
 function toPx(x_m, y_m) {  // map-frame metres -> canvas pixels (cell centres)
@@ -85,26 +92,32 @@ function toPx(x_m, y_m) {  // map-frame metres -> canvas pixels (cell centres)
   return [(x_m / m.cell_m + m.start[0] + 0.5) * scale, (y_m / m.cell_m + m.start[1] + 0.5) * scale];
 }
 
-function drawMap() {
-  ctx.imageSmoothingEnabled = false;
-  ctx.clearRect(0, 0, mapCanvas.width, mapCanvas.height);
-  if (!dash.map) return;
-  ctx.drawImage(off, 0, 0, mapCanvas.width, mapCanvas.height);
-  const m = dash.map;
+function drawBase() {  // the map and the planners' layers, at the page's scale
+  baseCtx.imageSmoothingEnabled = false;
+  baseCtx.drawImage(off, 0, 0, base.width, base.height);
   if (document.getElementById("layers").checked && dash.layers) {
     const L = dash.layers;
-    ctx.strokeStyle = "rgba(60, 140, 255, 0.35)"; ctx.lineWidth = 1;
-    ctx.beginPath();
+    baseCtx.strokeStyle = "rgba(60, 140, 255, 0.35)"; baseCtx.lineWidth = 1;
+    baseCtx.beginPath();
     for (const [a, b] of L.edges) {
       const na = L.nodes[a], nb = L.nodes[b];
-      ctx.moveTo((na[0] + 0.5) * scale, (na[1] + 0.5) * scale); ctx.lineTo((nb[0] + 0.5) * scale, (nb[1] + 0.5) * scale);
+      baseCtx.moveTo((na[0] + 0.5) * scale, (na[1] + 0.5) * scale);
+      baseCtx.lineTo((nb[0] + 0.5) * scale, (nb[1] + 0.5) * scale);
     }
-    ctx.stroke();
-    ctx.fillStyle = "rgba(60, 140, 255, 0.8)";
-    for (const n of L.nodes) ctx.fillRect((n[0] + 0.5) * scale - 2, (n[1] + 0.5) * scale - 2, 4, 4);
-    ctx.fillStyle = "#ffb300";
-    for (const c of L.frontiers) ctx.fillRect(c[0] * scale, c[1] * scale, scale, scale);
+    baseCtx.stroke();
+    baseCtx.fillStyle = "rgba(60, 140, 255, 0.8)";
+    for (const n of L.nodes) baseCtx.fillRect((n[0] + 0.5) * scale - 2, (n[1] + 0.5) * scale - 2, 4, 4);
+    baseCtx.fillStyle = "#ffb300";
+    for (const c of L.frontiers) baseCtx.fillRect(c[0] * scale, c[1] * scale, scale, scale);
   }
+  baseDirty = false;
+}
+
+function drawMap() {
+  if (!dash.map) return;
+  if (baseDirty) drawBase();
+  ctx.drawImage(base, 0, 0);
+  const m = dash.map;
   const ids = Object.keys(dash.drones).sort();
   ids.forEach((id, i) => {
     const d = dash.drones[id];
@@ -205,7 +218,10 @@ async function command(what, question) {
 document.getElementById("estop").onclick = () =>
   command("estop", "EMERGENCY STOP: cut the motors of every drone of this mission now?");
 document.getElementById("land").onclick = () => command("land", "Land every drone of this mission where it is?");
-document.getElementById("layers").onchange = (e) => ws.send(JSON.stringify({ layers: e.target.checked }));
+document.getElementById("layers").onchange = (e) => {
+  ws.send(JSON.stringify({ layers: e.target.checked }));
+  baseDirty = true;
+};
 
 let ws = null;
 function connect() {
