@@ -10,7 +10,8 @@ Restart (RL-14): while no arbiter runs, no goal is approved, so drones finish th
 states, and waits for drones still flying an earlier goal to arrive), continues their goal numbers, and then
 decides the intents that waited (planners re-send unanswered ones).
 Planner loss: the arbiter watches the planners (`TeamWatch`); a drone whose planner is lost holds, and is landed
-after `orphan_land_s` unless a planner (a standby) takes it over.
+after `orphan_land_s` unless a planner (a standby) takes it over; while no planner at all is heard (the planning
+host cut off, which heals), nobody is landed.
 """
 
 from __future__ import annotations
@@ -95,6 +96,13 @@ def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: thre
                 waiting.clear()
             now = time.monotonic()
             lost = team.lost(now)
+            if lost and not team.watch.alive(now, "planner/", team.me):
+                # No planner heard at all: the planning host is cut off (a partition looks like this, and heals),
+                # or every planner is gone. The drones hold by themselves (no goal comes); nobody is landed.
+                if orphaned:
+                    log.warning("no planner heard: every drone holds; none is landed while no planner is heard")
+                orphaned.clear()
+                lost = {}
             for agent in list(orphaned):
                 if agent not in lost:
                     del orphaned[agent]

@@ -28,7 +28,10 @@ import numpy as np
 
 PATH_STEP_M = 0.1
 """Spacing of the points at which `paths_conflict` compares two paths [m]; the separation it checks is widened by
-this much, so the sampling never lets a closer approach through."""
+the spacing used, so the sampling never lets a closer approach through."""
+MAX_PATH_POINTS = 400
+"""Most points per path: a path longer than 40 m is sampled more coarsely (and the separation widened by as much),
+so an absurd intent costs no more than a long one (a fuzzed 1e300 m intent once asked for 1e301 points)."""
 
 
 @dataclass(frozen=True)
@@ -182,30 +185,34 @@ def passes_closer(a0: tuple[float, float], a1: tuple[float, float], q: tuple[flo
 
 
 def _timed_points(p0: tuple[float, float], p1: tuple[float, float], speed_m_s: float
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points along p0 -> p1 every `PATH_STEP_M` (both ends included) with the time span each is occupied:
-    (points (K, 2) [m], from (K,) [s], until (K,) [s]; the end point is held for ever)."""
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Points along p0 -> p1 every `PATH_STEP_M` or more (at most `MAX_PATH_POINTS`, both ends included) with the
+    time span each is occupied: (points (K, 2) [m], from (K,) [s], until (K,) [s], the spacing [m]); the end point
+    is held for ever."""
     length = math.hypot(p1[0] - p0[0], p1[1] - p0[1])
-    n = max(1, math.ceil(length / PATH_STEP_M))
+    n = max(1, math.ceil(min(length / PATH_STEP_M, MAX_PATH_POINTS - 1)))
     u = np.linspace(0.0, 1.0, n + 1)
     pts = np.stack((p0[0] + u * (p1[0] - p0[0]), p0[1] + u * (p1[1] - p0[1])), axis=1)
     t = u * length / speed_m_s
     until = t.copy()
     until[-1] = math.inf
-    return pts, t, until
+    return pts, t, until, length / n
 
 
 def paths_conflict(a0: tuple[float, float], a1: tuple[float, float], b0: tuple[float, float],
                    b1: tuple[float, float], speed_m_s: float, window_s: float, separation_m: float) -> bool:
     """Whether drone A flying a0 -> a1 and drone B flying b0 -> b1, both starting now at `speed_m_s` and holding at
-    their ends, come closer than `separation_m` (plus `PATH_STEP_M`) at points they occupy less than `window_s`
+    their ends, come closer than `separation_m` (plus the sampling's spacing) at points they occupy less than `window_s`
     apart; approaches no closer than the two are now do not count, so drones that start too close can part
     [m, s, map frame]."""
-    pa, fa, ua = _timed_points(a0, a1, speed_m_s)
-    pb, fb, ub = _timed_points(b0, b1, speed_m_s)
+    if not all(math.isfinite(v) for v in (*a0, *a1, *b0, *b1)) or not math.isfinite(
+            math.hypot(a1[0] - a0[0], a1[1] - a0[1]) + math.hypot(b1[0] - b0[0], b1[1] - b0[1])):
+        return True  # a path that cannot be measured cannot be shown clear
+    pa, fa, ua, step_a = _timed_points(a0, a1, speed_m_s)
+    pb, fb, ub, step_b = _timed_points(b0, b1, speed_m_s)
     d = np.hypot(pa[:, None, 0] - pb[None, :, 0], pa[:, None, 1] - pb[None, :, 1])
     now = math.hypot(a0[0] - b0[0], a0[1] - b0[1])
-    close = (d < separation_m + PATH_STEP_M) & (d < now - 1e-9)
+    close = (d < separation_m + max(step_a, step_b, PATH_STEP_M)) & (d < now - 1e-9)
     together = (fa[:, None] - ub[None, :] < window_s) & (fb[None, :] - ua[:, None] < window_s)
     return bool(np.any(close & together))
 
