@@ -36,25 +36,26 @@ def test_that_the_config_file_documents_a_complete_smoke_run(tmp_path: Path) -> 
 
 
 def test_that_training_resumes_after_kill_9_with_the_same_curve(tmp_path: Path) -> None:
-    # Fixture: one uninterrupted run
+    # Fixture: one uninterrupted run, and beside it (the curve does not depend on timing) a second run that is
+    # killed hard once its first checkpoint exists
     full = _train(_config(tmp_path, "full"))
+    cfg = _config(tmp_path, "cut")
+    first = _train(cfg)
+    ckpt = tmp_path / "cut" / "checkpoint.pt"
+    deadline = time.monotonic() + 300
+    while not ckpt.exists() and time.monotonic() < deadline and first.poll() is None:
+        time.sleep(0.1)
+    assert ckpt.exists() and first.poll() is None
+    os.killpg(first.pid, signal.SIGKILL)
+    first.communicate()
+    # Test: the killed run started again
+    again = _train(cfg)
     out, err = full.communicate(timeout=600)
     assert full.returncode == 0, err
     assert "trained 5 episodes" in out
     curve_full = json.loads((tmp_path / "full" / "curve.json").read_text())
     assert curve_full[0]["phase"] == "start" and curve_full[-1]["phase"] == "sac"
     assert (tmp_path / "full" / "tb").is_dir()
-    # Test: a second run killed hard once its first checkpoint exists, then started again
-    cfg = _config(tmp_path, "cut")
-    first = _train(cfg)
-    ckpt = tmp_path / "cut" / "checkpoint.pt"
-    deadline = time.monotonic() + 300
-    while not ckpt.exists() and time.monotonic() < deadline:
-        time.sleep(0.2)
-    assert ckpt.exists()
-    os.killpg(first.pid, signal.SIGKILL)
-    first.communicate()
-    again = _train(cfg)
     out, err = again.communicate(timeout=600)
     assert again.returncode == 0, err
     curve_cut = json.loads((tmp_path / "cut" / "curve.json").read_text())
