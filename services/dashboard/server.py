@@ -39,6 +39,7 @@ from services.monitor.scene import MissionScene
 from services.runtime import freeze_startup_objects
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
+from shared.coord.liveness import HEARTBEAT_TIMEOUT_S
 from shared.msgs.codec import Rejections, decode
 from shared.msgs.models import EStop, Heartbeat, LandAll
 
@@ -91,7 +92,8 @@ class Health:
         services = []
         for sender, (hb, t) in sorted(self.heartbeats.items()):
             token = self.alive.get(f"{hb.role}/{sender.removeprefix(hb.role + '-')}")
-            services.append({"name": sender, "age_s": round(now - t, 2), "loop_hz": round(hb.loop_hz, 1),
+            services.append({"name": sender, "age_s": round(now - t, 2), "stale": now - t > HEARTBEAT_TIMEOUT_S,
+                             "loop_hz": round(hb.loop_hz, 1),
                              "rejected": hb.rejected, "errors": hb.errors, "decisions": hb.decisions,
                              "token": token})
         rates = {k: round(sum(1 for t in q if now - t <= 5.0) / 5.0, 1) for k, q in sorted(self.arrivals.items())}

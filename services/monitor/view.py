@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from shared.bus.admission import Admission
+from shared.coord.liveness import HEARTBEAT_TIMEOUT_S
 from shared.msgs.codec import Rejections, decode
 from shared.msgs.models import AgentState, Goal, Heartbeat, Intent, MapDelta, Mission, Observation
 
@@ -216,7 +217,8 @@ class MissionView:
         health = []
         for sender, (hb, t) in sorted(self.heartbeats.items()):
             age = (now - t) / 1e9
-            health.append(f"{sender}{'' if age < 3 else ' STALE'}{'' if hb.rejected == 0 else f' rej={hb.rejected}'}"
+            stale = "" if age < HEARTBEAT_TIMEOUT_S else " STALE"
+            health.append(f"{sender}{stale}{'' if hb.rejected == 0 else f' rej={hb.rejected}'}"
                           f"{'' if hb.errors == 0 else f' ERR={hb.errors}/{hb.decisions}'}")
         lines.append("services " + ", ".join(health))
         gone = sorted(k for k, up in self.alive.items() if not up)

@@ -24,6 +24,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+HEARTBEAT_TIMEOUT_S = 2.5
+"""A service whose last heartbeat is older than this is stale (5 periods of the 2 Hz heartbeat) [s]."""
+
 
 @dataclass
 class _Peer:
@@ -47,7 +50,7 @@ class PeerWatch:
     """
 
     confirm_s: float = 0.2
-    heartbeat_timeout_s: float = 2.5
+    heartbeat_timeout_s: float = HEARTBEAT_TIMEOUT_S
     stall_s: float = 1.0
     peers: dict[str, _Peer] = field(default_factory=dict)
     last_check_s: float | None = None

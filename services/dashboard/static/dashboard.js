@@ -195,7 +195,7 @@ function drawTables(f) {
   sb.replaceChildren();
   for (const s of f.health.services) {
     const tr = document.createElement("tr");
-    if (s.age_s > 3 || s.token === false) tr.className = "stale";
+    if (s.stale || s.token === false) tr.className = "stale";
     [s.name, s.token === null ? "?" : s.token ? "yes" : "GONE", `${s.age_s.toFixed(1)} s ago`, s.loop_hz, s.rejected,
       s.decisions ? `${s.errors}/${s.decisions}` : s.errors].forEach((v) => cell(tr, v));
     sb.appendChild(tr);
