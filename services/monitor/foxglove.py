@@ -16,8 +16,10 @@ from typing import Any
 from services.monitor.scene import MissionScene
 
 MAP_TOPIC, SCENE_TOPIC, COVERAGE_TOPIC = "/foxglove/map", "/foxglove/scene", "/foxglove/coverage"
-MAP_PERIOD_NS, SCENE_PERIOD_NS = 1_000_000_000, 200_000_000
-"""Most one map view per second and one scene per 0.2 s [ns of the recorder's wall clock]."""
+MAP_PERIOD_NS, SCENE_PERIOD_NS = 1_000_000_000, 500_000_000
+"""Most one map view per second and one scene per 0.5 s [ns of the recorder's wall clock]."""
+TRAIL_POINTS = 150
+"""Latest trail points drawn per drone (the views are most of a recording's bytes otherwise)."""
 
 _TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
 _VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
@@ -74,9 +76,14 @@ def _rgba(c: tuple[float, float, float, float]) -> dict[str, float]:
     return dict(zip("rgba", c, strict=True))
 
 
+def _pt(x: float, y: float, z: float = 1.0) -> dict[str, float]:
+    """A point [m], to the centimetre (the views' size is mostly digits)."""
+    return {"x": round(x, 2), "y": round(y, 2), "z": round(z, 2)}
+
+
 def _pose(x: float, y: float, z: float, yaw: float) -> dict[str, Any]:
-    return {"position": {"x": x, "y": y, "z": z},
-            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}}
+    return {"position": _pt(x, y, z),
+            "orientation": {"x": 0.0, "y": 0.0, "z": round(math.sin(yaw / 2), 4), "w": round(math.cos(yaw / 2), 4)}}
 
 
 def wedge_m(x: float, y: float, yaw: float, fov_deg: float, range_m: float, n: int = 12) -> list[tuple[float, float]]:
@@ -109,10 +116,10 @@ def scene_message(scene: MissionScene, t_ns: int) -> dict[str, Any]:
     for a, d in sorted(scene.drones.items()):
         color = _rgba(MODE_RGBA.get(d.mode, (0.2, 0.2, 0.2, 1.0)))
         lines = [{"type": 0, "pose": _IDENTITY, "thickness": 2.0, "scale_invariant": True,
-                  "points": [{"x": px, "y": py, "z": 1.0} for px, py in wedge_m(d.x_m, d.y_m, d.yaw_rad, fov, rng)],
+                  "points": [_pt(px, py) for px, py in wedge_m(d.x_m, d.y_m, d.yaw_rad, fov, rng)],
                   "color": color},
                  {"type": 0, "pose": _IDENTITY, "thickness": 1.5, "scale_invariant": True,
-                  "points": [{"x": px, "y": py, "z": 1.0} for px, py in d.trail[-400:]], "color": color}]
+                  "points": [_pt(px, py) for px, py in d.trail[-TRAIL_POINTS:]], "color": color}]
         spheres = [] if d.goal is None else [{"pose": _pose(d.goal[0], d.goal[1], 1.0, d.goal[2]),
                                               "size": {"x": 0.6, "y": 0.6, "z": 0.6}, "color": color}]
         ents.append({"timestamp": _time(t_ns), "frame_id": "map", "id": a, "lifetime": {"sec": 0, "nsec": 0},
