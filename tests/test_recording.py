@@ -158,3 +158,24 @@ def _marvel() -> list[str]:
     import sys
 
     return [sys.executable, "-m", "services.cli"]
+
+
+def test_that_every_stream_key_maps_back_to_its_stream_and_other_keys_to_none() -> None:
+    from shared.bus.keys import Keys
+    from shared.bus.streams import Streams
+
+    keys = Keys("m1")
+    for stream in Streams.all():
+        parts = dict.fromkeys(stream.parts, "cf1")
+        assert Streams.for_key(keys.of(stream, **parts)) is stream, stream.name
+    for key in ("marvel/m1/alive/planner/cf1/abc", "marvel/m1/agent/cf1", "other/m1/mission", "marvel", ""):
+        assert Streams.for_key(key) is None, key
+
+
+def test_that_a_replay_retargets_keys_to_its_mission_and_refuses_a_stranger() -> None:
+    from services.monitor.replay import retarget
+    from shared.errors import SwarmError
+
+    assert retarget("marvel/rec/agent/cf1/state", "again") == "marvel/again/agent/cf1/state"
+    with pytest.raises(SwarmError, match="not a mission key"):
+        retarget("zenoh/admin", "again")
