@@ -45,12 +45,14 @@ def test_that_paths_crossing_at_the_same_time_are_refused_but_not_when_far_apart
     a.update_pose("cf1", 0.0, 0.0, 0.0, True)
     a.update_pose("cf2", 4.0, -4.0, 0.0, True)
     assert a.decide("cf2", 4.0, 4.0, 0.0).approved  # cf2 flies north through (4, 0) in 4 s
+    a.update_pose("cf2", 4.0, -4.0, 0.0, True, goal_id=0)  # (it reports flying that goal)
     assert a.decide("cf1", 8.0, 0.0, 0.0).reason == "crossing"  # cf1 reaches (4, 0) in 4 s too
     b = Arbiter(ArbiterSettings(crossing_window_s=2.0))
     b.update_pose("cf1", 0.0, 0.0, 0.0, True)
     b.update_pose("cf2", 4.0, -0.5, 0.0, True)
     assert b.decide("cf2", 4.0, 4.0, 0.0).approved  # cf2 is at (4, 0) after 0.5 s, cf1 after 4 s (and cf2 is
     # more than 1 m from cf1's path from 2 s on)
+    b.update_pose("cf2", 4.0, -0.5, 0.0, True, goal_id=0)
     assert b.decide("cf1", 8.0, 0.0, 0.0).approved
 
 
@@ -118,7 +120,7 @@ def test_that_a_path_ending_on_a_teammates_path_is_refused_whatever_the_rounding
         a.update_pose("cf2", -4.0, 4.0, 0.0, True)
         a.update_pose("cf4", 0.0, 4.0, 0.0, True)
         assert a.decide("cf2", 4.0, 12.0, 0.0).approved
-        a.update_pose("cf2", -4.0 + 8.0 * f, 4.0 + 8.0 * f, 0.0, True)
+        a.update_pose("cf2", -4.0 + 8.0 * f, 4.0 + 8.0 * f, 0.0, True, goal_id=0)
         assert a.decide("cf4", 0.0, 8.0, 0.0).reason == "crossing", f
 
 
@@ -150,7 +152,7 @@ def test_that_two_approved_moves_flown_as_planned_keep_the_separation(a0, a1, b0
     a.update_pose("b", *b0, 0.0, True)
     a.update_pose("a", *a0, 0.0, True)
     assume(a.decide("b", *b1, 0.0).approved)
-    a.update_pose("b", bx, by, 0.0, True)
+    a.update_pose("b", bx, by, 0.0, True, goal_id=0)
     # Test
     v = a.decide("a", *a1, 0.0)
     # Assert: an approved move, flown at the same speed from now, never comes within 1 m of B
@@ -197,3 +199,18 @@ def test_closest_approach_of_a_path_to_a_point() -> None:
     assert not passes_closer((0.0, 0.0), (8.0, 0.0), (-0.5, 0.0), 1.0)  # behind the start
     assert passes_closer((0.0, 0.0), (8.0, 0.0), (8.5, 0.0), 1.0)  # ends 0.5 m from it
     assert not passes_closer((0.0, 0.0), (0.0, 0.0), (0.0, 0.0), 1.0)  # no move
+
+
+def test_that_a_teammate_whose_new_goal_never_arrived_still_blocks_the_path_over_it() -> None:
+    # seen in a lossy-link mission on val map 3805 (0.002 m): cf1 hovered at (-12, 20) at its goal 8; its goal 9 to
+    # (-16, 20) was approved but dropped on the way, so cf1 stayed; cf4 at (-12, 16) was approved (-12, 24), over it
+    a = Arbiter(ArbiterSettings())
+    a.seen_goal("cf1", 8)
+    a.update_pose("cf1", -12.0, 20.0, 0.0, True, reached_goal_id=8, goal_id=8)
+    a.update_pose("cf4", -12.0, 16.0, 0.0, True, goal_id=7)
+    assert a.decide("cf1", -16.0, 20.0, 0.0).approved  # goal 9
+    # Test + Assert: while cf1 still reports goal 8, the path over where it hovers is refused
+    assert a.decide("cf4", -12.0, 24.0, 0.0).reason == "path_blocked"
+    # once cf1 reports flying goal 9 (it is leaving), only its path and target count
+    a.update_pose("cf1", -12.5, 20.0, 0.0, True, goal_id=9)
+    assert a.decide("cf4", -12.0, 24.0, 0.0).reason != "path_blocked"

@@ -77,7 +77,7 @@ def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: thre
             match item.msg if item is not None else None:
                 case AgentState() as st:
                     core.update_pose(st.agent, st.x_m, st.y_m, st.yaw_rad, st.mode in FLYING,
-                                     st.goal_id if st.at_goal else None, lost=st.mode == "lost")
+                                     st.goal_id if st.at_goal else None, lost=st.mode == "lost", goal_id=st.goal_id)
                     core.seen_goal(st.agent, st.goal_id)
                     airborne[st.agent] = st.mode in AIRBORNE
                     gate.on_state(st.agent, st.mode in AIRBORNE, st.at_goal, item.t_s if item else 0.0)

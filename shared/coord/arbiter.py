@@ -7,8 +7,10 @@ Rules, checked in this order for an intent of agent A to fly to point P:
 4. `occupied`: P is within `min_separation_m` of another drone's position or of its reserved target (same
    viewpoint, or too close to one).
 5. `path_blocked`: A's straight path passes closer than `min_separation_m` to a point where another drone is or
-   will be hovering: the position of a drone with no reservation (it holds at its goal, is lost, or waits), or
-   the reserved target of a drone flying to it (it will hold there). A move that only takes A further from such a
+   will be hovering: the position of a drone with no reservation (it holds at its goal, is lost, or waits), the
+   reserved target of a drone flying to it (it will hold there), and the position of a drone that has not yet
+   reported flying its reserved goal (the goal may have been lost on the way: 0.002 m in a lossy mission on val
+   3805, a drone approved over a teammate whose new goal never arrived). A move that only takes A further from such a
    point (its closest approach is where A starts) is not blocked, so two drones that start too close can part.
 6. `crossing`: A's straight path and another drone's remaining path (each flown from now at the cruise speed, then
    held at its end) pass closer than `min_separation_m` at points the two reach less than `crossing_window_s`
@@ -95,13 +97,21 @@ class Arbiter:
     latched: str = ""
     """"estop" or "landing" once latched."""
     counts: dict[str, int] = field(default_factory=dict)
+    reserved_goal: dict[str, int] = field(default_factory=dict)
+    """Goal id of each drone's reservation."""
+    taken_up: dict[str, int] = field(default_factory=dict)
+    """The newest goal id each drone has reported flying."""
     _next_goal: dict[str, int] = field(default_factory=dict)
 
     def update_pose(self, agent: str, x_m: float, y_m: float, yaw_rad: float, flying: bool,
-                    reached_goal_id: int | None = None, lost: bool = False) -> None:
+                    reached_goal_id: int | None = None, lost: bool = False, goal_id: int | None = None) -> None:
         """Record a drone's pose; `reached_goal_id` releases the reservation of that goal; a `lost` drone keeps
-        its last pose as an obstacle (it may hover there) and loses its reservation."""
+        its last pose as an obstacle (it may hover there) and loses its reservation; `goal_id` is the goal the
+        drone reports flying (until it reports its reserved goal, it may still hover where it is: the goal can
+        have been lost on the way)."""
         self.poses[agent] = Pose(x_m, y_m, yaw_rad, flying or lost, lost)
+        if goal_id is not None and goal_id > self.taken_up.get(agent, -1):
+            self.taken_up[agent] = goal_id
         if reached_goal_id is not None and reached_goal_id == self._next_goal.get(agent, 0) - 1:
             self.targets.pop(agent, None)
         if not flying or lost:
@@ -129,6 +139,7 @@ class Arbiter:
         self.counts[reason or "approved"] = self.counts.get(reason or "approved", 0) + 1
         if not reason:
             self.targets[agent] = (x_m, y_m)
+            self.reserved_goal[agent] = gid
             return Verdict(True, x_m, y_m, yaw_rad, "", gid)
         self.targets.pop(agent, None)
         p = self.poses.get(agent)
@@ -160,8 +171,10 @@ class Arbiter:
             if other == agent or not p.flying:
                 continue
             t = self.targets.get(other)
-            hover = t if t is not None else (p.x_m, p.y_m)
-            if passes_closer((me.x_m, me.y_m), (x, y), hover, s.min_separation_m):
+            hovers = [t] if t is not None else [(p.x_m, p.y_m)]
+            if t is not None and self.taken_up.get(other, -1) < self.reserved_goal.get(other, -1):
+                hovers.append((p.x_m, p.y_m))  # not flying its reserved goal yet: it may stay where it is
+            if any(passes_closer((me.x_m, me.y_m), (x, y), h, s.min_separation_m) for h in hovers):
                 return "path_blocked"
             if t is not None and paths_conflict((me.x_m, me.y_m), (x, y), (p.x_m, p.y_m), t, s.speed_m_s,
                                                 s.crossing_window_s, s.min_separation_m):
