@@ -114,9 +114,7 @@ class Dashboard:
         self.token = secrets.token_urlsafe(16)
         self.deltas: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=DELTA_HISTORY)
         self.delta_seq = 0
-        self.coverage_seq = 0
         self.commands: list[str] = []
-        self.frames = 0
 
     # ------------------------------------------------------------------ bus side
     def attach(self) -> None:
@@ -212,7 +210,6 @@ class Dashboard:
         if planning is not None:
             f, nodes, edges = planning
             frame["layers"] = {"frontiers": f.tolist(), "nodes": nodes.tolist(), "edges": edges.tolist()}
-        self.frames += 1
         return frame
 
 
