@@ -193,7 +193,12 @@ line = raise_priority(7)
 later = []
 t = threading.Thread(target=lambda: later.append(os.sched_getscheduler(0)))
 t.start(); t.join()
-tasks = [os.sched_getscheduler(int(x)) & 0xFF for x in os.listdir("/proc/self/task")]
+def policy(tid):
+    try:
+        return os.sched_getscheduler(int(tid)) & 0xFF
+    except ProcessLookupError:  # a thread that ended between the listing and the query
+        return None
+tasks = [p for p in map(policy, os.listdir("/proc/self/task")) if p is not None]
 print(json.dumps({"line": line, "tasks": tasks, "later": later[0] & 0xFF, "prio": os.sched_getparam(0).sched_priority,
                   "RR": os.SCHED_RR, "OTHER": os.SCHED_OTHER}))
 """

@@ -322,7 +322,9 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     finally:
         # the radio bridge lands its drones before it exits: give it the landing time
         grace = settings.grace_s + (fleet.flight.land_s + 3.0 if fleet is not None else 0.0)
-        codes = children.stop(grace, settle_s=END_SETTLE_S if (ended or end_sent) else 0.0)
+        # children that heard the mission end exit by themselves; after Ctrl-C they get SIGINT at once
+        settle = END_SETTLE_S if (ended or end_sent) and end_reason != "interrupted" else 0.0
+        codes = children.stop(grace, settle_s=settle)
         bus.close()
         if rec is not None:
             rec.close()
