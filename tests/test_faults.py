@@ -212,5 +212,16 @@ def test_that_a_mission_with_lossy_links_everywhere_recovers_its_scans_and_keeps
     print(f"lossy mission: {recovered} scans recovered, {lost} given up, {copies} copies ignored; "
           f"longest path {report['max_path_m']:.1f} m")
     assert recovered > 0 and lost == 0
+    # every map delta a planner missed was asked for again and published again; no planner re-synced its replica
+    served = re.search(r"deltas: (\d+) published again when a planner asked, (\d+) asked for", log)
+    assert served is not None and int(served.group(1)) > 0, log[-2000:]
+    asked = resyncs = 0
+    for planner_log in (run / "logs").glob("planner-*.log"):
+        p = re.search(r"map deltas: (\d+) revisions asked for again, (\d+) snapshot re-syncs", planner_log.read_text())
+        assert p is not None, planner_log.read_text()[-2000:]
+        asked, resyncs = asked + int(p.group(1)), resyncs + int(p.group(2))
+    print(f"map deltas: {asked} asked for again by the planners, {served.group(1)} published again, "
+          f"{resyncs} re-syncs")
+    assert asked > 0 and resyncs == 0
     assert_safe(run, "generated:0", 4)
     check_duplicates_change_nothing(run / "mission.mcap", "generated:0")

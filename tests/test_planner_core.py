@@ -160,7 +160,7 @@ def test_that_a_lost_teammate_keeps_its_last_pose_but_loses_its_target_claim_and
     assert v.claimed_cells is not None and v.claimed_cells.size == 0
 
 
-def test_that_deltas_arriving_out_of_order_wait_for_the_missing_one_and_a_lost_one_re_syncs() -> None:
+def test_that_deltas_arriving_out_of_order_wait_for_the_missing_one_and_an_overflowing_gap_re_syncs() -> None:
     from services.planner.service import REORDER_WINDOW
     from shared.msgs.cells import pack_cells, pack_values
 
@@ -178,6 +178,36 @@ def test_that_deltas_arriving_out_of_order_wait_for_the_missing_one_and_a_lost_o
     assert core.map.rev == 4 and not core.early
     core.on_delta(delta(2, cell))  # a late copy of an applied one changes nothing
     assert core.map.rev == 4
-    for i in range(REORDER_WINDOW + 1):  # rev 4 -> 5 is lost: the gap stays open, the replica re-syncs
+    for i in range(REORDER_WINDOW + 1):  # rev 4 -> 5 is lost and more deltas wait than are held: re-sync
         core.on_delta(delta(5 + i, cell))
-    assert not core.synced and core.need_snapshot
+    assert not core.synced and core.need_snapshot and core.resyncs == 1
+
+
+def test_that_a_lost_delta_is_asked_for_again_and_a_gap_that_stays_open_re_syncs() -> None:
+    from shared.msgs.cells import pack_cells, pack_values
+
+    core, _ = setup()
+    r = core.s.delta_recovery
+    cell = int(core.map.n_cells // 2)
+
+    def delta(base: int) -> MapDelta:
+        return MapDelta(hdr=hdr(base + 10), rev=base + 1, base_rev=base, cells=pack_cells(np.array([cell + base])),
+                        values=pack_values(np.array([255], dtype=np.uint8)), source="cf2")
+
+    # revisions 2 and 3 are lost, 4 and 5 arrive
+    core.on_delta(delta(3))
+    core.on_delta(delta(4))
+    assert core.missing_revs(0.0) == []  # noticed now; a reordered delta may still come
+    assert core.missing_revs(r.wait_s) == [2, 3]
+    assert core.missing_revs(r.wait_s + 0.01) == []  # asked already: again only after retry_s
+    core.on_delta(delta(1))  # the map server's answer for 2: the gap is partly filled
+    assert core.map.rev == 2
+    assert core.missing_revs(r.wait_s + r.retry_s + 0.01) == [3]  # what is left, asked again
+    core.on_delta(delta(2))
+    assert core.map.rev == 5 and core.missing_revs(1.0) == [] and core.revs_asked == 3
+    # the newest delta lost and nothing after it: the mission's revision shows it
+    core.on_mission_rev(6)
+    assert core.missing_revs(2.0) == [] and core.missing_revs(2.0 + r.wait_s + 1e-6) == [6]
+    # never answered: a snapshot re-sync once the gap is older than give_up_s
+    assert core.missing_revs(2.0 + r.give_up_s + 0.01) == []
+    assert not core.synced and core.need_snapshot and core.resyncs == 1

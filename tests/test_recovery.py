@@ -58,3 +58,40 @@ def test_that_the_virtual_sensor_numbers_its_scans_and_sends_again_only_what_is_
     assert sensor.resend(nack, "sensor-sim-other") == []  # asked of another sensor
     stale = nack.model_copy(update={"scan_epoch": sensor.epoch_ns - 1})
     assert sensor.resend(stale, "sensor-sim-main") == []  # asked of this sensor before a restart
+
+
+def test_that_the_map_server_publishes_again_the_deltas_a_planner_missed_stamped_anew_and_only_for_its_epoch() -> None:
+    import numpy as np
+
+    from services.map_server.service import MapServer, MapServerSettings
+    from shared.msgs.cells import pack_cells, pack_values
+    from shared.msgs.codec import HeaderStamper, Rejections
+    from shared.msgs.models import MapDeltaNack, Observation
+
+    class _Keys:
+        mission = "test"
+
+    class _Bus:
+        stamp = HeaderStamper("map-server-main")
+        keys = _Keys()
+        rejections = Rejections()
+
+    srv = MapServer(MapServerSettings(map="generated:0"), _Bus())  # type: ignore[arg-type]
+    deltas = []
+    for i in range(3):  # three scans of one new cell each: revisions 1, 2, 3
+        obs = Observation(hdr=_Bus.stamp(), agent="cf1", cells=pack_cells(np.array([srv.replica.n_cells // 2 + i])),
+                          values=pack_values(np.array([255], dtype=np.uint8)))
+        d = srv.on_observation(obs)
+        assert d is not None
+        deltas.append(d)
+    # Test
+    nack = MapDeltaNack(hdr=_Bus.stamp(), agent="cf2", epoch=srv.epoch, revs=[3, 2, 2, 99])
+    again = srv.resend(nack, now_s=10.0)
+    # Assert: revisions 2 and 3 once each, in order, same content, new headers; 99 never existed
+    assert [d.rev for d in again] == [2, 3]
+    assert [d.cells for d in again] == [deltas[1].cells, deltas[2].cells]
+    assert all(a.hdr.seq > d.hdr.seq for a, d in zip(again, deltas[1:], strict=True))
+    assert srv.history.too_old == 1
+    assert srv.resend(nack, now_s=10.01) == [] and _Bus.rejections.total == 1  # too soon after the last: refused
+    assert [d.rev for d in srv.resend(nack, now_s=10.1)] == [2, 3]
+    assert srv.resend(nack.model_copy(update={"epoch": srv.epoch - 1}), now_s=11.0) == []  # another epoch's

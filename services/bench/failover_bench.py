@@ -1,6 +1,7 @@
-"""RL-01 and RL-04 campaign: one planner SIGKILLed (no restart) at 30 % of the mission, on val maps, against the
-same mission untouched; the same kill with a standby planner on the bus; and the mission with 5 % drops, 5 %
-duplicates and 10 % reorders on every stream of every service.
+"""RL-01, RL-04 and RL-14 campaign: one planner SIGKILLed (no restart) at 30 % of the mission, on val maps, against
+the same mission untouched; the same kill with a standby planner on the bus; the arbiter SIGKILLed at 50 % (the
+launcher restarts it); and the mission with 5 % drops, 5 % duplicates and 10 % reorders on every stream of every
+service.
 
     python -m services.bench.failover_bench --maps ../shared/maps/marvel_val --limit 20 --out deploy/results/failover
 
@@ -9,8 +10,10 @@ Per map: the baseline mission (`marvel up`, 4 drones, explorer), the kill missio
 `marvel service planner --standby` running). Figures: detection (kill -> the last teammate's "is lost" log line),
 re-planning (kill -> the first teammate intent after the detection), coverage, longest path against
 baseline x N/(N-1) x 1.15, for the standby the time from the kill to cf2's first goal approved for an intent
-of the standby, for the lossy mission its longest path against the baseline and the scans the map server had to
-ask for again, and for every mission the separation and geofence from its recording.
+of the standby, for the arbiter kill the goals approved while no arbiter ran (must be none) and the time from the
+restarted arbiter's process to its first approved goal, for the lossy mission its longest path against the
+baseline and the scans the map server had to ask for again, and for every mission the separation and geofence
+from its recording.
 """
 
 from __future__ import annotations
@@ -59,6 +62,14 @@ class Run:
     fence_violations: int | None = None
     false_alarms: int = 0
     """Teammates' "the planner of X is lost" lines for a planner that was there (every line, without a kill)."""
+    goals_while_gone: int | None = None
+    """Arbiter kill: goals approved (not holds) between the kill and the restarted arbiter's process."""
+    arbiter_back_s: float | None = None
+    """Arbiter kill: from the restarted arbiter's process to its first approved goal [s]."""
+    deltas_asked: int | None = None
+    """Map revisions the planners asked the map server for again (a delta lost on the way)."""
+    resyncs: int | None = None
+    """Snapshot re-syncs of the planners' replicas after a gap."""
 
 
 def _children(pid: int) -> list[int]:
@@ -74,10 +85,11 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def _planner_pid(launcher: int, agent: str) -> int | None:
+def _child_pid(launcher: int, needle: str) -> int | None:
+    """The launcher's child whose command line holds `needle`."""
     for pid in _children(launcher):
         try:
-            if f"--agent {agent}" in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode():
+            if needle in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode():
                 return pid
         except OSError:
             continue
@@ -118,16 +130,18 @@ def join_when_up(ep: str, mission: str, instance: str, timeout_s: float = 60.0) 
 
 
 def run_mission(map_path: str, out: Path, speed: float, kill_at: float | None, standby: bool,
-                faults: str | None = None) -> Run:
+                faults: str | None = None, arbiter_kill_at: float | None = None) -> Run:
     """One mission (killing `cf2`'s planner at coverage `kill_at`, with a standby if asked, with message `faults`
-    on every stream if given); its figures, the safety invariants from its recording included."""
+    on every stream if given, killing the arbiter at coverage `arbiter_kill_at` and letting the launcher restart
+    it); its figures, the safety invariants from its recording included."""
     ep = free_tcp_endpoint()
     mission = "fb"
     out.mkdir(parents=True, exist_ok=True)
     log = (out / "up.log").open("wb")
     proc = subprocess.Popen([*PY, "up", "--agents", "4", "--map", map_path, "--speed", f"{speed:g}", "--listen", ep,
                              "--mission", mission, "--no-monitor", "--out", str(out), "--max-time", "600",
-                             "--max-restarts", "0", *(["--faults", faults] if faults else [])],
+                             "--max-restarts", "1" if arbiter_kill_at is not None else "0",
+                             *(["--faults", faults] if faults else [])],
                             stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     extra: list[subprocess.Popen[bytes]] = []
     cov: list[float] = []
@@ -135,6 +149,8 @@ def run_mission(map_path: str, out: Path, speed: float, kill_at: float | None, s
     goals: list[tuple[float, Goal]] = []
     lock = threading.Lock()
     t_kill = wall_kill = None
+    t_arbiter_kill = t_arbiter_back = None
+    old: int | None = None
     bus = None
     try:
         bus = join_when_up(ep, mission, "failover")
@@ -157,9 +173,18 @@ def run_mission(map_path: str, out: Path, speed: float, kill_at: float | None, s
             extra.append(subprocess.Popen([*PY, "service", "planner", "--standby", "--team", ",".join(TEAM),
                                            "--connect", ep, "--mission", mission],
                                           stdout=(out / "standby.log").open("wb"), stderr=subprocess.STDOUT))
+        while arbiter_kill_at is not None and t_arbiter_back is None and proc.poll() is None:
+            if t_arbiter_kill is None and cov and cov[-1] >= arbiter_kill_at:
+                old = _child_pid(proc.pid, "service arbiter")
+                if old is not None:
+                    os.kill(old, signal.SIGKILL)
+                    t_arbiter_kill = time.monotonic()
+            elif t_arbiter_kill is not None and _child_pid(proc.pid, "service arbiter") not in (None, old):
+                t_arbiter_back = time.monotonic()
+            time.sleep(0.02)
         while kill_at is not None and t_kill is None and proc.poll() is None:
             if cov and cov[-1] >= kill_at:
-                pid = _planner_pid(proc.pid, "cf2")
+                pid = _child_pid(proc.pid, "--agent cf2")
                 if pid is not None:
                     os.kill(pid, signal.SIGKILL)
                     t_kill, wall_kill = time.monotonic(), time.time()
@@ -184,7 +209,17 @@ def run_mission(map_path: str, out: Path, speed: float, kill_at: float | None, s
                   (out / "latest" / "logs" / "map-server.log").read_text(errors="replace"))
     if m is not None:
         fig.scans_recovered, fig.scans_lost = int(m.group(1)), int(m.group(2))
+    for f in (out / "latest" / "logs").glob("planner-*.log"):
+        d = re.search(r"map deltas: (\d+) revisions asked for again, (\d+) snapshot re-syncs",
+                      f.read_text(errors="replace"))
+        if d is not None:
+            fig.deltas_asked = (fig.deltas_asked or 0) + int(d.group(1))
+            fig.resyncs = (fig.resyncs or 0) + int(d.group(2))
     fig.false_alarms = sum(len(lost_times(out / "latest", a)) for a in TEAM if a != "cf2" or wall_kill is None)
+    if t_arbiter_kill is not None and t_arbiter_back is not None:
+        fig.goals_while_gone = sum(1 for t, g in goals if t_arbiter_kill + 0.05 < t < t_arbiter_back and not g.hold)
+        after = [t - t_arbiter_back for t, g in goals if t > t_arbiter_back and not g.hold]
+        fig.arbiter_back_s = min(after) if after else None
     if t_kill is not None and wall_kill is not None:
         every = lost_times(out / "latest", "cf2")
         seen = [t for t in every if t >= wall_kill - 0.01]
@@ -221,12 +256,14 @@ FAULTS = "drop=0.05,duplicate=0.05,reorder=0.1"
 
 @dataclass
 class MapRuns:
-    """Every mission of one map: `repeats` untouched baselines and lossy missions, one kill and one standby."""
+    """Every mission of one map: `repeats` untouched baselines and lossy missions, one planner kill, one with a
+    standby, one arbiter kill."""
 
     baselines: list[Run]
     kill: Run | None
     standby: Run | None
     faults: list[Run]
+    arbiter: Run | None = None
 
     def baseline_m(self) -> float:
         """Mean longest path of the baselines [m]."""
@@ -243,7 +280,7 @@ class MapRuns:
     def all(self) -> list[Run]:
         """Every mission of the map."""
         return [*self.baselines, *([self.kill] if self.kill else []), *([self.standby] if self.standby else []),
-                *self.faults]
+                *([self.arbiter] if self.arbiter else []), *self.faults]
 
 
 def _run(d: dict[str, object] | None) -> Run | None:
@@ -261,7 +298,7 @@ def load_results(path: Path) -> dict[str, MapRuns]:
 
     for row in json.loads(path.read_text())["rows"]:
         runs = MapRuns(many(row.get("baselines", row.get("baseline"))), _run(row.get("kill")),
-                       _run(row.get("standby")), many(row.get("faults")))
+                       _run(row.get("standby")), many(row.get("faults")), _run(row.get("arbiter")))
         out[(runs.baselines or runs.faults)[0].map] = runs
     return out
 
@@ -298,6 +335,9 @@ def main(argv: list[str] | None = None) -> int:
         if runs.standby is None:
             runs.standby = run_mission(spec, work / "standby", a.speed, 0.3, True)
             save()
+        if runs.arbiter is None:
+            runs.arbiter = run_mission(spec, work / "arbiter", a.speed, None, False, arbiter_kill_at=0.5)
+            save()
         while len(runs.faults) < a.repeats:
             k = len(runs.faults)
             runs.faults.append(run_mission(spec, work / f"faults{k}", a.speed, None, False,
@@ -309,7 +349,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def write_results(rows: list[MapRuns], a: argparse.Namespace, wall: float) -> None:
     """`failover.json` and `failover.md` for the missions done so far (maps with every mission done count)."""
-    full = [r for r in rows if len(r.baselines) >= a.repeats and r.kill and r.standby and len(r.faults) >= a.repeats]
+    full = [r for r in rows if len(r.baselines) >= a.repeats and r.kill and r.standby and r.arbiter
+            and len(r.faults) >= a.repeats]
     kills = [r for m in full for r in (m.kill, m.standby) if r is not None]
     detect = [r.detect_s for r in kills if r.detect_s is not None]
     replan = [m.kill.replan_s for m in full if m.kill and m.kill.replan_s is not None]
@@ -328,8 +369,13 @@ def write_results(rows: list[MapRuns], a: argparse.Namespace, wall: float) -> No
     fence_bad = sum(r.fence_violations or 0 for r in everything)
     false_alarms = sum(r.false_alarms for r in everything)
     min_sep = min((r.min_separation_m for r in everything if r.min_separation_m is not None), default=None)
+    arbiters = [m.arbiter for m in full if m.arbiter is not None]
+    gone_goals = sum(r.goals_while_gone or 0 for r in arbiters)
+    missed_arbiter = sum(r.goals_while_gone is None for r in arbiters)
+    arbiter_back = [r.arbiter_back_s for r in arbiters if r.arbiter_back_s is not None]
     result = {"rows": [{"baselines": [asdict(b) for b in m.baselines], "kill": m.kill and asdict(m.kill),
                         "standby": m.standby and asdict(m.standby), "faults": [asdict(f) for f in m.faults],
+                        "arbiter": m.arbiter and asdict(m.arbiter),
                         "bound_m": m.bound_m() if m.baselines else None} for m in rows],
               "speed": a.speed, "repeats": a.repeats, "wall_time_s": wall, "maps": a.maps, "faults": FAULTS,
               "maps_done": len(full), "detect_p99_s": detect_p99,
@@ -341,7 +387,9 @@ def write_results(rows: list[MapRuns], a: argparse.Namespace, wall: float) -> No
               "faults_runs_over_10pct": runs_over, "baseline_spread_mean": float(np.mean(spread)) if spread else None,
               "faults_scans_lost": sum(f.scans_lost or 0 for f in lossy), "false_alarms": false_alarms,
               "separation_violations": sep_bad, "fence_violations": fence_bad, "min_separation_m": min_sep,
-              "missed": {"detections": missed_detect, "standby": missed_standby}}
+              "arbiter_goals_while_gone": gone_goals, "arbiter_back_max_s": max(arbiter_back, default=None),
+              "arbiter_coverage_min": min((r.coverage for r in arbiters), default=None),
+              "missed": {"detections": missed_detect, "standby": missed_standby, "arbiter_restarts": missed_arbiter}}
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "failover.json").write_text(json.dumps(result, indent=1))
@@ -355,8 +403,8 @@ def write_results(rows: list[MapRuns], a: argparse.Namespace, wall: float) -> No
     def paths(rs: list[Run]) -> str:
         return " / ".join(f"{r.max_path_m:.1f}" for r in rs)
 
-    lines = [(f"# RL-01 and RL-04: a planner SIGKILLed at 30 %, and lossy links ({len(full)} maps of {a.maps}, "
-              f"4 drones, explorer, --speed {a.speed:g})"), "",
+    lines = [(f"# RL-01, RL-04, RL-14: a planner SIGKILLed at 30 %, the arbiter at 50 %, and lossy links "
+              f"({len(full)} maps of {a.maps}, 4 drones, explorer, --speed {a.speed:g})"), "",
              (f"`python -m services.bench.failover_bench --maps {a.maps} --limit {a.limit} --speed {a.speed:g} "
               f"--repeats {a.repeats}` (`--resume` keeps the missions already in failover.json)"), "",
              f"{wall:.0f} s wall time on {os.cpu_count()} CPUs, {len(everything)} missions.", "",
@@ -369,26 +417,34 @@ def write_results(rows: list[MapRuns], a: argparse.Namespace, wall: float) -> No
              f"* longest path within the baselines' mean x 4/3 x 1.15: {within} of {len(full)} maps",
              (f"* standby: cf2 flies again at most {f(max(flies, default=None))} s after the kill, "
               f"{missed_standby} never (target 2 s)"),
+             (f"* RL-14, the arbiter SIGKILLed at 50 % and restarted: {gone_goals} goals approved while it was "
+              f"gone (target 0), {missed_arbiter} restarts not seen; its first approved goal at most "
+              f"{f(max(arbiter_back, default=None))} s after its process appeared; lowest coverage "
+              f"{f(result['arbiter_coverage_min'])}"),
              (f"* RL-04, `{FAULTS}` on every stream: lowest coverage {f(result['faults_coverage_min'])}; longest "
               f"path, lossy mean against the baselines' mean: {pct(result['faults_path_ratio_mean'])} on average, "
               f"{pct(result['faults_path_ratio_max'])} on the worst map (target <= +10 %); {runs_over} of "
-              f"{len(lossy)} lossy runs over +10 %; {result['faults_scans_lost']} scans given up"),
+              f"{len(lossy)} lossy runs over +10 %; {result['faults_scans_lost']} scans given up; "
+              f"{sum(x.deltas_asked or 0 for x in lossy)} map revisions asked for again by the planners, "
+              f"{sum(x.resyncs or 0 for x in lossy)} snapshot re-syncs"),
              (f"* noise: the longer of a map's {a.repeats} untouched baselines is "
               f"{pct(result['baseline_spread_mean'])} over the shorter on average"),
              (f"* safety over all {len(everything)} missions: {sep_bad} separation encounters below 1 m, "
               f"{fence_bad} states outside the fence, minimum separation {f(min_sep)} m"), "",
              ("| map | baselines [m] | kill [m] | bound [m] | kill coverage | detect [s] | re-plan [s] | "
-              "standby [m] | standby flies [s] | faults [m] | faults / baselines | scans recovered / lost |"),
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "standby [m] | standby flies [s] | arbiter kill [m] | arbiter back [s] | faults [m] | "
+              "faults / baselines | scans recovered / lost |"),
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for m in full:
-        k, s = m.kill, m.standby
-        assert k is not None and s is not None
+        k, s, ar = m.kill, m.standby, m.arbiter
+        assert k is not None and s is not None and ar is not None
         lines.append(f"| {m.baselines[0].map} | {paths(m.baselines)} | {k.max_path_m:.1f} | {m.bound_m():.1f} | "
                      f"{k.coverage:.4f} | {f(k.detect_s)} | {f(k.replan_s)} | {s.max_path_m:.1f} | "
-                     f"{f(s.standby_flies_s)} | {paths(m.faults)} | {pct(m.faults_ratio())} | "
+                     f"{f(s.standby_flies_s)} | {ar.max_path_m:.1f} | {f(ar.arbiter_back_s)} | {paths(m.faults)} | "
+                     f"{pct(m.faults_ratio())} | "
                      f"{' / '.join(f'{x.scans_recovered}-{x.scans_lost}' for x in m.faults)} |")
     (out / "failover.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines[:14]), flush=True)
+    print("\n".join(lines[:15]), flush=True)
 
 
 if __name__ == "__main__":

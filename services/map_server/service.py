@@ -4,7 +4,8 @@ A restarted map server resumes from its last snapshot file under a new `epoch`; 
 change re-sync from its snapshot, keep what they knew (the map never regresses) and send back, as an
 observation, the cells the server lost, so the server is whole again within a second.
 
-Streams: in `Streams.OBSERVATION`; out `MAP_DELTA` (one per observation that changed anything), `MISSION` (2 Hz
+Streams: in `Streams.OBSERVATION` and `MAP_DELTA_NACK` (revisions a planner missed: published again from the
+last `DELTA_HISTORY` deltas); out `MAP_DELTA` (one per observation that changed anything), `MISSION` (2 Hz
 and on completion); queryables `MAP_INFO` and `MAP_SNAPSHOT` (late joiners and restarts). The belief and pass
 counts are written to `snapshot_path` every `snapshot_every_s`, so a restarted map server resumes its revision.
 The snapshot carries the mission identity (mission, run, map hash, sensor settings, team); a map server resumes
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import re
 import threading
@@ -25,7 +27,7 @@ from pathlib import Path
 
 from services.runtime import service_runtime
 from shared.bus.keys import check_id
-from shared.bus.recovery import GapTracker, RecoverySettings
+from shared.bus.recovery import GapTracker, RecoverySettings, SentHistory
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import ConfigError, SwarmError
@@ -34,6 +36,7 @@ from shared.msgs.codec import decode, encode
 from shared.msgs.identity import Resume, describe, new_run_id, resume_choice
 from shared.msgs.models import (
     MapDelta,
+    MapDeltaNack,
     MapInfo,
     MapSnapshot,
     Mission,
@@ -46,6 +49,11 @@ from shared.world.mapspec import load_one
 from shared.world.replica import MapReplica
 
 log = logging.getLogger("marvel.map-server")
+DELTA_HISTORY = 2048
+"""Recent deltas kept to publish again when a planner asks (a few minutes of a mission at its busiest)."""
+NACK_INTERVAL_S = 0.05
+"""At most one delta nack per drone is answered in this time (a planner asks every 0.2 s at most); the rest are
+refused and counted, so a flood of nacks cannot make the map server flood the network [s]."""
 
 
 @dataclass(frozen=True)
@@ -108,6 +116,10 @@ class MapServer:
                             identity=self.identity)
         self.complete = False
         self.delta_bytes: list[int] = []
+        self.history: SentHistory[MapDelta] = SentHistory(DELTA_HISTORY)
+        """The recent deltas by revision, to publish again when a planner missed one."""
+        self.nacked_at: dict[str, float] = {}
+        """When each drone's last delta nack was answered [s, monotonic]."""
         self.epoch = time.time_ns()
         """This process's epoch: replicas that see it change re-sync (and send back what this one lost)."""
         self.resumed = False
@@ -155,7 +167,8 @@ class MapServer:
         return min(1.0, self.replica.n_known_free() / max(self.n_free, 1))
 
     def on_observation(self, obs: Observation) -> MapDelta | None:
-        """Merge one observation; the delta to publish, or None (nothing changed or bad content, counted)."""
+        """Merge one observation; the delta to publish (kept in `history`), or None (nothing changed or bad content,
+        counted)."""
         r = self.replica
         try:
             cells = unpack_cells(obs.cells, r.n_cells)
@@ -172,9 +185,23 @@ class MapServer:
             self.bus.rejections.add("content")
             log.warning("observation from %s refused: %s", obs.agent, e)
             return None
-        return MapDelta(hdr=self.bus.stamp(), rev=base + 1, base_rev=base, cells=pack_cells(changed),
-                        values=pack_values(vals), passed=obs.passed, source=obs.agent,
-                        arrival_goal_id=obs.arrival_goal_id, epoch=self.epoch)
+        delta = MapDelta(hdr=self.bus.stamp(), rev=base + 1, base_rev=base, cells=pack_cells(changed),
+                         values=pack_values(vals), passed=obs.passed, source=obs.agent,
+                         arrival_goal_id=obs.arrival_goal_id, epoch=self.epoch)
+        self.history.add(delta.rev, delta)
+        return delta
+
+    def resend(self, nack: MapDeltaNack, now_s: float) -> list[MapDelta]:
+        """The kept deltas a planner asks for, stamped anew (so the receivers that had them drop them by their
+        revision, not count them as duplicates); none for another epoch's nack, or for a drone whose last nack was
+        answered less than `NACK_INTERVAL_S` ago (counted as a rejection)."""
+        if nack.epoch != self.epoch:
+            return []
+        if now_s - self.nacked_at.get(nack.agent, -math.inf) < NACK_INTERVAL_S:
+            self.bus.rejections.add("rate")
+            return []
+        self.nacked_at[nack.agent] = now_s
+        return [d.model_copy(update={"hdr": self.bus.stamp()}) for d in self.history.get(sorted(set(nack.revs)))]
 
     def snapshot(self) -> MapSnapshot:
         """The whole belief now."""
@@ -211,6 +238,7 @@ def main(settings: MapServerSettings, bus_settings: BusSettings, stop: threading
         bus.serve(Streams.MAP_INFO, lambda _p: srv.info)
         bus.serve(Streams.MAP_SNAPSHOT, lambda _p: srv.snapshot())
         rt.subscribe(Streams.OBSERVATION)
+        rt.subscribe(Streams.MAP_DELTA_NACK)
         rt.announce()  # alive only once it listens: the sensor's first scan waits for this token
         period = 1.0 / settings.mission_hz
         next_mission = next_snap = time.monotonic()
@@ -219,8 +247,12 @@ def main(settings: MapServerSettings, bus_settings: BusSettings, stop: threading
             wait = min(period, max(0.0, next_mission - time.monotonic()))
             batch = [it.msg for it in rt.drain(min(wait, settings.recovery.wait_s) if gaps.pending() else wait)]
             now = time.monotonic()
+            for nack in (m for m in batch if isinstance(m, MapDeltaNack)):
+                for again in srv.resend(nack, now):
+                    bus.publish(Streams.MAP_DELTA, again)
+            scans = [m for m in batch if isinstance(m, Observation)]
             # arrival scans first: a planner waits for each of them before it decides
-            for obs in sorted(batch, key=lambda o: o.arrival_goal_id < 0):
+            for obs in sorted(scans, key=lambda o: o.arrival_goal_id < 0):
                 if obs.scan_seq >= 0 and not gaps.on_seq(obs.hdr.sender, obs.scan_epoch, obs.scan_seq, now):
                     continue  # merged already (a copy, or asked for twice and both came)
                 delta = srv.on_observation(obs)
@@ -241,6 +273,8 @@ def main(settings: MapServerSettings, bus_settings: BusSettings, stop: threading
         srv.write_snapshot()
         log.info("scans: %d asked for again and merged, %d given up, %d copies ignored", gaps.recovered, gaps.lost,
                  gaps.duplicates)
+        log.info("deltas: %d published again when a planner asked, %d asked for that were no longer kept",
+                 srv.history.resent, srv.history.too_old)
     return 0
 
 

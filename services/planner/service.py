@@ -18,12 +18,13 @@ import os
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 import numpy as np
 
 from services.runtime import TeamWatch, service_runtime
+from shared.bus.recovery import RecoverySettings
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import BusSettings
 from shared.errors import ConfigError, SwarmError
@@ -35,8 +36,10 @@ from shared.msgs.models import (
     Header,
     Intent,
     MapDelta,
+    MapDeltaNack,
     MapInfo,
     MapSnapshot,
+    Mission,
     Observation,
 )
 from shared.planning.gain import MoveGain
@@ -48,8 +51,10 @@ from shared.world.replica import MapFrame, PlanningMap
 from shared.world.view import AgentView, Decision
 
 log = logging.getLogger("marvel.planner")
-REORDER_WINDOW = 8
-"""Deltas that may arrive ahead of a missing one before the gap counts as a loss (and the replica re-syncs)."""
+REORDER_WINDOW = 256
+"""Most deltas held while they wait for a missing earlier one (asked for again from the map server); beyond
+that, or once a gap stays open for `PlannerSettings.delta_recovery.give_up_s`, the replica re-syncs from a
+snapshot."""
 FLYING = ("flying",)
 
 
@@ -90,6 +95,8 @@ class PlannerSettings:
             claim its planner id and plan for it from the shared map. `agent` is then empty.
         link_gap_s: Our drone's states missing for longer than this mean a link was down (a partition): a
             pending intent is re-sent as soon as states come back, instead of after `goal_timeout_s` [s].
+        delta_recovery: When to ask the map server again for map revisions that did not arrive (a later delta,
+            or the mission's revision, shows they exist), and when to give up and re-sync from a snapshot.
     """
 
     agent: str
@@ -103,6 +110,8 @@ class PlannerSettings:
     goal_timeout_s: float = 2.0
     link_gap_s: float = 1.0
     standby: bool = False
+    delta_recovery: RecoverySettings = field(
+        default_factory=lambda: RecoverySettings(wait_s=0.05, retry_s=0.2, give_up_s=2.0))
 
     def __post_init__(self) -> None:
         if self.standby and not self.agent:
@@ -156,6 +165,15 @@ class DronePlanner:
         """Deltas that arrived before their base revision, by base revision."""
         self.epoch: int | None = None
         """The map server epoch our replica follows (None before the first snapshot)."""
+        self.server_rev = 0
+        """The newest map revision known to exist (from a delta or the mission's progress)."""
+        self.gap: tuple[int, float, float] | None = None
+        """While revisions are missing: (our revision, when it last advanced, when the gap was noticed)."""
+        self.gap_asked = -math.inf
+        self.revs_asked = 0
+        """Revisions asked for again (`MapDeltaNack`), over the run."""
+        self.resyncs = 0
+        """Snapshot re-syncs after a gap (not the first load, not a map-server restart)."""
         self.phase = Phase.START
         """START -> (decide) -> WAIT_GOAL -> FLYING -> ARRIVED -> (decide) ...; DONE once nothing is left."""
         self.sent: Intent | None = None
@@ -186,17 +204,20 @@ class DronePlanner:
             lost = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.uint8))
         else:
             lost = self.map.merge_snapshot(snap.data, snap.rev)
+        if snap.epoch != self.epoch:
+            self.server_rev = 0
         self.epoch = snap.epoch
         while self.map.rev in self.early:  # deltas that came after the snapshot's revision
             self._apply(self.early.pop(self.map.rev))
         self.early.clear()
         self.map.track_frontiers()
         self.synced, self.need_snapshot = True, False
+        self.server_rev, self.gap = max(self.server_rev, self.map.rev), None
         return lost
 
     def on_delta(self, d: MapDelta) -> None:
         """Apply a delta in revision order: one that arrives early (its base revision not reached yet) waits for
-        the missing ones, up to `REORDER_WINDOW` deltas; a gap that stays open asks for a snapshot."""
+        the missing ones (`missing_revs` asks for them), up to `REORDER_WINDOW` deltas."""
         m = self.map
         if self.epoch is not None and d.epoch != self.epoch:
             log.warning("%s: the map server restarted (new epoch); re-syncing", self.s.agent)
@@ -205,19 +226,52 @@ class DronePlanner:
             return
         if not self.synced or d.rev <= m.rev:
             return
+        self.server_rev = max(self.server_rev, d.rev)
         if d.base_rev != m.rev:
             self.early[d.base_rev] = d
             if len(self.early) > REORDER_WINDOW:
-                log.warning("%s: map delta gap (have %d, next base %d); re-syncing", self.s.agent, m.rev,
-                            min(self.early))
-                self.synced, self.need_snapshot = False, True
-                self.early.clear()
+                self._resync(f"{len(self.early)} deltas wait for revision {m.rev + 1}")
             return
         self._apply(d)
         while m.rev in self.early:
             self._apply(self.early.pop(m.rev))
         for stale in [r for r in self.early if r < m.rev]:
             del self.early[stale]
+
+    def on_mission_rev(self, rev: int) -> None:
+        """The map server's revision from its mission progress: shows a lost delta that no later one follows."""
+        if self.synced:
+            self.server_rev = max(self.server_rev, rev)
+
+    def missing_revs(self, now: float) -> list[int]:
+        """The revisions to ask the map server for now (`MapDeltaNack`): those after our replica's, up to the
+        newest known, that have not arrived `wait_s` after the gap was noticed (a reordered delta may still come),
+        asked again every `retry_s`; a gap open for `give_up_s` re-syncs from a snapshot instead."""
+        m, r = self.map, self.s.delta_recovery
+        if not self.synced or self.server_rev <= m.rev:
+            self.gap = None
+            return []
+        if self.gap is None:
+            self.gap = (m.rev, now, now)
+        elif self.gap[0] != m.rev:  # partly filled: the give-up clock starts again, the rest was noticed already
+            self.gap = (m.rev, now, self.gap[2])
+        _, progress_at, noticed_at = self.gap
+        if now - progress_at > r.give_up_s:
+            self._resync(f"revision {m.rev + 1} missing for {now - progress_at:.1f} s")
+            return []
+        if now - noticed_at < r.wait_s or now - self.gap_asked < r.retry_s:
+            return []
+        self.gap_asked = now
+        revs = [v for v in range(m.rev + 1, self.server_rev + 1) if v - 1 not in self.early][:r.max_ask]
+        self.revs_asked += len(revs)
+        return revs
+
+    def _resync(self, why: str) -> None:
+        log.warning("%s: map delta gap (%s); re-syncing from a snapshot", self.s.agent, why)
+        self.synced, self.need_snapshot = False, True
+        self.early.clear()
+        self.gap = None
+        self.resyncs += 1
 
     def _apply(self, d: MapDelta) -> None:
         m = self.map
@@ -494,7 +548,7 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
         core.own_scan_seen = took_over  # the drone's surroundings are in the map already: decide at once
         team = TeamWatch(settings.team, me=f"planner/{settings.agent}")
         team.attach(rt)
-        for stream in (Streams.MAP_DELTA, Streams.STATE, Streams.GOAL, Streams.INTENT):
+        for stream in (Streams.MAP_DELTA, Streams.STATE, Streams.GOAL, Streams.INTENT, Streams.MISSION):
             rt.subscribe(stream)
         while not rt.stop.is_set():
             if core.need_snapshot:
@@ -522,8 +576,14 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
                         bus.rejections.add("content")
                     case Intent() as it if it.agent != settings.agent and not core.on_intent(it):
                         bus.rejections.add("content")
+                    case Mission() as ms:
+                        core.on_mission_rev(ms.rev)
             core.map.track_frontiers()  # once per batch of deltas
             now = time.monotonic()
+            revs = core.missing_revs(now)
+            if revs and core.epoch is not None:
+                bus.publish(Streams.MAP_DELTA_NACK, MapDeltaNack(hdr=bus.stamp(), agent=settings.agent,
+                                                                 epoch=core.epoch, revs=revs), agent=settings.agent)
             before = set(core.orphans)
             gone = team.lost(now)
             for agent in core.set_orphans(set(gone) - {settings.agent}):
@@ -536,6 +596,8 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
                 if intent is not None:
                     bus.publish(Streams.INTENT, intent, agent=settings.agent)
                 rt.errors, rt.decisions = core.errors, core.n_decisions  # in the next heartbeat
+        log.info("%s: map deltas: %d revisions asked for again, %d snapshot re-syncs after a gap", settings.agent,
+                 core.revs_asked, core.resyncs)
     return 0
 
 

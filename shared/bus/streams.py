@@ -30,6 +30,7 @@ from shared.msgs.models import (
     Intent,
     LandAll,
     MapDelta,
+    MapDeltaNack,
     MapInfo,
     MapSnapshot,
     Mission,
@@ -133,6 +134,9 @@ class Streams:
                               doc="scan numbers the map server missed; map server -> the sensor, which re-sends")
     MAP_DELTA = Stream("map_delta", "map/delta", MapDelta, QoS("data_high", "block"), writers=("map-server",),
                        doc="cells that changed in the shared belief; map server -> planners, monitors")
+    MAP_DELTA_NACK = Stream("map_delta_nack", "agent/{agent}/delta_nack", MapDeltaNack, QoS("data_high", "block"),
+                            writers=("planner",), scoped=("planner",),
+                            doc="map revisions a planner missed; planner -> map server, which re-publishes them")
     MAP_INFO = Stream("map_info", "map/info", MapInfo, QoS("data", "block"), queryable=True,
                       writers=("map-server",),
                       doc="the mission's map, identity and sensor settings; map server, queried at start")

@@ -143,6 +143,19 @@ class ObservationNack(_Msg):
     seqs: Annotated[list[Annotated[int, Field(ge=0)]], Field(max_length=256)]
 
 
+class MapDeltaNack(_Msg):
+    """Map revisions a planner's replica is missing (planner -> map server, which publishes them again as
+    `MapDelta`s): a lost delta is filled in a fraction of a second instead of re-syncing the whole map."""
+
+    kind: Literal["map_delta_nack_v1"] = "map_delta_nack_v1"
+    hdr: Header
+    agent: AgentId
+    """The drone whose planner asks."""
+    epoch: Annotated[int, Field(ge=0)]
+    """The map server epoch the replica follows; a nack for another epoch is ignored."""
+    revs: Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=1, max_length=64)]
+
+
 class MapDelta(_Msg):
     """Cells that changed from revision `base_rev` to `rev` (map server -> everyone), packed as in
     `Observation`; `passed` repeats the observation's passed-through cells so every replica keeps the same
@@ -272,8 +285,8 @@ class MissionEnd(_Msg):
 
 
 Message = Annotated[
-    AgentState | Intent | Goal | Observation | ObservationNack | MapDelta | MapSnapshot | MapInfo | Mission
-    | Heartbeat | EStop | LandAll | MissionEnd,
+    AgentState | Intent | Goal | Observation | ObservationNack | MapDeltaNack | MapDelta | MapSnapshot | MapInfo
+    | Mission | Heartbeat | EStop | LandAll | MissionEnd,
     Field(discriminator="kind"),
 ]
 """Any message, tagged by `kind`."""
