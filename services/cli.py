@@ -12,6 +12,7 @@
     marvel service  one service process (map-server, planner, arbiter, bridge-sim, bridge-crazyflie, sensor-sim,
                     monitor)
     marvel virtual-cf  virtual Crazyflies over udp:// for `marvel up --bridge crazyflie` without hardware
+    marvel fleet    check a fleet file (ours or Crazyswarm2's crazyflies.yaml): its notes and radio plan
     marvel dashboard  the live web dashboard of a mission (map, drones, coverage, health, e-stop)
     marvel estop    emergency-stop every drone of a mission (or land them: --land)
     marvel replay   summarise a mission recording, or publish it back into Zenoh at any speed
@@ -272,16 +273,20 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     agents, speed = args.agents, args.speed
     if args.bridge == "crazyflie":
-        from services.bridge_cf.fleet import load_fleet
+        from services.bridge_cf.radio_plan import read_checked
 
         if not args.crazyflies:
             print("marvel up: --bridge crazyflie needs --crazyflies FILE", file=sys.stderr)
             return 2
-        agents, speed = len(load_fleet(args.crazyflies).drones), 1.0  # real drones fly in real time
+        loaded, plan = read_checked(args.crazyflies)  # duplicate addresses refused here, before any process
+        for warning in [n.text for n in loaded.notes if n.level == "warning"] + plan.warnings:
+            print(f"marvel up: {args.crazyflies}: warning: {warning}", file=sys.stderr)
+        agents, speed = len(loaded.fleet.drones), 1.0  # real drones fly in real time
     s = UpSettings(agents=agents, map=args.map, planner=args.planner, fov_deg=args.fov, range_m=args.range,
                    seed=args.seed, time_scale=speed, mission=args.mission, endpoint=args.listen,
                    out=args.out, max_time_s=args.max_time, monitor=not args.no_monitor, record=not args.no_record,
-                   bridge=args.bridge, crazyflies=args.crazyflies, resume=args.resume, insecure=args.insecure,
+                   bridge=args.bridge, crazyflies=args.crazyflies, bridge_instance=args.bridge_instance,
+                   resume=args.resume, insecure=args.insecure,
                    services=tuple(x for x in (args.services or "").split(",") if x), connect=args.connect,
                    run_id=args.run_id, host=args.host or (_host_name() if args.services else "main"),
                    join_timeout_s=args.join_timeout,
@@ -331,6 +336,8 @@ def _print_commands(s: UpSettings, args: argparse.Namespace) -> int:
                "--mission", s.mission, "--out", s.out, "--run-id", run_id]
     if s.bridge == "crazyflie" and s.crazyflies:
         mission += ["--bridge", "crazyflie", "--crazyflies", s.crazyflies]
+        if s.bridge_instance != "crazyflie":
+            mission += ["--bridge-instance", s.bridge_instance]
     if s.security:
         mission += ["--security", s.security]
     insecure = ["--insecure"] if is_exposed(ep) and not (s.security and ep.startswith("tls/")) else []
@@ -382,6 +389,25 @@ def _print_placement(s: UpSettings) -> int:
     for name, x, y, yaw in arena_placement(fleet.transform, poses):
         print(f"{name}: {{initial_position: [{x:.3f}, {y:.3f}, 0.0], initial_yaw_deg: {yaw:.1f}}}")
     return 0
+
+
+def cmd_fleet(args: argparse.Namespace) -> int:
+    """`marvel fleet check FILE`: read a fleet file of either format, print the loader's notes and the radio plan;
+    exit 1 when the plan has errors (duplicate addresses), 2 when the file cannot be used."""
+    from services.bridge_cf.fleet import read_fleet
+    from services.bridge_cf.radio_plan import plan_radios
+
+    loaded = read_fleet(args.file)
+    version = f", fileversion {loaded.fileversion}" if loaded.fileversion is not None else ""
+    drones = loaded.fleet.drones
+    print(f"{args.file}: {'Crazyswarm2' if loaded.format == 'crazyswarm2' else 'marvel'} format{version}, "
+          f"{len(drones)} drone{'s' if len(drones) != 1 else ''}: {', '.join(d.name for d in drones)}")
+    for note in loaded.notes:
+        print(f"{note.level}: {note.text}")
+    plan = plan_radios(drones)
+    for line in plan.lines():
+        print(line)
+    return 1 if plan.errors else 0
 
 
 def cmd_virtual_cf(args: argparse.Namespace) -> int:
@@ -693,7 +719,11 @@ def add_up_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bridge", choices=("sim", "crazyflie"), default=U.bridge,
                    help="simulated drones, or the Crazyflies of --crazyflies over cflib (real time)")
     p.add_argument("--crazyflies", default=U.crazyflies,
-                   help="fleet file for --bridge crazyflie (deploy/crazyflies.yaml)")
+                   help="fleet file for --bridge crazyflie: deploy/crazyflies.yaml's format or Crazyswarm2's "
+                   "crazyflies.yaml (check it with `marvel fleet check FILE`)")
+    p.add_argument("--bridge-instance", default=U.bridge_instance, metavar="ID",
+                   help="the radio bridge's instance id; one per host when hosts split the radios (each with "
+                   "--services bridge and a --crazyflies file of its own drones)")
     p.add_argument("--placement", action="store_true",
                    help="with --crazyflies: print where the map lies in the arena and where to put each drone")
     p.add_argument("--print-commands", action="store_true",
@@ -717,6 +747,14 @@ def add_up_arguments(p: argparse.ArgumentParser) -> None:
                    "router's access-control list; endpoints tls/")
     p.add_argument("--join-timeout", type=float, default=U.join_timeout_s,
                    help="how long to wait for services on other hosts [s]")
+
+
+def add_fleet_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel fleet check`."""
+    sub = p.add_subparsers(dest="fleet_cmd", required=True)
+    c = sub.add_parser("check", help="read a fleet file (ours or Crazyswarm2's crazyflies.yaml), print its notes "
+                       "and radio plan (drones per radio, channels, rates); exit 1 on duplicate addresses")
+    c.add_argument("file", help="fleet file")
 
 
 def add_virtual_cf_arguments(p: argparse.ArgumentParser) -> None:
@@ -815,6 +853,7 @@ COMMANDS: dict[str, tuple[str, typing.Callable[[argparse.ArgumentParser], None],
     "up": ("a whole mission on this machine (router + every service + monitor)", add_up_arguments, cmd_up),
     "virtual-cf": ("virtual Crazyflies over udp:// for --bridge crazyflie without hardware",
                    add_virtual_cf_arguments, cmd_virtual_cf),
+    "fleet": ("check a fleet file (ours or Crazyswarm2's): notes and radio plan", add_fleet_arguments, cmd_fleet),
     "router": ("a Zenoh router for a base station (services connect to it)", add_router_arguments, cmd_router),
     "estop": ("emergency-stop (or --land) every drone of a mission", add_estop_arguments, cmd_estop),
     "replay": ("summarise a mission recording, or publish it into a mission (--connect/--listen, --speed)",

@@ -13,16 +13,20 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 from cflib.crazyflie import Crazyflie
 from cflib.crazyflie.log import LogConfig
+from cflib.crazyflie.param import ParamTocElement
 
 from services.fleet.fsm import Command
+from services.fleet.settings import ParamValue
 
 POSE_VARIABLES = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "stateEstimate.yaw")
 BATTERY_VARIABLE = "pm.vbat"
 ESTOP_REPEATS = 3
+FLOAT_TYPES = ("<f", "<d", "<e")
+"""cflib's struct formats of the floating-point parameter types (float, double, FP16)."""
 
 
 class CflibDrone:
@@ -61,6 +65,31 @@ class CflibDrone:
                 self.cf.param.set_value(name, value)
                 done.append(name)
         return done
+
+    def set_firmware_params(self, params: Mapping[str, ParamValue]) -> tuple[list[str], list[tuple[str, str]]]:
+        """After connecting, set the fleet file's firmware parameters (`DroneEntry.firmware_params`). Each one is
+        set only where the firmware's parameter TOC has it and it can be set. Call this before `prepare`, so that
+        an estimator chosen here is the one `prepare` resets.
+
+        Returns:
+            (names set, (name, why) of those skipped): not in the TOC, read-only, or a fraction for an integer
+            parameter (cflib would cut it off).
+        """
+        toc = self.cf.param.toc
+        done: list[str] = []
+        skipped: list[tuple[str, str]] = []
+        for name, value in params.items():
+            element = toc.get_element_by_complete_name(name)
+            if element is None:
+                skipped.append((name, "not in the firmware's parameter TOC"))
+            elif element.access == ParamTocElement.RO_ACCESS:
+                skipped.append((name, "read-only in the firmware"))
+            elif element.pytype not in FLOAT_TYPES and not float(value).is_integer():
+                skipped.append((name, f"{value:g} is not a whole number, and the parameter is {element.ctype}"))
+            else:
+                self.cf.param.set_value(name, value)
+                done.append(name)
+        return done, skipped
 
     def _link_lost(self, uri: str, msg: str) -> None:
         if not self.lost.is_set():

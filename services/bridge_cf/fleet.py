@@ -5,11 +5,14 @@ One pydantic model, `FleetFile`, describes the file; it both reads it (`load_fle
 bridge flies) and writes it (`FleetFile.to_yaml`, used by `placement.fleet_yaml`), so a written file always loads.
 Its defaults are taken from `Geofence`, `ArenaTransform`, `FlightSettings` and `Fleet` (written once, there). An
 unknown key, a wrong type or an out-of-range value is a `SwarmError` of one line naming the file and the field path.
+
+`read_fleet` (and `load_fleet`) also read Crazyswarm2's own `crazyflies.yaml` as it is, told apart by its
+`robots:` key (`services.bridge_cf.crazyswarm2`); `read_fleet` returns the loader's notes with the fleet.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, Self
 
@@ -24,6 +27,7 @@ from shared.bus.keys import check_id
 from shared.errors import SwarmError
 
 FILE_VERSION: Literal[1] = 1
+FleetFormat = Literal["marvel", "crazyswarm2"]
 
 
 Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
@@ -172,8 +176,13 @@ class FleetFile(_Section):
         return self
 
     @classmethod
-    def checked(cls, data: object, where: str) -> Self:
+    def checked(cls, data: object, where: str, prefix: str = "") -> Self:
         """Validate a mapping (a parsed file, or sections built in code).
+
+        Args:
+            data: The mapping.
+            where: The file (or caller) an error names first.
+            prefix: Put before every field path an error names (`marvel.` for the section of a Crazyswarm2 file).
 
         Raises:
             SwarmError: one line: `where`, the path of the first bad field and what is wrong with it.
@@ -183,7 +192,7 @@ class FleetFile(_Section):
         try:
             return cls.model_validate(data)
         except ValidationError as e:
-            raise SwarmError(_describe(e, where)) from None
+            raise SwarmError(describe_error(e, where, prefix)) from None
 
     @classmethod
     def load(cls, path: str | Path) -> Self:
@@ -193,14 +202,7 @@ class FleetFile(_Section):
             SwarmError: an unreadable file, or an invalid field (the message names the file and the field path).
         """
         p = Path(path)
-        try:
-            raw = yaml.safe_load(p.read_text())
-        except (OSError, yaml.YAMLError) as e:
-            mark = getattr(e, "problem_mark", None)
-            why = (f"{getattr(e, 'problem', None) or e} at line {mark.line + 1}, column {mark.column + 1}" if mark
-                   else " ".join(str(e).split()))
-            raise SwarmError(f"{p}: cannot read the fleet file: {why}") from e
-        return cls.checked(raw, str(p))
+        return cls.checked(read_yaml(p), str(p))
 
     def to_yaml(self) -> str:
         """The file text (yaml.safe_dump): every field written, in the model's order."""
@@ -236,16 +238,18 @@ def _known_keys(loc: tuple[int | str, ...]) -> list[str]:
     return list(model.model_fields)
 
 
-def _describe(err: ValidationError, where: str) -> str:
-    """One line for the first error: `where: field.path: what is wrong, got VALUE`."""
+def describe_error(err: ValidationError, where: str, prefix: str = "") -> str:
+    """One line for the first error: `where: prefix.field.path: what is wrong, got VALUE`."""
     first = err.errors()[0]
     loc = first["loc"]
     # a list index is [i]; a mapping key (a drone name, even a number) is .name
-    path = "".join(f"[{part}]" if isinstance(part, int) and loc[i + 1:i + 2] != ("[key]",) else f".{part}"
-                   for i, part in enumerate(loc) if part != "[key]").lstrip(".")
+    joined = "".join(f"[{part}]" if isinstance(part, int) and loc[i + 1:i + 2] != ("[key]",) else f".{part}"
+                     for i, part in enumerate(loc) if part != "[key]").lstrip(".")
+    path = prefix + joined if joined else ""
     kind, value = first["type"], first["input"]
     if kind == "value_error":
-        msg = str(first["ctx"]["error"])
+        # a whole-file check (`_under_the_ceiling`) has no path of its own: its message starts with the field's
+        msg = str(first["ctx"]["error"]) if joined else prefix + str(first["ctx"]["error"])
     elif kind == "extra_forbidden":
         known = _known_keys(loc)
         msg = "unknown key" + (f" (known keys: {', '.join(known)})" if known else "")
@@ -259,10 +263,65 @@ def _describe(err: ValidationError, where: str) -> str:
     return f"{where}: {path + ': ' if path else ''}{msg}" + (f" (and {more} more)" if more else "")
 
 
-def load_fleet(path: str | Path) -> Fleet:
-    """Read and validate a fleet file into the typed `Fleet`.
+def read_yaml(path: Path) -> object:
+    """The parsed YAML of a fleet file.
+
+    Raises:
+        SwarmError: the file cannot be read or is no YAML (one line: the file, the problem, line and column).
+    """
+    try:
+        return yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as e:
+        mark = getattr(e, "problem_mark", None)
+        why = (f"{getattr(e, 'problem', None) or e} at line {mark.line + 1}, column {mark.column + 1}" if mark
+               else " ".join(str(e).split()))
+        raise SwarmError(f"{path}: cannot read the fleet file: {why}") from e
+
+
+@dataclass(frozen=True)
+class FleetNote:
+    """A remark of the loader, for the bridge's log and `marvel fleet check`.
+
+    Attributes:
+        level: `info` (a key read but not used, a robot left out, a name changed) or `warning` (a key neither
+            format knows, a newer file version).
+        text: One line, naming the key's path where there is one.
+    """
+
+    level: Literal["info", "warning"]
+    text: str
+
+
+@dataclass(frozen=True)
+class LoadedFleet:
+    """A fleet file as read: the fleet, the file's format and version, and the loader's notes."""
+
+    fleet: Fleet
+    format: FleetFormat
+    fileversion: int | None
+    notes: tuple[FleetNote, ...] = ()
+
+
+def read_fleet(path: str | Path) -> LoadedFleet:
+    """Read a fleet file of either format: Crazyswarm2's `crazyflies.yaml` (it has `robots:`;
+    `services.bridge_cf.crazyswarm2`) or our own (fileversion 1, `crazyflies:`).
 
     Raises:
         SwarmError: an unreadable file, or an invalid field (the message names the file and the field path).
     """
-    return FleetFile.load(path).to_fleet()
+    p = Path(path)
+    raw = read_yaml(p)
+    if isinstance(raw, dict) and "robots" in raw:
+        from services.bridge_cf.crazyswarm2 import from_crazyswarm2
+
+        return from_crazyswarm2(raw, str(p))
+    return LoadedFleet(FleetFile.checked(raw, str(p)).to_fleet(), "marvel", FILE_VERSION)
+
+
+def load_fleet(path: str | Path) -> Fleet:
+    """Read and validate a fleet file of either format (`read_fleet`) into the typed `Fleet`.
+
+    Raises:
+        SwarmError: an unreadable file, or an invalid field (the message names the file and the field path).
+    """
+    return read_fleet(path).fleet

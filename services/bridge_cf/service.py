@@ -3,11 +3,20 @@
 In: `Streams.GOAL` (approved goals, map frame), `ESTOP`, `LAND_ALL`, `MISSION`. Out: `STATE` at
 `state_hz` (map frame, from the drones' own state estimate), one liveliness token per drone.
 
-Start-up: every drone is connected in parallel (cflib `Crazyflie.open_link` with a TOC cache, so a second start
-skips the TOC download), the high-level commander is enabled, the Kalman filter reset, the pose log block started
-(stateEstimate x/y/z/yaw + pm.vbat at `log_period_ms`), then every drone arms and takes off together. A drone that
-does not connect within `connect_timeout_s` ends the service with exit code 2 and names it. On SIGINT/SIGTERM the
-bridge lands what is airborne (waiting up to the landing time plus a second) before it closes the links.
+Start-up: the fleet file (ours, or Crazyswarm2's `crazyflies.yaml`) is read and its radio plan checked
+(`check_fleet`: the loader's notes and the plan's warnings are logged; duplicate addresses refuse the start). Every
+drone is then connected in parallel (cflib `Crazyflie.open_link` returns at once and downloads the TOCs on the
+link's own threads, with a TOC cache, so a second start skips the download). The fleet file's firmware parameters
+are set, the high-level commander enabled, the Kalman filter reset, the pose log block started (stateEstimate
+x/y/z/yaw + pm.vbat at `log_period_ms`), then every drone arms and takes off together. A drone that does not connect
+within `connect_timeout_s` ends the service with exit code 2 and names it. On SIGINT/SIGTERM the bridge lands what
+is airborne (waiting up to the landing time plus a second) before it closes the links.
+
+Several radios: cflib runs one thread per Crazyradio and one per link (`services.bridge_cf.radio_plan`), so links
+on `radio://0/...` and `radio://1/...` connect and exchange packets in parallel. This loop only hands each packet to
+its link's one-packet queue. Several bridges can also share a fleet: each one flies its own fleet file (a subset,
+e.g. one per radio host) under its own `--instance`, and no drone can be flown by two of them (each drone's
+liveliness token is unique).
 
 The decisions (geofence, link loss, battery, at_goal) are in `services.fleet.core`, the flight state machine
 in `services.fleet.fsm`; this module only moves events between cflib, Zenoh and the core.
@@ -34,14 +43,16 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from services.bridge_cf.fleet import load_fleet
+from services.bridge_cf.radio_plan import read_checked
 from services.fleet.core import FleetCore
 from services.fleet.fsm import Command
-from services.fleet.settings import Fleet
+from services.fleet.settings import Fleet, ParamValue
 from services.runtime import RT_PRIORITY, Received, Runtime, raise_priority, service_runtime
+from shared.bus.keys import check_id
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import SwarmError
@@ -75,8 +86,10 @@ class BridgeCfSettings:
     """Settings of the radio bridge.
 
     Attributes:
-        fleet_path: The fleet file (deploy/crazyflies.yaml format).
+        fleet_path: The fleet file (deploy/crazyflies.yaml format, or Crazyswarm2's crazyflies.yaml).
         agents: Drones of the fleet this bridge flies (empty: all).
+        instance: This bridge's instance id (`bridge/<instance>` on the bus, and in the secure profile): one per
+            bridge when several fly parts of one fleet (one per radio host).
         cache_dir: cflib TOC cache folder.
         connect_timeout_s: Longest wait for one drone's link and TOCs [s].
         state_hz: Agent-state publication rate [Hz].
@@ -88,6 +101,7 @@ class BridgeCfSettings:
 
     fleet_path: str
     agents: tuple[str, ...] = ()
+    instance: str = "crazyflie"
     cache_dir: str = "runs/cf-toc-cache"
     connect_timeout_s: float = 20.0
     state_hz: float = 20.0
@@ -166,8 +180,34 @@ def estop_now(links: dict[str, _Link], path: EStopPath, bus: Bus, item: Received
     return False
 
 
+def check_fleet(path: str) -> Fleet:
+    """Read the fleet file (either format) and check its radio plan. The loader's notes (info or warning) and the
+    plan (each radio and its drones; its warnings as warnings) are logged, one line each.
+
+    Raises:
+        SwarmError: the file cannot be used, or the plan has errors (two drones on one channel, rate and address,
+            or one URI twice): the bridge refuses to start.
+    """
+    loaded, plan = read_checked(path)
+    for note in loaded.notes:
+        (log.warning if note.level == "warning" else log.info)("%s: %s", path, note.text)
+    for line in plan.lines():
+        (log.warning if line.startswith("warning: ") else log.info)("radio plan: %s", line.removeprefix("warning: "))
+    return loaded.fleet
+
+
+def _set_firmware_params(lk: _Link, params: Mapping[str, ParamValue]) -> None:
+    """The fleet file's firmware parameters on one drone, each set or skipped one logged."""
+    done, skipped = lk.drone.set_firmware_params(params)
+    for name in done:
+        log.info("%s: firmware parameter %s = %s", lk.name, name, params[name])
+    for name, why in skipped:
+        log.warning("%s: firmware parameter %s not set: %s", lk.name, name, why)
+
+
 def _connect_all(links: dict[str, _Link], fleet: Fleet, settings: BridgeCfSettings) -> None:
-    """Open every link in parallel and start each pose log; raises SwarmError naming the drones that failed."""
+    """Open every link in parallel (`open_link` returns at once) and start each pose log; raises SwarmError naming
+    the drones that failed."""
     for lk in links.values():
         lk.open()
     deadline = time.monotonic() + settings.connect_timeout_s
@@ -176,7 +216,9 @@ def _connect_all(links: dict[str, _Link], fleet: Fleet, settings: BridgeCfSettin
            if not lk.connected.wait(max(0.0, deadline - time.monotonic())) or lk.failed]
     if bad:
         raise SwarmError("could not connect: " + "; ".join(bad))
+    entries = {d.name: d for d in fleet.drones}
     for lk in links.values():
+        _set_firmware_params(lk, entries[lk.name].firmware_params)  # before the estimator reset
         lk.drone.prepare(settings.reset_estimator)
         lk.drone.start_pose_log(fleet.log_period_ms, battery=True)
 
@@ -187,13 +229,14 @@ def main(settings: BridgeCfSettings, bus_settings: BusSettings, stop: threading.
 
     logging.getLogger("cflib").setLevel(logging.WARNING)  # cflib logs every connection step at INFO
     log.info("%s", raise_priority(settings.rt_priority) if settings.realtime else "real-time priority off")
-    fleet = load_fleet(settings.fleet_path)
+    fleet = check_fleet(settings.fleet_path)
     core = FleetCore(fleet, settings.agents)
     uris = {d.name: d.uri for d in fleet.drones}
     links: dict[str, _Link] = {}
     path = EStopPath()
     unique = tuple(("drone", n) for n in core.names)
-    with service_runtime(bus_settings, "bridge", "crazyflie", stop, unique=unique) as rt:
+    with service_runtime(bus_settings, "bridge", check_id(settings.instance, "bridge instance"), stop,
+                         unique=unique) as rt:
         bus = rt.bus
         try:
             cflib.crtp.init_drivers()
@@ -307,8 +350,12 @@ def _land_before_exit(core: FleetCore, links: dict[str, _Link], rt: Runtime, fle
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """CLI options of the radio bridge."""
-    p.add_argument("--crazyflies", required=True, help="fleet file (deploy/crazyflies.yaml format)")
+    p.add_argument("--crazyflies", required=True, help="fleet file: deploy/crazyflies.yaml's format, or "
+                   "Crazyswarm2's crazyflies.yaml (`marvel fleet check FILE` shows its radio plan)")
     p.add_argument("--agents", default="", help="comma-separated subset of the fleet (default: all)")
+    p.add_argument("--instance", default=BridgeCfSettings.instance,
+                   help="this bridge's instance id, one per bridge when several fly parts of one fleet "
+                   "(e.g. one per radio host, each with its own --crazyflies file)")
     p.add_argument("--cache-dir", default="runs/cf-toc-cache", help="cflib TOC cache folder")
     p.add_argument("--connect-timeout", type=float, default=20.0, help="longest wait for one link [s]")
     p.add_argument("--state-hz", type=float, default=20.0, help="agent-state rate [Hz]")
@@ -321,6 +368,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def settings_from(args: argparse.Namespace) -> BridgeCfSettings:
     """Settings from parsed CLI options."""
     return BridgeCfSettings(fleet_path=args.crazyflies, agents=tuple(a for a in args.agents.split(",") if a),
+                            instance=args.instance,
                             cache_dir=args.cache_dir, connect_timeout_s=args.connect_timeout,
                             state_hz=args.state_hz, reset_estimator=not args.no_estimator_reset,
                             **({"realtime": False} if args.no_realtime else {}), rt_priority=args.rt_priority)

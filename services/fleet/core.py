@@ -113,8 +113,7 @@ class FleetCore:
             raise ValueError(f"not in the fleet file: {missing}")
         self.names = names
         for n in names:
-            f = self.fleet
-            self.drones[n] = DroneSlot(n, FlightFsm(f.flight), BatteryWatch(f.battery_warn_v, f.battery_land_v))
+            self.drones[n] = DroneSlot(n, FlightFsm(self.fleet.flight), self.fleet.battery_watch(n))
 
     # ------------------------------------------------------------------ events
     def on_connected(self, name: str, now: float) -> list[Command]:

@@ -35,8 +35,9 @@ def service_commands(settings: UpSettings, endpoint: str, run_id: str, snapshot:
     fleet = settings.fleet()
     if fleet is not None and settings.crazyflies:
         fence = ",".join(f"{v:g}" for v in map_fence(fleet, grid, cell))  # the map cut to the arena
+        instance = [] if settings.bridge_instance == "crazyflie" else ["--instance", settings.bridge_instance]
         bridge = ("bridge-crazyflie", ["bridge-crazyflie", *common, "--crazyflies", settings.crazyflies,
-                                       "--cache-dir", str(Path(settings.out) / "cf-toc-cache")])
+                                       "--cache-dir", str(Path(settings.out) / "cf-toc-cache"), *instance])
     else:
         bridge = ("bridge-sim", ["bridge-sim", *common, "--time-scale", f"{settings.time_scale:g}",
                                  "--drones=" + ";".join(f"{a}:{x:g},{y:g},{yaw:g}" for a, x, y, yaw in drones)])

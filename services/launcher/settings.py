@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from services.bridge_cf.fleet import load_fleet
+from services.bridge_cf.radio_plan import read_checked
 from services.fleet.settings import Fleet
 from shared.bus.keys import ID_RE, RUN_ID_RE, check_id
 from shared.errors import ConfigError, SwarmError
@@ -54,7 +54,10 @@ class UpSettings:
             the drones block each other).
         bridge: `sim` (simulated drones) or `crazyflie` (the fleet of `crazyflies` over cflib; real time, the
             drones' count, names and take-off poses come from the fleet file).
-        crazyflies: Fleet file for `bridge = crazyflie`.
+        crazyflies: Fleet file for `bridge = crazyflie` (ours or Crazyswarm2's `crazyflies.yaml`). A file with a
+            subset of the fleet, on the host of its radios, splits the radios over hosts: each such host runs
+            `--services bridge` with its own `bridge_instance`.
+        bridge_instance: The radio bridge's instance id (`bridge/<id>`), unique per bridge of the mission.
         services: The part of the mission this host runs (empty: all of it, with the router): names of
             `SERVICE_NAMES` or `planner-<agent>`. The host that runs the map server leads: it decides the end and
             tells every host (`MissionEnd`); the others wait for the services they need from other hosts, then
@@ -94,6 +97,7 @@ class UpSettings:
     restart_delay_s: float = 1.0
     bridge: Literal["sim", "crazyflie"] = "sim"
     crazyflies: str | None = None
+    bridge_instance: str = "crazyflie"
     resume: str | None = None
     insecure: bool = False
     services: tuple[str, ...] = ()
@@ -129,6 +133,7 @@ class UpSettings:
         if self.max_restarts < 0:
             raise ConfigError(f"max_restarts must be >= 0, got {self.max_restarts}")
         check_id(self.host, "host name")
+        check_id(self.bridge_instance, "bridge instance")
         for name in self.services:
             if name not in SERVICE_NAMES and not (name.startswith("planner-") and ID_RE.match(name[8:])):
                 raise ConfigError(f"unknown service {name!r} in --services (use {', '.join(SERVICE_NAMES)} or "
@@ -173,5 +178,9 @@ class UpSettings:
         return WorldConfig(fov_deg=self.fov_deg, range_m=self.range_m)
 
     def fleet(self) -> Fleet | None:
-        """The radio bridge's fleet file, read and checked (None with the simulated bridge)."""
-        return load_fleet(self.crazyflies) if self.bridge == "crazyflie" and self.crazyflies else None
+        """The radio bridge's fleet file, read and checked with its radio plan (None with the simulated bridge).
+
+        Raises:
+            SwarmError: the file cannot be used, or its radio plan has errors (duplicate addresses).
+        """
+        return read_checked(self.crazyflies)[0].fleet if self.bridge == "crazyflie" and self.crazyflies else None

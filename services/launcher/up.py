@@ -172,7 +172,8 @@ def _identities(settings: UpSettings, team: list[str]) -> list[tuple[str, str]]:
         out.append(("router", "base"))
     fixed = {"map-server": ("map-server", "main"), "sensor-sim": ("sensor-sim", "main"),
              "arbiter": ("arbiter", "main"),
-             "bridge-sim" if settings.bridge == "sim" else "bridge-crazyflie": ("bridge", settings.bridge)}
+             "bridge-sim" if settings.bridge == "sim" else "bridge-crazyflie":
+                 ("bridge", "sim" if settings.bridge == "sim" else settings.bridge_instance)}
     out += [ident for name, ident in fixed.items() if settings.runs(name)]
     return out + [("planner", a) for a in team if settings.runs(f"planner-{a}")]
 
