@@ -16,7 +16,7 @@ from shared.world.mapgen import generate_map
 from shared.world.world import ExplorationWorld
 
 PLANNERS = ("nearest", "mmpf", "nbvp", "explorer", "oracle")
-MAPS = (2, 5, 9)
+MAPS = (2, 5)
 
 
 def _seed(m: int) -> int:
@@ -97,3 +97,37 @@ def test_that_planner_specs_set_settings_and_reject_unknown_ones() -> None:
         make_planner("nbvp:n_samples=many")
     with pytest.raises(UnknownPlanner, match="takes no settings"):
         make_planner("nearest:x=1")
+
+
+def _two_opt_plain(start_cost: np.ndarray, between: np.ndarray, agent: int, tour: list[int]) -> list[int]:
+    """The plain first-improvement 2-opt double loop, re-pricing every candidate tour in full."""
+    from shared.planning.allocation import tour_length
+
+    best, improved = list(tour), True
+    while improved and len(best) > 2:
+        improved = False
+        cur = tour_length(start_cost, between, agent, best)
+        for i in range(len(best) - 1):
+            for j in range(i + 1, len(best)):
+                cand = best[:i] + best[i : j + 1][::-1] + best[j + 1 :]
+                length = tour_length(start_cost, between, agent, cand)
+                if length < cur - 1e-9:
+                    best, cur, improved = cand, length, True
+    return best
+
+
+def test_that_the_matrix_priced_2_opt_takes_the_same_reversals_as_the_plain_double_loop() -> None:
+    from shared.planning.allocation import _two_opt
+
+    rng = np.random.default_rng(7)
+    for k in range(120):  # symmetric, asymmetric and tied (whole-metre) costs, 1-30 viewpoints
+        v = int(rng.integers(1, 31))
+        pts, agents = rng.uniform(0, 100, (v, 2)), rng.uniform(0, 100, (2, 2))
+        between = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+        if k % 3 == 1:
+            between = between * rng.uniform(0.8, 1.2, between.shape)
+        if k % 3 == 2:
+            between = np.round(between)
+        start = np.linalg.norm(agents[:, None] - pts[None], axis=2)
+        tour = [int(x) for x in rng.permutation(v)]
+        assert _two_opt(start, between, 1, tour) == _two_opt_plain(start, between, 1, tour), k

@@ -49,19 +49,38 @@ def _best_insertion(start_cost: np.ndarray, between: np.ndarray, agent: int, tou
 
 
 def _two_opt(start_cost: np.ndarray, between: np.ndarray, agent: int, tour: list[int]) -> list[int]:
-    """Improve one open tour with 2-opt segment reversals (first improvement, until none applies)."""
-    best = list(tour)
-    improved = True
-    while improved and len(best) > 2:
-        improved = False
-        cur = tour_length(start_cost, between, agent, best)
-        for i in range(len(best) - 1):
-            for j in range(i + 1, len(best)):
-                cand = best[:i] + best[i : j + 1][::-1] + best[j + 1 :]
-                length = tour_length(start_cost, between, agent, cand)
-                if length < cur - 1e-9:
-                    best, cur, improved = cand, length, True
-    return best
+    """Improve one open tour with 2-opt segment reversals (first improvement, until none applies).
+
+    The reversals of `tour[i..j]` are scanned in (i, j) order and the first that shortens the tour is taken, then
+    the scan goes on from (i, j + 1) over the new tour, as the plain double loop does; but every reversal is priced
+    at once, as a matrix, from its two changed end edges and prefix sums of the edges in both directions (so
+    `between` need not be symmetric): O(n^2) numpy work per reversal taken instead of O(n^3) Python work per pass.
+    """
+    t = np.asarray(tour, dtype=np.int64)
+    n = t.size
+    if n <= 2:
+        return [int(v) for v in t]
+    rows, cols = np.indices((n, n))
+    upper = cols > rows
+    improved, cursor = False, 0  # cursor: the first (i, j) still to try, as a row-major index
+    while True:
+        edges = between[t[:-1], t[1:]]
+        fwd = np.concatenate(([0.0], np.cumsum(edges)))  # fwd[k]: along the tour from t[0] to t[k]
+        bwd = np.concatenate(([0.0], np.cumsum(between[t[1:], t[:-1]])))  # the same edges, flown backwards
+        into = np.vstack((start_cost[agent, t][None, :], between[t[:-1]][:, t]))  # [i, j]: before i -> t[j]
+        out = np.hstack((between[t][:, t[1:]], np.zeros((n, 1))))  # [i, j]: t[i] -> after j (0 at the end)
+        old_out = np.concatenate((edges, [0.0]))
+        delta = (into - np.diag(into)[:, None]) + (out - old_out[None, :]) \
+            + (bwd[None, :] - bwd[:, None]) - (fwd[None, :] - fwd[:, None])
+        hits = np.flatnonzero((upper & (delta < -1e-9)).ravel()[cursor:])
+        if hits.size == 0:
+            if not improved:
+                return [int(v) for v in t]
+            improved, cursor = False, 0  # another pass over the improved tour
+            continue
+        i, j = divmod(cursor + int(hits[0]), n)
+        t[i : j + 1] = t[i : j + 1][::-1].copy()
+        improved, cursor = True, i * n + j + 1
 
 
 def _construct(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray, tie_weight: float,
