@@ -98,11 +98,17 @@ def router() -> Iterator[tuple[Bus, str]]:
     bus.close()
 
 
-@pytest.mark.timeout(400)
-def test_that_marvel_up_explores_a_generated_map_to_99_percent_seen_through_subscriptions(tmp_path: Path) -> None:
-    proc, ep = start_up(tmp_path, "e2e", 4, "generated:0", "--speed", "20", "--max-time", "300")
+@pytest.mark.timeout(500)
+def test_that_the_readme_main_command_explores_to_99_percent_seen_through_subscriptions_and_again_from_empty(
+        tmp_path: Path) -> None:
+    # the README's main command (faster drones, no drawing, a loopback endpoint this test listens on) in an empty
+    # folder to the end; then the same command again in the same folder for 8 s, enough to show it starts a
+    # mission of its own from an empty map
+    ep = free_tcp_endpoint()
+    proc = spawn("up", "--speed", "20", "--no-monitor", "--listen", ep, "--max-time", "300", log=tmp_path / "up0.log",
+                 cwd=tmp_path)
     try:
-        bus = client(ep, "e2e")
+        bus = client(ep, "up")  # the default mission id
         agents: set[str] = set()
         coverage = [0.0]  # the highest coverage published
         lock = threading.Lock()
@@ -121,13 +127,14 @@ def test_that_marvel_up_explores_a_generated_map_to_99_percent_seen_through_subs
         bus.close()
     finally:
         stop([proc])
-    log = (tmp_path / "up.log").read_text()
+    log = (tmp_path / "up0.log").read_text()
     assert rc == 0, log
     assert agents == {"cf1", "cf2", "cf3", "cf4"}
     assert coverage[0] > 0.99
-    run = tmp_path / "latest"
+    run = (tmp_path / "runs" / "up" / "latest").resolve()
+    assert str(run.relative_to(tmp_path)) + "/report.md" in log  # the command names its own run folder
     report = json.loads((run / "report.json").read_text())
-    assert report["end_reason"] == "coverage" and report["coverage"] > 0.99
+    assert report["end_reason"] == "coverage" and report["coverage"] > 0.99 and report["resumed_from"] is None
     assert set(report["path_lengths_m"]) == {"cf1", "cf2", "cf3", "cf4"} and report["max_path_m"] > 20
     assert all(code == 0 for code in report["exit_codes"].values()), report["exit_codes"]
     assert (run / "map.png").stat().st_size > 0 and (run / "coverage.png").stat().st_size > 0
@@ -141,35 +148,22 @@ def test_that_marvel_up_explores_a_generated_map_to_99_percent_seen_through_subs
     assert inv.rejected == 0 and inv.unknown < 0.05 * inv.comparisons  # states came without long gaps
     sent = check_recording(run / "mission.mcap", 1.0, None, clock="sent")
     assert abs(sent.min_distance_m - inv.min_distance_m) < 0.2
-
-
-@pytest.mark.timeout(500)
-def test_that_the_readme_main_command_twice_in_one_folder_gives_two_missions_from_an_empty_map(
-        tmp_path: Path) -> None:
-    # the README's main command (faster drones, no drawing), twice in the same working folder: the first to the
-    # end, the second for 8 s (enough to show it starts from an empty map of its own)
-    reports = []
-    for k, limit in enumerate(("200", "8")):
-        proc = spawn("up", "--speed", "20", "--no-monitor", "--max-time", limit, log=tmp_path / f"up{k}.log",
-                     cwd=tmp_path)
-        try:
-            rc = proc.wait(240)
-        finally:
-            stop([proc])
-        out = (tmp_path / f"up{k}.log").read_text()
-        assert rc == (0 if k == 0 else 1), out  # a mission stopped by its time limit exits 1
-        run = (tmp_path / "runs" / "up" / "latest").resolve()
-        reports.append((run, json.loads((run / "report.json").read_text())))
-        assert str(run.relative_to(tmp_path)) + "/report.md" in out  # the command names its own run folder
-    (run_a, a), (run_b, b) = reports
-    assert run_a != run_b and a["run_id"] != b["run_id"]
-    assert a["end_reason"] == "coverage" and a["coverage"] > 0.99 and a["max_path_m"] > 20, a["max_path_m"]
-    assert b["end_reason"] == "time_limit" and b["coverage"] < a["coverage"]
-    for r in (a, b):
-        assert r["resumed_from"] is None
+    # the same command again in the same folder
+    again = spawn("up", "--speed", "20", "--no-monitor", "--max-time", "8", log=tmp_path / "up1.log", cwd=tmp_path)
+    try:
+        rc = again.wait(240)
+    finally:
+        stop([again])
+    out = (tmp_path / "up1.log").read_text()
+    assert rc == 1, out  # a mission stopped by its time limit exits 1
+    run_b = (tmp_path / "runs" / "up" / "latest").resolve()
+    assert str(run_b.relative_to(tmp_path)) + "/report.md" in out
+    b = json.loads((run_b / "report.json").read_text())
+    assert run_b != run and b["run_id"] != report["run_id"] and b["resumed_from"] is None
+    assert b["end_reason"] == "time_limit" and b["coverage"] < report["coverage"]
     log_b = (run_b / "logs" / "map-server.log").read_text()
     assert "starting from an empty belief" in log_b and "resum" not in log_b
-    assert json.loads((run_a / "report.json").read_text()) == a  # the first run's files are untouched
+    assert json.loads((run / "report.json").read_text()) == report  # the first run's files are untouched
 
 
 def _bad_payloads(valid_other: bytes) -> list[bytes]:

@@ -7,6 +7,15 @@ is in degrees (converted here, once).
 Decisions: `stop_motors` (the bridge's e-stop callback, on a Zenoh thread) sends the supervisor e-stop at once and
 latches the adapter: from then on only e-stops are sent, so a command the service loop had still in hand cannot
 follow it. cflib's `send_packet` takes its own lock, so the two threads may send concurrently.
+
+Link statistics: with a `LinkMeter`, the adapter times the answers to cflib's own latency pings (its callback on
+LINKCTRL channel 0 beside cflib's) and counts every packet in and out, plus cflib's radio statistics where the
+link is a Crazyradio (`services.bridge_cf.link_stats`).
+
+A link cflib closed can be opened again on the same `Crazyflie` (`open_link`, TOCs from the cache): the service
+does that (`services.bridge_cf.service`), then calls `link_back`, and starts the pose log again (cflib's log TOC
+refresh resets the firmware's log blocks) without `prepare`: no estimator reset and no take-off for a drone that
+is still in the air.
 """
 
 from __future__ import annotations
@@ -18,7 +27,9 @@ from collections.abc import Callable, Mapping
 from cflib.crazyflie import Crazyflie
 from cflib.crazyflie.log import LogConfig
 from cflib.crazyflie.param import ParamTocElement
+from cflib.crtp.crtpstack import CRTPPacket, CRTPPort
 
+from services.bridge_cf.link_stats import LinkMeter
 from services.fleet.fsm import Command
 from services.fleet.settings import ParamValue
 
@@ -37,10 +48,12 @@ class CflibDrone:
         on_pose: Called with (x_m, y_m, z_m, yaw_rad, timestamp_ms) [arena frame] for every pose sample.
         on_lost: Called with a reason when cflib reports the link lost.
         on_battery: Called with the battery voltage [V] of every sample (when the log block carries `pm.vbat`).
+        meter: Counts the link's ping round trips and packets (None: not measured).
     """
 
     def __init__(self, cf: Crazyflie, on_pose: Callable[[float, float, float, float, int], None],
-                 on_lost: Callable[[str], None], on_battery: Callable[[float], None] | None = None) -> None:
+                 on_lost: Callable[[str], None], on_battery: Callable[[float], None] | None = None,
+                 meter: LinkMeter | None = None) -> None:
         self.cf = cf
         self._on_pose = on_pose
         self._on_lost = on_lost
@@ -49,7 +62,20 @@ class CflibDrone:
         self.estopped = threading.Event()
         """Latched by `stop_motors`: every command but an e-stop is dropped."""
         self.log_config: LogConfig | None = None
+        self.meter = meter
         cf.connection_lost.add_callback(self._link_lost)
+        if meter is not None:
+            cf.add_header_callback(self._echo, CRTPPort.LINKCTRL, 0)
+            cf.packet_received.add_callback(lambda pk: meter.on_packet(pk.port, pk.channel))
+            cf.packet_sent.add_callback(lambda _pk: meter.on_sent())
+            stats = cf.link_statistics  # called by cflib's radio driver only
+            for what, caller in (("link_quality", stats.link_quality_updated), ("uplink_rate",
+                                 stats.uplink_rate_updated), ("downlink_rate", stats.downlink_rate_updated)):
+                caller.add_callback(lambda value, what=what: meter.on_radio(what, value))
+
+    def _echo(self, pk: CRTPPacket) -> None:
+        if self.meter is not None:
+            self.meter.on_echo(bytes(pk.data))
 
     def prepare(self, reset_estimator: bool = True) -> list[str]:
         """After connecting: enable the high-level commander where the firmware still has that parameter
@@ -95,6 +121,11 @@ class CflibDrone:
         if not self.lost.is_set():
             self.lost.set()
             self._on_lost(f"{uri}: {msg}")
+
+    def link_back(self) -> None:
+        """The link is open again (reopened after cflib closed it): commands are sent again (only e-stops if
+        `stop_motors` latched), and a later loss is reported again."""
+        self.lost.clear()
 
     def start_pose_log(self, period_ms: int = 50, battery: bool = False) -> LogConfig:
         """Stream stateEstimate x/y/z/yaw (and `pm.vbat` with `battery`: 20 of a log packet's 26 data bytes) every

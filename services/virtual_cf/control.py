@@ -3,6 +3,7 @@
     {"name": "cf1", "fault": "drop", "on": true}     cut the link both ways (no name: every vehicle)
     {"fault": "delay", "value": 0.2}                 send every datagram 0.2 s late (order kept)
     {"fault": "freeze", "on": true}                  link alive, but no log data and no motion
+    {"name": "cf1", "fault": "close", "on": true}    close its UDP port: cflib closes the link (false: reopen)
     {"name": "cf1", "fault": "drain", "value": 0.01} battery drain [V/s]; "vbat" sets the voltage
     {"name": "cf1", "query": "events", "last": 100}  events, pose, flags, counters
 
@@ -49,6 +50,8 @@ def control(fleet: VirtualFleet, msg: dict[str, Any]) -> dict[str, Any]:
                     v.drop_link(bool(msg.get("on", True)))
                 elif fault == "freeze":
                     v.freeze(bool(msg.get("on", True)))
+                elif fault == "close":
+                    v.close_port(bool(msg.get("on", True)))
                 elif fault == "delay":
                     v.delay_s(float(msg["value"]))
                 elif fault == "drain":
@@ -69,7 +72,7 @@ def control(fleet: VirtualFleet, msg: dict[str, Any]) -> dict[str, Any]:
         return {"ok": False, "error": "expected a 'fault' or a 'query'"}
     except KeyError as e:
         return {"ok": False, "error": f"no such vehicle or field: {e}"}
-    except (TypeError, ValueError, AttributeError) as e:
+    except (TypeError, ValueError, AttributeError, OSError) as e:
         return {"ok": False, "error": str(e)}
 
 

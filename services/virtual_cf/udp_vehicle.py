@@ -1,8 +1,17 @@
 """One virtual Crazyflie on a UDP socket that cflib's `udp://` driver talks to like a real drone: its settings, fault
-switches (drop, freeze, delay) and measurement hooks (events, counters, pose, parameters).
+switches (drop, freeze, delay, close) and measurement hooks (events, counters, pose, parameters).
 
 Threads per vehicle: a receiver (answers each datagram, replies go to the sender of the latest datagram), a
 ticker (`tick_hz`: kinematics, watchdog, log blocks) and a sender (the delay fault's ordered queue).
+
+What each fault does to cflib 0.1.34's `udp://` link (`cflib/crtp/udpdriver.py`): the driver's receive thread waits
+1 s at a time and treats a timeout as "nothing yet", so silence alone (`drop`) never closes a link: the bridge's
+own telemetry timeout notices it, and the link carries on when the vehicle answers again. Only a socket error
+closes it: `close` unbinds the vehicle's port, the kernel answers cflib's next datagram (its 10 Hz latency ping
+at the latest) with ICMP port unreachable, the driver's `recv` raises ECONNREFUSED, and cflib's link-error callback
+closes the link (`Crazyflie.connection_lost`) within about 0.1 s, as cflib's radio driver does after 100 packets
+without an acknowledgement. The echo of LINKCTRL channel 0 (cflib's latency ping) is an ordinary reply: `delay`
+delays it, `drop` and `close` silence it, and `freeze` (telemetry and motion stopped, link alive) still answers it.
 """
 
 from __future__ import annotations
@@ -52,6 +61,8 @@ class Faults:
     dropped: bool = False
     frozen: bool = False
     delay_s: float = 0.0
+    closed: bool = False
+    """The UDP port is unbound (`VirtualCrazyflie.close_port`)."""
 
 
 class _Outbox:
@@ -111,13 +122,7 @@ class VirtualCrazyflie:
         self._clock = clock
         self.vehicle = Vehicle(settings.vehicle, clock)
         self.firmware = CrtpFirmware(self.vehicle, clock)
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self._sock.bind((settings.host, settings.port))
-        except OSError:
-            self._sock.close()
-            raise
-        self._sock.settimeout(0.05)
+        self._sock = self._bind(settings.port)
         self.port: int = self._sock.getsockname()[1]
         self._peer: _Addr | None = None
         self._faults = Faults()
@@ -162,6 +167,16 @@ class VirtualCrazyflie:
                 t.join(max(0.0, deadline - time.monotonic()))
         self._sock.close()
 
+    def _bind(self, port: int) -> socket.socket:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.bind((self.settings.host, port))
+        except OSError:
+            sock.close()
+            raise
+        sock.settimeout(0.05)
+        return sock
+
     def __enter__(self) -> Self:
         return self.start()
 
@@ -177,6 +192,21 @@ class VirtualCrazyflie:
         """While `on`: link, TOC and param traffic still answered, but no log data and no motion."""
         self._faults = replace(self._faults, frozen=bool(on))
         self.vehicle.set_frozen(bool(on))
+
+    def close_port(self, on: bool) -> None:
+        """While `on`, the vehicle's UDP port is closed (unbound: the process that served it went away, as far as
+        the network can tell), so cflib's udp driver gets ECONNREFUSED and closes its link; the vehicle itself
+        flies on (a running go_to finishes, then it hovers). `on=False` binds the same port again and answers.
+
+        Raises:
+            OSError: the port was taken by someone else while it was closed.
+        """
+        if on and not self._faults.closed:
+            self._faults = replace(self._faults, closed=True)
+            self._sock.close()
+        elif not on and self._faults.closed:
+            self._sock = self._bind(self.port)
+            self._faults = replace(self._faults, closed=False)
 
     def delay_s(self, value: float) -> None:
         """Send every outgoing datagram `value` seconds late (0: immediately), keeping their order."""
@@ -222,23 +252,32 @@ class VirtualCrazyflie:
 
     # ------------------------------------------------------------------ threads
     def _emit(self, data: bytes, addr: _Addr) -> None:
-        if self._faults.dropped:
+        if self._faults.dropped or self._faults.closed:
             self._dropped_tx += 1
             return
         try:
             self._sock.sendto(data, addr)
         except OSError:
-            self._errors += 1
+            if self._faults.closed:  # closed between the check and the send
+                self._dropped_tx += 1
+            else:
+                self._errors += 1
 
     def _receive(self) -> None:
         while not self._stop.is_set():
+            sock = self._sock
+            if self._faults.closed:
+                self._stop.wait(0.01)
+                continue
             try:
-                data, addr = self._sock.recvfrom(2048)
+                data, addr = sock.recvfrom(2048)
             except TimeoutError:
                 continue
             except OSError:
                 if self._stop.is_set():
                     break
+                if sock is not self._sock or self._faults.closed:  # `close_port` closed it under us
+                    continue
                 self._errors += 1
                 self._stop.wait(0.01)
                 continue

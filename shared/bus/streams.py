@@ -29,6 +29,7 @@ from shared.msgs.models import (
     Heartbeat,
     Intent,
     LandAll,
+    LinkStats,
     MapDelta,
     MapDeltaNack,
     MapInfo,
@@ -120,6 +121,9 @@ class Streams:
 
     STATE = Stream("state", "agent/{agent}/state", AgentState, QoS("data", "drop"), writers=("bridge",), order="latest",
                    doc="drone pose, mode and goal progress; bridge -> everyone, 20 Hz per drone")
+    LINK = Stream("link", "agent/{agent}/link", LinkStats, QoS("data", "drop"), writers=("bridge",), order="latest",
+                  doc="radio link of a drone: ping round trips, packet rates, reopened links; bridge-crazyflie -> "
+                  "monitors, 1 Hz per drone")
     INTENT = Stream("intent", "agent/{agent}/intent", Intent, QoS("interactive_high", "block"),
                     writers=("planner",), scoped=("planner",), order="latest",
                     doc="the viewpoint a planner wants next; planner -> arbiter and teammates")

@@ -60,6 +60,39 @@ class AgentState(_Msg):
     """Distance flown since take-off [m] (the bridge's odometer)."""
 
 
+NonNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+"""A finite float >= 0 (durations, rates)."""
+
+
+class LinkStats(_Msg):
+    """A drone's radio link as its bridge sees it (bridge, 1 Hz per drone): the round trips of cflib's latency
+    pings (an echo on CRTP LINKCTRL channel 0 every 0.1 s) and packet rates."""
+
+    kind: Literal["link_stats_v1"] = "link_stats_v1"
+    hdr: Header
+    agent: AgentId
+    up: bool = True
+    """The link is open (False: cflib closed it and the bridge is reopening it)."""
+    rtt_ms: Annotated[list[NonNegative], Field(max_length=64)] = []
+    """Round trip of every ping answered since the previous message [ms], oldest first."""
+    latency_p50_ms: NonNegative | None = None
+    """Median round trip over the last 10 s [ms] (None: no answer in that time)."""
+    latency_p95_ms: NonNegative | None = None
+    telemetry_hz: NonNegative = 0.0
+    """Log-data (telemetry) packets the bridge received per second since the previous message."""
+    rx_hz: NonNegative = 0.0
+    """All packets received per second since the previous message."""
+    tx_hz: NonNegative = 0.0
+    """All packets sent per second since the previous message."""
+    link_quality_pct: Annotated[float, Field(ge=0.0, le=100.0)] | None = None
+    """cflib's radio link quality (share of packets acknowledged without retries), Crazyradio links only."""
+    uplink_rate_hz: NonNegative | None = None
+    """cflib's radio uplink packet rate, Crazyradio links only."""
+    downlink_rate_hz: NonNegative | None = None
+    reconnects: Annotated[int, Field(ge=0)] = 0
+    """Times the bridge has reopened this link after cflib closed it."""
+
+
 class Intent(_Msg):
     """A planner's next viewpoint for its drone (planner -> arbiter)."""
 
@@ -285,7 +318,7 @@ class MissionEnd(_Msg):
 
 
 Message = Annotated[
-    AgentState | Intent | Goal | Observation | ObservationNack | MapDeltaNack | MapDelta | MapSnapshot | MapInfo
+    AgentState | LinkStats | Intent | Goal | Observation | ObservationNack | MapDeltaNack | MapDelta | MapSnapshot | MapInfo
     | Mission | Heartbeat | EStop | LandAll | MissionEnd,
     Field(discriminator="kind"),
 ]
