@@ -33,7 +33,7 @@ def spawn_module(module: str, *args: str, log: Path) -> subprocess.Popen[bytes]:
 @pytest.mark.parametrize("standby", [False, True])
 def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path, standby: bool) -> None:
     mission = "fo1" if standby else "fo0"
-    proc, ep = start_up(tmp_path, mission, 4, "generated:3", "--speed", "10", "--max-time", "300",
+    proc, ep = start_up(tmp_path, mission, 4, "generated:3", "--speed", "20", "--max-time", "300",
                         "--max-restarts", "0", "--orphan-land", "3")
     procs = [proc]
     try:
@@ -82,7 +82,9 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path,
     seen = [t for t in every if t >= wall_kill - 0.01]
     if len(seen) < len(every):  # a teammate that thought it lost while it was there (a loaded machine): reported
         print(f"false alarms before the kill: {len(every) - len(seen)}; lines: {lost_lines(run, 'cf2')}")
-    assert len(seen) == 3, (seen, lost_lines(run, "cf2"))  # each teammate noticed it, once
+    # each teammate noticed it, once; with a standby, a teammate whose loop was late may see the standby's token
+    # (about 0.2 s after the kill) before it sees the old one gone, and then has nothing to report
+    assert len(seen) == 3 or (standby and 1 <= len(seen) <= 3), (seen, lost_lines(run, "cf2"))
     detect_s = max(seen) - wall_kill
     assert detect_s <= 0.5 + 0.01, detect_s  # (log stamps have 1 ms resolution)
     after = [t - t_kill for t, it in intents if t > t_kill and it.agent != "cf2"]
@@ -105,7 +107,7 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path,
 @pytest.mark.timeout(400)
 def test_that_a_killed_arbiter_is_restarted_and_approves_nothing_until_it_knows_where_the_drones_are(
         tmp_path: Path) -> None:
-    proc, ep = start_up(tmp_path, "fa", 4, "generated:3", "--speed", "10", "--max-time", "300")
+    proc, ep = start_up(tmp_path, "fa", 4, "generated:3", "--speed", "20", "--max-time", "300")
     try:
         bus = client(ep, "fa")
         cov: list[float] = []

@@ -38,7 +38,7 @@ def _check_split_mission(run: HostRun, secure: bool = False) -> None:
 @pytest.mark.parametrize("cut_s", [3.0, 15.0])
 def test_partition_heals_without_map_regression(tmp_path: Path, cut_s: float) -> None:
     # the 3 s cut is also the plain three-host mission's test (a cut that heals leaves it the same mission)
-    run = run_multihost(MissionSpec(mission="mp"), tmp_path, subnet=72 if cut_s < 5 else 73, cut_s=cut_s)
+    run = run_multihost(MissionSpec(mission="mp", speed=20.0), tmp_path, subnet=72 if cut_s < 5 else 73, cut_s=cut_s)
     _check_split_mission(run)
     assert "INSECURE: the mission's router listens on tcp/10.77.7" in run.logs["base"]  # --insecure, said
     assert run.regressed_cells == 0, f"{run.regressed_cells} cells known before the cut are unknown after it"
@@ -60,7 +60,7 @@ def test_secure_mission_over_three_namespace_hosts_refuses_a_planner_that_writes
                            f"10.77.{subnet}.1", "--launchers", "base,fleet,planning"], capture_output=True, text=True,
                           timeout=60, check=False)
     assert made.returncode == 0, made.stderr
-    run = run_multihost(MissionSpec(mission="ms", security=str(sec)), tmp_path / "run", subnet=subnet,
+    run = run_multihost(MissionSpec(mission="ms", security=str(sec), speed=20.0), tmp_path / "run", subnet=subnet,
                         cut_at_coverage=0.15, hostile=True)
     _check_split_mission(run, secure=True)
     assert run.forged_sent == {"intent": 1000, "goal": 1000, "estop": 1000}
