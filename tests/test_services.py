@@ -381,7 +381,7 @@ def _child_pid(pgid: int, marker: str) -> int | None:
 
 @pytest.mark.timeout(400)
 def test_that_a_killed_map_server_is_restarted_and_the_mission_completes(tmp_path: Path) -> None:
-    proc, ep = start_up(tmp_path, "rl13", 3, "generated:5", "--speed", "10", "--max-time", "300")
+    proc, ep = start_up(tmp_path, "rl13", 3, "generated:5", "--speed", "20", "--max-time", "300")
     try:
         bus = client(ep, "rl13")
         cov: list[float] = []
