@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -101,11 +102,19 @@ def test_that_bench_runs_the_same_episodes_on_a_ray_cluster(tmp_path: Path) -> N
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     env = dict(os.environ, RAY_AUTH_TOKEN=secrets.token_hex(16))
-    start = subprocess.run([ray_cli, "start", "--head", f"--port={port}", "--num-cpus=2",
-                            "--include-dashboard=false", "--disable-usage-stats"],
-                           env=env, capture_output=True, text=True, timeout=120, check=False)
-    assert start.returncode == 0, start.stderr
+    # the head in the foreground (--block) in a session of its own: its processes are this test's to end, by the
+    # session's id (not `ray stop`, which ends every Ray process on the machine)
+    head = subprocess.Popen([ray_cli, "start", "--head", "--block", f"--port={port}", "--num-cpus=2",
+                             "--include-dashboard=false", "--disable-usage-stats"], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and head.poll() is None:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.5)
+        assert head.poll() is None, head.communicate()[1]
         args = ["bench", "--planner", "nearest", "--maps", "generated:2", "--agents", "2", "--quiet"]
         proc = subprocess.run([sys.executable, "-m", "services.cli", *args, "--ray", f"127.0.0.1:{port}",
                                "--out", str(tmp_path / "ray")], env=env, capture_output=True, text=True, timeout=240,
@@ -118,4 +127,9 @@ def test_that_bench_runs_the_same_episodes_on_a_ray_cluster(tmp_path: Path) -> N
             b = json.loads((tmp_path / "ray" / "episodes" / f.name).read_text())
             assert a["max_length_history"] == b["max_length_history"]
     finally:
-        subprocess.run([ray_cli, "stop", "--force"], env=env, capture_output=True, timeout=120, check=False)
+        os.killpg(head.pid, signal.SIGTERM)  # --block ends the head's processes
+        try:
+            head.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(head.pid, signal.SIGKILL)
+            head.wait(10)
