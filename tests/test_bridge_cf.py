@@ -4,19 +4,25 @@ callbacks; the frame transform, geofence, battery watch, fleet file and flight s
 from __future__ import annotations
 
 import math
+import struct
+import time
 from pathlib import Path
 from unittest.mock import MagicMock
 
 import pytest
 from cflib.crazyflie import Crazyflie
+from cflib.crtp.crtpstack import CRTPPacket, CRTPPort
 from cflib.utils.callbacks import Caller
 
 from services.bridge_cf.drone import ESTOP_REPEATS, POSE_VARIABLES, CflibDrone
 from services.bridge_cf.fleet import load_fleet
+from services.bridge_cf.link_stats import LOG_DATA_CHANNEL, LOG_PORT, PING_HEADER, WINDOW_S, LinkMeter
+from services.bridge_cf.service import link_stats
 from services.fleet.fsm import Command, FlightFsm, FlightSettings
 from services.fleet.safety import BatteryWatch, Geofence
 from services.fleet.transform import ArenaTransform
 from shared.errors import SwarmError
+from shared.msgs.models import Header
 
 
 def mock_cf() -> MagicMock:
@@ -89,6 +95,77 @@ def test_that_a_lost_link_is_reported_once_and_stops_commands() -> None:
     assert reasons == ["radio://0/80/2M/E7E7E7E701: Too many packets lost"]
     d.execute(Command("go_to", 1, 1, 1, 0, 1))
     cf.high_level_commander.go_to.assert_not_called()
+
+
+def test_that_a_reopened_link_sends_again_and_a_later_loss_is_reported_again() -> None:
+    cf = mock_cf()
+    reasons: list[str] = []
+    d = CflibDrone(cf, lambda *a: None, reasons.append)
+    cf.connection_lost.call("udp://127.0.0.1:19850", "Connection refused")
+    d.link_back()
+    d.execute(Command("go_to", 1, 1, 1, 0, 1))
+    cf.connection_lost.call("udp://127.0.0.1:19850", "Connection refused again")
+    assert cf.high_level_commander.go_to.call_count == 1 and len(reasons) == 2
+
+
+# ---------------------------------------------------------------- link statistics
+def _ping(sent_s: float, header: int = PING_HEADER) -> bytes:
+    return struct.pack("<Bd", header, sent_s)  # what cflib's `Latency.ping` sends, and the firmware echoes
+
+
+def test_that_the_link_meter_times_cflibs_pings_and_counts_packets_per_second() -> None:
+    # Fixture: hand-set clocks (monotonic for rates and the window, wall for cflib's ping stamps)
+    mono, wall = [100.0], [5000.0]
+    sut = LinkMeter(clock=lambda: mono[0], wall=lambda: wall[0])
+    # Test: 20 answers 1..20 ms late, 3 foreign or impossible ones, 40 received packets of which 20 log data
+    for k in range(1, 21):
+        assert sut.on_echo(_ping(wall[0] - k / 1000.0)) == pytest.approx(k)
+    assert sut.on_echo(_ping(wall[0] - 0.001, header=1)) is None  # someone else's echo
+    assert sut.on_echo(_ping(wall[0] + 1.0)) is None and sut.on_echo(b"\x00\x01") is None
+    for k in range(40):
+        sut.on_packet(LOG_PORT if k % 2 else 15, LOG_DATA_CHANNEL)
+    for _ in range(10):
+        sut.on_sent()
+    mono[0] += 2.0
+    snap = sut.snapshot()
+    # Assert: p50 and p95 of 1..20 by linear interpolation (numpy's, as cflib's); rates over the 2 s
+    assert snap.rtt_ms == pytest.approx(tuple(range(1, 21)))
+    assert snap.latency_p50_ms == pytest.approx(10.5) and snap.latency_p95_ms == pytest.approx(19.05)
+    assert (snap.rx_hz, snap.telemetry_hz, snap.tx_hz) == (20.0, 10.0, 5.0)
+    assert snap.link_quality_pct is None  # no Crazyradio here
+    # the next period starts empty; the window forgets answers older than WINDOW_S
+    mono[0] += 1.0
+    later = sut.snapshot()
+    assert later.rtt_ms == () and later.rx_hz == 0.0 and later.latency_p50_ms == pytest.approx(10.5)
+    mono[0] += WINDOW_S
+    assert sut.snapshot().latency_p95_ms is None
+
+
+def test_that_the_adapter_feeds_the_meter_from_cflibs_callbacks_and_the_message_clamps_quality() -> None:
+    # Fixture: a mock Crazyflie with real Callers where cflib has them
+    cf = mock_cf()
+    cf.packet_received, cf.packet_sent = Caller(), Caller()
+    cf.link_statistics = MagicMock()
+    for name in ("link_quality_updated", "uplink_rate_updated", "downlink_rate_updated"):
+        setattr(cf.link_statistics, name, Caller())
+    meter = LinkMeter()
+    CflibDrone(cf, lambda *a: None, lambda r: None, meter=meter)
+    (echo, port, channel), _ = cf.add_header_callback.call_args
+    # Test
+    pk = CRTPPacket(0, _ping(time.time() - 0.004))
+    pk.set_header(CRTPPort.LINKCTRL, 0)
+    echo(pk)
+    cf.packet_received.call(pk)
+    cf.packet_sent.call(pk)
+    cf.link_statistics.link_quality_updated.call(100.4)
+    cf.link_statistics.uplink_rate_updated.call(250.0)
+    msg = link_stats(Header(sender="bridge-crazyflie", seq=0, t_mono_ns=0, t_wall_ns=0), "cf1", meter.snapshot(),
+                     True, 2)
+    # Assert: one round trip of about 4 ms; quality clamped to cflib's 0..100 %
+    assert (port, channel) == (CRTPPort.LINKCTRL, 0)
+    assert len(msg.rtt_ms) == 1 and 3.9 < msg.rtt_ms[0] < 50.0
+    assert msg.link_quality_pct == 100.0 and msg.uplink_rate_hz == 250.0 and msg.downlink_rate_hz is None
+    assert msg.rx_hz > 0 and msg.tx_hz > 0 and msg.reconnects == 2 and msg.up
 
 
 # ---------------------------------------------------------------- frame transform

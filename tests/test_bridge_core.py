@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import replace
 from pathlib import Path
@@ -10,7 +11,7 @@ import pytest
 
 from services.bridge_cf.fleet import load_fleet
 from services.bridge_cf.placement import arena_placement, centred_origin, fleet_start_poses, map_fence
-from services.fleet.core import FleetCore
+from services.fleet.core import RECONNECT_FIRST_S, RECONNECT_MAX_S, Backoff, FleetCore
 from services.fleet.settings import Fleet
 from services.fleet.transform import ArenaTransform
 from shared.errors import SwarmError
@@ -91,11 +92,118 @@ def test_that_under_the_watchdog_policy_the_bridge_renews_it_and_a_returning_dro
     assert core.state_of("cf1", t + 6.0).mode == "estop"
 
 
-def test_that_a_closed_link_stays_lost() -> None:
+def test_that_a_closed_link_stays_lost_until_it_is_reopened() -> None:
     core, t = _flying()
     core.on_link_lost("cf1", "radio gone", t)
     core.on_sample("cf1", 0.0, 0.0, 0.5, 0.0, 4.0, t + 0.1)  # a late sample
     assert core.state_of("cf1", t + 0.1).mode == "lost"
+
+
+def test_that_the_reconnect_back_off_starts_at_half_a_second_and_doubles_to_four() -> None:
+    assert [Backoff().delay_s(k) for k in range(6)] == [0.5, 1.0, 2.0, 4.0, 4.0, 4.0]
+    assert Backoff().delay_s(10_000) == 4.0 and (RECONNECT_FIRST_S, RECONNECT_MAX_S) == (0.5, 4.0)
+
+
+def test_that_a_closed_link_is_reopened_with_back_off_and_the_drone_rejoins_without_a_new_take_off() -> None:
+    # Fixture: cf1 flies goal 3, then cflib closes its link
+    core, t = _flying()
+    assert core.on_goal("cf1", 10.0, 0.0, 0.0, 3, t) == ""
+    (go,) = core.tick(t)["cf1"]
+    core.on_link_lost("cf1", "udp: connection refused", t + 0.1)
+    # Test + Assert: the first attempt 0.5 s after the loss, one at a time; each failure doubles the wait to 4 s
+    assert core.reconnects_due(t + 0.59) == [] and core.reconnects_due(t + 0.6) == ["cf1"]
+    assert core.reconnects_due(t + 10.0) == []  # the attempt is still under way
+    tries = [t + 0.6]
+    for _ in range(4):
+        core.on_reconnect_failed("cf1", "connection refused", tries[-1] + 0.2)
+        wait = core.backoff.delay_s(core.drones["cf1"].reopen_failures)
+        assert core.reconnects_due(tries[-1] + 0.2 + wait - 0.01) == []
+        assert core.reconnects_due(tries[-1] + 0.2 + wait) == ["cf1"]
+        tries.append(tries[-1] + 0.2 + wait)
+    assert [round(b - a - 0.2, 6) for a, b in itertools.pairwise(tries)] == [1.0, 2.0, 4.0, 4.0]
+    assert core.state_of("cf1", tries[-1]).mode == "lost" and core.tick(tries[-1] + 0.1) == {}
+    back = tries[-1] + 0.3
+    assert core.on_link_back("cf1", back) == []  # no arming, no take-off: it is still in the air
+    assert core.state_of("cf1", back).mode == "lost"  # until its telemetry is in
+    # the firmware finished the go_to and hovers at its end: the next sample brings it back, at its goal
+    assert core.on_sample("cf1", go.x_m, go.y_m, 0.5, 0.0, 4.0, back + 0.05) == []
+    st = core.state_of("cf1", back + 0.05)
+    assert st.mode == "flying" and st.at_goal and st.goal_id == 3
+    core.tick(back + 0.06)
+    assert core.state_of("cf1", back + 0.06).goal_id == 3  # reached: kept
+    assert core.on_goal("cf1", 0.0, 0.0, 0.0, 4, back + 0.1) == ""  # its planner plans for it again
+    assert [c.kind for c in core.tick(back + 0.1)["cf1"]] == ["go_to"]
+    assert core.drones["cf1"].reconnects == 1 and core.reconnects_due(back + 60.0) == []
+    assert any("link reopened" in e[2] for e in core.events)
+
+
+def test_that_a_go_to_the_link_lost_is_dropped_after_rejoining_so_the_planner_asks_again() -> None:
+    # Fixture: goal 5 sent, and the link closes before the drone heard it (it hovers where it was)
+    core, t = _flying()
+    assert core.on_goal("cf1", 10.0, 0.0, 0.0, 5, t) == ""
+    (go,) = core.tick(t)["cf1"]
+    core.on_link_lost("cf1", "udp: connection refused", t + 0.05)
+    core.reconnects_due(t + 0.6)
+    core.on_link_back("cf1", t + 0.7)
+    core.on_sample("cf1", 0.0, 0.0, 0.5, 0.0, 4.0, t + 0.75)
+    # Test + Assert: while the go_to's time runs, goal 5 stands (it may be on its way); then it is dropped
+    assert core.state_of("cf1", t + 0.8).goal_id == 5
+    done = t + go.duration_s + 0.01
+    core.on_sample("cf1", 0.0, 0.0, 0.5, 0.0, 4.0, done - 0.02)
+    assert core.tick(done) == {}  # never re-flown on its own: its reservation went with the link
+    st = core.state_of("cf1", done)
+    assert (st.mode, st.goal_id, st.at_goal) == ("flying", -1, False)
+    assert any("goal 5 not reached" in e[2] for e in core.events)
+    assert core.on_goal("cf1", 10.0, 0.0, 0.0, 6, done) == "" and core.tick(done)["cf1"][0].kind == "go_to"
+
+
+def test_that_a_telemetry_timeout_alone_is_not_reopened_and_a_landed_drone_is_not_either() -> None:
+    core, t = _flying()
+    core.tick(t + core.fleet.telemetry_timeout_s + 0.1)  # silent, but cflib kept the link open
+    assert core.state_of("cf1", t + 2.0).mode == "lost" and core.reconnects_due(t + 10.0) == []
+    landed, t2 = _flying()
+    landed.land_all(t2)
+    down = t2 + landed.fleet.flight.land_s + 0.1
+    landed.on_sample("cf1", 0.0, 0.0, 0.0, 0.0, 4.0, down - 0.05)
+    landed.tick(down)
+    landed.on_link_lost("cf1", "closed at the end", t2 + 5.0)
+    assert landed.reconnects_due(t2 + 10.0) == [] and landed.closed_links() == []
+
+
+def test_that_an_estop_given_while_the_link_was_closed_is_sent_when_it_comes_back() -> None:
+    core, t = _flying()
+    core.on_link_lost("cf1", "radio gone", t)
+    assert "cf1" not in core.emergency_stop(t + 0.2)  # nothing reaches it now
+    assert core.reconnects_due(t + 0.5) == ["cf1"]  # reopened all the same: it may still be flying
+    assert [c.kind for c in core.on_link_back("cf1", t + 0.7)] == ["emergency_stop"]
+    core.on_sample("cf1", 0.0, 0.0, 0.5, 0.0, 4.0, t + 0.75)
+    assert core.state_of("cf1", t + 0.75).mode == "estop"
+
+
+def test_that_a_drone_back_after_land_all_or_lost_in_its_landing_lands_and_one_lost_in_take_off_finishes_it() -> None:
+    core, t = _flying()
+    core.on_link_lost("cf1", "radio gone", t)
+    assert core.land_all(t + 0.1) == {"cf1": []}  # cannot be told now
+    core.on_link_back("cf1", t + 1.0)
+    assert [c.kind for c in core.on_sample("cf1", 0.0, 0.0, 0.5, 0.0, 4.0, t + 1.05)] == ["land"]
+    assert core.state_of("cf1", t + 1.05).mode == "landing"
+    # lost while landing (its land command may never have arrived): asked to land again when it is back
+    down, t2 = _flying()
+    assert [c.kind for c in down.land("cf1", t2)] == ["land"]
+    down.on_link_lost("cf1", "radio gone", t2 + 0.01)
+    down.on_link_back("cf1", t2 + 1.0)
+    assert [c.kind for c in down.on_sample("cf1", 0.0, 0.0, 0.5, 0.0, 4.0, t2 + 1.05)] == ["land"]
+    # lost during its take-off: the firmware goes on with it; back in `takeoff`, flying once its time is up
+    up = FleetCore(load_fleet(FLEET), ("cf1",))
+    up.on_connected("cf1", 0.0)
+    up.on_link_lost("cf1", "radio gone", 0.5)
+    up.on_link_back("cf1", 1.0)
+    up.on_sample("cf1", 0.0, 0.0, 0.4, 0.0, 4.0, 1.05)
+    assert up.state_of("cf1", 1.05).mode == "takeoff"
+    done = up.fleet.flight.takeoff_s + 0.01
+    up.on_sample("cf1", 0.0, 0.0, 0.5, 0.0, 4.0, done - 0.05)
+    up.tick(done)
+    assert up.state_of("cf1", done).mode == "flying"
 
 
 def test_that_a_sustained_low_battery_lands_the_drone_and_refuses_its_goals() -> None:

@@ -47,26 +47,35 @@ def test_that_four_virtual_crazyflies_explore_a_generated_map_to_99_percent_and_
 
 
 @pytest.mark.timeout(300)
-def test_that_a_dropped_link_is_lost_within_1_5_s_a_drained_battery_lands_and_the_other_two_finish(
+def test_that_a_dropped_link_is_lost_in_1_5_s_a_closed_one_reopened_a_low_battery_lands_and_the_team_finishes(
         tmp_path: Path) -> None:
     # Fixture
     m = start_radio_mission(tmp_path, mission="cfloss", extra=("--max-time", "200"))
     try:
         m.connect()
         wait_for(lambda: m.watch.coverage > 0.2, 120, "20 % coverage", m.proc)
-        # Test 1: cf2's radio goes silent mid-mission
+        # Test 1: cf2's radio goes silent mid-mission; cf4's port closes, so cflib's udp driver closes its link
         t0 = time.monotonic()
+        cf4 = m.fleet.by_name("cf4")
         m.fleet.by_name("cf2").drop_link(True)
+        cf4.close_port(True)
         latency = m.watch.wait_first("cf2", "lost", t0, 5, "cf2 published lost", m.proc) - t0
+        m.watch.wait_first("cf4", "lost", t0, 5, "cf4 published lost", m.proc)
         # Test 2: then cf3's battery falls below the fleet file's land_v (3.3 V) and stays there
         t1 = time.monotonic()
         m.fleet.by_name("cf3").set_vbat(3.2)
+        # Test 3: cf4 answers again 1.5 s after its port closed; the bridge reopens the link (back-off from 0.5 s)
+        time.sleep(max(0.0, t0 + 1.5 - time.monotonic()))
+        cf4.close_port(False)
+        t_open = time.monotonic()
+        t_back = m.watch.wait_first("cf4", "flying", t_open, 15, "cf4 flying again", m.proc)
         wait_for(lambda: any(e.kind == "land" and e.t_s >= t1 for e in m.fleet.by_name("cf3").events()), 10,
                  "cf3 told to land")
         t_land = min(e.t_s for e in m.fleet.by_name("cf3").events() if e.kind == "land" and e.t_s >= t1)
         m.proc.wait(240)
         # Assert: the link loss detected and published within 1.5 s; cf3 landed after the 2 s the voltage must
-        # stay low (motor-load dips do not count); cf1 and cf4 completed the mission
+        # stay low (motor-load dips do not count); cf4 came back without a second take-off or estimator reset and
+        # flew goals again; cf1 and cf4 completed the mission
         assert latency <= 1.5, latency
         assert 2.0 <= t_land - t1 <= 3.0, t_land - t1
         assert m.watch.first("cf3", "landed", t1) is not None
@@ -74,7 +83,16 @@ def test_that_a_dropped_link_is_lost_within_1_5_s_a_drained_battery_lands_and_th
         rep = _report(m.run_dir)
         assert rep["end_reason"] == "coverage" and rep["coverage"] > 0.99
         assert m.watch.mode("cf2") == "lost"
-        assert "lost" in (m.run_dir / "logs" / "bridge-crazyflie.log").read_text()
+        kinds = [e.kind for e in cf4.events()]
+        assert kinds.count("takeoff") == 1 and kinds.count("reset_estimation") == 1, kinds
+        assert any(e.kind == "go_to" and e.t_s > t_back for e in cf4.events())
+        log = (m.run_dir / "logs" / "bridge-crazyflie.log").read_text()
+        assert "cf2: lost" in log and "cf4: link reopened" in log
+        # every drone's link latency is in the report: cflib's pings, 10 Hz, answered within milliseconds here
+        link = rep["link"]
+        assert set(link) == set(NAMES) and link["cf4"]["reconnects"] == 1, link
+        assert all(f["pings"] > 20 and 0 < f["latency_ms_p50"] <= f["latency_ms_p95"] < 100 for f in link.values())
+        assert "radio links" in (m.run_dir / "report.md").read_text()
     finally:
         m.close()
 

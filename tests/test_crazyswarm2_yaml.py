@@ -413,7 +413,7 @@ def test_that_firmware_params_are_set_where_the_toc_has_them() -> None:
 
 
 class _FakeLink:
-    """What `_connect_all` uses of a `_Link`: its link 'connects' once every link of the fleet has been opened,
+    """What `_connect_all` uses of a `CfLink`: its link 'connects' once every link of the fleet has been opened,
     so a bridge that waited for one link before opening the next would time out."""
 
     def __init__(self, name: str, opened: list[str], total: int, links: dict[str, _FakeLink], cf: MagicMock) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from shared.msgs.codec import encode
 from shared.msgs.models import AgentState, Goal, Header, Intent, MapDelta, Mission
 
@@ -56,3 +58,35 @@ def test_that_the_view_takes_no_replayed_or_misplaced_state() -> None:
     row = v.agents["cf1"].state
     assert row is not None and row.x_m == 9.0 and v.path_lengths_m() == {"cf1": 9.0}
     assert v.rejections.snapshot() == {"duplicate": 1, "wrong_key": 1, "unexpected": 1}
+
+
+def test_that_the_view_keeps_every_ping_of_each_link_and_the_report_gives_p50_p95_per_drone(tmp_path: Path) -> None:
+    from services.launcher.report import write_report
+    from services.monitor.view import MissionView
+    from shared.msgs.models import LinkStats
+
+    # Fixture: cf1's bridge reports two seconds of its link, then its link closed; cf2 flies without link stats
+    v = MissionView()
+    for seq, name in ((1, "cf1"), (2, "cf2")):
+        v.feed(f"{K}/agent/{name}/state", encode(AgentState(hdr=hdr("bridge-crazyflie", seq, 1.0), agent=name,
+                                                            x_m=0, y_m=0, z_m=0.5, yaw_rad=0)), int(1e9))
+    reports = [LinkStats(hdr=hdr("bridge-crazyflie", 3, 1000.0), agent="cf1", rtt_ms=[1.0, 2.0, 3.0],
+                         latency_p50_ms=2.0, latency_p95_ms=2.9, telemetry_hz=20.0, rx_hz=30.0, tx_hz=11.0),
+               LinkStats(hdr=hdr("bridge-crazyflie", 4, 2000.0), agent="cf1", rtt_ms=[4.0, 5.0],
+                         latency_p50_ms=3.0, latency_p95_ms=4.8, telemetry_hz=18.0, rx_hz=28.0, tx_hz=10.0,
+                         reconnects=1)]
+    for r in reports:
+        v.feed(f"{K}/agent/cf1/link", encode(r), int(r.hdr.t_mono_ns))
+    live = v.render(int(2.1e9))
+    v.feed(f"{K}/agent/cf1/link", encode(LinkStats(hdr=hdr("bridge-crazyflie", 5, 3000.0), agent="cf1", up=False,
+                                                   reconnects=1)), int(3e9))
+    # Test
+    figures = write_report(tmp_path, v, None, None, {"mission": "m"})
+    # Assert: p50 / p95 over all five pings (not the last window's), medians of the rates, the live cells
+    cf1 = figures["link"]["cf1"]
+    assert (cf1["latency_ms_p50"], cf1["latency_ms_p95"], cf1["latency_ms_max"], cf1["pings"]) == (3.0, 4.8, 5.0, 5)
+    assert cf1["telemetry_hz_median"] == 18.0 and cf1["reconnects"] == 1 and set(figures["link"]) == {"cf1"}
+    assert figures["samples"]["link_rtt_ms"] == {"cf1": [1.0, 2.0, 3.0, 4.0, 5.0]}
+    assert "link_ms" in live and " 3/5 " in live and "down" in v.render(int(3.1e9))
+    md = (tmp_path / "report.md").read_text()
+    assert "cf1: 3.0 / 4.8 / 5.0 ms over 5 pings; telemetry 18 packets/s" in md and "reconnects 1" in md

@@ -7,6 +7,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import queue
 import signal
 import socket
 import struct
@@ -25,8 +26,11 @@ from cflib.crazyflie.high_level_commander import HighLevelCommander
 from cflib.crazyflie.log import LogConfig, LogTocElement
 from cflib.crazyflie.param import ParamTocElement
 from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
+from cflib.crtp.crtpstack import CRTPPort
 
+from services.bridge_cf.link_stats import LinkMeter
 from services.fleet.vehicle import Pose, Vehicle, VehicleSettings
+from services.virtual_cf.control import control
 from services.virtual_cf.fleet import VirtualFleet
 from services.virtual_cf.protocol import (
     LOG_VARIABLES,
@@ -374,6 +378,128 @@ def test_that_cflibs_close_link_in_flight_stops_the_motors(vcf: VirtualCrazyflie
     last = vcf.events()[-1]
     assert (last.kind, last.data) == ("motors_off", {"source": "setpoint", "was_flying": True})
     assert vcf.state().armed and not vcf.state().locked
+
+
+# ---------------------------------------------------------------------------------------------- latency pings
+def test_that_cflibs_own_latency_pings_are_echoed_delayed_by_the_delay_fault_and_silenced_by_drop(
+        vcf: VirtualCrazyflie) -> None:
+    # Fixture: cflib's `Latency` pings every 0.1 s once connected; the bridge's meter times every answer
+    with connected(vcf.uri) as scf:
+        p95: list[float] = []
+        scf.cf.link_statistics.latency_updated.add_callback(p95.append)
+        meter = LinkMeter()
+        scf.cf.add_header_callback(lambda pk: meter.on_echo(bytes(pk.data)), CRTPPort.LINKCTRL, 0)
+        assert wait_until(lambda: len(p95) >= 5, 3.0), "cflib's latency pings unanswered"
+        base = meter.snapshot()
+
+        # Test: 0.2 s delay, then frozen (telemetry stops, the link answers), then dropped
+        vcf.delay_s(0.2)
+        time.sleep(0.6)
+        meter.snapshot()  # the pings already under way when the delay began
+        time.sleep(0.8)
+        delayed = meter.snapshot()
+        vcf.delay_s(0.0)
+        time.sleep(0.4)
+        vcf.freeze(True)
+        meter.snapshot()
+        time.sleep(0.6)
+        frozen = meter.snapshot()
+        vcf.freeze(False)
+        vcf.drop_link(True)
+        time.sleep(0.3)
+        meter.snapshot()
+        time.sleep(0.6)
+        dropped = meter.snapshot()
+        vcf.drop_link(False)
+
+    # Assert: answered at once on loopback; 200 ms more while delayed; still answered while frozen; none dropped
+    assert base.latency_p50_ms is not None and base.latency_p50_ms < 50.0 and 0.0 < p95[4] < 100.0
+    assert len(delayed.rtt_ms) >= 5 and min(delayed.rtt_ms) >= 200.0 and max(delayed.rtt_ms) < 300.0
+    assert len(frozen.rtt_ms) >= 3 and max(frozen.rtt_ms) < 100.0
+    assert dropped.rtt_ms == ()
+
+
+# ---------------------------------------------------------------------------------------------- close, reopen
+class _Inbox:
+    """The runtime's `post` as the bridge's `CfLink` uses it: (time, item) in a queue."""
+
+    def __init__(self) -> None:
+        self.items: queue.Queue[tuple[float, object]] = queue.Queue()
+
+    def post(self, item: object) -> None:
+        self.items.put((time.monotonic(), item))
+
+    def next(self, kinds: tuple[type, ...], timeout_s: float) -> tuple[float, object]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                t, item = self.items.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            if isinstance(item, kinds):
+                return t, item
+        raise TimeoutError(f"no {kinds} within {timeout_s} s")
+
+
+def test_that_a_closed_port_makes_cflib_close_the_link_and_the_bridge_reopens_it_in_flight(
+        vcf: VirtualCrazyflie, tmp_path: Path) -> None:
+    # Fixture: the bridge's link object, connected, its pose log running, the drone hovering at 0.5 m
+    from services.bridge_cf.service import CfLink, LinkBack, LinkLost, PoseSample, ReopenFailed
+    from services.fleet.fsm import Command, CommandKind
+
+    inbox = _Inbox()
+    lk = CfLink("cf1", vcf.uri, inbox, str(tmp_path))  # type: ignore[arg-type]
+    lk.open()
+    assert lk.connected.wait(10.0) and not lk.failed
+    lk.drone.prepare(reset_estimator=True)
+    lk.drone.start_pose_log(50, battery=True)
+    lk.drone.execute(Command(CommandKind.ARM))
+    lk.drone.execute(Command(CommandKind.TAKEOFF, z_m=0.5, duration_s=0.3))
+    try:
+        assert wait_until(lambda: vcf.pose().z_m > 0.45, 2.0)
+        # Test: the port closes; an attempt while closed; the port is back; another attempt
+        t0 = time.monotonic()
+        vcf.close_port(True)
+        t_lost, lost = inbox.next((LinkLost,), 3.0)
+        lk.reopen(50, 5.0)
+        _, first = inbox.next((LinkBack, ReopenFailed), 8.0)
+        vcf.close_port(False)
+        t1 = time.monotonic()
+        lk.reopen(50, 5.0)
+        t_back, second = inbox.next((LinkBack, ReopenFailed), 8.0)
+        t_pose, _ = inbox.next((PoseSample,), 3.0)
+        lk.drone.execute(Command(CommandKind.GO_TO, 0.3, 0.0, 0.5, 0.0, 0.3))
+        moved = wait_until(lambda: vcf.pose().x_m > 0.25, 2.0)
+    finally:
+        lk.drone.execute(Command(CommandKind.LAND, duration_s=0.2))
+        wait_until(lambda: not vcf.state().flying, 2.0)
+        lk.close()
+
+    # Assert: cflib gave up within a ping period or two; the closed port refused the first attempt; the second
+    # reconnected (TOCs from the cache) with telemetry and commands flowing, without a second take-off or reset
+    assert t_lost - t0 < 1.0 and "Connection refused" in lost.why  # type: ignore[attr-defined]
+    assert isinstance(first, ReopenFailed) and "Connection refused" in first.why
+    assert isinstance(second, LinkBack) and t_back - t1 < 3.0 and t_pose >= t_back - 0.5 and moved
+    kinds = [e.kind for e in vcf.events()]
+    assert kinds.count("takeoff") == 1 and kinds.count("arm") == 1 and kinds.count("reset_estimation") == 1
+    assert vcf.counters().dropped_tx > 0 and vcf.counters().errors == 0
+
+
+def test_that_the_control_port_closes_and_reopens_a_vehicle_port(vcf: VirtualCrazyflie) -> None:
+    fleet = VirtualFleet([])
+    fleet.vehicles.append(vcf)
+    assert control(fleet, {"name": "cf1", "fault": "close", "on": True}) == {"ok": True, "applied": ["cf1"]}
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.settimeout(1.0)
+    probe.connect(("127.0.0.1", vcf.port))
+    probe.send(b"\xff")
+    with pytest.raises(ConnectionRefusedError):
+        probe.recv(64)
+    assert vcf.faults().closed
+    assert control(fleet, {"name": "cf1", "fault": "close", "on": False})["ok"] and not vcf.faults().closed
+    probe.send(b"\xff")
+    assert probe.recv(64) == b"\xff"
+    probe.close()
 
 
 # ---------------------------------------------------------------------------------------------- (i) malformed

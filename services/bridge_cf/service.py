@@ -1,7 +1,8 @@
 """bridge-crazyflie: the fleet of a `crazyflies.yaml` behind cflib; the same bus contract as bridge-sim.
 
 In: `Streams.GOAL` (approved goals, map frame), `ESTOP`, `LAND_ALL`, `MISSION`. Out: `STATE` at
-`state_hz` (map frame, from the drones' own state estimate), one liveliness token per drone.
+`state_hz` (map frame, from the drones' own state estimate), `LINK` at `link_hz` (each drone's ping round trips
+and packet rates, `services.bridge_cf.link_stats`), one liveliness token per drone.
 
 Start-up: the fleet file (ours, or Crazyswarm2's `crazyflies.yaml`) is read and its radio plan checked
 (`check_fleet`: the loader's notes and the plan's warnings are logged; duplicate addresses refuse the start). Every
@@ -18,8 +19,16 @@ its link's one-packet queue. Several bridges can also share a fleet: each one fl
 e.g. one per radio host) under its own `--instance`, and no drone can be flown by two of them (each drone's
 liveliness token is unique).
 
-The decisions (geofence, link loss, battery, at_goal) are in `services.fleet.core`, the flight state machine
-in `services.fleet.fsm`; this module only moves events between cflib, Zenoh and the core.
+The decisions (geofence, link loss, reconnects, battery, at_goal) are in `services.fleet.core`, the flight state
+machine in `services.fleet.fsm`; this module only moves events between cflib, Zenoh and the core.
+
+Reconnect: when cflib closes a link (its link-error callback: `connection_lost`), the core plans attempts to reopen
+it with back-off (`services.fleet.core.Backoff`: 0.5 s, doubling to 4 s) while the drone is `lost`. Each attempt runs
+on a thread of its own: cflib's `Crazyflie` is put back to disconnected without sending anything (its `close_link`
+would send a zero-thrust setpoint to a drone that is still flying), `open_link` again (TOCs from the cache), and
+once fully connected the pose log block is started again; the parameters, the estimator reset, arming and the
+take-off are not repeated. `LinkBack` or `ReopenFailed` goes to the loop, and the core lets the drone rejoin with its
+next telemetry sample.
 
 Decisions (the e-stop path):
 * An e-stop is handled on the Zenoh callback thread that receives it (`Runtime.subscribe_urgent`), without the
@@ -47,6 +56,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from services.bridge_cf.link_stats import LinkMeter, LinkSnapshot
 from services.bridge_cf.radio_plan import read_checked
 from services.fleet.core import FleetCore
 from services.fleet.fsm import Command
@@ -56,7 +66,7 @@ from shared.bus.keys import check_id
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import SwarmError
-from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission, goal_expired
+from shared.msgs.models import AgentState, EStop, Goal, Header, LandAll, LinkStats, Mission, goal_expired
 
 log = logging.getLogger("marvel.bridge-cf")
 
@@ -82,6 +92,21 @@ class LinkLost:
 
 
 @dataclass(frozen=True)
+class LinkBack:
+    """A closed link was reopened (fully connected, pose log started again)."""
+
+    name: str
+
+
+@dataclass(frozen=True)
+class ReopenFailed:
+    """An attempt to reopen a closed link failed."""
+
+    name: str
+    why: str
+
+
+@dataclass(frozen=True)
 class BridgeCfSettings:
     """Settings of the radio bridge.
 
@@ -93,7 +118,9 @@ class BridgeCfSettings:
         cache_dir: cflib TOC cache folder.
         connect_timeout_s: Longest wait for one drone's link and TOCs [s].
         state_hz: Agent-state publication rate [Hz].
-        tick_hz: Rate of the decision loop (timeouts, waiting goals) [Hz].
+        link_hz: Link-statistics publication rate per drone [Hz].
+        reopen_timeout_s: Longest wait for one attempt to reopen a closed link [s] (then it counts as failed).
+        tick_hz: Rate of the decision loop (timeouts, waiting goals, reconnects) [Hz].
         reset_estimator: Reset the Kalman filter after connecting (positioning decks).
         realtime: Run under SCHED_RR where permitted (default: on unless MARVEL_PRIORITY=0).
         rt_priority: Its real-time priority (1..99).
@@ -105,13 +132,20 @@ class BridgeCfSettings:
     cache_dir: str = "runs/cf-toc-cache"
     connect_timeout_s: float = 20.0
     state_hz: float = 20.0
+    link_hz: float = 1.0
+    reopen_timeout_s: float = 5.0
     tick_hz: float = 50.0
     reset_estimator: bool = True
     realtime: bool = field(default_factory=lambda: os.environ.get("MARVEL_PRIORITY", "1") != "0")
     rt_priority: int = RT_PRIORITY
 
 
-class _Link:
+def _short(msg: str) -> str:
+    """cflib's error text on one line (its first two lines; it appends a traceback)."""
+    return " ".join(" ".join(msg.strip().splitlines()[:2]).split())[:160]
+
+
+class CfLink:
     """One drone's cflib objects, callbacks posting into the runtime's inbox."""
 
     def __init__(self, name: str, uri: str, rt: Runtime, cache_dir: str) -> None:
@@ -121,16 +155,22 @@ class _Link:
 
         self.name, self.uri = name, uri
         self.connected = threading.Event()
+        """Set when an open (or reopen) attempt ends: fully connected, failed or lost half-way (`failed`)."""
         self.failed = ""
+        self.closing = threading.Event()
         self.cf = Crazyflie(rw_cache=cache_dir) if cache_dir else Crazyflie()
+        self.meter = LinkMeter()
         self._vbat: float | None = None
-        self.drone = CflibDrone(self.cf, self._pose, lambda why: rt.post(LinkLost(name, why)), self._battery)
+        self.drone = CflibDrone(self.cf, self._pose, lambda why: rt.post(LinkLost(name, _short(why))), self._battery,
+                                self.meter)
         self.cf.fully_connected.add_callback(lambda _uri: self.connected.set())
         self.cf.connection_failed.add_callback(self._failed)
+        self.cf.connection_lost.add_callback(self._failed)
         self._rt = rt
+        self._reopener: threading.Thread | None = None
 
     def _failed(self, _uri: str, msg: str) -> None:
-        self.failed = msg
+        self.failed = _short(msg) or "failed"
         self.connected.set()
 
     def _battery(self, volts: float) -> None:
@@ -142,11 +182,66 @@ class _Link:
     def open(self) -> None:
         self.cf.open_link(self.uri)
 
+    def reopen(self, log_period_ms: int, timeout_s: float) -> None:
+        """Reopen the link cflib closed, on a thread of its own; posts `LinkBack` or `ReopenFailed`."""
+        self._reopener = threading.Thread(target=self._reopen, args=(log_period_ms, timeout_s),
+                                          name=f"reopen-{self.name}", daemon=True)
+        self._reopener.start()
+
+    def _reopen(self, log_period_ms: int, timeout_s: float) -> None:
+        try:
+            self._reset()
+            self.connected.clear()
+            self.failed = ""
+            self.cf.open_link(self.uri)
+            if not self.connected.wait(timeout_s) or self.failed or self.closing.is_set():
+                why = self.failed or ("the bridge is closing" if self.closing.is_set()
+                                      else f"not connected within {timeout_s:g} s")
+                self._reset()
+                self._rt.post(ReopenFailed(self.name, why))
+                return
+            self.drone.start_pose_log(log_period_ms, battery=True)  # no prepare(): the drone is still in the air
+            self.drone.link_back()
+            self._rt.post(LinkBack(self.name))
+        except Exception as e:  # noqa: BLE001 - whatever breaks an attempt makes it one failed attempt
+            try:
+                self._reset()
+            finally:
+                self._rt.post(ReopenFailed(self.name, f"{type(e).__name__}: {e}"))
+
+    def _reset(self) -> None:
+        """cflib's `Crazyflie` back to disconnected without a packet: `close_link` sends a zero-thrust setpoint
+        while a link is open (it would stop a drone that still hears us), so the driver is closed and dropped
+        first; `close_link` then clears cflib's state (pending answers, its packet thread) and sends nothing."""
+        link = self.cf.link
+        if link is not None:
+            self.cf.link = None
+            link.close()
+        self.cf.close_link()
+
     def close(self) -> None:
+        self.closing.set()
+        self.connected.set()  # ends an attempt's wait: it puts cflib back to disconnected, sending nothing
+        if self._reopener is not None:
+            self._reopener.join(1.0)
         try:
             self.cf.close_link()
         except Exception as e:  # noqa: BLE001 - closing must not stop the others from closing
             log.warning("%s: close failed: %s", self.name, e)
+
+    def stats(self, hdr: Header, reconnects: int) -> LinkStats:
+        """The link's statistics message (the meter's figures since the previous one)."""
+        return link_stats(hdr, self.name, self.meter.snapshot(), not self.drone.lost.is_set(), reconnects)
+
+
+def link_stats(hdr: Header, name: str, snap: LinkSnapshot, up: bool, reconnects: int) -> LinkStats:
+    """The `LinkStats` message of one drone's meter snapshot."""
+    q = snap.link_quality_pct
+    return LinkStats(hdr=hdr, agent=name, up=up, rtt_ms=list(snap.rtt_ms), latency_p50_ms=snap.latency_p50_ms,
+                     latency_p95_ms=snap.latency_p95_ms, telemetry_hz=snap.telemetry_hz, rx_hz=snap.rx_hz,
+                     tx_hz=snap.tx_hz, link_quality_pct=None if q is None else min(100.0, max(0.0, q)),
+                     uplink_rate_hz=snap.uplink_rate_hz, downlink_rate_hz=snap.downlink_rate_hz,
+                     reconnects=reconnects)
 
 
 @dataclass
@@ -162,7 +257,7 @@ class EStopPath:
     published: dict[str, AgentState] = field(default_factory=dict)
 
 
-def estop_now(links: dict[str, _Link], path: EStopPath, bus: Bus, item: Received[EStop]) -> bool:
+def estop_now(links: dict[str, CfLink], path: EStopPath, bus: Bus, item: Received[EStop]) -> bool:
     """The e-stop callback: supervisor e-stop packets to every drone whose link is up, now, and their `estop`
     states published (once); returns False, so the loop also applies it to the core."""
     first = not path.seen.is_set()
@@ -196,7 +291,7 @@ def check_fleet(path: str) -> Fleet:
     return loaded.fleet
 
 
-def _set_firmware_params(lk: _Link, params: Mapping[str, ParamValue]) -> None:
+def _set_firmware_params(lk: CfLink, params: Mapping[str, ParamValue]) -> None:
     """The fleet file's firmware parameters on one drone, each set or skipped one logged."""
     done, skipped = lk.drone.set_firmware_params(params)
     for name in done:
@@ -205,7 +300,7 @@ def _set_firmware_params(lk: _Link, params: Mapping[str, ParamValue]) -> None:
         log.warning("%s: firmware parameter %s not set: %s", lk.name, name, why)
 
 
-def _connect_all(links: dict[str, _Link], fleet: Fleet, settings: BridgeCfSettings) -> None:
+def _connect_all(links: dict[str, CfLink], fleet: Fleet, settings: BridgeCfSettings) -> None:
     """Open every link in parallel (`open_link` returns at once) and start each pose log; raises SwarmError naming
     the drones that failed."""
     for lk in links.values():
@@ -232,7 +327,7 @@ def main(settings: BridgeCfSettings, bus_settings: BusSettings, stop: threading.
     fleet = check_fleet(settings.fleet_path)
     core = FleetCore(fleet, settings.agents)
     uris = {d.name: d.uri for d in fleet.drones}
-    links: dict[str, _Link] = {}
+    links: dict[str, CfLink] = {}
     path = EStopPath()
     unique = tuple(("drone", n) for n in core.names)
     with service_runtime(bus_settings, "bridge", check_id(settings.instance, "bridge instance"), stop,
@@ -241,7 +336,7 @@ def main(settings: BridgeCfSettings, bus_settings: BusSettings, stop: threading.
         try:
             cflib.crtp.init_drivers()
             Path(settings.cache_dir).mkdir(parents=True, exist_ok=True)
-            links = {n: _Link(n, uris[n], rt, settings.cache_dir) for n in core.names}
+            links = {n: CfLink(n, uris[n], rt, settings.cache_dir) for n in core.names}
             t0 = time.monotonic()
             _connect_all(links, fleet, settings)
             log.info("connected %d drones in %.2f s", len(links), time.monotonic() - t0)
@@ -255,7 +350,7 @@ def main(settings: BridgeCfSettings, bus_settings: BusSettings, stop: threading.
             for n in core.names:
                 bus.declare_alive("drone", n)
             _loop(core, links, bus, rt, settings, path)
-            _land_before_exit(core, links, rt, fleet)
+            _land_before_exit(core, links, rt, fleet, settings)
             return 0
         except SwarmError as e:
             log.error("%s", e)
@@ -268,12 +363,12 @@ def main(settings: BridgeCfSettings, bus_settings: BusSettings, stop: threading.
                 t.join(3.0)
 
 
-def _send(links: dict[str, _Link], name: str, cmds: list[Command]) -> None:
+def _send(links: dict[str, CfLink], name: str, cmds: list[Command]) -> None:
     for c in cmds:
         links[name].drone.execute(c)
 
 
-def _handle(core: FleetCore, links: dict[str, _Link], item: Received[object]) -> None:
+def _handle(core: FleetCore, links: dict[str, CfLink], item: Received[object]) -> None:
     t = item.t_s
     match item.msg:
         case EStop():
@@ -293,7 +388,15 @@ def _handle(core: FleetCore, links: dict[str, _Link], item: Received[object]) ->
                 log.warning("%s: goal %d refused: %s", g.agent, g.goal_id, reason)
         case LinkLost() as lost:
             core.on_link_lost(lost.name, lost.why, t, closed=True)
-            log.warning("%s: link lost: %s", lost.name, lost.why)
+            due = core.drones[lost.name].reopen_at
+            log.warning("%s: link lost: %s (cflib closed it%s)", lost.name, lost.why,
+                        "" if due is None else f"; reopening it in {due - t:.1f} s")
+        case LinkBack(name=name):
+            _send(links, name, core.on_link_back(name, t))
+            log.warning("%s: link reopened (%d so far)", name, core.drones[name].reconnects)
+        case ReopenFailed() as failed:
+            core.on_reconnect_failed(failed.name, failed.why, t)
+            log.info("%s: reopening the link failed: %s", failed.name, failed.why)
         case LandAll():
             for n, cmds in core.land_all(t).items():
                 _send(links, n, cmds)
@@ -302,14 +405,14 @@ def _handle(core: FleetCore, links: dict[str, _Link], item: Received[object]) ->
                 _send(links, n, cmds)
 
 
-def _loop(core: FleetCore, links: dict[str, _Link], bus: Bus, rt: Runtime, settings: BridgeCfSettings,
+def _loop(core: FleetCore, links: dict[str, CfLink], bus: Bus, rt: Runtime, settings: BridgeCfSettings,
           path: EStopPath) -> None:
-    tick, publish = 1.0 / settings.tick_hz, 1.0 / settings.state_hz
-    next_tick = next_pub = time.monotonic()
+    tick, publish, link_period = 1.0 / settings.tick_hz, 1.0 / settings.state_hz, 1.0 / settings.link_hz
+    next_tick = next_pub = next_link = time.monotonic()
     reported: dict[str, str] = {}
     caught_up = False
     while not rt.stop.is_set():
-        for item in rt.drain(max(0.0, min(next_tick, next_pub) - time.monotonic())):
+        for item in rt.drain(max(0.0, min(next_tick, next_pub, next_link) - time.monotonic())):
             _handle(core, links, item)
         now = time.monotonic()
         if path.seen.is_set() and not caught_up:  # the callback stopped the drones: the core follows at once
@@ -318,8 +421,16 @@ def _loop(core: FleetCore, links: dict[str, _Link], bus: Bus, rt: Runtime, setti
                 _send(links, n, cmds)
         if now >= next_tick:
             next_tick = now + tick
+            seen = len(core.events)
             for n, cmds in core.tick(now).items():
                 _send(links, n, cmds)
+            for _, n, what in core.events[seen:]:  # what the clock decided: telemetry timeouts, goals lost
+                log.info("%s: %s", n, what)
+            _reopen_due(core, links, settings, now)
+        if now >= next_link:
+            next_link = now + link_period
+            for n in core.names:
+                bus.publish(Streams.LINK, links[n].stats(bus.stamp(), core.drones[n].reconnects), agent=n)
         if now >= next_pub:
             next_pub = now + publish
             for n in core.names:
@@ -334,18 +445,28 @@ def _loop(core: FleetCore, links: dict[str, _Link], bus: Bus, rt: Runtime, setti
                 bus.publish(Streams.STATE, msg, agent=n)
 
 
-def _land_before_exit(core: FleetCore, links: dict[str, _Link], rt: Runtime, fleet: Fleet) -> None:
-    """Land whatever is airborne and wait for it (at most the landing time plus a second)."""
+def _reopen_due(core: FleetCore, links: dict[str, CfLink], settings: BridgeCfSettings, now: float) -> None:
+    for n in core.reconnects_due(now):
+        log.info("%s: reopening its link", n)
+        links[n].reopen(core.fleet.log_period_ms, settings.reopen_timeout_s)
+
+
+def _land_before_exit(core: FleetCore, links: dict[str, CfLink], rt: Runtime, fleet: Fleet,
+                      settings: BridgeCfSettings) -> None:
+    """Land whatever is airborne and wait for it (at most the landing time plus a second); a drone whose closed
+    link comes back in that time lands too."""
     now = time.monotonic()
     for n, cmds in core.land_all(now).items():
         _send(links, n, cmds)
     deadline = now + fleet.flight.land_s + 1.0
-    while core.airborne() and time.monotonic() < deadline:
+    while (core.airborne() or core.closed_links()) and time.monotonic() < deadline:
         for item in rt.drain(0.05):
-            if isinstance(item.msg, (PoseSample, LinkLost)):
+            if isinstance(item.msg, (PoseSample, LinkLost, LinkBack, ReopenFailed)):
                 _handle(core, links, item)
-        for n, cmds in core.tick(time.monotonic()).items():
+        now = time.monotonic()
+        for n, cmds in core.tick(now).items():
             _send(links, n, cmds)
+        _reopen_due(core, links, settings, now)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -359,6 +480,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache-dir", default="runs/cf-toc-cache", help="cflib TOC cache folder")
     p.add_argument("--connect-timeout", type=float, default=20.0, help="longest wait for one link [s]")
     p.add_argument("--state-hz", type=float, default=20.0, help="agent-state rate [Hz]")
+    p.add_argument("--link-hz", type=float, default=BridgeCfSettings.link_hz,
+                   help="link-statistics rate per drone [Hz]")
     p.add_argument("--no-estimator-reset", action="store_true", help="skip the Kalman reset after connecting")
     p.add_argument("--no-realtime", action="store_true", help="keep normal priority (default: SCHED_RR where "
                    "permitted, unless MARVEL_PRIORITY=0)")
@@ -370,5 +493,5 @@ def settings_from(args: argparse.Namespace) -> BridgeCfSettings:
     return BridgeCfSettings(fleet_path=args.crazyflies, agents=tuple(a for a in args.agents.split(",") if a),
                             instance=args.instance,
                             cache_dir=args.cache_dir, connect_timeout_s=args.connect_timeout,
-                            state_hz=args.state_hz, reset_estimator=not args.no_estimator_reset,
+                            state_hz=args.state_hz, link_hz=args.link_hz, reset_estimator=not args.no_estimator_reset,
                             **({"realtime": False} if args.no_realtime else {}), rt_priority=args.rt_priority)

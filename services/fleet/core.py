@@ -12,9 +12,20 @@ Decisions recorded here:
 * A hold from the arbiter is flown like a goal (a short go_to to where the drone is), so `at_goal` answers it.
 * `at_goal` needs the go_to's planned duration to have passed and the pose within `arrive_tol_m` / `arrive_tol_deg`.
 * Link loss: cflib's callback, or no telemetry for `telemetry_timeout_s`, makes the drone `lost` (published in
-  the agent state, so the arbiter releases its reservation and the planners re-plan its area). If telemetry comes
-  back on a link that was never closed, the drone is `flying` again (hover policy: the firmware finished its go_to
-  and hovers) or `estop` (watchdog policy: the firmware cut the motors when the watchdog ran out).
+  the agent state, so the arbiter keeps its last pose as an obstacle and releases its reservation, and the planners
+  re-plan its area). If telemetry comes back on a link that was never closed, the drone rejoins: `flying` again
+  (hover policy: the firmware finished its go_to and hovers; a take-off that was under way goes on, a landing is
+  asked for again since the link may have lost its command) or `estop` (watchdog policy: the firmware cut the
+  motors when the watchdog ran out). Its planner then plans for it again; a land-all given while it was lost
+  lands it now. A go_to the link lost on its way (the drone is not at
+  that goal once its time is up) is dropped: the drone reports no goal (-1), and its planner asks again (never
+  re-flown on its own: the arbiter released that goal's reservation when the drone was lost).
+* Reconnect: a link cflib closed is reopened while the drone is `lost`: the first attempt `backoff.first_s`
+  (0.5 s) after the loss, each failed one doubling the wait up to `backoff.max_s` (4 s), for as long as the drone
+  stays lost (`reconnects_due`, `on_reconnect_failed`, `on_link_back`). Reopening re-runs only what talks to the
+  link (TOCs from the cache, the pose log): no arming, take-off or estimator reset, since the drone is still in
+  the air. Once reopened, its telemetry makes it rejoin as above; an e-stop given while the link was closed (it
+  could not be sent) is sent as soon as the link is back.
 * Battery: `warn` is published; `land` lands that drone and refuses its goals.
 * Mission complete: drones hover where they are (a running go_to is cut by one to the current pose) and take no
   more goals; land-all (sent by the launcher at the end) lands them.
@@ -34,6 +45,25 @@ from shared.msgs.models import AgentState, Header, Mode
 
 WATCHDOG_PERIOD_S = 0.25
 """How often the e-stop watchdog is renewed under the `emergency_stop_watchdog` link-loss policy [s]."""
+RECONNECT_FIRST_S = 0.5
+"""Wait from a link cflib closed to the first attempt to reopen it [s]."""
+RECONNECT_MAX_S = 4.0
+"""Longest wait between two attempts to reopen a closed link [s] (each failure doubles the wait up to this)."""
+
+
+@dataclass(frozen=True)
+class Backoff:
+    """When to try reopening a closed link again: `first_s` after the loss, the wait doubling (`factor`) after
+    each failed attempt, never longer than `max_s` [s]."""
+
+    first_s: float = RECONNECT_FIRST_S
+    max_s: float = RECONNECT_MAX_S
+    factor: float = 2.0
+
+    def delay_s(self, failures: int) -> float:
+        """The wait before the next attempt after `failures` failed ones [s]."""
+        return min(self.max_s, self.first_s * self.factor ** min(failures, 64))
+
 
 @dataclass(frozen=True)
 class DroneStatus:
@@ -74,6 +104,19 @@ class DroneSlot:
     vbat_v: float | None = None
     lost_reason: str = ""
     link_closed: bool = False
+    """cflib closed the link: nothing reaches the drone until it is reopened."""
+    lost_from: State = State.FLYING
+    """What the drone was doing when its link went (a take-off goes on in the firmware; a landing is asked again)."""
+    reopen_at: float | None = None
+    """When the next attempt to reopen the closed link is due [s] (None: none planned)."""
+    reopening: bool = False
+    """An attempt to reopen the link is under way."""
+    reopen_failures: int = 0
+    """Failed attempts since the link closed (the back-off's exponent)."""
+    reconnects: int = 0
+    """Times the link was reopened."""
+    check_goal: bool = False
+    """Rejoined after a link loss: once its go_to's time is up, is the drone at that goal (or was the go_to lost)?"""
     hovering: bool = False
     """Mission complete: hold here, no more goals."""
     retired: bool = False
@@ -95,15 +138,21 @@ class FleetCore:
         names: The drones this bridge flies (a subset of the fleet; default all).
         arrive_tol_m: Position tolerance of `at_goal` [m, arena frame].
         arrive_tol_deg: Yaw tolerance of `at_goal` [deg].
+        backoff: When to reopen a link cflib closed.
     """
 
     fleet: Fleet
     names: tuple[str, ...] = ()
     arrive_tol_m: float = 0.05
     arrive_tol_deg: float = 5.0
+    backoff: Backoff = field(default_factory=Backoff)
     drones: dict[str, DroneSlot] = field(default_factory=dict)
     events: list[tuple[float, str, str]] = field(default_factory=list)
-    """(time [s], drone, what) of every safety event: refusals, losses, battery, e-stop."""
+    """(time [s], drone, what) of every safety event: refusals, losses, reconnects, battery, e-stop."""
+    estop_latched: bool = False
+    """An e-stop was given: a drone whose closed link comes back is stopped at once."""
+    land_all_latched: bool = False
+    """Land-all was given: a drone that rejoins after a link loss lands at once."""
 
     def __post_init__(self) -> None:
         names = self.names or tuple(d.name for d in self.fleet.drones)
@@ -137,12 +186,7 @@ class FleetCore:
         d.map_pose = (mx, my, z_m / self.fleet.transform.scale, myaw)
         out: list[Command] = []
         if d.fsm.state == State.LOST and not d.link_closed:
-            if self.fleet.on_link_loss == "hover":
-                d.fsm.state = State.FLYING
-                self._event(now, name, "telemetry back: flying")
-            else:
-                d.fsm.state = State.ESTOP
-                self._event(now, name, "telemetry back after the watchdog ran out: estop")
+            out += self._rejoin(name, d, now)
         if vbat_v is not None and math.isfinite(vbat_v):
             before = d.battery.level
             d.vbat_v = vbat_v
@@ -175,19 +219,76 @@ class FleetCore:
         return reason
 
     def on_link_lost(self, name: str, reason: str, now: float, closed: bool = True) -> None:
-        """The link is gone (`closed`: cflib closed it; else the telemetry timeout)."""
+        """The link is gone (`closed`: cflib closed it, and it is reopened from `backoff.first_s` on while the drone
+        is lost; else the telemetry timeout)."""
         d = self.drones[name]
         if d.fsm.state in (State.ESTOP, State.LANDED, State.LOST):
             d.link_closed = d.link_closed or closed
-            return
-        d.fsm.on_link_lost()
-        d.lost_reason, d.link_closed = reason, closed
-        self._event(now, name, f"link lost: {reason}")
+        else:
+            d.lost_from = d.fsm.state
+            d.fsm.on_link_lost()
+            d.lost_reason, d.link_closed = reason, closed
+            self._event(now, name, f"link lost: {reason}")
+        if closed and d.fsm.state == State.LOST and not d.reopening and d.reopen_at is None:
+            d.reopen_at = now + self.backoff.delay_s(d.reopen_failures)
+
+    def reconnects_due(self, now: float) -> list[str]:
+        """The drones whose closed link is to be reopened now; each attempt ends in `on_link_back` or
+        `on_reconnect_failed` (no second attempt for a drone before that)."""
+        due = []
+        for n, d in self.drones.items():
+            if (d.reopen_at is not None and now >= d.reopen_at and not d.reopening and d.link_closed
+                    and d.fsm.state == State.LOST):
+                d.reopen_at, d.reopening = None, True
+                self._event(now, n, f"reopening the link (attempt {d.reopen_failures + 1})")
+                due.append(n)
+        return due
+
+    def on_reconnect_failed(self, name: str, why: str, now: float) -> None:
+        """An attempt to reopen the link failed: the next one after the doubled wait (while the drone is lost)."""
+        d = self.drones[name]
+        d.reopening = False
+        d.reopen_failures += 1
+        if d.link_closed and d.fsm.state == State.LOST:
+            wait = self.backoff.delay_s(d.reopen_failures)
+            d.reopen_at = now + wait
+            self._event(now, name, f"reopening the link failed ({why}): next attempt in {wait:g} s")
+
+    def on_link_back(self, name: str, now: float) -> list[Command]:
+        """The closed link is open again (TOCs and pose log): the drone rejoins with its next telemetry sample.
+        Returns the e-stop it missed, if one was given while the link was closed."""
+        d = self.drones[name]
+        d.reopening, d.reopen_at, d.reopen_failures = False, None, 0
+        d.link_closed = False
+        d.reconnects += 1
+        self._event(now, name, f"link reopened (reconnect {d.reconnects})")
+        if self.estop_latched and d.fsm.state == State.LOST:
+            self._event(now, name, "e-stop given while its link was closed: sent now")
+            return d.fsm.emergency_stop()
+        return []
+
+    def _rejoin(self, name: str, d: DroneSlot, now: float) -> list[Command]:
+        """Telemetry back on an open link of a lost drone."""
+        if self.fleet.on_link_loss != "hover":
+            d.fsm.state = State.ESTOP
+            self._event(now, name, "telemetry back after the watchdog ran out: estop")
+            return []
+        if d.lost_from == State.LANDING:  # asked for again: the link may have lost the land command
+            d.fsm.state = State.FLYING
+            out = d.fsm.land(now)
+        else:
+            d.fsm.state = State.TAKEOFF if d.lost_from == State.TAKEOFF else State.FLYING
+            d.check_goal = True
+            out = d.fsm.land(now) if self.land_all_latched else []
+        self._event(now, name, f"telemetry back: {d.fsm.state}")
+        return out
 
     def emergency_stop(self, now: float) -> dict[str, list[Command]]:
         """Motors off on every drone whose link is not closed (a drone lost by the telemetry timeout may still
-        hear it); terminal, so a drone whose telemetry comes back stays `estop`."""
+        hear it; one whose link is closed gets it when the link is reopened); terminal, so a drone whose telemetry
+        comes back stays `estop`."""
         self._event(now, "*", "emergency stop")
+        self.estop_latched = True
         return {n: d.fsm.emergency_stop() for n, d in self.drones.items()
                 if not (d.fsm.state == State.LOST and d.link_closed)}
 
@@ -201,7 +302,8 @@ class FleetCore:
         return d.fsm.land(now)
 
     def land_all(self, now: float) -> dict[str, list[Command]]:
-        """Land every airborne drone where it is."""
+        """Land every airborne drone where it is (and a lost one when it rejoins)."""
+        self.land_all_latched = True
         return {n: d.fsm.land(now) for n, d in self.drones.items()}
 
     def mission_complete(self, now: float) -> dict[str, list[Command]]:
@@ -224,6 +326,12 @@ class FleetCore:
             if (d.last_sample_s is not None and now - d.last_sample_s > timeout
                     and d.fsm.state not in (State.DISCONNECTED, State.ESTOP, State.LANDED, State.LOST)):
                 self.on_link_lost(n, f"no telemetry for {now - d.last_sample_s:.2f} s", now, closed=False)
+            if d.check_goal and d.fsm.state == State.FLYING and now >= d.fsm.busy_until:
+                d.check_goal = False
+                if d.fsm.current_goal >= 0 and not d.fsm.near_goal(self.arrive_tol_m, self.arrive_tol_deg):
+                    self._event(now, n, f"goal {d.fsm.current_goal} not reached across the link loss (its go_to was "
+                                "lost): dropped, so its planner asks again")
+                    d.fsm.drop_goal()
             cmds += d.fsm.tick(now)  # a hovering drone has no waiting goal: this only ends landings
             airborne = d.fsm.state in (State.TAKEOFF, State.FLYING, State.LANDING)
             if (self.fleet.on_link_loss == "emergency_stop_watchdog" and airborne
@@ -247,6 +355,10 @@ class FleetCore:
         at_goal = (f.at_goal(self.arrive_tol_m, self.arrive_tol_deg) and now >= f.busy_until)
         x, y, z, yaw = d.map_pose
         return DroneStatus(name, x, y, z, yaw, mode, f.current_goal, at_goal, d.vbat_v, d.path_m)
+
+    def closed_links(self) -> list[str]:
+        """Lost drones whose link cflib closed (being reopened)."""
+        return [n for n, d in self.drones.items() if d.fsm.state == State.LOST and d.link_closed]
 
     def airborne(self) -> list[str]:
         """Drones in the air (or on the way up or down)."""

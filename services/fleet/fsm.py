@@ -185,6 +185,14 @@ class FlightFsm:
         return self.state == State.FLYING and self.pending is None and self.current_goal >= 0 and self._near(tol_m,
                                                                                                           tol_deg)
 
+    def near_goal(self, tol_m: float = 0.05, tol_deg: float = 5.0) -> bool:
+        """True when the pose is at the last sent go_to's position and yaw (whatever the state)."""
+        return self._near(tol_m, tol_deg)
+
+    def drop_goal(self) -> None:
+        """Forget the last go_to (it was lost with the link): no current goal (-1) until the next one is sent."""
+        self.current_goal, self.goal_pose = -1, None
+
     def _near(self, tol_m: float, tol_deg: float) -> bool:
         if self.pose is None or self.goal_pose is None:
             return False

@@ -23,9 +23,10 @@ def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSn
     import matplotlib.pyplot as plt
 
     out.mkdir(parents=True, exist_ok=True)
+    rtt = {a: [round(v, 3) for v in values] for a, values in sorted(view.link_rtt_ms.items())}
     figures = {**extra, **view.summary(), "coverage_curve": view.coverage,
                "samples": {"loop_ms": view.loop_ms, "loop_total_ms": view.loop_total_ms, "plan_ms": view.plan_ms,
-                           "delta_bytes": view.delta_bytes}}
+                           "delta_bytes": view.delta_bytes, "link_rtt_ms": rtt}}
     (out / "report.json").write_text(json.dumps(figures, indent=1, default=float))
     if view.coverage:
         t, c = zip(*view.coverage, strict=True)
@@ -78,7 +79,8 @@ def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSn
              f"* planner decision p50 {_ms(figures['plan_ms_p50'])} ms, p95 {_ms(figures['plan_ms_p95'])} ms",
              f"* map delta median {figures['delta_bytes_median']} B over {figures['n_deltas']} deltas",
              f"* rejected at the monitor: {figures['rejected']}; by services: {figures['service_rejections']}",
-             f"* planner failures (errors / decisions): {figures.get('planner_errors', {})}", ""]
+             f"* planner failures (errors / decisions): {figures.get('planner_errors', {})}",
+             *_link_lines(figures.get("link", {})), ""]
     (out / "report.md").write_text("\n".join(lines))
     return figures
 
@@ -86,3 +88,28 @@ def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSn
 def _ms(v: object) -> str:
     """A latency for the report: one decimal, or "n/a" when nothing was measured."""
     return f"{float(v):.1f}" if isinstance(v, (int, float)) else "n/a"
+
+
+def _link_lines(link: dict[str, dict[str, Any]]) -> list[str]:
+    """The report's radio-link lines, one per drone (none without link statistics: the simulated bridge)."""
+    if not link:
+        return []
+    head = ("* radio links (round trip of cflib's latency pings over the mission, p50 / p95 / max; medians of the "
+            "per-second rates the bridge saw):")
+    lines = [head]
+    for a, f in link.items():
+        radio = ""
+        if f.get("link_quality_pct_median") is not None:
+            radio = (f", link quality {f['link_quality_pct_median']:.0f} %, radio up "
+                     f"{_rate(f.get('uplink_rate_hz_median'))} / down {_rate(f.get('downlink_rate_hz_median'))} "
+                     "packets/s")
+        lines.append(f"  * {a}: {_ms(f['latency_ms_p50'])} / {_ms(f['latency_ms_p95'])} / {_ms(f['latency_ms_max'])} "
+                     f"ms over {f['pings']} pings; telemetry {_rate(f.get('telemetry_hz_median'))} packets/s, "
+                     f"received {_rate(f.get('rx_hz_median'))} / sent {_rate(f.get('tx_hz_median'))} packets/s"
+                     f"{radio}; reconnects {f['reconnects']}")
+    return lines
+
+
+def _rate(v: object) -> str:
+    """A rate for the report: no decimals, or "n/a"."""
+    return f"{float(v):.0f}" if isinstance(v, (int, float)) else "n/a"

@@ -17,7 +17,10 @@ import numpy as np
 from shared.bus.admission import Admission
 from shared.coord.liveness import HEARTBEAT_TIMEOUT_S
 from shared.msgs.codec import Rejections, decode
-from shared.msgs.models import AgentState, Goal, Heartbeat, Intent, MapDelta, Mission, Observation
+from shared.msgs.models import AgentState, Goal, Heartbeat, Intent, LinkStats, MapDelta, Mission, Observation
+
+LINK_RATES = ("telemetry_hz", "rx_hz", "tx_hz", "link_quality_pct", "uplink_rate_hz", "downlink_rate_hz")
+"""The rate fields of `LinkStats` the view keeps per drone (one value per message; the radio ones only where set)."""
 
 
 def stream_of(key: str) -> str:
@@ -41,6 +44,8 @@ class AgentRow:
     intents: int = 0
     holds: int = 0
     track: list[tuple[float, float]] = field(default_factory=list)
+    link: LinkStats | None = None
+    """The newest link statistics of its bridge (radio bridge only)."""
 
 
 @dataclass
@@ -69,6 +74,11 @@ class MissionView:
     """Stage times of traced decisions [ms, senders' stamps]: arrival state -> arrival scan (sensor), -> map
     delta (map server), -> intent minus planning (planner wait), planning, intent -> goal (arbiter), goal ->
     received here."""
+    link_rtt_ms: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    """Every ping round trip of each drone's link over the mission [ms] (`LinkStats.rtt_ms`)."""
+    link_rates: dict[str, dict[str, list[float]]] = field(
+        default_factory=lambda: defaultdict(lambda: defaultdict(list)))
+    """Per drone, each of `LINK_RATES` as reported (one value per `LinkStats`)."""
     _intents: dict[tuple[str, int], tuple[Intent, int]] = field(default_factory=dict)
     _arrivals: dict[int, tuple[str, int]] = field(default_factory=dict)
     _scan_t: dict[tuple[str, int], int] = field(default_factory=dict)
@@ -99,6 +109,14 @@ class MissionView:
             row.state = msg
             if not row.track or np.hypot(row.track[-1][0] - msg.x_m, row.track[-1][1] - msg.y_m) > 0.2:
                 row.track.append((msg.x_m, msg.y_m))
+        elif isinstance(msg, LinkStats):
+            self.agents[msg.agent].link = msg
+            self.link_rtt_ms[msg.agent].extend(msg.rtt_ms)
+            rates = self.link_rates[msg.agent]
+            for name in LINK_RATES:
+                value = getattr(msg, name)
+                if value is not None:
+                    rates[name].append(float(value))
         elif isinstance(msg, Intent):
             self.agents[msg.agent].intents += 1
             self.plan_ms.append(msg.plan_ms)
@@ -163,6 +181,24 @@ class MissionView:
         """Distance flown by each drone (the bridges' odometers) [m]."""
         return {a: (r.state.path_m if r.state else 0.0) for a, r in sorted(self.agents.items())}
 
+    def link_summary(self) -> dict[str, dict[str, Any]]:
+        """Per drone with link statistics: ping round trip p50 / p95 / max over the mission [ms] and the number of
+        pings answered, the median of each reported rate, and its bridge's reconnect count."""
+        out: dict[str, dict[str, Any]] = {}
+        for a, row in sorted(self.agents.items()):
+            if row.link is None:
+                continue
+            rtt = self.link_rtt_ms.get(a, [])
+            figures: dict[str, Any] = {
+                "latency_ms_p50": float(np.percentile(rtt, 50)) if rtt else None,
+                "latency_ms_p95": float(np.percentile(rtt, 95)) if rtt else None,
+                "latency_ms_max": float(max(rtt)) if rtt else None, "pings": len(rtt),
+                "reconnects": row.link.reconnects}
+            for name, values in self.link_rates.get(a, {}).items():
+                figures[f"{name}_median"] = float(np.median(values)) if values else None
+            out[a] = figures
+        return out
+
     def summary(self) -> dict[str, Any]:
         """Figures of the mission so far (the report's numbers, JSON-ready)."""
         def pct(v: Sequence[float], q: float) -> float | None:
@@ -190,6 +226,7 @@ class MissionView:
             "service_rejections": {s: hb.rejected for s, (hb, _) in self.heartbeats.items()},
             "planner_errors": {s: {"errors": hb.errors, "decisions": hb.decisions}
                                for s, (hb, _) in self.heartbeats.items() if hb.role == "planner"},
+            "link": self.link_summary(),
         }
 
     def render(self, now_ns: int | None = None) -> str:
@@ -199,14 +236,15 @@ class MissionView:
         lines = [(f"mission  coverage {100 * (m.coverage if m else 0):5.1f} %  state {m.state if m else '-'}  "
                   f"rev {m.rev if m else 0}  t {((now - (self.t0_ns or now)) / 1e9):6.1f} s")]
         lines.append(f"{'drone':8} {'mode':9} {'x_m':>7} {'y_m':>7} {'yaw':>5} {'goal':>5} {'at':>3} {'path_m':>7} "
-                     f"{'intents':>7} {'holds':>5} {'bat_V':>5}")
+                     f"{'intents':>7} {'holds':>5} {'bat_V':>5} {'link_ms':>9} {'tlm/s':>5}")
         for a, r in sorted(self.agents.items()):
             s = r.state
             if s is None:
                 continue
+            link, rate = link_cells(r.link)
             lines.append(f"{a:8} {s.mode:9} {s.x_m:7.1f} {s.y_m:7.1f} {np.degrees(s.yaw_rad) % 360:5.0f} "
                          f"{s.goal_id:5d} {'y' if s.at_goal else '-':>3} {s.path_m:7.1f} {r.intents:7d} {r.holds:5d} "
-                         f"{'-' if s.battery_v is None else f'{s.battery_v:.2f}':>5}")
+                         f"{'-' if s.battery_v is None else f'{s.battery_v:.2f}':>5} {link:>9} {rate:>5}")
         rates = "  ".join(f"{k} {self.rate_hz(k, now):.0f}/s" for k in sorted(self.recent))
         lines.append(f"rates    {rates}")
         sm = self.summary()
@@ -224,3 +262,15 @@ class MissionView:
         gone = sorted(k for k, up in self.alive.items() if not up)
         lines.append(f"alive    {sum(self.alive.values())} tokens" + (f"; GONE: {', '.join(gone)}" if gone else ""))
         return "\n".join(lines)
+
+
+def link_cells(link: LinkStats | None) -> tuple[str, str]:
+    """The monitor's link cells of a drone: ping round trip p50/p95 over the last 10 s [ms] (`down` while its
+    link is closed, `-` without statistics or answers) and telemetry packets per second."""
+    if link is None:
+        return "-", "-"
+    if not link.up:
+        return "down", f"{link.telemetry_hz:.0f}"
+    if link.latency_p50_ms is None or link.latency_p95_ms is None:
+        return "-", f"{link.telemetry_hz:.0f}"
+    return f"{link.latency_p50_ms:.0f}/{link.latency_p95_ms:.0f}", f"{link.telemetry_hz:.0f}"

@@ -1,7 +1,7 @@
 """virtual-cf: in-repo virtual Crazyflies speaking CRTP over UDP, exactly as cflib's `udp://` driver expects, so the
 unmodified cflib `Crazyflie` / `SyncCrazyflie` (and the radio bridge on top) can connect, log, set parameters,
-arm, fly the high-level commander and e-stop without hardware; with fault switches (drop, freeze, delay) and
-measurement hooks (events, counters).
+arm, fly the high-level commander and e-stop without hardware; with fault switches (drop, freeze, delay, close)
+and measurement hooks (events, counters).
 
 Modules: `vehicle` (pure kinematics and flight state), `protocol` (CRTP formats and firmware services),
 `udp_vehicle` (one vehicle on a UDP socket: threads, fault switches, measurement hooks), `fleet` (several vehicles

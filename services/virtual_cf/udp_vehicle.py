@@ -9,9 +9,10 @@ What each fault does to cflib 0.1.34's `udp://` link (`cflib/crtp/udpdriver.py`)
 own telemetry timeout notices it, and the link carries on when the vehicle answers again. Only a socket error
 closes it: `close` unbinds the vehicle's port, the kernel answers cflib's next datagram (its 10 Hz latency ping
 at the latest) with ICMP port unreachable, the driver's `recv` raises ECONNREFUSED, and cflib's link-error callback
-closes the link (`Crazyflie.connection_lost`) within about 0.1 s, as cflib's radio driver does after 100 packets
-without an acknowledgement. The echo of LINKCTRL channel 0 (cflib's latency ping) is an ordinary reply: `delay`
-delays it, `drop` and `close` silence it, and `freeze` (telemetry and motion stopped, link alive) still answers it.
+closes the link (`Crazyflie.connection_lost`) within a ping period or two (0.2 s measured), as cflib's radio
+driver does after 100 packets without an acknowledgement. The echo of LINKCTRL channel 0 (cflib's latency ping) is
+an ordinary reply: `delay` delays it, `drop` and `close` silence it, and `freeze` (telemetry and motion stopped,
+link alive) still answers it.
 """
 
 from __future__ import annotations
@@ -130,6 +131,8 @@ class VirtualCrazyflie:
         self._dropped_tx = 0
         self._errors = 0
         self._stop = threading.Event()
+        self._rx_parked = threading.Event()
+        """Set by the receiver while the port is closed and it is off the socket."""
         self._started = False
         self._outbox = _Outbox(clock, self._emit, settings.name)
         self._threads = [threading.Thread(target=self._receive, name=f"virtual-cf-{settings.name}-rx", daemon=True),
@@ -202,8 +205,11 @@ class VirtualCrazyflie:
             OSError: the port was taken by someone else while it was closed.
         """
         if on and not self._faults.closed:
+            self._rx_parked.clear()
             self._faults = replace(self._faults, closed=True)
             self._sock.close()
+            if self._threads[0].is_alive():  # the port is free once the receiver's call on it has returned
+                self._rx_parked.wait(1.0)
         elif not on and self._faults.closed:
             self._sock = self._bind(self.port)
             self._faults = replace(self._faults, closed=False)
@@ -267,6 +273,7 @@ class VirtualCrazyflie:
         while not self._stop.is_set():
             sock = self._sock
             if self._faults.closed:
+                self._rx_parked.set()
                 self._stop.wait(0.01)
                 continue
             try:

@@ -318,8 +318,8 @@ class MissionEnd(_Msg):
 
 
 Message = Annotated[
-    AgentState | LinkStats | Intent | Goal | Observation | ObservationNack | MapDeltaNack | MapDelta | MapSnapshot | MapInfo
-    | Mission | Heartbeat | EStop | LandAll | MissionEnd,
+    AgentState | LinkStats | Intent | Goal | Observation | ObservationNack | MapDeltaNack | MapDelta | MapSnapshot
+    | MapInfo | Mission | Heartbeat | EStop | LandAll | MissionEnd,
     Field(discriminator="kind"),
 ]
 """Any message, tagged by `kind`."""
