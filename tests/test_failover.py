@@ -204,7 +204,8 @@ def test_that_a_flood_of_bad_input_on_every_key_changes_nothing_and_is_counted(t
     finally:
         stop(procs)
     sent = json.loads((tmp_path / "flood.log").read_text().strip().splitlines()[-1])["sent"]
-    assert sum(sent.values()) > 5000 and sent.get("replay", 0) > 0 and sent.get("oversize", 0) > 0, sent
+    # 1 kHz is the sender's aim: on a loaded 2-core machine it gets out fewer (4,567 at load average 15)
+    assert sum(sent.values()) > 3000 and sent.get("replay", 0) > 0 and sent.get("oversize", 0) > 0, sent
     report = json.loads((tmp_path / "latest" / "report.json").read_text())
     assert_safe(tmp_path / "latest", "generated:3", 4)
     assert rc == 0 and report["end_reason"] == "coverage", (tmp_path / "up.log").read_text()[-2000:]
