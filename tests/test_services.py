@@ -213,6 +213,7 @@ def test_that_bad_messages_on_every_key_are_counted_and_change_nothing(router, t
             k.of(Streams.INTENT, agent="cf1"): _bad_payloads(state),
             k.of(Streams.GOAL, agent="cf1"): _bad_payloads(state),
             k.of(Streams.MAP_DELTA): _bad_payloads(state),
+            k.of(Streams.MAP_DELTA_NACK, agent="cf1"): _bad_payloads(state),
             k.of(Streams.MISSION): _bad_payloads(state),
             k.of(Streams.ESTOP): _bad_payloads(state),
             k.of(Streams.LAND_ALL): _bad_payloads(state),
@@ -220,8 +221,10 @@ def test_that_bad_messages_on_every_key_are_counted_and_change_nothing(router, t
         for key, payloads in targets.items():
             for p in payloads:
                 bus.put_raw(key, p)
-        expected = {"map-server-main": 7, "sensor-sim-main": 6, "arbiter-main": 6 * 4, "bridge-sim": 6 * 4,
-                    "planner-cf1": 6 * 4}
+        # each service counts the keys it listens to: the map server observations and delta nacks; the planner
+        # states, intents, goals, deltas and the mission
+        expected = {"map-server-main": 7 + 6, "sensor-sim-main": 6, "arbiter-main": 6 * 4, "bridge-sim": 6 * 4,
+                    "planner-cf1": 6 * 5}
         await_for(lambda: all(beats.get(s) is not None and beats[s].rejected >= n for s, n in expected.items()), 30,
                   f"rejections counted {({s: b.rejected for s, b in beats.items()})}")
         for s, n in expected.items():
@@ -263,8 +266,8 @@ def test_that_ctrl_c_stops_every_process_within_5_s(tmp_path: Path) -> None:
         states: list[AgentState] = []
         bus.subscribe(Streams.STATE, lambda m, _k: states.append(m))
         await_for(lambda: len({s.agent for s in states}) == 2 and len(states) > 40, 120, "drones flying")
-        pids = session_pids(proc.pid)
-        assert len(pids) >= 7, pids  # launcher + map, sensor, arbiter, bridge, 2 planners
+        # launcher + map, sensor, arbiter, bridge, 2 planners (the planners start once the bridge is up)
+        await_for(lambda: len(session_pids(proc.pid)) >= 7, 30, f"every service started {session_pids(proc.pid)}")
         t_stop = time.monotonic()
         bus.publish(Streams.ESTOP, EStop(hdr=bus.stamp(), reason="test"))
         await_for(lambda: all(s.mode == "estop" for s in states[-2:]) and states[-1].hdr.t_mono_ns > 0, 2.0,
