@@ -268,6 +268,7 @@ def test_that_ctrl_c_stops_every_process_within_5_s(tmp_path: Path) -> None:
         await_for(lambda: len({s.agent for s in states}) == 2 and len(states) > 40, 120, "drones flying")
         # launcher + map, sensor, arbiter, bridge, 2 planners (the planners start once the bridge is up)
         await_for(lambda: len(session_pids(proc.pid)) >= 7, 30, f"every service started {session_pids(proc.pid)}")
+        await_for(lambda: len(bus.live_instances("planner", "*", 0.3)) == 2, 60, "both planners live")
         t_stop = time.monotonic()
         bus.publish(Streams.ESTOP, EStop(hdr=bus.stamp(), reason="test"))
         await_for(lambda: all(s.mode == "estop" for s in states[-2:]) and states[-1].hdr.t_mono_ns > 0, 2.0,
