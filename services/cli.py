@@ -163,7 +163,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"trained {res['episodes']} episodes in {res['train_time_s']:.0f} s; last validation: "
           f"{last.get('val_length_m', float('nan')):.1f} m, success {last.get('val_success', float('nan')):.2f}; "
           f"{c['env_steps'] / max(c['rollout_s'], 1e-9):.1f} decisions/s collecting, "
-          f"{c['updates'] / max(c['update_s'], 1e-9):.2f} updates/s learning")
+          f"{c['updates'] / max(c['update_s'], 1e-9):.2f} updates/s learning "
+          f"({c['samples'] / max(c['update_s'], 1e-9):.1f} samples/s through a gradient step)")
     return 0
 
 

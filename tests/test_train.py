@@ -81,6 +81,13 @@ def test_that_critic_warmup_leaves_the_policy_as_imitation_left_it(tmp_path: Pat
     bc_end = [p for p in summary["curve"] if p["phase"] == "bc"][-1]
     assert summary["curve"][-1]["phase"] == "sac"
     assert summary["curve"][-1]["val_length_m"] == bc_end["val_length_m"]
+    # the run's books count the samples through its gradient steps: a full batch per iteration of either phase
+    c = summary["counters"]
+    bc_batch, sac_batch = cfg.imitation.batch_size, cfg.sac.batch_size
+    sac_updates = (c["samples"] - bc_batch * c["updates"]) // (sac_batch - bc_batch)
+    assert 0 < sac_updates < c["updates"] and c["update_s"] > 0
+    assert bc_batch * (c["updates"] - sac_updates) + sac_batch * sac_updates == c["samples"]
+    assert summary["curve"][-1]["samples"] == c["samples"]
     # and the exported policy is the best validation point's (success first, then length)
     from shared.policy.checkpoint import load_policy
 
@@ -107,3 +114,71 @@ def test_that_rollouts_on_a_ray_cluster_come_back_in_order_and_equal_to_local_on
     local = [play(j) for j in jobs]
     assert [r.trajectory_length_m for r in remote] == [r.trajectory_length_m for r in local]
     assert [r.steps for r in remote] == [r.steps for r in local] and remote[0].steps > 0
+
+
+def test_that_a_sac_update_equals_the_reference_order_with_separate_critic_passes() -> None:
+    import copy
+
+    import torch
+    import torch.nn.functional as F
+
+    from services.trainer.config import SACConfig
+    from services.trainer.learner import SACLearner, Transition, _critic_inputs
+    from services.trainer.rollout import RolloutJob, play
+    from shared.policy.checkpoint import NetConfig
+    from shared.world.config import WorldConfig
+    from shared.world.mapspec import resolve_maps
+
+    # Fixture: transitions of a short privileged rollout, and two identical learners
+    world = WorldConfig(max_steps=12, initial_heading="random")
+    net = NetConfig(dim=32, layers=2)
+    r = play(RolloutJob(episode=0, source=resolve_maps("generated:1", 1)[0], seed=0, world=world, n_agents=2,
+                        net=net, weights=None, teacher="nearest", privileged=True))
+    ds = r.decisions
+    batch = [Transition(now=d, nxt=ds[j + 2] if j + 2 < len(ds) and not d.done else None) for j, d in enumerate(ds)]
+    cfg = SACConfig(batch_size=len(batch), lr_q=1e-3, lr_policy=1e-3)
+    torch.manual_seed(0)
+    sut = SACLearner(net.policy(), net, cfg, world, 2)
+    ref = copy.deepcopy(sut)
+    # Test: the learner, and the reference's order (a no-grad critic pass for the policy loss, then the policy
+    # step, the targets, and a fresh pass of each critic after the other critic's step)
+    out = sut.update(batch)
+    now = [t.now for t in batch]
+    priv, pol, team, nn_, own = _critic_inputs(now, world, net, 2)
+    mask, heads = pol["action_mask"], pol["neighbor_best_headings"]
+    alpha = float(ref.log_alpha.detach().exp())
+    with torch.no_grad():
+        q_now = torch.min(ref.q1(priv, heads, mask, team, nn_, own), ref.q2(priv, heads, mask, team, nn_, own))
+    logp = ref.policy(pol)
+    loss_pi = (logp.exp() * (alpha * torch.where(mask, logp, torch.zeros_like(logp)) - q_now)).sum(dim=1).mean()
+    ref.opt_pi.zero_grad()
+    loss_pi.backward()
+    torch.nn.utils.clip_grad_norm_(ref.policy.parameters(), cfg.grad_clip_policy)
+    ref.opt_pi.step()
+    live = [i for i, t in enumerate(batch) if t.nxt is not None and not t.now.done]
+    p2, pol2, team2, nn2, own2 = _critic_inputs([batch[i].nxt for i in live], world, net, 2)
+    with torch.no_grad():
+        lp2, m2 = ref.policy(pol2), pol2["action_mask"]
+        h2 = pol2["neighbor_best_headings"]
+        q2t = torch.min(ref.q1_t(p2, h2, m2, team2, nn2, own2), ref.q2_t(p2, h2, m2, team2, nn2, own2))
+        v_next = torch.zeros(len(batch))
+        v_next[live] = (lp2.exp() * (q2t - alpha * torch.where(m2, lp2, torch.zeros_like(lp2)))).sum(dim=1)
+    rewards = torch.tensor([t.now.reward for t in batch])
+    dones = torch.tensor([float(t.nxt is None or t.now.done) for t in batch])
+    y = rewards + cfg.gamma * (1.0 - dones) * v_next
+    actions = torch.tensor([t.now.action for t in batch])[:, None]
+    losses = []
+    for q, opt in ((ref.q1, ref.opt_q1), (ref.q2, ref.opt_q2)):
+        loss_q = F.mse_loss(q(priv, heads, mask, team, nn_, own).gather(1, actions).squeeze(1), y)
+        opt.zero_grad()
+        loss_q.backward()
+        torch.nn.utils.clip_grad_norm_(q.parameters(), cfg.grad_clip_q)
+        opt.step()
+        losses.append(float(loss_q))
+    # Assert: the same losses and the same networks afterwards
+    assert live and len(live) < len(batch)
+    assert out["losses/policy"] == pytest.approx(float(loss_pi), rel=1e-6, abs=1e-7)
+    assert [out["losses/q1"], out["losses/q2"]] == pytest.approx(losses, rel=1e-6, abs=1e-7)
+    for name in ("policy", "q1", "q2"):
+        for a, b in zip(getattr(sut, name).parameters(), getattr(ref, name).parameters(), strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)

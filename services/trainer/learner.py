@@ -5,7 +5,10 @@ temperature)."""
 from __future__ import annotations
 
 import copy
+import ctypes
+import ctypes.util
 import math
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,10 +23,35 @@ from shared.policy.planner import greedy_mask
 from shared.policy.records import collate
 from shared.world.config import WorldConfig
 
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+"""glibc's mallopt parameters (malloc.h)."""
+
+
+def retain_freed_memory(limit_bytes: int = 1 << 30) -> bool:
+    """Let glibc keep freed memory for reuse instead of returning it to the kernel (allocations below `limit_bytes`
+    come from the heap, which is trimmed only past `limit_bytes` of free memory at its top).
+
+    By default every tensor over 32 MB is a fresh mmap, and the kernel zero-fills its pages on first touch at each
+    gradient step; on a loaded 2-core machine that page-fault work costs more than the arithmetic of the gathers
+    and activations it serves (`services/bench/learner_bench.py`: glibc vs retained). Outputs do not change. A
+    no-op where the C library is not glibc.
+
+    Returns:
+        True if the setting was applied.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, limit_bytes)) and bool(mallopt(_M_TRIM_THRESHOLD, limit_bytes))
+
 
 def policy_batch(items: list[Decision_], world: WorldConfig, net: NetConfig) -> dict[str, torch.Tensor]:
     """Collated policy inputs of decisions (Learnt-Greedy keeps only each slot's first heading)."""
-    batch = collate([d.obs for d in items], [d.actions for d in items], world)
+    batch = collate([d.obs for d in items], [d.actions for d in items], world, edge_mask=False)
     if not net.use_headings:
         c = items[0].actions.bins.shape[1]
         batch["action_mask"] = greedy_mask(batch["action_mask"], c)
@@ -64,7 +92,7 @@ def _critic_inputs(items: list[Decision_], world: WorldConfig, net: NetConfig, n
     pol = policy_batch(items, world, net)
     k = pol["current_edge"].shape[1]
     views = [d.critic_view() for d in items]
-    priv = collate([p for p, _, _ in views], [d.actions for d in items], world, k_size=k)
+    priv = collate([p for p, _, _ in views], [d.actions for d in items], world, k_size=k, edge_mask=False)
     team = torch.tensor(np.stack([t for _, t, _ in views]), dtype=torch.long)
     nxt = torch.tensor(np.stack([n for _, _, n in views]), dtype=torch.long)
     own = torch.tensor([d.agent for d in items], dtype=torch.long)
@@ -107,9 +135,11 @@ class SACLearner:
         priv, pol, team, nxt_nodes, own = _critic_inputs(now, self.world, self.net, self.n_agents)
         mask = pol["action_mask"]
         alpha = float(self.log_alpha.exp())
-        with torch.no_grad():
-            q_now = torch.min(self.q1(priv, pol["neighbor_best_headings"], mask, team, nxt_nodes, own),
-                              self.q2(priv, pol["neighbor_best_headings"], mask, team, nxt_nodes, own))
+        # One forward per critic serves the policy loss (detached) and the critic loss below: the policy step does
+        # not change the critics, and q1's step does not change q2, so these are the values the reference's
+        # separate forward passes compute.
+        q_all = [q(priv, pol["neighbor_best_headings"], mask, team, nxt_nodes, own) for q in (self.q1, self.q2)]
+        q_now = torch.min(q_all[0], q_all[1]).detach()
         warming = self.iterations < cfg.critic_warmup
         logp = self.policy(pol)
         probs = logp.exp()
@@ -139,8 +169,8 @@ class SACLearner:
         y = rewards + cfg.gamma * (1.0 - dones) * v_next
         actions = torch.tensor([t.now.action for t in batch], dtype=torch.long)[:, None]
         losses = {}
-        for name, q, opt in (("q1", self.q1, self.opt_q1), ("q2", self.q2, self.opt_q2)):
-            qa = q(priv, pol["neighbor_best_headings"], mask, team, nxt_nodes, own).gather(1, actions).squeeze(1)
+        for name, q_values, q, opt in (("q1", q_all[0], self.q1, self.opt_q1), ("q2", q_all[1], self.q2, self.opt_q2)):
+            qa = q_values.gather(1, actions).squeeze(1)
             loss_q = F.mse_loss(qa, y)
             opt.zero_grad()
             loss_q.backward()

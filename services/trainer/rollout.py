@@ -142,7 +142,7 @@ class _TeacherStudentDecider:
         arecs = [action_record(a) for a in sets]
         student_actions = [-1] * job.n_agents
         if student is not None:
-            batch = collate(recs, arecs, job.world)
+            batch = collate(recs, arecs, job.world, edge_mask=False)
             if not job.net.use_headings:
                 batch["action_mask"] = greedy_mask(batch["action_mask"], sets[0].n_candidates)
             with torch.inference_mode():

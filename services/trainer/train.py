@@ -32,7 +32,7 @@ import torch
 
 from services.trainer.card import write_card
 from services.trainer.config import TrainConfig
-from services.trainer.learner import SACLearner, Transition, bc_step
+from services.trainer.learner import SACLearner, Transition, bc_step, retain_freed_memory
 from services.trainer.rollout import Decision_, EpisodeResult, RolloutJob, play
 from shared.errors import SwarmError
 from shared.eval.bench import Progress
@@ -70,8 +70,9 @@ class Trainer:
         self.replay: deque[Transition] = deque(maxlen=cfg.sac.replay_size)
         self.curve: list[dict[str, Any]] = []
         self.train_time_s = 0.0
-        self.counters = {"env_steps": 0, "updates": 0, "rollout_s": 0.0, "update_s": 0.0}
-        """Agent decisions played, gradient iterations, and the time spent in each."""
+        self.counters = {"env_steps": 0, "updates": 0, "samples": 0, "rollout_s": 0.0, "update_s": 0.0}
+        """Agent decisions played, gradient iterations, training samples through them (batch size per iteration),
+        and the time spent collecting and learning."""
         self.rng = random.Random(cfg.run.seed)
         self.best: dict[str, Any] | None = None
         """The best validation point so far (see RunConfig.export_checkpoint) and `best_policy`, its weights."""
@@ -107,7 +108,7 @@ class Trainer:
         self.curve = list(state["curve"])
         self.train_time_s = float(state["train_time_s"])
         self.rng.setstate(state["rng"])
-        self.counters = dict(state.get("counters", self.counters))
+        self.counters = {**self.counters, **state.get("counters", {})}  # "samples" is newer than some runs
         self.best, self.best_policy = state.get("best"), state.get("best_policy")
         torch.set_rng_state(state["torch_rng"])
         self.dataset.extend(pickle.loads(state["dataset"]))
@@ -174,6 +175,7 @@ class Trainer:
 
         cfg = self.cfg
         torch.set_num_threads(cfg.run.torch_threads)
+        retain_freed_memory()
         if cfg.run.nice > 0:
             os.nice(cfg.run.nice)
         if idle:  # before the rollout workers start: they inherit it
@@ -212,6 +214,7 @@ class Trainer:
                 t1 = time.perf_counter()
                 self.counters["rollout_s"] += t1 - t0
                 stats: dict[str, float] = {}
+                samples0, update_s0 = self.counters["samples"], self.counters["update_s"]
                 for r in results:
                     self.episode += 1
                     self.counters["env_steps"] += r.steps * cfg.env.n_agents
@@ -236,6 +239,9 @@ class Trainer:
                 self.train_time_s += time.perf_counter() - t0
                 steps = sum(r.steps for r in results) * cfg.env.n_agents
                 writer.add_scalar("charts/SPS", steps / max(time.perf_counter() - t0, 1e-9), self.episode)
+                if self.counters["samples"] > samples0:
+                    writer.add_scalar("charts/learn_samples_per_s", (self.counters["samples"] - samples0)
+                                      / max(self.counters["update_s"] - update_s0, 1e-9), self.episode)
                 phase_end = self.episode in (cfg.imitation.episodes, total)
                 if self.episode % cfg.validation.every < n or phase_end:
                     self._log_validation(writer, phase="bc" if in_bc else "sac")
@@ -260,6 +266,7 @@ class Trainer:
             idx = self.rng.sample(range(len(self.dataset)), c.batch_size)
             losses.append(bc_step(self.policy, self.opt_bc, [self.dataset[i] for i in idx], self.world, self.cfg.net))
             self.counters["updates"] += 1
+            self.counters["samples"] += c.batch_size
         return {"losses/bc": float(np.mean(losses))}
 
     def _add_transitions(self, r: EpisodeResult) -> None:
@@ -279,12 +286,13 @@ class Trainer:
             for k, v in self.sac.update([self.replay[i] for i in idx]).items():
                 out.setdefault(k, []).append(v)
             self.counters["updates"] += 1
+            self.counters["samples"] += c.batch_size
         return {k: float(np.mean(v)) for k, v in out.items()}
 
     def _log_validation(self, writer: Any, phase: str) -> None:
         v = self.validate()
         point = {"episode": self.episode, "train_time_s": self.train_time_s, "phase": phase, **v,
-                 **{k: self.counters[k] for k in ("env_steps", "updates")}}
+                 **{k: self.counters[k] for k in ("env_steps", "updates", "samples")}}
         self.curve.append(point)
         if self.best is None or (v["val_success"], -v["val_length_m"]) > (self.best["val_success"],
                                                                           -self.best["val_length_m"]):
@@ -302,7 +310,10 @@ class Trainer:
         c = self.counters
         extra = (f"\n## Throughput\n* {c['env_steps'] / max(c['rollout_s'], 1e-9):.1f} agent decisions/s while "
                  f"collecting, {c['updates'] / max(c['update_s'], 1e-9):.2f} gradient iterations/s while learning "
-                 f"({c['env_steps']} decisions, {c['updates']} iterations).\n")
+                 f"({c['env_steps']} decisions, {c['updates']} iterations).\n"
+                 f"* {c['samples'] / max(c['update_s'], 1e-9):.1f} training samples/s through a gradient step "
+                 f"({c['samples']} samples in {c['update_s'] / 3600:.2f} h of learning, {cfg.run.torch_threads} "
+                 f"torch threads).\n")
         if cfg.run.export_checkpoint == "best" and self.best is not None:
             b = self.best
             extra += (f"\n## Exported checkpoint\n* The best validation point, not the final policy: episode "

@@ -48,7 +48,7 @@ class LearnedPlanner:
             obs, acts = policy_observation(v.graph, v.agent_id, v.team_nodes, v.dist_m, v.pred, pad=False)
             graphs.append(policy_record(v.graph, obs["node_inputs"], int(obs["current_index"][0])))
             sets.append(acts)
-        batch = collate(graphs, [action_record(a) for a in sets], views[0].cfg)
+        batch = collate(graphs, [action_record(a) for a in sets], views[0].cfg, edge_mask=False)
         if not self.net_cfg.use_headings:
             batch["action_mask"] = greedy_mask(batch["action_mask"], sets[0].n_candidates)
         with torch.inference_mode():

@@ -3,7 +3,8 @@
 A padded observation is about 0.5 MB (a 360 x 360 edge mask, 360 x 36 float distributions), far too much for a
 replay buffer on a laptop-sized machine. A record keeps the same information unpadded and small: node features,
 a neighbour table instead of the edge mask, frontier counts as uint8, visited headings as bits, heading
-candidates as bins. `collate` rebuilds the network inputs of a batch, padded to the largest graph in it.
+candidates as bins. `collate` rebuilds the network inputs of a batch, padded to the largest graph in it, with
+the neighbour tables the networks attend over (and, on request, the dense edge mask of the observation format).
 """
 
 from __future__ import annotations
@@ -109,14 +110,21 @@ def action_record(acts: ActionSet) -> ActionRecord:
 
 
 def collate(graphs: list[GraphRecord], actions: list[ActionRecord], cfg: WorldConfig,
-            k_size: int | None = None) -> dict[str, torch.Tensor]:
+            k_size: int | None = None, edge_mask: bool = True) -> dict[str, torch.Tensor]:
     """Network inputs of a batch, padded to its largest graph and largest action set.
 
+    Args:
+        graphs, actions: One record of each per decision.
+        cfg: The world (fov for the heading wedges, utility normalisation).
+        k_size: Pad the action slots to this many (default: the batch's largest action set).
+        edge_mask: Also build the dense (B, N, N) `edge_mask` of the padded observation format. The networks read
+            `neighbours` only; the learner, the rollouts and the planners pass False.
+
     Returns:
-        node_inputs (B, N, F), node_padding_mask (B, N), edge_mask (B, N, N), current_index (B, 1),
-        current_edge (B, K), frontier_distribution (B, N, 36), heading_visited (B, N, 36),
-        neighbor_best_headings (B, K, C, 36), action_mask (B, K*C); masks are bool with True = hidden, except
-        action_mask (True = valid).
+        node_inputs (B, N, F), node_padding_mask (B, N), neighbours (B, N, 25) (each node's neighbour table, itself
+        first, -1 padded), edge_mask (B, N, N) (only with `edge_mask`), current_index (B, 1), current_edge (B, K),
+        frontier_distribution (B, N, 36), heading_visited (B, N, 36), neighbor_best_headings (B, K, C, 36),
+        action_mask (B, K*C); masks are bool with True = hidden, except action_mask (True = valid).
     """
     b = len(graphs)
     n_max = max(g.n for g in graphs)
@@ -125,7 +133,8 @@ def collate(graphs: list[GraphRecord], actions: list[ActionRecord], cfg: WorldCo
     f = graphs[0].node_inputs.shape[1]
     node_inputs = np.zeros((b, n_max, f), dtype=np.float32)
     padding = np.ones((b, n_max), dtype=bool)
-    edge_mask = np.ones((b, n_max, n_max), dtype=bool)
+    neighbours = np.full((b, n_max, MAX_DEGREE), -1, dtype=np.int64)
+    dense = np.ones((b, n_max, n_max), dtype=bool) if edge_mask else None
     dist = np.zeros((b, n_max, N_BINS), dtype=np.float32)
     visited = np.zeros((b, n_max, N_BINS), dtype=np.float32)
     cur = np.zeros((b, 1), dtype=np.int64)
@@ -138,10 +147,12 @@ def collate(graphs: list[GraphRecord], actions: list[ActionRecord], cfg: WorldCo
         n = g.n
         node_inputs[i, :n] = g.node_inputs
         padding[i, :n] = False
-        rows = np.repeat(np.arange(n), MAX_DEGREE)
-        cols = g.neighbours.reshape(-1).astype(np.int64)
-        ok = cols >= 0
-        edge_mask[i, rows[ok], cols[ok]] = False
+        neighbours[i, :n] = g.neighbours
+        if dense is not None:
+            rows = np.repeat(np.arange(n), MAX_DEGREE)
+            cols = g.neighbours.reshape(-1).astype(np.int64)
+            ok = cols >= 0
+            dense[i, rows[ok], cols[ok]] = False
         dist[i, :n] = g.frontier_counts / norm
         visited[i, :n] = np.unpackbits(g.visited_bits, axis=1, count=N_BINS)
         cur[i, 0] = g.current_index
@@ -149,10 +160,13 @@ def collate(graphs: list[GraphRecord], actions: list[ActionRecord], cfg: WorldCo
         edge[i, :k] = a.current_edge
         heads[i, :k] = wedges[a.bins.astype(np.int64)]
         amask[i, : k * c] = a.mask
-    return {
+    out = {
         "node_inputs": torch.from_numpy(node_inputs), "node_padding_mask": torch.from_numpy(padding),
-        "edge_mask": torch.from_numpy(edge_mask), "current_index": torch.from_numpy(cur),
+        "neighbours": torch.from_numpy(neighbours), "current_index": torch.from_numpy(cur),
         "current_edge": torch.from_numpy(edge), "frontier_distribution": torch.from_numpy(dist),
         "heading_visited": torch.from_numpy(visited), "neighbor_best_headings": torch.from_numpy(heads),
         "action_mask": torch.from_numpy(amask),
     }
+    if dense is not None:
+        out["edge_mask"] = torch.from_numpy(dense)
+    return out
