@@ -4,7 +4,10 @@ The loop is deterministic and resumable: episodes are dispatched in rounds of `w
 weights of the round's start and are consumed in episode order; every random draw comes from generators whose
 state is checkpointed with the networks, the optimisers and the data, atomically (write, then rename). After any
 interruption (kill -9 included) the same command continues from the last checkpoint and reproduces the same
-curve from there. Logs: TensorBoard under `<out>/tb`, the learning curve in `<out>/curve.json`.
+curve from there. Logs: TensorBoard under `<out>/tb`, the learning curve in `<out>/curve.json`. The checkpoint is
+plain data (tensors, numbers, strings; the decisions of the dataset and the replay as tensors, `store.py`) and is
+read with `torch.load(weights_only=True)`, so resuming a run folder from someone else cannot run code; a checkpoint
+that holds pickled objects is refused with a clear error.
 
 Decisions: `run.nice` (default 10) only orders the run against processes of its own scheduling group;
 `marvel train --idle` adds SCHED_IDLE and, where the kernel groups by session (autogroup), its session's group at
@@ -34,6 +37,12 @@ from services.trainer.card import write_card
 from services.trainer.config import TrainConfig
 from services.trainer.learner import SACLearner, Transition, bc_step, retain_freed_memory
 from services.trainer.rollout import Decision_, EpisodeResult, RolloutJob, play
+from services.trainer.store import (
+    decisions_from_tensors,
+    decisions_to_tensors,
+    transitions_from_tensors,
+    transitions_to_tensors,
+)
 from shared.errors import SwarmError
 from shared.eval.bench import Progress
 from shared.planning.registry import make_planner
@@ -90,7 +99,7 @@ class Trainer:
                  "sac": self.sac.state_dict(), "curve": self.curve, "train_time_s": self.train_time_s,
                  "rng": self.rng.getstate(), "torch_rng": torch.get_rng_state(), "config": asdict(self.cfg),
                  "counters": self.counters, "best": self.best, "best_policy": self.best_policy,
-                 "dataset": pickle.dumps(list(self.dataset)), "replay": pickle.dumps(list(self.replay))}
+                 "dataset": decisions_to_tensors(list(self.dataset)), "replay": transitions_to_tensors(self.replay)}
         tmp = self.ckpt_path.with_suffix(".tmp")
         torch.save(state, tmp)
         os.replace(tmp, self.ckpt_path)
@@ -100,7 +109,12 @@ class Trainer:
         """Resume from the checkpoint if there is one."""
         if not self.ckpt_path.is_file():
             return False
-        state = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
+        try:  # plain data only: unpickling a run folder from someone else must not run their code
+            state = torch.load(self.ckpt_path, map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError as e:
+            raise SwarmError(f"{self.ckpt_path}: not a plain-data checkpoint (it holds pickled objects, as runs "
+                             f"written before the plain format did, and loading it could run code); start a new "
+                             f"run in another folder: {str(e).splitlines()[0]}") from e
         self.episode = int(state["episode"])
         self.policy.load_state_dict(state["policy"])
         self.opt_bc.load_state_dict(state["opt_bc"])
@@ -111,8 +125,8 @@ class Trainer:
         self.counters = {**self.counters, **state.get("counters", {})}  # "samples" is newer than some runs
         self.best, self.best_policy = state.get("best"), state.get("best_policy")
         torch.set_rng_state(state["torch_rng"])
-        self.dataset.extend(pickle.loads(state["dataset"]))
-        self.replay.extend(pickle.loads(state["replay"]))
+        self.dataset.extend(decisions_from_tensors(state["dataset"]))
+        self.replay.extend(transitions_from_tensors(state["replay"]))
         return True
 
     # ------------------------------------------------------------------ rollouts
