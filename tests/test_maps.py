@@ -11,7 +11,7 @@ from PIL import Image
 from shared.errors import MapError
 from shared.world.cells import FREE, OCCUPIED
 from shared.world.maps import list_map_files, load_map
-from shared.world.mapspec import resolve_maps
+from shared.world.mapspec import maps_exist, resolve_maps
 
 
 def _pixels() -> np.ndarray:
@@ -82,6 +82,13 @@ def test_that_map_files_sort_numerically(tmp_path: Path) -> None:
         _save(_pixels(), tmp_path / f"{name}.png")
     assert [p.stem for p in list_map_files(tmp_path)] == ["1", "2", "10", "a", "b"]
     assert [s.name for s in resolve_maps(str(tmp_path), limit=3)] == ["1", "2", "10"]
+    # a slice of that order, as the trainer splits training and validation maps
+    assert [s.name for s in resolve_maps(f"{tmp_path}[:3]")] == ["1", "2", "10"]
+    assert [s.name for s in resolve_maps(f"{tmp_path}[3:]")] == ["a", "b"]
+    assert [s.name for s in resolve_maps(f"{tmp_path}[-2:],generated:1")] == ["a", "b", "gen-0"]
+    assert maps_exist(f"{tmp_path}[3:]") and not maps_exist(f"{tmp_path / 'nothing'}[3:]")
+    with pytest.raises(MapError, match="no such map folder"):
+        resolve_maps(f"{tmp_path / 'nothing'}[:3]")
 
 
 def test_that_map_specifications_resolve_and_bad_ones_fail(tmp_path: Path) -> None:

@@ -182,3 +182,18 @@ def test_that_a_sac_update_equals_the_reference_order_with_separate_critic_passe
     for name in ("policy", "q1", "q2"):
         for a, b in zip(getattr(sut, name).parameters(), getattr(ref, name).parameters(), strict=True):
             torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_that_validation_maps_that_are_also_training_maps_are_refused(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from services.trainer.config import TrainConfig
+    from services.trainer.train import Trainer
+    from shared.errors import SwarmError
+
+    default = TrainConfig()
+    assert default.env.maps.endswith("marvel_train[:3600]") and default.validation.maps.endswith("[3600:]")
+    cfg = load_config(_config(tmp_path, "overlap"))
+    overlapping = replace(cfg, validation=replace(cfg.validation, maps="generated:19-20"))  # training: seeds 0-19
+    with pytest.raises(SwarmError, match="also training maps"):
+        Trainer(overlapping)

@@ -65,8 +65,9 @@ class RunConfig:
 class EnvConfig:
     """The training world."""
 
-    maps: Text = "../shared/maps/marvel_train"
-    """Training maps: a folder of reference PNGs or generated:N (used when the folder is missing)."""
+    maps: Text = "../shared/maps/marvel_train[:3600]"
+    """Training maps: a folder of reference PNGs (`DIR[A:B]` for a slice of it) or generated:N. The default
+    leaves the last 200 training maps for validation."""
     fallback_maps: Text = "generated:2000"
     """Maps to use where `maps` does not exist (for example on a user's machine without ../shared)."""
     n_agents: Positive = 4
@@ -142,11 +143,13 @@ class SACConfig:
 class ValidationConfig:
     """Greedy evaluation points of the learning curve."""
 
-    maps: Text = "../shared/maps/marvel_val"
-    """Validation maps (the first `n_maps` are used)."""
-    fallback_maps: Text = "generated:5000-5019"
-    """Used where `maps` does not exist."""
-    n_maps: Positive = 8
+    maps: Text = "../shared/maps/marvel_train[3600:]"
+    """Validation maps for model selection (the first `n_maps` are used): by default the last 200 training-set
+    maps, which the default training maps leave out, so that neither training nor model selection sees the
+    benchmark maps (`marvel_val`). The trainer refuses validation maps that are also training maps."""
+    fallback_maps: Text = "generated:5000-5023"
+    """Used where `maps` does not exist (disjoint from the training fallback's seeds 0-1999)."""
+    n_maps: Positive = 24
     """Maps per evaluation."""
     every: Positive = 20
     """Episodes between evaluations."""

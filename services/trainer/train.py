@@ -49,13 +49,16 @@ from shared.planning.registry import make_planner
 from shared.policy.checkpoint import save_policy
 from shared.policy.settings import WEIGHTS_DIR
 from shared.world.config import WorldConfig
-from shared.world.mapspec import MapSource, resolve_maps
+from shared.world.mapspec import MapSource, maps_exist, resolve_maps
+
+
+def _identity(m: MapSource) -> str:
+    """What a map is, whatever its name: its file's real path or its generator seed."""
+    return str(Path(m.path).resolve()) if m.path is not None else f"generated:{m.seed}"
 
 
 def _maps(spec: str, fallback: str, limit: int | None = None) -> list[MapSource]:
-    path = Path(spec)
-    use = spec if spec.startswith("generated:") or path.exists() else fallback
-    return resolve_maps(use, limit)
+    return resolve_maps(spec if maps_exist(spec) else fallback, limit)
 
 
 class Trainer:
@@ -73,6 +76,10 @@ class Trainer:
         self.sac = SACLearner(self.policy, cfg.net, cfg.sac, self.world, cfg.env.n_agents)
         self.train_maps = _maps(cfg.env.maps, cfg.env.fallback_maps)
         self.val_maps = _maps(cfg.validation.maps, cfg.validation.fallback_maps, cfg.validation.n_maps)
+        shared_maps = {_identity(m) for m in self.train_maps} & {_identity(m) for m in self.val_maps}
+        if shared_maps:
+            raise SwarmError(f"{len(shared_maps)} validation map(s) are also training maps (e.g. "
+                             f"{min(shared_maps)}): model selection must use maps the run does not train on")
         self.episode = 0
         """Episodes finished over both phases."""
         self.dataset: deque[Decision_] = deque(maxlen=cfg.imitation.dataset_size)

@@ -34,7 +34,8 @@ def resolve_maps(spec: str, limit: int | None = None) -> list[MapSource]:
     """Turn a map specification into map sources.
 
     Args:
-        spec: `DIR` (every PNG in numeric order), `FILE.png`, `generated:N` (seeds 0..N-1) or
+        spec: `DIR` (every PNG in numeric order), `DIR[A:B]` (a slice of that order, Python's slice rules:
+            `marvel_train[:3600]`, `marvel_train[3600:]`), `FILE.png`, `generated:N` (seeds 0..N-1) or
             `generated:A-B` (seeds A..B inclusive). Several specs may be joined with commas.
         limit: Keep only the first `limit` maps.
 
@@ -60,12 +61,35 @@ def _resolve_one(spec: str) -> Iterable[MapSource]:
         else:
             raise MapError(f"bad generated map specification {spec!r}: use generated:N or generated:A-B")
         return [MapSource(name=f"gen-{s}", seed=s) for s in seeds]
+    folder, part = _folder_slice(spec)
+    if part is not None:
+        if not Path(folder).is_dir():
+            raise MapError(f"{folder}: no such map folder (in {spec!r})")
+        return [MapSource(name=f.stem, path=str(f)) for f in list_map_files(Path(folder))[part]]
     p = Path(spec)
     if p.is_dir():
         return [MapSource(name=f.stem, path=str(f)) for f in list_map_files(p)]
     if p.is_file():
         return [MapSource(name=p.stem, path=str(p))]
     raise MapError(f"{spec}: no such map folder or file (or use generated:N)")
+
+
+_SLICE = re.compile(r"(.+)\[(-?\d*):(-?\d*)\]")
+
+
+def _folder_slice(spec: str) -> tuple[str, slice | None]:
+    """`DIR[A:B]` -> (DIR, slice(A, B)); anything else -> (spec, None)."""
+    m = _SLICE.fullmatch(spec)
+    if m is None:
+        return spec, None
+    lo, hi = (int(x) if x else None for x in (m.group(2), m.group(3)))
+    return m.group(1), slice(lo, hi)
+
+
+def maps_exist(spec: str) -> bool:
+    """Whether every part of `spec` names generated maps or an existing folder or file (no map is read)."""
+    parts = [s.strip() for s in spec.split(",") if s.strip()]
+    return bool(parts) and all(p.startswith("generated:") or Path(_folder_slice(p)[0]).exists() for p in parts)
 
 
 def load_one(spec: str) -> GridMap:
