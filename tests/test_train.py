@@ -197,3 +197,19 @@ def test_that_validation_maps_that_are_also_training_maps_are_refused(tmp_path: 
     overlapping = replace(cfg, validation=replace(cfg.validation, maps="generated:19-20"))  # training: seeds 0-19
     with pytest.raises(SwarmError, match="also training maps"):
         Trainer(overlapping)
+
+
+def test_that_the_learner_device_comes_from_the_config() -> None:
+    import torch
+
+    from services.trainer.config import RunConfig
+    from services.trainer.train import learner_device
+    from shared.errors import SwarmError
+
+    assert RunConfig().device == "cpu" and learner_device("cpu") == torch.device("cpu")
+    assert learner_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    if torch.cuda.is_available():
+        assert learner_device("cuda").type == "cuda"
+    else:
+        with pytest.raises(SwarmError, match="no CUDA device"):
+            learner_device("cuda")

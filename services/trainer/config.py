@@ -56,6 +56,11 @@ class RunConfig:
     export_checkpoint: Literal["final", "best"] = "final"
     """Which policy `export` ships: the final one, or the best validation point's (highest success rate, then the
     shortest validation trajectory). The validation maps are `validation.maps`' first `n_maps`."""
+    device: Literal["auto", "cpu", "cuda"] = "cpu"
+    """Where the learner's networks and batches live: `cuda` (refused where torch sees no CUDA device), `cpu`, or
+    `auto` (CUDA where there is one). Rollout workers and validation always run on the CPU with a copy of the
+    weights; exported weights are CPU tensors, and a checkpoint is read onto the CPU first, so a run written on
+    a GPU machine resumes on a CPU-only one and back."""
     nice: Count = 10
     """Raise the process niceness by this much (rollout workers inherit it): training is a batch job and must
     not delay the swarm services that may share the machine. 0 keeps the priority."""

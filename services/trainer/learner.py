@@ -58,13 +58,26 @@ def policy_batch(items: list[Decision_], world: WorldConfig, net: NetConfig) -> 
     return batch
 
 
+def on_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    """The batch's tensors on `device` (the same dict where that is the CPU they were built on)."""
+    if device.type == "cpu":
+        return batch
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def device_of(module: torch.nn.Module) -> torch.device:
+    """The device of a network's parameters."""
+    return next(module.parameters()).device
+
+
 def bc_step(policy: PolicyNet, opt: torch.optim.Optimizer, items: list[Decision_], world: WorldConfig,
             net: NetConfig) -> float:
-    """One behaviour-cloning step: negative log-likelihood of the teacher's actions."""
-    batch = policy_batch(items, world, net)
+    """One behaviour-cloning step: negative log-likelihood of the teacher's actions (on the policy's device)."""
+    device = device_of(policy)
+    batch = on_device(policy_batch(items, world, net), device)
     k = batch["current_edge"].shape[1]
     c = items[0].actions.bins.shape[1]
-    labels = torch.tensor([d.label for d in items])
+    labels = torch.tensor([d.label for d in items], device=device)
     labels = torch.clamp(labels, max=k * c - 1)
     loss = F.nll_loss(policy(batch), labels)
     opt.zero_grad()
@@ -87,27 +100,31 @@ CriticInputs = tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], torch.Ten
 """(privileged batch, policy batch, agent indices, agent next indices, own position)."""
 
 
-def _critic_inputs(items: list[Decision_], world: WorldConfig, net: NetConfig, n_agents: int) -> CriticInputs:
-    """(privileged batch, policy batch, agent indices, agent next indices, own position)."""
+def _critic_inputs(items: list[Decision_], world: WorldConfig, net: NetConfig, n_agents: int,
+                   device: torch.device | None = None) -> CriticInputs:
+    """(privileged batch, policy batch, agent indices, agent next indices, own position), on `device` (CPU)."""
+    device = device or torch.device("cpu")
     pol = policy_batch(items, world, net)
     k = pol["current_edge"].shape[1]
     views = [d.critic_view() for d in items]
     priv = collate([p for p, _, _ in views], [d.actions for d in items], world, k_size=k, edge_mask=False)
-    team = torch.tensor(np.stack([t for _, t, _ in views]), dtype=torch.long)
-    nxt = torch.tensor(np.stack([n for _, _, n in views]), dtype=torch.long)
-    own = torch.tensor([d.agent for d in items], dtype=torch.long)
-    return priv, pol, team, nxt, own
+    team = torch.tensor(np.stack([t for _, t, _ in views]), dtype=torch.long, device=device)
+    nxt = torch.tensor(np.stack([n for _, _, n in views]), dtype=torch.long, device=device)
+    own = torch.tensor([d.agent for d in items], dtype=torch.long, device=device)
+    return on_device(priv, device), on_device(pol, device), team, nxt, own
 
 
 class SACLearner:
     """Policy, twin critics with hard-copied targets, and the temperature."""
 
     def __init__(self, policy: PolicyNet, net: NetConfig, cfg: SACConfig, world: WorldConfig, n_agents: int) -> None:
+        """The critics and the temperature live on the policy's device."""
         self.policy, self.net, self.cfg, self.world, self.n_agents = policy, net, cfg, world, n_agents
-        self.q1 = QNet(7, net.dim, net.layers, net.heads, use_headings=net.use_headings)
-        self.q2 = QNet(7, net.dim, net.layers, net.heads, use_headings=net.use_headings)
+        self.device = device_of(policy)
+        self.q1 = QNet(7, net.dim, net.layers, net.heads, use_headings=net.use_headings).to(self.device)
+        self.q2 = QNet(7, net.dim, net.layers, net.heads, use_headings=net.use_headings).to(self.device)
         self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
-        self.log_alpha = torch.tensor(cfg.log_alpha_init, requires_grad=True)
+        self.log_alpha = torch.tensor(cfg.log_alpha_init, requires_grad=True, device=self.device)
         self.opt_pi = torch.optim.Adam(policy.parameters(), lr=cfg.lr_policy)
         self.opt_q1 = torch.optim.Adam(self.q1.parameters(), lr=cfg.lr_q)
         self.opt_q2 = torch.optim.Adam(self.q2.parameters(), lr=cfg.lr_q)
@@ -132,7 +149,8 @@ class SACLearner:
         """One SAC iteration on a batch of transitions."""
         cfg = self.cfg
         now = [t.now for t in batch]
-        priv, pol, team, nxt_nodes, own = _critic_inputs(now, self.world, self.net, self.n_agents)
+        dev = self.device
+        priv, pol, team, nxt_nodes, own = _critic_inputs(now, self.world, self.net, self.n_agents, dev)
         mask = pol["action_mask"]
         alpha = float(self.log_alpha.exp())
         # One forward per critic serves the policy loss (detached) and the critic loss below: the policy step does
@@ -151,14 +169,14 @@ class SACLearner:
             torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip_policy)
             self.opt_pi.step()
         # targets with the updated policy
-        rewards = torch.tensor([t.now.reward for t in batch], dtype=torch.float32)
-        dones = torch.tensor([float(t.nxt is None or t.now.done) for t in batch])
-        v_next = torch.zeros(len(batch))
+        rewards = torch.tensor([t.now.reward for t in batch], dtype=torch.float32, device=dev)
+        dones = torch.tensor([float(t.nxt is None or t.now.done) for t in batch], device=dev)
+        v_next = torch.zeros(len(batch), device=dev)
         following = [(i, t.nxt) for i, t in enumerate(batch) if t.nxt is not None and not t.now.done]
         live = [i for i, _ in following]
         if live:
             nxt = [d for _, d in following]
-            p2, pol2, team2, nn2, own2 = _critic_inputs(nxt, self.world, self.net, self.n_agents)
+            p2, pol2, team2, nn2, own2 = _critic_inputs(nxt, self.world, self.net, self.n_agents, dev)
             with torch.no_grad():
                 lp2 = self.policy(pol2)
                 q2t = torch.min(self.q1_t(p2, pol2["neighbor_best_headings"], pol2["action_mask"], team2, nn2, own2),
@@ -167,7 +185,7 @@ class SACLearner:
                 v = (lp2.exp() * (q2t - alpha * torch.where(m2, lp2, torch.zeros_like(lp2)))).sum(dim=1)
                 v_next[live] = v
         y = rewards + cfg.gamma * (1.0 - dones) * v_next
-        actions = torch.tensor([t.now.action for t in batch], dtype=torch.long)[:, None]
+        actions = torch.tensor([t.now.action for t in batch], dtype=torch.long, device=dev)[:, None]
         losses = {}
         for name, q_values, q, opt in (("q1", q_all[0], self.q1, self.opt_q1), ("q2", q_all[1], self.q2, self.opt_q2)):
             qa = q_values.gather(1, actions).squeeze(1)

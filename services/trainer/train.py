@@ -52,6 +52,24 @@ from shared.world.config import WorldConfig
 from shared.world.mapspec import MapSource, maps_exist, resolve_maps
 
 
+def learner_device(name: str) -> torch.device:
+    """`run.device` as a torch device: `auto` is CUDA where torch sees one, else the CPU.
+
+    Raises:
+        SwarmError: `cuda` where torch sees no CUDA device.
+    """
+    if name == "cuda" and not torch.cuda.is_available():
+        raise SwarmError("run.device = \"cuda\", but torch sees no CUDA device here (use \"cpu\" or \"auto\")")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def _cpu(state: dict[str, Any]) -> dict[str, Any]:
+    """A state dict's tensors on the CPU (the same tensors where they are there already)."""
+    return {k: v.cpu() if isinstance(v, torch.Tensor) else v for k, v in state.items()}
+
+
 def _identity(m: MapSource) -> str:
     """What a map is, whatever its name: its file's real path or its generator seed."""
     return str(Path(m.path).resolve()) if m.path is not None else f"generated:{m.seed}"
@@ -69,7 +87,8 @@ class Trainer:
         self.out = Path(cfg.run.out)
         self.out.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(cfg.run.seed)
-        self.policy = cfg.net.policy()
+        self.device = learner_device(cfg.run.device)
+        self.policy = cfg.net.policy().to(self.device)
         self.opt_bc = torch.optim.Adam(self.policy.parameters(), lr=cfg.imitation.lr)
         self.world = WorldConfig(fov_deg=cfg.env.fov_deg, range_m=cfg.env.range_m, max_steps=cfg.env.max_steps,
                                  initial_heading="random")
@@ -139,7 +158,7 @@ class Trainer:
     # ------------------------------------------------------------------ rollouts
     def _weights(self) -> bytes:
         buf = io.BytesIO()
-        torch.save(self.policy.state_dict(), buf)
+        torch.save(_cpu(self.policy.state_dict()), buf)
         return buf.getvalue()
 
     def _job(self, episode: int, beta: float, sample: bool, privileged: bool, teacher: str) -> RolloutJob:
@@ -318,7 +337,7 @@ class Trainer:
         if self.best is None or (v["val_success"], -v["val_length_m"]) > (self.best["val_success"],
                                                                           -self.best["val_length_m"]):
             self.best = point
-            self.best_policy = {k: t.detach().clone() for k, t in self.policy.state_dict().items()}
+            self.best_policy = {k: t.detach().cpu().clone() for k, t in self.policy.state_dict().items()}
         writer.add_scalar("charts/val_length_m", v["val_length_m"], self.episode)
         writer.add_scalar("charts/val_success", v["val_success"], self.episode)
         (self.out / "curve.json").write_text(json.dumps(self.curve, indent=1))
@@ -348,10 +367,8 @@ class Trainer:
         """Write the policy `run.export_checkpoint` names (final or best validation point) as a weights file."""
         best_policy = self.best_policy if self.cfg.run.export_checkpoint == "best" else None
         best = best_policy is not None
-        net = self.policy
-        if best_policy is not None:
-            net = self.cfg.net.policy()
-            net.load_state_dict(best_policy)
+        net = self.cfg.net.policy()
+        net.load_state_dict(best_policy if best_policy is not None else _cpu(self.policy.state_dict()))
         meta = {"name": self.cfg.run.name, "episodes": self.episode, "train_time_s": self.train_time_s,
                 "exported": "best" if best else "final",
                 "curve": self.best if best else (self.curve[-1] if self.curve else None)}

@@ -69,9 +69,21 @@ class PackedGraphs:
     def of(cls, obs: dict[str, Tensor], dtype: torch.dtype = torch.float32) -> PackedGraphs:
         """Pack a batch from its neighbour tables (`neighbours`, as `collate` writes them) or else its dense
         `edge_mask` (the padded observation format of `shared.world.observation`)."""
+        device = obs["node_padding_mask"].device
+        pad = obs["node_padding_mask"].cpu()  # the layout is index work: built on the CPU, then moved
         if "neighbours" in obs:
-            return cls.build(obs["node_padding_mask"], neighbours=obs["neighbours"], dtype=dtype)
-        return cls.build(obs["node_padding_mask"], edge_mask=obs["edge_mask"], dtype=dtype)
+            built = cls.build(pad, neighbours=obs["neighbours"].cpu(), dtype=dtype)
+        else:
+            built = cls.build(pad, edge_mask=obs["edge_mask"].cpu(), dtype=dtype)
+        return built if device.type == "cpu" else built.to(device)
+
+    def to(self, device: torch.device) -> PackedGraphs:
+        """The same layout with its tensors on `device`."""
+        def move(t: Tensor | None) -> Tensor | None:
+            return None if t is None else t.to(device)
+
+        return PackedGraphs(move(self.rows), self.chunks, tuple(move(x) for x in self.slots),
+                            tuple(x.to(device) for x in self.bias), move(self.back), self.batch, self.nodes)
 
     @classmethod
     def build(cls, node_padding_mask: Tensor, neighbours: Tensor | None = None, edge_mask: Tensor | None = None,
