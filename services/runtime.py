@@ -290,6 +290,10 @@ class TeamWatch:
             return True
         return False
 
+    def known(self) -> set[str]:
+        """Drones whose planner the watch has heard of (a token or a heartbeat), present or gone."""
+        return {p.removeprefix("planner/") for p in self.watch.peers if p.startswith("planner/") and p != self.me}
+
     def lost(self, now: float) -> dict[str, str]:
         """Team drones (every drone with an empty team) whose planner is lost, with why."""
         return {p.removeprefix("planner/"): why for p, why in self.watch.lost(now, "planner/", self.me).items()

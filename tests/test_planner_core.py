@@ -211,3 +211,24 @@ def test_that_a_lost_delta_is_asked_for_again_and_a_gap_that_stays_open_re_syncs
     # never answered: a snapshot re-sync once the gap is older than give_up_s
     assert core.missing_revs(2.0 + r.give_up_s + 0.01) == []
     assert not core.synced and core.need_snapshot and core.resyncs == 1
+
+
+def test_that_a_standby_takes_over_lost_planners_and_drones_no_planner_was_heard_of() -> None:
+    from services.planner.service import FLYING_RECENT_S, NO_PLANNER_GRACE_S, orphans
+
+    team = ("cf1", "cf2", "cf3")
+    flying = {"cf1": 10.0, "cf2": 10.0, "cf3": 10.0, "cf9": 10.0}
+    now = 10.2
+    # a planner seen and gone: at once
+    assert orphans({"cf1": "liveliness token gone"}, flying, {"cf1", "cf2", "cf3"}, team, now, now - 0.5) == {
+        "cf1": "liveliness token gone"}
+    # a drone whose planner was never heard of (the standby started after it died): only after the grace
+    assert orphans({}, flying, {"cf1", "cf2"}, team, now, now - NO_PLANNER_GRACE_S + 0.1) == {}
+    late = orphans({}, flying, {"cf1", "cf2"}, team, now, now - NO_PLANNER_GRACE_S)
+    assert list(late) == ["cf3"] and "none heard of" in late["cf3"]
+    # a drone outside the team, or not flying lately (landed by the arbiter), is left alone
+    assert sorted(orphans({"cf9": "gone"}, flying, set(), team, now, now - 100)) == ["cf1", "cf2", "cf3"]
+    landed = {"cf3": now - FLYING_RECENT_S}
+    assert orphans({"cf3": "gone"}, landed, set(), team, now, now - 100) == {}
+    # with an empty team, any drone
+    assert list(orphans({"cf9": "gone"}, {"cf9": now}, {"cf9"}, (), now, now)) == ["cf9"]

@@ -55,6 +55,12 @@ class Run:
     detect_s: float | None = None
     replan_s: float | None = None
     standby_flies_s: float | None = None
+    """Standby: from the kill to cf2's first approved goal (not a hold) for an intent the standby sent after its
+    "taking over" line [s]."""
+    standby_up_s: float | None = None
+    """Standby: its first log line, from the kill [s] (negative: it was up before)."""
+    standby_takeover_s: float | None = None
+    """Standby: its "taking over cf2" line, from the kill [s]."""
     scans_recovered: int | None = None
     scans_lost: int | None = None
     min_separation_m: float | None = None
@@ -104,6 +110,18 @@ def lost_lines(run: Path, agent: str, watchers: tuple[str, ...] = ()) -> list[st
             continue
         out += [line for line in f.read_text(errors="replace").splitlines()
                 if f"the planner of {agent} is lost" in line]
+    return out
+
+
+def _log_times(path: Path, needle: str = "") -> list[float]:
+    """Wall times [s] of a log's lines that hold `needle` (every stamped line with an empty one)."""
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text(errors="replace").splitlines():
+        m = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ", line)
+        if m and needle in line:
+            out.append(datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp())
     return out
 
 
@@ -230,9 +248,16 @@ def run_mission(map_path: str, out: Path, speed: float, kill_at: float | None, s
         mates = [t for t, it in intents if t >= t_detect and it.agent != "cf2"]
         fig.replan_s = min(mates) - t_kill if mates else None
         if standby:
-            seqs = {it.hdr.seq for t, it in intents if t > t_kill and it.agent == "cf2"}
-            back = [t for t, g in goals if t > t_kill and g.agent == "cf2" and not g.hold and g.intent_seq in seqs]
-            fig.standby_flies_s = min(back) - t_kill if back else None
+            stamps = _log_times(out / "standby.log")
+            take = _log_times(out / "standby.log", "standby: taking over cf2")
+            fig.standby_up_s = stamps[0] - wall_kill if stamps else None
+            if take:
+                fig.standby_takeover_s = take[0] - wall_kill
+                t_take = t_kill + fig.standby_takeover_s - 0.002  # (log stamps have 1 ms resolution)
+                seqs = {it.hdr.seq for t, it in intents if t > t_take and it.agent == "cf2"}
+                back = [t for t, g in goals if t > t_take and g.agent == "cf2" and not g.hold
+                        and g.intent_seq in seqs]
+                fig.standby_flies_s = min(back) - t_kill if back else None
     return fig
 
 
@@ -311,9 +336,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--speed", type=float, default=10.0)
     p.add_argument("--repeats", type=int, default=2, help="baseline and lossy missions per map (the noise)")
     p.add_argument("--resume", action="store_true", help="keep the missions of --out's failover.json, run the rest")
+    p.add_argument("--redo", default="", help="with --resume: run these kinds of mission again (comma separated: "
+                   "baselines, kill, standby, arbiter, faults), e.g. after a fix")
     p.add_argument("--work", default="/tmp/marvel-failover")
     p.add_argument("--out", default="deploy/results/failover")
     a = p.parse_args(argv)
+    redo = [k.strip() for k in a.redo.split(",") if k.strip()]
+    if set(redo) - {"baselines", "kill", "standby", "arbiter", "faults"}:
+        p.error(f"--redo: unknown mission kinds {sorted(set(redo) - set(MapRuns.__dataclass_fields__))}")
     t0 = time.monotonic()
     done = load_results(Path(a.out) / "failover.json") if a.resume else {}
     wall0 = float(json.loads((Path(a.out) / "failover.json").read_text()).get("wall_time_s", 0.0)) if done else 0.0
@@ -322,6 +352,8 @@ def main(argv: list[str] | None = None) -> int:
         spec = src.path if src.path is not None else f"generated:{src.seed}"
         work = Path(a.work) / src.name
         runs = rows[src.name] = done.get(src.name, MapRuns([], None, None, []))
+        for kind in redo:
+            setattr(runs, kind, [] if kind in ("baselines", "faults") else None)
 
         def save() -> None:
             write_results(list(rows.values()), a, wall0 + time.monotonic() - t0)
@@ -416,7 +448,10 @@ def write_results(rows: list[MapRuns], a: argparse.Namespace, wall: float) -> No
              f"* lowest coverage of a kill mission: {f(cov_min)} (target 0.99 on every run)",
              f"* longest path within the baselines' mean x 4/3 x 1.15: {within} of {len(full)} maps",
              (f"* standby: cf2 flies again at most {f(max(flies, default=None))} s after the kill, "
-              f"{missed_standby} never (target 2 s)"),
+              f"{missed_standby} never (target 2 s)" + (": " + "; ".join(
+                  f"{m.standby.map}: standby up {f(m.standby.standby_up_s)} s after the kill, took over "
+                  f"{f(m.standby.standby_takeover_s)} s after" for m in full
+                  if m.standby and m.standby.standby_flies_s is None) if missed_standby else "")),
              (f"* RL-14, the arbiter SIGKILLed at 50 % and restarted: {gone_goals} goals approved while it was "
               f"gone (target 0), {missed_arbiter} restarts not seen; its first approved goal at most "
               f"{f(max(arbiter_back, default=None))} s after its process appeared; lowest coverage "

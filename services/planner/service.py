@@ -503,23 +503,51 @@ class DronePlanner:
         return Decision(best, d.heading_deg, d.goal_node)
 
 
+NO_PLANNER_GRACE_S = 2.0
+"""A standby takes over a flying team drone of whose planner it has heard nothing after watching this long [s]: a
+standby that starts after a planner died never sees that planner's token go, so "lost" alone would never name it.
+A planner that starts this much later than its drone flies and a watching standby loses the drone to the standby
+(it then refuses to start: the drone's planner instance is taken). With the arbiter's default `--orphan-land` of
+2 s, a standby started by hand after a planner was lost finds the drone landed; raise `--orphan-land` to leave
+time for that."""
+FLYING_RECENT_S = 1.0
+"""A drone counts as flying if a state in a flying mode came in this recently [s] (a landed one is left alone)."""
+
+
+def orphans(lost: dict[str, str], flying_s: dict[str, float], known: set[str], team: tuple[str, ...], now: float,
+            watching_since: float) -> dict[str, str]:
+    """Drones a standby may take over, with why: flying (a state in a flying mode within `FLYING_RECENT_S`), of the
+    team (any drone with an empty team), and either `lost` (their planner was seen and went) or, once the standby
+    has watched for `NO_PLANNER_GRACE_S`, without a planner the watch ever heard of (`known`: drone ids)."""
+    out = {}
+    for agent, t in flying_s.items():
+        if now - t >= FLYING_RECENT_S or (team and agent not in team):
+            continue
+        if agent in lost:
+            out[agent] = lost[agent]
+        elif agent not in known and now - watching_since >= NO_PLANNER_GRACE_S:
+            out[agent] = f"none heard of in {now - watching_since:.1f} s of watching"
+    return out
+
+
 def wait_for_orphan(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.Event | None) -> str | None:
-    """A standby planner: wait until a drone of the team has lost its planner while the drone still flies, and
-    return its id (None if stopped first)."""
+    """A standby planner: wait until a drone of the team flies without a planner (`orphans`), confirm with a
+    liveliness query that none is there, and return its id (None if stopped first)."""
     with service_runtime(bus_settings, "planner", f"standby-{os.getpid() % 1_000_000}", stop) as rt:
         watch = TeamWatch(settings.team, me=f"planner/{rt.bus.instance}")
         watch.attach(rt)
         rt.subscribe(Streams.STATE)
         rt.announce()
         flying: dict[str, float] = {}
+        since = time.monotonic()
         while not rt.stop.is_set():
             for item in rt.drain(0.1):
                 msg = item.msg
                 if not watch.on_item(msg, item.t_s) and isinstance(msg, AgentState) and msg.mode in FLYING:
                     flying[msg.agent] = item.t_s
             now = time.monotonic()
-            for agent, why in watch.lost(now).items():
-                if now - flying.get(agent, -1e9) < 1.0 and not rt.bus.live_instances("planner", agent, 0.3):
+            for agent, why in orphans(watch.lost(now), flying, watch.known(), settings.team, now, since).items():
+                if not rt.bus.live_instances("planner", agent, 0.3):
                     log.warning("standby: taking over %s (its planner: %s)", agent, why)
                     return agent
     return None
