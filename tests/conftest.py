@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -62,3 +65,45 @@ else:
     _hypothesis_settings.register_profile("campaign", max_examples=10_000, deadline=None, database=None,
                                           print_blob=True, suppress_health_check=_slow)
     _hypothesis_settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+# mypy over the whole tree takes about a minute of one core on a fresh clone (no cache). When the session holds
+# the mypy test, mypy starts as soon as collection ends, at nice 19, and the test collects its result: it runs on
+# the CPU the real-process tests leave idle while they wait on their missions, and the scheduler hands the CPU to
+# any of them at once (nice 19 against 0 gets about 1.5 % of a contended core), so their timings do not change.
+MYPY_TEST = "test_that_mypy_finds_nothing"
+
+
+class BackgroundCheck:
+    """A check started early at low priority (`popen`), its output in `out`."""
+
+    def __init__(self, args: list[str], cwd: Path) -> None:
+        self.out = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 (open while the check runs; closed in end())
+        self.popen = subprocess.Popen(args, cwd=cwd, stdout=self.out, stderr=subprocess.STDOUT, text=True)
+        os.setpriority(os.PRIO_PROCESS, self.popen.pid, 19)
+
+    def result(self, timeout_s: float) -> tuple[int, str]:
+        """Wait for it; (exit status, output)."""
+        rc = self.popen.wait(timeout_s)
+        self.out.seek(0)
+        return rc, self.out.read()
+
+    def end(self) -> None:
+        """End it if it still runs (by its own id) and drop its output."""
+        if self.popen.poll() is None:
+            self.popen.kill()
+            self.popen.wait()
+        self.out.close()
+
+
+BACKGROUND: dict[str, BackgroundCheck] = {}
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    if any(item.name == MYPY_TEST for item in session.items):
+        BACKGROUND["mypy"] = BackgroundCheck([sys.executable, "-m", "mypy"], Path(__file__).resolve().parents[1])
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    for check in BACKGROUND.values():
+        check.end()

@@ -144,7 +144,7 @@ def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_a
     # two faults in one mission (RL-02): cf4's planner busy-loops for 8 s early on (`fault_planners`: connected,
     # token alive, no heartbeats), and once it is back, cf2's is SIGSTOPped for 5 s (at a third of the map at least)
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]))
-    proc, ep = start_up(tmp_path, "fs", 4, "generated:3", "--speed", "10", "--max-time", "300",
+    proc, ep = start_up(tmp_path, "fs", 4, "generated:3", "--speed", "20", "--max-time", "300",
                         "--planner", "fault_planners:HangingExplorer")
     try:
         bus = client(ep, "fs")

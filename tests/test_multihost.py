@@ -35,18 +35,21 @@ def _check_split_mission(run: HostRun, secure: bool = False) -> None:
     assert sorted(run.reports["base"]["exit_codes"]) == ["arbiter", "map-server", *(["router"] if secure else [])]
 
 
-@pytest.mark.parametrize("cut_s", [3.0, 15.0])
-def test_partition_heals_without_map_regression(tmp_path: Path, cut_s: float) -> None:
-    # the 3 s cut is also the plain three-host mission's test (a cut that heals leaves it the same mission)
-    run = run_multihost(MissionSpec(mission="mp", speed=20.0), tmp_path, subnet=72 if cut_s < 5 else 73, cut_s=cut_s)
+def test_partitions_of_3_s_and_15_s_heal_without_map_regression(tmp_path: Path) -> None:
+    # one mission, cut twice (the first cut healed before the second): it is also the plain three-host mission's
+    # test (cuts that heal leave it the same mission)
+    run = run_multihost(MissionSpec(mission="mp", speed=20.0), tmp_path, subnet=72, cuts=((0.25, 3.0), (0.5, 15.0)))
     _check_split_mission(run)
     assert "INSECURE: the mission's router listens on tcp/10.77.7" in run.logs["base"]  # --insecure, said
-    assert run.regressed_cells == 0, f"{run.regressed_cells} cells known before the cut are unknown after it"
-    assert run.states_during_cut == 0, "states crossed a cut link"
-    print(f"cut {cut_s:g} s: states back {run.states_back_s} s, first approved goal {run.goal_back_s} s; "
-          f"resume {run.resume_s} s")
-    assert run.resume_s is not None and run.resume_s < 10.0  # the <= 2 s target is the benchmark's figure
-    assert run.held_checked >= 1 and not run.held_violations, run.held_violations  # drones held while cut off
+    assert [c.cut_s for c in run.cuts] == [3.0, 15.0]
+    for c in run.cuts:
+        print(f"cut {c.cut_s:g} s at {100 * c.at_coverage:.0f} % known: states back {c.states_back_s} s, first "
+              f"approved goal {c.goal_back_s} s; resume {c.resume_s} s")
+        assert c.regressed_cells == 0, f"{c.regressed_cells} cells known before the cut are unknown after it"
+        assert c.states_during_cut == 0, "states crossed a cut link"
+        assert c.resume_s is not None and c.resume_s < 10.0  # the <= 2 s target is the benchmark's figure
+        assert c.held_checked >= 1 and not c.held_violations, c.held_violations  # drones held while cut off
+    assert run.cuts[1].at_coverage > run.cuts[0].at_coverage  # the mission went on between the cuts
     assert "GONE" in run.logs["base"] and "STALE" in run.logs["base"]  # the monitor showed the partition
 
 
@@ -61,7 +64,7 @@ def test_secure_mission_over_three_namespace_hosts_refuses_a_planner_that_writes
                           timeout=60, check=False)
     assert made.returncode == 0, made.stderr
     run = run_multihost(MissionSpec(mission="ms", security=str(sec), speed=20.0), tmp_path / "run", subnet=subnet,
-                        cut_at_coverage=0.15, hostile=True)
+                        hostile=True, hostile_at_coverage=0.15)
     _check_split_mission(run, secure=True)
     assert run.forged_sent == {"intent": 1000, "goal": 1000, "estop": 1000}
     assert run.forged_received == {"intent": 0, "goal": 0, "estop": 0}

@@ -1,7 +1,8 @@
 """The linter and the type checker are part of the test run: `ruff check` and `mypy` (settings in pyproject.toml).
 
 mypy keeps its cache in `.mypy_cache/` at the repository root: the first run of a fresh clone checks everything
-(numpy's and torch's stubs included), later runs only what changed.
+(numpy's and torch's stubs included), later runs only what changed. In a session that holds the mypy test, mypy
+starts at nice 19 as soon as collection ends (`conftest.py`) and the test waits for its result.
 """
 
 from __future__ import annotations
@@ -27,5 +28,12 @@ def test_that_ruff_finds_nothing() -> None:
 
 @pytest.mark.timeout(600)
 def test_that_mypy_finds_nothing() -> None:
-    res = _run("mypy")  # files, strictness and the library exceptions: [tool.mypy] in pyproject.toml
-    assert res.returncode == 0, res.stdout + res.stderr
+    from conftest import BACKGROUND
+
+    # files, strictness and the library exceptions: [tool.mypy] in pyproject.toml
+    if "mypy" in BACKGROUND:
+        rc, out = BACKGROUND["mypy"].result(580)
+    else:
+        res = _run("mypy")
+        rc, out = res.returncode, res.stdout + res.stderr
+    assert rc == 0, out

@@ -5,10 +5,12 @@ and the figure: longest path over three hosts against the same mission on one ho
     sudo python -m services.bench.multihost --runs 3 --out deploy/results/multihost
 
 A cut takes both the fleet and the planning host's switch ports down (every host is cut from every other) once the
-map server's snapshot shows a third of the free cells known, for `cut_s`, then up again. Measured from the base
+map server's snapshot shows a given share of the free cells known (a third in the benchmark), for a given time,
+then up again; a mission may have several cuts in turn. Measured from the base
 station's recording (its clock is the test's: namespaces share CLOCK_MONOTONIC): when drone states and the first
 approved goal come back after the heal, and whether a drone moved past its last approved goal while cut off.
-The map server's snapshot before the cut is compared cell by cell with the final one (a known cell must stay known).
+The map server's snapshot before each cut is compared cell by cell with the final one (a known cell must stay
+known).
 """
 
 from __future__ import annotations
@@ -61,26 +63,19 @@ class MissionSpec:
 
 
 @dataclass
-class HostRun:
-    """What one multi-host mission did."""
+class Cut:
+    """One partition of a mission (both other hosts cut from the base station) and what it did."""
 
-    exit_codes: dict[str, int | None]
-    reports: dict[str, dict[str, object]]
-    logs: dict[str, str]
-    wall_s: float
-    cut_s: float | None = None
+    cut_s: float
+    at_coverage: float
+    """Share of the free cells known in the map server's snapshot when the links went down."""
     regressed_cells: int | None = None
+    """Cells known in the snapshot before the cut and unknown in the final one."""
     states_back_s: float | None = None
     goal_back_s: float | None = None
     held_violations: list[str] = field(default_factory=list)
     held_checked: int = 0
     states_during_cut: int = 0
-    forged_sent: dict[str, int] = field(default_factory=dict)
-    forged_received: dict[str, int] = field(default_factory=dict)
-
-    @property
-    def base(self) -> dict[str, object]:
-        return self.reports.get("base", {})
 
     @property
     def resume_s(self) -> float | None:
@@ -88,6 +83,23 @@ class HostRun:
         if self.states_back_s is None or self.goal_back_s is None:
             return None
         return max(self.states_back_s, self.goal_back_s)
+
+
+@dataclass
+class HostRun:
+    """What one multi-host mission did."""
+
+    exit_codes: dict[str, int | None]
+    reports: dict[str, dict[str, object]]
+    logs: dict[str, str]
+    wall_s: float
+    cuts: list[Cut] = field(default_factory=list)
+    forged_sent: dict[str, int] = field(default_factory=dict)
+    forged_received: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def base(self) -> dict[str, object]:
+        return self.reports.get("base", {})
 
 
 @dataclass(frozen=True)
@@ -132,14 +144,17 @@ def _grid(snap: MapSnapshot) -> np.ndarray:
     return np.frombuffer(zlib.decompress(snap.data), dtype=np.uint8)
 
 
-def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cut_s: float | None = None,
-                  cut_at_coverage: float = 0.3, hostile: bool = False) -> HostRun:
+def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cuts: tuple[tuple[float, float], ...] = (),
+                  hostile: bool = False, hostile_at_coverage: float = 0.3) -> HostRun:
     """Run `spec` over three namespace hosts (logs and run folders under `out/<host>`), cutting the network for
-    `cut_s` once `cut_at_coverage` of the free cells are known. With `hostile` (and the secure profile), a
-    planner `cf1` on the planning host writes 1,000 intents and goals as `cf2` and 1,000 e-stops mid-mission while a
-    witness on the base station counts what arrives (`services.bench.hostile`)."""
+    each (coverage, seconds) of `cuts` in turn once that share of the free cells is known, and healing it. With
+    `hostile` (and the secure profile), a planner `cf1` on the planning host writes 1,000 intents and goals as
+    `cf2` and 1,000 e-stops once `hostile_at_coverage` is known, while a witness on the base station counts what
+    arrives (`services.bench.hostile`)."""
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
+    snap_file = out / "base" / "latest" / "map.snapshot"
+    befores: list[tuple[Cut, MapSnapshot, int, int, int]] = []  # cut, snapshot before it, t_cut, t_heal, wall
     with NetHosts(HOSTS, subnet=subnet) as hosts:
         cmds = host_commands(spec, hosts.addr("base"))
         procs = {}
@@ -148,18 +163,21 @@ def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cut_s: float |
                     "--join-timeout", "120"]
             procs[host] = hosts.popen(host, argv, log=out / f"{host}.out")
             time.sleep(0.5)
-        snap_file = out / "base" / "latest" / "map.snapshot"
-        before, t_cut, t_heal, fleet_cut_wall_ns = None, 0, 0, 0
-        witness = forger = None
-        if cut_s is not None or hostile:
-            n_free = load_one(spec.map).n_free
+        n_free = load_one(spec.map).n_free if cuts or hostile else 0
+
+        def known_at(share: float) -> MapSnapshot | None:
+            """The first snapshot with more than `share` of the free cells known (None after 120 s)."""
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline:
-                before = _snapshot(snap_file)
-                if before is not None and (_grid(before) == FREE).sum() > cut_at_coverage * n_free:
-                    break
+                snap = _snapshot(snap_file)
+                if snap is not None and (_grid(snap) == FREE).sum() > share * n_free:
+                    return snap
                 time.sleep(0.2)
+            return None
+
+        witness = forger = None
         if hostile:
+            known_at(hostile_at_coverage)
             ep = f"{spec.proto}/{hosts.addr('base')}:7447"
             sec = ["--security", spec.security] if spec.security else []
             hostile_cmd = [sys.executable, "-m", "services.bench.hostile"]
@@ -170,15 +188,20 @@ def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cut_s: float |
             forger = hosts.popen("planning", [*hostile_cmd, "forge", "--connect", ep, "--mission", spec.mission,
                                               *sec, "--identity", "planner/cf1", "--victim", "cf2"],
                                  log=out / "forger.out")
-        if cut_s is not None:
+        for share, seconds in cuts:
+            before = known_at(share)
+            cut = Cut(seconds, share)
             t_cut = time.monotonic_ns()
             hosts.cut("fleet")
             fleet_cut_wall_ns = time.time_ns()  # no goal published after this reaches the drones in time
             hosts.cut("planning")
-            time.sleep(cut_s)
+            time.sleep(seconds)
             t_heal = time.monotonic_ns()
             hosts.heal("fleet")
             hosts.heal("planning")
+            if before is not None:
+                cut.at_coverage = float((_grid(before) == FREE).sum() / n_free)
+                befores.append((cut, before, t_cut, t_heal, fleet_cut_wall_ns))
         deadline = time.monotonic() + spec.max_time_s + 60
         for helper in (witness, forger):
             if helper is not None:
@@ -193,21 +216,22 @@ def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cut_s: float |
         with contextlib.suppress(OSError, ValueError):
             reports[host] = json.loads((out / host / "latest" / "report.json").read_text())
     logs = {h: (out / f"{h}.out").read_text(errors="replace") for h in HOSTS}
-    run = HostRun(codes, reports, logs, time.monotonic() - t0, cut_s)
+    run = HostRun(codes, reports, logs, time.monotonic() - t0)
     if hostile:
         for name, attr, key in (("forger", "forged_sent", "sent"), ("witness", "forged_received", "received")):
             for line in (out / f"{name}.out").read_text(errors="replace").splitlines():
                 if line.startswith("{"):
                     setattr(run, attr, json.loads(line).get(key, {}))
-    if cut_s is not None and before is not None:
-        after = _snapshot(snap_file)
+    after = _snapshot(snap_file)
+    for cut, before, t_cut, t_heal, wall in befores:
         if after is not None:
-            run.regressed_cells = int(((_grid(before) != UNKNOWN) & (_grid(after) == UNKNOWN)).sum())
-        _analyse_cut(run, out / "base" / "latest" / "mission.mcap", t_cut, t_heal, fleet_cut_wall_ns)
+            cut.regressed_cells = int(((_grid(before) != UNKNOWN) & (_grid(after) == UNKNOWN)).sum())
+        _analyse_cut(cut, out / "base" / "latest" / "mission.mcap", t_cut, t_heal, wall)
+        run.cuts.append(cut)
     return run
 
 
-def _analyse_cut(run: HostRun, recording: Path, t_cut: int, t_heal: int, fleet_cut_wall_ns: int) -> None:
+def _analyse_cut(run: Cut, recording: Path, t_cut: int, t_heal: int, fleet_cut_wall_ns: int) -> None:
     """Resume times and the hold check from the base station's recording.
 
     `t_cut`/`t_heal` are this process's monotonic clock (the recording's receive times); `fleet_cut_wall_ns` is the
@@ -289,20 +313,21 @@ def main(argv: list[str] | None = None) -> int:
         rows["one_host"].append(Row.of(one, str(one.get("exit_code")), float(str(one.get("bench_wall_s")))))
         print(f"run {i}: three hosts {rows['three_hosts'][-1].max_path_m:.1f} m, one host "
               f"{rows['one_host'][-1].max_path_m:.1f} m", flush=True)
-    cuts: list[HostRun] = []
+    cut_runs: list[tuple[HostRun, Cut]] = []
     for j, cut_s in enumerate(float(x) for x in a.cuts.split(",") if x):
-        cuts.append(run_multihost(spec, work / f"cut-{cut_s:g}", subnet=90 + j, cut_s=cut_s))
-        print(f"cut {cut_s:g} s: coverage {cuts[-1].base.get('coverage')}, resume {cuts[-1].resume_s} s, regressed "
-              f"{cuts[-1].regressed_cells}", flush=True)
+        cr = run_multihost(spec, work / f"cut-{cut_s:g}", subnet=90 + j, cuts=((0.3, cut_s),))
+        c = cr.cuts[0] if cr.cuts else Cut(cut_s, float("nan"))
+        cut_runs.append((cr, c))
+        print(f"cut {cut_s:g} s: coverage {cr.base.get('coverage')}, resume {c.resume_s} s, regressed "
+              f"{c.regressed_cells}", flush=True)
     multi = [r.max_path_m for r in rows["three_hosts"]]
     single = [r.max_path_m for r in rows["one_host"]]
     result = {"map": a.map, "agents": spec.agents, "speed": a.speed, "seed": spec.seed,
               "runs": {k: [asdict(r) for r in v] for k, v in rows.items()},
               "three_hosts_mean_m": statistics.mean(multi), "one_host_mean_m": statistics.mean(single),
               "delta_pct": 100 * (statistics.mean(multi) / statistics.mean(single) - 1),
-              "cuts": [{**{k: v for k, v in asdict(c).items() if k not in ("logs", "reports")},
-                        "coverage": c.base.get("coverage"), "end_reason": c.base.get("end_reason"),
-                        "resume_s": c.resume_s} for c in cuts],
+              "cuts": [{**asdict(c), "coverage": cr.base.get("coverage"), "end_reason": cr.base.get("end_reason"),
+                        "resume_s": c.resume_s} for cr, c in cut_runs],
               "wall_time_s": time.monotonic() - t0}
     outdir = Path(a.out)
     outdir.mkdir(parents=True, exist_ok=True)
@@ -321,9 +346,9 @@ def main(argv: list[str] | None = None) -> int:
               "## Partitions (fleet and planning hosts cut from the base station at ~30 % of the free cells)", "",
               ("| cut [s] | coverage | end | states back [s] | first approved goal [s] | resume [s] | "
               "cells regressed | drones checked held | off-path states |"), "|---|---|---|---|---|---|---|---|---|"]
-    for c in cuts:
-        cov = float(str(c.base.get("coverage", 0.0)))
-        lines.append(f"| {c.cut_s:g} | {100 * cov:.2f} % | {c.base.get('end_reason')} | {_f(c.states_back_s)} | "
+    for cr, c in cut_runs:
+        cov = float(str(cr.base.get("coverage", 0.0)))
+        lines.append(f"| {c.cut_s:g} | {100 * cov:.2f} % | {cr.base.get('end_reason')} | {_f(c.states_back_s)} | "
                      f"{_f(c.goal_back_s)} | {_f(c.resume_s)} | {c.regressed_cells} | {c.held_checked} | "
                      f"{len(c.held_violations)} |")
     (outdir / "multihost.md").write_text("\n".join(lines) + "\n")
