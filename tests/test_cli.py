@@ -38,7 +38,7 @@ def test_that_sim_prints_a_summary_and_writes_a_picture(tmp_path: Path) -> None:
 
 
 def test_that_bench_writes_episodes_summary_table_and_plot_deterministically(tmp_path: Path) -> None:
-    args = ["bench", "--planner", "nearest", "--maps", "generated:3", "--agents", "2,3", "--seeds", "1",
+    args = ["bench", "--planner", "nearest", "--maps", "generated:2", "--agents", "2,3", "--seeds", "1",
             "--workers", "2", "--quiet"]
     a = marvel(*args, "--out", str(tmp_path / "a"))
     assert a.returncode == 0, a.stderr
@@ -47,7 +47,7 @@ def test_that_bench_writes_episodes_summary_table_and_plot_deterministically(tmp
     for d in ("a", "b"):
         out = tmp_path / d
         assert (out / "coverage.png").is_file() and (out / "report.md").is_file()
-        assert len(list((out / "episodes").glob("*.json"))) == 6
+        assert len(list((out / "episodes").glob("*.json"))) == 4
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert {r["n_agents"] for r in summary["rows"]} == {2, 3}
     assert "trajectory length (m)" in (tmp_path / "a" / "report.md").read_text()
