@@ -142,7 +142,7 @@ def test_that_a_flying_teammates_view_is_claimed() -> None:
     assert v.team_nodes[1] == nb and np.isclose(v.team_headings_deg[1], 90.0) and 1 in v.claims
 
 
-def test_that_a_lost_teammate_keeps_its_last_pose_but_loses_its_target_claim_and_view() -> None:
+def test_that_a_lost_teammate_blocks_its_last_pose_but_has_no_share_target_claim_or_view() -> None:
     # Fixture: cf2 flies to a neighbour of the start, then its link is lost on the way
     core, frame = setup()
     core.on_state(state("cf1", 0.0, 0.0), now=0.0)
@@ -155,9 +155,33 @@ def test_that_a_lost_teammate_keeps_its_last_pose_but_loses_its_target_claim_and
     # Test
     core.on_state(lost, now=0.0)
     v = core.view()
-    # Assert: cf2 stands where it was last seen, claims nothing, and its flight reveals nothing for cf1's gains
-    assert v.team_nodes[1] == v.node and 1 not in v.claims
+    # Assert: cf2 is out of the team's plan (no share of the viewpoints, no claim, its flight reveals nothing for
+    # cf1's gains), and where it was last seen (it may hover there) is no target for cf1
+    assert v.n_agents == 1 and v.agent_id == 0 and not v.claims
     assert v.claimed_cells is not None and v.claimed_cells.size == 0
+    assert v.node in core.blocked_nodes(v)
+
+
+def test_that_orphaned_and_landed_teammates_get_no_share_and_a_landed_one_blocks_nothing() -> None:
+    # Fixture: a team of three, cf2 and cf3 hovering at neighbours of cf1's node
+    core, frame = setup(("cf1", "cf2", "cf3"))
+    core.on_state(state("cf1", 0.0, 0.0), now=0.0)
+    v = core.view()
+    nbrs = [int(n) for n in v.graph.neighbours(v.node)[:2]]
+    for a, node in zip(("cf2", "cf3"), nbrs, strict=True):
+        x, y = frame.to_m(v.graph.xy[node])
+        core.on_state(state(a, x, y), now=0.0)
+    assert core.view().n_agents == 3 and set(nbrs) <= core.blocked_nodes(core.view())
+    # Test: cf2's planner is lost (it still hovers), then cf3 lands
+    core.set_orphans({"cf2"})
+    orphaned = core.view()
+    x, y = frame.to_m(v.graph.xy[nbrs[1]])
+    core.on_state(state("cf3", x, y).model_copy(update={"mode": "landed"}), now=0.1)
+    landed = core.view()
+    # Assert: the plan is shared by the drones still exploring, cf2's hover point stays blocked, cf3's spot is free
+    assert orphaned.n_agents == 2 and orphaned.agent_id == 0
+    assert landed.n_agents == 1 and landed.agent_id == 0
+    assert nbrs[0] in core.blocked_nodes(landed) and nbrs[1] not in core.blocked_nodes(landed)
 
 
 def test_that_deltas_arriving_out_of_order_wait_for_the_missing_one_and_an_overflowing_gap_re_syncs() -> None:
@@ -222,12 +246,15 @@ def test_that_a_standby_takes_over_lost_planners_and_drones_no_planner_was_heard
     # a planner seen and gone: at once
     assert orphans({"cf1": "liveliness token gone"}, flying, {"cf1", "cf2", "cf3"}, team, now, now - 0.5) == {
         "cf1": "liveliness token gone"}
-    # a drone whose planner was never heard of (the standby started after it died): only after the grace
-    assert orphans({}, flying, {"cf1", "cf2"}, team, now, now - NO_PLANNER_GRACE_S + 0.1) == {}
-    late = orphans({}, flying, {"cf1", "cf2"}, team, now, now - NO_PLANNER_GRACE_S)
+    # a drone whose planner was never heard of (the standby started after it died): only after the grace, and
+    # only if it has flown approved goals (else its planner may still be starting with the mission)
+    every = {"cf1", "cf2", "cf3", "cf9"}
+    assert orphans({}, flying, {"cf1", "cf2"}, team, now, now - NO_PLANNER_GRACE_S + 0.1, every) == {}
+    late = orphans({}, flying, {"cf1", "cf2"}, team, now, now - NO_PLANNER_GRACE_S, every)
     assert list(late) == ["cf3"] and "none heard of" in late["cf3"]
+    assert orphans({}, flying, {"cf1", "cf2"}, team, now, now - 100, {"cf1", "cf2"}) == {}
     # a drone outside the team, or not flying lately (landed by the arbiter), is left alone
-    assert sorted(orphans({"cf9": "gone"}, flying, set(), team, now, now - 100)) == ["cf1", "cf2", "cf3"]
+    assert sorted(orphans({"cf9": "gone"}, flying, set(), team, now, now - 100, every)) == ["cf1", "cf2", "cf3"]
     landed = {"cf3": now - FLYING_RECENT_S}
     assert orphans({"cf3": "gone"}, landed, set(), team, now, now - 100) == {}
     # with an empty team, any drone

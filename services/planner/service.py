@@ -56,6 +56,11 @@ REORDER_WINDOW = 256
 that, or once a gap stays open for `PlannerSettings.delta_recovery.give_up_s`, the replica re-syncs from a
 snapshot."""
 FLYING = ("flying",)
+OUT_OF_MISSION = ("landing", "landed", "estop", "lost")
+"""Modes of a drone that explores no more: it gets no share of the team's plan (`DronePlanner.active_team`)."""
+GROUNDED = ("landed",)
+"""Modes of a drone on the ground: its node is no obstacle to the others' targets (the arbiter, too, checks
+separation only against drones in the air)."""
 
 
 class Phase(StrEnum):
@@ -382,18 +387,31 @@ class DronePlanner:
             return self.map.nearest_node(self.frame.to_cell(st.x_m, st.y_m))
         return -1
 
+    def active_team(self) -> list[str]:
+        """This drone and the teammates that still explore: not orphaned (planner lost) and not out of the mission
+        (`OUT_OF_MISSION` modes). The others get no share of the team's plan: a drone left in the allocation keeps
+        the viewpoints nearest to it, which nobody then visits until the live drones have nothing else to do."""
+        out = []
+        for a in self.s.team:
+            st = self.states.get(a)
+            if a == self.s.agent or (a not in self.orphans and (st is None or st.mode not in OUT_OF_MISSION)):
+                out.append(a)
+        return out
+
     def view(self) -> AgentView:
-        """The planner's view of the world now."""
+        """The planner's view of the world now (its team: `active_team`)."""
         m = self.map
         m.refresh()
         me = self.states[self.s.agent]
         my_node = m.nearest_node(self.frame.to_cell(me.x_m, me.y_m))
-        n = len(self.s.team)
+        team = self.active_team()
+        me_index = team.index(self.s.agent)
+        n = len(team)
         nodes = np.full(n, my_node, dtype=np.int64)
         headings = np.zeros(n)
         lengths = np.zeros(n)
         claims: dict[int, Decision] = {}
-        for i, a in enumerate(self.s.team):
+        for i, a in enumerate(team):
             st = self.states.get(a)
             if a != self.s.agent:
                 node = self._node_of(a)
@@ -411,7 +429,7 @@ class DronePlanner:
                     goal_node = m.nearest_node(self.frame.to_cell(it.goal_x_m, it.goal_y_m))
                 claims[i] = Decision(int(nodes[i]), math.degrees(g.yaw_rad) % 360.0, goal_node)
         dist, pred = m.graph.distances([my_node])
-        return AgentView(agent_id=self.index, node=my_node, heading_deg=float(headings[self.index]),
+        return AgentView(agent_id=me_index, node=my_node, heading_deg=float(headings[me_index]),
                          team_nodes=nodes, team_headings_deg=headings, claims=claims, dist_m=dist[0], pred=pred[0],
                          graph=m.graph, belief=m.belief, frontiers=m.frontiers, cfg=self.cfg,
                          step=self.n_decisions, team_lengths_m=lengths, claimed_cells=self._teammates_view())
@@ -438,6 +456,9 @@ class DronePlanner:
             self.phase, self.sent_at = Phase.WAIT_GOAL, now
             self.sent = self.sent.model_copy(update={"hdr": stamp(), "trigger_t_mono_ns": 0})
             return self.sent
+        self.map.refresh()
+        if self.map.graph.n_nodes == 0:  # no map around the drone yet (a standby that took over early): wait
+            return None
         v = self.view()
         if v.frontiers.reps.shape[0] == 0 or v.node < 0:
             self.phase = Phase.DONE
@@ -476,10 +497,10 @@ class DronePlanner:
     def blocked_nodes(self, v: AgentView) -> set[int]:
         """Nodes this drone should not target now: where teammates stand or fly to, and targets the arbiter
         refused in the last few decisions."""
-        out = {int(n) for i, n in enumerate(v.team_nodes) if i != self.index}
+        out = {int(n) for i, n in enumerate(v.team_nodes) if i != v.agent_id}
         for a in self.s.team:
             st = self.states.get(a)
-            if a != self.s.agent and st is not None:
+            if a != self.s.agent and st is not None and st.mode not in GROUNDED:
                 out.add(self.map.nearest_node(self.frame.to_cell(st.x_m, st.y_m)))
         out.update(n for n, until in self.refused.items() if until > self.n_decisions)
         return out
@@ -504,10 +525,10 @@ class DronePlanner:
 
 
 NO_PLANNER_GRACE_S = 2.0
-"""A standby takes over a flying team drone of whose planner it has heard nothing after watching this long [s]: a
-standby that starts after a planner died never sees that planner's token go, so "lost" alone would never name it.
-A planner that starts this much later than its drone flies and a watching standby loses the drone to the standby
-(it then refuses to start: the drone's planner instance is taken). With the arbiter's default `--orphan-land` of
+"""A standby takes over a flying team drone that has flown approved goals and of whose planner it has heard
+nothing after watching this long [s]: a standby that starts after a planner died never sees that planner's token
+go, so "lost" alone would never name it (a drone that has had no goal yet is left alone: its planner may still be
+starting). With the arbiter's default `--orphan-land` of
 2 s, a standby started by hand after a planner was lost finds the drone landed; raise `--orphan-land` to leave
 time for that."""
 FLYING_RECENT_S = 1.0
@@ -515,17 +536,19 @@ FLYING_RECENT_S = 1.0
 
 
 def orphans(lost: dict[str, str], flying_s: dict[str, float], known: set[str], team: tuple[str, ...], now: float,
-            watching_since: float) -> dict[str, str]:
+            watching_since: float, planned: set[str] | frozenset[str] = frozenset()) -> dict[str, str]:
     """Drones a standby may take over, with why: flying (a state in a flying mode within `FLYING_RECENT_S`), of the
     team (any drone with an empty team), and either `lost` (their planner was seen and went) or, once the standby
-    has watched for `NO_PLANNER_GRACE_S`, without a planner the watch ever heard of (`known`: drone ids)."""
+    has watched for `NO_PLANNER_GRACE_S`, without a planner the watch ever heard of (`known`: drone ids) although
+    one planned for them before (`planned`: drones whose state names an approved goal). The last condition keeps a
+    standby started with the mission off the drones whose planners are still starting."""
     out = {}
     for agent, t in flying_s.items():
         if now - t >= FLYING_RECENT_S or (team and agent not in team):
             continue
         if agent in lost:
             out[agent] = lost[agent]
-        elif agent not in known and now - watching_since >= NO_PLANNER_GRACE_S:
+        elif agent not in known and agent in planned and now - watching_since >= NO_PLANNER_GRACE_S:
             out[agent] = f"none heard of in {now - watching_since:.1f} s of watching"
     return out
 
@@ -539,14 +562,18 @@ def wait_for_orphan(settings: PlannerSettings, bus_settings: BusSettings, stop: 
         rt.subscribe(Streams.STATE)
         rt.announce()
         flying: dict[str, float] = {}
+        planned: set[str] = set()
         since = time.monotonic()
         while not rt.stop.is_set():
             for item in rt.drain(0.1):
                 msg = item.msg
                 if not watch.on_item(msg, item.t_s) and isinstance(msg, AgentState) and msg.mode in FLYING:
                     flying[msg.agent] = item.t_s
+                    if msg.goal_id >= 0:
+                        planned.add(msg.agent)
             now = time.monotonic()
-            for agent, why in orphans(watch.lost(now), flying, watch.known(), settings.team, now, since).items():
+            lost = watch.lost(now)
+            for agent, why in orphans(lost, flying, watch.known(), settings.team, now, since, planned).items():
                 if not rt.bus.live_instances("planner", agent, 0.3):
                     log.warning("standby: taking over %s (its planner: %s)", agent, why)
                     return agent

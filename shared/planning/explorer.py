@@ -129,7 +129,8 @@ class ExplorerPlanner:
             base = view.team_lengths_m if s.balance_flown else np.zeros(view.n_agents)
             tours = minmax_tours(start, between, base, s.tie_weight, restarts=s.restarts, seed=view.step)
             keyed = {(v.node, v.bin): i for i, v in enumerate(views)}
-            if self._prev_tours is not None and s.hysteresis > 0:
+            # (a team that changed size, a teammate gone from a service mission, keeps no tours to compare)
+            if self._prev_tours is not None and len(self._prev_tours) == view.n_agents and s.hysteresis > 0:
                 initial = [[keyed[k] for k in t if k in keyed] for t in self._prev_tours]
                 kept = minmax_tours(start, between, base, s.tie_weight, initial=initial)
                 fresh_value = objective(start, between, base, tours, s.tie_weight)
