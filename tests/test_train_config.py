@@ -18,21 +18,23 @@ from shared.policy.checkpoint import NetConfig
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((ROOT / "deploy" / "train").glob("*.toml"))
 
-# The defaults of the hand-written dataclasses this configuration replaced, written out.
-OLD_DEFAULTS: dict[str, Any] = {
+# The defaults, written out: those of the hand-written dataclasses this configuration replaced, except the
+# learner's device (added as "cpu", what it was) and the map split of issue 15 (training on marvel_train[:3600],
+# model selection on 24 of its last 200 maps instead of the first 8 benchmark maps).
+DEFAULTS: dict[str, Any] = {
     "run": {"out": "runs/train/marvel", "name": "marvel", "seed": 0, "torch_threads": 1, "checkpoint_every": 20,
-            "export": False, "export_checkpoint": "final", "nice": 10},
+            "export": False, "export_checkpoint": "final", "device": "cpu", "nice": 10},
     "net": {"dim": 64, "layers": 4, "heads": 4, "use_headings": True},
-    "env": {"maps": "../shared/maps/marvel_train", "fallback_maps": "generated:2000", "n_agents": 4, "fov_deg": 120.0,
-            "range_m": 10.0, "max_steps": 128},
+    "env": {"maps": "../shared/maps/marvel_train[:3600]", "fallback_maps": "generated:2000", "n_agents": 4,
+            "fov_deg": 120.0, "range_m": 10.0, "max_steps": 128},
     "imitation": {"episodes": 60, "beta_start": 1.0, "beta_end": 0.0, "dataset_size": 40000, "batch_size": 64,
                   "updates_per_episode": 16, "lr": 1e-3, "teacher": "explorer"},
     "sac": {"episodes": 0, "lr_policy": 1e-5, "lr_q": 1e-5, "lr_alpha": 1e-4, "log_alpha_init": -2.0,
             "target_entropy_scale": 0.05, "gamma": 1.0, "batch_size": 64, "replay_size": 10000, "min_replay": 2000,
             "updates_per_episode": 4, "target_every": 64, "critic_warmup": 0, "grad_clip_policy": 100.0,
             "grad_clip_q": 20000.0},
-    "validation": {"maps": "../shared/maps/marvel_val", "fallback_maps": "generated:5000-5019", "n_maps": 8,
-                   "every": 20},
+    "validation": {"maps": "../shared/maps/marvel_train[3600:]", "fallback_maps": "generated:5000-5023",
+                   "n_maps": 24, "every": 20},
     "workers": 1,
     "ray_address": None,
 }
@@ -44,12 +46,12 @@ def _write(tmp: Path, text: str, name: str = "bad.toml") -> Path:
     return path
 
 
-def test_that_the_defaults_are_those_of_the_old_dataclasses(tmp_path: Path) -> None:
+def test_that_the_defaults_are_the_documented_ones(tmp_path: Path) -> None:
     # Test: no file, and an empty file
     cfgs = [load_config(None), load_config(_write(tmp_path, "", "empty.toml")), TrainConfig()]
     # Assert
     for cfg in cfgs:
-        assert dataclasses.asdict(cfg) == OLD_DEFAULTS
+        assert dataclasses.asdict(cfg) == DEFAULTS
         assert isinstance(cfg.net, NetConfig) and isinstance(cfg.env.fov_deg, float)
 
 
@@ -62,7 +64,7 @@ def test_that_each_shipped_config_loads_and_equals_what_it_says(path: Path) -> N
     # Assert: every value written in the file, and the defaults elsewhere
     got = dataclasses.asdict(cfg)
     expected = {k: ({**v, **written[k]} if isinstance(v, dict) and k in written else written.get(k, v))
-                for k, v in OLD_DEFAULTS.items()}
+                for k, v in DEFAULTS.items()}
     assert got == expected
     assert set(written) <= set(got)
 
