@@ -5,10 +5,11 @@
 Every graph encoder layer multiplies each real node's features by the q, k, v and output projections (D x 4D) and
 the two FFN matrices (D x 512 and 512 x D); with T real nodes in a batch that is 2 T (4 D^2 + 1024 D) FLOPs a
 layer forward and about twice that backward. This times exactly those matrix products (torch.nn.Linear forward
-and backward, random data, one torch thread) for the real node count of batches drawn from the recorded data of
-`learner_bench` (`runs/bench/learner_data.pkl`, made by `python -m services.bench.learner_bench`), and reports
-their rate and what a step could reach if attention, the frontier convolution, the decoder, the losses, the
-optimiser and the collation cost nothing: an upper bound on the learner's samples/s for that network and batch.
+and backward, random data, one torch thread, freed memory retained as `marvel train` does) for the real node
+count of batches drawn from the recorded data of `learner_bench` (`runs/bench/learner_data.pkl`, made by
+`python -m services.bench.learner_bench`), and reports their rate and what a step could reach if attention, the
+frontier convolution, the decoder, the losses, the optimiser and the collation cost nothing: an upper bound on the
+learner's samples/s for that network and batch.
 """
 
 from __future__ import annotations
@@ -55,7 +56,10 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     import torch
 
+    from services.trainer.learner import retain_freed_memory
+
     torch.set_num_threads(1)
+    retain_freed_memory()  # as the trainer runs: no page faults on reallocated activations
     t0 = time.monotonic()
     with Path(a.data).open("rb") as f:
         blob = pickle.load(f)
