@@ -113,26 +113,24 @@ def lost_lines(run: Path, agent: str, watchers: tuple[str, ...] = ()) -> list[st
     return out
 
 
+def _stamp(line: str) -> float | None:
+    """The wall time [s] a log line starts with (None for an unstamped line)."""
+    m = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ", line)
+    return datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp() if m else None
+
+
 def _log_times(path: Path, needle: str = "") -> list[float]:
     """Wall times [s] of a log's lines that hold `needle` (every stamped line with an empty one)."""
     if not path.is_file():
         return []
-    out = []
-    for line in path.read_text(errors="replace").splitlines():
-        m = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ", line)
-        if m and needle in line:
-            out.append(datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp())
-    return out
+    stamps = (_stamp(line) for line in path.read_text(errors="replace").splitlines() if needle in line)
+    return [t for t in stamps if t is not None]
 
 
 def lost_times(run: Path, agent: str, watchers: tuple[str, ...] = ()) -> list[float]:
     """Wall times [s] of the teammates' (or only `watchers'`) "the planner of AGENT is lost" log lines."""
-    out = []
-    for line in lost_lines(run, agent, watchers):
-        m = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ", line)
-        if m:
-            out.append(datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp())
-    return out
+    stamps = (_stamp(line) for line in lost_lines(run, agent, watchers))
+    return [t for t in stamps if t is not None]
 
 
 def join_when_up(ep: str, mission: str, instance: str, timeout_s: float = 60.0) -> Bus:
@@ -342,7 +340,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="deploy/results/failover")
     a = p.parse_args(argv)
     redo = [k.strip() for k in a.redo.split(",") if k.strip()]
-    if set(redo) - {"baselines", "kill", "standby", "arbiter", "faults"}:
+    if set(redo) - set(MapRuns.__dataclass_fields__):
         p.error(f"--redo: unknown mission kinds {sorted(set(redo) - set(MapRuns.__dataclass_fields__))}")
     t0 = time.monotonic()
     done = load_results(Path(a.out) / "failover.json") if a.resume else {}

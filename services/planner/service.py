@@ -528,9 +528,8 @@ NO_PLANNER_GRACE_S = 2.0
 """A standby takes over a flying team drone that has flown approved goals and of whose planner it has heard
 nothing after watching this long [s]: a standby that starts after a planner died never sees that planner's token
 go, so "lost" alone would never name it (a drone that has had no goal yet is left alone: its planner may still be
-starting). With the arbiter's default `--orphan-land` of
-2 s, a standby started by hand after a planner was lost finds the drone landed; raise `--orphan-land` to leave
-time for that."""
+starting). With the arbiter's default `--orphan-land` of 2 s, a standby started by hand after a planner was lost
+finds the drone landed; raise `--orphan-land` to leave time for that."""
 FLYING_RECENT_S = 1.0
 """A drone counts as flying if a state in a flying mode came in this recently [s] (a landed one is left alone)."""
 
@@ -572,8 +571,8 @@ def wait_for_orphan(settings: PlannerSettings, bus_settings: BusSettings, stop: 
                     if msg.goal_id >= 0:
                         planned.add(msg.agent)
             now = time.monotonic()
-            lost = watch.lost(now)
-            for agent, why in orphans(lost, flying, watch.known(), settings.team, now, since, planned).items():
+            for agent, why in orphans(watch.lost(now), flying, watch.known(), settings.team, now, since,
+                                      planned).items():
                 if not rt.bus.live_instances("planner", agent, 0.3):
                     log.warning("standby: taking over %s (its planner: %s)", agent, why)
                     return agent
