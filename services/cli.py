@@ -260,9 +260,13 @@ def cmd_service(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=os.environ.get("MARVEL_LOG", "INFO"),
                         format=f"%(asctime)s {args.service} %(levelname)s %(message)s")
+    from services.runtime import raise_loop_priority
+
     mod = importlib.import_module(SERVICES[args.service])
     if args.nice > 0:
         os.nice(args.nice)
+    if args.realtime:  # before the bus opens, so that Zenoh's threads inherit it
+        logging.getLogger("marvel.cli").info("%s", raise_loop_priority(True))
     return int(mod.main(mod.settings_from(args), _bus_settings(args)))
 
 
@@ -292,6 +296,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                    run_id=args.run_id, host=args.host or (_host_name() if args.services else "main"),
                    join_timeout_s=args.join_timeout,
                    security=args.security, faults=args.faults, max_restarts=args.max_restarts,
+                   realtime=not args.no_realtime,
                    orphan_land_s=args.orphan_land, dashboard_port=_dashboard_port(args))
     if args.placement:
         return _print_placement(s)
@@ -356,7 +361,7 @@ def _print_commands(s: UpSettings, args: argparse.Namespace) -> int:
     print(f"\n# or one process at a time: the router (base station"
           f"{'; --insecure: no TLS or authentication, use a network you trust' if insecure else ''}):\n"
           f"marvel router --listen {ep}{' --insecure' if insecure else ''}"
-          f"{f' --security {s.security}' if s.security else ''}")
+          f"{f' --security {s.security}' if s.security else ''}{' --realtime' if s.realtime else ''}")
     print("# restarting the map server with the same command resumes its snapshot")
     for name, cmd in service_commands(s, ep, run_id, snapshot):
         print(f"# {name}:\nmarvel service {shlex.join(cmd)}")
@@ -453,6 +458,10 @@ def cmd_router(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     if args.security and "RUST_LOG" not in os.environ:
         _keep_acl_denials_only()
+    if args.realtime:
+        from services.runtime import raise_loop_priority
+
+        print(raise_loop_priority(True), flush=True)
     with Bus(settings, "router", args.name):
         print(f"zenoh router listening on {', '.join(listen)} (multicast scouting off); Ctrl-C to stop", flush=True)
         if exposed:
@@ -688,6 +697,7 @@ def add_service_arguments(p: argparse.ArgumentParser, service: str | None = None
         sp = svs.add_parser(name, help=f"the {name} service")
         if service is None or name == service:
             _add_bus_arguments(sp)
+            _add_realtime_argument(sp)
             importlib.import_module(module).add_arguments(sp)
 
 
@@ -713,6 +723,9 @@ def add_up_arguments(p: argparse.ArgumentParser) -> None:
                    "under --out, or its map.snapshot; default: latest) instead of an empty one")
     p.add_argument("--max-time", type=float, default=U.max_time_s, help="wall-time limit [s]")
     p.add_argument("--no-monitor", action="store_true", help="do not draw the live view")
+    p.add_argument("--no-realtime", action="store_true", help="keep the router, sensor, map server and arbiter at "
+                   "normal priority (default: SCHED_RR below the bridges where permitted; MARVEL_PRIORITY=0 also "
+                   "turns the bridges' off)")
     p.add_argument("--no-record", action="store_true", help="do not record the mission's messages")
     p.add_argument("--dashboard", action="store_true", help="serve the live web dashboard on a loopback port "
                    "(printed)")
@@ -772,8 +785,18 @@ def add_virtual_cf_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--control-port", type=int, default=None, help="UDP port for JSON fault switches and queries")
 
 
+def _add_realtime_argument(p: argparse.ArgumentParser) -> None:
+    from services.runtime import LOOP_RT_PRIORITY
+
+    p.add_argument("--realtime", action="store_true",
+                   help=f"run under SCHED_RR {LOOP_RT_PRIORITY} where permitted (root or CAP_SYS_NICE), below the "
+                   "bridges: for the light services on the decision loop, which `marvel up` starts so (sensor, "
+                   "map server, arbiter, router); MARVEL_PRIORITY=0 in the environment keeps normal priority")
+
+
 def add_router_arguments(p: argparse.ArgumentParser) -> None:
     """Options of `marvel router`."""
+    _add_realtime_argument(p)
     p.add_argument("--listen", action="append", help="endpoint (repeatable; default tcp/127.0.0.1:7447)")
     p.add_argument("--insecure", action="store_true",
                    help="allow listening on a non-loopback address without TLS or authentication")

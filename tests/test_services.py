@@ -259,6 +259,24 @@ def test_that_a_second_service_claiming_an_existing_agent_id_is_refused(router, 
 
 
 @pytest.mark.timeout(200)
+def scheduling(pid: int, main_only: bool = False) -> set[tuple[int, int]]:
+    """(policy, real-time priority) of every thread of a process (or of its main thread)."""
+    out = set()
+    for task in [Path(f"/proc/{pid}/task/{pid}")] if main_only else Path(f"/proc/{pid}/task").iterdir():
+        try:
+            out.add((os.sched_getscheduler(int(task.name)) & 0xFF, os.sched_getparam(int(task.name)).sched_priority))
+        except OSError:  # a thread that ended meanwhile
+            continue
+    return out
+
+
+def role_of(pid: int) -> str:
+    """The `marvel service ROLE` of a process (`up` for the launcher, `router` for a router process)."""
+    argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    i = argv.index(b"services.cli")
+    return (argv[i + 2] if argv[i + 1] == b"service" else argv[i + 1]).decode()
+
+
 def test_that_ctrl_c_stops_every_process_within_5_s(tmp_path: Path) -> None:
     proc, ep = start_up(tmp_path, "stop", 2, "generated:2")
     try:
@@ -269,6 +287,15 @@ def test_that_ctrl_c_stops_every_process_within_5_s(tmp_path: Path) -> None:
         # launcher + map, sensor, arbiter, bridge, 2 planners (the planners start once the bridge is up)
         await_for(lambda: len(session_pids(proc.pid)) >= 7, 30, f"every service started {session_pids(proc.pid)}")
         await_for(lambda: len(bus.live_instances("planner", "*", 0.3)) == 2, 60, "both planners live")
+        if os.geteuid() == 0:  # the decision loop's light services and the router (the launcher) under SCHED_RR 5,
+            # the bridge under SCHED_RR 10, the planners at normal priority
+            sched = {role_of(p): scheduling(p) for p in session_pids(proc.pid)}
+            rr, other = os.SCHED_RR, os.SCHED_OTHER
+            assert {r: sched[r] for r in ("map-server", "sensor-sim", "arbiter")} == {
+                r: {(rr, 5)} for r in ("map-server", "sensor-sim", "arbiter")}, sched
+            # the launcher: its router's threads; its own loop and monitor at normal priority
+            assert sched["up"] == {(rr, 5), (other, 0)} and scheduling(proc.pid, main_only=True) == {(other, 0)}
+            assert sched["bridge-sim"] == {(rr, 10)} and sched["planner"] == {(other, 0)}, sched
         t_stop = time.monotonic()
         bus.publish(Streams.ESTOP, EStop(hdr=bus.stamp(), reason="test"))
         await_for(lambda: all(s.mode == "estop" for s in states[-2:]) and states[-1].hdr.t_mono_ns > 0, 2.0,
@@ -452,3 +479,26 @@ def test_that_a_planner_or_sensor_that_disagrees_with_the_map_servers_mission_ex
             stop([ok])
     finally:
         stop([server])
+
+
+def test_that_only_the_decision_loops_light_services_are_started_realtime() -> None:
+    from services.launcher.commands import service_commands
+    from services.launcher.settings import UpSettings
+    from services.runtime import REALTIME_ROLES
+
+    on = dict(service_commands(UpSettings(agents=2, map="generated:0"), "tcp/127.0.0.1:7447", "run"))
+    assert {n for n, a in on.items() if "--realtime" in a} == set(REALTIME_ROLES) == {"sensor-sim", "map-server",
+                                                                                       "arbiter"}
+    assert all(on[n][:2] == [n, "--realtime"] for n in REALTIME_ROLES)  # right after the service name
+    off = service_commands(UpSettings(agents=2, map="generated:0", realtime=False), "tcp/127.0.0.1:7447", "run")
+    assert not any("--realtime" in a for _, a in off)
+
+
+def test_that_marvel_priority_0_keeps_a_realtime_service_at_normal_priority(monkeypatch: pytest.MonkeyPatch) -> None:
+    from services.runtime import raise_loop_priority
+
+    before = os.sched_getscheduler(0)
+    monkeypatch.setenv("MARVEL_PRIORITY", "0")
+    assert raise_loop_priority(True) == "real-time priority off (MARVEL_PRIORITY=0)"
+    assert raise_loop_priority(False) == "normal priority"
+    assert os.sched_getscheduler(0) == before

@@ -8,6 +8,7 @@ from pathlib import Path
 from services.bridge_cf.placement import map_fence
 from services.launcher.settings import UpSettings
 from services.launcher.team import start_poses
+from services.runtime import REALTIME_ROLES
 from shared.world.config import WorldConfig
 from shared.world.mapspec import load_one
 
@@ -54,4 +55,6 @@ def service_commands(settings: UpSettings, endpoint: str, run_id: str, snapshot:
     for i, (a, *_pose) in enumerate(drones):
         cmds.append((f"planner-{a}", ["planner", *common, "--agent", a, "--team", team, "--planner",
                                       settings.planner, "--seed", str(settings.seed + i)]))
+    if settings.realtime:
+        cmds = [(n, [a[0], "--realtime", *a[1:]] if n in REALTIME_ROLES else a) for n, a in cmds]
     return cmds

@@ -50,6 +50,10 @@ class UpSettings:
             neighbour instead) more often than this share ends with a non-zero exit, naming the planner.
         planner_nice: Planners run this many nice steps below the other services: they are the CPU-heavy ones,
             the map, sensor, arbiter and bridge carry the latency-critical message loop.
+        realtime: The router (this launcher, or its router process) and the services of
+            `services.runtime.REALTIME_ROLES` run under SCHED_RR `LOOP_RT_PRIORITY` where permitted (`--realtime`),
+            so the decision loop does not wait behind the planners' or anyone's compute; the bridges take real-time
+            priority by themselves. `MARVEL_PRIORITY=0` in the environment turns both off.
         stall_s: Stop when the coverage has not grown for this long [s] (nothing left the team can reach, or
             the drones block each other).
         bridge: `sim` (simulated drones) or `crazyflie` (the fleet of `crazyflies` over cflib; real time, the
@@ -91,6 +95,7 @@ class UpSettings:
     grace_s: float = 4.0
     stall_s: float = 60.0
     planner_nice: int = 5
+    realtime: bool = True
     max_restarts: int = 3
     max_error_share: float = 0.1
     orphan_land_s: float = 2.0

@@ -37,7 +37,7 @@ from services.launcher.settings import SNAPSHOT_FILE, UpSettings
 from services.launcher.team import start_poses
 from services.monitor.service import attach, open_recording, record_map_info
 from services.monitor.view import MissionView
-from services.runtime import freeze_startup_objects
+from services.runtime import freeze_startup_objects, raise_loop_priority
 from shared.bus.exposure import check_exposure
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
@@ -217,7 +217,8 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
             bus_settings = BusSettings(mission=settings.mission, listen=(endpoint,), mode="router",
                                        run_id=settings.run_id)
         else:  # its own process, as router/base, logging its access-control decisions to logs/router.log
-            router = ["--listen", endpoint, "--security", sec, "--mission", settings.mission, "--name", "base"]
+            router = ["--listen", endpoint, "--security", sec, "--mission", settings.mission, "--name", "base",
+                      *(["--realtime"] if settings.realtime else [])]
             bus_settings = BusSettings(mission=settings.mission, connect=(_child_endpoint(endpoint),),
                                        run_id=settings.run_id, security=sec, connect_timeout_ms=15000)
     run_id = settings.run_id or new_run_id()
@@ -238,6 +239,9 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     except SwarmError:
         children.stop(2.0)
         raise
+    if bus_settings.mode == "router":  # this process routes every message: Zenoh's threads, not this one (the
+        # services it starts would inherit it)
+        print(f"router: {raise_loop_priority(settings.realtime, but_this_thread=True)}", file=sys.stderr, flush=True)
     freeze_startup_objects()  # this process routes every message (its router) and runs the monitor
     view, lock = MissionView(), threading.Lock()
     rec = open_recording(out / "mission.mcap") if settings.record and settings.runs("monitor") else None

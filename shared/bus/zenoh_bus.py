@@ -30,6 +30,8 @@ M = TypeVar("M", bound=BaseModel)
 _PRIORITY = {"real_time": zenoh.Priority.REAL_TIME, "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
              "data_high": zenoh.Priority.DATA_HIGH, "data": zenoh.Priority.DATA,
              "background": zenoh.Priority.BACKGROUND}
+RAW_QUEUE = 65_536
+"""Samples a raw subscription (`Bus.subscribe_raw`) holds for its handler thread."""
 _CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionControl.BLOCK}
 
 
@@ -288,9 +290,27 @@ class Bus:
         self._decls.append(self.session.declare_subscriber(key, on_sample))
 
     def subscribe_raw(self, key: str, handler: Callable[[bytes, str], None]) -> None:
-        """Call `handler(payload, key)` for every sample (monitors and recorders)."""
-        self._decls.append(self.session.declare_subscriber(
-            key, lambda s: handler(s.payload.to_bytes(), str(s.key_expr))))
+        """Call `handler(payload, key)` for every sample, in arrival order, on a thread of its own (monitors and
+        recorders).
+
+        The samples go through a Zenoh FIFO channel, not a callback: in a process that is also the router (the
+        launcher), a callback runs on the thread that routes the message, so a slow handler (the monitor decodes
+        every message, the recorder writes it and its Foxglove views) would hold up the hops of the mission
+        behind it. The channel holds `RAW_QUEUE` samples; a handler that falls that far behind slows the routing
+        again rather than losing any. (On a 4-drone mission at 10x with a training run beside it, each hop's p50
+        moved by about 0.1 ms: the monitor keeps up there; the channel is for the missions where it does not.)
+        """
+        sub = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(RAW_QUEUE))
+        self._decls.append(sub)
+
+        def pump() -> None:
+            try:
+                for s in sub:
+                    handler(s.payload.to_bytes(), str(s.key_expr))
+            except zenoh.ZError:  # the subscriber was undeclared
+                pass
+
+        threading.Thread(target=pump, daemon=True, name=f"raw-{key}"[:15]).start()
 
     def watch_alive(self, handler: Callable[[str, bool], None]) -> None:
         """Call `handler(token_key, alive)` for every liveliness token of the mission (existing ones first)."""
