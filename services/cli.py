@@ -34,6 +34,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from services.priority import reset_inherited_priority
 from shared.errors import SwarmError
 
 if TYPE_CHECKING:
@@ -260,7 +261,7 @@ def cmd_service(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=os.environ.get("MARVEL_LOG", "INFO"),
                         format=f"%(asctime)s {args.service} %(levelname)s %(message)s")
-    from services.runtime import raise_loop_priority
+    from services.priority import raise_loop_priority
 
     mod = importlib.import_module(SERVICES[args.service])
     if args.nice > 0:
@@ -459,7 +460,7 @@ def cmd_router(args: argparse.Namespace) -> int:
     if args.security and "RUST_LOG" not in os.environ:
         _keep_acl_denials_only()
     if args.realtime:
-        from services.runtime import raise_loop_priority
+        from services.priority import raise_loop_priority
 
         print(raise_loop_priority(True), flush=True)
     with Bus(settings, "router", args.name):
@@ -786,7 +787,7 @@ def add_virtual_cf_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _add_realtime_argument(p: argparse.ArgumentParser) -> None:
-    from services.runtime import LOOP_RT_PRIORITY
+    from services.priority import LOOP_RT_PRIORITY
 
     p.add_argument("--realtime", action="store_true",
                    help=f"run under SCHED_RR {LOOP_RT_PRIORITY} where permitted (root or CAP_SYS_NICE), below the "
@@ -922,6 +923,7 @@ def _stop_quietly_while_starting() -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `marvel` console script."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    reset_inherited_priority()  # a service started by a real-time launcher: its own priority, not the launcher's
     if argv[:1] == ["service"]:
         _stop_quietly_while_starting()
     only = argv[0] if argv and argv[0] in COMMANDS else None

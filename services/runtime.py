@@ -15,34 +15,22 @@ heartbeats and close, in one context manager.
 that ends the mission, on any host) set it too.
 
 The safety path (optional): `rt.subscribe_urgent(Streams.ESTOP, handler)` runs `handler` on the Zenoh callback
-thread the moment the message arrives, instead of queueing it behind the service loop; `raise_priority()` (called
-before the runtime opens the bus, so Zenoh's threads inherit it) puts the process under SCHED_RR where that is
-permitted.
+thread the moment the message arrives, instead of queueing it behind the service loop.
 
 Decisions (the urgent path):
 * The handler runs on Zenoh's thread, so it must be short and touch only what is safe from another thread (the
   bridges: thread-safe drone adapters and a flag, never the fleet core, and no lock the loop may hold); an item
   it does not handle (returns False), or whose handler raises, goes into the inbox as with `subscribe`: the
   loop is the fallback, never bypassed.
-* Real-time priority for the whole process, not only the callback thread: with the GIL, a callback thread at
-  real-time priority still waits for a loop thread that a busy process has pushed off the CPU. SCHED_RR at a low
-  real-time priority (`RT_PRIORITY`), inherited by the threads started later (Zenoh's, cflib's; the reset-on-fork
-  flag would reset those too, so it is not set); meant for light, mostly sleeping processes (the bridges), and
-  the kernel's real-time throttling (95 % of a second by default) bounds a runaway. Not permitted (no root,
-  CAP_SYS_NICE or rtprio limit): the process keeps its priority and says so in its log.
-* The decision loop's light services (`REALTIME_ROLES`, and the router) run under SCHED_RR too, one step below
-  the bridges (`LOOP_RT_PRIORITY`): they sleep between messages of about 2 ms each, so they take the CPU from the
-  planners and a training run only for that long, and an e-stop still preempts them. The planners stay at
-  normal priority (niced): they are the compute. `MARVEL_PRIORITY=0` keeps every process at normal priority.
+* Real-time priority (`services.priority`): the bridges call `raise_priority()` before the runtime opens the
+  bus, so that Zenoh's threads inherit it.
 """
 
 from __future__ import annotations
 
 import gc
 import logging
-import os
 import queue
-import resource
 import signal
 import sys
 import threading
@@ -58,16 +46,6 @@ from shared.coord.liveness import PeerWatch
 from shared.msgs.models import Heartbeat, MissionEnd
 
 INBOX_SIZE = 10_000
-RT_PRIORITY = 10
-"""SCHED_RR priority of `raise_priority` (1..99; the kernel's own interrupt threads run at 50)."""
-LOOP_RT_PRIORITY = 5
-"""SCHED_RR priority of the light services on the decision loop (the router, sensor, map server and arbiter;
-`--realtime`): above every normal process, below the bridges' `RT_PRIORITY`, so an e-stop preempts them too."""
-REALTIME_ROLES = ("sensor-sim", "map-server", "arbiter")
-"""The services `marvel up` starts with `--realtime` (with its own router): each handles a message in about 2 ms
-and sleeps in between, and each stands on the path from a drone's arrival to its next goal. At normal priority
-they wait behind the planners' and any other compute: with a training run on the same two cores the loop's p99
-was 27.4 ms, under SCHED_RR 16.1 ms (`services.bench.load_bench loop`, deploy/results/load/README.md)."""
 log = logging.getLogger("marvel.runtime")
 GIL_SWITCH_S = 0.0005
 """Python's GIL hand-over interval in services (default 5 ms): a message's callback thread must not wait a whole
@@ -197,54 +175,6 @@ class Runtime:
                                                rejected=b.rejections.total + self.dropped, progress=self._loops,
                                                errors=self.errors, decisions=self.decisions),
                   role=b.role, instance=b.instance)
-
-
-def priority_levers_on() -> bool:
-    """Whether this process may take real-time priority: yes unless `MARVEL_PRIORITY=0` is in its environment
-    (inherited from the launcher, so one setting turns the levers off for a whole mission, as to measure them)."""
-    return os.environ.get("MARVEL_PRIORITY", "1") != "0"
-
-
-def raise_loop_priority(wanted: bool, but_this_thread: bool = False) -> str:
-    """`raise_priority(LOOP_RT_PRIORITY)` for a decision-loop service started with `--realtime` (unless the levers
-    are off); returns the line to log. `but_this_thread`: see `raise_priority`."""
-    if not wanted:
-        return "normal priority"
-    if not priority_levers_on():
-        return "real-time priority off (MARVEL_PRIORITY=0)"
-    return raise_priority(LOOP_RT_PRIORITY, but_this_thread)
-
-
-def raise_priority(rt_priority: int = RT_PRIORITY, but_this_thread: bool = False) -> str:
-    """Put every thread of this process under SCHED_RR at `rt_priority` (threads and processes started later
-    inherit it); returns the line to log. Where real-time scheduling is not permitted, uses the rtprio limit
-    if it allows any, else keeps the priority (no privilege needed to call this).
-
-    Call it before `service_runtime`, so the bus's threads start with it. `but_this_thread`: the calling thread
-    keeps its priority, and so do the threads and processes it starts later (the launcher: its Zenoh router's
-    threads under SCHED_RR, its own loop, its monitor and the services it starts at normal priority).
-    """
-    me = threading.get_native_id() if but_this_thread else -1
-    limit = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
-    tries = [rt_priority] + ([min(rt_priority, int(limit))] if 0 < limit < rt_priority else [])
-    error = ""
-    for prio in tries:
-        done = 0
-        for task in sorted(os.listdir("/proc/self/task"), key=int):
-            if int(task) == me:
-                continue
-            try:
-                os.sched_setscheduler(int(task), os.SCHED_RR, os.sched_param(prio))
-                done += 1
-            except ProcessLookupError:
-                continue
-            except OSError as e:
-                error = e.strerror or str(e)
-                break
-        else:
-            return f"real-time priority: SCHED_RR {prio} on {done} threads"
-    return (f"real-time priority not permitted ({error}; needs root, CAP_SYS_NICE or an rtprio limit): normal "
-            "priority, so busy processes on the same cores can delay the e-stop")
 
 
 def freeze_startup_objects() -> None:

@@ -1,5 +1,5 @@
 """The e-stop's safety path: handled on the Zenoh callback thread (`Runtime.subscribe_urgent`), so it reaches the
-drones while the bridge's service loop is busy; and the bridges' real-time priority (`runtime.raise_priority`).
+drones while the bridge's service loop is busy; and the bridges' real-time priority (`priority.raise_priority`).
 
 The bridge tests run the real bridge processes with their service loop made to sleep 3 s on a goal: before the
 urgent path, the e-stop waited in the inbox behind it.
@@ -188,7 +188,7 @@ def test_that_the_radio_bridge_sends_the_estop_to_every_crazyflie_while_its_serv
 
 PRIORITY_PROBE = """
 import json, os, threading
-from services.runtime import raise_priority
+from services.priority import raise_priority
 line = raise_priority(7)
 later = []
 t = threading.Thread(target=lambda: later.append(os.sched_getscheduler(0)))

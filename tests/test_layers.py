@@ -16,7 +16,7 @@ LAYERS: list[set[str]] = [
     {"shared.planning"},
     {"shared.sim"},
     {"shared.eval"},
-    {"services.runtime"},
+    {"services.runtime", "services.priority"},
     {"services.fleet"},  # the drone back-end core both bridges share
     {"services.arbiter", "services.bridge_cf", "services.bridge_sim", "services.map_server", "services.monitor",
      "services.planner", "services.sensor_sim", "services.trainer"},

@@ -259,10 +259,10 @@ def test_that_a_second_service_claiming_an_existing_agent_id_is_refused(router, 
 
 
 @pytest.mark.timeout(200)
-def scheduling(pid: int, main_only: bool = False) -> set[tuple[int, int]]:
-    """(policy, real-time priority) of every thread of a process (or of its main thread)."""
+def scheduling(pid: int) -> set[tuple[int, int]]:
+    """(policy, real-time priority) of every thread of a process."""
     out = set()
-    for task in [Path(f"/proc/{pid}/task/{pid}")] if main_only else Path(f"/proc/{pid}/task").iterdir():
+    for task in Path(f"/proc/{pid}/task").iterdir():
         try:
             out.add((os.sched_getscheduler(int(task.name)) & 0xFF, os.sched_getparam(int(task.name)).sched_priority))
         except OSError:  # a thread that ended meanwhile
@@ -293,8 +293,7 @@ def test_that_ctrl_c_stops_every_process_within_5_s(tmp_path: Path) -> None:
             rr, other = os.SCHED_RR, os.SCHED_OTHER
             assert {r: sched[r] for r in ("map-server", "sensor-sim", "arbiter")} == {
                 r: {(rr, 5)} for r in ("map-server", "sensor-sim", "arbiter")}, sched
-            # the launcher: its router's threads; its own loop and monitor at normal priority
-            assert sched["up"] == {(rr, 5), (other, 0)} and scheduling(proc.pid, main_only=True) == {(other, 0)}
+            assert sched["up"] == {(rr, 5)}, sched  # the launcher routes the mission
             assert sched["bridge-sim"] == {(rr, 10)} and sched["planner"] == {(other, 0)}, sched
         t_stop = time.monotonic()
         bus.publish(Streams.ESTOP, EStop(hdr=bus.stamp(), reason="test"))
@@ -484,7 +483,7 @@ def test_that_a_planner_or_sensor_that_disagrees_with_the_map_servers_mission_ex
 def test_that_only_the_decision_loops_light_services_are_started_realtime() -> None:
     from services.launcher.commands import service_commands
     from services.launcher.settings import UpSettings
-    from services.runtime import REALTIME_ROLES
+    from services.priority import REALTIME_ROLES
 
     on = dict(service_commands(UpSettings(agents=2, map="generated:0"), "tcp/127.0.0.1:7447", "run"))
     assert {n for n, a in on.items() if "--realtime" in a} == set(REALTIME_ROLES) == {"sensor-sim", "map-server",
@@ -495,7 +494,7 @@ def test_that_only_the_decision_loops_light_services_are_started_realtime() -> N
 
 
 def test_that_marvel_priority_0_keeps_a_realtime_service_at_normal_priority(monkeypatch: pytest.MonkeyPatch) -> None:
-    from services.runtime import raise_loop_priority
+    from services.priority import raise_loop_priority
 
     before = os.sched_getscheduler(0)
     monkeypatch.setenv("MARVEL_PRIORITY", "0")

@@ -39,7 +39,7 @@ Decisions (the e-stop path):
   loop brings the core to the same state (its FSM, one more round of packets); the loop also catches up as soon
   as it sees the callback's flag, before its next tick or publication. Repeated e-stops (the arbiter relays a
   latched one every second) send the packets again but are logged and published once.
-* The bridge runs under SCHED_RR (`runtime.raise_priority`) where that is permitted (root, CAP_SYS_NICE or an
+* The bridge runs under SCHED_RR (`priority.raise_priority`) where that is permitted (root, CAP_SYS_NICE or an
   rtprio limit), so busy processes at normal priority on the same cores do not delay it; otherwise it logs that
   it kept normal priority. `--no-realtime` (or MARVEL_PRIORITY=0 in its environment) keeps normal priority.
 * Each e-stop is logged with how long after its sender's wall-clock stamp the packets were out.
@@ -61,7 +61,8 @@ from services.bridge_cf.radio_plan import read_checked
 from services.fleet.core import FleetCore
 from services.fleet.fsm import Command
 from services.fleet.settings import Fleet, ParamValue
-from services.runtime import RT_PRIORITY, Received, Runtime, raise_priority, service_runtime
+from services.priority import RT_PRIORITY, raise_priority
+from services.runtime import Received, Runtime, service_runtime
 from shared.bus.keys import check_id
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings

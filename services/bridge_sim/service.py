@@ -17,7 +17,7 @@ Decisions (the e-stop path, as in the radio bridge):
   command) and the drones' `estop` states are published from the vehicles' poses, not at the next state tick.
   The loop then brings the core to the same state, as soon as it sees the callback's flag or the message in its
   inbox (the fallback if the callback fails).
-* SCHED_RR where permitted (`runtime.raise_priority`), else normal priority and a log line; `--no-realtime` or
+* SCHED_RR where permitted (`priority.raise_priority`), else normal priority and a log line; `--no-realtime` or
   MARVEL_PRIORITY=0 keeps normal priority.
 """
 
@@ -37,7 +37,8 @@ from services.fleet.safety import Geofence
 from services.fleet.settings import DroneEntry, Fleet
 from services.fleet.transform import ArenaTransform
 from services.fleet.vehicle import Vehicle, VehicleSettings
-from services.runtime import RT_PRIORITY, Received, raise_priority, service_runtime
+from services.priority import RT_PRIORITY, raise_priority
+from services.runtime import Received, service_runtime
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission, goal_expired

@@ -8,7 +8,7 @@ from pathlib import Path
 from services.bridge_cf.placement import map_fence
 from services.launcher.settings import UpSettings
 from services.launcher.team import start_poses
-from services.runtime import REALTIME_ROLES
+from services.priority import REALTIME_ROLES
 from shared.world.config import WorldConfig
 from shared.world.mapspec import load_one
 

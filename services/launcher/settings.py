@@ -51,7 +51,7 @@ class UpSettings:
         planner_nice: Planners run this many nice steps below the other services: they are the CPU-heavy ones,
             the map, sensor, arbiter and bridge carry the latency-critical message loop.
         realtime: The router (this launcher, or its router process) and the services of
-            `services.runtime.REALTIME_ROLES` run under SCHED_RR `LOOP_RT_PRIORITY` where permitted (`--realtime`),
+            `services.priority.REALTIME_ROLES` run under SCHED_RR `LOOP_RT_PRIORITY` where permitted (`--realtime`),
             so the decision loop does not wait behind the planners' or anyone's compute; the bridges take real-time
             priority by themselves. `MARVEL_PRIORITY=0` in the environment turns both off.
         stall_s: Stop when the coverage has not grown for this long [s] (nothing left the team can reach, or

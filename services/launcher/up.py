@@ -37,7 +37,8 @@ from services.launcher.settings import SNAPSHOT_FILE, UpSettings
 from services.launcher.team import start_poses
 from services.monitor.service import attach, open_recording, record_map_info
 from services.monitor.view import MissionView
-from services.runtime import freeze_startup_objects, raise_loop_priority
+from services.priority import raise_loop_priority
+from services.runtime import freeze_startup_objects
 from shared.bus.exposure import check_exposure
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
@@ -234,14 +235,13 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     children = Children(out / "logs")
     if router is not None:
         children.start("router", router, command="router")
+    if bus_settings.mode == "router":  # this process routes every message; before the bus, for Zenoh's threads
+        print(f"router: {raise_loop_priority(settings.realtime)}", file=sys.stderr, flush=True)
     try:
         bus = Bus(bus_settings, "launcher", settings.host)
     except SwarmError:
         children.stop(2.0)
         raise
-    if bus_settings.mode == "router":  # this process routes every message: Zenoh's threads, not this one (the
-        # services it starts would inherit it)
-        print(f"router: {raise_loop_priority(settings.realtime, but_this_thread=True)}", file=sys.stderr, flush=True)
     freeze_startup_objects()  # this process routes every message (its router) and runs the monitor
     view, lock = MissionView(), threading.Lock()
     rec = open_recording(out / "mission.mcap") if settings.record and settings.runs("monitor") else None
