@@ -76,6 +76,9 @@ class UpSettings:
             control list; endpoints are `tls/`. None: plain TCP, loopback only unless `insecure`.
         faults: Tests only: every service injects these message faults on receive (`shared.bus.faults`).
         dashboard_port: Serve the live web dashboard (`services.dashboard`) on this loopback port; None: none.
+        dashboard_nice: The dashboard runs this many nice steps below the launcher: it serves its page at a fixed
+            pace, and at nice 0 it would outrank the planners (nice 5), whose wake-up is the tail of the decision
+            loop.
     """
 
     agents: int = 4
@@ -113,6 +116,7 @@ class UpSettings:
     security: str | None = None
     faults: str | None = None
     dashboard_port: int | None = None
+    dashboard_nice: int = 10
 
     def __post_init__(self) -> None:
         """Check every value that needs no file: team size, sensor, planner spec, mission id, times.

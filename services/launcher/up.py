@@ -150,6 +150,13 @@ STAGES: tuple[tuple[tuple[str, str], ...], ...] = (
 planners come last."""
 
 
+def _nice_of(name: str, settings: UpSettings) -> int:
+    """Nice steps below the launcher of a service command name: the planners' and the dashboard's."""
+    if name.startswith("planner-"):
+        return settings.planner_nice
+    return settings.dashboard_nice if name == "dashboard" else 0
+
+
 def _stage_of(name: str) -> int:
     """The start-up stage of a service command name (`bridge-sim`, `planner-cf1`, ...)."""
     if name == "dashboard":
@@ -259,7 +266,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
         for i, stage in enumerate((*STAGES, ())):
             for name, args in cmds.items():
                 if _stage_of(name) == i:
-                    children.start(name, args, nice=settings.planner_nice if name.startswith("planner-") else 0)
+                    children.start(name, args, nice=_nice_of(name, settings))
                     if name == "dashboard":
                         print(f"dashboard: http://127.0.0.1:{settings.dashboard_port}/", file=sys.stderr, flush=True)
             for role, inst in stage:
