@@ -446,8 +446,11 @@ class Vehicle:
                                 hl_disabled=self._hl_disabled, low_power=vbat < self.settings.low_power_v)
 
     def events(self) -> list[VehicleEvent]:
-        """A copy of the recorded events, oldest first."""
+        """A copy of the events recorded up to now, oldest first. The motion is brought up to date first, as by
+        `state()`: a landing that ended since the last command or telemetry read is recorded (`landed`) even when
+        nothing has asked since (a bridge that closed its link as the landing ended)."""
         with self._lock:
+            self._update(self._clock())
             return list(self._events)
 
     @property
