@@ -29,8 +29,9 @@ LOOP_RT_PRIORITY = 5
 REALTIME_ROLES = ("sensor-sim", "map-server", "arbiter")
 """The services `marvel up` starts with `--realtime` (with its own router): each handles a message in about 2 ms
 and sleeps in between, and each stands on the path from a drone's arrival to its next goal. At normal priority
-they wait behind the planners' and any other compute: with a training run on the same two cores the loop's p99
-was 27.4 ms, under SCHED_RR 16.1 ms (`services.bench.load_bench loop`, deploy/results/load/README.md)."""
+they wait behind the planners' and any other compute: beside a training run on the same two cores the loop's p99
+went from 29.2 to 20.4 ms (nice 15) and from 26.9 to 14.7 ms (SCHED_IDLE) with them under SCHED_RR
+(`services.bench.load_bench loop`, deploy/results/load/README.md)."""
 
 
 def priority_levers_on() -> bool:
@@ -79,9 +80,10 @@ def raise_priority(rt_priority: int = RT_PRIORITY) -> str:
 def reset_inherited_priority() -> None:
     """Back to normal scheduling (nice kept) if this process inherited a real-time policy from its parent (a
     launcher that routes the mission runs under SCHED_RR); call first thing, before the imports that take CPU."""
-    try:
-        if os.sched_getscheduler(0) != os.SCHED_OTHER:
-            for task in os.listdir("/proc/self/task"):
-                os.sched_setscheduler(int(task), os.SCHED_OTHER, os.sched_param(0))
-    except (AttributeError, OSError):  # not Linux, or a thread that ended meanwhile
-        pass
+    if not hasattr(os, "sched_getscheduler") or os.sched_getscheduler(0) == os.SCHED_OTHER:
+        return
+    for task in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setscheduler(int(task), os.SCHED_OTHER, os.sched_param(0))
+        except OSError:  # a thread that ended meanwhile
+            continue
