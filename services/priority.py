@@ -78,10 +78,11 @@ def raise_priority(rt_priority: int = RT_PRIORITY) -> str:
 
 
 def reset_inherited_priority() -> None:
-    """Back to normal scheduling (nice kept) if this process inherited a real-time policy from its parent (a
-    launcher that routes the mission runs under SCHED_RR); call first thing, before the imports that take CPU."""
-    if not hasattr(os, "sched_getscheduler") or os.sched_getscheduler(0) == os.SCHED_OTHER:
-        return
+    """Back to normal scheduling (nice kept) if this process inherited a real-time policy (SCHED_RR or SCHED_FIFO)
+    from its parent (a launcher that routes the mission runs under SCHED_RR); call first thing, before the imports
+    that take CPU."""
+    if not hasattr(os, "sched_getscheduler") or os.sched_getscheduler(0) not in (os.SCHED_RR, os.SCHED_FIFO):
+        return  # normal, or a batch/idle policy the user chose (`chrt -i 0 marvel train`): kept
     for task in os.listdir("/proc/self/task"):
         try:
             os.sched_setscheduler(int(task), os.SCHED_OTHER, os.sched_param(0))

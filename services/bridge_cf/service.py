@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import threading
 import time
 from collections.abc import Mapping
@@ -61,7 +60,7 @@ from services.bridge_cf.radio_plan import read_checked
 from services.fleet.core import FleetCore
 from services.fleet.fsm import Command
 from services.fleet.settings import Fleet, ParamValue
-from services.priority import RT_PRIORITY, raise_priority
+from services.priority import RT_PRIORITY, priority_levers_on, raise_priority
 from services.runtime import Received, Runtime, service_runtime
 from shared.bus.keys import check_id
 from shared.bus.streams import Streams
@@ -137,7 +136,7 @@ class BridgeCfSettings:
     reopen_timeout_s: float = 5.0
     tick_hz: float = 50.0
     reset_estimator: bool = True
-    realtime: bool = field(default_factory=lambda: os.environ.get("MARVEL_PRIORITY", "1") != "0")
+    realtime: bool = field(default_factory=priority_levers_on)
     rt_priority: int = RT_PRIORITY
 
 

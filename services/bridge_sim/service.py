@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -37,7 +36,7 @@ from services.fleet.safety import Geofence
 from services.fleet.settings import DroneEntry, Fleet
 from services.fleet.transform import ArenaTransform
 from services.fleet.vehicle import Vehicle, VehicleSettings
-from services.priority import RT_PRIORITY, raise_priority
+from services.priority import RT_PRIORITY, priority_levers_on, raise_priority
 from services.runtime import Received, service_runtime
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
@@ -83,7 +82,7 @@ class BridgeSimSettings:
     height_m: float = 1.0
     takeoff_s: float = 0.5
     land_s: float = 2.0
-    realtime: bool = field(default_factory=lambda: os.environ.get("MARVEL_PRIORITY", "1") != "0")
+    realtime: bool = field(default_factory=priority_levers_on)
     rt_priority: int = RT_PRIORITY
 
     def fleet(self) -> Fleet:
