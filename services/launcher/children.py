@@ -22,6 +22,7 @@ class Children:
         self.log_dir = log_dir
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.specs: dict[str, tuple[list[str], int, str]] = {}
+        self.envs: dict[str, dict[str, str]] = {}
         self.restarts: dict[str, int] = {}
         self.gone: dict[str, int | None] = {}
         """Children that exited for good and are no longer supervised, with their exit codes."""
@@ -42,16 +43,19 @@ class Children:
                 args, nice, command = self.specs[name]
                 self.restarts[name] = self.restarts.get(name, 0) + 1
                 del self._died_at[name]
-                self.start(name, args, nice, command)
+                self.start(name, args, nice, command, self.envs.get(name))
         return gone
 
-    def start(self, name: str, args: list[str], nice: int = 0, command: str = "service") -> None:
+    def start(self, name: str, args: list[str], nice: int = 0, command: str = "service",
+              env: dict[str, str] | None = None) -> None:
         """Start `marvel service ...` (or another `command`, such as `router ARGS`) as a child process logging to
-        `log_dir/name.log`, `nice` steps below this process's priority."""
+        `log_dir/name.log`, `nice` steps below this process's priority, with `env` added to its environment (for
+        secrets: unlike argv, another user cannot read a process's environment)."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log = (self.log_dir / f"{name}.log").open("ab")
         self.specs[name] = (args, nice, command)
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.envs[name] = dict(env or {})
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **self.envs[name])
         extra = ["--nice", str(nice)] if nice > 0 else []
         argv = ["service", *args[:1], *extra, *args[1:]] if command == "service" else [command, *args]
         self.procs[name] = subprocess.Popen([sys.executable, "-m", "services.cli", *argv], stdout=log,
