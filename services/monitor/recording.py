@@ -20,26 +20,32 @@ first recording format (a bare msgpack stream, `mission.rec`) is read too, and `
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import io
 import json
+import logging
+import os
 import struct
 import threading
+import time
 import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, cast
 
 import msgpack
-from mcap.data_stream import ReadDataStream
+from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.exceptions import McapError
-from mcap.records import Channel, Chunk, Message, Schema
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
 from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel
 
 from shared.bus.streams import Streams
 from shared.msgs.codec import decode
 
+log = logging.getLogger("marvel.recording")
 MAGIC = b"\x89MCAP0\r\n"
 RAW_ENCODING = "msgpack"
 """Message encoding of the channels that hold the mission's own messages."""
@@ -75,31 +81,94 @@ def model_schema(model: type[BaseModel]) -> bytes:
     return json.dumps(model.model_json_schema(mode="serialization"), sort_keys=True).encode()
 
 
+class _Output:
+    """The recording file as the MCAP writer sees it: every write is whole records (the writer's flushes), written
+    in full or the error raised; remembers where the last complete write ended (`good`) and where the data
+    section ended (`data_end`, once the writer wrote its DataEnd record), so a failed file can be cut back there."""
+
+    def __init__(self, f: BinaryIO) -> None:
+        self.f = f
+        self.pos = 0
+        self.good = 0
+        self.data_end: int | None = None
+
+    def write(self, data: bytes) -> int:
+        """Write all of `data` (a short write goes on with the rest); raises OSError as the file does."""
+        view = memoryview(data)
+        while view:
+            n = self.f.write(view)
+            if n is None:  # a non-blocking file that would block: never for a regular file
+                raise OSError(errno.EAGAIN, os.strerror(errno.EAGAIN))
+            self.pos += n
+            view = view[n:]
+        if data[:1] == bytes([_OP_DATA_END]):
+            self.data_end = self.pos
+        self.good = self.pos
+        return len(data)
+
+    def tell(self) -> int:
+        """Bytes written so far (the writer's record offsets)."""
+        return self.pos
+
+
+def _end_records(data_ended: bool) -> bytes:
+    """What makes a file cut at a record boundary a complete MCAP without a summary: DataEnd (unless the data
+    section ended already), a Footer with no summary, and the closing magic."""
+    b = RecordBuilder()
+    if not data_ended:
+        DataEnd(0).write(b)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
+    return b.end() + MAGIC
+
+
 class Recorder:
     """Appends samples to a `mission.mcap` (thread-safe); `views` adds the Foxglove channels.
+
+    A recorder never raises on a write fault (disk full, quota, I/O error) and never loses the file written so
+    far: at the first OSError it stops writing (`failed` says why, `failed_at_s` when), cuts the file back to the
+    last complete record, closes it as a valid MCAP without a summary (readable by `marvel recording check` and
+    MCAP tools), logs one line, and from then on only counts the messages it was given (`dropped`, with those of
+    the chunk that could not be written). `count` is the messages in the file.
 
     Args:
         path: File to write (its folder is made).
         views: Factory of the Foxglove view builder (None: raw channels only).
+        file: A binary file to write instead of opening `path` (tests: a file that fails).
     """
 
-    def __init__(self, path: str | Path, views: Callable[[], Any] | None = None) -> None:
+    def __init__(self, path: str | Path, views: Callable[[], Any] | None = None,
+                 file: BinaryIO | None = None) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f: BinaryIO = self.path.open("wb")
-        self._w = Writer(self._f, chunk_size=CHUNK_BYTES, compression=CompressionType.NONE)
-        self._w.start(profile="marvel", library="marvel-swarm")
-        self._w.add_metadata("marvel.recording", {
-            "format": "1", "log_time": "recorder wall clock at receipt [ns]",
-            "publish_time": "recorder monotonic clock at receipt [ns]",
-            "raw_channels": f"message encoding {RAW_ENCODING}: the bytes as received, on their own key"})
         self._lock = threading.Lock()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
         self._views = views() if views is not None else None
+        self._t0 = time.monotonic()
         self.count = 0
+        """Messages in the file (after a fault: those in the chunks written before it)."""
+        self.dropped = 0
+        """Messages given to the recorder that are not in the file (after a fault)."""
+        self.failed: str | None = None
+        """Why the recording stopped before its end (`No space left on device`), None while it writes."""
+        self.failed_at_s: float | None = None
+        """When it stopped, seconds after the recorder was opened."""
         self.closed = False
+        self._saved = 0  # messages in the chunks written so far
+        self._out: _Output | None = None
+        try:
+            if file is None:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                file = cast(BinaryIO, self.path.open("wb", buffering=0))
+            self._out = _Output(file)
+            self._w = Writer(cast(BinaryIO, self._out), chunk_size=CHUNK_BYTES, compression=CompressionType.NONE)
+            self._w.start(profile="marvel", library="marvel-swarm")
+            self._w.add_metadata("marvel.recording", {
+                "format": "1", "log_time": "recorder wall clock at receipt [ns]",
+                "publish_time": "recorder monotonic clock at receipt [ns]",
+                "raw_channels": f"message encoding {RAW_ENCODING}: the bytes as received, on their own key"})
+        except OSError as e:
+            self._fail(e)
 
     def _schema(self, name: str, encoding: str, data: bytes) -> int:
         sid = self._schemas.get(name)
@@ -119,31 +188,108 @@ class Recorder:
         self._w.add_message(cid, log_time=t_wall_ns, data=data, publish_time=t_mono_ns, sequence=seq)
 
     def write(self, t_mono_ns: int, t_wall_ns: int, key: str, payload: bytes) -> None:
-        """Record one sample (its key's stream gives the channel's schema; an unknown key has none)."""
+        """Record one sample (its key's stream gives the channel's schema; an unknown key has none); after a write
+        fault, only count it as dropped."""
         with self._lock:
+            if self.failed is not None:
+                self.dropped += 1
+                return
             if self.closed:
                 return
-            cid = self._channels.get(key)
-            if cid is None:
-                stream = Streams.for_key(key)
-                sid = 0 if stream is None else self._schema(f"marvel.{stream.model.__name__}", "jsonschema",
-                                                               model_schema(stream.model))
-                cid = self._channel(key, RAW_ENCODING, sid)
-            self._add(cid, t_wall_ns, t_mono_ns, payload)
-            self.count += 1
-            if self._views is not None:
-                for topic, (schema_name, schema), data in self._views.feed(key, payload, t_wall_ns):
-                    vid = self._channel(topic, "json", self._schema(schema_name, "jsonschema", schema))
-                    self._add(vid, t_wall_ns, t_mono_ns, data)
+            assert self._out is not None
+            written = self._out.good
+            try:
+                cid = self._channels.get(key)
+                if cid is None:
+                    stream = Streams.for_key(key)
+                    sid = 0 if stream is None else self._schema(f"marvel.{stream.model.__name__}", "jsonschema",
+                                                                   model_schema(stream.model))
+                    cid = self._channel(key, RAW_ENCODING, sid)
+                self.count += 1
+                self._add(cid, t_wall_ns, t_mono_ns, payload)
+                if self._views is not None:
+                    for topic, (schema_name, schema), data in self._views.feed(key, payload, t_wall_ns):
+                        vid = self._channel(topic, "json", self._schema(schema_name, "jsonschema", schema))
+                        self._add(vid, t_wall_ns, t_mono_ns, data)
+            except OSError as e:
+                if self._out.good != written:  # the chunk went out, a later write (its index) failed
+                    self._saved = self.count
+                self._fail(e)
+                return
+            if self._out.good != written:  # a chunk went to the file: every message so far is in it
+                self._saved = self.count
+
+    def _fail(self, e: OSError) -> None:
+        """Stop writing after the write fault `e`: cut the file back to its last complete record, end it as a valid
+        MCAP, close it, and log one line."""
+        seen = self.count
+        self.failed = e.strerror or str(e) or type(e).__name__
+        self.failed_at_s = time.monotonic() - self._t0
+        self.count = self._saved
+        self.dropped += max(0, seen - self._saved)
+        self.closed = True
+        out = self._out
+        if out is not None:
+            try:
+                self._salvage(out)
+            except OSError as e2:
+                log.error("recording %s: could not end the file after the fault (%s): it ends in a partial "
+                          "record that readers report and skip", self.path, e2.strerror or e2)
+        log.error("recording %s stopped at %.1f s: %s; the %d messages written so far stay readable, later ones "
+                  "are counted, not recorded", self.path, self.failed_at_s, self.failed, self.count)
+
+    @staticmethod
+    def _salvage(out: _Output) -> None:
+        """Cut the file after its last complete record (or its data section's end) and append the records that
+        end an MCAP without a summary; the file is closed whatever happens."""
+        f = out.f
+        try:
+            at = out.data_end if out.data_end is not None else out.good
+            f.flush()
+            f.truncate(at)
+            f.seek(at)
+            tail = _end_records(out.data_end is not None)
+            try:
+                out.pos = at
+                out.write(tail)
+            except OSError:
+                f.truncate(at)  # no room for the end records: the file ends at a record boundary still
+                raise
+        finally:
+            with contextlib.suppress(OSError):
+                f.close()
+
+    def status(self) -> dict[str, Any]:
+        """The recording's outcome for the mission report: file, messages in it, and (after a write fault) why and
+        when it stopped and how many messages were not recorded."""
+        with self._lock:
+            return {"file": str(self.path), "messages": self.count, "failed": self.failed,
+                    "stopped_at_s": None if self.failed_at_s is None else round(self.failed_at_s, 1),
+                    "dropped": self.dropped}
+
+    def problem(self) -> str | None:
+        """One line on a recording that stopped early (`recording stopped at 12.3 s: No space left on device;
+        4567 messages not recorded`), None if it did not."""
+        st = self.status()
+        if st["failed"] is None:
+            return None
+        return (f"recording stopped at {st['stopped_at_s']:.1f} s: {st['failed']}; {st['dropped']} messages not "
+                f"recorded ({st['messages']} recorded in {self.path.name})")
 
     def close(self) -> None:
-        """Write the summary (index, statistics) and close the file."""
+        """Write the summary (index, statistics) and close the file; never raises (a fault here is handled as in
+        `write`: the file ends at its last complete record)."""
         with self._lock:
             if self.closed:
                 return
             self.closed = True
-            self._w.finish()
-            self._f.close()
+            assert self._out is not None
+            try:
+                self._w.finish()
+                self._saved = self.count
+                self._out.f.close()
+            except OSError as e:
+                self._fail(e)
 
 
 @dataclass
