@@ -16,14 +16,18 @@ only its own run's snapshot, or another run's of the same mission and map with `
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
 import logging
 import math
 import os
 import re
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 from services.runtime import service_runtime
 from shared.bus.keys import check_id
@@ -124,6 +128,14 @@ class MapServer:
         """This process's epoch: replicas that see it change re-sync (and send back what this one lost)."""
         self.resumed = False
         """Whether the belief was loaded from the snapshot file at start."""
+        self.snapshots_written = 0
+        self.snapshot_failures = 0
+        """Snapshot writes that failed (the heartbeat's `errors`; `snapshots_written` is its `decisions`)."""
+        self.snapshot_errors: dict[str, int] = {}
+        """Failed snapshot writes by error (`No space left on device (ENOSPC)`: 12)."""
+        self.open_snapshot: Callable[[Path], BinaryIO] = _open_new
+        """Opens the snapshot's temporary file for writing (tests: one that fails)."""
+        self._failing = False
         log.info("serving %s", describe(self.identity))
         if settings.snapshot_path and Path(settings.snapshot_path).exists():
             self._resume(Path(settings.snapshot_path))
@@ -219,15 +231,57 @@ class MapServer:
         return Mission(hdr=self.bus.stamp(), rev=self.replica.rev, coverage=cov,
                        state="complete" if self.complete else "running")
 
-    def write_snapshot(self) -> None:
-        """Write the snapshot file atomically."""
+    def write_snapshot(self) -> bool:
+        """Write the snapshot file atomically (`write_atomically`); True if it was written (or snapshots are off).
+
+        A failed write (disk full, read-only, I/O error) never stops the map server: the belief stays in memory and
+        is served, the previous snapshot file is left whole, the failure is counted (`snapshot_failures`, sent as
+        the heartbeat's `errors`), each distinct error is logged once, and the next period writes again."""
         if not self.s.snapshot_path:
-            return
+            return True
         path = Path(self.s.snapshot_path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_bytes(encode(self.snapshot()))
+        try:
+            write_atomically(path, encode(self.snapshot()), self.open_snapshot)
+        except OSError as e:
+            self.snapshot_failures += 1
+            why = f"{e.strerror or e} ({errno.errorcode.get(e.errno or 0, type(e).__name__)})"
+            if why not in self.snapshot_errors:
+                log.error("snapshot write to %s failed: %s; the belief stays in memory and is still served, the "
+                          "previous snapshot file is kept, and the write is retried every %.1f s (further failures "
+                          "of this kind are counted, not logged)", path, why, self.s.snapshot_every_s)
+            self.snapshot_errors[why] = self.snapshot_errors.get(why, 0) + 1
+            self._failing = True
+            return False
+        self.snapshots_written += 1
+        if self._failing:
+            self._failing = False
+            log.info("snapshot written to %s again, after %d failed writes", path, self.snapshot_failures)
+        return True
+
+
+def _open_new(path: Path) -> BinaryIO:
+    """Open `path` for writing, truncated."""
+    return path.open("wb")
+
+
+def write_atomically(path: Path, data: bytes, open_file: Callable[[Path], BinaryIO] = _open_new) -> None:
+    """Replace `path` by a file holding `data`, atomically: written to `path.tmp` first, then renamed over it, so a
+    reader (or a restarted map server) sees the previous file or the new one, never a part; a failed write removes
+    the partial `.tmp` (freeing its space) and leaves `path` as it was.
+
+    Raises:
+        OSError: the folder cannot be made, or the write, flush or rename failed.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open_file(tmp) as f:
+            f.write(data)
         os.replace(tmp, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise
 
 
 def main(settings: MapServerSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
@@ -268,9 +322,15 @@ def main(settings: MapServerSettings, bus_settings: BusSettings, stop: threading
                     log.info("mission complete at coverage %.4f", srv.coverage())
                 next_mission = now + period
             if settings.snapshot_path and now >= next_snap:
-                srv.write_snapshot()
+                srv.write_snapshot()  # a failure is counted and logged; the next period tries again
+                rt.errors, rt.decisions = srv.snapshot_failures, srv.snapshots_written  # in the next heartbeat
                 next_snap = now + settings.snapshot_every_s
-        srv.write_snapshot()
+        if not srv.write_snapshot():
+            log.error("the last snapshot could not be written: %s stays at an earlier revision",
+                      settings.snapshot_path)
+        if srv.snapshot_failures:
+            log.info("snapshots: %d written, %d failed (%s)", srv.snapshots_written, srv.snapshot_failures,
+                     ", ".join(f"{why}: {n}" for why, n in srv.snapshot_errors.items()))
         log.info("scans: %d asked for again and merged, %d given up, %d copies ignored", gaps.recovered, gaps.lost,
                  gaps.duplicates)
         log.info("deltas: %d published again when a planner asked, %d asked for that were no longer kept",
