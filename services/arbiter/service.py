@@ -11,7 +11,11 @@ states, and waits for drones still flying an earlier goal to arrive), continues 
 decides the intents that waited (planners re-send unanswered ones).
 Planner loss: the arbiter watches the planners (`TeamWatch`); a drone whose planner is lost holds, and is landed
 after `orphan_land_s` unless a planner (a standby) takes it over; while no planner at all is heard (the planning
-host cut off, which heals), nobody is landed.
+host cut off, which heals), nobody is landed. Once the planner of a landed orphan is back (resumed, restarted, or
+a standby under its id) and steady, the spot above the drone clear, the arbiter takes it off again
+(`shared.coord.orphans.OrphanPolicy` decides). Both are goals on `Streams.GOAL` (`land=True` with `reason`
+"orphan landing: ...", `takeoff=True` with "re-take-off: ..."), and the drone's state shows
+landing -> landed -> takeoff -> flying.
 """
 
 from __future__ import annotations
@@ -26,9 +30,12 @@ from services.runtime import TeamWatch, service_runtime
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import BusSettings
 from shared.coord.arbiter import Arbiter, ArbiterSettings, StartupGate
-from shared.msgs.models import AgentState, EStop, Goal, Intent, LandAll
+from shared.coord.orphans import OrphanPolicy
+from shared.msgs.models import AgentState, EStop, Goal, Intent, LandAll, Mission
 
-FLYING = ("flying", "hovering")
+OBSTACLE = ("takeoff", "flying", "hovering")
+"""Modes of a drone the arbiter treats as in the air at its position (one taking off, first or again, included:
+nobody is sent over it; it takes goals once its planner sees it flying)."""
 AIRBORNE = ("takeoff", "flying", "hovering", "landing")
 log = logging.getLogger("marvel.arbiter")
 
@@ -43,6 +50,9 @@ class ArbiterServiceSettings:
     """A drone whose planner has been lost this long (and no standby took it over) is landed where it is [s]; 2 s
     as RL-01 asks (the PX4 / Crazyflie hold-then-land pattern): a hovering orphan is an obstacle its teammates
     must fly round (at 20 s the kill missions flew 1.57x the baseline on val 3801)."""
+    orphan_steady_s: float = 1.5
+    """A landed orphan takes off again once its planner has been heard again this long without a loss [s]
+    (`shared.coord.orphans.OrphanPolicy`)."""
 
 
 def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
@@ -50,7 +60,7 @@ def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: thre
     core = Arbiter(settings.rules)
     with service_runtime(bus_settings, "arbiter", "main", stop) as rt:
         bus = rt.bus
-        for stream in (Streams.INTENT, Streams.STATE, Streams.ESTOP, Streams.LAND_ALL):
+        for stream in (Streams.INTENT, Streams.STATE, Streams.ESTOP, Streams.LAND_ALL, Streams.MISSION):
             rt.subscribe(stream)
         rt.announce()
         latched_msg: EStop | LandAll | None = None
@@ -59,9 +69,10 @@ def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: thre
         waiting: dict[str, Intent] = {}  # intents that came before the gate opened, newest per drone
         team = TeamWatch((), me="arbiter/main")
         team.attach(rt)
-        orphaned: dict[str, float] = {}  # drone -> since when its planner is lost
-        airborne: dict[str, bool] = {}
-        retired: set[str] = set()
+        orphans = OrphanPolicy(land_after_s=settings.orphan_land_s, steady_s=settings.orphan_steady_s,
+                               clear_m=settings.rules.min_separation_m)
+        modes: dict[str, str] = {}
+        complete = False
 
         def answer(it: Intent) -> None:
             v = core.decide(it.agent, it.x_m, it.y_m, it.yaw_rad)
@@ -76,11 +87,14 @@ def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: thre
                 continue
             match item.msg if item is not None else None:
                 case AgentState() as st:
-                    core.update_pose(st.agent, st.x_m, st.y_m, st.yaw_rad, st.mode in FLYING,
+                    core.update_pose(st.agent, st.x_m, st.y_m, st.yaw_rad, st.mode in OBSTACLE,
                                      st.goal_id if st.at_goal else None, lost=st.mode == "lost", goal_id=st.goal_id)
                     core.seen_goal(st.agent, st.goal_id)
-                    airborne[st.agent] = st.mode in AIRBORNE
-                    gate.on_state(st.agent, st.mode in AIRBORNE, st.at_goal, item.t_s if item else 0.0)
+                    modes[st.agent] = st.mode
+                    gate.on_state(st.agent, st.mode in AIRBORNE, st.at_goal, item.t_s if item else 0.0,
+                                  goal_id=st.goal_id)
+                case Mission(state="complete"):
+                    complete = True
                 case Intent() as it if not gate.check(time.monotonic()):
                     waiting[it.agent] = it
                 case Intent() as it:
@@ -96,30 +110,26 @@ def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: thre
                 waiting.clear()
             now = time.monotonic()
             lost = team.lost(now)
-            if lost and not team.watch.alive(now, "planner/", team.me):
+            any_planner = bool(team.watch.alive(now, "planner/", team.me))
+            if lost and not any_planner and orphans.orphaned:
                 # No planner heard at all: the planning host is cut off (a partition looks like this, and heals),
                 # or every planner is gone. The drones hold by themselves (no goal comes); nobody is landed.
-                if orphaned:
-                    log.warning("no planner heard: every drone holds; none is landed while no planner is heard")
-                orphaned.clear()
-                lost = {}
-            for agent in list(orphaned):
-                if agent not in lost:
-                    del orphaned[agent]
+                log.warning("no planner heard: every drone holds; none is landed while no planner is heard")
             for agent, why in lost.items():
-                if agent not in orphaned:
-                    orphaned[agent] = now
+                if any_planner and agent not in orphans.orphaned:
                     log.warning("%s: its planner is lost (%s): it holds; landing in %.0f s unless a planner "
                                 "takes it over", agent, why, settings.orphan_land_s)
-                if (now - orphaned[agent] >= settings.orphan_land_s and airborne.get(agent)
-                        and agent not in retired):
-                    retired.add(agent)
-                    p = core.poses.get(agent)
-                    x, y, yaw = (p.x_m, p.y_m, p.yaw_rad) if p else (0.0, 0.0, 0.0)
-                    bus.publish(Streams.GOAL, Goal(hdr=bus.stamp(), agent=agent, goal_id=0, x_m=x, y_m=y,
-                                                   z_m=0.0, yaw_rad=yaw, intent_seq=0, hold=True, land=True,
-                                                   reason=f"planner lost ({why})"), agent=agent)
-                    log.warning("%s: landing it (planner lost for %.0f s)", agent, now - orphaned[agent])
+            positions = {a: (p.x_m, p.y_m) for a, p in core.poses.items()}
+            for act in orphans.step(now, lost, any_planner, modes, positions, dict(core.targets), core.latched,
+                                    complete):
+                p = core.poses.get(act.agent)
+                x, y, yaw = (p.x_m, p.y_m, p.yaw_rad) if p else (0.0, 0.0, 0.0)
+                bus.publish(Streams.GOAL, Goal(hdr=bus.stamp(), agent=act.agent, goal_id=0, x_m=x, y_m=y,
+                                               z_m=0.0 if act.kind == "land" else settings.rules.flight_height_m,
+                                               yaw_rad=yaw, intent_seq=0, hold=True, land=act.kind == "land",
+                                               takeoff=act.kind == "takeoff", reason=act.reason), agent=act.agent)
+                log.warning("%s: %s (%s)", act.agent, "landing it" if act.kind == "land" else "taking it off again",
+                            act.reason)
             now = time.monotonic()
             if latched_msg is not None and now >= next_relay:
                 next_relay = now + settings.relay_every_s

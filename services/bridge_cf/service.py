@@ -382,6 +382,9 @@ def _handle(core: FleetCore, links: dict[str, CfLink], item: Received[object]) -
         case Goal(land=True) as g if g.agent in core.drones:
             log.warning("%s: landing on the arbiter's order (%s)", g.agent, g.reason)
             _send(links, g.agent, core.land(g.agent, t))
+        case Goal(takeoff=True) as g if g.agent in core.drones:
+            log.warning("%s: taking off again on the arbiter's order (%s)", g.agent, g.reason)
+            _send(links, g.agent, core.take_off_again(g.agent, t))
         case Goal() as g if g.agent in core.drones:
             reason = core.on_goal(g.agent, g.x_m, g.y_m, g.yaw_rad, g.goal_id, t)
             if reason:

@@ -17,6 +17,15 @@ Decisions (the e-stop path, as in the radio bridge):
   command) and the drones' `estop` states are published from the vehicles' poses, not at the next state tick.
   The loop then brings the core to the same state, as soon as it sees the callback's flag or the message in its
   inbox (the fallback if the callback fails).
+* Restart (a SIGKILLed bridge-sim the launcher starts again): the simulated drones died with the process, and the
+  truth about them is what it published last. So every tick the published states also go to a black box, one small
+  JSON file per mission run (`black_box_path`: the temp folder, keyed by mission and run id; replaced atomically).
+  On start, a black box of this run written less than `resume_max_age_s` ago resumes each of its drones from its
+  last published pose and mode (`resume_states`; `FleetCore.resume`): in the air it hovers there (no take-off),
+  landed it stays landed, e-stopped it stays e-stopped, and its odometer goes on; drones it does not hold start at
+  their take-off poses. A bridge started without a run id (by hand) never resumes. The bus holds no copy of the
+  states while no bridge runs (the state stream is the bridges' alone; an arbiter-served last-states queryable
+  would need a new stream in `shared.bus.streams` and the access-control list).
 * SCHED_RR where permitted (`priority.raise_priority`), else normal priority and a log line; `--no-realtime` or
   MARVEL_PRIORITY=0 keeps normal priority.
 """
@@ -24,11 +33,16 @@ Decisions (the e-stop path, as in the radio bridge):
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
+import os
+import tempfile
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from services.fleet.core import FleetCore
 from services.fleet.fsm import Command, FlightSettings
@@ -72,6 +86,7 @@ class BridgeSimSettings:
         land_s: Landing duration, simulated time [s].
         realtime: Run under SCHED_RR where permitted (default: on unless MARVEL_PRIORITY=0).
         rt_priority: Its real-time priority (1..99).
+        resume_max_age_s: A black box older than this is another mission's past, never resumed [s].
     """
 
     drones: tuple[SimDroneSpec, ...] = ()
@@ -84,6 +99,7 @@ class BridgeSimSettings:
     land_s: float = 2.0
     realtime: bool = field(default_factory=priority_levers_on)
     rt_priority: int = RT_PRIORITY
+    resume_max_age_s: float = 30.0
 
     def fleet(self) -> Fleet:
         """The simulated drones as a fleet for the fleet core: unit-scale transform, open fence, no battery or
@@ -151,6 +167,76 @@ class SimBackend:
         for name, c in cmds.items():
             self.execute(name, c)
 
+    def place(self, name: str, x_m: float, y_m: float, z_m: float, yaw_rad: float, mode: str,
+              clock: SimClock) -> None:
+        """Put a vehicle where a resumed drone is [arena frame]: in the air (armed, holding) unless `landed` or
+        `estop`."""
+        v = Vehicle(VehicleSettings(x_m=x_m, y_m=y_m, z_m=z_m if mode not in ("landed", "estop") else 0.0,
+                                    yaw_deg=math.degrees(yaw_rad)), clock=clock)
+        if mode == "estop":
+            v.emergency_stop()
+        elif mode != "landed":
+            v.arm(True)
+            v.takeoff(z_m, 0.0)  # already at that height: flying, holding there
+        self.vehicles[name] = v
+
+
+def black_box_path(mission: str, run_id: str | None) -> Path | None:
+    """Where a bridge-sim of this mission run keeps its last published states (None without a run id)."""
+    if run_id is None:
+        return None
+    return Path(tempfile.gettempdir()) / f"marvel-{os.getuid()}" / f"bridge-sim-{mission}-{run_id}.json"
+
+
+def write_black_box(path: Path, states: Mapping[str, AgentState], wall_ns: int) -> None:
+    """Replace the black box with these states (atomically: a kill mid-write leaves the previous one)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps({"t_wall_ns": wall_ns, "states": {n: st.model_dump(mode="json")
+                                                                for n, st in states.items()}}))
+    os.replace(tmp, path)
+
+
+def resume_states(text: str, names: tuple[str, ...], wall_ns: int, max_age_s: float) -> dict[str, AgentState]:
+    """The last published states of our drones from a black box's text, if it was written less than `max_age_s`
+    before `wall_ns` (a corrupt box, or a state that does not validate, is ignored)."""
+    try:
+        box = json.loads(text)
+        age_s = (wall_ns - int(box["t_wall_ns"])) / 1e9
+        raw = box["states"]
+    except (ValueError, KeyError, TypeError):
+        return {}
+    if not 0.0 <= age_s <= max_age_s or not isinstance(raw, dict):
+        return {}
+    out = {}
+    for n in names:
+        try:
+            st = AgentState.model_validate_json(json.dumps(raw[n]))
+        except (KeyError, ValueError):
+            continue
+        if st.agent == n:
+            out[n] = st
+    return out
+
+
+def resume(core: FleetCore, backend: SimBackend, clock: SimClock, states: Mapping[str, AgentState]) -> None:
+    """Take every drone with a last published state over from there (`FleetCore.resume`); the others connect and
+    take off as on a fresh start."""
+    now = clock()
+    t = core.fleet.transform
+    for n in core.names:
+        st = states.get(n)
+        if st is None or st.mode not in ("takeoff", "flying", "hovering", "landing", "landed", "estop"):
+            backend.execute(n, core.on_connected(n, now))
+            continue
+        ax, ay, ayaw = t.to_arena(st.x_m, st.y_m, st.yaw_rad)
+        z = st.z_m * t.scale if st.mode not in ("landed", "estop") else 0.0
+        mode = "flying" if st.mode == "takeoff" else st.mode
+        backend.place(n, ax, ay, z, ayaw, mode, clock)
+        backend.execute(n, core.resume(n, mode, ax, ay, z, ayaw, st.path_m, now))
+        log.warning("%s: resumed %s at (%.2f, %.2f, %.2f) [map frame] from the last published state", n, mode,
+                    st.x_m, st.y_m, st.z_m)
+
 
 @dataclass
 class EStopPath:
@@ -196,6 +282,9 @@ def _handle(core: FleetCore, backend: SimBackend, item: Received[object], clock:
                         (time.time_ns() - g.hdr.t_wall_ns) / 1e9)
         case Goal(land=True) as g if g.agent in core.drones:
             backend.execute(g.agent, core.land(g.agent, now))
+        case Goal(takeoff=True) as g if g.agent in core.drones:
+            log.warning("%s: taking off again on the arbiter's order (%s)", g.agent, g.reason)
+            backend.execute(g.agent, core.take_off_again(g.agent, now))
         case Goal() as g if g.agent in core.drones:
             core.on_goal(g.agent, g.x_m, g.y_m, g.yaw_rad, g.goal_id, now)
         case EStop():
@@ -206,8 +295,10 @@ def _handle(core: FleetCore, backend: SimBackend, item: Received[object], clock:
             backend.execute_all(core.mission_complete(now))
 
 
-def _tick(core: FleetCore, backend: SimBackend, bus: Bus, now: float, path: EStopPath) -> None:
-    """Feed every vehicle's pose to the core, play what it decides, publish the states."""
+def _tick(core: FleetCore, backend: SimBackend, bus: Bus, now: float, path: EStopPath,
+          box: Path | None = None) -> None:
+    """Feed every vehicle's pose to the core, play what it decides, publish the states (and keep them in the
+    black box)."""
     for name, v in backend.vehicles.items():
         p = v.pose()
         backend.execute(name, core.on_sample(name, p.x_m, p.y_m, p.z_m, math.radians(p.yaw_deg), None, now))
@@ -218,6 +309,11 @@ def _tick(core: FleetCore, backend: SimBackend, bus: Bus, now: float, path: ESto
             msg = st.agent_state(bus.stamp())
             path.published[name] = msg
             bus.publish(Streams.STATE, msg, agent=name)
+    if box is not None and path.published:
+        try:
+            write_black_box(box, path.published, time.time_ns())
+        except OSError as e:
+            log.warning("black box not written (%s): a restart would start from the take-off poses", e)
 
 
 def main(settings: BridgeSimSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
@@ -231,12 +327,16 @@ def main(settings: BridgeSimSettings, bus_settings: BusSettings, stop: threading
         clock = SimClock(settings.time_scale)
         backend = SimBackend(fleet, clock)
         path = EStopPath()
+        box = black_box_path(bus_settings.mission, bus_settings.run_id)
+        saved: dict[str, AgentState] = {}
+        if box is not None and box.is_file():
+            saved = resume_states(box.read_text(), core.names, time.time_ns(), settings.resume_max_age_s)
+        if saved:
+            log.warning("restarted: resuming %d drones from their last published states", len(saved))
+        resume(core, backend, clock, saved)
         rt.subscribe_urgent(Streams.ESTOP, lambda item: estop_now(backend, fleet, path, bus, item))
         for stream in (Streams.GOAL, Streams.LAND_ALL, Streams.MISSION):
             rt.subscribe(stream)
-        now = clock()
-        for n in core.names:
-            backend.execute(n, core.on_connected(n, now))
         rt.announce()
         for n in core.names:
             bus.declare_alive("drone", n)
@@ -251,7 +351,9 @@ def main(settings: BridgeSimSettings, bus_settings: BusSettings, stop: threading
                 backend.execute_all(core.emergency_stop(clock()))
             if time.monotonic() >= next_tick:
                 next_tick = time.monotonic() + period
-                _tick(core, backend, bus, clock(), path)
+                _tick(core, backend, bus, clock(), path, box)
+        if box is not None:  # a clean stop: nothing to resume (a killed process leaves its box behind)
+            box.unlink(missing_ok=True)
     return 0
 
 

@@ -29,6 +29,11 @@ Decisions recorded here:
 * Battery: `warn` is published; `land` lands that drone and refuses its goals.
 * Mission complete: drones hover where they are (a running go_to is cut by one to the current pose) and take no
   more goals; land-all (sent by the launcher at the end) lands them.
+* Take-off again: a drone the arbiter landed (its planner was lost) takes off again where it is on the arbiter's
+  explicit order (`Goal.takeoff`, once its planner is back): only from `landed`, never after an e-stop, a land-all,
+  mission completion or a battery landing; it then takes goals again.
+* Resume: a restarted bridge takes its drones over where they are (`resume`): one in the air hovers there (no
+  arming, no take-off), one on the ground stays landed, an e-stopped one stays e-stopped; its odometer goes on.
 * E-stop: every drone whose link is not closed, a drone lost by the telemetry timeout included (the radio may
   still carry it); the bridges' e-stop callbacks stop the same drones before the core hears of it.
 """
@@ -170,6 +175,43 @@ class FleetCore:
         d = self.drones[name]
         d.last_sample_s = now
         return d.fsm.on_connected() + d.fsm.take_off(now)
+
+    def resume(self, name: str, mode: Mode, x_m: float, y_m: float, z_m: float, yaw_rad: float, path_m: float,
+               now: float) -> list[Command]:
+        """A restarted bridge takes the drone over in `mode` at this pose [arena frame] (the last published state,
+        or the drone's own estimate): `flying`/`hovering`/`takeoff` hover there, `landing` lands, `landed` stays
+        on the ground, `estop` stays stopped; any other mode (`idle`, `lost`) starts as `on_connected` does."""
+        d = self.drones[name]
+        if mode not in ("takeoff", "flying", "hovering", "landing", "landed", "estop"):
+            return self.on_connected(name, now)
+        d.last_sample_s = now
+        d.path_m = path_m
+        d.fsm.on_pose(x_m, y_m, z_m, yaw_rad)
+        mx, my, myaw = self.fleet.transform.to_map(x_m, y_m, yaw_rad)
+        d.map_pose = (mx, my, z_m / self.fleet.transform.scale, myaw)
+        self._event(now, name, f"resumed {mode} at ({mx:.2f}, {my:.2f}, {d.map_pose[2]:.2f}) [map frame]")
+        if mode == "estop":
+            d.fsm.state = State.ESTOP
+            return []
+        d.fsm.resume(mode != "landed")
+        d.hovering = mode == "hovering"
+        return d.fsm.land(now) if mode == "landing" else []
+
+    def take_off_again(self, name: str, now: float) -> list[Command]:
+        """The arbiter's order to take a landed drone off again (its planner is back): only from `landed`, and not
+        after an e-stop, a land-all, mission completion or a battery landing; it takes goals again."""
+        d = self.drones.get(name)
+        if d is None:
+            return []
+        why = ("e-stopped" if self.estop_latched or d.fsm.state == State.ESTOP else "land-all given"
+               if self.land_all_latched else "mission complete" if d.hovering else "battery low"
+               if d.battery.level == "land" else "" if d.fsm.state == State.LANDED else f"not landed ({d.fsm.state})")
+        if why:
+            self._event(now, name, f"take-off again refused: {why}")
+            return []
+        d.retired = False
+        self._event(now, name, "taking off again on the arbiter's order")
+        return d.fsm.take_off_again(now)
 
     def on_sample(self, name: str, x_m: float, y_m: float, z_m: float, yaw_rad: float, vbat_v: float | None,
                   now: float) -> list[Command]:

@@ -1,6 +1,7 @@
 """The flight state machine of one Crazyflie, pure: events and time in, high-level commands out.
 
     disconnected -> connected -> armed -> takeoff -> flying <-> (go_to in progress) -> landing -> landed
+    landed -> takeoff (an explicit take-off again: `take_off_again`);  resumed by a restarted bridge: flying or landed
     any -> estop (terminal: motors off);  any flying state -> lost (link gone: no command can be sent)
 
 Rules: nothing flies before arming and take-off has finished (a goal that arrives earlier waits); go_tos never
@@ -109,6 +110,25 @@ class FlightFsm:
         s = self.settings
         self.state, self.busy_until = State.TAKEOFF, now + s.takeoff_s
         return [Command(CommandKind.TAKEOFF, z_m=s.height_m, duration_s=s.takeoff_s)]
+
+    def take_off_again(self, now: float) -> list[Command]:
+        """Take a landed drone off again where it is (arm again: the supervisor disarms after a landing); nothing
+        from any other state."""
+        if self.state != State.LANDED:
+            return []
+        s = self.settings
+        self.pending = None
+        self.drop_goal()
+        self.state, self.busy_until = State.TAKEOFF, now + s.takeoff_s
+        return [Command(CommandKind.ARM), Command(CommandKind.TAKEOFF, z_m=s.height_m, duration_s=s.takeoff_s)]
+
+    def resume(self, airborne: bool) -> None:
+        """A restarted bridge takes over a drone where it is: hovering (`flying`, no goal) or `landed`; no command
+        (a flying drone is armed and holds by itself)."""
+        self.pending = None
+        self.drop_goal()
+        self.busy_until = 0.0
+        self.state = State.FLYING if airborne else State.LANDED
 
     def on_goal(self, x: float, y: float, z: float, yaw_rad: float, goal_id: int) -> bool:
         """Queue an approved goal; False when the drone cannot take goals now (landing, landed, e-stop, lost)."""

@@ -5,7 +5,9 @@ drone on its own clock, never lockstep.
 Cycle: decide -> intent -> the arbiter's goal (approved, or a hold at the drone's pose) -> the drone flies it ->
 `at_goal` -> wait until the map holds the arrival scan (`MapDelta.arrival_goal_id`, at most `arrival_wait_s`)
 -> decide again. After a hold, the planner waits `hold_backoff_s` before deciding, so a crossing teammate can
-pass. Any registered planner works (`nearest`, `explorer`, `marvel`, ...): they all see the same `AgentView`
+pass. A drone that flies again after a landing (the arbiter lands a drone whose planner is lost, and takes it off
+again once the planner is back) starts the cycle afresh from where it is: whatever was pending is forgotten.
+Any registered planner works (`nearest`, `explorer`, `marvel`, ...): they all see the same `AgentView`
 contract as in the lockstep benchmark, with the teammates' approved targets as their nodes and claims.
 """
 
@@ -27,6 +29,7 @@ from services.runtime import TeamWatch, service_runtime
 from shared.bus.recovery import RecoverySettings
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import BusSettings
+from shared.coord.orphans import LAND_REASON
 from shared.errors import ConfigError, SwarmError
 from shared.msgs.cells import pack_cells, pack_values, unpack_cells, unpack_values
 from shared.msgs.identity import mission_sensor
@@ -198,6 +201,11 @@ class DronePlanner:
         self.refused: dict[int, int] = {}
         """Target node -> decision count until which it is avoided (the arbiter refused it)."""
         self.rng = np.random.default_rng(settings.seed)
+        self.grounded = False
+        """Our drone was seen landing or landed: when it flies again (the arbiter took it off again after an orphan
+        landing), the cycle starts afresh from where it is."""
+        self.flights = 0
+        """Times our drone flew again after a landing."""
 
     # ------------------------------------------------------------------ inputs
     def load_snapshot(self, snap: MapSnapshot) -> tuple[np.ndarray, np.ndarray]:
@@ -298,6 +306,15 @@ class DronePlanner:
             return True
         gap = None if self.own_state_at is None else now - self.own_state_at
         self.own_state_at = now
+        if st.mode in ("landing", "landed"):
+            self.grounded = True
+        elif st.mode in FLYING and self.grounded:
+            self.grounded = False
+            self.flights += 1
+            log.warning("%s: the drone flies again after a landing: re-planning from where it is", self.s.agent)
+            self.phase, self.sent, self.goal, self.sent_node = Phase.START, None, None, -1
+            self.trigger, self.arrived_at, self.hold_until, self.own_scan_seen = st, now, 0.0, True
+            return True
         if self.phase == Phase.WAIT_GOAL and gap is not None and gap > self.s.link_gap_s:
             log.info("%s: states back after %.1f s: re-sending the pending intent", self.s.agent, gap)
             self.sent_at = -math.inf
@@ -553,20 +570,28 @@ def orphans(lost: dict[str, str], flying_s: dict[str, float], known: set[str], t
 
 
 def wait_for_orphan(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.Event | None) -> str | None:
-    """A standby planner: wait until a drone of the team flies without a planner (`orphans`), confirm with a
+    """A standby planner: wait until a drone of the team flies without a planner (`orphans`), or stands where the
+    arbiter landed it as an orphan (the arbiter takes it off again once the standby plans for it), confirm with a
     liveliness query that none is there, and return its id (None if stopped first)."""
     with service_runtime(bus_settings, "planner", f"standby-{os.getpid() % 1_000_000}", stop) as rt:
         watch = TeamWatch(settings.team, me=f"planner/{rt.bus.instance}")
         watch.attach(rt)
         rt.subscribe(Streams.STATE)
+        rt.subscribe(Streams.GOAL)
         rt.announce()
         flying: dict[str, float] = {}
         planned: set[str] = set()
+        grounded: set[str] = set()  # drones the arbiter landed as orphans: it takes them off again for a planner
         since = time.monotonic()
         while not rt.stop.is_set():
             for item in rt.drain(0.1):
                 msg = item.msg
-                if not watch.on_item(msg, item.t_s) and isinstance(msg, AgentState) and msg.mode in FLYING:
+                if watch.on_item(msg, item.t_s):
+                    continue
+                if isinstance(msg, Goal) and (msg.land or msg.takeoff):
+                    (grounded.add if msg.land and msg.reason.startswith(LAND_REASON) else grounded.discard)(msg.agent)
+                elif isinstance(msg, AgentState) and (msg.mode in FLYING or (msg.mode == "landed"
+                                                                             and msg.agent in grounded)):
                     flying[msg.agent] = item.t_s
                     if msg.goal_id >= 0:
                         planned.add(msg.agent)

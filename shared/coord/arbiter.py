@@ -233,9 +233,13 @@ def paths_conflict(a0: tuple[float, float], a1: tuple[float, float], b0: tuple[f
 @dataclass
 class StartupGate:
     """A (re)started arbiter approves nothing until it knows where every drone will be: it listens `settle_s` for
-    the drones' states, then until each drone it heard is at its goal or not airborne (a drone flying a goal
-    approved before the restart has a target this arbiter never saw), at most `max_wait_s`. Intents that arrive
+    the drones' states, then until each drone it heard is settled, at most `max_wait_s`. Intents that arrive
     meanwhile wait (the newest per drone) and are decided when the gate opens.
+
+    Settled: on the ground, at its goal, or in the air with no goal (`goal_id` -1: taking off or hovering where it
+    is, as every drone of a fresh mission does). Only a drone flying a goal approved before the restart is not: it
+    has a target this arbiter never saw. (Counting a drone that takes off without a goal as unsettled held the
+    first goal of every fresh mission for the whole `max_wait_s`: 10.8 s after start, intents ready at 3.5 s.)
 
     Attributes:
         settle_s: Shortest listening time [s] (several state periods).
@@ -248,11 +252,11 @@ class StartupGate:
     settled: dict[str, bool] = field(default_factory=dict)
     is_open: bool = False
 
-    def on_state(self, agent: str, airborne: bool, at_goal: bool, now: float) -> None:
-        """A drone's state: whether it is in the air and at its goal."""
+    def on_state(self, agent: str, airborne: bool, at_goal: bool, now: float, goal_id: int = 0) -> None:
+        """A drone's state: whether it is in the air, at its goal, and the goal it flies (-1: none)."""
         if self.started_s is None:
             self.started_s = now
-        self.settled[agent] = at_goal or not airborne
+        self.settled[agent] = at_goal or not airborne or goal_id < 0
 
     def check(self, now: float) -> bool:
         """Whether the gate is open now (once open, it stays open)."""

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 AgentId = Annotated[str, Field(pattern=r"^[a-z0-9_-]{1,32}$")]
 """Agent and service ids: one lower-case key-expression chunk."""
@@ -132,7 +132,16 @@ class Goal(_Msg):
     it) is stale and never flown: the drone holds and the planner asks again."""
     land: bool = False
     """Land this drone where it is (the arbiter's answer for a drone whose planner has been lost too long)."""
+    takeoff: bool = False
+    """Take this landed drone off again where it is (the arbiter's answer once the planner of a drone it landed is
+    back); a bridge ignores it for a drone that is not `landed` (an e-stopped one never flies again)."""
     reason: str = ""
+
+    @model_validator(mode="after")
+    def _one_order(self) -> Goal:
+        if self.land and self.takeoff:
+            raise ValueError("a goal cannot both land and take off")
+        return self
 
 
 def goal_expired(goal: Goal, wall_now_ns: int) -> bool:
