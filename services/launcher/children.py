@@ -9,10 +9,30 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from shared.bus.zenoh_bus import Bus
 from shared.errors import SwarmError
+
+
+@dataclass(frozen=True)
+class ChildExit:
+    """An exit of a child while it was supervised.
+
+    Attributes:
+        name: The child (`planner-cf2`, `map-server`, ...).
+        t_s: When the supervisor saw it exited (monotonic [s]).
+        code: Its exit code (negative: the signal that ended it).
+        restart_t_s: When it was started again (monotonic [s]); None: it exited for good.
+        restarts: Its restarts so far, this one included.
+    """
+
+    name: str
+    t_s: float
+    code: int | None
+    restart_t_s: float | None
+    restarts: int
 
 
 class Children:
@@ -26,7 +46,10 @@ class Children:
         self.restarts: dict[str, int] = {}
         self.gone: dict[str, int | None] = {}
         """Children that exited for good and are no longer supervised, with their exit codes."""
+        self.exits: list[ChildExit] = []
+        """Every exit seen while supervising, in order: those restarted and those that exited for good."""
         self._died_at: dict[str, float] = {}
+        self._logged_gone: set[str] = set()
 
     def supervise(self, now: float, max_restarts: int, delay_s: float) -> list[str]:
         """Restart children that exited, `delay_s` after they did, at most `max_restarts` times each; returns the
@@ -35,13 +58,17 @@ class Children:
         for name, p in list(self.procs.items()):
             if p.poll() is None:
                 continue
+            died = self._died_at.setdefault(name, now)
             if self.restarts.get(name, 0) >= max_restarts:
                 gone.append(name)
+                if name not in self._logged_gone:
+                    self._logged_gone.add(name)
+                    self.exits.append(ChildExit(name, died, p.returncode, None, self.restarts.get(name, 0)))
                 continue
-            died = self._died_at.setdefault(name, now)
             if now - died >= delay_s:
                 args, nice, command = self.specs[name]
                 self.restarts[name] = self.restarts.get(name, 0) + 1
+                self.exits.append(ChildExit(name, died, p.returncode, now, self.restarts[name]))
                 del self._died_at[name]
                 self.start(name, args, nice, command, self.envs.get(name))
         return gone

@@ -1,22 +1,31 @@
-"""The mission report `marvel up` writes: figures (JSON, markdown), the coverage curve and the final map."""
+"""The mission report `marvel up` writes: figures (JSON, markdown), the events of the mission (what happened,
+when, to whom), the coverage curve and the final map."""
 
 from __future__ import annotations
 
 import json
+import signal
 import zlib
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from services.launcher.children import ChildExit
+from services.monitor.events import Event
 from services.monitor.view import MissionView
 from shared.msgs.models import MapInfo, MapSnapshot
 from shared.world.cells import FREE, OCCUPIED, UNKNOWN
 
+MD_EVENT_ROWS = 300
+"""report.md lists this many events at most (report.json has every one)."""
+
 
 def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSnapshot | None,
-                 extra: dict[str, Any]) -> dict[str, Any]:
-    """Write report.json, report.md, coverage.png and map.png into `out`; returns the figures."""
+                 extra: dict[str, Any], child_exits: Sequence[ChildExit] = ()) -> dict[str, Any]:
+    """Write report.json, report.md, coverage.png and map.png into `out`; returns the figures. The events are the
+    view's and the launcher's (`child_exits`: restarts and exits for good, and the end, `extra["end_reason"]`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -27,6 +36,9 @@ def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSn
     figures = {**extra, **view.summary(), "coverage_curve": view.coverage,
                "samples": {"loop_ms": view.loop_ms, "loop_total_ms": view.loop_total_ms, "plan_ms": view.plan_ms,
                            "delta_bytes": view.delta_bytes, "link_rtt_ms": rtt}}
+    events = mission_events(view, child_exits, str(extra.get("end_reason", "")))
+    figures["events"] = [e.as_dict() for e in events]
+    figures["events_not_kept"] = view.events.dropped
     (out / "report.json").write_text(json.dumps(figures, indent=1, default=float))
     if view.coverage:
         t, c = zip(*view.coverage, strict=True)
@@ -80,9 +92,89 @@ def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSn
              f"* map delta median {figures['delta_bytes_median']} B over {figures['n_deltas']} deltas",
              f"* rejected at the monitor: {figures['rejected']}; by services: {figures['service_rejections']}",
              f"* planner failures (errors / decisions): {figures.get('planner_errors', {})}",
-             *_link_lines(figures.get("link", {})), ""]
+             f"* final modes: {_modes_line(figures.get('final_modes', {}))}",
+             f"* restarts: {_restarts_line(extra.get('restarts', {}))}",
+             f"* exit codes at the end: {_codes_line(extra.get('exit_codes', {}))}",
+             *_link_lines(figures.get("link", {})), "", *event_lines(events, view.events.dropped), ""]
     (out / "report.md").write_text("\n".join(lines))
     return figures
+
+
+def launcher_events(exits: Sequence[ChildExit], t0_ns: int) -> list[Event]:
+    """The launcher's events of its children's exits (`Children.exits`): each restart as `exited` (when it was
+    seen, with its exit code) and `restarted`, and each exit for good as `exited_for_good`; times since `t0_ns`
+    (the monotonic clock of the view's receive times)."""
+    out = []
+    for x in exits:
+        t_s = x.t_s - t0_ns / 1e9
+        if x.restart_t_s is None:
+            out.append(Event(t_s, "exited_for_good", x.name,
+                             f"{exit_text(x.code)}; not restarted (after {x.restarts} restarts)"))
+        else:
+            out.append(Event(t_s, "exited", x.name,
+                             f"{exit_text(x.code)}; restarted {x.restart_t_s - x.t_s:.1f} s later"))
+            out.append(Event(x.restart_t_s - t0_ns / 1e9, "restarted", x.name,
+                             f"restart {x.restarts} (it had exited with {exit_text(x.code)})"))
+    return out
+
+
+def mission_events(view: MissionView, exits: Sequence[ChildExit], end_reason: str) -> list[Event]:
+    """Every event of the mission in time order: the view's, the launcher's (`launcher_events`) and its `end`
+    (when the mission end was first heard, else at the last message), with `end_reason` as its detail."""
+    t0 = view.t0_ns or 0
+    events = view.event_list() + launcher_events(exits, t0)
+    if end_reason:
+        heard = [e.t_s for e in events if e.kind == "mission_end"]
+        t_end = heard[0] if heard else ((view.last_ns or t0) - t0) / 1e9
+        events.append(Event(t_end, "end", "launcher", end_reason))
+    return sorted(events, key=lambda e: e.t_s)
+
+
+def event_lines(events: Sequence[Event], not_kept: int = 0, cap: int = MD_EVENT_ROWS) -> list[str]:
+    """The report's "Events" section: a markdown table of the first `cap` events and a count of the rest."""
+    lines = ["## Events", ""]
+    if not events:
+        return [*lines, "no events"]
+    lines += ["| time [s] | event | who | detail |", "|---:|---|---|---|"]
+    lines += [f"| {e.t_s:.1f} | {e.kind} | {_cell(e.who)} | {_cell(e.detail)} |" for e in events[:cap]]
+    rest = len(events) - min(len(events), cap) + not_kept
+    if rest:
+        kept = f"report.json lists all {len(events)}" if not not_kept else (
+            f"report.json lists {len(events)}; {not_kept} were not kept")
+        lines += ["", f"and {rest} more events ({kept})"]
+    return lines
+
+
+def exit_text(code: int | None) -> str:
+    """An exit code for the report: `code 1`, `code -9 (SIGKILL)`, or `no exit code`."""
+    if code is None:
+        return "no exit code"
+    if code < 0:
+        try:
+            return f"code {code} ({signal.Signals(-code).name})"
+        except ValueError:
+            pass
+    return f"code {code}"
+
+
+def _cell(text: str) -> str:
+    """Text for a markdown table cell (no bars, no line breaks)."""
+    return text.replace("|", "\\|").replace("\n", " ")
+
+
+def _modes_line(modes: dict[str, str]) -> str:
+    return ", ".join(f"{a} {m}" for a, m in modes.items()) or "no drone seen"
+
+
+def _restarts_line(restarts: dict[str, int]) -> str:
+    return ", ".join(f"{n} {k}" for n, k in sorted(restarts.items()) if k) or "none"
+
+
+def _codes_line(codes: dict[str, int | None]) -> str:
+    if not codes:
+        return "none recorded"
+    bad = [f"{n} {exit_text(c)}" for n, c in sorted(codes.items()) if c != 0]
+    return ", ".join(bad) if bad else "all 0"
 
 
 def _ms(v: object) -> str:

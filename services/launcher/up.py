@@ -349,6 +349,6 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
             "fov_deg": settings.fov_deg, "range_m": settings.range_m, "bridge": settings.bridge,
             "run_id": run_id, "run_dir": str(out), "resumed_from": str(source) if source is not None else None,
             "host": settings.host, "services": list(settings.services) or "all",
-        })
+        }, child_exits=children.exits)
     return MissionResult(end_reason, run_id, out, figures,
                          failing_planners(figures["planner_errors"], settings.max_error_share))

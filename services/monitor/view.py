@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from services.monitor.events import Event, EventLog
 from shared.bus.admission import Admission
 from shared.coord.liveness import HEARTBEAT_TIMEOUT_S
 from shared.msgs.codec import Rejections, decode
@@ -79,6 +80,10 @@ class MissionView:
     link_rates: dict[str, dict[str, list[float]]] = field(
         default_factory=lambda: defaultdict(lambda: defaultdict(list)))
     """Per drone, each of `LINK_RATES` as reported (one value per `LinkStats`)."""
+    events: EventLog = field(default_factory=EventLog)
+    """What happened, when (`services.monitor.events`): landings, lost links, e-stops, restarts, errors, ..."""
+    last_ns: int | None = None
+    """Receive time of the newest message [ns]."""
     _intents: dict[tuple[str, int], tuple[Intent, int]] = field(default_factory=dict)
     _arrivals: dict[int, tuple[str, int]] = field(default_factory=dict)
     _scan_t: dict[tuple[str, int], int] = field(default_factory=dict)
@@ -89,6 +94,7 @@ class MissionView:
         t = time.monotonic_ns() if t_mono_ns is None else int(t_mono_ns)
         if self.t0_ns is None:
             self.t0_ns = t
+        self.last_ns = t
         stream = stream_of(key)
         self.counts[stream] += 1
         self.recent[stream].append(t)
@@ -99,6 +105,7 @@ class MissionView:
         if why is not None:  # what no service would have taken (a replay, a message on another key)
             self.rejections.add(why)
             return
+        self.events.feed(msg, t)
         if isinstance(msg, AgentState):
             row = self.agents[msg.agent]
             prev = row.state
@@ -177,6 +184,14 @@ class MissionView:
         n = sum(1 for t in q if now_ns - t <= window_s * 1e9)
         return n / window_s
 
+    def event_list(self) -> list[Event]:
+        """Every event of the mission so far, in time order, times since the first message."""
+        return self.events.events(self.t0_ns or 0)
+
+    def final_modes(self) -> dict[str, str]:
+        """The newest mode of each drone (`flying`, `landed`, `estop`, `lost`, ...)."""
+        return {a: r.state.mode for a, r in sorted(self.agents.items()) if r.state is not None}
+
     def path_lengths_m(self) -> dict[str, float]:
         """Distance flown by each drone (the bridges' odometers) [m]."""
         return {a: (r.state.path_m if r.state else 0.0) for a, r in sorted(self.agents.items())}
@@ -210,6 +225,7 @@ class MissionView:
             "state": self.mission.state if self.mission else "unknown",
             "duration_s": self.coverage[-1][0] if self.coverage else 0.0,
             "path_lengths_m": lengths,
+            "final_modes": self.final_modes(),
             "max_path_m": max(lengths.values()) if lengths else 0.0,
             "sum_path_m": float(sum(lengths.values())),
             "intents": int(sum(r.intents for r in self.agents.values())),
@@ -259,6 +275,9 @@ class MissionView:
             health.append(f"{sender}{stale}{'' if hb.rejected == 0 else f' rej={hb.rejected}'}"
                           f"{'' if hb.errors == 0 else f' ERR={hb.errors}/{hb.decisions}'}")
         lines.append("services " + ", ".join(health))
+        latest = self.event_list()[-3:]
+        if latest:
+            lines.append("events   " + "; ".join(f"{e.t_s:.1f} s {e.kind} {e.who}" for e in latest))
         gone = sorted(k for k, up in self.alive.items() if not up)
         lines.append(f"alive    {sum(self.alive.values())} tokens" + (f"; GONE: {', '.join(gone)}" if gone else ""))
         return "\n".join(lines)
