@@ -10,6 +10,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from shared.coord.arbiter import Arbiter, ArbiterSettings, paths_conflict
+from shared.coord.orphans import OrphanPolicy
 
 
 def arbiter(**kw) -> Arbiter:
@@ -214,3 +215,81 @@ def test_that_a_teammate_whose_new_goal_never_arrived_still_blocks_the_path_over
     # once cf1 reports flying goal 9 (it is leaving), only its path and target count
     a.update_pose("cf1", -12.5, 20.0, 0.0, True, goal_id=9)
     assert a.decide("cf4", -12.0, 24.0, 0.0).reason != "path_blocked"
+
+
+# ---------------------------------------------------------------- orphan policy and start-up gate (injected clock)
+def _orphan_landed(p: OrphanPolicy, t: float = 0.0) -> None:
+    lost = {"cf2": "no heartbeat for 2.6 s"}
+    assert p.step(t, lost, True, {"cf2": "flying"}, {"cf2": (5.0, 5.0)}, {}) == []
+    acts = p.step(t + 2.0, lost, True, {"cf2": "flying"}, {"cf2": (5.0, 5.0)}, {})
+    assert [(a.agent, a.kind) for a in acts] == [("cf2", "land")] and acts[0].reason.startswith("orphan landing")
+
+
+def test_that_a_landed_orphan_takes_off_again_once_its_planner_is_back_and_steady() -> None:
+    p = OrphanPolicy(land_after_s=2.0, steady_s=1.5, retry_s=2.0)
+    _orphan_landed(p)
+    pos = {"cf2": (5.0, 5.0)}
+    lost = {"cf2": "no heartbeat"}
+    assert p.step(3.0, lost, True, {"cf2": "landing"}, pos, {}) == []  # still lost: nothing
+    assert p.step(5.0, {}, True, {"cf2": "landed"}, pos, {}) == []  # back: the steady clock starts
+    assert p.step(5.2, lost, True, {"cf2": "landed"}, pos, {}) == []  # lost again: the clock starts over
+    assert p.step(6.0, {}, True, {"cf2": "landed"}, pos, {}) == []
+    assert p.step(7.4, {}, True, {"cf2": "landed"}, pos, {}) == []  # 1.4 s < steady_s
+    acts = p.step(7.5, {}, True, {"cf2": "landed"}, pos, {})
+    assert [(a.agent, a.kind) for a in acts] == [("cf2", "takeoff")] and acts[0].reason.startswith("re-take-off")
+    assert p.step(8.0, {}, True, {"cf2": "landed"}, pos, {}) == []  # once
+    assert [a.kind for a in p.step(9.5, {}, True, {"cf2": "landed"}, pos, {})] == ["takeoff"]  # not taken up: again
+    assert p.step(10.0, {}, True, {"cf2": "takeoff"}, pos, {}) == []
+    assert p.step(20.0, {}, True, {"cf2": "flying"}, pos, {}) == [] and not p.landed  # flying again, forgotten
+    _orphan_landed(p, 30.0)  # a second loss lands it again
+
+
+def test_that_a_landed_orphan_waits_while_it_lands_or_a_teammate_is_over_its_spot_and_never_after_an_estop() -> None:
+    p = OrphanPolicy(land_after_s=2.0, steady_s=1.0, clear_m=1.0)
+    _orphan_landed(p)
+    modes = {"cf2": "landing", "cf1": "flying"}
+    pos = {"cf2": (5.0, 5.0), "cf1": (5.5, 5.0)}
+    assert p.step(3.0, {}, True, modes, pos, {}) == []
+    assert p.step(5.0, {}, True, modes, pos, {}) == []  # still landing
+    modes["cf2"] = "landed"
+    assert p.step(5.1, {}, True, modes, pos, {}) == []  # cf1 hovers 0.5 m from its spot
+    pos["cf1"] = (0.0, 5.0)
+    assert p.step(5.2, {}, True, modes, pos, {"cf1": (10.0, 5.0)}) == []  # cf1's path passes over it
+    assert p.step(5.3, {}, True, modes, pos, {"cf1": (4.5, 5.0)}) == []  # cf1 flies to 0.5 m from it
+    assert p.step(5.4, {}, True, modes, pos, {"cf1": (0.0, 0.0)}) != []  # clear: up it goes
+    q = OrphanPolicy(land_after_s=2.0, steady_s=1.0)
+    _orphan_landed(q)
+    assert q.step(5.0, {}, True, {"cf2": "landed"}, {"cf2": (5.0, 5.0)}, {}, latched="landing") == []
+    assert q.step(6.0, {}, True, {"cf2": "landed"}, {"cf2": (5.0, 5.0)}, {}, complete=True) == []
+    assert q.step(7.0, {}, True, {"cf2": "estop"}, {"cf2": (5.0, 5.0)}, {}) == []
+    assert q.step(9.0, {}, True, {"cf2": "landed"}, {"cf2": (5.0, 5.0)}, {}) == [] and not q.landed  # e-stop: final
+
+
+def test_that_nobody_is_landed_while_no_planner_at_all_is_heard() -> None:
+    p = OrphanPolicy(land_after_s=2.0)
+    lost = {"cf1": "token gone", "cf2": "token gone"}
+    modes = {"cf1": "flying", "cf2": "flying"}
+    for t in (0.0, 1.0, 3.0, 10.0):
+        assert p.step(t, lost, False, modes, {}, {}) == []
+    assert p.step(11.0, lost, True, modes, {}, {}) == []  # heard again: the orphan clocks start now
+    assert {a.agent for a in p.step(13.0, lost, True, modes, {}, {})} == {"cf1", "cf2"}
+
+
+def test_that_the_start_up_gate_opens_after_settling_on_a_fresh_mission_but_waits_for_a_drone_flying_a_goal() -> None:
+    from shared.coord.arbiter import StartupGate
+
+    fresh = StartupGate(settle_s=1.0, max_wait_s=10.0)
+    for t in (0.0, 0.5, 0.9):  # every drone taking off, or hovering after take-off, with no goal yet
+        fresh.on_state("cf1", True, False, t, goal_id=-1)
+        fresh.on_state("cf2", False, False, t, goal_id=-1)
+        assert not fresh.check(t)
+    assert fresh.check(1.0)  # after settle_s, not max_wait_s
+    restarted = StartupGate(settle_s=1.0, max_wait_s=10.0)
+    restarted.on_state("cf1", True, False, 0.0, goal_id=7)  # flying a goal this arbiter never saw
+    restarted.on_state("cf2", True, True, 0.0, goal_id=3)
+    assert not restarted.check(1.0) and not restarted.check(5.0)
+    restarted.on_state("cf1", True, True, 5.5, goal_id=7)  # arrived
+    assert restarted.check(5.5)
+    late = StartupGate(settle_s=1.0, max_wait_s=10.0)
+    late.on_state("cf1", True, False, 0.0, goal_id=7)
+    assert not late.check(9.9) and late.check(10.0)

@@ -274,3 +274,67 @@ def test_that_placement_centres_the_map_and_checks_the_drones_stand_in_free_spac
     far = replace(entry, initial_xyz_m=(1.9, 1.9, 0.0))
     with pytest.raises(SwarmError, match="cf1"):
         fleet_start_poses(replace(centred, drones=(far,)), grid, 0.4)
+
+
+def _landed_by_the_arbiter() -> tuple[FleetCore, float]:
+    core, t = _flying()
+    assert [c.kind for c in core.land("cf1", t)] == ["land"]
+    end = t + core.fleet.flight.land_s + 0.1
+    core.on_sample("cf1", 0.0, 0.0, 0.0, 0.0, 4.0, end - 0.05)
+    core.tick(end)
+    assert core.state_of("cf1", end).mode == "landed"
+    assert core.on_goal("cf1", 1.0, 1.0, 0.0, 9, end) == "retired"
+    return core, end
+
+
+def test_that_a_drone_the_arbiter_landed_takes_off_again_on_its_order_and_takes_goals_again() -> None:
+    core, t = _landed_by_the_arbiter()
+    cmds = core.take_off_again("cf1", t)
+    assert [c.kind for c in cmds] == ["arm", "takeoff"] and cmds[1].z_m == core.fleet.flight.height_m
+    st = core.state_of("cf1", t)
+    assert st.mode == "takeoff" and st.goal_id == -1 and not st.at_goal
+    assert core.take_off_again("cf1", t + 0.1) == []  # only from landed
+    up = t + core.fleet.flight.takeoff_s + 0.1
+    core.on_sample("cf1", 0.0, 0.0, 0.5, 0.0, 4.0, up - 0.05)
+    core.tick(up)
+    assert core.state_of("cf1", up).mode == "flying"
+    assert core.on_goal("cf1", 10.0, 5.0, 0.0, 10, up) == ""
+    assert [c.kind for c in core.tick(up)["cf1"] if c.kind != "watchdog"] == ["go_to"]
+
+
+def test_that_an_estopped_or_land_all_or_mission_complete_drone_never_takes_off_again() -> None:
+    core, t = _landed_by_the_arbiter()
+    core.emergency_stop(t)
+    assert core.take_off_again("cf1", t + 1.0) == [] and core.state_of("cf1", t + 1.0).mode == "estop"
+    core, t = _landed_by_the_arbiter()
+    core.land_all(t)
+    assert core.take_off_again("cf1", t + 1.0) == []
+    core, t = _landed_by_the_arbiter()
+    core.mission_complete(t)
+    assert core.take_off_again("cf1", t + 1.0) == []
+    assert "take-off again refused: mission complete" in [w for _, _, w in core.events]
+    flying, t = _flying()
+    assert flying.take_off_again("cf1", t) == []  # not landed: nothing
+
+
+def test_that_a_restarted_bridge_resumes_a_drone_where_it_is_without_a_take_off() -> None:
+    core = FleetCore(load_fleet(FLEET), ("cf1",))
+    assert core.resume("cf1", "flying", 0.4, -0.2, 0.5, 0.0, 12.5, 0.0) == []  # no arming, no take-off
+    st = core.state_of("cf1", 0.0)
+    assert st.mode == "flying" and st.goal_id == -1 and st.path_m == 12.5
+    assert st.x_m == pytest.approx(10.0) and st.y_m == pytest.approx(5.0)
+    assert core.on_goal("cf1", 0.0, 0.0, 0.0, 4, 0.0) == ""  # takes goals at once
+    assert [c.kind for c in core.tick(0.0)["cf1"] if c.kind != "watchdog"] == ["go_to"]
+    down = FleetCore(load_fleet(FLEET), ("cf1",))
+    assert down.resume("cf1", "landed", 0.0, 0.0, 0.0, 0.0, 3.0, 0.0) == []
+    assert down.state_of("cf1", 0.0).mode == "landed" and down.airborne() == []
+    stopped = FleetCore(load_fleet(FLEET), ("cf1",))
+    stopped.resume("cf1", "estop", 0.0, 0.0, 0.0, 0.0, 3.0, 0.0)
+    assert stopped.state_of("cf1", 0.0).mode == "estop" and stopped.take_off_again("cf1", 1.0) == []
+    landing = FleetCore(load_fleet(FLEET), ("cf1",))
+    assert [c.kind for c in landing.resume("cf1", "landing", 0.0, 0.0, 0.3, 0.0, 3.0, 0.0)] == ["land"]
+    hovering = FleetCore(load_fleet(FLEET), ("cf1",))
+    hovering.resume("cf1", "hovering", 0.0, 0.0, 0.5, 0.0, 3.0, 0.0)
+    assert hovering.state_of("cf1", 0.0).mode == "hovering"
+    fresh = FleetCore(load_fleet(FLEET), ("cf1",))
+    assert [c.kind for c in fresh.resume("cf1", "idle", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)] == ["arm", "takeoff"]

@@ -18,7 +18,7 @@ from test_services import _child_pid, await_for, client, spawn, start_up, stop
 
 from services.bench.failover_bench import lost_lines, lost_times
 from shared.bus.streams import Streams
-from shared.msgs.models import Goal, Intent, Mission
+from shared.msgs.models import AgentState, Goal, Intent, Mission
 
 TEAM = "cf1,cf2,cf3,cf4"
 
@@ -91,7 +91,8 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path,
     print(f"detected after {detect_s:.3f} s (latest teammate); first teammate intent {min(after):.2f} s after the kill")
     arbiter_log = (run / "logs" / "arbiter.log").read_text()
     if not standby:  # held, then landed by the arbiter after --orphan-land 3 s; the others never
-        assert "cf2: landing it (planner lost" in arbiter_log and "landed" in modes["cf2"]
+        assert "cf2: landing it (orphan landing: planner lost" in arbiter_log and "landed" in modes["cf2"]
+        assert "taking it off again" not in arbiter_log  # its planner never came back
         assert all("landed" not in modes[a] for a in ("cf1", "cf3", "cf4")), modes
     if standby:
         assert "landing it" not in arbiter_log
@@ -138,18 +139,46 @@ def test_that_a_killed_arbiter_is_restarted_and_approves_nothing_until_it_knows_
     assert "knows where every drone will be" in log  # the intents that came meanwhile waited for its gate
 
 
+def _fair_share(paths: dict[str, float], agent: str) -> tuple[float, float]:
+    """(agent's path, mean of its teammates') [m]."""
+    others = [v for a, v in paths.items() if a != agent]
+    return paths[agent], sum(others) / len(others)
+
+
 @pytest.mark.timeout(400)
-def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_and_rejoins(
+def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_and_its_drone_flies_again(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # two faults in one mission (RL-02): cf4's planner busy-loops for 8 s early on (`fault_planners`: connected,
-    # token alive, no heartbeats), and once it is back, cf2's is SIGSTOPped for 5 s (at a third of the map at least)
+    # token alive, no heartbeats), and once it is back, cf2's is SIGSTOPped for 9 s (at a third of the map at
+    # least). Both are lost for longer than --orphan-land (2 s): the arbiter lands their drones, and takes each off
+    # again once its planner is back; the drone then explores on. The fresh mission's first goal is timed too.
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]))
     proc, ep = start_up(tmp_path, "fs", 4, "generated:3", "--speed", "20", "--max-time", "300",
                         "--planner", "fault_planners:HangingExplorer")
+    lock = threading.Lock()
+    intents: list[float] = []
+    goals: list[tuple[float, Goal]] = []
+    states: dict[str, list[tuple[float, str, float]]] = {}  # agent -> (time, mode, path_m)
     try:
         bus = client(ep, "fs")
         cov: list[float] = []
         bus.subscribe(Streams.MISSION, lambda m, _k: cov.append(m.coverage))
+
+        def on_intent(_m: Intent, _k: str) -> None:
+            with lock:
+                intents.append(time.monotonic())
+
+        def on_goal(m: Goal, _k: str) -> None:
+            with lock:
+                goals.append((time.monotonic(), m))
+
+        def on_state(m: AgentState, _k: str) -> None:
+            with lock:
+                states.setdefault(m.agent, []).append((time.monotonic(), m.mode, m.path_m))
+
+        bus.subscribe(Streams.INTENT, on_intent)
+        bus.subscribe(Streams.GOAL, on_goal)
+        bus.subscribe(Streams.STATE, on_state)
         cf1_log = tmp_path / "latest" / "logs" / "planner-cf1.log"
         await_for(lambda: cf1_log.is_file() and "the planner of cf4 is back" in cf1_log.read_text(), 200,
                   "cf4's planner back from its hang")
@@ -158,9 +187,13 @@ def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_a
         assert pid is not None
         os.kill(pid, signal.SIGSTOP)  # connected, but its loop (and its heartbeats) stop
         wall_stop = time.time()
-        time.sleep(5.0)
+        time.sleep(9.0)
         os.kill(pid, signal.SIGCONT)
+        t_cont = time.monotonic()
+        with lock:
+            at_cont = {a: rows[-1][2] for a, rows in states.items()}
         rc = proc.wait(300)
+        t_end = time.monotonic()
         bus.close()
     finally:
         stop([proc])
@@ -169,6 +202,11 @@ def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_a
     assert_safe(run, "generated:3", 4)  # whatever failed, no drone came too close to another or left the fence
     assert rc == 0 and report["end_reason"] == "coverage", (tmp_path / "up.log").read_text()[-2000:]
     assert report["restarts"] == {}  # neither was restarted: both came back by themselves
+    # a fresh mission: the first goal within 1 s of the planners' first intents (the start-up gate does not wait
+    # its 10 s for drones that take off without a goal)
+    first_goal = min(t for t, g in goals if not g.hold and not g.land and not g.takeoff)
+    print(f"fresh mission: first approved goal {first_goal - min(intents):.2f} s after the first intent")
+    assert first_goal - min(intents) <= 1.0
     seen = lost_times(run, "cf2")
     assert len(seen) == 3, lost_lines(run, "cf2")
     detect_s = max(seen) - wall_stop
@@ -184,6 +222,25 @@ def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_a
     print(f"a busy-looping planner: detected within {hang_s:.2f} s")
     assert hang_s <= 3.0 + 0.1
     assert all(logs[a].count("the planner of cf4 is back") == 1 for a in ("cf1", "cf2", "cf3"))
+    # each orphan was landed and taken off again, on the bus: the arbiter's goals (land / takeoff, with reasons)
+    # and the drone's modes
+    for agent in ("cf2", "cf4"):
+        orders = [(t, "land" if g.land else "takeoff", g.reason) for t, g in goals
+                  if g.agent == agent and (g.land or g.takeoff)]
+        print(f"{agent}: {orders}")
+        kinds = [k for _, k, _ in orders]
+        assert kinds[:2] == ["land", "takeoff"], orders
+        assert orders[0][2].startswith("orphan landing") and orders[1][2].startswith("re-take-off"), orders
+        modes = [m for t, m, _ in states[agent] if t > orders[0][0]]
+        assert "landed" in modes and "flying" in modes[modes.index("landed"):], agent
+        assert "flies again after a landing" in logs[agent]
+    lengths = report["path_lengths_m"]
+    after = {a: lengths[a] - at_cont.get(a, 0.0) for a in lengths}
+    mine, theirs = _fair_share(after, "cf2")
+    print(f"paths (whole mission) {lengths}; after cf2's planner came back: cf2 {mine:.1f} m, teammates' mean "
+          f"{theirs:.1f} m ({after})")
+    assert mine >= 0.5 * theirs and mine > 10.0, after  # it flew its share again, not 0 m
+    print(f"cf2's planner resumed {t_end - t_cont:.0f} s before the end of the run")
 
 
 @pytest.mark.timeout(400)
