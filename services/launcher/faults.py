@@ -1,0 +1,70 @@
+"""What went wrong at a mission's end that must not cost its report: the launcher runs each step after the main
+loop (stopping the services, closing the bus, the final map query) through `RunFaults.attempt`, so a step that
+fails is one line in the report's `faults` instead of a traceback that loses the report; a recording that stopped
+early (disk full) and services that counted failures of their own work (the map server's snapshot writes) are
+added from their state.
+
+Each fault is `{"t_s": seconds after the mission start (None: not known), "what": one line}`.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+from services.monitor.recording import Recorder
+from services.monitor.view import MissionView
+
+T = TypeVar("T")
+
+SERVICE_ERRORS = {"map-server": "snapshot writes failed"}
+"""What a (non-planner) service's heartbeat `errors` count; a planner's are its failed decisions, reported
+apart (`planner_errors`)."""
+
+
+@dataclass
+class RunFaults:
+    """The faults of one run, for its report.
+
+    Attributes:
+        t0_s: The mission's start on the monotonic clock [s] (the launcher moves it once every service is up).
+        items: The faults in the order they were found.
+    """
+
+    t0_s: float = field(default_factory=time.monotonic)
+    items: list[dict[str, Any]] = field(default_factory=list)
+
+    def add(self, what: str, at_s: float | None = None) -> None:
+        """Note a fault (`at_s`: when, on the monotonic clock; now if None) and print it on stderr."""
+        t = time.monotonic() if at_s is None else at_s
+        self.items.append({"t_s": round(t - self.t0_s, 1), "what": what})
+        print(f"marvel up: {what}", file=sys.stderr, flush=True)
+
+    def attempt(self, what: str, step: Callable[[], T], default: T) -> T:
+        """Run `step`; if it raises, note `what failed: error` and return `default`."""
+        try:
+            return step()
+        except Exception as e:  # noqa: BLE001 - whatever it is, the report is still written
+            self.add(f"{what} failed: {type(e).__name__}: {e}")
+            return default
+
+    def recording(self, rec: Recorder | None) -> None:
+        """Note a recording that stopped before the end (why, when, the messages not recorded)."""
+        if rec is None or rec.failed is None:
+            return
+        st = rec.status()
+        at = rec.opened_s + (rec.failed_at_s or 0.0)
+        self.add(f"recording stopped at {at - self.t0_s:.1f} s: {st['failed']}; {st['dropped']} messages not "
+                 f"recorded ({st['messages']} recorded in {rec.path.name}, readable)", at)
+
+    def services(self, view: MissionView) -> None:
+        """Note each service (planners aside) whose last heartbeat counted errors, with what they count."""
+        for sender, (hb, t_ns) in sorted(view.heartbeats.items()):
+            if hb.role == "planner" or hb.errors == 0:
+                continue
+            what = SERVICE_ERRORS.get(hb.role)
+            self.add(f"{sender}: {hb.errors} {what} (of {hb.errors + hb.decisions}), by its last heartbeat"
+                     if what is not None else f"{sender}: {hb.errors} errors by its last heartbeat", t_ns / 1e9)
