@@ -240,7 +240,8 @@ def test_that_the_report_has_an_events_table_final_modes_and_the_launchers_resta
     assert "| 11.5 | restarted | map-server | restart 1 (it had exited with code -9 (SIGKILL)) |" in md
     assert "| 20.0 | exited_for_good | planner-cf3 | code 1; not restarted (after 2 restarts) |" in md
     assert "| 30.0 | end | launcher | estop |" in md  # at the mission end heard, whatever the reason
-    assert "* final modes: cf1 lost" in md and "* restarts: map-server 1, planner-cf3 2" in md
+    assert "* final modes (the last state each bridge published): cf1 lost" in md
+    assert "* restarts: map-server 1, planner-cf3 2" in md
     assert "* exit codes at the end: planner-cf3 code 1" in md
     saved = json.loads((tmp_path / "report.json").read_text())
     assert saved["events"] == figures["events"] and saved["final_modes"] == {"cf1": "lost"}

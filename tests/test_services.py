@@ -434,6 +434,14 @@ def test_that_a_killed_map_server_is_restarted_and_the_mission_completes(tmp_pat
     report = json.loads((tmp_path / "latest" / "report.json").read_text())
     assert rc == 0, (tmp_path / "up.log").read_text()
     assert report["end_reason"] == "coverage" and report["restarts"] == {"map-server": 1}
+    # the report's event log tells the restart: when it exited (SIGKILL) and when the launcher restarted it
+    md = (tmp_path / "latest" / "report.md").read_text()
+    ev = {e["kind"]: e for e in report["events"] if e["who"] == "map-server"}
+    assert set(ev) == {"exited", "restarted"}, report["events"]
+    assert 0 < ev["exited"]["t_s"] <= ev["restarted"]["t_s"] < ev["exited"]["t_s"] + 3.0, ev
+    assert f"| {ev['exited']['t_s']:.1f} | exited | map-server | code -9 (SIGKILL); restarted" in md, md
+    assert f"| {ev['restarted']['t_s']:.1f} | restarted | map-server | restart 1 " in md, md
+    assert "* restarts: map-server 1" in md and "| end | launcher | coverage |" in md, md
     assert resumed_s < 6.0, resumed_s
     log = (tmp_path / "latest" / "logs" / "map-server.log").read_text()
     assert log.count("resuming this mission's own snapshot") == 1, log  # the restart, not the first start

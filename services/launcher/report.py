@@ -92,9 +92,10 @@ def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSn
              f"* map delta median {figures['delta_bytes_median']} B over {figures['n_deltas']} deltas",
              f"* rejected at the monitor: {figures['rejected']}; by services: {figures['service_rejections']}",
              f"* planner failures (errors / decisions): {figures.get('planner_errors', {})}",
-             f"* final modes: {_modes_line(figures.get('final_modes', {}))}",
+             f"* final modes (the last state each bridge published): {_modes_line(figures.get('final_modes', {}))}",
              f"* restarts: {_restarts_line(extra.get('restarts', {}))}",
              f"* exit codes at the end: {_codes_line(extra.get('exit_codes', {}))}",
+             *(f"* fault: {f['what']}" for f in extra.get("faults", [])),  # a recording that stopped, ...
              *_link_lines(figures.get("link", {})), "", *event_lines(events, view.events.dropped), ""]
     (out / "report.md").write_text("\n".join(lines))
     return figures

@@ -6,7 +6,8 @@ fact, and `EventLog.events(t0_ns)` gives the time-ordered list. Each happening i
 
 * a drone's mode (its bridge's `AgentState.mode`): one event per change into `lost`, out of `lost`, into `estop`
   and into `landed`, and one per take-off (from the ground; `took_off_again` once it had flown before);
-* an orphan landing (a `Goal` with `land=True`): once per drone until it gets a goal that is not a landing;
+* an orphan landing (a `Goal` with `land=True`): once per drone until it gets a goal that is not a landing; the
+  same for an order to take a landed drone off again (`Goal.takeoff`, where the goal has that field);
 * `EStop`, `LandAll` and `MissionEnd`: once per sender and reason (repeats and relays are counted, not listed);
 * a service's heartbeats: `service_silent` once they stop for `silent_s`, `service_back` when they come again or
   a new process of the same sender starts (its sequence numbers begin anew); a planner that comes back while a
@@ -168,7 +169,8 @@ class EventLog:
             self._add(t, "landed", st.agent, f"was {prev}")
         elif mode in AIRBORNE and (prev in ("idle", "landed", "estop") or (prev is None and mode == "takeoff")):
             again = st.agent in self._flown
-            self._add(t, "took_off_again" if again else "took_off", st.agent, f"was {prev or 'unknown'}")
+            self._add(t, "took_off_again" if again else "took_off", st.agent,
+                      f"was {prev}" if prev else "its first state")
         if mode in AIRBORNE:
             self._flown.add(st.agent)
 
