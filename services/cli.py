@@ -34,6 +34,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from services.lifetime import bind_to_launcher
 from services.priority import reset_inherited_priority
 from shared.errors import SwarmError
 
@@ -227,7 +228,12 @@ def _bus_settings(args: argparse.Namespace) -> BusSettings:
         if not sep:
             raise SwarmError(f"--cfg {kv!r}: use KEY:JSON5")
         extra.append((key, value))
-    return BusSettings(mission=args.mission, connect=tuple(args.connect or ()), listen=tuple(args.listen or ()),
+    connect = tuple(args.connect or ())
+    if not connect and not args.listen and not args.zenoh_config and args.mode in (None, "client"):
+        from shared.bus.local import local_mission_endpoint
+
+        connect = (local_mission_endpoint(args.mission),)  # this user's mission on this host (shared/bus/local.py)
+    return BusSettings(mission=args.mission, connect=connect, listen=tuple(args.listen or ()),
                        mode=args.mode, lease_ms=args.lease_ms, config_file=args.zenoh_config, extra=tuple(extra),
                        run_id=getattr(args, "run_id", None) or None, security=getattr(args, "security", None),
                        faults=getattr(args, "faults", None))
@@ -235,7 +241,7 @@ def _bus_settings(args: argparse.Namespace) -> BusSettings:
 
 def _add_bus_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable), e.g. "
-                   "tcp/192.168.1.10:7447")
+                   "tcp/192.168.1.10:7447 (default: the bus of this user's mission --mission on this host)")
     p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--mode", default=None, choices=("client", "peer", "router"),
                    help="Zenoh session mode (default: the --zenoh-config file's, else client)")
@@ -309,7 +315,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     if fig.failing:
         print(f"marvel up: planners failed more than {100 * s.max_error_share:g} % of their decisions: "
               f"{', '.join(fig.failing)}", file=sys.stderr)
-    return 0 if fig.ok else 1
+    return fig.exit_code
 
 
 def _host_name() -> str:
@@ -499,20 +505,13 @@ def _keep_acl_denials_only() -> None:
 
 
 def cmd_estop(args: argparse.Namespace) -> int:
-    """Send an emergency stop (or land-all) to a mission."""
-    from shared.bus.streams import Streams
+    """Send an emergency stop (or land-all) to a mission and wait for every drone to confirm it
+    (`services/estop.py`: exit 0 all confirmed, 1 not all or nothing alive)."""
+    from services.estop import run_estop
     from shared.bus.zenoh_bus import Bus
-    from shared.msgs.models import EStop, LandAll
 
     with Bus(_bus_settings(args), "operator", "cli") as bus:
-        if args.land:
-            bus.publish(Streams.LAND_ALL, LandAll(hdr=bus.stamp(), reason=args.reason))
-        else:
-            bus.publish(Streams.ESTOP, EStop(hdr=bus.stamp(), reason=args.reason))
-        import time
-
-        time.sleep(0.2)  # let the BLOCK publication leave before the session closes
-    return 0
+        return run_estop(bus, args.land, args.reason, args.timeout, extra_drones=args.drone or ())
 
 
 def _dashboard_port(args: argparse.Namespace) -> int | None:
@@ -815,6 +814,10 @@ def add_estop_arguments(p: argparse.ArgumentParser) -> None:
     _add_bus_arguments(p)
     p.add_argument("--land", action="store_true", help="land instead of cutting the motors")
     p.add_argument("--reason", default="operator")
+    p.add_argument("--timeout", type=float, default=3.0,
+                   help="how long to wait for every drone's bridge to confirm [s]; exit 1 if one does not")
+    p.add_argument("--drone", action="append", metavar="AGENT",
+                   help="a drone that must confirm even if its bridge holds no token now (repeatable)")
 
 
 def add_replay_arguments(p: argparse.ArgumentParser) -> None:
@@ -923,6 +926,7 @@ def _stop_quietly_while_starting() -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `marvel` console script."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    bind_to_launcher()  # a launcher's child ends with its launcher (services/lifetime.py)
     reset_inherited_priority()  # a service started by a real-time launcher: its own priority, not the launcher's
     if argv[:1] == ["service"]:
         _stop_quietly_while_starting()

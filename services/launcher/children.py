@@ -12,6 +12,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from services.lifetime import child_environment
 from shared.bus.zenoh_bus import Bus
 from shared.errors import SwarmError
 
@@ -82,7 +83,8 @@ class Children:
         log = (self.log_dir / f"{name}.log").open("ab")
         self.specs[name] = (args, nice, command)
         self.envs[name] = dict(env or {})
-        env = dict(os.environ, PYTHONUNBUFFERED="1", **self.envs[name])
+        # the child ends when this process does (services/lifetime.py), however this process ends
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **child_environment(os.getpid()), **self.envs[name])
         extra = ["--nice", str(nice)] if nice > 0 else []
         argv = ["service", *args[:1], *extra, *args[1:]] if command == "service" else [command, *args]
         self.procs[name] = subprocess.Popen([sys.executable, "-m", "services.cli", *argv], stdout=log,
@@ -97,6 +99,26 @@ class Children:
         self._died_at.pop(name, None)
         self.gone[name] = p.returncode
         return p.returncode
+
+    def last_error(self, name: str, tail_bytes: int = 8192) -> str:
+        """The line of a child's log that says why it failed: its last `marvel: error:` line, else the last line
+        of its last traceback, else its last line (`(empty log)` if none)."""
+        try:
+            with (self.log_dir / f"{name}.log").open("rb") as f:
+                f.seek(0, 2)
+                f.seek(max(0, f.tell() - tail_bytes))
+                lines = [x.strip() for x in f.read().decode(errors="replace").splitlines() if x.strip()]
+        except OSError as e:
+            return f"(no log: {e.strerror})"
+        for prefix in ("marvel: error:", "Traceback"):
+            hits = [i for i, x in enumerate(lines) if x.startswith(prefix)]
+            if hits and prefix == "Traceback":
+                after = [x for x in lines[hits[-1] + 1:] if not x.startswith(("File ", "^", "~"))]
+                return after[-1] if after else lines[-1]
+            if hits:
+                return lines[hits[-1]]
+        errors = [x for x in lines if " ERROR " in x or " CRITICAL " in x]
+        return (errors or lines or ["(empty log)"])[-1]
 
     def dead(self) -> list[str]:
         """Children that exited."""
@@ -140,4 +162,9 @@ def wait_alive(bus: Bus, role: str, instance: str, timeout_s: float, children: C
         if children.dead():
             break
         time.sleep(0.1)
-    raise SwarmError(f"{role} {instance} did not come up (logs: {children.log_dir}); exited: {children.dead()}")
+    dead = children.dead()
+    if dead:
+        causes = "; ".join(f"{n} exited (code {children.procs[n].returncode}): {children.last_error(n)}"
+                           for n in dead)
+        raise SwarmError(f"{role} {instance} did not come up: {causes} (logs: {children.log_dir})")
+    raise SwarmError(f"{role} {instance} did not come up within {timeout_s:g} s (logs: {children.log_dir})")

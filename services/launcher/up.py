@@ -31,15 +31,25 @@ from typing import Any
 
 from services.launcher.children import Children, wait_alive
 from services.launcher.commands import service_commands
+from services.launcher.ending import CommandEnd
+from services.launcher.faults import RunFaults
 from services.launcher.report import write_report
-from services.launcher.run_folder import make_run_folder, resolve_run
+from services.launcher.run_folder import (
+    REPORT_RESERVE_BYTES,
+    discard_run_folder,
+    make_run_folder,
+    point_latest,
+    release_reserve,
+    resolve_run,
+)
 from services.launcher.settings import SNAPSHOT_FILE, UpSettings
 from services.launcher.team import start_poses
 from services.monitor.service import attach, open_recording, record_map_info
 from services.monitor.view import MissionView
 from services.priority import raise_loop_priority
 from services.runtime import freeze_startup_objects
-from shared.bus.exposure import check_exposure
+from shared.bus.exposure import check_exposure, open_to_local_users
+from shared.bus.local import local_endpoint
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.errors import SwarmError
@@ -59,7 +69,8 @@ class MissionResult:
     """How a mission ended, and its report's figures.
 
     Attributes:
-        end_reason: `coverage`, `interrupted`, `stalled`, `time_limit`, `service exited: ...` or `error`.
+        end_reason: `coverage`, `interrupted`, `estop` or `land-all` (an operator's, `services.launcher.ending`),
+            `stalled`, `time_limit`, `service exited: ...` or `error`.
         run_id: The run's unique id.
         run_dir: The run folder (report, logs, recording, snapshot).
         figures: Everything written to `report.json` (coverage, path lengths, latencies, samples, ...).
@@ -85,8 +96,21 @@ class MissionResult:
     @property
     def ok(self) -> bool:
         """Whether the mission ended as asked (coverage reached, or interrupted by the user) with no failing
-        planner."""
-        return self.end_reason in ("coverage", "interrupted") and not self.failing
+        planner, and its report was written (`marvel up` exits non-zero when it could not be)."""
+        return self.end_reason in ("coverage", "interrupted") and not self.failing and not self.figures.get(
+            "report_error")
+
+    @property
+    def exit_code(self) -> int:
+        """`marvel up`'s exit code: 0 the mission ended as asked (`ok`); 3 an operator's e-stop or land-all ended
+        it and every drone confirmed; 1 anything else (stalled, time limit, a service exited, failing planners,
+        a drone that did not confirm an operator's command). Settings refused before the start exit 2."""
+        if self.ok:
+            return 0
+        command = self.figures.get("operator_command") or {}
+        if self.end_reason in ("estop", "land-all") and not command.get("unconfirmed") and not self.failing:
+            return 3
+        return 1
 
 
 def failing_planners(errors: dict[str, dict[str, int]], max_share: float) -> tuple[str, ...]:
@@ -101,7 +125,7 @@ def up(settings: UpSettings, stop: threading.Event | None = None) -> MissionResu
     stop = stop or threading.Event()
     previous = {}
     if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # SIGHUP: the terminal was closed
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
     try:
         return _run(settings, stop)
@@ -199,6 +223,26 @@ def _check_credentials(settings: UpSettings, team: list[str]) -> None:
         secure_config_entries(settings.security, role, inst, router=role == "router")
 
 
+def refuse_foreign_services(bus: Bus, settings: UpSettings, team: list[str]) -> None:
+    """Refuse to start when services this host would start (on the lead: any fixed service, bridge, drone or
+    team planner of the mission) are already on the bus before any of this run's: they belong to another run
+    (a launcher that is still running, or one whose services did not end with it), and this run must not adopt
+    them, nor fly beside them.
+
+    Raises:
+        SwarmError: naming the foreign services.
+    """
+    mine = set(_identities(settings, team)) - {("launcher", settings.host), ("router", "base")}
+    if settings.leads:
+        mine |= {(r, "*") for r in ("map-server", "sensor-sim", "arbiter", "bridge")} | {("drone", a) for a in team}
+    live = bus.live_tokens()
+    foreign = sorted({f"{r}/{i}" for r, i, _z in live if (r, i) in mine or (r, "*") in mine})
+    if foreign:
+        raise SwarmError(f"mission {settings.mission!r} already has services on this bus ({', '.join(foreign)}): "
+                         "another run is going on; end it (marvel estop --land, or stop its launcher) or use "
+                         "another --mission")
+
+
 def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     # everything that can be wrong is found before a folder is made or a process starts
     drones = start_poses(settings)  # the map loads, the fleet file reads, the team fits on the map
@@ -212,15 +256,19 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
         bus_settings = BusSettings(mission=settings.mission, connect=(endpoint,), run_id=settings.run_id,
                                    security=sec)
     else:
-        endpoint = settings.endpoint or free_tcp_endpoint()
+        # one host by default: this user's private socket, or with the secure profile TLS on a loopback port
+        endpoint = settings.endpoint or (local_endpoint(settings.mission) if sec is None else free_tcp_endpoint())
         if sec is not None and endpoint.startswith("tcp/"):
             endpoint = "tls/" + endpoint[4:]
         if check_exposure([endpoint], settings.insecure, secured=sec is not None):
             print(f"INSECURE: the mission's router listens on {endpoint}, reachable from other hosts with no TLS, "
                   "authentication or access control", file=sys.stderr, flush=True)
+        elif open_to_local_users(endpoint):
+            print(f"INSECURE: the mission's router listens on {endpoint}: any user of this host can command the "
+                  "drones (without --listen the bus is a socket of this user's only)", file=sys.stderr, flush=True)
         elif sec is None:
-            print(f"insecure bus (no TLS, authentication or access control) on loopback only ({endpoint}); "
-                  "--security DIR for the secure profile", file=sys.stderr, flush=True)
+            print(f"bus: {endpoint} (this user only; from another terminal: marvel estop --mission "
+                  f"{settings.mission})", file=sys.stderr, flush=True)
         if sec is None:
             bus_settings = BusSettings(mission=settings.mission, listen=(endpoint,), mode="router",
                                        run_id=settings.run_id)
@@ -230,8 +278,10 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
             bus_settings = BusSettings(mission=settings.mission, connect=(_child_endpoint(endpoint),),
                                        run_id=settings.run_id, security=sec, connect_timeout_ms=15000)
     run_id = settings.run_id or new_run_id()
+    # an unusable --out is a SwarmError here, before any process starts; `latest` moves once the mission started
     out = make_run_folder(Path(settings.out), settings.mission if not settings.services
-                          else f"{settings.mission}-{settings.host}")
+                          else f"{settings.mission}-{settings.host}", latest=False,
+                          reserve_bytes=REPORT_RESERVE_BYTES)
     snapshot = out / SNAPSHOT_FILE
     if source is not None:
         shutil.copyfile(source, snapshot)
@@ -248,27 +298,42 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
         bus = Bus(bus_settings, "launcher", settings.host)
     except SwarmError:
         children.stop(2.0)
+        discard_run_folder(out)  # a refused start (a busy port) leaves no empty run folder
         raise
     freeze_startup_objects()  # this process routes every message (its router) and runs the monitor
     view, lock = MissionView(), threading.Lock()
     rec = open_recording(out / "mission.mcap") if settings.record and settings.runs("monitor") else None
     ended: list[MissionEnd] = []
+    operator = CommandEnd(me="launcher")
     end_sent = False
     end_reason = "error"
     info: MapInfo | None = None
     snap: MapSnapshot | None = None
     t_start = time.monotonic()
+    faults = RunFaults(t_start)  # what fails at the end is noted here, and the report is still written
     try:
         bus.claim()
         attach(bus, view, lock, rec)
         bus.subscribe(Streams.MISSION_END, lambda m, _k: ended.append(m) if m.run_id == run_id else None)
+        refuse_foreign_services(bus, settings, [d[0] for d in drones])
+        commands: list[tuple[str, str, str, float]] = []  # operators' e-stops and land-alls, as seen
+        bus.subscribe(Streams.ESTOP, lambda m, _k: commands.append(("estop", m.hdr.sender, m.reason,
+                                                                    time.monotonic())))
+        bus.subscribe(Streams.LAND_ALL, lambda m, _k: commands.append(("land", m.hdr.sender, m.reason,
+                                                                       time.monotonic())))
         radio = fleet is not None
         for i, stage in enumerate((*STAGES, ())):
             for name, args in cmds.items():
                 if _stage_of(name) == i:
-                    children.start(name, args, nice=_nice_of(name, settings))
-                    if name == "dashboard":
-                        print(f"dashboard: http://127.0.0.1:{settings.dashboard_port}/", file=sys.stderr, flush=True)
+                    if name == "dashboard":  # a per-run key, in its environment (argv is world-readable)
+                        from services.dashboard.access import KEY_ENV, login_url, new_key
+
+                        key = new_key()
+                        children.start(name, args, nice=_nice_of(name, settings), env={KEY_ENV: key})
+                        print(f"dashboard: {login_url('127.0.0.1', int(settings.dashboard_port or 0), key)}",
+                              file=sys.stderr, flush=True)
+                    else:
+                        children.start(name, args, nice=_nice_of(name, settings))
             for role, inst in stage:
                 here = any(_stage_of(n) == i and (n == role or n.startswith(f"{role}-")) for n in cmds)
                 if not here:
@@ -281,8 +346,11 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
                     raise SwarmError("the map server does not answer map-info queries")
                 if rec is not None:
                     record_map_info(bus, rec, info)
-        t_start = time.monotonic()
+        t_start = faults.t0_s = time.monotonic()
+        point_latest(out)  # every service is up: only a mission that started moves `latest`
         best_cov, last_change = -1.0, time.monotonic()
+        team = [d[0] for d in drones]
+        operator.me = bus.stamp.sender
         next_draw = 0.0
         while True:
             if stop.wait(0.2):
@@ -304,9 +372,24 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
             if settings.leads and m is not None and m.coverage > settings.done_coverage:
                 end_reason = "coverage"
                 break
+            if settings.leads:
+                while commands:
+                    kind, sender, reason, t_seen = commands.pop(0)
+                    operator.on_command(kind, sender, reason, t_seen - t_start)
+                with lock:
+                    modes = {a: row.state.mode for a, row in view.agents.items() if row.state is not None}
+                by_command = operator.decide(modes, team, now - t_start)
+                if by_command is not None:
+                    end_reason = by_command
+                    cmd = operator.command
+                    assert cmd is not None
+                    print(f"mission ended by {cmd.sender}'s {end_reason} ({cmd.reason!r})"
+                          + (f"; not confirmed by {', '.join(u)}" if (u := operator.unconfirmed(team)) else ""),
+                          file=sys.stderr, flush=True)
+                    break
             if m is not None and m.coverage > best_cov:
                 best_cov, last_change = m.coverage, now
-            elif settings.leads and now - last_change > settings.stall_s:
+            elif settings.leads and operator.command is None and now - last_change > settings.stall_s:
                 end_reason = "stalled"
                 break
             if now - t_start > settings.max_time_s:
@@ -326,7 +409,8 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
                 break
         if settings.leads:
             bus.publish(Streams.LAND_ALL, LandAll(hdr=bus.stamp(), reason=f"mission end: {end_reason}"))
-            snap = bus.query(Streams.MAP_SNAPSHOT, timeout_s=2.0)
+            snap = faults.attempt("the final map snapshot query",
+                                  lambda: bus.query(Streams.MAP_SNAPSHOT, timeout_s=2.0), None)
             for _ in range(MISSION_END_REPEATS):  # a host that misses one still hears the next
                 bus.publish(Streams.MISSION_END, MissionEnd(hdr=bus.stamp(), run_id=run_id, reason=end_reason))
                 end_sent = True
@@ -336,19 +420,31 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
         grace = settings.grace_s + (fleet.flight.land_s + 3.0 if fleet is not None else 0.0)
         # children that heard the mission end exit by themselves; after Ctrl-C they get SIGINT at once
         settle = END_SETTLE_S if (ended or end_sent) and end_reason != "interrupted" else 0.0
-        codes = children.stop(grace, settle_s=settle)
-        bus.close()
+        no_codes: dict[str, int | None] = {}
+        codes = faults.attempt("stopping the services", lambda: children.stop(grace, settle_s=settle), no_codes)
+        faults.attempt("closing the bus", bus.close, None)
         if rec is not None:
-            rec.close()
+            rec.close()  # never raises: a recording that stopped early (disk full) is a fault in the report
+    faults.recording(rec)
+    release_reserve(out)  # the room kept for the report
     with lock:
-        figures = write_report(out, view, info, snap, {
+        faults.services(view)
+        extra = {
             "mission": settings.mission, "map": settings.map, "agents": settings.agents,
             "planner": settings.planner, "seed": settings.seed, "time_scale": settings.time_scale,
             "end_reason": end_reason, "wall_time_s": time.monotonic() - t_start, "exit_codes": codes,
             "restarts": children.restarts,
             "fov_deg": settings.fov_deg, "range_m": settings.range_m, "bridge": settings.bridge,
+            "operator_command": operator.figures([d[0] for d in drones]),
             "run_id": run_id, "run_dir": str(out), "resumed_from": str(source) if source is not None else None,
             "host": settings.host, "services": list(settings.services) or "all",
-        }, child_exits=children.exits)
+            "faults": faults.items, "recording": rec.status() if rec is not None else None,
+        }
+        try:
+            figures = write_report(out, view, info, snap, extra, child_exits=children.exits)
+        except OSError as e:  # a full disk: one line, the mission's figures still go to the summary and exit code
+            why = e.strerror or str(e)
+            print(f"marvel: error: cannot write the report to {out}: {why}", file=sys.stderr, flush=True)
+            figures = {**extra, **view.summary(), "report_error": why}
     return MissionResult(end_reason, run_id, out, figures,
                          failing_planners(figures["planner_errors"], settings.max_error_share))

@@ -16,7 +16,10 @@ _ENDPOINT = re.compile(r"^(?P<proto>[a-z0-9]+)/(?:\[(?P<v6>[^\]]+)\]|(?P<host>[^
 
 
 def is_exposed(endpoint: str) -> bool:
-    """Whether a listen endpoint (`tcp/HOST:PORT`) is reachable from other hosts (anything but loopback)."""
+    """Whether a listen endpoint (`tcp/HOST:PORT`) is reachable from other hosts (anything but loopback and a
+    Unix-domain socket)."""
+    if endpoint.strip().startswith("unixsock-stream/"):
+        return False
     m = _ENDPOINT.match(endpoint.strip())
     if m is None:
         return True  # not understood: treat as exposed
@@ -46,3 +49,9 @@ def check_exposure(endpoints: Iterable[str], insecure: bool, secured: bool = Fal
                          "states and e-stops (no TLS or authentication): listen on 127.0.0.1 for one host, use the "
                          "secure profile (--security DIR, tls/ endpoints), or pass --insecure on a network you trust")
     return exposed
+
+
+def open_to_local_users(endpoint: str) -> bool:
+    """Whether any process of this host, of any user, can join a listen endpoint that is not exposed: a loopback
+    TCP port (a Unix-domain socket in a private directory is this user's only, `shared.bus.local`)."""
+    return not endpoint.strip().startswith(("unixsock-stream/", "tls/")) and not is_exposed(endpoint)

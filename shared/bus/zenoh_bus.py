@@ -194,6 +194,18 @@ class Bus:
         replies = self.session.liveliness().get(self.keys.alive(role, instance), timeout=timeout_s)
         return [str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None]
 
+    def live_tokens(self, role: str = "*", instance: str = "*", timeout_s: float = 1.0) -> list[tuple[str, str, str]]:
+        """Every liveliness token of the mission matching `role`/`instance` (`*`: any), as (role, instance,
+        session id)."""
+        replies = self.session.liveliness().get(self.keys.alive(role, instance), timeout=timeout_s)
+        out = []
+        for r in replies:
+            if r.ok is not None:
+                parts = str(r.ok.key_expr).removeprefix(self.keys.root + "/alive/").split("/")
+                if len(parts) == 3:
+                    out.append((parts[0], parts[1], parts[2]))
+        return out
+
     def claim(self, unique: bool = True) -> None:
         """Declare this instance's liveliness token; with `unique`, refuse to start if the id is taken.
 

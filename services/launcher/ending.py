@@ -1,0 +1,96 @@
+"""When an operator's e-stop or land-all ends a mission (a pure decision; the launcher feeds it).
+
+An e-stop or a land-all, from `marvel estop`, the dashboard or any operator on the bus, ends the mission once every
+drone has taken it: each drone's bridge reports `estop` (after an e-stop) or `landed` / `estop` (after a land-all).
+The end reason is then `estop` or `land-all`, and the report says who sent it, when, why, and how long each drone
+took. A drone that has not confirmed when the wait is over is named as unconfirmed and the mission ends anyway:
+after an e-stop there is nothing left to fly.
+
+An e-stop after a land-all wins (it is the stronger command); the arbiter's relay of a command (`relay: ...`) is the
+same command, not a new one; the launcher's own land-all at the mission end is not an operator's.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+END_REASONS = {"estop": "estop", "land": "land-all"}
+"""Command -> the mission's end reason."""
+DONE_MODES = {"estop": frozenset({"estop"}), "land": frozenset({"landed", "estop"})}
+"""Command -> the drone modes that mean a drone has carried it out."""
+RELAY_PREFIX = "relay: "
+
+
+@dataclass(frozen=True)
+class OperatorCommand:
+    """An e-stop or land-all seen on the bus.
+
+    Attributes:
+        command: `estop` or `land`.
+        sender: The sending session (`operator-cli`, `dashboard-main`, ...).
+        reason: The reason it carried.
+        t_s: When the launcher saw it [s since the mission's start].
+    """
+
+    command: str
+    sender: str
+    reason: str
+    t_s: float
+
+
+@dataclass
+class CommandEnd:
+    """Decides whether an operator's command has ended the mission.
+
+    Args:
+        me: The launcher's own sender name (its land-all at the end is not an operator's).
+        estop_wait_s: How long to wait for every drone to be e-stopped [s].
+        land_wait_s: How long to wait for every drone to be landed [s].
+    """
+
+    me: str
+    estop_wait_s: float = 5.0
+    land_wait_s: float = 60.0
+    command: OperatorCommand | None = None
+    done_at: dict[str, float] = field(default_factory=dict)
+    """Drone -> when it was first seen carrying the command out [s since the mission's start]."""
+
+    def on_command(self, command: str, sender: str, reason: str, t_s: float) -> None:
+        """Take an e-stop (`estop`) or land-all (`land`) message seen at `t_s`."""
+        if sender == self.me:
+            return
+        relay = reason.startswith(RELAY_PREFIX)
+        if self.command is not None and (relay or self.command.command == "estop" or command == "land"):
+            return  # the same command again, a relay of it, or a weaker one
+        if self.command is not None:  # an e-stop after a land-all: the drones' progress so far no longer counts
+            self.done_at.clear()
+        self.command = OperatorCommand(command, f"{sender} (relay)" if relay else sender, reason, t_s)
+
+    def decide(self, modes: Mapping[str, str], team: list[str], t_s: float) -> str | None:
+        """The end reason once the command is carried out by every drone of `team` (their current `modes`) or its
+        wait is over; None while the mission goes on."""
+        if self.command is None:
+            return None
+        wanted = DONE_MODES[self.command.command]
+        for agent in team:
+            if modes.get(agent) in wanted:
+                self.done_at.setdefault(agent, t_s)
+        wait = self.estop_wait_s if self.command.command == "estop" else self.land_wait_s
+        if all(a in self.done_at for a in team) or t_s - self.command.t_s >= wait:
+            return END_REASONS[self.command.command]
+        return None
+
+    def unconfirmed(self, team: list[str]) -> list[str]:
+        """The drones of `team` not seen carrying the command out (all of them before any command)."""
+        return [a for a in team if a not in self.done_at]
+
+    def figures(self, team: list[str]) -> dict[str, Any] | None:
+        """The report's record of the command: who, when, why, each drone's confirmation delay, the unconfirmed."""
+        c = self.command
+        if c is None:
+            return None
+        return {"command": END_REASONS[c.command], "sender": c.sender, "reason": c.reason, "t_s": round(c.t_s, 3),
+                "confirmed_after_s": {a: round(self.done_at[a] - c.t_s, 3) for a in team if a in self.done_at},
+                "unconfirmed": self.unconfirmed(team)}
