@@ -338,3 +338,36 @@ def test_that_a_restarted_bridge_resumes_a_drone_where_it_is_without_a_take_off(
     assert hovering.state_of("cf1", 0.0).mode == "hovering"
     fresh = FleetCore(load_fleet(FLEET), ("cf1",))
     assert [c.kind for c in fresh.resume("cf1", "idle", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)] == ["arm", "takeoff"]
+
+
+def test_that_a_restarted_radio_bridge_takes_off_only_the_drones_its_estimates_put_on_the_ground() -> None:
+    core = FleetCore(load_fleet(FLEET), ("cf1", "cf2"))
+    core.on_sample("cf1", 0.3, 0.1, 0.48, 0.2, 4.0, 0.0)  # hovering at flight height (0.5 m)
+    core.on_sample("cf2", 0.0, 0.0, 0.01, 0.0, 4.0, 0.0)  # on the ground
+    assert core.in_the_air("cf1") and not core.in_the_air("cf2")
+    assert core.start("cf1", 0.1) == []  # no arming, no take-off
+    assert [c.kind for c in core.start("cf2", 0.1)] == ["arm", "takeoff"]
+    st = core.state_of("cf1", 0.1)
+    assert st.mode == "flying" and st.goal_id == -1 and st.z_m == pytest.approx(0.48 / core.fleet.transform.scale)
+    assert core.on_goal("cf1", 1.0, 1.0, 0.0, 5, 0.2) == ""  # takes goals at once
+    fresh = FleetCore(load_fleet(FLEET), ("cf1",))
+    assert [c.kind for c in fresh.start("cf1", 0.0)] == ["arm", "takeoff"]  # no estimate: a fresh start
+
+
+def test_that_a_drone_counts_as_landed_only_once_its_estimate_is_low_and_still_after_its_landing() -> None:
+    core, t = _flying()
+    core.land_all(t)
+    end = t + core.fleet.flight.land_s
+    assert core.not_down(t)["cf1"].startswith("landing, z 0.50 m")
+    core.on_sample("cf1", 0.0, 0.0, 0.3, 0.0, 4.0, end - 0.2)
+    core.tick(end + 0.01)  # the landing's time is up, but the drone is still 30 cm up
+    assert core.state_of("cf1", end + 0.01).mode == "landed" and "cf1" in core.not_down(end + 0.01)
+    core.on_sample("cf1", 0.0, 0.0, 0.08, 0.0, 4.0, end + 0.1)  # low, still moving down
+    core.on_sample("cf1", 0.0, 0.0, 0.0, 0.0, 4.0, end + 0.2)
+    assert not core.reports_landed("cf1", end + 0.3)
+    core.on_sample("cf1", 0.0, 0.0, 0.001, 0.0, 4.0, end + 0.45)
+    assert core.reports_landed("cf1", end + 0.55) and core.not_down(end + 0.55) == {}
+    assert not core.reports_landed("cf1", end + 2.0)  # no recent sample: nothing is known
+    stopped, t = _flying()
+    stopped.emergency_stop(t)
+    assert stopped.not_down(t) == {}  # e-stopped: its link may close

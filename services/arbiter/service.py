@@ -66,6 +66,7 @@ def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: thre
         latched_msg: EStop | LandAll | None = None
         next_relay = 0.0
         gate = StartupGate()
+        gate_open = False
         waiting: dict[str, Intent] = {}  # intents that came before the gate opened, newest per drone
         team = TeamWatch((), me="arbiter/main")
         team.attach(rt)
@@ -103,8 +104,11 @@ def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: thre
                     core.latch("estop" if isinstance(cmd, EStop) else "landing")
                     if isinstance(cmd, EStop) or not isinstance(latched_msg, EStop):
                         latched_msg = cmd
-            if waiting and gate.check(time.monotonic()):
-                log.info("knows where every drone will be: deciding %d waiting intents", len(waiting))
+            if not gate_open and gate.check(time.monotonic()):
+                gate_open = True
+                log.info("knows where every drone will be (%.1f s after the first state): deciding %d waiting "
+                         "intents", time.monotonic() - (gate.started_s or 0.0), len(waiting))
+            if waiting and gate_open:
                 for it in waiting.values():
                     answer(it)
                 waiting.clear()

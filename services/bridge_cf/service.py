@@ -7,11 +7,16 @@ and packet rates, `services.bridge_cf.link_stats`), one liveliness token per dro
 Start-up: the fleet file (ours, or Crazyswarm2's `crazyflies.yaml`) is read and its radio plan checked
 (`check_fleet`: the loader's notes and the plan's warnings are logged; duplicate addresses refuse the start). Every
 drone is then connected in parallel (cflib `Crazyflie.open_link` returns at once and downloads the TOCs on the
-link's own threads, with a TOC cache, so a second start skips the download). The fleet file's firmware parameters
-are set, the high-level commander enabled, the Kalman filter reset, the pose log block started (stateEstimate
-x/y/z/yaw + pm.vbat at `log_period_ms`), then every drone arms and takes off together. A drone that does not connect
-within `connect_timeout_s` ends the service with exit code 2 and names it. On SIGINT/SIGTERM the bridge lands what
-is airborne (waiting up to the landing time plus a second) before it closes the links.
+link's own threads, with a TOC cache, so a second start skips the download) and its pose log block started
+(stateEstimate x/y/z/yaw + pm.vbat at `log_period_ms`). Once each drone's first estimate is in (at most
+`first_estimate_s`), the drones on the ground get the fleet file's firmware parameters, the high-level commander
+and a Kalman filter reset, then arm and take off together; a drone already in the air (the bridge restarted
+mid-mission) is resumed where its own estimate puts it, hovering: no parameters, no estimator reset, no arming, no
+take-off (`FleetCore.start`). A drone that does not connect within `connect_timeout_s` ends the service with exit
+code 2 and names it. On SIGINT/SIGTERM the bridge lands what is airborne and closes the links only once every
+drone reports landed by its own estimate (low and still) or is e-stopped, at most the landing time plus
+`LAND_WAIT_EXTRA_S`; a drone still not down is named in an error with what it reports (closing a link sends
+cflib's zero-thrust setpoint).
 
 Several radios: cflib runs one thread per Crazyradio and one per link (`services.bridge_cf.radio_plan`), so links
 on `radio://0/...` and `radio://1/...` connect and exchange packets in parallel. This loop only hands each packet to
@@ -124,6 +129,8 @@ class BridgeCfSettings:
         reset_estimator: Reset the Kalman filter after connecting (positioning decks).
         realtime: Run under SCHED_RR where permitted (default: on unless MARVEL_PRIORITY=0).
         rt_priority: Its real-time priority (1..99).
+        first_estimate_s: Longest wait for each drone's first pose sample after connecting [s]: a drone already
+            in the air (this bridge restarted mid-mission) is resumed there, not taken off.
     """
 
     fleet_path: str
@@ -138,6 +145,7 @@ class BridgeCfSettings:
     reset_estimator: bool = True
     realtime: bool = field(default_factory=priority_levers_on)
     rt_priority: int = RT_PRIORITY
+    first_estimate_s: float = 2.0
 
 
 def _short(msg: str) -> str:
@@ -311,11 +319,29 @@ def _connect_all(links: dict[str, CfLink], fleet: Fleet, settings: BridgeCfSetti
            if not lk.connected.wait(max(0.0, deadline - time.monotonic())) or lk.failed]
     if bad:
         raise SwarmError("could not connect: " + "; ".join(bad))
-    entries = {d.name: d for d in fleet.drones}
     for lk in links.values():
+        lk.drone.start_pose_log(fleet.log_period_ms, battery=True)
+
+
+def _first_estimates(core: FleetCore, links: dict[str, CfLink], rt: Runtime, timeout_s: float) -> None:
+    """Feed the core the drones' first pose samples (at most `timeout_s`): whether each is already in the air."""
+    deadline = time.monotonic() + timeout_s
+    while any(core.drones[n].fsm.pose is None for n in core.names) and time.monotonic() < deadline:
+        for item in rt.drain(0.05):
+            _handle(core, links, item)
+
+
+def _prepare(core: FleetCore, links: dict[str, CfLink], fleet: Fleet, settings: BridgeCfSettings) -> None:
+    """Firmware parameters and the estimator reset, on the drones on the ground only: a drone already in the air
+    (this bridge restarted mid-mission) keeps its estimator and settings, or its position would jump."""
+    entries = {d.name: d for d in fleet.drones}
+    for n, lk in links.items():
+        if core.in_the_air(n):
+            log.warning("%s: already in the air (its own estimate): resumed there, no reset, no take-off", n)
+            lk.drone.prepare(reset_estimator=False)
+            continue
         _set_firmware_params(lk, entries[lk.name].firmware_params)  # before the estimator reset
         lk.drone.prepare(settings.reset_estimator)
-        lk.drone.start_pose_log(fleet.log_period_ms, battery=True)
 
 
 def main(settings: BridgeCfSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
@@ -340,12 +366,14 @@ def main(settings: BridgeCfSettings, bus_settings: BusSettings, stop: threading.
             t0 = time.monotonic()
             _connect_all(links, fleet, settings)
             log.info("connected %d drones in %.2f s", len(links), time.monotonic() - t0)
+            _first_estimates(core, links, rt, settings.first_estimate_s)
+            _prepare(core, links, fleet, settings)
             rt.subscribe_urgent(Streams.ESTOP, lambda item: estop_now(links, path, bus, item))
             for stream in (Streams.GOAL, Streams.LAND_ALL, Streams.MISSION):
                 rt.subscribe(stream)
             now = time.monotonic()
             for n in core.names:
-                _send(links, n, core.on_connected(n, now))
+                _send(links, n, core.start(n, now))
             rt.announce()
             for n in core.names:
                 bus.declare_alive("drone", n)
@@ -454,15 +482,22 @@ def _reopen_due(core: FleetCore, links: dict[str, CfLink], settings: BridgeCfSet
         links[n].reopen(core.fleet.log_period_ms, settings.reopen_timeout_s)
 
 
+LAND_WAIT_EXTRA_S = 4.0
+"""`_land_before_exit` waits at most the landing time plus this for every drone to report landed [s] (the launcher
+gives the bridge its grace, 4 s, plus the landing time plus 3 s before SIGKILL)."""
+
+
 def _land_before_exit(core: FleetCore, links: dict[str, CfLink], rt: Runtime, fleet: Fleet,
                       settings: BridgeCfSettings) -> None:
-    """Land whatever is airborne and wait for it (at most the landing time plus a second); a drone whose closed
-    link comes back in that time lands too."""
+    """Land whatever is airborne and wait until every drone reports landed by its own estimate or is e-stopped
+    (`FleetCore.not_down`), at most the landing time plus `LAND_WAIT_EXTRA_S`; a drone whose closed link comes back
+    in that time lands too. A drone still not down then is named in an error with what it reports: closing its
+    link sends a zero-thrust setpoint (cflib's `close_link`)."""
     now = time.monotonic()
     for n, cmds in core.land_all(now).items():
         _send(links, n, cmds)
-    deadline = now + fleet.flight.land_s + 1.0
-    while (core.airborne() or core.closed_links()) and time.monotonic() < deadline:
+    deadline = now + fleet.flight.land_s + LAND_WAIT_EXTRA_S
+    while (core.not_down(now) or core.closed_links()) and now < deadline:
         for item in rt.drain(0.05):
             if isinstance(item.msg, (PoseSample, LinkLost, LinkBack, ReopenFailed)):
                 _handle(core, links, item)
@@ -470,6 +505,12 @@ def _land_before_exit(core: FleetCore, links: dict[str, CfLink], rt: Runtime, fl
         for n, cmds in core.tick(now).items():
             _send(links, n, cmds)
         _reopen_due(core, links, settings, now)
+    for n in core.names:
+        if n not in core.not_down(now):
+            log.info("%s: %s", n, "estop" if core.drones[n].fsm.state == "estop" else "landed")
+    for n, what in core.not_down(now).items():
+        log.error("%s: not landed %.1f s after land-all (%s): closing its link anyway", n,
+                  now - deadline + fleet.flight.land_s + LAND_WAIT_EXTRA_S, what)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

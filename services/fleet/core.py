@@ -54,6 +54,12 @@ RECONNECT_FIRST_S = 0.5
 """Wait from a link cflib closed to the first attempt to reopen it [s]."""
 RECONNECT_MAX_S = 4.0
 """Longest wait between two attempts to reopen a closed link [s] (each failure doubles the wait up to this)."""
+GROUND_Z_M = 0.1
+"""A drone whose estimated height is at most this [m, arena frame] may be on the ground."""
+GROUND_STILL_M = 0.01
+"""... and whose height has changed by no more than this [m] ..."""
+GROUND_STILL_S = 0.3
+"""... for this long [s] has landed (`FleetCore.reports_landed`): its landing has ended, not merely passed 10 cm."""
 
 
 @dataclass(frozen=True)
@@ -132,6 +138,8 @@ class DroneSlot:
     """Last pose in the map frame (x_m, y_m, z_m, yaw_rad)."""
     last_watchdog_s: float = -1e9
     refused: int = 0
+    ground: tuple[float, float] | None = None
+    """(since when, at what height [m]) the estimate has stayed low and still (None: in the air or moving)."""
 
 
 @dataclass
@@ -175,6 +183,22 @@ class FleetCore:
         d = self.drones[name]
         d.last_sample_s = now
         return d.fsm.on_connected() + d.fsm.take_off(now)
+
+    def in_the_air(self, name: str) -> bool:
+        """Whether the drone's own estimate puts it in the air: at least half the flight height up (and above
+        twice `GROUND_Z_M`); False before its first sample."""
+        pose = self.drones[name].fsm.pose
+        return pose is not None and pose[2] >= max(2 * GROUND_Z_M, 0.5 * self.fleet.flight.height_m)
+
+    def start(self, name: str, now: float) -> list[Command]:
+        """The link is up and the drone's first estimate is in (`on_sample`): a drone already in the air (a
+        restarted bridge) is resumed there, hovering, with no arming and no take-off; one on the ground arms and
+        takes off (`on_connected`)."""
+        d = self.drones[name]
+        if d.fsm.pose is None or not self.in_the_air(name):
+            return self.on_connected(name, now)
+        x, y, z, yaw = d.fsm.pose
+        return self.resume(name, "flying", x, y, z, yaw, 0.0, now)
 
     def resume(self, name: str, mode: Mode, x_m: float, y_m: float, z_m: float, yaw_rad: float, path_m: float,
                now: float) -> list[Command]:
@@ -222,6 +246,10 @@ class FleetCore:
             return []
         d.last_sample_s = now
         d.fsm.on_pose(x_m, y_m, z_m, yaw_rad)
+        if z_m > GROUND_Z_M:
+            d.ground = None
+        elif d.ground is None or abs(z_m - d.ground[1]) > GROUND_STILL_M:
+            d.ground = (now, z_m)
         mx, my, myaw = self.fleet.transform.to_map(x_m, y_m, yaw_rad)
         if d.map_pose is not None and d.fsm.state in (State.FLYING, State.TAKEOFF, State.LANDING):
             d.path_m += math.hypot(mx - d.map_pose[0], my - d.map_pose[1])
@@ -397,6 +425,25 @@ class FleetCore:
         at_goal = (f.at_goal(self.arrive_tol_m, self.arrive_tol_deg) and now >= f.busy_until)
         x, y, z, yaw = d.map_pose
         return DroneStatus(name, x, y, z, yaw, mode, f.current_goal, at_goal, d.vbat_v, d.path_m)
+
+    def reports_landed(self, name: str, now: float) -> bool:
+        """Whether the drone has landed by its own estimate: its landing is over (`landed`), and its height has
+        stayed at most `GROUND_Z_M` and still (within `GROUND_STILL_M`) for `GROUND_STILL_S`."""
+        d = self.drones[name]
+        return (d.fsm.state == State.LANDED and d.ground is not None and now - d.ground[0] >= GROUND_STILL_S
+                and d.last_sample_s is not None and now - d.last_sample_s <= max(GROUND_STILL_S, 0.5))
+
+    def not_down(self, now: float) -> dict[str, str]:
+        """The drones that have neither landed by their own estimate (`reports_landed`) nor been e-stopped, each
+        with what it reports (mode and height): a link closed now would cut a flying drone's motors."""
+        out = {}
+        for n, d in self.drones.items():
+            if d.fsm.state == State.ESTOP or self.reports_landed(n, now):
+                continue
+            z = "no pose" if d.fsm.pose is None else f"z {d.fsm.pose[2]:.2f} m"
+            age = "never" if d.last_sample_s is None else f"{now - d.last_sample_s:.1f} s ago"
+            out[n] = f"{d.fsm.state}, {z}, last sample {age}"
+        return out
 
     def closed_links(self) -> list[str]:
         """Lost drones whose link cflib closed (being reopened)."""
