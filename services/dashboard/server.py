@@ -7,8 +7,12 @@ The page (`static/`, bundled, no build step, nothing fetched at run time) opens 
   cells changed since the last tick (base64 uint32 flat indices + uint8 values: deltas, never whole images),
   new coverage points, per-service health (liveliness, heartbeat age, message rates, rejections, planner
   errors) and, when the page asks, the frontiers and viewpoint graph (at most once a second).
-The e-stop and land-all buttons POST to `/api/estop` and `/api/land` with the page's token (after the page's own
-confirmation); the server publishes the same `EStop` / `LandAll` as `marvel estop`.
+The e-stop and land-all buttons POST `{"confirm": true}` as `application/json` to `/api/estop` and `/api/land`
+(after the page's own confirmation); the server publishes the same `EStop` / `LandAll` as `marvel estop` and
+answers with what it published. Only the dashboard's own page may: the page is opened with the run's secret key
+(`/login?key=`, exchanged for a session cookie), and every request's `Host` and `Origin` are checked
+(`access.py`); no secret is ever sent over the WebSocket. Those two routes, the page, `/login`, `/static/` and
+`/ws` are all there is: anything else is 404.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import asyncio
 import base64
 import json
 import logging
-import secrets
+import os
 import threading
 import time
 from collections import defaultdict, deque
@@ -29,12 +33,17 @@ from typing import Any
 import numpy as np
 import uvicorn
 from starlette.applications import Starlette
+from starlette.datastructures import Headers
+from starlette.exceptions import HTTPException
+from starlette.middleware import Middleware
 from starlette.requests import Request
-from starlette.responses import FileResponse, JSONResponse, Response
+from starlette.responses import FileResponse, JSONResponse, PlainTextResponse, RedirectResponse, Response
 from starlette.routing import Mount, Route, WebSocketRoute
 from starlette.staticfiles import StaticFiles
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
+from services.dashboard.access import KEY_ENV, Guard, host_name, login_url, new_key
 from services.monitor.scene import MissionScene
 from services.runtime import freeze_startup_objects
 from shared.bus.streams import Streams
@@ -59,6 +68,7 @@ class DashboardSettings:
         rate_hz: Page updates per second.
         layers_period_s: Shortest time between two frontier/graph layers [s].
         instance: Instance id on the bus (several dashboards may watch one mission).
+        allow_hosts: More names the page may be opened by (`Host` header), besides loopback and `host`.
     """
 
     host: str = "127.0.0.1"
@@ -66,6 +76,7 @@ class DashboardSettings:
     rate_hz: float = 10.0
     layers_period_s: float = 1.0
     instance: str = "dashboard"
+    allow_hosts: tuple[str, ...] = ()
 
 
 @dataclass
@@ -105,13 +116,13 @@ class Health:
 class Dashboard:
     """The dashboard's state: the bus, the mission scene and health, and the map deltas sent to pages."""
 
-    def __init__(self, settings: DashboardSettings, bus: Bus) -> None:
+    def __init__(self, settings: DashboardSettings, bus: Bus, key: str | None = None) -> None:
         self.settings = settings
         self.bus = bus
         self.scene = MissionScene()
         self.health = Health()
         self.lock = threading.Lock()
-        self.token = secrets.token_urlsafe(16)
+        self.guard = Guard(key or new_key(), refused=bus.rejections, log=log)  # refusals go in the heartbeat
         self.deltas: deque[tuple[int, np.ndarray, np.ndarray]] = deque(maxlen=DELTA_HISTORY)
         self.delta_seq = 0
         self.commands: list[str] = []
@@ -149,15 +160,19 @@ class Dashboard:
             self.scene.changed = []  # the pages get the whole map in their init
         return True
 
-    def command(self, what: str) -> None:
-        """Publish an e-stop (`estop`) or land-all (`land`), as `marvel estop [--land]` does."""
+    def command(self, what: str) -> dict[str, Any]:
+        """Publish an e-stop (`estop`) or land-all (`land`), as `marvel estop [--land]` does; what was sent."""
         reason = f"dashboard {self.settings.instance}"
+        hdr = self.bus.stamp()
         if what == "estop":
-            self.bus.publish(Streams.ESTOP, EStop(hdr=self.bus.stamp(), reason=reason))
+            self.bus.publish(Streams.ESTOP, EStop(hdr=hdr, reason=reason))
         else:
-            self.bus.publish(Streams.LAND_ALL, LandAll(hdr=self.bus.stamp(), reason=reason))
+            self.bus.publish(Streams.LAND_ALL, LandAll(hdr=hdr, reason=reason))
         self.commands.append(what)
         log.warning("%s sent from the dashboard", "emergency stop" if what == "estop" else "land-all")
+        at = time.strftime("%H:%M:%S", time.localtime(hdr.t_wall_ns / 1e9))
+        return {"sent": what, "message": "EStop" if what == "estop" else "LandAll", "mission": self.bus.keys.mission,
+                "sender": hdr.sender, "seq": hdr.seq, "at": at}
 
     # ------------------------------------------------------------------ page side
     def init_frame(self) -> dict[str, Any]:
@@ -166,7 +181,7 @@ class Dashboard:
             s = self.scene
             info, grid = s.info, s.grid
             fov, rng = s.sensor()
-            return {"type": "init", "token": self.token, "mission": self.bus.keys.mission,
+            return {"type": "init", "mission": self.bus.keys.mission,
                     "map": None if info is None or grid is None else {
                         "name": info.name, "width": info.width, "height": info.height, "cell_m": info.cell_m,
                         "start": [info.start_col, info.start_row],
@@ -199,7 +214,7 @@ class Dashboard:
         pending = [d for d in self.deltas if d[0] > since_delta]
         frame: dict[str, Any] = {"type": "tick", "drones": drones, "coverage": coverage, "health": health,
                                  "mission_state": state, "delta_seq": self.delta_seq, "map_known": map_known,
-                                 "commands": list(self.commands)}
+                                 "commands": list(self.commands), "refused": dict(self.guard.counts)}
         if pending and pending[0][0] != since_delta + 1:
             frame["resync"] = True  # the page fell behind the kept history: it asks for init again
         elif pending:
@@ -213,27 +228,110 @@ class Dashboard:
         return frame
 
 
-def make_app(dash: Dashboard) -> Starlette:
-    """The Starlette app of a dashboard: the page, its files, the WebSocket and the two command endpoints."""
-    period = 1.0 / dash.settings.rate_hz
+def describe(scope: Scope) -> str:
+    """A request in one line for the log: method, path, client, `Host` and `Origin`."""
+    headers = Headers(scope=scope)
+    client = scope.get("client") or ("?", 0)
+    method = scope.get("method", "WS") if scope["type"] == "http" else "WS"
+    return (f"{method} {scope.get('path', '?')} from {client[0]}:{client[1]} "
+            f"(Host {headers.get('host')!r}, Origin {headers.get('origin')!r})")
 
-    async def index(_request: Request) -> Response:
+
+class GuardMiddleware:
+    """The checks of every request and WebSocket before any route (`Guard.check`), and the page's security headers
+    on every answer."""
+
+    def __init__(self, app: ASGIApp, guard: Guard) -> None:
+        self.app = app
+        self.guard = guard
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """Refuse a request from anywhere but the dashboard's own page (421/403; a WebSocket: closed, 403)."""
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        headers = Headers(scope=scope)
+        host = headers.get("host")
+        ws = scope["type"] == "websocket"
+        need_origin = ws or scope.get("method", "GET") not in ("GET", "HEAD")
+        refusal = self.guard.check(host, headers.get("origin"), headers.get("sec-fetch-site"), need_origin)
+        if refusal is not None:
+            status, reason = refusal
+            self.guard.refuse(reason, describe(scope))
+            if ws:
+                await send({"type": "websocket.close", "code": 1008})  # before accept: the handshake gets 403
+            else:
+                await PlainTextResponse(f"refused: {reason}\n", status_code=status)(scope, receive, send)
+            return
+        policy = ("default-src 'self'; img-src 'self' data:; connect-src 'self' ws://" + str(host) + "; "
+                  "frame-ancestors 'none'; base-uri 'none'; form-action 'none'")
+
+        async def send_with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                extra = [(b"content-security-policy", policy.encode()), (b"x-frame-options", b"DENY"),
+                         (b"referrer-policy", b"no-referrer"), (b"x-content-type-options", b"nosniff"),
+                         (b"cache-control", b"no-store")]
+                message = {**message, "headers": [*message.get("headers", []), *extra]}
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
+
+
+def make_app(dash: Dashboard) -> Starlette:
+    """The Starlette app of a dashboard: the login, the page, its files, the WebSocket and the two command routes
+    (every request checked by `GuardMiddleware`; anything else 404)."""
+    period = 1.0 / dash.settings.rate_hz
+    guard = dash.guard
+
+    def refused(request: Request, reason: str, status: int, text: str) -> Response:
+        guard.refuse(reason, describe(request.scope))
+        return PlainTextResponse(f"refused: {text}\n", status_code=status)
+
+    async def index(request: Request) -> Response:
+        if not guard.session_ok(request.cookies):
+            return refused(request, "no session", 401, "open the dashboard with the URL (with its key) that "
+                           "`marvel up --dashboard` or `marvel dashboard` printed")
         return FileResponse(STATIC / "index.html")
 
+    async def login(request: Request) -> Response:
+        if not guard.key_ok(request.query_params.get("key")):
+            return refused(request, "wrong key", 403, "wrong or missing key")
+        r = RedirectResponse("/", status_code=303)  # the key leaves the address bar (and the history)
+        r.set_cookie(guard.cookie_name, guard.session, httponly=True, samesite="strict", path="/")
+        return r
+
     async def command(request: Request) -> Response:
+        what = "estop" if request.url.path == "/api/estop" else "land"
+        if request.headers.get("origin") is None:
+            return refused(request, "no origin", 403, "a command needs the page's Origin")
+        ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if ctype != "application/json":
+            return refused(request, "content type", 415, "commands are application/json only")
+        if not guard.session_ok(request.cookies):
+            return refused(request, "no session", 403, "no session: open the dashboard with its key first")
         try:
             body = await request.json()
         except ValueError:
-            return JSONResponse({"error": "a JSON body is required"}, status_code=400)
-        if not isinstance(body, dict) or body.get("token") != dash.token or body.get("confirm") is not True:
-            return JSONResponse({"error": "token and confirmation required"}, status_code=403)
-        what = request.path_params["what"]
-        await asyncio.to_thread(dash.command, what)
-        return JSONResponse({"sent": what})
+            return refused(request, "body", 400, "a JSON body is required")
+        if not isinstance(body, dict) or body.get("confirm") is not True:
+            return refused(request, "body", 400, 'the body must be {"confirm": true}')
+        return JSONResponse(await asyncio.to_thread(dash.command, what))
+
+    async def missing(request: Request, exc: Exception) -> Response:
+        status = exc.status_code if isinstance(exc, HTTPException) else 404
+        return refused(request, "not found" if status == 404 else f"status {status}", status,
+                       "no such route" if status == 404 else f"{status}")
 
     async def stream(ws: WebSocket) -> None:
+        if not guard.session_ok(ws.cookies):
+            guard.refuse("no session", describe(ws.scope))
+            await ws.close(code=1008)  # before accept: the handshake gets 403
+            return
         await ws.accept()
-        await ws.send_text(json.dumps(await asyncio.to_thread(dash.init_frame)))
+        try:
+            await ws.send_text(json.dumps(await asyncio.to_thread(dash.init_frame)))
+        except (WebSocketDisconnect, RuntimeError):
+            return  # gone already
         state = {"delta": dash.delta_seq, "coverage": len(dash.scene.coverage), "layers": False}
         next_layers = 0.0
 
@@ -267,16 +365,25 @@ def make_app(dash: Dashboard) -> Starlette:
         finally:
             reader.cancel()
 
-    return Starlette(routes=[Route("/", index), Route("/api/{what:str}", command, methods=["POST"]),
-                             WebSocketRoute("/ws", stream), Mount("/static", StaticFiles(directory=STATIC))])
+    routes = [Route("/", index), Route("/login", login), Route("/api/estop", command, methods=["POST"]),
+              Route("/api/land", command, methods=["POST"]), WebSocketRoute("/ws", stream),
+              Mount("/static", StaticFiles(directory=STATIC))]
+    app = Starlette(routes=routes, middleware=[Middleware(GuardMiddleware, guard=guard)],
+                    exception_handlers={404: missing, 405: missing})
+    app.router.redirect_slashes = False  # `/api/land/` is not found, not redirected
+    return app
 
 
 def main(settings: DashboardSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
-    """Serve the dashboard until stopped (Ctrl-C, or the mission's end)."""
+    """Serve the dashboard until stopped (Ctrl-C, or the mission's end). Its key: the launcher's (`KEY_ENV`), or
+    a new one, printed in the page's URL."""
     from services.runtime import service_runtime
 
+    key = os.environ.pop(KEY_ENV, None) or None  # not passed on to anything this process starts
     with service_runtime(bus_settings, "operator", settings.instance, stop) as rt:
-        dash = Dashboard(settings, rt.bus)
+        dash = Dashboard(settings, rt.bus, key)
+        if settings.port:
+            dash.guard.bind(settings.host, settings.port, settings.allow_hosts)
         dash.attach()
         rt.announce()
         config = uvicorn.Config(make_app(dash), host=settings.host, port=settings.port, log_level="warning",
@@ -290,7 +397,13 @@ def main(settings: DashboardSettings, bus_settings: BusSettings, stop: threading
             log.error("cannot serve on %s:%d", settings.host, settings.port)
             return 1
         port = server.servers[0].sockets[0].getsockname()[1]
-        print(f"dashboard: http://{settings.host}:{port}/ (mission {bus_settings.mission})", flush=True)
+        dash.guard.bind(settings.host, port, settings.allow_hosts)
+        if key is None:  # our own key: this is where the operator gets it
+            print(f"dashboard: {login_url(settings.host, port, dash.guard.key)} (mission {bus_settings.mission})",
+                  flush=True)
+        else:  # the launcher's: it printed the URL with the key, which stays out of this log
+            print(f"dashboard: http://{host_name(settings.host)}:{port}/ (mission {bus_settings.mission}; open it "
+                  "with the URL the launcher printed)", flush=True)
         freeze_startup_objects()
         period = 1.0 / settings.rate_hz
         while not rt.stop.wait(period):
@@ -309,8 +422,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=8050, help="TCP port (0: any free one)")
     p.add_argument("--rate", type=float, default=10.0, help="page updates per second")
     p.add_argument("--instance", default="dashboard", help="instance id (several dashboards may watch a mission)")
+    p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                   help="another name the page may be opened by (its Host header; loopback names and --host are "
+                   "always accepted; repeatable)")
 
 
 def settings_from(args: argparse.Namespace) -> DashboardSettings:
     """Settings from parsed CLI options."""
-    return DashboardSettings(host=args.host, port=args.port, rate_hz=args.rate, instance=args.instance)
+    return DashboardSettings(host=args.host, port=args.port, rate_hz=args.rate, instance=args.instance,
+                             allow_hosts=tuple(args.allow_host))

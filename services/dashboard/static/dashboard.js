@@ -1,5 +1,6 @@
 // marvel-swarm live dashboard: one WebSocket, the belief map kept from deltas, drones drawn on top.
 // Frames: cells are (x=col, y=row) of the map grid; drone positions are map-frame metres from the start cell.
+// The page holds no secret: its session cookie (HttpOnly) authenticates the WebSocket and the two commands.
 "use strict";
 
 const FREE = 255, OCC = 1;
@@ -7,8 +8,8 @@ const PALETTE = ["#2f8cff", "#19b37a", "#b05cff", "#ff7a1a", "#00b8c4", "#d6336c
 const MODE_MARK = { lost: "#ff9a2e", estop: "#ff2d2d", landed: "#8a8f98", landing: "#c9a0ff" };
 
 const dash = {
-  frames: 0, frameTimes: [], drones: {}, coverage: [], trails: {}, map: null, token: "", layers: null,
-  commands: [], mission: "", state: "-",
+  frames: 0, frameTimes: [], drones: {}, coverage: [], trails: {}, map: null, layers: null,
+  commands: [], mission: "", state: "-", connected: false, downSince: null, lastFrame: 0, lastCommand: null,
   updatesPerSecond() {  // over the last 5 s, counted here in the page
     const now = performance.now();
     return this.frameTimes.filter((t) => now - t <= 5000).length / 5;
@@ -39,7 +40,6 @@ function paintCell(i, v) {
 }
 
 function onInit(f) {
-  dash.token = f.token;
   dash.mission = f.mission;
   dash.fov = f.fov_deg; dash.range = f.range_m;
   document.getElementById("mission").textContent = f.mission;
@@ -79,6 +79,7 @@ function onTick(f) {
   for (const c of f.coverage) dash.coverage.push(c);
   if (f.layers) { dash.layers = f.layers; baseDirty = true; }
   dash.commands = f.commands;
+  dash.refused = f.refused || {};
   dash.state = f.mission_state;
   drawMap();
   if (dash.coverage.length !== lastCoverageDrawn) { drawCharts(); lastCoverageDrawn = dash.coverage.length; }
@@ -204,34 +205,102 @@ function drawTables(f) {
     Object.entries(f.health.rates).map(([k, v]) => `${k} ${v}`).join(", ");
   const gone = f.health.tokens_gone;
   document.getElementById("gone").textContent = gone.length ? `liveliness gone: ${gone.join(", ")}` : "";
+  const refused = Object.entries(dash.refused);
+  document.getElementById("refused").textContent = refused.length ? "requests refused by the dashboard " +
+    `(not from this page): ${refused.map(([k, v]) => `${k} ${v}`).join(", ")}` : "";
 }
 
-async function command(what, question) {
+function hms(d) { return d.toTimeString().slice(0, 8); }
+
+function setConnected(up, why) {  // the whole page says when what it shows is stale
+  if (up) {
+    dash.connected = true; dash.downSince = null;
+    document.body.classList.remove("disconnected");
+    document.getElementById("offline").hidden = true;
+    link.textContent = "live"; link.className = "ok";
+    return;
+  }
+  if (dash.connected || dash.downSince === null) dash.downSince = new Date();
+  dash.connected = false;
+  document.body.classList.add("disconnected");
+  document.getElementById("offline_since").textContent = `since ${hms(dash.downSince)} (${why})`;
+  document.getElementById("offline").hidden = false;
+  link.textContent = "DISCONNECTED"; link.className = "bad";
+}
+
+function showResult(kind, title, detail) {
+  const box = document.getElementById("cmdresult");
+  box.className = kind;
+  box.replaceChildren(document.createTextNode(title));
+  if (detail) { const s = document.createElement("small"); s.textContent = detail; box.appendChild(s); }
+  box.hidden = false;
+}
+
+async function command(what, label, question) {  // says at once whether the server published it
   if (!window.confirm(question)) return;
-  const r = await fetch(`/api/${what}`, {
-    method: "POST", headers: { "content-type": "application/json" },
-    body: JSON.stringify({ token: dash.token, confirm: true }),
-  });
-  if (!r.ok) window.alert(`${what} failed: ${r.status}`);
+  const t0 = performance.now();
+  showResult("pending", `${label}: sending...`);
+  const ctl = new AbortController();
+  const timer = setTimeout(() => ctl.abort(), 3000);
+  let r = null, why = "";
+  try {
+    r = await fetch(`/api/${what}`, {
+      method: "POST", headers: { "content-type": "application/json" }, body: JSON.stringify({ confirm: true }),
+      credentials: "same-origin", cache: "no-store", signal: ctl.signal,
+    });
+  } catch (e) {
+    why = ctl.signal.aborted ? "no answer from the dashboard server within 3 s"
+      : "the dashboard server cannot be reached";
+  } finally { clearTimeout(timer); }
+  let answer = null;
+  if (r) {
+    try { answer = r.ok ? await r.json() : (await r.text()).trim(); } catch (e) { answer = null; }
+    if (!r.ok) why = `the dashboard server refused it: ${r.status} ${answer || ""}`;
+  }
+  const delivered = Boolean(r && r.ok && answer && answer.sent === what);
+  if (delivered) {
+    showResult("ok", `${label} DELIVERED`, `the dashboard server published ${answer.message} for mission ` +
+      `${answer.mission} at ${answer.at} (sender ${answer.sender}, seq ${answer.seq})`);
+  } else {
+    if (!why) why = "the dashboard server's answer is not a confirmation";
+    showResult("fail", `${label} NOT DELIVERED`, `${why}. Use \`marvel estop\` (or the radio's kill switch) NOW.`);
+  }
+  dash.lastCommand = { what, delivered, why, answer, at: Date.now(), tookMs: performance.now() - t0 };
 }
 
-document.getElementById("estop").onclick = () =>
-  command("estop", "EMERGENCY STOP: cut the motors of every drone of this mission now?");
-document.getElementById("land").onclick = () => command("land", "Land every drone of this mission where it is?");
+const link = document.getElementById("link");
+document.getElementById("estop").onclick = () => command("estop", "EMERGENCY STOP",
+  "EMERGENCY STOP: cut the motors of every drone of this mission now?");
+document.getElementById("land").onclick = () => command("land", "LAND ALL",
+  "Land every drone of this mission where it is?");
+document.getElementById("cmdresult").onclick = (e) => { e.currentTarget.hidden = true; };
 document.getElementById("layers").onchange = (e) => {
-  ws.send(JSON.stringify({ layers: e.target.checked }));
+  if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify({ layers: e.target.checked }));
   baseDirty = true;
 };
 
 let ws = null;
 function connect() {
-  ws = new WebSocket(`ws://${location.host}/ws`);
-  const link = document.getElementById("link");
-  ws.onopen = () => { link.textContent = "live"; link.className = "ok"; };
-  ws.onclose = () => { link.textContent = "disconnected: retrying"; link.className = "bad"; setTimeout(connect, 1000); };
-  ws.onmessage = (ev) => {
+  const sock = new WebSocket(`ws://${location.host}/ws`);
+  ws = sock;
+  sock.onopen = () => {
+    dash.lastFrame = performance.now(); setConnected(true);
+    sock.send(JSON.stringify({ layers: document.getElementById("layers").checked }));
+  };
+  sock.onclose = () => {
+    if (ws !== sock) return;
+    setConnected(false, "connection lost");
+    setTimeout(connect, 1000);
+  };
+  sock.onmessage = (ev) => {
+    dash.lastFrame = performance.now();
+    if (!dash.connected) setConnected(true);
     const f = JSON.parse(ev.data);
     if (f.type === "init") onInit(f); else onTick(f);
   };
 }
+setInterval(() => {  // an open socket that brings nothing (a frozen server) is stale too
+  if (dash.connected && performance.now() - dash.lastFrame > 2000) setConnected(false, "no update for 2 s");
+}, 500);
+setConnected(false, "connecting");
 connect();
