@@ -238,7 +238,7 @@ def test_that_the_report_has_an_events_table_final_modes_and_the_launchers_resta
     assert "| 5.0 | orphan_landing | cf2 | planner lost \\| gone (by arbiter-main) |" in md
     assert "| 10.2 | exited | map-server | code -9 (SIGKILL); restarted 1.2 s later |" in md
     assert "| 11.5 | restarted | map-server | restart 1 (it had exited with code -9 (SIGKILL)) |" in md
-    assert "| 20.0 | exited_for_good | planner-cf3 | code 1; not restarted (after 2 restarts) |" in md
+    assert "| 20.0 | exited_for_good | planner-cf3 | code 1; not restarted (restarts so far: 2) |" in md
     assert "| 30.0 | end | launcher | estop |" in md  # at the mission end heard, whatever the reason
     assert "* final modes (the last state each bridge published): cf1 lost" in md
     assert "* restarts: map-server 1, planner-cf3 2" in md

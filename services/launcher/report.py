@@ -110,7 +110,7 @@ def launcher_events(exits: Sequence[ChildExit], t0_ns: int) -> list[Event]:
         t_s = x.t_s - t0_ns / 1e9
         if x.restart_t_s is None:
             out.append(Event(t_s, "exited_for_good", x.name,
-                             f"{exit_text(x.code)}; not restarted (after {x.restarts} restarts)"))
+                             f"{exit_text(x.code)}; not restarted (restarts so far: {x.restarts})"))
         else:
             out.append(Event(t_s, "exited", x.name,
                              f"{exit_text(x.code)}; restarted {x.restart_t_s - x.t_s:.1f} s later"))
