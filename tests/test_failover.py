@@ -4,6 +4,7 @@ and finish the map; with a standby planner on the bus, the standby takes the dro
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -112,22 +113,46 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path,
 
 
 @pytest.mark.timeout(400)
-def test_that_a_killed_arbiter_is_restarted_and_approves_nothing_until_it_knows_where_the_drones_are(
+def test_that_a_killed_arbiter_or_bridge_is_restarted_and_the_drones_go_on_from_where_they_are(
         tmp_path: Path) -> None:
+    # two kills in one mission: the arbiter (approves nothing until it knows where the drones are), then the
+    # simulated bridge (its drones resume from their last published states, not from their take-off poses)
     proc, ep = start_up(tmp_path, "fa", 4, "generated:3", "--speed", "20", "--max-time", "300")
+    lock = threading.Lock()
+    last: dict[str, AgentState] = {}
+    firsts: dict[str, AgentState] = {}
+    origin: dict[str, AgentState] = {}  # each drone's first state: its take-off pose
+    bridge_killed = threading.Event()
     try:
         bus = client(ep, "fa")
         cov: list[float] = []
         goals: list[tuple[float, Goal]] = []
+
+        def on_state(m: AgentState, _k: str) -> None:
+            with lock:
+                origin.setdefault(m.agent, m)
+                if not bridge_killed.is_set():
+                    last[m.agent] = m
+                elif m.hdr.sender != last[m.agent].hdr.sender or m.hdr.seq < last[m.agent].hdr.seq:
+                    firsts.setdefault(m.agent, m)  # the restarted bridge's first state of this drone
+
         bus.subscribe(Streams.MISSION, lambda m, _k: cov.append(m.coverage))
         bus.subscribe(Streams.GOAL, lambda m, _k: goals.append((time.monotonic(), m)))
-        await_for(lambda: bool(cov) and cov[-1] > 0.4, 200, "mission under way")
+        bus.subscribe(Streams.STATE, on_state)
+        await_for(lambda: bool(cov) and cov[-1] > 0.3, 200, "mission under way")
         pid = _child_pid(proc.pid, "service arbiter")
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
         t_kill = time.monotonic()
         await_for(lambda: _child_pid(proc.pid, "service arbiter") not in (None, pid), 10, "arbiter restarted")
         t_back = time.monotonic()
+        await_for(lambda: bool(cov) and cov[-1] > 0.6, 200, "most of the map")
+        pid = _child_pid(proc.pid, "service bridge-sim")
+        assert pid is not None
+        with lock:
+            os.kill(pid, signal.SIGKILL)
+            bridge_killed.set()
+        await_for(lambda: len(firsts) == 4, 30, "every drone's state from the restarted bridge")
         rc = proc.wait(300)
         bus.close()
     finally:
@@ -136,13 +161,26 @@ def test_that_a_killed_arbiter_is_restarted_and_approves_nothing_until_it_knows_
     report = json.loads((run / "report.json").read_text())
     assert_safe(run, "generated:3", 4)  # whatever failed, no drone came too close to another or left the fence
     assert rc == 0, (tmp_path / "up.log").read_text()[-2000:]
-    assert report["end_reason"] == "coverage" and report["restarts"] == {"arbiter": 1}
+    assert report["end_reason"] == "coverage" and report["restarts"] == {"arbiter": 1, "bridge-sim": 1}
     assert not [g for t, g in goals if t_kill + 0.05 < t < t_back], "a goal was approved while no arbiter ran"
     after = [t - t_back for t, g in goals if t > t_back and not g.hold]
     assert after, "no goal after the restart"
     log = (run / "logs" / "arbiter.log").read_text()
     print(f"first approved goal {min(after):.2f} s after the restarted arbiter's process appeared")
-    assert "knows where every drone will be" in log  # the intents that came meanwhile waited for its gate
+    assert log.count("knows where every drone will be") == 2  # each arbiter's gate opened (intents waited)
+    errors = {a: math.hypot(firsts[a].x_m - last[a].x_m, firsts[a].y_m - last[a].y_m) for a in firsts}
+    home = {a: math.hypot(origin[a].x_m - last[a].x_m, origin[a].y_m - last[a].y_m) for a in firsts}
+    print("bridge-sim restarted: each drone's first state against its last before the kill: "
+          + ", ".join(f"{a} {last[a].mode}->{firsts[a].mode} {errors[a]:.3f} m off (its take-off pose "
+                      f"{home[a]:.1f} m away; path {last[a].path_m:.1f}->{firsts[a].path_m:.1f} m)"
+                      for a in sorted(firsts)))
+    # where they were, not at their take-off poses: within one state period of flight (states go out at 20 Hz,
+    # the black box is written after each round of them, at 1 m/s x the time scale of 20: 1 m a period)
+    assert max(errors.values()) <= 1.5, errors
+    assert sum(home.values()) > 4 * 3.0, home  # (the take-off poses are far: the check means something)
+    assert all(firsts[a].mode in ("flying", "hovering") for a in firsts if last[a].mode in ("flying", "hovering"))
+    assert all(firsts[a].z_m > 0.5 for a in firsts if last[a].mode == "flying")  # still in the air, no take-off
+    assert all(firsts[a].path_m >= last[a].path_m - 1e-6 for a in firsts)  # odometers go on
 
 
 def _fair_share(paths: dict[str, float], agent: str) -> tuple[float, float]:
