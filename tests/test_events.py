@@ -86,6 +86,22 @@ def test_that_an_orphan_landing_is_one_event_until_the_drone_gets_another_goal()
     assert events[0].detail == "planner lost (no heartbeat) (by arbiter-main)"
 
 
+def test_that_an_orphan_landed_drone_ordered_off_again_is_an_order_and_a_take_off_again() -> None:
+    log = EventLog()
+    modes = ["idle", "takeoff", "flying", "landing", "landed", "landed", "takeoff", "flying"]
+    for i, mode in enumerate(modes):
+        log.feed(state("cf2", mode, i + 1), i * S)
+        if mode == "flying" and i == 2:
+            log.feed(goal("cf2", 1, land=True, reason="orphan landing: planner lost"), i * S + 1)
+        if mode == "landed" and i == 5:
+            for seq in (2, 3):  # repeated until the drone is up
+                log.feed(Goal(hdr=hdr("arbiter-main", seq), agent="cf2", goal_id=seq, x_m=0, y_m=0, z_m=1,
+                              yaw_rad=0, intent_seq=0, takeoff=True, reason="re-take-off: planner back"), i * S + seq)
+    assert kinds(log.events(0)) == [("took_off", "cf2"), ("orphan_landing", "cf2"), ("landed", "cf2"),
+                                    ("takeoff_order", "cf2"), ("took_off_again", "cf2")]
+    assert log.events(0)[3].detail == "re-take-off: planner back (by arbiter-main)"
+
+
 def test_that_a_rising_error_count_is_one_event_per_rise_at_most_every_5_s_and_the_last_count_is_listed() -> None:
     log = EventLog(error_every_s=5.0)
     counts = [0, 0, 1, 1, 2, 3, 3, 3]  # heartbeats every 0.5 s

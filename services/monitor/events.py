@@ -7,7 +7,7 @@ fact, and `EventLog.events(t0_ns)` gives the time-ordered list. Each happening i
 * a drone's mode (its bridge's `AgentState.mode`): one event per change into `lost`, out of `lost`, into `estop`
   and into `landed`, and one per take-off (from the ground; `took_off_again` once it had flown before);
 * an orphan landing (a `Goal` with `land=True`): once per drone until it gets a goal that is not a landing; the
-  same for an order to take a landed drone off again (`Goal.takeoff`, where the goal has that field);
+  same for an order to take a landed drone off again (`Goal.takeoff`, `takeoff_order`);
 * `EStop`, `LandAll` and `MissionEnd`: once per sender and reason (repeats and relays are counted, not listed);
 * a service's heartbeats: `service_silent` once they stop for `silent_s`, `service_back` when they come again or
   a new process of the same sender starts (its sequence numbers begin anew); a planner that comes back while a
@@ -180,8 +180,7 @@ class EventLog:
         elif g.agent not in self._landing:
             self._landing.add(g.agent)
             self._add(t, "orphan_landing", g.agent, f"{g.reason or 'land'} (by {g.hdr.sender})")
-        takeoff = bool(getattr(g, "takeoff", False))  # the arbiter's order to fly a landed drone again
-        if not takeoff:
+        if not g.takeoff:  # the arbiter's order to fly a landed orphan again once its planner is back
             self._relaunching.discard(g.agent)
         elif g.agent not in self._relaunching:
             self._relaunching.add(g.agent)
