@@ -43,14 +43,7 @@ def make_run_folder(parent: Path, mission: str, wall_s: float | None = None, lat
         SwarmError: `parent` cannot hold run folders (it is a file, lies under a file, is on a read-only file
             system, or cannot be made or written): one line, `--out PARENT: why`.
     """
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except FileExistsError:
-        raise SwarmError(f"--out {parent}: exists and is not a folder") from None
-    except NotADirectoryError:
-        raise SwarmError(f"--out {parent}: a part of the path is a file, not a folder") from None
-    except OSError as e:
-        raise SwarmError(f"--out {parent}: cannot make the folder: {e.strerror or e}") from None
+    _make_parent(parent)
     stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(time.time() if wall_s is None else wall_s))
     base = f"{stamp}-{mission}"
     for n in range(1, 1000):
@@ -66,6 +59,46 @@ def make_run_folder(parent: Path, mission: str, wall_s: float | None = None, lat
             point_latest(run)
         return run
     raise SwarmError(f"--out {parent}: no free run folder name for {base}")
+
+
+def check_out_folder(parent: Path) -> None:
+    """Check, before anything starts, that run folders can be made in `parent`: make it (and the folders above) and
+    create, write and remove a probe file in it. A disk with no room left is a warning on stderr, not an error.
+
+    Raises:
+        SwarmError: one line, `--out PARENT: why` (a file, under a file, read-only, cannot be made or written).
+    """
+    _make_parent(parent)
+    probe = parent / f".marvel-probe-{os.getpid()}"
+    try:
+        with probe.open("wb") as f:
+            f.write(b"\0")
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            probe.unlink()
+        if e.errno in _NO_ROOM:
+            print(f"marvel up: warning: --out {parent}: {e.strerror}: the mission's recording and report may not "
+                  "fit", file=sys.stderr, flush=True)
+            return
+        raise SwarmError(f"--out {parent}: cannot write files in it: {e.strerror or e}") from None
+    with contextlib.suppress(OSError):
+        probe.unlink()
+
+
+def _make_parent(parent: Path) -> None:
+    """Make `parent` (and the folders above it).
+
+    Raises:
+        SwarmError: it is a file, lies under a file, or cannot be made (read-only file system, permissions).
+    """
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise SwarmError(f"--out {parent}: exists and is not a folder") from None
+    except NotADirectoryError:
+        raise SwarmError(f"--out {parent}: a part of the path is a file, not a folder") from None
+    except OSError as e:
+        raise SwarmError(f"--out {parent}: cannot make the folder: {e.strerror or e}") from None
 
 
 def _probe(parent: Path, run: Path, reserve_bytes: int) -> None:
