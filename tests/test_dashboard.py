@@ -180,12 +180,14 @@ def _open_dashboard(browser: Any, url: str) -> tuple[Any, Any, list[str]]:
     return ctx, page, errors
 
 
-def _serve(html: str) -> tuple[http.server.ThreadingHTTPServer, int]:
-    """A tiny web server on another loopback port, in a thread, serving `html` at every path."""
+def _serve(html: str, cookies: list[str]) -> tuple[http.server.ThreadingHTTPServer, int]:
+    """A tiny web server on another loopback port, in a thread, serving `html` at every path and keeping the
+    `Cookie` headers browsers send it."""
     page = html.encode()
 
     class Handler(http.server.BaseHTTPRequestHandler):
         def do_GET(self) -> None:
+            cookies.append(self.headers.get("Cookie") or "")
             self.send_response(200)
             self.send_header("Content-Type", "text/html; charset=utf-8")
             self.send_header("Content-Length", str(len(page)))
@@ -222,13 +224,17 @@ def test_that_no_page_of_another_origin_nor_a_forged_request_can_command_the_fle
     (cookie,) = ctx.cookies()
     assert cookie["httpOnly"] and cookie["sameSite"] == "Strict" and cookie["path"] == "/", cookie
     assert key not in cookie["value"]
-    assert frames and not any(key in f or cookie["value"] in f for f in frames), "a secret went over the socket"
+    token = page.evaluate("sessionStorage.getItem('marvel-dashboard-page')")  # the page token: this tab's only
+    assert len(token) == 64 and token not in (key, cookie["value"])
+    assert frames and not any(s in f for f in frames for s in (key, cookie["value"], token)), \
+        "a secret went over the socket"
     assert page.evaluate("document.cookie") == ""  # the page's script cannot read its session
     refused_before = _refused_total(page)
 
     # Test: a page of another loopback origin, in the browser where the operator is logged in (the cookie would
     # go with its requests: another port of the same host is the same *site*)
-    server, attacker_port = _serve(ATTACKER_PAGE)
+    stolen: list[str] = []
+    server, attacker_port = _serve(ATTACKER_PAGE, stolen)
     seen: list[tuple[str, str, int]] = []  # what the browser's network saw (no-cors answers included)
     evil = ctx.new_page()
     evil.on("response", lambda r: seen.append((r.request.method, r.url, r.status)))
@@ -260,7 +266,12 @@ def test_that_no_page_of_another_origin_nor_a_forged_request_can_command_the_fle
     browser_attempts = len(cross) + len(rebind)
     # Test: direct requests (not a browser), with the operator's own session cookie where it matters
     session = f"{cookie['name']}={cookie['value']}"
-    good = {"Origin": own, "Content-Type": "application/json", "Cookie": session}
+    good = {"Origin": own, "Content-Type": "application/json", "Cookie": session, "X-Marvel-Page": token}
+    ws_good = {**WS_HEADERS, "Origin": own, "Cookie": session, "Sec-WebSocket-Protocol": f"marvel-dashboard, t.{token}"}
+    # the attacker's server got the dashboard's cookie (a browser sends a host's cookies to all its ports), not
+    # the page token
+    assert any(session in c for c in stolen), stolen
+    thief = {"Origin": own, "Content-Type": "application/json", "Cookie": session}
     body = b'{"confirm": true}'
     direct = [
         ("GET / Host: evil.example", 421, "GET", "/", {"Host": EVIL, "Cookie": session}, None),
@@ -283,6 +294,14 @@ def test_that_no_page_of_another_origin_nor_a_forged_request_can_command_the_fle
         ("POST /api/land wrong cookie", 403, "POST", "/api/land", {**good, "Cookie": f"{cookie['name']}=x"}, body),
         ("POST /api/estop cookie = key", 403, "POST", "/api/estop", {**good, "Cookie": f"{cookie['name']}={key}"},
          body),
+        ("POST /api/estop stolen cookie, forged Origin", 403, "POST", "/api/estop", thief, body),
+        ("POST /api/land stolen cookie, forged Origin", 403, "POST", "/api/land", thief, body),
+        ("POST /api/estop wrong page token", 403, "POST", "/api/estop", {**thief, "X-Marvel-Page": "0" * 64}, body),
+        ("POST /api/estop page token, no cookie", 403, "POST", "/api/estop",
+         {**good, "Cookie": "other=1"}, body),
+        ("WS /ws stolen cookie, forged Origin", 403, "GET", "/ws",
+         {**ws_good, "Sec-WebSocket-Protocol": "marvel-dashboard"}, None),
+        ("WS /ws wrong page token", 403, "GET", "/ws", {**ws_good, "Sec-WebSocket-Protocol": "t." + "0" * 64}, None),
         ("POST /api/estop not confirmed", 400, "POST", "/api/estop", good, b'{"confirm": false}'),
         ("POST /api/foo", 404, "POST", "/api/foo", good, body),
         ("POST /api/land/", 404, "POST", "/api/land/", good, body),
@@ -295,12 +314,12 @@ def test_that_no_page_of_another_origin_nor_a_forged_request_can_command_the_fle
         ("GET /login no key", 403, "GET", "/login", None, None),
         ("GET / no cookie", 401, "GET", "/", None, None),
         ("GET /static/../access.py", 404, "GET", "/static/../access.py", None, None),
-        ("WS /ws bogus Origin", 403, "GET", "/ws", {**WS_HEADERS, "Cookie": session, "Origin": "http://127.0.0.1:1"},
+        ("WS /ws the page's own credentials (control)", 101, "GET", "/ws", ws_good, None),
+        ("WS /ws bogus Origin", 403, "GET", "/ws", {**ws_good, "Origin": "http://127.0.0.1:1"}, None),
+        ("WS /ws no Origin", 403, "GET", "/ws", {k: v for k, v in ws_good.items() if k != "Origin"}, None),
+        ("WS /ws no cookie", 403, "GET", "/ws", {k: v for k, v in ws_good.items() if k != "Cookie"}, None),
+        ("WS /ws Host evil", 403, "GET", "/ws", {**ws_good, "Host": f"{EVIL}:{port}", "Origin": f"http://{EVIL}:{port}"},
          None),
-        ("WS /ws no Origin", 403, "GET", "/ws", {**WS_HEADERS, "Cookie": session}, None),
-        ("WS /ws no cookie", 403, "GET", "/ws", {**WS_HEADERS, "Origin": own}, None),
-        ("WS /ws Host evil", 403, "GET", "/ws", {**WS_HEADERS, "Cookie": session, "Host": f"{EVIL}:{port}",
-                                                 "Origin": f"http://{EVIL}:{port}"}, None),
     ]
     statuses = [(name, want, _request(port, method, path, headers, data))
                 for name, want, method, path, headers, data in direct]

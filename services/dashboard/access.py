@@ -13,7 +13,13 @@ The buttons of the page command the fleet, so every request is checked (`Guard.c
   Path=/`) by `GET /login?key=KEY` with the run's key, which then redirects to `/` (the key leaves the address
   bar). The key is a per-run secret the launcher hands to the dashboard in its environment (`KEY_ENV`, never in
   argv: argv is readable by every user in /proc); the cookie is an HMAC of it, so a restarted dashboard accepts
-  the pages it served before. Neither is ever sent over the WebSocket.
+  the pages it served before.
+* A browser sends a host's cookies to every port of it: a server on another loopback port that the operator's
+  browser visits receives the session cookie. So the WebSocket and the commands also need the page token, a second
+  HMAC of the key that only the page holds: the login's redirect carries it in the URL fragment (`/#t=TOKEN`,
+  never sent to any server), the page moves it to its `sessionStorage` (one origin's: port and tab) and sends it
+  in `X-Marvel-Page` with each command and as a WebSocket subprotocol (`t.TOKEN`, with `marvel-dashboard`).
+  No secret is ever sent over the WebSocket.
 
 Every refusal is counted by reason and logged (one line each, at most one a second per reason).
 """
@@ -34,6 +40,10 @@ KEY_ENV = "MARVEL_DASHBOARD_KEY"
 
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "[::1]")
 WILDCARDS = ("0.0.0.0", "::", "[::]", "")
+TOKEN_HEADER = "x-marvel-page"
+"""The request header with the page token (a custom header: a cross-origin request with it needs a preflight)."""
+WS_PROTOCOL = "marvel-dashboard"
+"""The WebSocket subprotocol the server accepts; the page token comes as a second one, `t.TOKEN`."""
 LOG_EVERY_S = 1.0
 """At most one log line a second per refusal reason (the others are counted and named in the next line)."""
 
@@ -61,6 +71,11 @@ def session_of(key: str) -> str:
     return hmac.new(key.encode(), b"marvel-dashboard session", hashlib.sha256).hexdigest()
 
 
+def page_token_of(key: str) -> str:
+    """The page token for a key: another HMAC of it (neither the key nor the cookie)."""
+    return hmac.new(key.encode(), b"marvel-dashboard page", hashlib.sha256).hexdigest()
+
+
 def allowed_hosts(bound: str, port: int, extra: Iterable[str] = ()) -> frozenset[str]:
     """The `Host` header values a dashboard bound to `bound:port` answers (lower case)."""
     names = set(LOOPBACK_NAMES) | {host_name(h) for h in extra}
@@ -83,6 +98,7 @@ class Guard:
                  log: logging.Logger | None = None) -> None:
         self.key = key
         self.session = session_of(key)
+        self.page_token = page_token_of(key)
         self.hosts = hosts
         self.port = 0
         self.refused = refused if refused is not None else Rejections()
@@ -123,6 +139,16 @@ class Guard:
         """The request carries this dashboard's session cookie (compared in constant time)."""
         value = cookies.get(self.cookie_name)
         return value is not None and hmac.compare_digest(value.encode(), self.session.encode())
+
+    def page_token_ok(self, value: str | None) -> bool:
+        """The page token (from `X-Marvel-Page`, or a `t.` WebSocket subprotocol), compared in constant time."""
+        return value is not None and hmac.compare_digest(value.encode(), self.page_token.encode())
+
+    @staticmethod
+    def ws_token(protocols: str | None) -> str | None:
+        """The page token among the subprotocols a WebSocket offers (`Sec-WebSocket-Protocol`), if any."""
+        offered = [p.strip() for p in (protocols or "").split(",")]
+        return next((p[2:] for p in offered if p.startswith("t.")), None)
 
     def refuse(self, reason: str, what: str) -> None:
         """Count a refusal and log it (one line; at most one a second per reason, the rest counted)."""

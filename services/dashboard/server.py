@@ -10,9 +10,9 @@ The page (`static/`, bundled, no build step, nothing fetched at run time) opens 
 The e-stop and land-all buttons POST `{"confirm": true}` as `application/json` to `/api/estop` and `/api/land`
 (after the page's own confirmation); the server publishes the same `EStop` / `LandAll` as `marvel estop` and
 answers with what it published. Only the dashboard's own page may: the page is opened with the run's secret key
-(`/login?key=`, exchanged for a session cookie), and every request's `Host` and `Origin` are checked
-(`access.py`); no secret is ever sent over the WebSocket. Those two routes, the page, `/login`, `/static/` and
-`/ws` are all there is: anything else is 404.
+(`/login?key=`, exchanged for a session cookie and a page token only the page holds), and every request's `Host`
+and `Origin` are checked (`access.py`); no secret is ever sent over the WebSocket. Those two routes, the page,
+`/login`, `/static/` and `/ws` are all there is: anything else is 404.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
-from services.dashboard.access import KEY_ENV, Guard, host_name, login_url, new_key
+from services.dashboard.access import KEY_ENV, TOKEN_HEADER, WS_PROTOCOL, Guard, host_name, login_url, new_key
 from services.monitor.scene import MissionScene
 from services.runtime import freeze_startup_objects
 from shared.bus.streams import Streams
@@ -296,7 +296,8 @@ def make_app(dash: Dashboard) -> Starlette:
     async def login(request: Request) -> Response:
         if not guard.key_ok(request.query_params.get("key")):
             return refused(request, "wrong key", 403, "wrong or missing key")
-        r = RedirectResponse("/", status_code=303)  # the key leaves the address bar (and the history)
+        # the key leaves the address bar (and the history); the page token goes in the fragment: to the page only
+        r = RedirectResponse(f"/#t={guard.page_token}", status_code=303)
         r.set_cookie(guard.cookie_name, guard.session, httponly=True, samesite="strict", path="/")
         return r
 
@@ -309,6 +310,8 @@ def make_app(dash: Dashboard) -> Starlette:
             return refused(request, "content type", 415, "commands are application/json only")
         if not guard.session_ok(request.cookies):
             return refused(request, "no session", 403, "no session: open the dashboard with its key first")
+        if not guard.page_token_ok(request.headers.get(TOKEN_HEADER)):
+            return refused(request, "no page token", 403, "no page token: open the dashboard with its key again")
         try:
             body = await request.json()
         except ValueError:
@@ -323,11 +326,12 @@ def make_app(dash: Dashboard) -> Starlette:
                        "no such route" if status == 404 else f"{status}")
 
     async def stream(ws: WebSocket) -> None:
-        if not guard.session_ok(ws.cookies):
-            guard.refuse("no session", describe(ws.scope))
+        session = guard.session_ok(ws.cookies)
+        if not session or not guard.page_token_ok(guard.ws_token(ws.headers.get("sec-websocket-protocol"))):
+            guard.refuse("no session" if not session else "no page token", describe(ws.scope))
             await ws.close(code=1008)  # before accept: the handshake gets 403
             return
-        await ws.accept()
+        await ws.accept(subprotocol=WS_PROTOCOL)
         try:
             await ws.send_text(json.dumps(await asyncio.to_thread(dash.init_frame)))
         except (WebSocketDisconnect, RuntimeError):

@@ -1,6 +1,8 @@
 // marvel-swarm live dashboard: one WebSocket, the belief map kept from deltas, drones drawn on top.
 // Frames: cells are (x=col, y=row) of the map grid; drone positions are map-frame metres from the start cell.
-// The page holds no secret: its session cookie (HttpOnly) authenticates the WebSocket and the two commands.
+// Authentication: the session cookie (HttpOnly: this script cannot read it) and the page token, which the login's
+// redirect put in the URL fragment (never sent to a server); it moves to this tab's sessionStorage (this origin's
+// only) and goes with each command (X-Marvel-Page) and as a WebSocket subprotocol. No secret comes over the socket.
 "use strict";
 
 const FREE = 255, OCC = 1;
@@ -16,6 +18,13 @@ const dash = {
   },
 };
 window.marvelDash = dash;
+
+const PAGE_KEY = "marvel-dashboard-page";
+(() => {
+  const m = location.hash.match(/^#t=([0-9a-f]{64})$/);
+  if (m) { sessionStorage.setItem(PAGE_KEY, m[1]); history.replaceState(null, "", location.pathname); }
+})();
+const pageToken = sessionStorage.getItem(PAGE_KEY) || "";
 
 const mapCanvas = document.getElementById("map");
 const ctx = mapCanvas.getContext("2d");
@@ -245,7 +254,8 @@ async function command(what, label, question) {  // says at once whether the ser
   let r = null, why = "";
   try {
     r = await fetch(`/api/${what}`, {
-      method: "POST", headers: { "content-type": "application/json" }, body: JSON.stringify({ confirm: true }),
+      method: "POST", headers: { "content-type": "application/json", "x-marvel-page": pageToken },
+      body: JSON.stringify({ confirm: true }),
       credentials: "same-origin", cache: "no-store", signal: ctl.signal,
     });
   } catch (e) {
@@ -281,7 +291,7 @@ document.getElementById("layers").onchange = (e) => {
 
 let ws = null;
 function connect() {
-  const sock = new WebSocket(`ws://${location.host}/ws`);
+  const sock = new WebSocket(`ws://${location.host}/ws`, ["marvel-dashboard", `t.${pageToken || "none"}`]);
   ws = sock;
   sock.onopen = () => {
     dash.lastFrame = performance.now(); setConnected(true);
@@ -302,5 +312,5 @@ function connect() {
 setInterval(() => {  // an open socket that brings nothing (a frozen server) is stale too
   if (dash.connected && performance.now() - dash.lastFrame > 2000) setConnected(false, "no update for 2 s");
 }, 500);
-setConnected(false, "connecting");
+setConnected(false, pageToken ? "connecting" : "this tab has no page token: open the URL with the key again");
 connect();
