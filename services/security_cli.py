@@ -37,7 +37,8 @@ def add_security_arguments(p: argparse.ArgumentParser) -> None:
                    help="host names / IPs the router is reached at (its certificate's SANs; localhost and "
                    "127.0.0.1 are always added), e.g. 10.0.0.1,base.local")
     i.add_argument("--launchers", type=_list, default=["main", "base", "fleet", "planning"],
-                   help="launcher instance ids: `marvel up --host NAME` (default main,base,fleet,planning)")
+                   help="launcher instance ids: `marvel up --host NAME` (default main,base,fleet,planning; main, the "
+                   "one-host launcher's, is always issued)")
     i.add_argument("--monitors", type=_list, default=["main"], help="monitor instance ids (default main)")
     i.add_argument("--days", type=int, default=365, help="validity of the instance certificates [days]")
     i.add_argument("--force", action="store_true",
@@ -55,7 +56,8 @@ def cmd_security(args: argparse.Namespace) -> int:
     """Run `marvel security init|add`; errors are ConfigErrors (one line)."""
     root = Path(args.dir)
     if args.security_cmd == "init":
-        ids = default_instances(args.team, args.launchers, args.monitors)
+        # launcher/main (the one-host `marvel up --security DIR`) is always issued, whatever hosts are named
+        ids = default_instances(args.team, ["main", *args.launchers], args.monitors)
         make_authority(root, ids, hosts=args.hosts, days=args.days, force=args.force)
         print(f"wrote {root}: a CA and {len(ids)} instances ({', '.join(identity_name(*x) for x in ids)}); "
               f"router SANs {', '.join(router_hosts(args.hosts))}")

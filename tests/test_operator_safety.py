@@ -312,3 +312,27 @@ def test_that_estop_of_a_mission_that_is_not_there_says_so_and_fails(tmp_path: P
     finally:
         router.close()
     assert r.returncode == 1 and "nothing of mission 'empty' is alive" in r.stdout, r.stdout + r.stderr
+
+
+RADIO_FLEET = """fileversion: 1
+arena: {x_min: -2.0, x_max: 2.0, y_min: -2.0, y_max: 2.0, z_max: 1.5, margin_m: 0.2}
+transform: {scale: 0.04, origin_m: [0.568, -0.616], yaw_offset_deg: 0.0}
+crazyflies:
+  cf1: {uri: "radio://0/80/2M/E7E7E7E701", initial_position: [0.408, -0.616, 0.0], initial_yaw_deg: 90.0}
+  cf2: {uri: "radio://0/80/2M/E7E7E7E702", initial_position: [0.568, -0.776, 0.0], initial_yaw_deg: 90.0}
+"""
+
+
+def test_that_a_service_that_fails_at_start_is_reported_with_its_own_error_line(tmp_path: Path,
+                                                                                 private_dir: Path) -> None:
+    if os.environ.get("MARVEL_HAVE_RADIO"):
+        pytest.skip("a Crazyradio may be plugged in here")
+    fleet = tmp_path / "radio.yaml"
+    fleet.write_text(RADIO_FLEET)
+    r = subprocess.run([sys.executable, "-m", "services.cli", "up", "--bridge", "crazyflie", "--crazyflies", str(fleet),
+                        "--map", "generated:0", "--no-monitor", "--out", str(tmp_path / "runs")],
+                       capture_output=True, text=True, timeout=180, cwd=REPO, check=False)
+    last = r.stderr.strip().splitlines()[-1]
+    assert r.returncode == 2 and last.startswith("marvel: error: the mission did not start: bridge-crazyflie exited"), \
+        r.stderr
+    assert "Cannot find a Crazyradio Dongle" in last and "cf1 (radio://0/80/2M/E7E7E7E701)" in last, last

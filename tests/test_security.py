@@ -362,3 +362,16 @@ def test_that_the_router_log_names_the_denials(router: Router, sec_dir: Path) ->
     named = [line for line in denials if "CertCommonName(planner/cf1)" in line and "Username(planner/cf1)" in line]
     for k in ("agent/cf2/goal", "land_all"):
         assert any(line.endswith(f"on marvel/{MISSION}/{k}") for line in named), k
+
+
+def test_that_the_readme_init_issues_what_a_one_host_secure_launch_needs(tmp_path: Path) -> None:
+    """`security init ... --launchers base,fleet,planning` (the README's line) then `marvel up --security DIR` on one
+    host: every identity the one-host launcher opens has its files (launcher/main was missing)."""
+    from services.launcher.settings import UpSettings
+    from services.launcher.up import _check_credentials
+
+    sec = tmp_path / "sec"
+    assert cli_main(["security", "init", str(sec), "--team", "cf1,cf2,cf3,cf4", "--hosts", "192.168.1.10",
+                     "--launchers", "base,fleet,planning"]) == 0
+    _check_credentials(UpSettings(agents=4, security=str(sec)), ["cf1", "cf2", "cf3", "cf4"])
+    assert (sec / "launcher" / "main" / "cert.pem").is_file() and (sec / "launcher" / "base" / "cert.pem").is_file()

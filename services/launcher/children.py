@@ -117,7 +117,8 @@ class Children:
                 return after[-1] if after else lines[-1]
             if hits:
                 return lines[hits[-1]]
-        errors = [x for x in lines if " ERROR " in x or " CRITICAL " in x]
+        errors = [x.split(" ERROR ", 1)[-1].split(" CRITICAL ", 1)[-1] for x in lines
+                  if " ERROR " in x or " CRITICAL " in x]  # less the logging prefix: time, service, level
         return (errors or lines or ["(empty log)"])[-1]
 
     def dead(self) -> list[str]:
@@ -166,5 +167,6 @@ def wait_alive(bus: Bus, role: str, instance: str, timeout_s: float, children: C
     if dead:
         causes = "; ".join(f"{n} exited (code {children.procs[n].returncode}): {children.last_error(n)}"
                            for n in dead)
-        raise SwarmError(f"{role} {instance} did not come up: {causes} (logs: {children.log_dir})")
+        raise SwarmError(f"the mission did not start: {causes} (while waiting for {role}; logs: "
+                         f"{children.log_dir})")
     raise SwarmError(f"{role} {instance} did not come up within {timeout_s:g} s (logs: {children.log_dir})")

@@ -36,6 +36,7 @@ from services.launcher.faults import RunFaults
 from services.launcher.report import write_report
 from services.launcher.run_folder import (
     REPORT_RESERVE_BYTES,
+    check_out_folder,
     discard_run_folder,
     make_run_folder,
     point_latest,
@@ -250,6 +251,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     sec = settings.security
     if sec is not None:
         _check_credentials(settings, [d[0] for d in drones])
+    check_out_folder(Path(settings.out))  # --out is usable: one error line, not a traceback after the start
     router: list[str] | None = None  # the router as a child process (secure profile)
     if settings.connect:
         endpoint = settings.connect
@@ -269,6 +271,9 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
         elif sec is None:
             print(f"bus: {endpoint} (this user only; from another terminal: marvel estop --mission "
                   f"{settings.mission})", file=sys.stderr, flush=True)
+        else:
+            print(f"bus: {endpoint} (secure profile; from another terminal: marvel estop --security {sec} "
+                  f"--connect {_child_endpoint(endpoint)} --mission {settings.mission})", file=sys.stderr, flush=True)
         if sec is None:
             bus_settings = BusSettings(mission=settings.mission, listen=(endpoint,), mode="router",
                                        run_id=settings.run_id)
@@ -311,6 +316,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     snap: MapSnapshot | None = None
     t_start = time.monotonic()
     faults = RunFaults(t_start)  # what fails at the end is noted here, and the report is still written
+    started = False
     try:
         bus.claim()
         attach(bus, view, lock, rec)
@@ -348,6 +354,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
                     record_map_info(bus, rec, info)
         t_start = faults.t0_s = time.monotonic()
         point_latest(out)  # every service is up: only a mission that started moves `latest`
+        started = True
         best_cov, last_change = -1.0, time.monotonic()
         team = [d[0] for d in drones]
         operator.me = bus.stamp.sender
@@ -425,6 +432,8 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
         faults.attempt("closing the bus", bus.close, None)
         if rec is not None:
             rec.close()  # never raises: a recording that stopped early (disk full) is a fault in the report
+        if not started:
+            discard_run_folder(out)  # a refused start: no reserve left behind, no empty folder
     faults.recording(rec)
     release_reserve(out)  # the room kept for the report
     with lock:
