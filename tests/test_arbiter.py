@@ -293,3 +293,13 @@ def test_that_the_start_up_gate_opens_after_settling_on_a_fresh_mission_but_wait
     late = StartupGate(settle_s=1.0, max_wait_s=10.0)
     late.on_state("cf1", True, False, 0.0, goal_id=7)
     assert not late.check(9.9) and late.check(10.0)
+
+
+def test_that_a_restarted_arbiter_takes_a_drone_it_first_hears_landed_as_its_orphan_landing() -> None:
+    p = OrphanPolicy(steady_s=1.0)
+    p.on_first_state("cf1", "flying", 0.0)
+    p.on_first_state("cf2", "landed", 0.0)
+    modes = {"cf1": "flying", "cf2": "landed"}
+    pos = {"cf1": (0.0, 0.0), "cf2": (5.0, 5.0)}
+    assert p.step(0.5, {}, True, modes, pos, {}) == []
+    assert [(a.agent, a.kind) for a in p.step(1.5, {}, True, modes, pos, {})] == [("cf2", "takeoff")]

@@ -91,6 +91,8 @@ def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: thre
                     core.update_pose(st.agent, st.x_m, st.y_m, st.yaw_rad, st.mode in OBSTACLE,
                                      st.goal_id if st.at_goal else None, lost=st.mode == "lost", goal_id=st.goal_id)
                     core.seen_goal(st.agent, st.goal_id)
+                    if st.agent not in modes:
+                        orphans.on_first_state(st.agent, st.mode, time.monotonic())
                     modes[st.agent] = st.mode
                     gate.on_state(st.agent, st.mode in AIRBORNE, st.at_goal, item.t_s if item else 0.0,
                                   goal_id=st.goal_id)

@@ -14,15 +14,17 @@ while some planner is still heard: a planning host that is cut off lands nobody)
 
 Then `OrphanAction("takeoff")` comes once; if the drone is still `landed` `retry_s` later (the command may have
 been lost), again. Each action carries the reason the arbiter publishes in its goal (`Goal.reason`), so a monitor
-can list orphan landings and re-take-offs with times.
+can list orphan landings and re-take-offs with times. A restarted arbiter takes a drone it first hears `landed` as
+one it landed (`on_first_state`), so a restart between an orphan landing and the re-take-off loses nothing.
 
     >>> p = OrphanPolicy(land_after_s=2.0, steady_s=1.0)
     >>> p.step(0.0, {"cf2": "no heartbeat"}, True, {"cf2": "flying"}, {}, {})
     []
     >>> [a.kind for a in p.step(2.0, {"cf2": "no heartbeat"}, True, {"cf2": "flying"}, {}, {})]
     ['land']
-    >>> p.step(4.0, {}, True, {"cf2": "landed"}, {}, {}), [a.kind for a in p.step(5.0, {}, True,
-    ...                                                     {"cf2": "landed"}, {}, {})]
+    >>> here = {"cf2": (3.0, 4.0)}
+    >>> p.step(4.0, {}, True, {"cf2": "landed"}, here, {}), [a.kind for a in p.step(5.0, {}, True,
+    ...                                                       {"cf2": "landed"}, here, {})]
     ([], ['takeoff'])
 """
 
@@ -73,6 +75,14 @@ class OrphanPolicy:
     """Landed orphans whose planner is heard again -> since when, without a loss."""
     takeoff_at: dict[str, float] = field(default_factory=dict)
     """Drones told to take off -> when (until they are seen airborne)."""
+
+    def on_first_state(self, agent: str, mode: str, now: float) -> None:
+        """The first state this (perhaps restarted) arbiter hears of a drone: one already `landed` mid-mission was
+        landed by an arbiter before it (only landings leave a drone `landed`), so it is taken as this policy's own
+        orphan landing and may take off again once its planner is steady. (A drone landed for another reason, a
+        low battery, a land-all, the mission's end, is refused by its bridge.)"""
+        if mode == "landed":
+            self.landed.setdefault(agent, now)
 
     def step(self, now: float, lost: Mapping[str, str], any_planner: bool, modes: Mapping[str, str],
              positions: Mapping[str, tuple[float, float]], targets: Mapping[str, tuple[float, float]],
