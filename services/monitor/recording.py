@@ -144,7 +144,8 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
         self._views = views() if views is not None else None
-        self._t0 = time.monotonic()
+        self.opened_s = time.monotonic()
+        """When the recorder was opened (monotonic clock) [s]."""
         self.count = 0
         """Messages in the file (after a fault: those in the chunks written before it)."""
         self.dropped = 0
@@ -224,7 +225,7 @@ class Recorder:
         MCAP, close it, and log one line."""
         seen = self.count
         self.failed = e.strerror or str(e) or type(e).__name__
-        self.failed_at_s = time.monotonic() - self._t0
+        self.failed_at_s = time.monotonic() - self.opened_s
         self.count = self._saved
         self.dropped += max(0, seen - self._saved)
         self.closed = True
@@ -235,8 +236,8 @@ class Recorder:
             except OSError as e2:
                 log.error("recording %s: could not end the file after the fault (%s): it ends in a partial "
                           "record that readers report and skip", self.path, e2.strerror or e2)
-        log.error("recording %s stopped at %.1f s: %s; the %d messages written so far stay readable, later ones "
-                  "are counted, not recorded", self.path, self.failed_at_s, self.failed, self.count)
+        log.error("recording %s stopped %.1f s after it opened: %s; the %d messages written so far stay readable, "
+                  "later ones are counted, not recorded", self.path, self.failed_at_s, self.failed, self.count)
 
     @staticmethod
     def _salvage(out: _Output) -> None:
@@ -284,11 +285,14 @@ class Recorder:
                 return
             self.closed = True
             assert self._out is not None
+            written = self._out.good
             try:
                 self._w.finish()
                 self._saved = self.count
                 self._out.f.close()
             except OSError as e:
+                if self._out.good != written:  # the last chunk went out (a later record failed): its messages too
+                    self._saved = self.count
                 self._fail(e)
 
 
