@@ -303,3 +303,21 @@ def test_that_a_restarted_arbiter_takes_a_drone_it_first_hears_landed_as_its_orp
     pos = {"cf1": (0.0, 0.0), "cf2": (5.0, 5.0)}
     assert p.step(0.5, {}, True, modes, pos, {}) == []
     assert [(a.agent, a.kind) for a in p.step(1.5, {}, True, modes, pos, {})] == [("cf2", "takeoff")]
+
+
+def test_that_the_take_off_order_is_backward_compatible_and_never_comes_with_a_landing() -> None:
+    import msgpack
+    from pydantic import ValidationError
+
+    from shared.msgs.codec import decode
+    from shared.msgs.models import Goal, Header
+
+    hdr = Header(sender="arbiter-main", seq=1, t_mono_ns=1, t_wall_ns=1)
+    old = Goal(hdr=hdr, agent="cf2", goal_id=0, x_m=1.0, y_m=2.0, z_m=0.0, yaw_rad=0.0, intent_seq=0, land=True)
+    fields = old.model_dump(mode="python")
+    del fields["takeoff"]  # what an older arbiter sends
+    back = decode(msgpack.packb(fields, use_bin_type=True), Goal)
+    assert back is not None and back.land and not back.takeoff
+    with pytest.raises(ValidationError, match="both land and take off"):
+        Goal(hdr=hdr, agent="cf2", goal_id=0, x_m=1.0, y_m=2.0, z_m=0.0, yaw_rad=0.0, intent_seq=0, land=True,
+             takeoff=True)
