@@ -112,12 +112,21 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path,
         assert min(taken) <= 2.0 + 1.0  # target 2 s; measured figure in the campaign
 
 
+def _fair_share(paths: dict[str, float], agent: str) -> tuple[float, float]:
+    """(agent's path, mean of its teammates') [m]."""
+    others = [v for a, v in paths.items() if a != agent]
+    return paths[agent], sum(others) / len(others)
+
+
 @pytest.mark.timeout(400)
-def test_that_a_killed_arbiter_or_bridge_is_restarted_and_the_drones_go_on_from_where_they_are(
+def test_that_a_killed_planner_arbiter_or_bridge_is_restarted_and_the_drones_go_on_from_where_they_are(
         tmp_path: Path) -> None:
-    # two kills in one mission: the arbiter (approves nothing until it knows where the drones are), then the
-    # simulated bridge (its drones resume from their last published states, not from their take-off poses)
-    proc, ep = start_up(tmp_path, "fa", 4, "generated:3", "--speed", "20", "--max-time", "300")
+    # three kills in one mission, each restarted by the launcher: cf2's planner (its drone is orphan-landed after
+    # --orphan-land 0.5 s, before the new planner is up, and taken off again once it is), the arbiter (approves
+    # nothing until it knows where the drones are), then the simulated bridge (its drones resume from their last
+    # published states, not from their take-off poses)
+    proc, ep = start_up(tmp_path, "fa", 4, "generated:3", "--speed", "20", "--max-time", "300",
+                        "--orphan-land", "0.5")
     lock = threading.Lock()
     last: dict[str, AgentState] = {}
     firsts: dict[str, AgentState] = {}
@@ -139,7 +148,16 @@ def test_that_a_killed_arbiter_or_bridge_is_restarted_and_the_drones_go_on_from_
         bus.subscribe(Streams.MISSION, lambda m, _k: cov.append(m.coverage))
         bus.subscribe(Streams.GOAL, lambda m, _k: goals.append((time.monotonic(), m)))
         bus.subscribe(Streams.STATE, on_state)
-        await_for(lambda: bool(cov) and cov[-1] > 0.3, 200, "mission under way")
+        await_for(lambda: bool(cov) and cov[-1] > 0.15, 200, "mission under way")
+        pid = _child_pid(proc.pid, "--agent cf2")
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        t_planner = time.monotonic()
+        await_for(lambda: any(g.takeoff and g.agent == "cf2" for _, g in goals), 60, "cf2 taken off again")
+        t_up = time.monotonic()
+        with lock:
+            at_up = {a: st.path_m for a, st in last.items()}
+        await_for(lambda: bool(cov) and cov[-1] > 0.35, 200, "mission under way")
         pid = _child_pid(proc.pid, "service arbiter")
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
@@ -161,7 +179,17 @@ def test_that_a_killed_arbiter_or_bridge_is_restarted_and_the_drones_go_on_from_
     report = json.loads((run / "report.json").read_text())
     assert_safe(run, "generated:3", 4)  # whatever failed, no drone came too close to another or left the fence
     assert rc == 0, (tmp_path / "up.log").read_text()[-2000:]
-    assert report["end_reason"] == "coverage" and report["restarts"] == {"arbiter": 1, "bridge-sim": 1}
+    assert report["end_reason"] == "coverage"
+    assert report["restarts"] == {"planner-cf2": 1, "arbiter": 1, "bridge-sim": 1}, report["restarts"]
+    orders = [(round(t - t_planner, 2), "land" if g.land else "takeoff", g.reason) for t, g in goals
+              if g.agent == "cf2" and (g.land or g.takeoff)]
+    gained = {a: report["path_lengths_m"][a] - at_up[a] for a in at_up}
+    print(f"cf2's planner killed and restarted: the arbiter's orders {orders}; taken off again "
+          f"{t_up - t_planner:.1f} s after the kill; paths from then to the end {gained}; whole mission "
+          f"{report['path_lengths_m']}")
+    assert [k for _, k, _ in orders][:2] == ["land", "takeoff"], orders
+    mine, theirs = _fair_share(gained, "cf2")
+    assert mine > 0.5 * theirs and mine > 10.0, gained  # it explored its share again
     assert not [g for t, g in goals if t_kill + 0.05 < t < t_back], "a goal was approved while no arbiter ran"
     after = [t - t_back for t, g in goals if t > t_back and not g.hold]
     assert after, "no goal after the restart"
@@ -181,12 +209,6 @@ def test_that_a_killed_arbiter_or_bridge_is_restarted_and_the_drones_go_on_from_
     assert all(firsts[a].mode in ("flying", "hovering") for a in firsts if last[a].mode in ("flying", "hovering"))
     assert all(firsts[a].z_m > 0.5 for a in firsts if last[a].mode == "flying")  # still in the air, no take-off
     assert all(firsts[a].path_m >= last[a].path_m - 1e-6 for a in firsts)  # odometers go on
-
-
-def _fair_share(paths: dict[str, float], agent: str) -> tuple[float, float]:
-    """(agent's path, mean of its teammates') [m]."""
-    others = [v for a, v in paths.items() if a != agent]
-    return paths[agent], sum(others) / len(others)
 
 
 @pytest.mark.timeout(400)
