@@ -301,7 +301,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                    resume=args.resume, insecure=args.insecure,
                    services=tuple(x for x in (args.services or "").split(",") if x), connect=args.connect,
                    run_id=args.run_id, host=args.host or (_host_name() if args.services else "main"),
-                   join_timeout_s=args.join_timeout,
+                   join_timeout_s=args.join_timeout, lead_lost_s=args.lead_lost,
                    security=args.security, faults=args.faults, max_restarts=args.max_restarts,
                    realtime=not args.no_realtime,
                    orphan_land_s=args.orphan_land, dashboard_port=_dashboard_port(args))
@@ -759,6 +759,9 @@ def add_up_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--security", default=None, metavar="DIR",
                    help="the secure profile (marvel security init DIR): mutual TLS, a credential per service, the "
                    "router's access-control list; endpoints tls/")
+    p.add_argument("--lead-lost", type=float, default=U.lead_lost_s,
+                   help="on a host that does not run the map server: end this host's part once the map server "
+                   "has been gone this long [s]")
     p.add_argument("--join-timeout", type=float, default=U.join_timeout_s,
                    help="how long to wait for services on other hosts [s]")
 

@@ -336,3 +336,42 @@ def test_that_a_service_that_fails_at_start_is_reported_with_its_own_error_line(
     assert r.returncode == 2 and last.startswith("marvel: error: the mission did not start: bridge-crazyflie exited"), \
         r.stderr
     assert "Cannot find a Crazyradio Dongle" in last and "cf1 (radio://0/80/2M/E7E7E7E701)" in last, last
+
+
+def test_that_the_other_hosts_part_ends_when_the_lead_launcher_is_killed(tmp_path: Path) -> None:
+    """Two launchers of one mission (the lead with the map server and arbiter, a fleet host with the bridge,
+    sensor and planners), as on two machines: a SIGKILL of the lead ends its services at once and, once the map
+    server has been gone for --lead-lost, the fleet host's part too."""
+    ep = free_tcp_endpoint()
+    common = ("--mission", "mh", "--run-id", "mh-run-1", "--agents", "2", "--map", "generated:0", "--speed", "5",
+              "--no-monitor")
+    (tmp_path / "base").mkdir()
+    (tmp_path / "fleet").mkdir()
+    base = spawn("up", *common, "--host", "base", "--services", "map-server,arbiter,monitor", "--listen", ep,
+                 "--out", str(tmp_path / "base"), log=tmp_path / "base.log")
+    fleet = spawn("up", *common, "--host", "fleet", "--services", "bridge,sensor-sim,planners", "--connect", ep,
+                  "--lead-lost", "3", "--out", str(tmp_path / "fleet"), log=tmp_path / "fleet.log")
+    try:
+        time.sleep(2.0)
+        watch = Watch(ep, "mh")
+        try:
+            await_for(lambda: watch.coverage > 0.1, 150, "10 % coverage")
+        finally:
+            watch.bus.close()
+        base_children = [p for p in session_pids(base.pid) if p != base.pid]
+        fleet_all = session_pids(fleet.pid)
+        os.kill(base.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        await_for(lambda: not any(_alive(p) for p in base_children), 10, "the lead's services to end")
+        base_gone_s = time.monotonic() - t_kill
+        fleet.wait(60)
+        await_for(lambda: not any(_alive(p) for p in fleet_all), 10, "the fleet host's services to end")
+        fleet_gone_s = time.monotonic() - t_kill
+    finally:
+        for p in (*session_pids(base.pid), *session_pids(fleet.pid)):
+            os.kill(p, signal.SIGKILL)
+    print(f"\nlead killed: its services gone after {base_gone_s:.2f} s, the fleet host's part after "
+          f"{fleet_gone_s:.2f} s (--lead-lost 3)")
+    assert base_gone_s <= 3.0 and fleet_gone_s <= 3.0 + 10.0
+    fig = json.loads((tmp_path / "fleet" / "latest" / "report.json").read_text())
+    assert fig["end_reason"] == "lead lost"

@@ -94,3 +94,27 @@ class CommandEnd:
         return {"command": END_REASONS[c.command], "sender": c.sender, "reason": c.reason, "t_s": round(c.t_s, 3),
                 "confirmed_after_s": {a: round(self.done_at[a] - c.t_s, 3) for a in team if a in self.done_at},
                 "unconfirmed": self.unconfirmed(team)}
+
+
+@dataclass
+class LeadWatch:
+    """On a host that does not lead: how long the lead's map server has been gone (from its liveliness tokens).
+
+    The lead's launcher supervises the map server, and the map server dies with its launcher, so a map server gone
+    for longer than a restart or a partition takes means the lead is gone: the host's own part of the mission ends
+    (`UpSettings.lead_lost_s`)."""
+
+    zids: set[str] = field(default_factory=set)
+    gone_since_s: float | None = None
+
+    def on_token(self, zid: str, alive: bool, now_s: float) -> None:
+        """Take a map-server liveliness event (session `zid` appeared or went) at `now_s`."""
+        (self.zids.add if alive else self.zids.discard)(zid)
+        if self.zids:
+            self.gone_since_s = None
+        elif self.gone_since_s is None:
+            self.gone_since_s = now_s
+
+    def gone_for_s(self, now_s: float) -> float:
+        """How long no map server has been alive [s] (0 while one is)."""
+        return 0.0 if self.gone_since_s is None else now_s - self.gone_since_s

@@ -71,6 +71,9 @@ class UpSettings:
             prints one for all hosts).
         host: This host's name (its launcher's instance id and run-folder suffix; unique per mission).
         join_timeout_s: How long to wait for services of other hosts to come up [s].
+        lead_lost_s: On a host that does not lead: end this host's part (its bridge lands its drones) once the
+            lead's map server has been gone this long [s]: its launcher died (its services die with it), or the
+            base station is cut off for longer than a partition the mission rides out.
         security: The secure profile's folder (`marvel security init`): every link mutual TLS with each
             service's own certificate and credential, the router (here, as `router/base`) enforcing the access-
             control list; endpoints are `tls/`. None: plain TCP, loopback only unless `insecure`.
@@ -113,6 +116,7 @@ class UpSettings:
     run_id: str | None = None
     host: str = "main"
     join_timeout_s: float = 600.0
+    lead_lost_s: float = 30.0
     security: str | None = None
     faults: str | None = None
     dashboard_port: int | None = None

@@ -31,7 +31,7 @@ from typing import Any
 
 from services.launcher.children import Children, wait_alive
 from services.launcher.commands import service_commands
-from services.launcher.ending import CommandEnd
+from services.launcher.ending import CommandEnd, LeadWatch
 from services.launcher.faults import RunFaults
 from services.launcher.report import write_report
 from services.launcher.run_folder import (
@@ -322,6 +322,13 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
         attach(bus, view, lock, rec)
         bus.subscribe(Streams.MISSION_END, lambda m, _k: ended.append(m) if m.run_id == run_id else None)
         refuse_foreign_services(bus, settings, [d[0] for d in drones])
+        lead = LeadWatch()
+        if not settings.leads:
+            def on_alive(key: str, alive: bool) -> None:  # marvel/<mission>/alive/map-server/main/<zid>
+                if "/alive/map-server/main/" in key:
+                    lead.on_token(key.rsplit("/", 1)[-1], alive, time.monotonic())
+
+            bus.watch_alive(on_alive)
         commands: list[tuple[str, str, str, float]] = []  # operators' e-stops and land-alls, as seen
         bus.subscribe(Streams.ESTOP, lambda m, _k: commands.append(("estop", m.hdr.sender, m.reason,
                                                                     time.monotonic())))
@@ -368,6 +375,11 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
                 print(f"mission ended by {ended[0].hdr.sender}: {end_reason}", file=sys.stderr, flush=True)
                 break
             now = time.monotonic()
+            if not settings.leads and lead.gone_for_s(now) > settings.lead_lost_s:
+                end_reason = "lead lost"
+                print(f"the map server (the lead host's) has been gone for {settings.lead_lost_s:g} s: ending "
+                      "this host's part of the mission", file=sys.stderr, flush=True)
+                break
             with lock:
                 m = view.mission
                 draw = settings.monitor and settings.runs("monitor") and now >= next_draw
