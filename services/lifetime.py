@@ -24,7 +24,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import MutableMapping
 
 LAUNCHER_PID_ENV = "MARVEL_LAUNCHER_PID"
 """Environment entry naming the launcher whose child this process is."""
@@ -40,15 +40,17 @@ def child_environment(launcher_pid: int, grace_s: float = DEFAULT_ORPHAN_GRACE_S
     return {LAUNCHER_PID_ENV: str(launcher_pid), ORPHAN_GRACE_ENV: f"{grace_s:g}"}
 
 
-def bind_to_launcher(environ: Mapping[str, str] = os.environ) -> bool:
+def bind_to_launcher(environ: MutableMapping[str, str] = os.environ) -> bool:
     """If this process is a launcher's child (`MARVEL_LAUNCHER_PID`), end it when the launcher ends (see the module
-    docstring); returns whether it is bound. Exits at once if the launcher is already gone."""
-    text = environ.get(LAUNCHER_PID_ENV)
+    docstring); returns whether it is bound. Exits at once if the launcher is already gone. The entries are taken
+    out of `environ`, so a process this one starts is not taken for the launcher's child."""
+    text = environ.pop(LAUNCHER_PID_ENV, None)
+    grace = environ.pop(ORPHAN_GRACE_ENV, None)
     if not text:
         return False
     try:
         launcher = int(text)
-        grace_s = float(environ.get(ORPHAN_GRACE_ENV, DEFAULT_ORPHAN_GRACE_S))
+        grace_s = float(grace) if grace else DEFAULT_ORPHAN_GRACE_S
     except ValueError:
         print(f"marvel: ignoring a bad {LAUNCHER_PID_ENV}/{ORPHAN_GRACE_ENV} entry", file=sys.stderr)
         return False
