@@ -37,11 +37,13 @@ class RunFaults:
     t0_s: float = field(default_factory=time.monotonic)
     items: list[dict[str, Any]] = field(default_factory=list)
 
-    def add(self, what: str, at_s: float | None = None) -> None:
-        """Note a fault (`at_s`: when, on the monotonic clock; now if None) and print it on stderr."""
+    def add(self, what: str, at_s: float | None = None, echo: bool = True) -> None:
+        """Note a fault (`at_s`: when, on the monotonic clock; now if None) and print it on stderr (`echo`: unless
+        it was said there already)."""
         t = time.monotonic() if at_s is None else at_s
         self.items.append({"t_s": round(t - self.t0_s, 1), "what": what})
-        print(f"marvel up: {what}", file=sys.stderr, flush=True)
+        if echo:
+            print(f"marvel up: {what}", file=sys.stderr, flush=True)
 
     def attempt(self, what: str, step: Callable[[], T], default: T) -> T:
         """Run `step`; if it raises, note `what failed: error` and return `default`."""
@@ -52,13 +54,14 @@ class RunFaults:
             return default
 
     def recording(self, rec: Recorder | None) -> None:
-        """Note a recording that stopped before the end (why, when, the messages not recorded)."""
+        """Note a recording that stopped before the end (why, when, the messages not recorded; the recorder said
+        so on stderr when it stopped)."""
         if rec is None or rec.failed is None:
             return
         st = rec.status()
         at = rec.opened_s + (rec.failed_at_s or 0.0)
         self.add(f"recording stopped at {at - self.t0_s:.1f} s: {st['failed']}; {st['dropped']} messages not "
-                 f"recorded ({st['messages']} recorded in {rec.path.name}, readable)", at)
+                 f"recorded ({st['messages']} recorded in {rec.path.name}, readable)", at, echo=False)
 
     def services(self, view: MissionView) -> None:
         """Note each service (planners aside) whose last heartbeat counted errors, with what they count."""
