@@ -5,12 +5,27 @@ links to four virtual Crazyflies in this process. Figures over repeated trials:
 from __future__ import annotations
 
 import json
+import os
+import signal
 import time
 from pathlib import Path
 
 import pytest
 
 from services.bench.radio_mission import start_radio_mission, wait_for
+
+
+def child_pid(pgid: int, marker: str) -> int | None:
+    """The process of `pgid`'s session whose command line holds `marker`."""
+    for d in Path("/proc").iterdir():
+        try:
+            if not d.name.isdigit() or os.getpgid(int(d.name)) != pgid:
+                continue
+            if marker in (d / "cmdline").read_bytes().replace(b"\0", b" ").decode():
+                return int(d.name)
+        except (OSError, ProcessLookupError):
+            continue
+    return None
 
 NAMES = ("cf1", "cf2", "cf3", "cf4")
 
@@ -25,20 +40,33 @@ def test_that_four_virtual_crazyflies_explore_a_generated_map_to_99_percent_and_
     m = start_radio_mission(tmp_path, mission="cfe2e", extra=("--max-time", "200"))
     try:
         m.connect()
-        # Test: the mission runs to its end on its own
+        # Test: the mission runs to its end on its own, except that its bridge is SIGKILLed once mid-mission: the
+        # launcher restarts it, and it takes the drones over in the air (their own estimates), with no take-off
+        wait_for(lambda: m.watch.coverage > 0.3, 120, "30 % coverage", m.proc)
+        pid = child_pid(m.proc.pid, "bridge-crazyflie")
+        assert pid is not None
+        heights = {v.name: v.pose().z_m for v in m.fleet}
+        os.kill(pid, signal.SIGKILL)
         m.proc.wait(240)
         log = (tmp_path / "up.log").read_text()
         # Assert: complete, every service exited cleanly, drones flew and then landed, no packet was refused
         assert m.proc.returncode == 0, log
         rep = _report(m.run_dir)
         assert rep["end_reason"] == "coverage" and rep["coverage"] > 0.99 and rep["bridge"] == "crazyflie"
+        assert rep["restarts"] == {"bridge-crazyflie": 1}, rep["restarts"]
         assert set(rep["path_lengths_m"]) == set(NAMES) and min(rep["path_lengths_m"].values()) > 20
         assert all(code == 0 for code in rep["exit_codes"].values()), rep["exit_codes"]
         assert m.watch.coverage > 0.99 and all("flying" in [md for _, md in m.watch.modes[n]] for n in NAMES)
+        bridge_log = (m.run_dir / "logs" / "bridge-crazyflie.log").read_text()
+        print(f"heights at the bridge's kill {heights}; resumed in the air: "
+              f"{bridge_log.count('already in the air (its own estimate)')}")
         for v in m.fleet:
             kinds = [e.kind for e in v.events()]
             flight = [k for k in kinds if k != "reset_estimation"]
             assert flight[:2] == ["arm", "takeoff"] and kinds.count("go_to") > 10 and "landed" in kinds, kinds[:5]
+            assert flight.count("takeoff") == 1 and flight.count("arm") == 1, flight  # never taken off again
+            assert kinds.count("reset_estimation") <= 1  # the restarted bridge left the flying drone's estimator
+            assert f"{v.name}: already in the air" in bridge_log or heights[v.name] < 0.2, heights
             assert not v.state().flying and v.pose().z_m < 0.06
             c = v.counters()
             assert c.malformed == 0 and c.unknown == 0 and c.rejected == 0, c
