@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from test_services import client, spawn, start_up, stop
+from test_services import client, session_pids, spawn, start_up, stop
 
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, free_tcp_endpoint
@@ -229,6 +229,16 @@ def test_that_no_page_of_another_origin_nor_a_forged_request_can_command_the_fle
     assert frames and not any(s in f for f in frames for s in (key, cookie["value"], token)), \
         "a secret went over the socket"
     assert page.evaluate("document.cookie") == ""  # the page's script cannot read its session
+    # the key is in no process's argv (world-readable) and not in the dashboard's log, only where the launcher
+    # printed it
+    argvs = []
+    for pid in session_pids(mission.proc.pid):
+        try:
+            argvs.append((Path("/proc") / str(pid) / "cmdline").read_bytes())
+        except OSError:
+            continue
+    assert len(argvs) >= 8 and not any(key.encode() in a for a in argvs)
+    assert key not in (mission.out / "latest" / "logs" / "dashboard.log").read_text()
     refused_before = _refused_total(page)
 
     # Test: a page of another loopback origin, in the browser where the operator is logged in (the cookie would
