@@ -373,7 +373,7 @@ def _print_commands(s: UpSettings, args: argparse.Namespace) -> int:
     for name, cmd in service_commands(s, ep, run_id, snapshot):
         print(f"# {name}:\nmarvel service {shlex.join(cmd)}")
     print(f"# monitor (any machine):\nmarvel service monitor --connect {ep} --mission {s.mission}")
-    print(f"# web dashboard (any machine; serves http://127.0.0.1:8050/ there):\n"
+    print(f"# web dashboard (any machine; prints its URL there, http://127.0.0.1:8050/login?key=...):\n"
           f"marvel dashboard --connect {ep} --mission {s.mission}")
     return 0
 
