@@ -12,6 +12,7 @@ import errno
 import json
 import logging
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -25,7 +26,7 @@ from typing import Any, Self
 import numpy as np
 import pytest
 
-from services.launcher.run_folder import LATEST, make_run_folder
+from services.launcher.run_folder import LATEST, RESERVE, make_run_folder
 from services.monitor.recording import Recorder, RecordingReader
 
 ENOSPC = os.strerror(errno.ENOSPC)
@@ -245,12 +246,16 @@ def test_that_a_start_refused_on_a_busy_port_leaves_latest_where_it_was_and_no_f
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([before.name, LATEST])  # no empty run folder
 
 
-def _keep_full(root: Path, hold_s: float, free_after: int, done: threading.Event, log: list[str]) -> None:
-    """Once the mission started (`latest` appears), fill the disk at `root` and keep it full for `hold_s`; then
-    free `free_after` bytes."""
+def _keep_full(root: Path, hold_s: float, free_after: int, done: threading.Event, log: list[str],
+               take_reserve: bool = False) -> None:
+    """Once the mission started (`latest` appears), fill the disk at `root` and keep it full for `hold_s` (or until
+    `done`); then free `free_after` bytes. `take_reserve`: first remove the run's report reserve, so that the
+    filler takes that room too."""
     while not (root / LATEST).is_symlink():
         if done.wait(0.05):
             return
+    if take_reserve:
+        (root / LATEST / RESERVE).unlink()
     t0 = time.monotonic()
     fd = os.open(root / "filler", os.O_WRONLY | os.O_CREAT, 0o600)
     try:
@@ -314,3 +319,38 @@ def test_that_a_mission_on_a_2_mb_disk_kept_full_flies_to_coverage_and_reports_w
     assert any(f.startswith("map-server-main: ") and "snapshot writes failed" in f for f in faults), faults
     assert "again, after" in map_log and snap is not None and snap.rev > 0
     assert "* fault: recording stopped at" in md and "snapshot writes failed" in md
+
+
+@pytest.mark.timeout(120)
+def test_that_a_report_that_cannot_be_written_is_one_error_line_and_a_non_zero_exit(tmp_path: Path) -> None:
+    # a mission that would exit 0 (interrupted by the user) on a disk with no room even for the report
+    from test_services import await_for, spawn, stop
+
+    from shared.bus.zenoh_bus import free_tcp_endpoint
+
+    with _tmpfs(tmp_path / "disk", "size=2m") as disk:
+        done, said = threading.Event(), []
+        filler = threading.Thread(target=_keep_full, args=(disk, 600.0, 0, done, said, True), daemon=True)
+        filler.start()
+        proc = spawn("up", "--agents", "2", "--map", "generated:0", "--speed", "20", "--max-time", "60",
+                     "--listen", free_tcp_endpoint(), "--mission", "noroom", "--no-monitor", "--out", str(disk),
+                     log=tmp_path / "up.log")
+        try:
+            await_for((disk / "filler").exists, 60, "the mission's start")
+            time.sleep(3.0)
+            os.kill(proc.pid, signal.SIGINT)  # the launcher only: it ends the mission as after Ctrl-C
+            rc = proc.wait(60)
+        finally:
+            done.set()
+            stop([proc])
+            filler.join(5)
+        run = (disk / LATEST).resolve()
+        wrote = sorted(p.name for p in run.iterdir())
+    out = (tmp_path / "up.log").read_text()
+    print(out[-1500:], wrote)
+    assert "Traceback" not in out, out[-3000:]
+    errors = [ln for ln in out.splitlines() if ln.startswith("marvel: error:")]
+    assert errors == [f"marvel: error: cannot write the report to {run}: {ENOSPC}"], out[-3000:]
+    assert "mission noroom: interrupted, coverage" in out  # the summary line still comes
+    assert rc == 1  # an interrupted mission exits 0 when its report was written
+    assert "report.json" not in wrote  # no part of a report is left for a reader to take for one

@@ -9,10 +9,12 @@ Each fault is `{"t_s": seconds after the mission start (None: not known), "what"
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, TypeVar
 
 from services.monitor.recording import Recorder
@@ -71,3 +73,19 @@ class RunFaults:
             what = SERVICE_ERRORS.get(hb.role)
             self.add(f"{sender}: {hb.errors} {what} (of {hb.errors + hb.decisions}), by its last heartbeat"
                      if what is not None else f"{sender}: {hb.errors} errors by its last heartbeat", t_ns / 1e9)
+
+
+def drop_partial_json(path: Path) -> bool:
+    """Remove `path` if it is not whole JSON (a report cut short by a full disk), so no reader takes a part for
+    the report; True if it was removed. Never raises."""
+    try:
+        json.loads(path.read_bytes())
+    except FileNotFoundError:
+        return False
+    except (OSError, ValueError):
+        try:
+            path.unlink()
+        except OSError:
+            return False
+        return True
+    return False

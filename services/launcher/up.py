@@ -32,7 +32,7 @@ from typing import Any
 from services.launcher.children import Children, wait_alive
 from services.launcher.commands import service_commands
 from services.launcher.ending import CommandEnd, LeadWatch
-from services.launcher.faults import RunFaults
+from services.launcher.faults import RunFaults, drop_partial_json
 from services.launcher.report import write_report
 from services.launcher.run_folder import (
     REPORT_RESERVE_BYTES,
@@ -466,6 +466,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
         except OSError as e:  # a full disk: one line, the mission's figures still go to the summary and exit code
             why = e.strerror or str(e)
             print(f"marvel: error: cannot write the report to {out}: {why}", file=sys.stderr, flush=True)
+            drop_partial_json(out / "report.json")
             figures = {**extra, **view.summary(), "report_error": why}
     return MissionResult(end_reason, run_id, out, figures,
                          failing_planners(figures["planner_errors"], settings.max_error_share))
