@@ -321,3 +321,11 @@ def test_that_the_take_off_order_is_backward_compatible_and_never_comes_with_a_l
     with pytest.raises(ValidationError, match="both land and take off"):
         Goal(hdr=hdr, agent="cf2", goal_id=0, x_m=1.0, y_m=2.0, z_m=0.0, yaw_rad=0.0, intent_seq=0, land=True,
              takeoff=True)
+
+
+def test_that_a_take_off_the_bridge_never_takes_up_is_asked_at_most_max_tries_times() -> None:
+    p = OrphanPolicy(steady_s=1.0, retry_s=2.0, max_tries=3)
+    _orphan_landed(p)
+    here = {"cf2": (5.0, 5.0)}
+    asked = [t for t in range(3, 30) if p.step(float(t), {}, True, {"cf2": "landed"}, here, {})]
+    assert asked == [4, 6, 8]  # back (heard) from 3 s, steady from 4 s, then every retry_s, three times

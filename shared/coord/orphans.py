@@ -13,9 +13,10 @@ while some planner is still heard: a planning host that is cut off lands nobody)
   and no teammate's remaining straight path (position to target) passing that close.
 
 Then `OrphanAction("takeoff")` comes once; if the drone is still `landed` `retry_s` later (the command may have
-been lost), again. Each action carries the reason the arbiter publishes in its goal (`Goal.reason`), so a monitor
-can list orphan landings and re-take-offs with times. A restarted arbiter takes a drone it first hears `landed` as
-one it landed (`on_first_state`), so a restart between an orphan landing and the re-take-off loses nothing.
+been lost), again, at most `max_tries` times per landing. Each action carries the reason the arbiter publishes in
+its goal (`Goal.reason`), so a monitor can list orphan landings and re-take-offs with times. A restarted arbiter
+takes a drone it first hears `landed` as one it landed (`on_first_state`), so a restart between an orphan landing
+and the re-take-off loses nothing.
 
     >>> p = OrphanPolicy(land_after_s=2.0, steady_s=1.0)
     >>> p.step(0.0, {"cf2": "no heartbeat"}, True, {"cf2": "flying"}, {}, {})
@@ -61,12 +62,15 @@ class OrphanPolicy:
         steady_s: A returned planner must be heard this long without a loss before its drone takes off [s].
         clear_m: No teammate (position, target or remaining path) closer than this to the spot above the drone [m].
         retry_s: A take-off not taken up (the drone still `landed`) is asked again after this long [s].
+        max_tries: Take-offs asked at most this many times per landing (a bridge that refuses them, for a low
+            battery say, is not asked for ever).
     """
 
     land_after_s: float = 2.0
     steady_s: float = 1.5
     clear_m: float = 1.0
     retry_s: float = 2.0
+    max_tries: int = 3
     orphaned: dict[str, float] = field(default_factory=dict)
     """Drone -> since when its planner is lost."""
     landed: dict[str, float] = field(default_factory=dict)
@@ -75,6 +79,8 @@ class OrphanPolicy:
     """Landed orphans whose planner is heard again -> since when, without a loss."""
     takeoff_at: dict[str, float] = field(default_factory=dict)
     """Drones told to take off -> when (until they are seen airborne)."""
+    tries: dict[str, int] = field(default_factory=dict)
+    """Take-offs asked since each drone's landing."""
 
     def on_first_state(self, agent: str, mode: str, now: float) -> None:
         """The first state this (perhaps restarted) arbiter hears of a drone: one already `landed` mid-mission was
@@ -113,6 +119,7 @@ class OrphanPolicy:
             if (agent not in self.landed and now - self.orphaned[agent] >= self.land_after_s
                     and modes.get(agent) in AIRBORNE_MODES and not latched):
                 self.landed[agent] = now
+                self.tries.pop(agent, None)
                 out.append(OrphanAction(agent, "land", f"{LAND_REASON}: planner lost ({why}) for "
                                                        f"{now - self.orphaned[agent]:.1f} s"))
         for agent in list(self.landed):
@@ -126,6 +133,9 @@ class OrphanPolicy:
             if agent in self.takeoff_at and mode in AIRBORNE_MODES and mode != "landing":
                 del self.landed[agent], self.takeoff_at[agent]
                 self.back_since.pop(agent, None)
+                self.tries.pop(agent, None)
+                continue
+            if self.tries.get(agent, 0) >= self.max_tries:
                 continue
             since = self.back_since.setdefault(agent, now)
             if (now - since < self.steady_s or mode != "landed" or latched or complete
@@ -133,6 +143,7 @@ class OrphanPolicy:
                     or not self.spot_clear(agent, modes, positions, targets)):
                 continue
             self.takeoff_at[agent] = now
+            self.tries[agent] = self.tries.get(agent, 0) + 1
             out.append(OrphanAction(agent, "takeoff", f"{TAKEOFF_REASON}: planner back for {now - since:.1f} s"))
         return out
 
