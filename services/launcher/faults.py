@@ -71,7 +71,7 @@ class RunFaults:
             if hb.role == "planner" or hb.errors == 0:
                 continue
             what = SERVICE_ERRORS.get(hb.role)
-            self.add(f"{sender}: {hb.errors} {what} (of {hb.errors + hb.decisions}), by its last heartbeat"
+            self.add(f"{sender}: {hb.errors} of {hb.errors + hb.decisions} {what}, by its last heartbeat"
                      if what is not None else f"{sender}: {hb.errors} errors by its last heartbeat", t_ns / 1e9)
 
 
