@@ -194,6 +194,32 @@ def test_that_a_failed_snapshot_write_keeps_the_previous_file_and_the_belief_and
     assert decode(path.read_bytes(), MapSnapshot) is not None and not (tmp_path / "map.snapshot.tmp").exists()
 
 
+def test_that_end_steps_that_fail_are_report_faults_and_a_map_servers_errors_fail_no_planner() -> None:
+    from services.launcher.faults import RunFaults
+    from services.launcher.up import failing_planners
+    from services.monitor.view import MissionView
+    from shared.msgs.codec import HeaderStamper
+    from shared.msgs.models import Heartbeat
+
+    def closing() -> None:
+        raise OSError(errno.EIO, os.strerror(errno.EIO))
+
+    faults = RunFaults(t0_s=time.monotonic() - 10.0)
+    assert faults.attempt("closing the bus", closing, "default") == "default"
+    assert faults.attempt("stopping the services", lambda: {"arbiter": 0}, {}) == {"arbiter": 0}
+    view = MissionView()
+    beats = (("map-server-main", "map-server", 5, 12), ("planner-cf1", "planner", 0, 40))
+    for sender, role, errors, decisions in beats:
+        hb = Heartbeat(hdr=HeaderStamper(sender)(), role=role, errors=errors, decisions=decisions)
+        view.heartbeats[sender] = (hb, time.monotonic_ns())
+    faults.services(view)
+    assert [f["what"] for f in faults.items] == [
+        "closing the bus failed: OSError: [Errno 5] Input/output error",
+        "map-server-main: 5 of 17 snapshot writes failed, by its last heartbeat"]
+    assert all(f["t_s"] >= 10.0 for f in faults.items)
+    assert failing_planners(view.summary()["planner_errors"], 0.1) == ()  # the map server's are not a planner's
+
+
 @contextmanager
 def _tmpfs(where: Path, options: str) -> Iterator[Path]:
     """A tmpfs mounted at `where` for the block (skips the test where mounting is not permitted)."""

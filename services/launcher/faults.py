@@ -4,7 +4,7 @@ fails is one line in the report's `faults` instead of a traceback that loses the
 early (disk full) and services that counted failures of their own work (the map server's snapshot writes) are
 added from their state.
 
-Each fault is `{"t_s": seconds after the mission start (None: not known), "what": one line}`.
+Each fault is `{"t_s": seconds after the mission start (negative: during the start-up), "what": one line}`.
 """
 
 from __future__ import annotations
