@@ -153,6 +153,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=float, default=1.0, help="flight height of goals [m]")
     p.add_argument("--orphan-land", type=float, default=2.0,
                    help="land a drone whose planner has been lost this long [s]")
+    p.add_argument("--orphan-steady", type=float, default=ArbiterServiceSettings.orphan_steady_s,
+                   help="take a landed orphan off again once its planner has been heard again this long [s]")
 
 
 def settings_from(args: argparse.Namespace) -> ArbiterServiceSettings:
@@ -162,4 +164,4 @@ def settings_from(args: argparse.Namespace) -> ArbiterServiceSettings:
         raise SystemExit("--fence needs x_min,y_min,x_max,y_max")
     return ArbiterServiceSettings(rules=ArbiterSettings(min_separation_m=args.min_separation, fence_m=fence,
                                                         flight_height_m=args.height),
-                                  orphan_land_s=args.orphan_land)
+                                  orphan_land_s=args.orphan_land, orphan_steady_s=args.orphan_steady)
