@@ -120,6 +120,19 @@ def test_that_a_recorder_whose_summary_does_not_fit_keeps_every_message(tmp_path
     assert _read(tmp_path, bytes(disk.buf)) == (3000, [], 3000)
 
 
+def test_that_a_conversion_to_a_full_disk_is_an_error_that_says_what_is_missing(tmp_path: Path) -> None:
+    import msgpack
+
+    from services.monitor.recording import convert_legacy
+    from shared.errors import SwarmError
+
+    rng = np.random.default_rng(2)
+    src = tmp_path / "mission.rec"
+    src.write_bytes(b"".join(msgpack.packb([i, i, STATE_KEY.format(1), rng.bytes(200)]) for i in range(2000)))
+    with _tmpfs(tmp_path / "disk", "size=64k") as disk, pytest.raises(SwarmError, match="messages not recorded"):
+        convert_legacy(src, disk / "mission.mcap")
+
+
 def _map_server(tmp: Path) -> Any:
     from services.map_server.service import MapServer, MapServerSettings
     from shared.msgs.codec import HeaderStamper, Rejections

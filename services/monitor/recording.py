@@ -43,6 +43,7 @@ from mcap.writer import CompressionType, Writer
 from pydantic import BaseModel
 
 from shared.bus.streams import Streams
+from shared.errors import SwarmError
 from shared.msgs.codec import decode
 
 log = logging.getLogger("marvel.recording")
@@ -473,11 +474,19 @@ def read_recording(path: str | Path, problems: list[Problem] | None = None) -> I
 
 
 def convert_legacy(src: str | Path, dst: str | Path, views: Callable[[], Any] | None = None) -> int:
-    """Rewrite a first-format recording (`mission.rec`) as MCAP; returns the messages written."""
+    """Rewrite a first-format recording (`mission.rec`) as MCAP; returns the messages written.
+
+    Raises:
+        SwarmError: `dst` could not be written to its end (disk full, ...): what it holds is readable, and the
+            message says how many messages are missing.
+    """
     rec = Recorder(dst, views)
     try:
         for t_mono, t_wall, key, payload in read_recording(src):
             rec.write(t_mono, t_wall, key, payload)
     finally:
         rec.close()
+    problem = rec.problem()
+    if problem is not None:
+        raise SwarmError(f"{dst}: {problem}")
     return rec.count
