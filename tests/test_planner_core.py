@@ -259,3 +259,31 @@ def test_that_a_standby_takes_over_lost_planners_and_drones_no_planner_was_heard
     assert orphans({"cf3": "gone"}, landed, set(), team, now, now - 100) == {}
     # with an empty team, any drone
     assert list(orphans({"cf9": "gone"}, {"cf9": now}, {"cf9"}, (), now, now)) == ["cf9"]
+
+
+def test_that_a_drone_flying_again_after_a_landing_starts_its_cycle_afresh_from_where_it_is() -> None:
+    core, _ = setup()
+    core.on_state(state("cf1", 0.0, 0.0), now=0.0)
+    core.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    it = core.decide(lambda: hdr(5), now=0.0)
+    assert it is not None and core.phase == "wait_goal"
+    # orphan-landed meanwhile (its planner was stopped), then taken off again by the arbiter
+    for t, mode in ((1.0, "landing"), (2.0, "landed"), (9.0, "takeoff")):
+        core.on_state(state("cf1", 0.5, 0.0).model_copy(update={"mode": mode}), now=t)
+        if core.ready(now=t + 0.01):  # only the pending intent's re-send, as the service loop does
+            assert core.phase == "resend" and core.decide(lambda: hdr(6), now=t + 0.01) is not None
+    core.on_state(state("cf1", 0.5, 0.0).model_copy(update={"mode": "flying"}), now=9.5)
+    assert core.phase == "start" and core.sent is None and core.flights == 1
+    assert core.ready(now=9.5)  # decides at once, from where the drone is
+    again = core.decide(lambda: hdr(9), now=9.5)
+    assert again is not None and again.hdr.seq == 9 and core.phase == "wait_goal"
+
+
+def test_that_a_standby_plans_for_a_flying_drone_or_one_landed_mid_mission_only() -> None:
+    from services.planner.service import wants_a_planner
+
+    st = state("cf2", 0.0, 0.0)
+    assert wants_a_planner(st, complete=False)
+    landed = st.model_copy(update={"mode": "landed"})
+    assert wants_a_planner(landed, complete=False) and not wants_a_planner(landed, complete=True)
+    assert not wants_a_planner(st.model_copy(update={"mode": "estop"}), complete=False)

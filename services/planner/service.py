@@ -29,7 +29,6 @@ from services.runtime import TeamWatch, service_runtime
 from shared.bus.recovery import RecoverySettings
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import BusSettings
-from shared.coord.orphans import LAND_REASON
 from shared.errors import ConfigError, SwarmError
 from shared.msgs.cells import pack_cells, pack_values, unpack_cells, unpack_values
 from shared.msgs.identity import mission_sensor
@@ -553,7 +552,8 @@ FLYING_RECENT_S = 1.0
 
 def orphans(lost: dict[str, str], flying_s: dict[str, float], known: set[str], team: tuple[str, ...], now: float,
             watching_since: float, planned: set[str] | frozenset[str] = frozenset()) -> dict[str, str]:
-    """Drones a standby may take over, with why: flying (a state in a flying mode within `FLYING_RECENT_S`), of the
+    """Drones a standby may take over, with why: wanting a planner (`flying_s`: a state for which `wants_a_planner`
+    holds, flying or orphan-landed, within `FLYING_RECENT_S`), of the
     team (any drone with an empty team), and either `lost` (their planner was seen and went) or, once the standby
     has watched for `NO_PLANNER_GRACE_S`, without a planner the watch ever heard of (`known`: drone ids) although
     one planned for them before (`planned`: drones whose state names an approved goal). The last condition keeps a
@@ -569,6 +569,13 @@ def orphans(lost: dict[str, str], flying_s: dict[str, float], known: set[str], t
     return out
 
 
+def wants_a_planner(st: AgentState, complete: bool) -> bool:
+    """Whether a drone in this state is one a standby may plan for: flying, or `landed` while the mission is not
+    complete (mid-mission only the arbiter lands a drone, as an orphan, and it takes the drone off again once a
+    planner plans for it; a battery landing is refused that take-off by its bridge)."""
+    return st.mode in FLYING or (st.mode == "landed" and not complete)
+
+
 def wait_for_orphan(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.Event | None) -> str | None:
     """A standby planner: wait until a drone of the team flies without a planner (`orphans`), or stands where the
     arbiter landed it as an orphan (the arbiter takes it off again once the standby plans for it), confirm with a
@@ -577,21 +584,20 @@ def wait_for_orphan(settings: PlannerSettings, bus_settings: BusSettings, stop: 
         watch = TeamWatch(settings.team, me=f"planner/{rt.bus.instance}")
         watch.attach(rt)
         rt.subscribe(Streams.STATE)
-        rt.subscribe(Streams.GOAL)
+        rt.subscribe(Streams.MISSION)
         rt.announce()
         flying: dict[str, float] = {}
         planned: set[str] = set()
-        grounded: set[str] = set()  # drones the arbiter landed as orphans: it takes them off again for a planner
+        complete = False
         since = time.monotonic()
         while not rt.stop.is_set():
             for item in rt.drain(0.1):
                 msg = item.msg
                 if watch.on_item(msg, item.t_s):
                     continue
-                if isinstance(msg, Goal) and (msg.land or msg.takeoff):
-                    (grounded.add if msg.land and msg.reason.startswith(LAND_REASON) else grounded.discard)(msg.agent)
-                elif isinstance(msg, AgentState) and (msg.mode in FLYING or (msg.mode == "landed"
-                                                                             and msg.agent in grounded)):
+                if isinstance(msg, Mission):
+                    complete = complete or msg.state == "complete"
+                elif isinstance(msg, AgentState) and wants_a_planner(msg, complete):
                     flying[msg.agent] = item.t_s
                     if msg.goal_id >= 0:
                         planned.add(msg.agent)
