@@ -311,7 +311,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         return _print_commands(s, args)
     fig = up(s)
     print(f"mission {s.mission}: {fig.end_reason}, coverage {100 * fig.coverage:.2f} %, longest path "
-          f"{fig.max_path_m:.1f} m, report {fig.run_dir}/report.md")
+          f"{fig.max_path_m:.1f} m, " + ("no report (see the error above)" if fig.figures.get("report_error")
+                                          else f"report {fig.run_dir}/report.md"))
     if fig.failing:
         print(f"marvel up: planners failed more than {100 * s.max_error_share:g} % of their decisions: "
               f"{', '.join(fig.failing)}", file=sys.stderr)

@@ -213,7 +213,7 @@ class EventLog:
             s.raised_ns = t
         s.errors, s.decisions = hb.errors, hb.decisions
         if s.errors > s.reported and (s.reported_ns is None or t - s.reported_ns >= self.error_every_ns):
-            self._add(t, "errors", sender, _errors_detail(s))
+            self._add(t, "errors", sender, _errors_detail(sender, s))
             s.reported, s.reported_ns = s.errors, t
 
     def _check_silence(self, t: int) -> None:
@@ -241,7 +241,7 @@ class EventLog:
         n = len(rows)
         for sender, s in self._services.items():
             if s.errors > s.reported:
-                rows.append((s.raised_ns, n, "errors", sender, _errors_detail(s)))
+                rows.append((s.raised_ns, n, "errors", sender, _errors_detail(sender, s)))
                 n += 1
         rows.sort(key=lambda r: (r[0], r[1]))
         return [Event((t - t0_ns) / 1e9, kind, who, detail) for t, _, kind, who, detail in rows]
@@ -251,5 +251,12 @@ class EventLog:
         return dict(sorted(self._modes.items()))
 
 
-def _errors_detail(s: _Service) -> str:
+ERROR_WORDS = {"map-server": ("failed snapshot writes", "written")}
+"""What a service's heartbeat `errors` and `decisions` count, where it is not a planner's errors in decisions."""
+
+
+def _errors_detail(sender: str, s: _Service) -> str:
+    words = next((w for role, w in ERROR_WORDS.items() if sender.startswith(f"{role}-")), None)
+    if words is not None:
+        return f"{s.errors} {words[0]} ({s.decisions} {words[1]})"
     return f"{s.errors} errors in {s.decisions} decisions" if s.decisions else f"{s.errors} errors"
