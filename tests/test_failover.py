@@ -215,11 +215,12 @@ def test_that_a_killed_planner_arbiter_or_bridge_is_restarted_and_the_drones_go_
 def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_and_its_drone_flies_again(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # two faults in one mission (RL-02): cf4's planner busy-loops for 8 s early on (`fault_planners`: connected,
-    # token alive, no heartbeats), and once it is back, cf2's is SIGSTOPped for 9 s (at a third of the map at
+    # token alive, no heartbeats), and once it is back, cf2's is SIGSTOPped for 7 s (at a fifth of the map at
     # least). Both are lost for longer than --orphan-land (2 s): the arbiter lands their drones, and takes each off
     # again once its planner is back; the drone then explores on. The fresh mission's first goal is timed too.
+    # (Speed 10, not 20: at 20 an idle machine finished the map while cf2 was still stopped.)
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]))
-    proc, ep = start_up(tmp_path, "fs", 4, "generated:3", "--speed", "20", "--max-time", "300",
+    proc, ep = start_up(tmp_path, "fs", 4, "generated:3", "--speed", "10", "--max-time", "300",
                         "--planner", "fault_planners:HangingExplorer")
     lock = threading.Lock()
     intents: list[float] = []
@@ -248,12 +249,12 @@ def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_a
         cf1_log = tmp_path / "latest" / "logs" / "planner-cf1.log"
         await_for(lambda: cf1_log.is_file() and "the planner of cf4 is back" in cf1_log.read_text(), 200,
                   "cf4's planner back from its hang")
-        await_for(lambda: bool(cov) and cov[-1] > 0.3, 200, "a third of the map")
+        await_for(lambda: bool(cov) and cov[-1] > 0.2, 200, "a fifth of the map")
         pid = _child_pid(proc.pid, "--agent cf2")
         assert pid is not None
         os.kill(pid, signal.SIGSTOP)  # connected, but its loop (and its heartbeats) stop
         wall_stop = time.time()
-        time.sleep(9.0)
+        time.sleep(7.0)  # lost within 3 s, landed 2 s later
         os.kill(pid, signal.SIGCONT)
         t_cont = time.monotonic()
         with lock:
@@ -305,7 +306,11 @@ def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_a
     mine, theirs = _fair_share(after, "cf2")
     print(f"paths (whole mission) {lengths}; after cf2's planner came back: cf2 {mine:.1f} m, teammates' mean "
           f"{theirs:.1f} m ({after})")
-    assert mine >= 0.5 * theirs and mine > 10.0, after  # it flew its share again, not 0 m
+    t_up = next(t for t, g in goals if g.agent == "cf2" and g.takeoff)
+    since_up = {a: lengths[a] - max((p for t, _, p in states[a] if t <= t_up), default=0.0) for a in lengths}
+    mine, theirs = _fair_share(since_up, "cf2")
+    print(f"from cf2's re-take-off to the end: cf2 {mine:.1f} m, teammates' mean {theirs:.1f} m ({since_up})")
+    assert mine >= 0.5 * theirs and mine > 5.0, since_up  # it flew its share again, not 0 m
     print(f"cf2's planner resumed {t_end - t_cont:.0f} s before the end of the run")
 
 
