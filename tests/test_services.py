@@ -222,8 +222,9 @@ def test_that_bad_messages_on_every_key_are_counted_and_change_nothing(router, t
             for p in payloads:
                 bus.put_raw(key, p)
         # each service counts the keys it listens to: the map server observations and delta nacks; the planner
-        # states, intents, goals, deltas and the mission
-        expected = {"map-server-main": 7 + 6, "sensor-sim-main": 6, "arbiter-main": 6 * 4, "bridge-sim": 6 * 4,
+        # states, intents, goals, deltas and the mission; the arbiter intents, states, e-stop, land-all and the
+        # mission (whose completion ends its re-take-offs of orphan-landed drones)
+        expected = {"map-server-main": 7 + 6, "sensor-sim-main": 6, "arbiter-main": 6 * 5, "bridge-sim": 6 * 4,
                     "planner-cf1": 6 * 5}
         await_for(lambda: all(beats.get(s) is not None and beats[s].rejected >= n for s, n in expected.items()), 30,
                   f"rejections counted {({s: b.rejected for s, b in beats.items()})}")
