@@ -286,3 +286,65 @@ def test_that_bad_fleet_files_name_the_problem(tmp_path: Path, text: str, words:
     p.write_text(text)
     with pytest.raises(SwarmError, match=words):
         load_fleet(p)
+
+
+# ---------------------------------------------------------------- closing: links close only once the drones are down
+class _FakeRuntime:
+    """The inbox of `_land_before_exit`: pose samples a drone sends while it lands (none for a drone that hangs)."""
+
+    def __init__(self, samples: list[object]) -> None:
+        self.samples = samples
+
+    def drain(self, timeout_s: float) -> list[object]:
+        time.sleep(timeout_s)
+        from services.runtime import Received
+
+        out = [Received(s, time.monotonic()) for s in self.samples[:1]]
+        del self.samples[:1]
+        return out
+
+
+class _FakeLink:
+    def __init__(self) -> None:
+        self.sent: list[str] = []
+        self.drone = self
+
+    def execute(self, c: Command) -> None:
+        self.sent.append(c.kind)
+
+
+def _closing(monkeypatch: pytest.MonkeyPatch, samples: list[object], extra_s: float) -> tuple[_FakeLink, float]:
+    from dataclasses import replace
+
+    import services.bridge_cf.service as svc
+    from services.bridge_cf.service import BridgeCfSettings
+    from services.fleet.core import FleetCore
+
+    monkeypatch.setattr(svc, "LAND_WAIT_EXTRA_S", extra_s)
+    fleet = load_fleet(Path(__file__).parents[1] / "deploy" / "crazyflies.yaml")
+    fleet = replace(fleet, flight=replace(fleet.flight, land_s=0.2))
+    core = FleetCore(fleet, ("cf1",))
+    core.on_connected("cf1", time.monotonic())
+    core.on_sample("cf1", 0.0, 0.0, 0.5, 0.0, 4.0, time.monotonic())
+    link = _FakeLink()
+    t0 = time.monotonic()
+    svc._land_before_exit(core, {"cf1": link}, _FakeRuntime(samples), fleet,  # type: ignore[arg-type]
+                          BridgeCfSettings(fleet_path=""))
+    return link, time.monotonic() - t0
+
+
+def test_that_the_links_close_once_the_drone_reports_landed_and_an_error_names_one_that_never_does(
+        monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    from services.bridge_cf.service import PoseSample
+
+    down = [PoseSample("cf1", 0.0, 0.0, z, 0.0, 4.0) for z in (0.3, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)]
+    with caplog.at_level("INFO", logger="marvel.bridge-cf"):
+        link, took = _closing(monkeypatch, down, extra_s=3.0)
+    assert link.sent == ["land"] and took < 1.5  # closed once it was low and still, long before the 3.2 s deadline
+    assert "cf1: landed" in caplog.text and "not landed" not in caplog.text
+    caplog.clear()
+    with caplog.at_level("INFO", logger="marvel.bridge-cf"):
+        _, took = _closing(monkeypatch, [], extra_s=0.5)  # its telemetry stops: it may still be in the air
+    assert took >= 0.2 + 0.5
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 1 and errors[0].startswith("cf1: not landed") and "z 0.50 m" in errors[0], errors
