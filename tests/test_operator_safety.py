@@ -167,7 +167,9 @@ class Watch:
         self.bus.subscribe(Streams.ESTOP, lambda m, _k: self._add(self.estops, m.hdr.sender))
         self.bus.subscribe(Streams.GOAL, lambda m, _k: self._add(self.attack_goals, m.agent)
                            if m.reason == "attack" else None)
-        self.bus.subscribe(Streams.STATE, lambda m, _k: self.modes.__setitem__(m.agent, m.mode))
+        self.poses: dict[str, tuple[float, float]] = {}
+        self.bus.subscribe(Streams.STATE, lambda m, _k: (self.modes.__setitem__(m.agent, m.mode),
+                                                          self.poses.__setitem__(m.agent, (m.x_m, m.y_m))))
         self.bus.subscribe(Streams.MISSION, lambda m, _k: setattr(self, "coverage", m.coverage))
         self.bus.watch_alive(lambda key, alive: self._add(self.tokens, (key, alive)))
 
@@ -211,6 +213,9 @@ def test_that_another_local_user_cannot_command_the_default_mission_and_the_oper
                            text=True, timeout=60, cwd=REPO, check=False)
         assert r.returncode == 0, r.stdout + r.stderr
         assert "4 of 4 drones confirmed" in r.stdout and r.stdout.count("confirmed estop after") == 4, r.stdout
+        frozen = dict(watch.poses)
+        time.sleep(0.5)
+        assert watch.poses == frozen  # nothing moves after the e-stop
         rc = proc.wait(60)
         t_exit = time.monotonic() - t0
     finally:

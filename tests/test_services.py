@@ -22,7 +22,7 @@ import pytest
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.msgs.codec import decode, encode
-from shared.msgs.models import AgentState, EStop, Header, Heartbeat, Intent, Mission, Observation
+from shared.msgs.models import AgentState, Header, Heartbeat, Intent, Mission, Observation
 
 HDR = Header(sender="test", seq=1, t_mono_ns=1, t_wall_ns=1)
 
@@ -296,14 +296,7 @@ def test_that_ctrl_c_stops_every_process_within_5_s(tmp_path: Path) -> None:
                 r: {(rr, 5)} for r in ("map-server", "sensor-sim", "arbiter")}, sched
             assert sched["up"] == {(rr, 5)}, sched  # the launcher routes the mission
             assert sched["bridge-sim"] == {(rr, 10)} and sched["planner"] == {(other, 0)}, sched
-        t_stop = time.monotonic()
-        bus.publish(Streams.ESTOP, EStop(hdr=bus.stamp(), reason="test"))
-        await_for(lambda: all(s.mode == "estop" for s in states[-2:]) and states[-1].hdr.t_mono_ns > 0, 2.0,
-                  "drones stopped")
-        assert time.monotonic() - t_stop < 2.0
-        frozen = {s.agent: (s.x_m, s.y_m) for s in states[-2:]}
-        time.sleep(0.5)
-        assert {s.agent: (s.x_m, s.y_m) for s in states[-2:]} == frozen  # nothing moves after the e-stop
+        # (an e-stop now ends the mission by itself: tests/test_operator_safety.py)
         bus.close()
         t0 = time.monotonic()
         proc.send_signal(signal.SIGINT)  # the launcher alone: it must stop its children itself

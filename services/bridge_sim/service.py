@@ -37,7 +37,6 @@ import json
 import logging
 import math
 import os
-import tempfile
 import threading
 import time
 from collections.abc import Mapping
@@ -52,6 +51,7 @@ from services.fleet.transform import ArenaTransform
 from services.fleet.vehicle import Vehicle, VehicleSettings
 from services.priority import RT_PRIORITY, priority_levers_on, raise_priority
 from services.runtime import Received, service_runtime
+from shared.bus.local import runtime_dir
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission, goal_expired
@@ -185,7 +185,7 @@ def black_box_path(mission: str, run_id: str | None) -> Path | None:
     """Where a bridge-sim of this mission run keeps its last published states (None without a run id)."""
     if run_id is None:
         return None
-    return Path(tempfile.gettempdir()) / f"marvel-{os.getuid()}" / f"bridge-sim-{mission}-{run_id}.json"
+    return runtime_dir() / f"bridge-sim-{mission}-{run_id}.json"  # this user's private directory
 
 
 def write_black_box(path: Path, states: Mapping[str, AgentState], wall_ns: int) -> None:
