@@ -1,7 +1,7 @@
 """How long a fresh mission's first goal takes: `marvel up` (4 drones, generated:3, speed 20) from a source tree,
 timed on the bus from the launch to the planners' first intent and to the arbiter's first approved goal.
 
-    .venv/bin/python tests/first_goal_probe.py [--tree DIR] [--runs N]
+    python -m services.bench.first_goal [--tree DIR] [--runs N]
 
 `--tree` runs another checkout's code (a `git worktree` of an older commit) with this virtual environment.
 """
@@ -18,10 +18,9 @@ import threading
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parents[1]))
-
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
+from shared.errors import SwarmError
 from shared.msgs.models import Goal, Intent
 
 
@@ -52,7 +51,7 @@ def probe(tree: Path, out: Path, mission: str) -> tuple[float, float]:
                 bus = Bus(BusSettings(mission=mission, connect=(ep,), mode="client", connect_timeout_ms=1000),
                           "tester", "main")
                 break
-            except Exception:
+            except SwarmError:  # its router is not up yet
                 if time.monotonic() > deadline:
                     raise
                 time.sleep(0.2)
@@ -72,7 +71,7 @@ def probe(tree: Path, out: Path, mission: str) -> tuple[float, float]:
 def main() -> int:
     """Run the probe and print each mission's figures."""
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--tree", type=Path, default=Path(__file__).parents[1])
+    p.add_argument("--tree", type=Path, default=Path(__file__).resolve().parents[2])
     p.add_argument("--runs", type=int, default=1)
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as d:
