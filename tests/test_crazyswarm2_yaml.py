@@ -22,7 +22,7 @@ from services.bridge_cf.radio_plan import (
     plan_radios,
     read_checked,
 )
-from services.bridge_cf.service import BridgeCfSettings, _connect_all, check_fleet, settings_from
+from services.bridge_cf.service import BridgeCfSettings, _connect_all, _prepare, check_fleet, settings_from
 from services.cli import build_parser
 from services.cli import main as marvel
 from services.fleet.core import FleetCore
@@ -440,8 +440,10 @@ def test_that_every_link_is_opened_before_the_bridge_waits_for_any_and_params_ar
     for d in fleet.drones:
         links[d.name] = _FakeLink(d.name, opened, len(fleet.drones), links, mock_cf(toc))
     # Test
+    settings = BridgeCfSettings("unused", connect_timeout_s=1.0)
     with caplog.at_level(logging.INFO, logger="marvel.bridge-cf"):
-        _connect_all(links, fleet, BridgeCfSettings("unused", connect_timeout_s=1.0))
+        _connect_all(links, fleet, settings)
+        _prepare(FleetCore(fleet), links, fleet, settings)  # on the ground (no estimate yet): parameters set
     # Assert: all opened, none timed out; each parameter set or skipped is logged
     assert opened == ["cf1", "cf2", "cf4"]
     logged = [(r.levelname, r.getMessage()) for r in caplog.records]

@@ -16,12 +16,12 @@ LAYERS: list[set[str]] = [
     {"shared.planning"},
     {"shared.sim"},
     {"shared.eval"},
-    {"services.runtime", "services.priority"},
+    {"services.runtime", "services.priority", "services.lifetime"},
     {"services.fleet"},  # the drone back-end core both bridges share
     {"services.arbiter", "services.bridge_cf", "services.bridge_sim", "services.map_server", "services.monitor",
      "services.planner", "services.sensor_sim", "services.trainer"},
     {"services.virtual_cf", "services.dashboard"},  # the dashboard draws with the monitor's scene
-    {"services.launcher", "services.security_cli"},  # marvel up; marvel security
+    {"services.launcher", "services.security_cli", "services.estop"},  # marvel up; marvel security; marvel estop
     {"services.bench"},
     {"services"},  # its __init__: the table of service modules
     {"services.cli"},

@@ -352,9 +352,32 @@ def main(settings: BridgeSimSettings, bus_settings: BusSettings, stop: threading
             if time.monotonic() >= next_tick:
                 next_tick = time.monotonic() + period
                 _tick(core, backend, bus, clock(), path, box)
+        if rt.ended is not None:  # the mission's end (not a signal: a launcher gone or Ctrl-C wants it now)
+            _land_before_exit(core, backend, bus, clock, path)
         if box is not None:  # a clean stop: nothing to resume (a killed process leaves its box behind)
             box.unlink(missing_ok=True)
     return 0
+
+
+LAND_BEFORE_EXIT_S = 3.0
+"""Wall time a stopping bridge-sim gives its drones to touch down (within the launcher's grace) [s]."""
+
+
+def _land_before_exit(core: FleetCore, backend: SimBackend, bus: Bus, clock: SimClock, path: EStopPath,
+                      limit_s: float = LAND_BEFORE_EXIT_S) -> None:
+    """Land every airborne drone and publish its states until all are down (landed or e-stopped) or `limit_s`
+    has passed, as the radio bridge does: the last states say where the drones really ended."""
+    backend.execute_all(core.land_all(clock()))
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        _tick(core, backend, bus, clock(), path)
+        modes = {n: st.mode for n in core.names if (st := core.state_of(n, clock())) is not None}
+        if all(m in ("landed", "estop", "idle") for m in modes.values()):
+            return
+        time.sleep(0.05)
+    airborne = sorted(n for n in core.names if (st := core.state_of(n, clock())) is not None
+                      and st.mode not in ("landed", "estop", "idle"))
+    log.warning("stopping with drones not yet down after %.1f s: %s", limit_s, ", ".join(airborne))
 
 
 def parse_drones(text: str) -> tuple[SimDroneSpec, ...]:
