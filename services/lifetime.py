@@ -30,7 +30,9 @@ LAUNCHER_PID_ENV = "MARVEL_LAUNCHER_PID"
 """Environment entry naming the launcher whose child this process is."""
 ORPHAN_GRACE_ENV = "MARVEL_ORPHAN_GRACE_S"
 """Environment entry: seconds an orphaned child may take to end by itself before it is ended [s]."""
-DEFAULT_ORPHAN_GRACE_S = 2.0
+DEFAULT_ORPHAN_GRACE_S = 1.5
+"""An orphan's own stop takes well under a second; what outlasts it is a Zenoh session closing towards a router that
+is gone (the sensor's, seen taking the whole grace) [s]."""
 WATCH_PERIOD_S = 0.2
 _PR_SET_PDEATHSIG = 1
 

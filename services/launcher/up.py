@@ -45,6 +45,7 @@ from services.launcher.run_folder import (
 )
 from services.launcher.settings import SNAPSHOT_FILE, UpSettings
 from services.launcher.team import start_poses
+from services.lifetime import ORPHAN_GRACE_ENV
 from services.monitor.service import attach, open_recording, record_map_info
 from services.monitor.view import MissionView
 from services.priority import raise_loop_priority
@@ -61,6 +62,9 @@ from shared.world.mapspec import load_one
 
 MISSION_END_REPEATS = 3
 """The lead sends `MissionEnd` this many times, 0.2 s apart."""
+LAND_MARGIN_S = 6.0
+"""A radio bridge whose launcher died gets its drones' landing time plus this long to land them and close its
+links (`services.lifetime`) [s]: its own wait for the landed reports is the landing time plus 4 s."""
 END_SETTLE_S = 5.0
 """After the mission end, services get this long to stop by themselves before the launcher signals them [s]."""
 
@@ -345,6 +349,9 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
                         children.start(name, args, nice=_nice_of(name, settings), env={KEY_ENV: key})
                         print(f"dashboard: {login_url('127.0.0.1', int(settings.dashboard_port or 0), key)}",
                               file=sys.stderr, flush=True)
+                    elif name == "bridge-crazyflie" and fleet is not None:  # lands its drones if this process dies
+                        children.start(name, args, nice=_nice_of(name, settings),
+                                       env={ORPHAN_GRACE_ENV: f"{fleet.flight.land_s + LAND_MARGIN_S:g}"})
                     else:
                         children.start(name, args, nice=_nice_of(name, settings))
             for role, inst in stage:
