@@ -240,17 +240,27 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def test_that_a_sigkilled_launcher_takes_its_mission_with_it_and_the_next_run_is_its_own(
-        tmp_path: Path, private_dir: Path) -> None:
-    (tmp_path / "a").mkdir()
-    first = _up(tmp_path / "a", "os2")
+def _flying(work: Path, mission: str, coverage: float) -> subprocess.Popen[bytes]:
+    """`marvel up` in its own folder, once its team has explored `coverage` of the map."""
+    work.mkdir()
+    proc = _up(work, mission)
     try:
-        endpoint = _endpoint_of(tmp_path / "a" / "os2.log", first)
-        watch = Watch(endpoint, "os2")
+        watch = Watch(_endpoint_of(work / f"{mission}.log", proc), mission)
         try:
-            await_for(lambda: watch.coverage > 0.1, 150, "10 % coverage")
+            await_for(lambda: watch.coverage > coverage, 150, f"{100 * coverage:.0f} % coverage")
         finally:
             watch.bus.close()
+    except BaseException:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        raise
+    return proc
+
+
+def test_that_a_sigkilled_launcher_takes_its_mission_with_it_and_the_next_run_is_its_own(
+        tmp_path: Path, private_dir: Path) -> None:
+    first = _flying(tmp_path / "a", "os2", 0.1)
+    try:
         children = [p for p in session_pids(first.pid) if p != first.pid]
         assert len(children) >= 8, children  # map server, sensor, arbiter, bridge, 4 planners
         os.kill(first.pid, signal.SIGKILL)
@@ -264,15 +274,8 @@ def test_that_a_sigkilled_launcher_takes_its_mission_with_it_and_the_next_run_is
     print(f"\nlast orphan gone {gone_s:.2f} s after the launcher's SIGKILL ({len(children)} children)")
     assert gone_s <= 3.0
 
-    (tmp_path / "b").mkdir()
-    second = _up(tmp_path / "b", "os2")
+    second = _flying(tmp_path / "b", "os2", 0.05)
     try:
-        endpoint = _endpoint_of(tmp_path / "b" / "os2.log", second)
-        watch = Watch(endpoint, "os2")
-        try:
-            await_for(lambda: watch.coverage > 0.05, 150, "the new run flying")
-        finally:
-            watch.bus.close()
         r = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--land", "--mission", "os2"],
                            capture_output=True, text=True, timeout=60, cwd=REPO, check=False)
         assert r.returncode == 0 and "4 of 4 drones confirmed" in r.stdout, r.stdout + r.stderr
