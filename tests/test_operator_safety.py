@@ -207,6 +207,14 @@ def test_that_another_local_user_cannot_command_the_default_mission_and_the_oper
         assert not any(sent.values()) and not any(delivered.values()), (report, delivered)
         assert "estop" not in watch.modes.values()
 
+        # a second launcher of the same mission on this host is refused in one line, and starts nothing
+        again = subprocess.run([sys.executable, "-m", "services.cli", "up", "--agents", "4", "--map", "generated:0",
+                                "--mission", "os1", "--no-monitor", "--out", str(tmp_path / "again")],
+                               capture_output=True, text=True, timeout=120, cwd=REPO, check=False)
+        assert again.returncode == 2 and again.stderr.strip().splitlines()[-1].startswith(
+            "marvel: error: mission 'os1' is already running on this host"), again.stderr
+        assert not list((tmp_path / "again").glob("*/logs")), "the refused launcher started services"
+
         # the same user's operator, from another terminal, by mission id alone
         t0 = time.monotonic()
         r = subprocess.run([sys.executable, "-m", "services.cli", "estop", "--mission", "os1"], capture_output=True,

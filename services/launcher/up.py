@@ -51,7 +51,7 @@ from services.monitor.view import MissionView
 from services.priority import raise_loop_priority
 from services.runtime import freeze_startup_objects
 from shared.bus.exposure import check_exposure, open_to_local_users
-from shared.bus.local import local_endpoint
+from shared.bus.local import is_local_socket, local_endpoint
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.errors import SwarmError
@@ -305,9 +305,13 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
         print(f"router: {raise_loop_priority(settings.realtime)}", file=sys.stderr, flush=True)
     try:
         bus = Bus(bus_settings, "launcher", settings.host)
-    except SwarmError:
+    except SwarmError as e:
         children.stop(2.0)
         discard_run_folder(out)  # a refused start (a busy port) leaves no empty run folder
+        if is_local_socket(endpoint) and "Unable to acquire lock" in str(e):
+            raise SwarmError(f"mission {settings.mission!r} is already running on this host (its bus "
+                             f"{endpoint} is held): end it (marvel estop --land --mission {settings.mission}) "
+                             "or use another --mission") from None
         raise
     freeze_startup_objects()  # this process routes every message (its router) and runs the monitor
     view, lock = MissionView(), threading.Lock()
