@@ -476,8 +476,8 @@ def cmd_router(args: argparse.Namespace) -> int:
             print(f"INSECURE: {', '.join(exposed)} is reachable from other hosts with no TLS, authentication or "
                   "access control", flush=True)
         elif not args.security:
-            print("insecure bus (no TLS, authentication or access control), on loopback only; --security DIR for "
-                  "the secure profile", flush=True)
+            print("INSECURE: no TLS, authentication or access control: any user of this host can join "
+                  f"{', '.join(listen)}; --security DIR for the secure profile", flush=True)
         if args.security:
             print(f"secure profile {args.security}: mutual TLS, credentials and the access-control list of "
                   f"router/{args.name}; access-control denials go to the log (RUST_LOG=... for more)", flush=True)
