@@ -105,7 +105,7 @@ class ExplorerPlanner:
             reps = g.frontier_reps
             ghost = np.array([(int(x), int(y)) in self._ghosts for x, y in reps], dtype=bool)
             cover[:, ghost] = False
-        views = greedy_cover(rows, cover, min_gain=s.min_gain, max_views=s.max_views)
+        views = self._select_views(view, rows, cover)
         goals: list[Viewpoint | None] = [None] * view.n_agents
         idle: set[int] = set()
         if views:
@@ -147,6 +147,10 @@ class ExplorerPlanner:
         if views:
             self._plan.goal_dist = {int(vnodes[i]): dist_views[i] for i in range(len(vnodes))}
         return self._plan
+
+    def _select_views(self, view: AgentView, rows: np.ndarray, cover: np.ndarray) -> list[Viewpoint]:
+        """The viewpoints to tour: a greedy set cover of the frontier points (subclasses score views otherwise)."""
+        return greedy_cover(rows, cover, min_gain=self.settings.min_gain, max_views=self.settings.max_views)
 
     def _update_ghosts(self, view: AgentView) -> None:
         """Frontier cells that are still frontiers after an agent looked at them from their viewpoint."""

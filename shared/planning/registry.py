@@ -23,6 +23,7 @@ from shared.planning.mmpf import MMPFPlanner, MMPFSettings
 from shared.planning.nbvp import NBVPPlanner, NBVPSettings
 from shared.planning.nearest import NearestPlanner
 from shared.planning.oracle import OraclePlanner, OracleSettings
+from shared.planning.predictive import PredictivePlanner, PredictiveSettings
 from shared.planning.protocol import Planner
 from shared.policy.settings import LearnedSettings
 
@@ -44,6 +45,7 @@ _FACTORIES: dict[str, tuple[Callable[..., Planner], type | None]] = {
     "mmpf": (MMPFPlanner, MMPFSettings),
     "nbvp": (NBVPPlanner, NBVPSettings),
     "oracle": (OraclePlanner, OracleSettings),
+    "predictive": (PredictivePlanner, PredictiveSettings),
     "marvel": (_learned("marvel"), LearnedSettings),
     "learnt-greedy": (_learned("learnt-greedy"), LearnedSettings),
 }
