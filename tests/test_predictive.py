@@ -11,6 +11,7 @@ from shared.planning.predictive import (
     PredictivePlanner,
     PredictiveSettings,
     RayFan,
+    likely_visible,
     padded_p_free,
     ray_information,
     view_information,
@@ -52,6 +53,18 @@ def test_that_a_frontier_predicted_closed_scores_nothing_and_an_open_room_scores
     assert 20.0 < open_east < 60.0
     # half-likely cells: each counts half, and the ones behind them are seen only if those are free
     assert 0.0 < half_east < 0.5 * open_east
+
+
+def test_that_the_heading_counts_only_cells_likely_seen_free() -> None:
+    b = Belief(np.full((40, 40), FREE, dtype=np.uint8), max_ray_cells=12)
+    b.belief[:, :11] = FREE
+    fan, origin, flat = RayFan(b, RANGE_CELLS, 1.0), int(b.flat_index(5, 20)), b.belief_pad.ravel()
+    p = np.where(b.belief == UNKNOWN, 0.6, 1.0)
+    near = likely_visible(fan, flat, padded_p_free(b, p), origin, 0.5)
+    far = likely_visible(fan, flat, padded_p_free(b, np.ones((40, 40))), origin, 0.5)
+    xs = b.interior_index(near) % 40
+    assert near.size and set(xs.tolist()) == {11}  # 0.6 x 0.6 < 0.5: only the first unknown column counts
+    assert far.size > 3 * near.size and np.all(b.belief_pad.ravel()[far] == UNKNOWN)
 
 
 def test_that_the_cover_skips_views_of_little_predicted_information() -> None:

@@ -233,9 +233,9 @@ class ExplorerPlanner:
     def _heading(self, view: AgentView, team: _TeamPlan, nxt: int, arriving: Viewpoint | None
                  ) -> tuple[float, float, np.ndarray]:
         """Best reachable final heading of the move to `nxt`: (heading, its gain, the cells it could reveal)."""
-        g, cfg = view.graph, view.cfg
+        g = view.graph
         start_xy, end_xy = g.cell_of(view.node), g.cell_of(nxt)
-        move = MoveGain(view.belief, cfg, start_xy, end_xy, view.heading_deg)
+        move = self._move_gain(view, start_xy, end_xy)
         preferred = arriving.heading_deg if arriving is not None else bearing_deg(g.xy[view.node], g.xy[nxt])
         cands = move.feasible_headings([preferred])
         gains = move.gains(cands, self._claimed_mask(view, team))
@@ -245,6 +245,10 @@ class ExplorerPlanner:
         i = int(np.argmax(score))
         best = float(cands[i])
         return best, float(gains[i]), move.seen_cells(best)
+
+    def _move_gain(self, view: AgentView, start_xy: tuple[int, int], end_xy: tuple[int, int]) -> MoveGain:
+        """What the move could reveal, for its heading choice: optimistic visibility of the unknown."""
+        return MoveGain(view.belief, view.cfg, start_xy, end_xy, view.heading_deg)
 
     def _claimed_mask(self, view: AgentView, team: _TeamPlan) -> np.ndarray | None:
         """Cells teammates who already decided this step are expected to see."""

@@ -30,7 +30,9 @@ import numpy as np
 
 from shared.errors import SwarmError
 from shared.planning.explorer import ExplorerPlanner, ExplorerSettings
+from shared.planning.gain import MoveGain
 from shared.planning.viewpoints import Viewpoint, greedy_cover
+from shared.policy.settings import WEIGHTS_DIR
 from shared.world.cells import FREE, UNKNOWN
 from shared.world.config import WorldConfig
 from shared.world.headings import BIN_CENTRES_DEG, in_wedge
@@ -41,6 +43,7 @@ if TYPE_CHECKING:
 
 PREDICTORS = ("prior", "learned", "truth")
 DEFAULT_WEIGHTS = "policy_weights/predictor/predictor.pt"
+"""Relative paths are looked up from the working directory, then from the repository root."""
 
 
 @dataclass(frozen=True)
@@ -63,6 +66,9 @@ class PredictiveSettings(ExplorerSettings):
     """How much an uncertain prediction counts less: value(p) = p (1 - confidence_weight H(p)), in [0, 1]."""
     ray_step_deg: float = 5.0
     """Angular spacing of the rays of the information walk [deg]."""
+    heading_min_p: float = 0.0
+    """Heading choice: a cell counts as what a move could reveal when P(visible) x P(free) reaches this; 0 keeps
+    explorer's optimistic count (every unknown cell before a known obstacle)."""
 
     def __post_init__(self) -> None:
         if self.predictor not in PREDICTORS:
@@ -71,10 +77,20 @@ class PredictiveSettings(ExplorerSettings):
             raise ValueError(f"p_free must be in [0, 1] (got {self.p_free})")
         if not 0.0 <= self.confidence_weight <= 1.0:
             raise ValueError(f"confidence_weight must be in [0, 1] (got {self.confidence_weight})")
+        if not 0.0 <= self.heading_min_p <= 1.0:
+            raise ValueError(f"heading_min_p must be in [0, 1] (got {self.heading_min_p})")
         if not 0.0 < self.ray_step_deg <= 45.0:
             raise ValueError(f"ray_step_deg must be in (0, 45] (got {self.ray_step_deg})")
         if self.info_weight < 0 or self.count_weight < 0 or self.info_weight + self.count_weight <= 0:
             raise ValueError("info_weight and count_weight must be >= 0, not both 0")
+
+    def weights_path(self) -> Path:
+        """The learned predictor's weights file: `weights` as given, or under the repository root if relative and
+        absent from the working directory."""
+        p = Path(self.weights)
+        if p.is_absolute() or p.is_file():
+            return p
+        return WEIGHTS_DIR.parent / p
 
 
 class RayFan:
@@ -100,12 +116,15 @@ class RayFan:
         inside = steps < self.lengths[:, None]
         # a 4-connected walk of L cells spans the Euclidean range: step k lies at k / L of it
         radius = steps * (range_cells / np.maximum(self.lengths[:, None], 1))
-        self.area_cells = np.where(inside & (steps > 0), np.maximum(radius, 0.5) * np.deg2rad(step_deg), 0.0)
+        area = np.where(inside & (steps > 0), np.maximum(radius, 0.5) * np.deg2rad(step_deg), 0.0)
+        self.area_cells = area.astype(np.float32)
         """(rays, steps): the cells a sample stands for (its annulus sector), 0 past the ray's end."""
 
 
 def cell_values(p_free: np.ndarray, confidence_weight: float) -> np.ndarray:
     """Worth of revealing a cell of predicted P(free) `p_free`: p (1 - confidence_weight x H(p)) [free cells]."""
+    if confidence_weight == 0.0:
+        return p_free
     p = np.clip(p_free, 1e-6, 1.0 - 1e-6)
     entropy_bits = -(p * np.log2(p) + (1.0 - p) * np.log2(1.0 - p))
     return np.asarray(p_free * (1.0 - confidence_weight * entropy_bits))
@@ -135,6 +154,18 @@ def ray_information(fan: RayFan, belief_flat: np.ndarray, p_free_flat: np.ndarra
     return np.asarray((gain * fan.area_cells[None]).sum(axis=2))
 
 
+def likely_visible(fan: RayFan, belief_flat: np.ndarray, p_free_flat: np.ndarray, origin_flat: int,
+                   min_p: float) -> np.ndarray:
+    """Sorted distinct padded flat indices of the unknown cells seen from `origin_flat` (any heading) with
+    P(visible) x P(free) >= `min_p` on the predicted map."""
+    idx = fan.offsets + origin_flat
+    p = p_free_flat[idx]
+    before = np.cumprod(p, axis=1)
+    visible = np.concatenate((np.ones_like(before[:, :1]), before[:, :-1]), axis=1)
+    keep = (belief_flat[idx] == UNKNOWN) & (fan.area_cells > 0) & (visible * p >= min_p)
+    return np.unique(idx[keep])
+
+
 def view_information(fan: RayFan, ray_info: np.ndarray, fov_deg: float) -> np.ndarray:
     """(N, 36) expected revealed free cells of a sensor facing each heading bin centre, from per-ray values."""
     wedge = in_wedge(fan.angles_deg[None, :], BIN_CENTRES_DEG[:, None], fov_deg)
@@ -143,7 +174,7 @@ def view_information(fan: RayFan, ray_info: np.ndarray, fov_deg: float) -> np.nd
 
 def padded_p_free(belief: Belief, p_free: np.ndarray) -> np.ndarray:
     """P(free) on the belief's padded grid, flattened: the interior from `p_free` (H, W), the border 0."""
-    out = np.zeros(belief.belief_pad.shape, dtype=np.float64)
+    out = np.zeros(belief.belief_pad.shape, dtype=np.float32)
     p = belief.pad
     out[p : p + belief.height, p : p + belief.width] = p_free
     return out.ravel()
@@ -192,7 +223,7 @@ def make_predictor(settings: PredictiveSettings) -> Any:
 
     if settings.predictor == "prior":
         return PriorMeanPredictor(settings.p_free)
-    return load_predictor(settings.weights)
+    return load_predictor(settings.weights_path())
 
 
 class PredictivePlanner(ExplorerPlanner):
@@ -204,11 +235,15 @@ class PredictivePlanner(ExplorerPlanner):
         self.pset = settings or PredictiveSettings()
         super().__init__(self.pset)
         self.needs_ground_truth = self.pset.predictor == "truth"
-        if self.pset.predictor == "learned" and not Path(self.pset.weights).is_file():
-            raise SwarmError(f"predictive: no predictor weights file {self.pset.weights} "
+        if self.pset.predictor == "learned" and not self.pset.weights_path().is_file():
+            raise SwarmError(f"predictive: no predictor weights file {self.pset.weights_path()} "
                              "(train it with python -m services.trainer.predictor_train, or set weights=PATH)")
-        self._predictor: Any = None
+        self._predictor: Any = make_predictor(self.pset)
+        """Made here, not at the first decision: the predictor module imports torch (seconds)."""
         self._fan: RayFan | None = None
+        self._fine_fan: RayFan | None = None
+        self._p_key: tuple[int, int, int] | None = None
+        self._p_pad = np.zeros(0)
         self.last_info: np.ndarray | None = None
         """The last plan's (rows,) predicted information per candidate view [cells] (for tests and plots)."""
 
@@ -216,6 +251,8 @@ class PredictivePlanner(ExplorerPlanner):
         """Forget the episode; the ray fan is rebuilt for the next belief."""
         super().reset(n_agents, cfg, seed)
         self._fan = None
+        self._fine_fan = None
+        self._p_key = None
 
     def predicted_p_free(self, view: AgentView) -> np.ndarray:
         """(H, W) P(free) of every cell of the view's belief.
@@ -229,16 +266,22 @@ class PredictivePlanner(ExplorerPlanner):
                 raise SwarmError("predictive:predictor=truth needs the ground truth, which only the lockstep "
                                  "benchmark gives; use predictor=prior or predictor=learned")
             return np.where(belief == UNKNOWN, view.oracle_map.gt == FREE, belief == FREE).astype(np.float32)
-        if self._predictor is None:
-            self._predictor = make_predictor(self.pset)
         return np.asarray(self._predictor.predict_cells(belief))
+
+    def _predicted_pad(self, view: AgentView) -> np.ndarray:
+        """The padded flat P(free) of the view's belief, predicted once per step."""
+        key = (id(view.belief), view.graph.version, view.step)
+        if self._p_key != key:
+            self._p_pad = padded_p_free(view.belief, self.predicted_p_free(view))
+            self._p_key = key
+        return self._p_pad
 
     def view_scores(self, view: AgentView, nodes: np.ndarray) -> np.ndarray:
         """(len(nodes), 36) predicted information of every heading bin at each node [cells]."""
         b, cfg = view.belief, view.cfg
         if self._fan is None or self._fan.offsets.shape[1] > b.pad * 2 + 1:
             self._fan = RayFan(b, cfg.range_cells, self.pset.ray_step_deg)
-        p = padded_p_free(b, self.predicted_p_free(view))
+        p = self._predicted_pad(view)
         xy = view.graph.xy[nodes]
         origins = b.flat_index(xy[:, 0], xy[:, 1])
         rays = ray_information(self._fan, b.belief_pad.ravel(), p, origins, self.pset.confidence_weight)
@@ -255,3 +298,17 @@ class PredictivePlanner(ExplorerPlanner):
         if not views:
             views = greedy_cover(rows, cover, min_gain=self.pset.min_gain, max_views=self.pset.max_views)
         return views
+
+    def _move_gain(self, view: AgentView, start_xy: tuple[int, int], end_xy: tuple[int, int]) -> MoveGain:
+        """What the move could reveal: the unknown cells likely visible and free on the predicted map."""
+        if self.pset.heading_min_p <= 0.0:
+            return super()._move_gain(view, start_xy, end_xy)
+        b = view.belief
+        if self._fine_fan is None:
+            self._fine_fan = RayFan(b, view.cfg.range_cells, 1.0)
+        fan, p, flat = self._fine_fan, self._predicted_pad(view), b.belief_pad.ravel()
+
+        def visible(c: tuple[int, int]) -> np.ndarray:
+            return likely_visible(fan, flat, p, int(b.flat_index(c[0], c[1])), self.pset.heading_min_p)
+
+        return MoveGain(b, view.cfg, start_xy, end_xy, view.heading_deg, visible=visible)
