@@ -37,8 +37,9 @@ class PredictorRunConfig:
     """Folder of the checkpoint, the TensorBoard logs (`tb/`), the selection sets, the curve and the weights."""
     seed: Count = 0
     """Seeds the data episodes, the batches and the network initialisation."""
-    torch_threads: Positive = 2
-    """Threads of the training process (data workers use one each)."""
+    torch_threads: Positive = 1
+    """Threads of the training process (data workers use one each). On the 2-core machine, sharing it with a
+    mission, a step (16 crops of 128 cells, the default network) took 119 ms with 1 thread and 630 ms with 2."""
     checkpoint_every: Positive = 200
     """Gradient steps between checkpoints (also written at the end)."""
     nice: Count = 10
@@ -98,7 +99,7 @@ class PredictorOptimConfig:
 
     steps: Count = 3000
     """Gradient steps."""
-    batch_size: Positive = 16
+    batch_size: Positive = 8
     """Beliefs per step."""
     lr: Rate = 2e-3
     """AdamW learning rate (cosine decay to 10 % of it over `steps`)."""
@@ -106,9 +107,12 @@ class PredictorOptimConfig:
     """AdamW weight decay."""
     grad_clip: Rate = 5.0
     """Gradient-norm clip."""
-    crop_cells: Count = 128
+    crop_cells: Count = 0
     """Train on random square crops of this many cells per side (a multiple of `net.factor`; 0 = whole maps).
-    The network is fully convolutional, so it predicts whole maps all the same."""
+    The network is fully convolutional, so it predicts whole maps all the same, but crops teach it a wrong prior
+    for unknown space far from anything known: with 128-cell crops (16 a batch, 2000 steps) the selection BCE was
+    0.447 and the calibration error 0.114 (mid-range probabilities 10-30 points too high), with whole maps (8 a
+    batch, 2000 steps, the same data) 0.331 and 0.020 (deploy/results/predictor/README.md)."""
     augment: Flag = True
     """Random rotations by 90 degrees and mirror images (the world has no preferred direction)."""
     batches_per_chunk: Positive = 8
