@@ -136,8 +136,9 @@ def test_that_a_bad_config_field_is_named() -> None:
         predictor_config_from({"optim": {"crop_cells": 63}})
     with pytest.raises(ConfigError, match=r"data\.planners"):
         predictor_config_from({"data": {"planners": ["oracle"]}})
-    for name in ("predictor.toml", "predictor_smoke.toml"):
-        assert isinstance(load_predictor_config(ROOT / "deploy" / "train" / name), PredictorConfig)
+    for name in ("train/predictor.toml", "train/predictor_smoke.toml", "results/predictor/short.toml",
+                 "results/predictor/short_full.toml"):
+        assert isinstance(load_predictor_config(ROOT / "deploy" / name), PredictorConfig)
 
 
 def _config(out: Path, steps: int, data: Path | None = None) -> PredictorConfig:
@@ -156,12 +157,12 @@ def _config(out: Path, steps: int, data: Path | None = None) -> PredictorConfig:
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
     out = tmp_path_factory.mktemp("predictor")
-    return out, PredictorTrainer(_config(out, 150)).run(progress=False)
+    return out, PredictorTrainer(_config(out, 100)).run(progress=False)
 
 
 def test_that_a_tiny_run_learns_more_than_the_prior_mean(trained: tuple[Path, dict[str, Any]]) -> None:
     _out, res = trained
-    assert res["finished"] and res["steps"] == 150
+    assert res["finished"] and res["steps"] == 100
     # on its two training maps (the last 50 steps' batches); two maps are too few to generalise to a third
     assert res["train_loss_last"] < 0.95 * res["train_loss_prior_mean_last"], res
     assert 0.1 < res["temperature"] < 10 and 0 < res["p_free_prior"] < 1
