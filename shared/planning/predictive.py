@@ -13,7 +13,8 @@ area of its annulus sector, so `info` is in cells. The frontier points the views
 cover takes the view with the highest `newly covered share x (count_weight x points + info_weight x info)` and never
 a view whose remaining predicted information is below `min_info_cells`: frontiers predicted to lead nowhere stop
 attracting drones, views into large predicted rooms come first. When no view is left that way but frontiers remain,
-the plain frontier cover (explorer's) takes over, so the episode completes like explorer's.
+the plain frontier cover (explorer's) takes over, so the episode completes like explorer's; with fewer views than
+agents, explorer's views of the points left keep the other agents busy (`fill_team`).
 
 Predictors: `prior` (every unknown cell free with probability `p_free`: the ablation, no learning), `learned`
 (`weights`, a file written by the predictor trainer) and `truth` (the ground truth, lockstep benchmark only: the
@@ -60,12 +61,15 @@ class PredictiveSettings(ExplorerSettings):
     """Weight of a view's predicted information [per cell] in the cover score."""
     count_weight: float = 0.0
     """Weight of a view's frontier points in the cover score (explorer's score alone: info_weight 0)."""
-    min_info_cells: float = 3.0
+    min_info_cells: float = 16.0
     """A view whose remaining predicted information is below this many cells is not chosen."""
     confidence_weight: float = 0.0
     """How much an uncertain prediction counts less: value(p) = p (1 - confidence_weight H(p)), in [0, 1]."""
     ray_step_deg: float = 5.0
     """Angular spacing of the rays of the information walk [deg]."""
+    fill_team: bool = True
+    """With fewer informative views than agents, add explorer's views of the frontier points left, one per
+    agent without a view (else those agents stand by)."""
     heading_min_p: float = 0.0
     """Heading choice: a cell counts as what a move could reveal when P(visible) x P(free) reaches this; 0 keeps
     explorer's optimistic count (every unknown cell before a known obstacle)."""
@@ -296,7 +300,14 @@ class PredictivePlanner(ExplorerPlanner):
         self.last_info = info
         views = weighted_cover(rows, cover, info, self.pset)
         if not views:
-            views = greedy_cover(rows, cover, min_gain=self.pset.min_gain, max_views=self.pset.max_views)
+            return greedy_cover(rows, cover, min_gain=self.pset.min_gain, max_views=self.pset.max_views)
+        need = view.n_agents - len(views)
+        if need > 0 and self.pset.fill_team:
+            # fewer informative views than agents: the rest look at the frontier points left, explorer's way
+            left = np.ones(cover.shape[1], dtype=bool)
+            for v in views:
+                left[v.covered] = False
+            views += greedy_cover(rows, cover & left[None, :], min_gain=self.pset.min_gain, max_views=need)
         return views
 
     def _move_gain(self, view: AgentView, start_xy: tuple[int, int], end_xy: tuple[int, int]) -> MoveGain:
