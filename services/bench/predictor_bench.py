@@ -2,8 +2,9 @@
 
     python -m services.bench.predictor_bench [--weights FILE] [--calls 200] [--out deploy/results/predictor]
 
-For each map (by default a reference map of the selection split, `marvel_train/3600.png`, 250 x 250 cells = 100 m
-square, falling back to `generated:5000` without `../shared`, and a generated map, `generated:7`) it plays a few
+For each map (by default a reference map, `marvel_train/3600.png`, the last of `marvel_train[:3600]`, 250 x 250
+cells = 100 m square, falling back to `generated:5000` without `../shared`, and a generated map, `generated:7`) it
+plays a few
 lockstep steps of `nearest` (4 agents) for a realistic belief, then times `predict_cells` (pooling, the network,
 upsampling: all of what a planner would call) with `torch.set_num_threads(1)`: p50 / p95 / max over `--calls`
 calls after 10 warm-up calls. The latency does not depend on the weights' values: without `--weights` (or a file
