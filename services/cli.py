@@ -149,11 +149,30 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _is_predictor_config(path: str | None) -> bool:
+    """Whether a training config is the map predictor's: it has the `[data]` or `[selection]` section that only the
+    predictor's configs have (`services/trainer/predictor_config.py`; a policy's has `[env]`, `[imitation]` ...)."""
+    import tomllib
+
+    if path is None:
+        return False
+    try:
+        with open(path, "rb") as f:
+            table = tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError):
+        return False  # the policy trainer's loader says what is wrong with it
+    return "data" in table or "selection" in table
+
+
 def cmd_train(args: argparse.Namespace) -> int:
-    """Train (or resume) a policy from a TOML config."""
+    """Train (or resume) a policy, or the map predictor, from a TOML config."""
     from services.trainer.config import load_config
     from services.trainer.train import main as train_main
 
+    if _is_predictor_config(args.config):  # deploy/train/predictor*.toml (services/trainer/predictor_config.py)
+        from services.trainer.predictor_train import main as predictor_main
+
+        return predictor_main(["--config", args.config, *(["--quiet"] if args.quiet else [])])
     cfg = load_config(args.config)
     if args.ray:
         import dataclasses

@@ -198,3 +198,13 @@ def test_that_a_resumed_run_gives_the_same_next_loss(trained: tuple[Path, dict[s
     assert again.load() and again.step == 7
     again.prepare()
     assert again.train_step()["loss"] == expected
+
+
+def test_that_marvel_train_sends_the_predictor_configs_to_the_predictor_trainer() -> None:
+    from services.cli import _is_predictor_config
+
+    train = Path(__file__).resolve().parents[1] / "deploy" / "train"
+    assert _is_predictor_config(str(train / "predictor.toml"))
+    assert _is_predictor_config(str(train / "predictor_smoke.toml"))
+    assert not any(_is_predictor_config(str(train / f)) for f in ("marvel.toml", "smoke.toml", "learnt-greedy.toml"))
+    assert not _is_predictor_config(str(train / "missing.toml")) and not _is_predictor_config(None)
