@@ -84,7 +84,7 @@ class Children:
         self.specs[name] = (args, nice, command)
         self.envs[name] = dict(env or {})
         # the child ends when this process does (services/lifetime.py), however this process ends
-        env = dict(os.environ, PYTHONUNBUFFERED="1", **child_environment(os.getpid()), **self.envs[name])
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", **child_environment(os.getpid()), **self.envs[name]}
         extra = ["--nice", str(nice)] if nice > 0 else []
         argv = ["service", *args[:1], *extra, *args[1:]] if command == "service" else [command, *args]
         self.procs[name] = subprocess.Popen([sys.executable, "-m", "services.cli", *argv], stdout=log,
