@@ -40,10 +40,12 @@ def test_that_an_operators_estop_ends_the_mission_once_every_drone_is_stopped_or
     end.on_command("estop", "arbiter-main", "relay: operator", 10.1)  # the relay is the same command
     assert end.command is not None and end.command.sender == "operator-cli"
     assert end.decide({"cf1": "estop", "cf2": "flying"}, team, 10.2) is None
-    assert end.decide({"cf1": "estop", "cf2": "estop"}, team, 10.4) == "estop"
+    assert end.decide({"cf1": "estop", "cf2": "estop"}, team, 10.4) is None  # carried out: watchers see it first
+    assert end.decide({"cf1": "estop", "cf2": "estop"}, team, 11.3) is None
+    assert end.decide({"cf1": "estop", "cf2": "estop"}, team, 11.4) == "estop"  # linger_s (1 s) after the last
     fig = end.figures(team)
     assert fig is not None and fig["unconfirmed"] == [] and fig["confirmed_after_s"] == {"cf1": 0.2, "cf2": 0.4}
-    late = CommandEnd(me="launcher-main", estop_wait_s=5.0)
+    late = CommandEnd(me="launcher-main", estop_wait_s=5.0, linger_s=0.0)
     late.on_command("estop", "dashboard-main", "dashboard", 0.0)
     assert late.decide({"cf1": "estop", "cf2": "lost"}, team, 4.9) is None
     assert late.decide({"cf1": "estop", "cf2": "lost"}, team, 5.0) == "estop"
@@ -58,7 +60,8 @@ def test_that_an_estop_after_a_land_all_wins_and_a_land_all_needs_every_drone_do
     assert end.command is not None and end.command.command == "estop"
     end.on_command("land", "operator-cli", "again", 3.0)  # weaker: ignored
     assert end.command.command == "estop"
-    assert end.decide({"cf1": "estop"}, ["cf1"], 3.5) == "estop"
+    assert end.decide({"cf1": "estop"}, ["cf1"], 3.5) is None
+    assert end.decide({"cf1": "estop"}, ["cf1"], 4.5) == "estop"
 
 
 def test_that_the_estop_command_counts_only_confirming_modes_of_expected_drones() -> None:
@@ -303,6 +306,7 @@ def test_that_a_launcher_refuses_a_bus_where_another_runs_services_are_live(tmp_
     stray = Bus(BusSettings(mission="fr", connect=(ep,)), "arbiter", "main")
     try:
         stray.claim()
+        await_for(lambda: bool(router.live_instances("arbiter", "main", 0.5)), 10, "the stray's token at the router")
         r = subprocess.run([sys.executable, "-m", "services.cli", "up", "--connect", ep, "--mission", "fr",
                             "--agents", "2", "--map", "generated:0", "--no-monitor", "--out", str(tmp_path)],
                            capture_output=True, text=True, timeout=120, cwd=REPO, check=False)

@@ -16,7 +16,8 @@ from shared.errors import SwarmError
 from shared.policy.checkpoint import NetConfig
 
 ROOT = Path(__file__).resolve().parents[1]
-SHIPPED = sorted((ROOT / "deploy" / "train").glob("*.toml"))
+SHIPPED = sorted(p for p in (ROOT / "deploy" / "train").glob("*.toml") if not p.name.startswith("predictor"))
+"""The policies' configs (the map predictor's, `predictor*.toml`, are checked in tests/test_predictor.py)."""
 
 # The defaults, written out: those of the hand-written dataclasses this configuration replaced, except the
 # learner's device (added as "cpu", what it was) and the map split of issue 15 (training on marvel_train[:3600],

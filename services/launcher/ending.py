@@ -53,6 +53,9 @@ class CommandEnd:
     me: str
     estop_wait_s: float = 5.0
     land_wait_s: float = 60.0
+    linger_s: float = 1.0
+    """Once every drone has carried the command out, the mission goes on this long before it ends [s], so that
+    monitors, the dashboard and the recording show the drones' final states."""
     command: OperatorCommand | None = None
     done_at: dict[str, float] = field(default_factory=dict)
     """Drone -> when it was first seen carrying the command out [s since the mission's start]."""
@@ -78,7 +81,10 @@ class CommandEnd:
             if modes.get(agent) in wanted:
                 self.done_at.setdefault(agent, t_s)
         wait = self.estop_wait_s if self.command.command == "estop" else self.land_wait_s
-        if all(a in self.done_at for a in team) or t_s - self.command.t_s >= wait:
+        carried_out = all(a in self.done_at for a in team)
+        if carried_out and t_s - max((self.done_at[a] for a in team), default=t_s) >= self.linger_s:
+            return END_REASONS[self.command.command]
+        if t_s - self.command.t_s >= wait + self.linger_s:
             return END_REASONS[self.command.command]
         return None
 

@@ -240,7 +240,7 @@ def refuse_foreign_services(bus: Bus, settings: UpSettings, team: list[str]) -> 
     mine = set(_identities(settings, team)) - {("launcher", settings.host), ("router", "base")}
     if settings.leads:
         mine |= {(r, "*") for r in ("map-server", "sensor-sim", "arbiter", "bridge")} | {("drone", a) for a in team}
-    live = bus.live_tokens()
+    live = bus.live_tokens(timeout_s=2.0)
     foreign = sorted({f"{r}/{i}" for r, i, _z in live if (r, i) in mine or (r, "*") in mine})
     if foreign:
         raise SwarmError(f"mission {settings.mission!r} already has services on this bus ({', '.join(foreign)}): "
