@@ -187,14 +187,14 @@ class TrainConfig:
 _TRAIN_CONFIG = TypeAdapter(TrainConfig)
 
 
-def _describe(error: Any, where: str) -> str:
-    """One pydantic error as `where: field.path: message, got value`."""
+def _describe(error: Any, where: str, root: type) -> str:
+    """One pydantic error as `where: field.path: message, got value` (`root`: the config class validated)."""
     loc = ".".join(str(part) for part in error["loc"]) or "(top level)"
     msg = error["msg"]
     if error["type"] == "value_error":
         msg = str(error["ctx"]["error"])
     elif error["type"] == "unexpected_keyword_argument":
-        known = _known_fields(error["loc"][:-1])
+        known = _known_fields(root, error["loc"][:-1])
         msg = f"unknown field (known: {', '.join(known)})"
     value = repr(error.get("input"))
     if len(value) > 80:
@@ -202,14 +202,37 @@ def _describe(error: Any, where: str) -> str:
     return f"{where}: {loc}: {msg}, got {value}"
 
 
-def _known_fields(section: tuple[Any, ...]) -> list[str]:
-    """The field names of the section at `section` (a path of field names from TrainConfig)."""
-    cls: Any = TrainConfig
+def _known_fields(root: type, section: tuple[Any, ...]) -> list[str]:
+    """The field names of the section at `section` (a path of field names from the config class `root`)."""
+    cls: Any = root
     for name in section:
         cls = typing.get_type_hints(cls).get(name)
         if not dataclasses.is_dataclass(cls):
             return []
     return [f.name for f in dataclasses.fields(cls)]
+
+
+C = typing.TypeVar("C")
+
+
+def validate_sections(adapter: TypeAdapter[C], defaults: C, data: dict[str, Any], where: str) -> C:
+    """A config from parsed TOML `data` over `defaults` (a section table given in part keeps the other fields of
+    the default's section), checked by `adapter` (every configuration file of the trainers goes through here).
+
+    Raises:
+        ConfigError: naming `where`, the field and the value, for an unknown section or field, a wrong type or a
+            value out of its range.
+    """
+    merged = dataclasses.asdict(defaults)  # type: ignore[call-overload]
+    for key, value in data.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = {**merged[key], **value}
+        else:
+            merged[key] = value
+    try:
+        return adapter.validate_python(merged)
+    except ValidationError as exc:
+        raise ConfigError("; ".join(_describe(e, where, type(defaults)) for e in exc.errors())) from None
 
 
 def load_config(path: str | Path | None) -> TrainConfig:
@@ -226,15 +249,5 @@ def load_config(path: str | Path | None) -> TrainConfig:
         data = tomllib.loads(p.read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise SwarmError(f"{p}: cannot read config ({exc})") from exc
-    # A section table given in part keeps the other fields of TrainConfig's default section (for `net`, the
-    # trainer's 64-wide default rather than NetConfig's own).
-    merged = dataclasses.asdict(TrainConfig())
-    for key, value in data.items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = {**merged[key], **value}
-        else:
-            merged[key] = value
-    try:
-        return _TRAIN_CONFIG.validate_python(merged)
-    except ValidationError as exc:
-        raise ConfigError("; ".join(_describe(e, p.name) for e in exc.errors())) from None
+    # for `net`, a table given in part keeps the trainer's 64-wide default rather than NetConfig's own
+    return validate_sections(_TRAIN_CONFIG, TrainConfig(), data, p.name)

@@ -11,18 +11,27 @@ map that is also a training map.
 
 from __future__ import annotations
 
-import dataclasses
 import tomllib
-import typing
 from dataclasses import field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import pydantic
-from pydantic import Field, Strict, TypeAdapter, ValidationError, field_validator, model_validator
+from pydantic import Field, Strict, TypeAdapter, field_validator, model_validator
 
-from services.trainer.config import _SECTION, Count, Degrees, Flag, NonNegative, Positive, Probability, Rate, Text
-from shared.errors import ConfigError, SwarmError
+from services.trainer.config import (
+    _SECTION,
+    Count,
+    Degrees,
+    Flag,
+    NonNegative,
+    Positive,
+    Probability,
+    Rate,
+    Text,
+    validate_sections,
+)
+from shared.errors import SwarmError
 from shared.policy.predictor import PredictorNetConfig
 
 Planner = Literal["explorer", "nearest"]
@@ -174,28 +183,6 @@ class PredictorConfig:
 _ADAPTER = TypeAdapter(PredictorConfig)
 
 
-def _known_fields(section: tuple[Any, ...]) -> list[str]:
-    cls: Any = PredictorConfig
-    for name in section:
-        cls = typing.get_type_hints(cls).get(name)
-        if not dataclasses.is_dataclass(cls):
-            return []
-    return [f.name for f in dataclasses.fields(cls)]
-
-
-def _describe(error: Any, where: str) -> str:
-    loc = ".".join(str(part) for part in error["loc"]) or "(top level)"
-    msg = error["msg"]
-    if error["type"] == "value_error":
-        msg = str(error["ctx"]["error"])
-    elif error["type"] == "unexpected_keyword_argument":
-        msg = f"unknown field (known: {', '.join(_known_fields(error['loc'][:-1]))})"
-    value = repr(error.get("input"))
-    if len(value) > 80:
-        value = value[:77] + "..."
-    return f"{where}: {loc}: {msg}, got {value}"
-
-
 def predictor_config_from(data: dict[str, Any], where: str = "config") -> PredictorConfig:
     """A PredictorConfig from parsed TOML (sections given in part keep their other defaults).
 
@@ -203,16 +190,7 @@ def predictor_config_from(data: dict[str, Any], where: str = "config") -> Predic
         ConfigError: naming `where`, the field and the value, for an unknown section or field, a wrong type or
             a value out of range.
     """
-    merged = dataclasses.asdict(PredictorConfig())
-    for key, value in data.items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = {**merged[key], **value}
-        else:
-            merged[key] = value
-    try:
-        return _ADAPTER.validate_python(merged)
-    except ValidationError as exc:
-        raise ConfigError("; ".join(_describe(e, where) for e in exc.errors())) from None
+    return validate_sections(_ADAPTER, PredictorConfig(), data, where)
 
 
 def load_predictor_config(path: str | Path | None) -> PredictorConfig:
