@@ -244,10 +244,18 @@ def load_config(path: str | Path | None) -> TrainConfig:
     """
     if path is None:
         return TrainConfig()
+    # for `net`, a table given in part keeps the trainer's 64-wide default rather than NetConfig's own
+    return validate_sections(_TRAIN_CONFIG, TrainConfig(), read_toml(path), Path(path).name)
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """A configuration file's tables.
+
+    Raises:
+        SwarmError: the file cannot be read or is not TOML (named, with why).
+    """
     p = Path(path)
     try:
-        data = tomllib.loads(p.read_text())
+        return tomllib.loads(p.read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise SwarmError(f"{p}: cannot read config ({exc})") from exc
-    # for `net`, a table given in part keeps the trainer's 64-wide default rather than NetConfig's own
-    return validate_sections(_TRAIN_CONFIG, TrainConfig(), data, p.name)

@@ -11,7 +11,6 @@ map that is also a training map.
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -29,9 +28,9 @@ from services.trainer.config import (
     Probability,
     Rate,
     Text,
+    read_toml,
     validate_sections,
 )
-from shared.errors import SwarmError
 from shared.policy.predictor import PredictorNetConfig
 
 Planner = Literal["explorer", "nearest"]
@@ -201,9 +200,4 @@ def load_predictor_config(path: str | Path | None) -> PredictorConfig:
     """
     if path is None:
         return PredictorConfig()
-    p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise SwarmError(f"{p}: cannot read config ({exc})") from exc
-    return predictor_config_from(data, p.name)
+    return predictor_config_from(read_toml(path), Path(path).name)
