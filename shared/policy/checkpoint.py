@@ -46,18 +46,28 @@ def save_policy(path: str | Path, net: PolicyNet, cfg: NetConfig, meta: dict[str
     return p
 
 
+def read_weights(path: str | Path, fmt: str, what: str, train_with: str) -> dict[str, Any]:
+    """The plain-data contents (`torch.load(weights_only=True)`: no code runs) of a weights file of format `fmt`.
+
+    Raises:
+        SwarmError: the file is missing (with `train_with`, how to make it) or is not a `what` file.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise SwarmError(f"{p}: no {what} weights (train them with `{train_with}`)")
+    blob = torch.load(p, map_location="cpu", weights_only=True)
+    if not isinstance(blob, dict) or blob.get("format") != fmt:
+        raise SwarmError(f"{p}: not a {what} file")
+    return blob
+
+
 def load_policy(path: str | Path) -> tuple[PolicyNet, NetConfig, dict[str, Any]]:
     """Read a policy written by `save_policy`, in eval mode.
 
     Raises:
         SwarmError: the file is missing or is not a marvel policy.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise SwarmError(f"{p}: no policy weights (train them with `marvel train`)")
-    blob = torch.load(p, map_location="cpu", weights_only=True)
-    if not isinstance(blob, dict) or blob.get("format") != "marvel-policy-v1":
-        raise SwarmError(f"{p}: not a marvel policy file")
+    blob = read_weights(path, "marvel-policy-v1", "policy", "marvel train")
     cfg = NetConfig(**blob["net"])
     net = cfg.policy()
     net.load_state_dict(blob["state_dict"])

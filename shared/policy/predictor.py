@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from pydantic import ConfigDict, Field, Strict
 from torch import nn
 
-from shared.errors import SwarmError
+from shared.policy.checkpoint import read_weights
 from shared.world.cells import FREE, OCCUPIED, OUTSIDE, UNKNOWN
 
 N_INPUTS = 4
@@ -244,12 +244,7 @@ def load_predictor(path: str | Path) -> LearnedPredictor:
     Raises:
         SwarmError: the file is missing or is not a predictor file.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise SwarmError(f"{p}: no predictor weights (train them with services.trainer.predictor_train)")
-    blob = torch.load(p, map_location="cpu", weights_only=True)
-    if not isinstance(blob, dict) or blob.get("format") != WEIGHTS_FORMAT:
-        raise SwarmError(f"{p}: not a map-predictor file")
+    blob = read_weights(path, WEIGHTS_FORMAT, "map-predictor", "marvel train --config deploy/train/predictor.toml")
     net = PredictorNet(PredictorNetConfig(**blob["net"]))
     net.load_state_dict(blob["state_dict"])
     return LearnedPredictor(net, float(blob["temperature"]), float(blob["p_free_prior"]))
