@@ -17,14 +17,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from services.monitor.events import counted_errors
 from services.monitor.recording import Recorder
 from services.monitor.view import MissionView
 
 T = TypeVar("T")
-
-SERVICE_ERRORS = {"map-server": "snapshot writes failed"}
-"""What a (non-planner) service's heartbeat `errors` count; a planner's are its failed decisions, reported
-apart (`planner_errors`)."""
 
 
 @dataclass
@@ -70,9 +67,8 @@ class RunFaults:
         for sender, (hb, t_ns) in sorted(view.heartbeats.items()):
             if hb.role == "planner" or hb.errors == 0:
                 continue
-            what = SERVICE_ERRORS.get(hb.role)
-            self.add(f"{sender}: {hb.errors} of {hb.errors + hb.decisions} {what}, by its last heartbeat"
-                     if what is not None else f"{sender}: {hb.errors} errors by its last heartbeat", t_ns / 1e9)
+            self.add(f"{sender}: {counted_errors(hb.role, hb.errors, hb.decisions)}, by its last heartbeat",
+                     t_ns / 1e9)
 
 
 def drop_partial_json(path: Path) -> bool:

@@ -251,12 +251,13 @@ class EventLog:
         return dict(sorted(self._modes.items()))
 
 
-ERROR_WORDS = {"map-server": ("failed snapshot writes", "written")}
-"""What a service's heartbeat `errors` and `decisions` count, where it is not a planner's errors in decisions."""
+def counted_errors(role: str, errors: int, decisions: int) -> str:
+    """What a service's heartbeat counts say (`Heartbeat.errors` / `decisions`): a map server counts its snapshot
+    writes, a planner its decisions (the one place that reads them for the report and its events)."""
+    if role == "map-server":
+        return f"{errors} of {errors + decisions} snapshot writes failed"
+    return f"{errors} errors in {decisions} decisions" if decisions else f"{errors} errors"
 
 
 def _errors_detail(sender: str, s: _Service) -> str:
-    words = next((w for role, w in ERROR_WORDS.items() if sender.startswith(f"{role}-")), None)
-    if words is not None:
-        return f"{s.errors} {words[0]} ({s.decisions} {words[1]})"
-    return f"{s.errors} errors in {s.decisions} decisions" if s.decisions else f"{s.errors} errors"
+    return counted_errors(sender.rsplit("-", 1)[0], s.errors, s.decisions)
