@@ -1,8 +1,8 @@
 """`marvel estop`: stop (or land) every drone of a mission and say which drones confirmed it.
 
-The command finds the mission's drones from their liveliness tokens (a bridge declares `alive/drone/<agent>` for
-each drone it serves), subscribes to their states, sends the `EStop` (or `LandAll`), and waits until every drone's
-bridge reports it: mode `estop` after an e-stop; `landing`, `landed` or `estop` after a land-all. It prints one line
+The command subscribes to the drones' states, sends the `EStop` (or `LandAll`) at once, then finds the mission's
+drones from their liveliness tokens (a bridge declares `alive/drone/<agent>` for each drone it serves) and waits
+until every drone's bridge reports it: mode `estop` after an e-stop; `landing`, `landed` or `estop` after a land-all. It prints one line
 per drone and exits
 
 * 0 when every drone confirmed within `--timeout`,
@@ -68,30 +68,25 @@ class Confirmations:
         return out
 
 
-def drones_alive(bus: Bus, timeout_s: float = 1.0) -> set[str]:
-    """The drones whose bridge holds their liveliness token."""
-    return {inst for _role, inst, _zid in bus.live_tokens("drone", "*", timeout_s)}
-
-
 def run_estop(bus: Bus, land: bool, reason: str, timeout_s: float, extra_drones: Iterable[str] = (),
               clock: Callable[[], float] = time.monotonic, out: Callable[[str], None] = print) -> int:
-    """Send an e-stop (or with `land` a land-all) on `bus`, wait up to `timeout_s` for every live drone (and
+    """Send an e-stop (or with `land` a land-all) on `bus`, then wait up to `timeout_s` for every live drone (and
     `extra_drones`) to confirm, print the outcome; the exit code (module docstring)."""
     command = "land" if land else "estop"
     name = "land-all" if land else "e-stop"
     lock = threading.Lock()
     seen: list[tuple[str, str, float]] = []
     bus.subscribe(Streams.STATE, lambda m, _k: _append(lock, seen, (m.agent, m.mode, clock())))
-    drones = drones_alive(bus) | set(extra_drones)
-    everything = bus.live_tokens()
-    if not everything:
-        out(f"{name}: nothing of mission {bus.keys.mission!r} is alive on this bus: not sent")
-        return 1
-    sent = clock()
+    sent = clock()  # the command first: finding out who should confirm it must not delay it
     if land:
         bus.publish(Streams.LAND_ALL, LandAll(hdr=bus.stamp(), reason=reason))
     else:
         bus.publish(Streams.ESTOP, EStop(hdr=bus.stamp(), reason=reason))
+    everything = bus.live_tokens()
+    if not everything:
+        out(f"{name} sent, but nothing of mission {bus.keys.mission!r} is alive on this bus")
+        return 1
+    drones = {inst for role, inst, _zid in everything if role == "drone"} | set(extra_drones)
     conf = Confirmations(command, frozenset(drones), sent)
     if not drones:
         out(f"{name}: sent, but mission {bus.keys.mission!r} has no live drone to confirm it")

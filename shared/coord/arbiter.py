@@ -237,9 +237,8 @@ class StartupGate:
     meanwhile wait (the newest per drone) and are decided when the gate opens.
 
     Settled: on the ground, at its goal, or in the air with no goal (`goal_id` -1: taking off or hovering where it
-    is, as every drone of a fresh mission does). Only a drone flying a goal approved before the restart is not: it
-    has a target this arbiter never saw. (Counting a drone that takes off without a goal as unsettled held the
-    first goal of every fresh mission for the whole `max_wait_s`: 10.8 s after start, intents ready at 3.5 s.)
+    is, as every drone of a fresh mission does, so a fresh mission's first goals are not held). Only a drone flying
+    a goal approved before the restart is not: it has a target this arbiter never saw.
 
     Attributes:
         settle_s: Shortest listening time [s] (several state periods).
