@@ -1,5 +1,5 @@
 """Every import points down: the layer order of the packages, checked from the import statements themselves
-(lazy imports inside functions and `TYPE_CHECKING` blocks included). The same table is in the README."""
+(lazy imports inside functions and `TYPE_CHECKING` blocks included). The same table is in docs/architecture.md."""
 
 from __future__ import annotations
 
@@ -59,7 +59,7 @@ def imports() -> list[tuple[str, str, int, str]]:
 def test_that_every_package_is_in_the_layer_table() -> None:
     found = {pkg for *_rest, pkg in imports()} | {package_of(name) for _f, name, _l, _p in imports()}
     missing = sorted(found - set(RANK))
-    assert not missing, f"add these packages to LAYERS (and the README's table): {missing}"
+    assert not missing, f"add these packages to LAYERS (and the table in docs/architecture.md): {missing}"
 
 
 def test_that_no_package_imports_one_above_or_beside_it() -> None:
