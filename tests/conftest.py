@@ -49,10 +49,10 @@ def val_dir() -> Path:
     return SHARED_VAL
 
 
-# Hypothesis profiles of the fuzz tests (tests/test_fuzz.py, RL-07), chosen by $HYPOTHESIS_PROFILE: `ci` (the
-# default: 200 examples per test, the same ones every run, so CI is reproducible) and `campaign` (10,000 per test,
-# new ones every run: deploy/campaigns/fuzz.sh). No example database (it would leave .hypothesis/ in the checkout);
-# a failure prints the blob that replays it (@reproduce_failure).
+# Hypothesis profiles of the fuzz tests (tests/test_fuzz.py, RL-07 in docs/reliability.md §6), chosen by
+# $HYPOTHESIS_PROFILE: `ci` (the default: 200 examples per test, the same ones every run, so CI is reproducible) and
+# `campaign` (10,000 per test, new ones every run: deploy/campaigns/fuzz.sh). No example database (it would leave
+# .hypothesis/ in the checkout); a failure prints the blob that replays it (@reproduce_failure).
 try:
     from hypothesis import HealthCheck
     from hypothesis import settings as _hypothesis_settings

@@ -1,5 +1,6 @@
-"""Failover (RL-01): a planner SIGKILLed mid-mission and not restarted. Its teammates see it lost within 0.5 s
-and finish the map; with a standby planner on the bus, the standby takes the drone over and it flies again."""
+"""Failover (RL-01, docs/reliability.md §1): a planner SIGKILLed mid-mission and not restarted. Its teammates see it
+lost within 0.5 s and finish the map; with a standby planner on the bus, the standby takes the drone over and it flies
+again."""
 
 from __future__ import annotations
 
@@ -214,11 +215,11 @@ def test_that_a_killed_planner_arbiter_or_bridge_is_restarted_and_the_drones_go_
 @pytest.mark.timeout(400)
 def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_and_its_drone_flies_again(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    # two faults in one mission (RL-02): cf4's planner busy-loops for 8 s early on (`fault_planners`: connected,
-    # token alive, no heartbeats), and once it is back, cf2's is SIGSTOPped for 7 s (at a fifth of the map at
-    # least). Both are lost for longer than --orphan-land (2 s): the arbiter lands their drones, and takes each off
-    # again once its planner is back; the drone then explores on. The fresh mission's first goal is timed too.
-    # (Speed 10, not 20: at 20 an idle machine finished the map while cf2 was still stopped.)
+    # two faults in one mission (RL-02, docs/reliability.md §1): cf4's planner busy-loops for 8 s early on
+    # (`fault_planners`: connected, token alive, no heartbeats), and once it is back, cf2's is SIGSTOPped for 7 s (at a
+    # fifth of the map at least). Both are lost for longer than --orphan-land (2 s): the arbiter lands their drones, and
+    # takes each off again once its planner is back; the drone then explores on. The fresh mission's first goal is timed
+    # too. (Speed 10, not 20: at 20 an idle machine finished the map while cf2 was still stopped.)
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")]))
     proc, ep = start_up(tmp_path, "fs", 4, "generated:3", "--speed", "10", "--max-time", "300",
                         "--planner", "fault_planners:HangingExplorer")
@@ -278,7 +279,8 @@ def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_a
     assert len(seen) == 3, lost_lines(run, "cf2")
     detect_s = max(seen) - wall_stop
     print(f"a SIGSTOPped planner: detected by every teammate within {detect_s:.2f} s")
-    assert detect_s <= 3.0 + 0.1  # RL-02: 3 periods of a 1 Hz heartbeat (ours is 2 Hz, timeout 3 s)
+    # RL-02 (docs/reliability.md §1): 3 periods of a 1 Hz heartbeat (ours is 2 Hz, timeout 3 s)
+    assert detect_s <= 3.0 + 0.1
     logs = {a: (run / "logs" / f"planner-{a}.log").read_text() for a in ("cf1", "cf2", "cf3", "cf4")}
     assert sum(logs[a].count("the planner of cf2 is back") for a in ("cf1", "cf3", "cf4")) == 3
     hang = [float(line.rsplit(" ", 1)[1]) for line in logs["cf4"].splitlines() if "hanging at wall time" in line]

@@ -148,9 +148,9 @@ def test_that_a_goal_past_its_lifespan_is_expired() -> None:
 
 
 def check_duplicates_change_nothing(recording: Path, map_spec: str) -> None:
-    """RL-04: a mission's recorded observations, each delivered twice (and neighbours swapped), through the
-    subscriber's duplicate filter into a map server: the same final map, cell by cell, as each once. Without the
-    filter the sticky-frontier pass counts would differ (the negative control)."""
+    """RL-04 (docs/reliability.md §5): a mission's recorded observations, each delivered twice (and neighbours swapped),
+    through the subscriber's duplicate filter into a map server: the same final map, cell by cell, as each once. Without
+    the filter the sticky-frontier pass counts would differ (the negative control)."""
     import random
 
     from services.map_server.service import MapServer, MapServerSettings
@@ -187,10 +187,10 @@ def check_duplicates_change_nothing(recording: Path, map_spec: str) -> None:
 @pytest.mark.timeout(400)
 def test_that_a_mission_with_lossy_links_everywhere_recovers_its_scans_and_keeps_its_invariants(
         tmp_path: Path) -> None:
-    """RL-04 on one map: 5 % drops, 5 % duplicates and 10 % reorders on every stream of every service. The team
-    reaches 99 %, the map server asks the sensor again for every scan it missed and gives none up, the recorded
-    flight keeps the separation and the fence, and its observations merged twice give the same map (the campaign on
-    val maps has the path-length figure)."""
+    """RL-04 (docs/reliability.md §5) on one map: 5 % drops, 5 % duplicates and 10 % reorders on every stream of every
+    service. The team reaches 99 %, the map server asks the sensor again for every scan it missed and gives none up, the
+    recorded flight keeps the separation and the fence, and its observations merged twice give the same map (the
+    campaign on val maps has the path-length figure)."""
     import re
 
     from safety import assert_safe

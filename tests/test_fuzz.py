@@ -1,4 +1,5 @@
-"""Fuzzed input (RL-07): property-based tests of every decoder and of the message handlers of the pure cores.
+"""Fuzzed input (RL-07, docs/reliability.md §6): property-based tests of every decoder and of the message handlers
+of the pure cores.
 
 Decoders: `shared.msgs.codec.decode` for every model of the `Message` union, the cell lists of `shared.msgs.cells`,
 and the decode boundaries of `Bus.subscribe` and `Bus.query` on a real Zenoh session. They get arbitrary bytes,

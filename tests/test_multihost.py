@@ -1,6 +1,7 @@
 """A mission over three hosts made of network namespaces, each host started from the line `marvel up
 --print-commands` prints for it: base station (router, map server, arbiter, monitor), fleet host (bridge, sensor),
-planning host (planners), with the network cut for 3 s and 15 s mid-mission (RL-03), and in the secure profile.
+planning host (planners), with the network cut for 3 s and 15 s mid-mission (RL-03, docs/reliability.md §7), and in
+the secure profile.
 
 Needs root and iproute2 (CI has both); skipped elsewhere. The figures (3 runs against one host, resume times) are
 `python -m services.bench.multihost`'s.

@@ -1,4 +1,5 @@
-"""Recovery of lost scans (RL-04): gaps in a sensor's scan numbers are asked for again and merged once."""
+"""Recovery of lost scans (RL-04, docs/reliability.md §5): gaps in a sensor's scan numbers are asked for again and
+merged once."""
 
 from __future__ import annotations
 

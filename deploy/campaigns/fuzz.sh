@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# RL-07 fuzz campaign: every test of tests/test_fuzz.py under the Hypothesis `campaign` profile (10,000 new random
-# examples per property test, tests/conftest.py), niced, then the figures (examples, crashes, wall time per test) in
-# deploy/results/fuzz/fuzz_campaign.md. Exit status: pytest's (non-zero when a property failed: a crash to fix).
+# RL-07 fuzz campaign (docs/reliability.md §6): every test of tests/test_fuzz.py under the Hypothesis `campaign`
+# profile (10,000 new random examples per property test, tests/conftest.py), niced, then the figures (examples,
+# crashes, wall time per test) in deploy/results/fuzz/fuzz_campaign.md. Exit status: pytest's (non-zero when a
+# property failed: a crash to fix).
 # Usage (from anywhere): deploy/campaigns/fuzz.sh [OUT_MD]    PYTHON=... to use another interpreter than .venv's.
 # Takes about half an hour on two shared cores.
 set -euo pipefail
@@ -69,7 +70,7 @@ for case in ET.parse(junit_path).getroot().iter("testcase"):
     rows.append((name, t, outcome))
 
 lines = [
-    f"# RL-07 fuzz campaign (tests/test_fuzz.py, Hypothesis `{profile}` profile)",
+    f"# RL-07 fuzz campaign (docs/reliability.md §6; tests/test_fuzz.py, Hypothesis `{profile}` profile)",
     "",
     f"Written by `deploy/campaigns/fuzz.sh` on {time.strftime('%Y-%m-%d %H:%M', time.localtime(int(end)))}: "
     f"Hypothesis {hypothesis.__version__}, Python {platform.python_version()}, {os.cpu_count()} CPU cores "

@@ -5,10 +5,10 @@ In: `Streams.INTENT`, `STATE`, `ESTOP`, `LAND_ALL`. Out: `GOAL` (one per intent:
 itself or a hold at the drone's pose, with the reason), and, once latched, the e-stop or land-all again every
 second so a bridge that missed it still stops. The decisions are `shared.coord.arbiter.Arbiter`'s.
 
-Restart (RL-14): while no arbiter runs, no goal is approved, so drones finish the goal in flight and hold; a
-(re)started arbiter approves nothing until it knows where every drone will be (`StartupGate`: it hears their
-states, and waits for drones still flying an earlier goal to arrive), continues their goal numbers, and then
-decides the intents that waited (planners re-send unanswered ones).
+Restart (RL-14, docs/reliability.md §2): while no arbiter runs, no goal is approved, so drones finish the goal in flight
+and hold; a (re)started arbiter approves nothing until it knows where every drone will be (`StartupGate`: it hears their
+states, and waits for drones still flying an earlier goal to arrive), continues their goal numbers, and then decides the
+intents that waited (planners re-send unanswered ones).
 Planner loss: the arbiter watches the planners (`TeamWatch`); a drone whose planner is lost holds, and is landed
 after `orphan_land_s` unless a planner (a standby) takes it over; while no planner at all is heard (the planning
 host cut off, which heals), nobody is landed. Once the planner of a landed orphan is back (resumed, restarted, or
@@ -47,9 +47,9 @@ class ArbiterServiceSettings:
     rules: ArbiterSettings = field(default_factory=ArbiterSettings)
     relay_every_s: float = 1.0
     orphan_land_s: float = 2.0
-    """A drone whose planner has been lost this long (and no standby took it over) is landed where it is [s]; 2 s
-    as RL-01 asks (the PX4 / Crazyflie hold-then-land pattern): a hovering orphan is an obstacle its teammates
-    must fly round (at 20 s the kill missions flew 1.57x the baseline on val 3801)."""
+    """A drone whose planner has been lost this long (and no standby took it over) is landed where it is [s]; 2 s as
+    RL-01 asks (docs/reliability.md §1; the PX4 / Crazyflie hold-then-land pattern): a hovering orphan is an obstacle
+    its teammates must fly round (at 20 s the kill missions flew 1.57x the baseline on val 3801)."""
     orphan_steady_s: float = 1.5
     """A landed orphan takes off again once its planner has been heard again this long without a loss [s]
     (`shared.coord.orphans.OrphanPolicy`)."""

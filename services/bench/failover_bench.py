@@ -1,7 +1,7 @@
-"""RL-01, RL-04 and RL-14 campaign: one planner SIGKILLed (no restart) at 30 % of the mission, on val maps, against
-the same mission untouched; the same kill with a standby planner on the bus; the arbiter SIGKILLed at 50 % (the
-launcher restarts it); and the mission with 5 % drops, 5 % duplicates and 10 % reorders on every stream of every
-service.
+"""RL-01, RL-04 and RL-14 campaign (docs/reliability.md §1, §5, §2): one planner SIGKILLed (no restart) at 30 % of
+the mission, on val maps, against the same mission untouched; the same kill with a standby planner on the bus; the
+arbiter SIGKILLed at 50 % (the launcher restarts it); and the mission with 5 % drops, 5 % duplicates and 10 %
+reorders on every stream of every service.
 
     python -m services.bench.failover_bench --maps ../shared/maps/marvel_val --limit 20 --out deploy/results/failover
 
@@ -274,7 +274,7 @@ def _safety(fig: Run, run: Path, map_path: str) -> None:
 
 
 FAULTS = "drop=0.05,duplicate=0.05,reorder=0.1"
-"""RL-04's faults, on every stream of every service."""
+"""RL-04's faults (docs/reliability.md §5), on every stream of every service."""
 
 
 @dataclass
@@ -293,7 +293,8 @@ class MapRuns:
         return float(np.mean([b.max_path_m for b in self.baselines]))
 
     def bound_m(self) -> float:
-        """RL-01's bound on the kill mission's longest path: mean baseline x N/(N-1) x 1.15 [m]."""
+        """RL-01's bound on the kill mission's longest path (docs/reliability.md §1): mean baseline x N/(N-1) x
+        1.15 [m]."""
         return self.baseline_m() * 4 / 3 * 1.15
 
     def faults_ratio(self) -> float:
@@ -433,8 +434,8 @@ def write_results(rows: list[MapRuns], a: argparse.Namespace, wall: float) -> No
     def paths(rs: list[Run]) -> str:
         return " / ".join(f"{r.max_path_m:.1f}" for r in rs)
 
-    lines = [(f"# RL-01, RL-04, RL-14: a planner SIGKILLed at 30 %, the arbiter at 50 %, and lossy links "
-              f"({len(full)} maps of {a.maps}, 4 drones, explorer, --speed {a.speed:g})"), "",
+    lines = [("# RL-01, RL-04, RL-14 (docs/reliability.md §1, §5, §2): a planner SIGKILLed at 30 %, the arbiter at "
+              f"50 %, and lossy links ({len(full)} maps of {a.maps}, 4 drones, explorer, --speed {a.speed:g})"), "",
              (f"`python -m services.bench.failover_bench --maps {a.maps} --limit {a.limit} --speed {a.speed:g} "
               f"--repeats {a.repeats}` (`--resume` keeps the missions already in failover.json)"), "",
              f"{wall:.0f} s wall time on {os.cpu_count()} CPUs, {len(everything)} missions.", "",
@@ -450,12 +451,13 @@ def write_results(rows: list[MapRuns], a: argparse.Namespace, wall: float) -> No
                   f"{m.standby.map}: standby up {f(m.standby.standby_up_s)} s after the kill, took over "
                   f"{f(m.standby.standby_takeover_s)} s after" for m in full
                   if m.standby and m.standby.standby_flies_s is None) if missed_standby else "")),
-             (f"* RL-14, the arbiter SIGKILLed at 50 % and restarted: {gone_goals} goals approved while it was "
-              f"gone (target 0), {missed_arbiter} restarts not seen; its first approved goal at most "
-              f"{f(max(arbiter_back, default=None))} s after its process appeared; lowest coverage "
+             (f"* RL-14 (docs/reliability.md §2), the arbiter SIGKILLed at 50 % and restarted: {gone_goals} goals "
+              f"approved while it was gone (target 0), {missed_arbiter} restarts not seen; its first approved goal at "
+              f"most {f(max(arbiter_back, default=None))} s after its process appeared; lowest coverage "
               f"{f(result['arbiter_coverage_min'])}"),
-             (f"* RL-04, `{FAULTS}` on every stream: lowest coverage {f(result['faults_coverage_min'])}; longest "
-              f"path, lossy mean against the baselines' mean: {pct(result['faults_path_ratio_mean'])} on average, "
+             (f"* RL-04 (docs/reliability.md §5), `{FAULTS}` on every stream: lowest coverage "
+              f"{f(result['faults_coverage_min'])}; longest path, lossy mean against the baselines' mean: "
+              f"{pct(result['faults_path_ratio_mean'])} on average, "
               f"{pct(result['faults_path_ratio_max'])} on the worst map (target <= +10 %); {runs_over} of "
               f"{len(lossy)} lossy runs over +10 %; {result['faults_scans_lost']} scans given up; "
               f"{sum(x.deltas_asked or 0 for x in lossy)} map revisions asked for again by the planners, "

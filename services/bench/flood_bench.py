@@ -1,5 +1,5 @@
-"""RL-07 campaign: a hostile publisher floods every key of a mission with bad input at 1 kHz for 30 s, against
-clean runs of the same mission.
+"""RL-07 campaign (docs/reliability.md §6): a hostile publisher floods every key of a mission with bad input at 1 kHz
+for 30 s, against clean runs of the same mission.
 
     python -m services.bench.flood_bench --map ../shared/maps/marvel_val/3801.png --clean 3 --out deploy/results/flood
 
@@ -100,8 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     assert isinstance(sent, dict)
     covs = ", ".join(f"{float(str(c['coverage'])):.4f}" for c in clean)
     lens = ", ".join(f"{x:.1f}" for x in lengths)
-    lines = [(f"# RL-07: a flood of bad input at {a.rate:g} Hz for {a.seconds:g} s ({Path(a.map).name}, 4 drones, "
-              f"explorer, --speed {a.speed:g})"), "", f"`{doc['command']}`", "",
+    lines = [(f"# RL-07 (docs/reliability.md §6): a flood of bad input at {a.rate:g} Hz for {a.seconds:g} s "
+              f"({Path(a.map).name}, 4 drones, explorer, --speed {a.speed:g})"), "", f"`{doc['command']}`", "",
              f"{wall:.0f} s wall time on {os.cpu_count()} CPUs.", "",
              f"* clean runs: longest path {lens} m (mean {mean:.1f}, sd {sd:.1f}); coverage {covs}",
              (f"* flooded run: longest path {fl_len:.1f} m, coverage {float(str(flooded['coverage'])):.4f}, "

@@ -1,5 +1,6 @@
 """A hostile insider and a witness, for the secure profile's tests: a connected service that writes as someone else,
-and a subscriber that counts what of it arrives; and a flood of bad input on every key of a mission (RL-07).
+and a subscriber that counts what of it arrives; and a flood of bad input on every key of a mission
+(RL-07, docs/reliability.md §6).
 
     python -m services.bench.hostile forge --connect tls/10.0.0.1:7447 --security DIR --identity planner/cf1 \\
         --victim cf2 --count 1000          # 1000 intents and goals as cf2, 1000 e-stops

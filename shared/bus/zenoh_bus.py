@@ -1,7 +1,7 @@
 """The swarm's Zenoh session: explicit endpoints, multicast scouting off, QoS from the stream table, one decode
 boundary on every subscription, liveliness tokens with the session id in the key, and a close with a deadline.
 
-Rules it enforces (middleware-and-radio.md §A, §E.3): callbacks only decode and hand over (never plan in them);
+Rules it enforces (docs/bus.md §4, §8, §11): callbacks only decode and hand over (never plan in them);
 `connect/timeout_ms` is always set so `open()` cannot hang; `close()` runs in a daemon thread under a deadline
 because a frozen peer can block it for ~12 s.
 """

@@ -45,7 +45,7 @@ class PeerWatch:
         confirm_s: A token must stay gone this long before its peer counts as lost [s] (debounces a token that is
             re-declared at once, e.g. across a reconnect).
         heartbeat_timeout_s: A heartbeat older than this, or no progress in it for this long, is a lost peer [s]
-            (5 periods of the 2 Hz heartbeat, within RL-02's 3 periods of a 1 Hz one).
+            (5 periods of the 2 Hz heartbeat, within the 3 periods of a 1 Hz one of docs/reliability.md §1, RL-02).
         stall_s: A pause of the watcher's own checks longer than this is its own stall, not its peers' [s].
     """
 
