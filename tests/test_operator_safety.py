@@ -192,9 +192,8 @@ def test_that_another_local_user_cannot_command_the_default_mission_and_the_oper
         await_for(lambda: watch is not None and watch.coverage > 0.15, 150, "15 % coverage")
         assert _tcp_listeners_of(proc.pid) == [], "the launcher listens on a TCP port"
         tokens_before = len(watch.tokens)
-        attack = subprocess.run([sys.executable, str(REPO / "tests" / "other_user.py"), endpoint, "os1"],
-                                capture_output=True, text=True, timeout=120, cwd=REPO,
-                                env=dict(os.environ, PYTHONPATH=str(REPO)), check=False)
+        attack = subprocess.run([sys.executable, "-m", "services.bench.other_user", endpoint, "os1"],
+                                capture_output=True, text=True, timeout=120, cwd=REPO, check=False)
         assert attack.returncode == 0, attack.stderr
         report = json.loads(attack.stdout.strip().splitlines()[-1])
         assert report["uid"] == 65534

@@ -9,6 +9,10 @@ Each round runs three 4-drone missions (generated:0, 5x) and, once the team has 
 * `land`: the same with `marvel estop --land`;
 * `kill`: SIGKILL of the launcher: the time until the last of its services has ended.
 
+Before the `estop` run's command, another local user (`nobody`, `services.bench.other_user`) attacks the bus: an
+e-stop, a forged goal, a forged land goal, forged service tokens; a subscriber of the mission's user counts what of
+it arrives. Needs root (to become `nobody`).
+
 Writes `operator.json` and `operator.md` (every run, then min / median / max per figure).
 """
 
@@ -93,6 +97,7 @@ def one_run(kind: str, work: Path, mission: str) -> dict[str, Any]:
                 time.sleep(0.02)
             return {"kind": kind, "children": len(children), "orphans_gone_s": time.monotonic() - t0,
                     "left": len(_group(proc.pid))}
+        attack = _attack(local_endpoint(mission, create=False), mission) if kind == "estop" else None
         t0 = time.monotonic()
         r = subprocess.run([*PY, "estop", "--mission", mission, *(["--land"] if kind == "land" else [])],
                            capture_output=True, text=True, timeout=60, check=False)
@@ -103,11 +108,28 @@ def one_run(kind: str, work: Path, mission: str) -> dict[str, Any]:
         return {"kind": kind, "estop_exit_code": r.returncode, "command_s": t_cmd,
                 "confirmed_ms": {a: int(ms) for a, ms in CONFIRMED.findall(r.stdout)},
                 "launcher_exit_s": exit_s, "end_reason": report["end_reason"], "exit_code": code,
-                "sender": (report.get("operator_command") or {}).get("sender")}
+                "sender": (report.get("operator_command") or {}).get("sender"), "attack": attack}
     finally:
         for p in _group(proc.pid):
             os.kill(p, signal.SIGKILL)
         proc.wait(10)
+
+
+def _attack(endpoint: str, mission: str) -> dict[str, Any]:
+    """Another user's attacks on the mission's bus: attempts, how many joined it, how many messages arrived."""
+    bus = Bus(BusSettings(mission=mission, connect=(endpoint,)), "bench", "attackwatch")
+    arrived: list[str] = []
+    bus.subscribe(Streams.ESTOP, lambda m, _k: arrived.append("estop"))
+    bus.subscribe(Streams.GOAL, lambda m, _k: arrived.append("goal") if m.reason == "attack" else None)
+    bus.watch_alive(lambda key, alive: arrived.append("token") if alive and "/attacker/" in key else None)
+    try:
+        r = subprocess.run([*PY[:1], "-m", "services.bench.other_user", endpoint, mission], capture_output=True,
+                           text=True, timeout=120, check=False)
+        time.sleep(1.0)
+    finally:
+        bus.close()
+    results = json.loads(r.stdout.strip().splitlines()[-1])["results"]
+    return {"attempts": len(results), "joined": sum(x["sent"] for x in results.values()), "delivered": len(arrived)}
 
 
 def _spread(values: list[float]) -> str:
@@ -135,7 +157,11 @@ def write(out: Path, runs: list[dict[str, Any]], wall_s: float) -> None:
     est = [r for r in runs if r["kind"] == "estop"]
     land = [r for r in runs if r["kind"] == "land"]
     kill = [r for r in runs if r["kind"] == "kill"]
-    lines += ["", "min / median / max:", "",
+    attacks = [r["attack"] for r in est if r.get("attack")]
+    lines += ["", ("Another local user's attacks on the bus (before each e-stop run): "
+              f"{sum(a['attempts'] for a in attacks)} attempts, {sum(a['joined'] for a in attacks)} joined the bus, "
+              f"{sum(a['delivered'] for a in attacks)} messages delivered."),
+              "", "min / median / max:", "",
               (f"* e-stop confirmation per drone [ms]: "
               f"{_spread([float(v) for r in est for v in r['confirmed_ms'].values()])}"),
               f"* e-stop -> launcher exit [s]: {_spread([r['launcher_exit_s'] for r in est])}",

@@ -1,6 +1,6 @@
-"""Another local user attacking a mission's bus: `python tests/other_user.py ENDPOINT MISSION [UID]`.
+"""Another local user attacking a mission's bus: `python -m services.bench.other_user ENDPOINT MISSION [UID]`.
 
-Loads zenoh and the swarm's message code as the test's user (the interpreter lives where only that user can read
+Loads zenoh and the swarm's message code as the caller (root) (the interpreter lives where only that user can read
 it), then drops to `UID` (default: nobody) for good, and tries what the attacker of the one-host bus would: an
 e-stop, a forged goal that flies cf2 across the map, a forged land goal for cf3, and forged liveliness tokens of
 the map server and the arbiter. Prints one JSON line: each attempt and whether it was sent (a session joined the
