@@ -1,4 +1,4 @@
-"""Yaw limit and sensing sub-poses (marvel-reference.md §7)."""
+"""Yaw limit and sensing sub-poses (docs/protocol.md §8)."""
 
 from __future__ import annotations
 

@@ -55,7 +55,7 @@ def test_that_a_narrow_sector_just_below_360_wraps_to_small_angles() -> None:
 
 
 def test_that_a_full_scan_in_open_space_writes_the_reference_cell_count() -> None:
-    # marvel-reference.md §13: a 360-degree scan of range 25 cells writes 1,925 cells in open space
+    # docs/protocol.md §3: a 360-degree scan of range 25 cells writes 1,925 cells in open space
     sut = Belief(_open(100), 30)
     sut.scan((50, 50), 0.0, 360.0, 25.0)
     assert np.count_nonzero(sut.known_mask()) == 1925

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The sticky-frontier rule (marvel-reference §12.24): nearest, 4 agents, 200 validation maps, for several
+# The sticky-frontier rule (docs/protocol.md §14.3): nearest, 4 agents, 200 validation maps, for several
 # thresholds (scans through an unchanged frontier cell before it retires; 0 = rule off).
 # Usage: deploy/campaigns/sticky_sweep.sh [MAP_DIR] [OUT_DIR]
 set -euo pipefail

@@ -1,6 +1,6 @@
 """Typed configuration of `marvel train`, loaded from a TOML file; every field is documented here.
 
-Defaults follow the reference (marvel-reference.md §10) where the machine allows; the recorded exceptions are the
+Defaults follow the reference (docs/protocol.md §12) where the machine allows; the recorded exceptions are the
 network size (64 wide, 4 layers instead of 128 and 6, so that training fits two CPU cores) and the imitation phase
 that the reference does not have.
 """
@@ -109,7 +109,7 @@ class ImitationConfig:
 
 @pydantic.dataclasses.dataclass(frozen=True, config=_SECTION)
 class SACConfig:
-    """Discrete soft actor-critic with the privileged attentive critic (reference §10)."""
+    """Discrete soft actor-critic with the privileged attentive critic (docs/protocol.md §12)."""
 
     episodes: Count = 0
     """Episodes in this phase (0 skips it)."""
@@ -122,7 +122,8 @@ class SACConfig:
     log_alpha_init: Float = -2.0
     """Initial log temperature."""
     target_entropy_scale: NonNegative = 0.05
-    """Target entropy = scale * log(number of valid actions averaged over the batch) (§12.17: not K_SIZE)."""
+    """Target entropy = scale * log(number of valid actions averaged over the batch), not of K_SIZE
+    (docs/protocol.md §14.18)."""
     gamma: Probability = 1.0
     """Discount (the reference is undiscounted over 128-step episodes)."""
     batch_size: Positive = 64

@@ -1,5 +1,5 @@
 """Gradient steps of the two training phases: behaviour cloning from labelled decisions, and discrete SAC with the
-privileged attentive critic (marvel-reference.md §10; the update order of the reference: policy, target, critics,
+privileged attentive critic (docs/protocol.md §12; the update order of the reference: policy, target, critics,
 temperature)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Lower bounds on the longest agent path of an episode (baselines.md §6.1), from the ground truth and the
+"""Lower bounds on the longest agent path of an episode (docs/protocol.md §13.3), from the ground truth and the
 episode's actual start state (after the initial scans).
 
 Notation: R = sensor range, k = the number of still-unknown free cells that must be seen for the explored rate to

@@ -1,4 +1,4 @@
-"""Published results of the MARVEL paper (marvel-reference.md §14), kept next to every report.
+"""Published results of the MARVEL paper (docs/protocol.md §13.2), kept next to every report.
 
 Values are (mean, std) in metres for lengths, a ratio for overlap and a percentage for success.
 """
@@ -36,7 +36,7 @@ TABLE1: dict[int, dict[str, dict[str, tuple[float, float] | float]]] = {
 """Table 1: 100 unseen maps, FoV 120 deg, range 10 m, by team size."""
 
 REFERENCE_WORLD_NEAREST_3801_3820 = {"length": (448.4, 64.1), "success": 95}
-"""The reference world driven by a nearest-frontier rule on val maps 3801-3820, 4 agents (marvel-reference §13)."""
+"""The reference world driven by a nearest-frontier rule on val maps 3801-3820, 4 agents (docs/protocol.md §13.2)."""
 
 PLANNER_TO_PAPER = {"nearest": "Nearest", "mmpf": "MMPF", "nbvp": "NBVP", "learnt-greedy": "Learnt-Greedy",
                     "marvel": "MARVEL"}

@@ -1,4 +1,4 @@
-"""`explorer`: the strongest non-learned planner (baselines.md §3, "proposed strongest non-learned planner").
+"""`explorer`: the strongest non-learned planner (docs/planners.md §5).
 
 Every step (receding horizon) the team plan is rebuilt from the shared belief:
 1. Viewpoints: a greedy set cover of the observable frontier points by (node x heading) views, each view scored by

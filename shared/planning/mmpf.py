@@ -1,4 +1,4 @@
-"""`mmpf`: multi-robot multi-target potential field (Yu et al., ICRA 2021; baselines.md §2.2), on the cell grid.
+"""`mmpf`: multi-robot multi-target potential field (Yu et al., ICRA 2021; docs/planners.md §3), on the cell grid.
 
 Per decision:
 1. Targets: the frontier cells, clustered by single linkage (cells closer than 3 cells, i.e. 8-connected after a

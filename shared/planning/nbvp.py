@@ -1,4 +1,4 @@
-"""`nbvp`: receding-horizon next-best-view planning (Bircher et al., ICRA 2016; baselines.md §2.3), adapted to
+"""`nbvp`: receding-horizon next-best-view planning (Bircher et al., ICRA 2016; docs/planners.md §4), adapted to
 the 2D lattice graph and the sector sensor.
 
 Per decision:

@@ -1,4 +1,4 @@
-"""`nearest`: multi-robot nearest frontier on the viewpoint graph (Yamauchi 1998; baselines.md §2.1).
+"""`nearest`: multi-robot nearest frontier on the viewpoint graph (Yamauchi 1998; docs/planners.md §2).
 
 Each agent heads for the closest node with utility by graph distance that no teammate has claimed as its goal,
 moves one edge along the shortest path and, on arrival, faces the informative heading of the node it reaches (the

@@ -1,4 +1,4 @@
-"""`oracle`: the clairvoyant planner, which knows the ground-truth map (baselines.md §6.2). It is the practical
+"""`oracle`: the clairvoyant planner, which knows the ground-truth map (docs/planners.md §6). It is the practical
 limit per map: the same motion and sensing rules, with perfect knowledge of what every pose would see.
 
 Plan (at the start, and again whenever an agent runs out of viewpoints or every `replan_every` steps):

@@ -1,11 +1,11 @@
-"""The MARVEL networks (marvel-reference.md §6): a graph-attention policy over the viewpoint graph with a pointer
+"""The MARVEL networks (docs/planners.md §8): a graph-attention policy over the viewpoint graph with a pointer
 over (neighbour, heading) actions, and the privileged attentive critic.
 
 Shapes use B batch, N nodes, K neighbour slots, C heading candidates per slot (3), F node features. Masks use True
 (or 1) for "hidden". Decisions recorded here:
 
-* §12.1: the frontier distribution is convolved circularly over its 36 bearing bins, node by node (the reference
-  convolves along the node index, mixing unrelated nodes in quadtree order).
+* docs/protocol.md §14.15: the frontier distribution is convolved circularly over its 36 bearing bins, node by node (the
+  reference convolves along the node index, mixing unrelated nodes in quadtree order).
 * The pointer and the critic's Q are masked with `action_mask` (valid = 1), which already hides padding and the
   agent's own slot; masked logits are -1e8 before log-softmax, so no probability falls on invalid actions.
 * The critic's agent attention hides the agent's own entry only by position (the reference hides every agent on
@@ -164,7 +164,7 @@ class PackedGraphs:
 
 
 class MultiHeadAttention(nn.Module):
-    """Scaled dot-product attention with per-head projections, no biases (reference §6.1)."""
+    """Scaled dot-product attention with per-head projections, no biases (as in the reference)."""
 
     def __init__(self, dim: int = 128, heads: int = 4) -> None:
         super().__init__()
@@ -231,7 +231,7 @@ class EncoderLayer(nn.Module):
 
 
 class DecoderLayer(nn.Module):
-    """Pre-LN cross-attention block; the same LayerNorm normalises query and memory (reference §6.1)."""
+    """Pre-LN cross-attention block; the same LayerNorm normalises query and memory (as in the reference)."""
 
     def __init__(self, dim: int = 128, heads: int = 4, hidden: int = 512) -> None:
         super().__init__()
@@ -347,7 +347,7 @@ class PolicyNet(nn.Module):
 
 class QNet(nn.Module):
     """Privileged attentive critic: Q for every flat action from the ground-truth graph view, with attention over
-    the other agents' current and next nodes (reference §6.3, TRAIN_ALGO 3)."""
+    the other agents' current and next nodes (the reference's TRAIN_ALGO 3)."""
 
     def __init__(self, node_dim: int = 7, dim: int = 128, layers: int = 6, heads: int = 4, bins: int = 36,
                  use_headings: bool = True) -> None:

@@ -4,7 +4,7 @@ Each agent's action is a flat index into its pruned action space (neighbour slot
 `shared.world.actions`); its observation is the padded policy view plus `action_mask`, and, with
 `privileged=True`, the critic's ground-truth view under the key "privileged".
 
-Reward: `shared.sim.rewards.step_rewards` (marvel-reference.md §9, bugs fixed and recorded there).
+Reward: `shared.sim.rewards.step_rewards` (docs/protocol.md §11, bugs fixed and recorded there).
 The env is driven from outside (reset/step), but each step goes through the shared `shared.sim.loop.apply_step`,
 the same step the benchmark and the trainer use.
 Termination: success (explored > 99 %) or no frontier left; truncation: the step limit.

@@ -1,11 +1,12 @@
-"""The training reward (marvel-reference.md §9), bugs fixed; shared by the PettingZoo env and the trainer.
+"""The training reward (docs/protocol.md §11), bugs fixed (§14.16 there); shared by the PettingZoo env and the
+trainer.
 
 * utility term: observable frontiers of the target node inside the final wedge / (78 / (360 / FoV)), counted on the
-  graph before this step's update for every agent alike (the reference's value depends on agent order, §12.9);
+  graph before this step's update for every agent alike (the reference's value depends on agent order);
 * trajectory term: cos(final heading - move direction), 0 for an agent that did not move (the reference takes
   atan2(0, 0) = 0 as the move direction);
-* team term, shared: frontier voxels emptied this step / 39 - 0.5 (counted by voxel, not by representative point,
-  §12.8), plus 10 on the step that reaches the exploration threshold (not one step later, §12.7).
+* team term, shared: frontier voxels emptied this step / 39 - 0.5 (counted by voxel, not by representative point),
+  plus 10 on the step that reaches the exploration threshold (not one step later).
 """
 
 from __future__ import annotations

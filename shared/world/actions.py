@@ -1,16 +1,17 @@
-"""The pruned action space: neighbouring node x 3 heading candidates (marvel-reference.md §5).
+"""The pruned action space: neighbouring node x 3 heading candidates (docs/protocol.md §6).
 
 A flat action `a` means slot `a // 3` of the current edge (the sorted neighbours of the agent's node, the node
 itself included) and candidate `a % 3` of that slot. Decisions recorded here:
 
-* A neighbour with utility offers its 3 best headings after non-maximum suppression (§12.2): the bins whose
-  wedges cover most of its observable frontiers, at least `heading_min_separation_deg` apart.
-* A neighbour without utility (§5 b, c, bugs fixed): if the agent has a guidepost path, the candidates face from the
-  neighbour toward the second node of the path (toward the first one if the path has one node; along the move if
-  the neighbour is that node), at -sep, 0, +sep; otherwise they face the neighbour's first three graph neighbours,
-  missing ones filled along the move. Candidate vectors are wedges in bins (the reference used degrees as bins).
-* The agent's own slot is masked (no "stay", §12.4), except for an agent with no neighbour, whose own slot with
-  its first candidate is then the only valid action (§12.19).
+* A neighbour with utility offers its 3 best headings after non-maximum suppression (docs/protocol.md §14.6): the bins
+  whose wedges cover most of its observable frontiers, at least `heading_min_separation_deg` apart.
+* A neighbour without utility (docs/protocol.md §14.8, bugs fixed): if the agent has a guidepost path, the candidates
+  face from the neighbour toward the second node of the path (toward the first one if the path has one node; along the
+  move if the neighbour is that node), at -sep, 0, +sep; otherwise they face the neighbour's first three graph
+  neighbours, missing ones filled along the move. Candidate vectors are wedges in bins (the reference used degrees as
+  bins).
+* The agent's own slot is masked (no "stay"), except for an agent with no neighbour, whose own slot with its first
+  candidate is then the only valid action (docs/protocol.md §14.11).
 """
 
 from __future__ import annotations

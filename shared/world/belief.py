@@ -59,10 +59,10 @@ class Belief:
              step_deg: float = 0.5) -> None:
         """One sector scan from a cell; writes ground-truth values into the belief.
 
-        Reference semantics (marvel-reference.md §2): each ray writes every cell from its start up to and including
+        Reference semantics (docs/protocol.md §3): each ray writes every cell from its start up to and including
         the first obstacle cell, never the cell after it and never its own end cell at full range; rays stop
         without writing when they leave the map. Also counts, once per scan, every cell that a ray passed through
-        and went on for at least two more written cells (input of the sticky-frontier rule, §12.24).
+        and went on for at least two more written cells (input of the sticky-frontier rule, docs/protocol.md §4).
 
         Args:
             cell_xy: Sensor cell (x=col, y=row), inside the map.

@@ -1,4 +1,4 @@
-"""Cell codes of ground-truth and belief grids (the reference's values, marvel-reference.md §1)."""
+"""Cell codes of ground-truth and belief grids (the reference's values, docs/protocol.md §1)."""
 
 from __future__ import annotations
 

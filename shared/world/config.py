@@ -1,6 +1,6 @@
 """Typed settings of the exploration world.
 
-The defaults reproduce the MARVEL evaluation protocol (marvel-reference.md §0, §7, §11). Every field is a value
+The defaults reproduce the MARVEL evaluation protocol (docs/protocol.md). Every field is a value
 passed in; nothing in the world reads a global.
 """
 
@@ -37,8 +37,8 @@ class WorldConfig:
     frontier_cell_m: float = 0.8
     """Frontier downsampling voxel [m]; must be a whole number of cells."""
     sticky_frontier_passes: int = 4
-    """A frontier cell is retired after this many sensor scans passed a ray through it (with the ray going on
-    for at least two more cells) while its unknown neighbourhood stayed the same (§12.24). 0 disables it.
+    """A frontier cell is retired after this many sensor scans passed a ray through it (with the ray going on for at
+    least two more cells) while its unknown neighbourhood stayed the same (docs/protocol.md §14.3). 0 disables it.
     Chosen by `deploy/campaigns/sticky_sweep.sh` (nearest, 200 val maps, 4 agents): off 497 m / 74 % success,
     1 -> 419 m / 98 %, 2 -> 420 m / 100 %, 4 -> 422 m / 100 %, 8 -> 429 m, 12 -> 437 m; 4 keeps a margin from
     the value at which real frontiers start to be dropped."""
@@ -61,7 +61,7 @@ class WorldConfig:
     n_heading_candidates: int = 3
     """Heading candidates per neighbouring node in the pruned action space."""
     heading_min_separation_deg: float = 30.0
-    """Heading candidates of one node are at least this far apart (non-maximum suppression, §12.2)."""
+    """Heading candidates of one node are at least this far apart (non-maximum suppression, docs/protocol.md §14.6)."""
     feature_window_m: float = 56.0
     """Relative node positions are divided by twice this in the observation (the reference's 56 m window)."""
     node_padding: int = 360

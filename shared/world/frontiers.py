@@ -1,19 +1,19 @@
 """Frontier cells, their 0.8 m downsampling, and the retirement of frontiers no pose can resolve.
 
 A frontier cell is a known-free cell with 2..7 unknown cells among its 8 neighbours; cells beyond the map edge do
-not count as unknown (marvel-reference.md §3.1).
+not count as unknown (docs/protocol.md §4).
 
 Downsampling: cells are grouped into square voxels of `frontier_voxel_cells` cells (2 cells = 0.8 m) aligned on the
-start cell, and each voxel keeps one representative frontier cell, the one nearest the voxel's corner toward
-negative x and y (ties: smaller x offset first, the reference's column-major enumeration). Decision (§3.1): the
+start cell, and each voxel keeps one representative frontier cell, the one nearest the voxel's corner toward negative x
+and y (ties: smaller x offset first, the reference's column-major enumeration). Decision (docs/protocol.md §14.2): the
 reference truncates world coordinates toward zero, which makes the voxels through the start row and column twice as
 wide; marvel-swarm floors, so every voxel has the same size.
 
-Sticky frontiers (§12.24, decision): a frontier cell is retired once `sticky_frontier_passes` scans have passed a
-ray through it (with the ray going on for at least two more cells) while the cell and its 8 neighbours kept the same
-known/unknown pattern. Such a cell borders unknown cells that the sensor keeps missing from the poses it is seen
-from; without the rule the nearest-frontier planner shuttles between two nodes until the step limit (the
-reference's map 3805 at 70.5 %). A retired cell comes back as soon as its neighbourhood changes.
+Sticky frontiers (docs/protocol.md §14.3, decision): a frontier cell is retired once `sticky_frontier_passes` scans have
+passed a ray through it (with the ray going on for at least two more cells) while the cell and its 8 neighbours kept the
+same known/unknown pattern. Such a cell borders unknown cells that the sensor keeps missing from the poses it is seen
+from; without the rule the nearest-frontier planner shuttles between two nodes until the step limit (the reference's map
+3805 at 70.5 %). A retired cell comes back as soon as its neighbourhood changes.
 """
 
 from __future__ import annotations

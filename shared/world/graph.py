@@ -1,7 +1,7 @@
 """The viewpoint graph: 4 m lattice nodes in known free space, collision-free edges, per-node frontier utility.
 
 One graph is shared by all agents, as in the reference (one NodeManager for the team). What differs, on purpose
-(marvel-reference.md §12.5):
+(docs/protocol.md §14.4):
 
 * Nodes are the lattice points on known-free cells of the 8-connected free component that holds the start cell,
   over the whole map (the reference only looks inside a 56 m window around the updating robot).
@@ -13,7 +13,7 @@ One graph is shared by all agents, as in the reference (one NodeManager for the 
   every update, so no node freezes at utility 0 and no far node keeps a stale value. Line of sight that is clear
   stays clear (known cells never change), so this equals the ideal incremental update.
 * Node indices are assigned in insertion order (new nodes of one update in row-major lattice order) and never
-  change, so an index means the same node across steps (the reference's quadtree re-indexes, §12.6 c).
+  change, so an index means the same node across steps (the reference's quadtree re-indexes, docs/protocol.md §14.5).
 """
 
 from __future__ import annotations
@@ -273,7 +273,7 @@ class ViewpointGraph:
         return self.frontier_reps[self.pair_rep[self.pair_ptr[node]:self.pair_ptr[node + 1]]]
 
     def set_visited(self, node: int, heading_deg: float) -> None:
-        """Mark a node visited and the bins of the wedge at `heading_deg` seen (circular, §12.3 fixed)."""
+        """Mark a node visited and the bins of the wedge at `heading_deg` seen (circular, docs/protocol.md §14.7)."""
         self.visited[node] = True
         self.heading_visited[node] |= wedge_bins(heading_deg, self.cfg.fov_deg)
 

@@ -1,9 +1,9 @@
 """Angle helpers: the 36 heading bins, sensor wedges, coverage scores and separated heading candidates.
 
-Angles are degrees in [0, 360) with 0 = +x (image right) and 90 = +y (image down), as in the reference (§0).
-Decision (§12.2): a bin b stands for the heading at its centre, `10 b + 5` degrees, not its lower edge, which
-removes the reference's -5 degree bias; a wedge is the set of bins whose centre lies within +-FoV/2 of a heading
-(13 bins for 120 degrees at a bin centre), used alike for visited headings and candidate vectors.
+Angles are degrees in [0, 360) with 0 = +x (image right) and 90 = +y (image down), as in the reference (docs/protocol.md
+§1). Decision (docs/protocol.md §14.6): a bin b stands for the heading at its centre, `10 b + 5` degrees, not its lower
+edge, which removes the reference's -5 degree bias; a wedge is the set of bins whose centre lies within +-FoV/2 of a
+heading (13 bins for 120 degrees at a bin centre), used alike for visited headings and candidate vectors.
 """
 
 from __future__ import annotations
@@ -42,7 +42,8 @@ def in_wedge(angles_deg: np.ndarray, heading_deg: float | np.ndarray, fov_deg: f
 
 
 def wedge_bins(heading_deg: float, fov_deg: float) -> np.ndarray:
-    """(36,) bool: the bins whose centre lies in the sensor wedge at a heading (circular, no wrap bug §12.3)."""
+    """(36,) bool: the bins whose centre lies in the sensor wedge at a heading (circular, without the reference's
+    wrap bug: docs/protocol.md §14.7)."""
     return in_wedge(BIN_CENTRES_DEG, heading_deg, fov_deg)
 
 
@@ -74,7 +75,7 @@ def coverage_scores(group_starts: np.ndarray, angles_deg: np.ndarray, n_groups: 
 
 
 def separated_top_k(scores: np.ndarray, k: int, min_separation_bins: int) -> np.ndarray:
-    """The k best bins of each row with non-maximum suppression; ties go to the lowest bin (§12.15).
+    """The k best bins of each row with non-maximum suppression; ties go to the lowest bin (docs/protocol.md §14.9).
 
     A bin closer than `min_separation_bins` (circularly) to an already chosen bin is skipped; if suppression
     leaves nothing, the best remaining bin is taken anyway, so every row gets k bins.

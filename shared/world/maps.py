@@ -1,6 +1,6 @@
 """Reference-format map files: loading, validation and numeric ordering (map specifications: `mapspec`).
 
-Format (marvel-reference.md §1): a 500x500 8-bit greyscale PNG with the values 127 (obstacle), 195 (free) and
+Format (docs/protocol.md §2): a 500x500 8-bit greyscale PNG with the values 127 (obstacle), 195 (free) and
 208 (start marker). One pixel is 0.2 m; a 2x2 min-pool gives 0.4 m cells. The start cell is the 11th marker cell
 (index 10) of the pooled grid in row-major order.
 """
@@ -131,7 +131,7 @@ def numeric_key(path: Path) -> tuple[int, float, str]:
 
 
 def list_map_files(folder: str | Path) -> list[Path]:
-    """All `*.png` files of a folder in numeric order (`2.png` before `10.png`, §12.13).
+    """All `*.png` files of a folder in numeric order (`2.png` before `10.png`, docs/protocol.md §14.1).
 
     Raises:
         MapError: the folder does not exist or holds no PNG file.

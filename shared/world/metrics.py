@@ -1,4 +1,4 @@
-"""Episode metrics of the evaluation protocol (marvel-reference.md §11): path lengths and the overlap ratio."""
+"""Episode metrics of the evaluation protocol (docs/protocol.md §10): path lengths and the overlap ratio."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Motion rules of one decision step: the yaw limit and the sensing sub-poses (marvel-reference.md §7)."""
+"""Motion rules of one decision step: the yaw limit and the sensing sub-poses (docs/protocol.md §8)."""
 
 from __future__ import annotations
 

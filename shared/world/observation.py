@@ -1,5 +1,5 @@
-"""Per-agent observations: the policy's view of the belief graph (marvel-reference.md §4.6) and the critic's
-privileged view of the ground-truth graph (§4.7), as numpy arrays, padded or not.
+"""Per-agent observations: the policy's view of the belief graph (docs/protocol.md §7.1) and the critic's
+privileged view of the ground-truth graph (§7.2 there), as numpy arrays, padded or not.
 
 Node features (policy, 6): dx, dy relative to the agent's node divided by 2 x 56 m; utility / 78; guidepost (nodes
 of the shortest path to the nearest node with utility; only the own node if there is none); occupancy (+1 where a
@@ -7,9 +7,9 @@ teammate is, -1 at the own node); informative heading / 360 (-1 without utility)
 `edge_mask` is 0 on edges and self-loops, `node_padding_mask` marks padding, `edge_padding_mask` marks padding and
 the own slot. `action_mask` (1 = valid) is the flat mask over slot x candidate.
 
-Decisions recorded here (§12.6): the privileged view lists the belief nodes first, in the policy's order, so every
-index of the policy view means the same node in both, and its `current_edge` is the policy's, so the critic's Q
-slots line up with the policy's actions; the ground-truth connectivity enters through its `edge_mask`.
+Decisions recorded here (docs/protocol.md §14.14): the privileged view lists the belief nodes first, in the policy's
+order, so every index of the policy view means the same node in both, and its `current_edge` is the policy's, so the
+critic's Q slots line up with the policy's actions; the ground-truth connectivity enters through its `edge_mask`.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Precomputed 4-connected ray walks: the sensor, line-of-sight and edge checks all read these tables.
 
-The walk is the reference's Bresenham variant (marvel-reference.md §2): from (0, 0) to (dx, dy) it moves one axis
+The walk is the reference's Bresenham variant (docs/protocol.md §3): from (0, 0) to (dx, dy) it moves one axis
 per step, `err = |dx| - |dy|` with doubled increments, an x step when `err > 0` and a y step otherwise (ties step
 in y), so a 45-degree ray goes (0,0) -> (0,1) -> (1,1) -> (1,2). A walk's cells are the start cell and every cell
 before the end cell: `|dx| + |dy|` cells. Because the start of a ray is always a whole cell, the walk depends only
@@ -79,7 +79,7 @@ class RayTable:
 
 
 def sector_angles(heading_deg: float, fov_deg: float, step_deg: float = 0.5) -> np.ndarray:
-    """Ray angles of one sector scan [deg], exactly as the reference builds them (§2).
+    """Ray angles of one sector scan [deg], exactly as the reference builds them (docs/protocol.md §3).
 
     `start = (heading - fov/2) mod 360` and `end = (heading + fov/2) mod 360`; if start < end the rays are
     `arange(start, end + step, step)` (both ends included), otherwise the sector wraps through 0 and the rays are

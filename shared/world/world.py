@@ -1,16 +1,17 @@
 """The lockstep exploration world: initialisation, one synchronous decision step, metrics.
 
-Protocol (marvel-reference.md §1, §7, §8, §11): a 360-degree scan from the start cell; agents on distinct random
+Protocol (docs/protocol.md §9): a 360-degree scan from the start cell; agents on distinct random
 nodes of the known start component, all facing 270 degrees; each step every agent moves along one graph edge, turns
 at most 35 degrees per metre, and senses at 6 sub-poses; success once more than 99 % of the free cells are known.
 
 Decisions recorded here:
-* Conflicts (§8, §12.10): agents are taken in order of their chosen move length (shortest first, stable); an agent
-  whose target is already taken is redirected to the free node nearest its chosen target among its own graph
+* Conflicts (docs/protocol.md §14.10): agents are taken in order of their chosen move length (shortest first, stable);
+  an agent whose target is already taken is redirected to the free node nearest its chosen target among its own graph
   neighbours and its current node, so every move stays one collision-free edge. With none free it stays.
-* A planner may not "stay" (§12.4), except an agent with no graph neighbour at all (§12.19), which stays in place.
-* The first agent's start node is marked visited too (the reference misses it, §7).
-* Single-agent teams work (§12.21).
+* A planner may not "stay", except an agent with no graph neighbour at all, which stays in place (docs/protocol.md
+  §14.11).
+* The first agent's start node is marked visited too (the reference misses it, docs/protocol.md §14.12).
+* Single-agent teams work (docs/protocol.md §14.11).
 * The episode also ends early when no frontier is left (nothing more can be learnt); it is a success only if the
   explored rate passed the threshold.
 """
@@ -49,9 +50,9 @@ class StepInfo:
         headings_deg: (n,) final headings [deg].
         move_bearing_deg: (n,) direction of each move [deg] (NaN for no move).
         facing_frontiers: (n,) observable frontiers of the target node inside the final wedge, counted on the
-            graph as it was before this step's update (order-independent, §12.9).
+            graph as it was before this step's update (order-independent, docs/protocol.md §14.16).
         removed_frontier_voxels: frontier voxels that held a frontier before the step and hold none after it
-            (voxel identity, not representative identity, §12.8).
+            (voxel identity, not representative identity).
         explored_rate: After the step.
         done: The episode ended with this step.
     """
