@@ -2,8 +2,8 @@
 
 The command subscribes to the drones' states, sends the `EStop` (or `LandAll`) at once, then finds the mission's
 drones from their liveliness tokens (a bridge declares `alive/drone/<agent>` for each drone it serves) and waits
-until every drone's bridge reports it: mode `estop` after an e-stop; `landing`, `landed` or `estop` after a land-all. It prints one line
-per drone and exits
+until every drone's bridge reports it: mode `estop` after an e-stop; `landing`, `landed` or `estop` after a
+land-all. It prints one line per drone and exits
 
 * 0 when every drone confirmed within `--timeout`,
 * 1 when a drone did not (it is named, with the last mode its bridge reported, or "no state") or when nothing of
