@@ -25,7 +25,7 @@ from shared.world.world import ExplorationWorld
 SMALL = NetConfig(dim=32, layers=2, heads=4)
 
 
-# ---------------------------------------------------------------- the dense forward before issue 15, as reference
+# ---------------------------------------------------------------- the dense forward, as reference
 
 
 def _dense_encoder(enc: GraphEncoder, obs: dict[str, Tensor]) -> Tensor:

@@ -20,7 +20,7 @@ SHIPPED = sorted(p for p in (ROOT / "deploy" / "train").glob("*.toml") if not p.
 """The policies' configs (the map predictor's, `predictor*.toml`, are checked in tests/test_predictor.py)."""
 
 # The defaults, written out: those of the hand-written dataclasses this configuration replaced, except the
-# learner's device (added as "cpu", what it was) and the map split of issue 15 (training on marvel_train[:3600],
+# learner's device (added as "cpu", what it was) and the model-selection map split (training on marvel_train[:3600],
 # model selection on 24 of its last 200 maps instead of the first 8 benchmark maps).
 DEFAULTS: dict[str, Any] = {
     "run": {"out": "runs/train/marvel", "name": "marvel", "seed": 0, "torch_threads": 1, "checkpoint_every": 20,

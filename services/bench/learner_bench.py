@@ -1,6 +1,6 @@
-"""Learner throughput: training samples through a gradient step per second, before and after issue 15 step 1
-(neighbour-list attention over packed graphs, one forward per critic in a SAC update, freed memory kept for reuse),
-on the same machine, with the same networks and the same batches.
+"""Learner throughput: training samples through a gradient step per second, of the dense reference
+implementation and of the current one (attention over packed graphs, one forward per critic in a SAC update,
+freed memory kept for reuse), on the same machine, with the same networks and the same batches.
 
     python -m services.bench.learner_bench --out deploy/results/learner
 
@@ -36,8 +36,8 @@ from pathlib import Path
 from typing import Any
 
 BASELINE_REV = "8bd544f83bd219a369710e2d0e37c9785f32b828"
-"""The last commit of `shared/policy/gat.py`, `shared/policy/records.py` and `services/trainer/learner.py` before
-issue 15 (dense masked attention over batches padded to their largest graph)."""
+"""The last commit of `shared/policy/gat.py`, `shared/policy/records.py` and `services/trainer/learner.py` with
+the dense reference implementation (dense masked attention over batches padded to their largest graph)."""
 BASELINE_FILES = ("shared/policy/gat.py", "shared/policy/records.py", "services/trainer/learner.py")
 VARIANTS = {"old": ("old", False), "old+retain": ("old", True), "new-glibc": ("new", False), "new": ("new", True)}
 """Variant -> (implementation, freed memory retained)."""

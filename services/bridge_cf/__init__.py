@@ -1,2 +1,2 @@
-"""bridge-crazyflie: real Crazyflies over cflib behind the same message contract as bridge-sim (issue 6, in
-progress: fleet file, frame transform, safety rules, the per-drone state machine and the cflib adapter)."""
+"""bridge-crazyflie: real Crazyflies over cflib behind the same message contract as bridge-sim (fleet file, radio
+plan, Crazyswarm2 files, placement, link statistics, the cflib adapter and the service)."""

@@ -1,6 +1,6 @@
 """Speed and memory benchmark of the exploration core (one process, one thread).
 
-Figures (issue 2): a 120-degree scan; full-map frontier extraction; graph + observation update per agent decision;
+Figures: a 120-degree scan; full-map frontier extraction; graph + observation update per agent decision;
 a complete 4-agent `nearest` episode; peak RSS of one 4-agent episode in a fresh process.
 """
 

@@ -11,13 +11,13 @@ Shapes use B batch, N nodes, K neighbour slots, C heading candidates per slot (3
 * The critic's agent attention hides the agent's own entry only by position (the reference hides every agent on
   the same node), and an agent alone keeps a zero context instead of a uniform softmax over hidden keys.
 
-Implementation (issue 15; the function is the reference's masked dense attention): the graph encoder packs the real
+Implementation (the function is the reference's masked dense attention): the graph encoder packs the real
 nodes of a batch into one (T, D) array, T the batch's total of real nodes, so the per-node layers (embedding,
 projections, FFN, frontier convolution, fusion) cost nothing for padding; attention runs per chunk of graphs of
 similar size (the batch sorted by size), each padded only to the largest graph of its chunk, under the mask of the
 graph's edges (`PackedGraphs`). Measured on 2 CPU cores this beats a gather over each node's neighbour list, which
 is fewer FLOPs but moves (T, 25, D) gathered keys and values through memory twice per layer and scatters their
-gradients back (`services/bench/learner_bench.py`, README notes of issue 15). Masked keys get -1e8 as before, so a
+gradients back (`services/bench/learner_bench.py`, docs/results.md). Masked keys get -1e8 as before, so a
 hidden key's weight is exactly zero wherever a row sees any key, and every real node sees itself. Rows of padding
 slots see no key (a uniform, finite softmax) and are never read back: only real nodes leave the chunk, the decoder
 hides padded keys and the action gathers index real nodes, so padding reaches no real output. `tests/test_policy.py`
