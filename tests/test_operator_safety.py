@@ -21,6 +21,7 @@ from test_services import await_for, free_tcp_endpoint, session_pids, spawn
 
 from services.estop import Confirmations
 from services.launcher.ending import CommandEnd
+from services.launcher.up import _duplicates_in
 from services.lifetime import LAUNCHER_PID_ENV
 from shared.bus.local import runtime_dir, socket_path
 from shared.bus.streams import Streams
@@ -394,3 +395,13 @@ def test_that_the_other_hosts_part_ends_when_the_lead_launcher_is_killed(tmp_pat
     assert base_gone_s <= 3.0 and fleet_gone_s <= 3.0 + 10.0
     fig = json.loads((tmp_path / "fleet" / "latest" / "report.json").read_text())
     assert fig["end_reason"] == "lead lost"
+
+
+def test_that_a_service_refusing_its_twin_at_start_is_reported_as_the_foreign_services_refusal() -> None:
+    # the launcher's own look can miss a token its router holds; the service that finds its twin then exits with
+    # DuplicateInstance, and the launcher names the same services as its own check would
+    err = SwarmError("the mission did not start: arbiter exited (code 2): marvel: error: arbiter 'main' is already "
+                     "running (session 127ce8); refusing to start a second one; planner exited (code 2): marvel: "
+                     "error: planner 'cf1' is already running (session 99ab) (while waiting for sensor-sim)")
+    assert _duplicates_in(err) == ["arbiter/main", "planner/cf1"]
+    assert _duplicates_in(SwarmError("the mission did not start: map-server exited (code 1): boom")) == []

@@ -20,6 +20,7 @@ runs start alike. Shutdown: land-all, SIGINT to every child, SIGKILL after `grac
 
 from __future__ import annotations
 
+import re
 import shutil
 import signal
 import sys
@@ -240,12 +241,29 @@ def refuse_foreign_services(bus: Bus, settings: UpSettings, team: list[str]) -> 
     mine = set(_identities(settings, team)) - {("launcher", settings.host), ("router", "base")}
     if settings.leads:
         mine |= {(r, "*") for r in ("map-server", "sensor-sim", "arbiter", "bridge")} | {("drone", a) for a in team}
-    live = bus.live_tokens(timeout_s=2.0)
+    live: set[tuple[str, str, str]] = set()
+    for attempt in range(3):  # a fresh session's first query can miss tokens the router holds: ask again
+        if attempt:
+            time.sleep(0.3)
+        live |= set(bus.live_tokens(timeout_s=2.0))
     foreign = sorted({f"{r}/{i}" for r, i, _z in live if (r, i) in mine or (r, "*") in mine})
     if foreign:
-        raise SwarmError(f"mission {settings.mission!r} already has services on this bus ({', '.join(foreign)}): "
-                         "another run is going on; end it (marvel estop --land, or stop its launcher) or use "
-                         "another --mission")
+        raise _foreign(settings, foreign)
+
+
+def _foreign(settings: UpSettings, foreign: list[str]) -> SwarmError:
+    """The one error for a mission whose services another run already holds."""
+    return SwarmError(f"mission {settings.mission!r} already has services on this bus ({', '.join(foreign)}): "
+                      "another run is going on; end it (marvel estop --land, or stop its launcher) or use "
+                      "another --mission")
+
+
+_DUPLICATE = re.compile(r"marvel: error: (\S+) '([^']+)' is already running \(session")
+
+
+def _duplicates_in(error: SwarmError) -> list[str]:
+    """The services a child refused to duplicate, from the launcher's start-up error (empty if none)."""
+    return sorted({f"{m.group(1)}/{m.group(2)}" for m in _DUPLICATE.finditer(str(error))})
 
 
 def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
@@ -363,7 +381,11 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
                 if not here:
                     print(f"waiting for {role} (another host)", file=sys.stderr, flush=True)
                 timeout = (90.0 if radio else 60.0) if here else settings.join_timeout_s
-                wait_alive(bus, role, inst, timeout, children, stop)
+                try:
+                    wait_alive(bus, role, inst, timeout, children, stop)
+                except SwarmError as e:  # a service that found its twin on the bus: the same refusal as above
+                    twins = _duplicates_in(e)
+                    raise (_foreign(settings, twins) if twins else e) from None
             if i == 0:
                 info = bus.query(Streams.MAP_INFO, timeout_s=5.0)
                 if info is None:
