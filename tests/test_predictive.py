@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared.errors import SwarmError, UnknownPlanner
+from services.launcher.settings import UpSettings
+from services.planner.service import PlannerSettings
+from shared.errors import ConfigError, SwarmError, UnknownPlanner
 from shared.eval.episode import run_episode
 from shared.planning.predictive import (
     PredictivePlanner,
@@ -17,7 +19,7 @@ from shared.planning.predictive import (
     view_information,
     weighted_cover,
 )
-from shared.planning.registry import make_planner, parse_planner_spec
+from shared.planning.registry import make_planner, needs_ground_truth, parse_planner_spec
 from shared.world.belief import Belief
 from shared.world.cells import FREE, UNKNOWN
 from shared.world.config import WorldConfig
@@ -104,3 +106,13 @@ def test_that_truth_is_refused_without_a_ground_truth() -> None:
 def test_that_a_lockstep_episode_completes(spec: str) -> None:
     m, _ = run_episode(generate_map(1), make_planner(spec), 4, WorldConfig(max_steps=128), seed=3)
     assert m.success and m.end_reason == "explored"
+
+
+@pytest.mark.parametrize("spec", ["oracle", "predictive:predictor=truth"])
+def test_that_a_mission_refuses_a_planner_that_reads_the_ground_truth(spec: str) -> None:
+    assert needs_ground_truth(spec)
+    with pytest.raises(ConfigError, match="ground truth"):
+        UpSettings(planner=spec)
+    with pytest.raises(ConfigError, match="ground truth"):
+        PlannerSettings(agent="cf1", team=("cf1",), planner=spec)
+    assert not needs_ground_truth("predictive:predictor=prior") and not needs_ground_truth("explorer")

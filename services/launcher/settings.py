@@ -9,7 +9,7 @@ from services.bridge_cf.radio_plan import read_checked
 from services.fleet.settings import Fleet
 from shared.bus.keys import ID_RE, RUN_ID_RE, check_id
 from shared.errors import ConfigError, SwarmError
-from shared.planning.registry import parse_planner_spec
+from shared.planning.registry import needs_ground_truth
 from shared.world.config import WorldConfig
 
 SNAPSHOT_FILE = "map.snapshot"
@@ -135,7 +135,9 @@ class UpSettings:
         if self.agents < 1:
             raise ConfigError(f"a mission needs at least one drone, got --agents {self.agents}")
         self.world_config()  # FoV and range
-        parse_planner_spec(self.planner)
+        if needs_ground_truth(self.planner):
+            raise ConfigError(f"planner {self.planner!r} reads the ground truth, which a mission does not have: "
+                              "it runs only in marvel bench")
         check_id(self.mission, "mission id")
         for name in ("time_scale", "max_time_s", "grace_s", "stall_s"):
             value = getattr(self, name)

@@ -46,7 +46,7 @@ from shared.msgs.models import (
 )
 from shared.planning.gain import MoveGain
 from shared.planning.protocol import Planner
-from shared.planning.registry import make_planner, parse_planner_spec
+from shared.planning.registry import make_planner, needs_ground_truth
 from shared.world.config import WorldConfig
 from shared.world.motion import allowable_heading
 from shared.world.replica import MapFrame, PlanningMap
@@ -121,13 +121,14 @@ class PlannerSettings:
         default_factory=lambda: RecoverySettings(wait_s=0.05, retry_s=0.2, give_up_s=2.0))
 
     def __post_init__(self) -> None:
+        if needs_ground_truth(self.planner):
+            raise ConfigError(f"planner {self.planner!r} reads the ground truth, which a mission does not have: "
+                              "it runs only in marvel bench")
         if self.standby and not self.agent:
-            parse_planner_spec(self.planner)
             return
         if self.agent not in self.team:
             raise SwarmError(f"agent {self.agent!r} is not in the team {list(self.team)}")
         self.world_config()  # checks the sensor
-        parse_planner_spec(self.planner)
 
     def world_config(self) -> WorldConfig:
         """World settings with this sensor (protocol defaults for values not given)."""

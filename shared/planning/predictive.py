@@ -88,6 +88,11 @@ class PredictiveSettings(ExplorerSettings):
         if self.info_weight < 0 or self.count_weight < 0 or self.info_weight + self.count_weight <= 0:
             raise ValueError("info_weight and count_weight must be >= 0, not both 0")
 
+    @property
+    def needs_ground_truth(self) -> bool:
+        """True for the `truth` predictor: such a planner runs only in the lockstep benchmark."""
+        return self.predictor == "truth"
+
     def weights_path(self) -> Path:
         """The learned predictor's weights file: `weights` as given, or under the repository root if relative and
         absent from the working directory."""
@@ -238,7 +243,7 @@ class PredictivePlanner(ExplorerPlanner):
     def __init__(self, settings: PredictiveSettings | None = None) -> None:
         self.pset = settings or PredictiveSettings()
         super().__init__(self.pset)
-        self.needs_ground_truth = self.pset.predictor == "truth"
+        self.needs_ground_truth = self.pset.needs_ground_truth
         if self.pset.predictor == "learned" and not self.pset.weights_path().is_file():
             raise SwarmError(f"predictive: no predictor weights file {self.pset.weights_path()} "
                              "(train it with python -m services.trainer.predictor_train, or set weights=PATH)")

@@ -137,7 +137,27 @@ def parse_planner_spec(spec: str) -> tuple[str, Any]:
         path = (settings or LearnedSettings()).weights_path(name)
         if not path.is_file():
             raise UnknownPlanner(f"planner {name!r}: no weights file {path}")
+    if settings_cls is PredictiveSettings:
+        pset = settings or PredictiveSettings()
+        if pset.predictor == "learned" and not pset.weights_path().is_file():
+            raise UnknownPlanner(f"planner {name!r}: no predictor weights file {pset.weights_path()}")
     return name, settings
+
+
+def needs_ground_truth(spec: str) -> bool:
+    """Whether the planner of `spec` reads the ground truth (the clairvoyant ones): such a planner runs in the
+    lockstep benchmark only, never in a mission. Cheap, like `parse_planner_spec`.
+
+    Raises:
+        UnknownPlanner: as `parse_planner_spec`.
+    """
+    name, settings = parse_planner_spec(spec)
+    if name not in _FACTORIES:  # MODULE:FACTORY: its instance says
+        return bool(getattr(make_planner(spec), "needs_ground_truth", False))
+    factory, settings_cls = _FACTORIES[name]
+    if settings_cls is not None and hasattr(settings_cls, "needs_ground_truth"):  # it depends on the settings
+        return bool((settings or settings_cls()).needs_ground_truth)
+    return bool(getattr(factory, "needs_ground_truth", False))
 
 
 def make_planner(spec: str) -> Planner:
