@@ -121,7 +121,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     s = BenchSettings(planners=_planner_list(args.planner), maps=args.maps, agents=args.agents,
                       fov_deg=args.fov, range_m=args.range, suite=args.suite, seeds=args.seeds,
                       workers=args.workers, ray_address=args.ray, out=args.out, limit=args.limit,
-                      sticky_frontier_passes=args.sticky_passes)
+                      sticky_frontier_passes=args.sticky_passes, resume=args.resume)
     summary = run_bench(s, progress=not args.quiet)
     print(markdown_table(summary["rows"]))
     print(f"wrote {args.out}/summary.json, report.md, coverage.png and episodes/ in {summary['wall_time_s']:.0f} s")
@@ -662,6 +662,8 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sticky-passes", type=int, default=B.sticky_frontier_passes,
                    help="sticky-frontier rule: scans through an unchanged frontier cell before it retires (0 = off)")
     p.add_argument("--out", default=B.out, help="output folder")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the episodes already in --out/episodes (same planner, setting, map, seed); run the rest")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

@@ -54,6 +54,17 @@ def test_that_bench_writes_episodes_summary_table_and_plot_deterministically(tmp
     for f in (tmp_path / "a" / "episodes").glob("*.json"):
         ea, eb = json.loads(f.read_text()), json.loads((tmp_path / "b" / "episodes" / f.name).read_text())
         assert ea["max_length_history"] == eb["max_length_history"]  # same seed, same episode in any process
+    # a run stopped part-way (one episode missing, one cut short) goes on with --resume and runs only those two
+    files = sorted((tmp_path / "b" / "episodes").glob("*.json"))
+    files[0].unlink()
+    files[1].write_text('{"key": ')
+    kept = {f.name: f.stat().st_mtime_ns for f in files[2:]}
+    r = marvel(*args, "--workers", "1", "--out", str(tmp_path / "b"), "--resume")
+    assert r.returncode == 0 and "resuming: 2 of 4 episodes kept" in r.stderr, r.stderr
+    assert {f.name: f.stat().st_mtime_ns for f in files[2:]} == kept
+    rows = json.loads((tmp_path / "b" / "summary.json").read_text())["rows"]
+    assert [(r["n_agents"], r["episodes"], r["trajectory_length_m"]) for r in rows] == \
+        [(r["n_agents"], r["episodes"], r["trajectory_length_m"]) for r in summary["rows"]]
 
 
 def test_that_maps_generate_and_check_report_bad_files(tmp_path: Path) -> None:

@@ -72,6 +72,10 @@ class BenchSettings:
     """Use only the first `limit` maps."""
     sticky_frontier_passes: int = WorldConfig().sticky_frontier_passes
     """World setting, see WorldConfig."""
+    resume: bool = False
+    """Keep the episodes already in `out/episodes/` (same key: planner spec, setting, map, seed) and run only the
+    others, so a long run stopped part-way goes on where it was. The files are trusted as they are: resume only a
+    run of the same code and weights."""
 
     def __post_init__(self) -> None:
         """Check every setting before any episode runs.
@@ -198,6 +202,15 @@ def _on_ray(jobs: list[Job], address: str) -> Iterable[dict[str, Any]]:
         ray.shutdown()
 
 
+def kept_episode(out: Path, job: Job) -> dict[str, Any] | None:
+    """The episode of `job` already written under `out/episodes/`, or None (missing, unreadable, another key)."""
+    try:
+        d = json.loads((out / "episodes" / f"{job.key}.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return d if isinstance(d, dict) and d.get("key") == job.key else None
+
+
 def run_bench(s: BenchSettings, progress: bool = True,
               on_episode: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Run a benchmark and write its outputs.
@@ -208,11 +221,15 @@ def run_bench(s: BenchSettings, progress: bool = True,
     Returns:
         The summary dict (also in summary.json).
     """
-    jobs = make_jobs(s)
+    all_jobs = make_jobs(s)
     out = Path(s.out)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
+    results = [d for d in (kept_episode(out, j) for j in all_jobs) if d is not None] if s.resume else []
+    kept = {d["key"] for d in results}
+    jobs = [j for j in all_jobs if j.key not in kept]
+    if kept:
+        print(f"resuming: {len(kept)} of {len(all_jobs)} episodes kept from {out / 'episodes'}", file=sys.stderr)
     bar = Progress(len(jobs)) if progress else None
-    results: list[dict[str, Any]] = []
     t0 = time.monotonic()
     source = _on_ray(jobs, s.ray_address) if s.ray_address else _local(jobs, s.workers)
     for d in source:
@@ -222,7 +239,7 @@ def run_bench(s: BenchSettings, progress: bool = True,
             on_episode(d)
         if bar:
             bar.advance(f"{d['key']}: {d['trajectory_length_m']:.0f} m")
-    order = {j.key: i for i, j in enumerate(jobs)}
+    order = {j.key: i for i, j in enumerate(all_jobs)}
     results.sort(key=lambda d: order[d["key"]])
     settings = {**asdict(s), "planners": list(s.planners), "agents": list(s.agents),
                 "combos": [list(c) for c in s.combos()]}
