@@ -5,6 +5,7 @@ labels on a generated map, a tiny training run beating the prior mean, exact res
 from __future__ import annotations
 
 import itertools
+import json
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from services.bench.predictor_accuracy import main as accuracy_main
 from services.trainer.predictor_config import PredictorConfig, load_predictor_config, predictor_config_from
 from services.trainer.predictor_data import (
     RolloutSetting,
@@ -208,3 +210,23 @@ def test_that_marvel_train_sends_the_predictor_configs_to_the_predictor_trainer(
     assert _is_predictor_config(str(train / "predictor_smoke.toml"))
     assert not any(_is_predictor_config(str(train / f)) for f in ("marvel.toml", "smoke.toml", "learnt-greedy.toml"))
     assert not _is_predictor_config(str(train / "missing.toml")) and not _is_predictor_config(None)
+
+
+def test_that_the_accuracy_bench_scores_the_trained_weights_and_writes_their_model_card(
+        trained: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
+    out, res = trained
+    weights = tmp_path / "w" / "predictor.pt"
+    weights.parent.mkdir()
+    weights.write_bytes((out / "predictor.pt").read_bytes())
+    (out / "summary.json").write_text(json.dumps({k: v for k, v in res.items() if k != "finished"}))
+    assert accuracy_main(["--weights", str(weights), "--maps", "generated:5200-5201", "--summary",
+                          str(out / "summary.json"), "--out", str(tmp_path / "res"), "--card"]) == 0
+    acc = json.loads((tmp_path / "res" / "predictor_accuracy.json").read_text())
+    assert acc["n_maps"] == 2 and set(acc["levels"]) <= {"25%", "50%", "75%"} and acc["levels"]
+    for row in acc["levels"].values():
+        # the prior mean predicts no cell free (p < 0.5): its IoU is 0; the bins hold every scored cell once
+        assert row["prior"]["iou"] == 0.0 and 0.0 <= row["net"]["iou"] <= 1.0
+        assert sum(b["cells"] for b in row["net_reliability"]) == row["net"]["cells"]
+    card = (weights.parent / "MODEL_CARD.md").read_text()
+    assert f"**{res['parameters']} parameters**" in card
+    assert any(f"| {lvl} | {row['beliefs']} |" in card for lvl, row in acc["levels"].items())
