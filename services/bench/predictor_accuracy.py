@@ -66,16 +66,16 @@ def score_chunk(chunk: dict[str, Any], predictor: Any) -> dict[str, Any]:
 
 def markdown(result: dict[str, Any]) -> str:
     """The accuracy tables as markdown."""
-    lines = [f"Maps: `{result['maps']}` ({result['n_maps']} maps, {result['beliefs']} beliefs); weights "
-             f"`{result['weights']}`; beliefs from one `explorer` episode per map (4 agents, 120 deg / 10 m).", "",
-             "| coverage | beliefs | BCE net | BCE prior | IoU net | IoU prior | ECE net | ECE prior | Brier net | "
-             "Brier prior |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [(f"Maps: `{result['maps']}` ({result['n_maps']} maps, {result['beliefs']} beliefs); weights "
+             f"`{result['weights']}`; beliefs from one `explorer` episode per map (4 agents, 120 deg / 10 m)."), "",
+             ("| coverage | beliefs | BCE net | BCE prior | IoU net | IoU prior | ECE net | ECE prior | Brier net | "
+             "Brier prior |"), "|---|---|---|---|---|---|---|---|---|---|"]
     for lvl, r in result["levels"].items():
         n, p = r["net"], r["prior"]
         lines.append(f"| {lvl} | {r['beliefs']} | {n['bce']:.3f} | {p['bce']:.3f} | {n['iou']:.3f} | {p['iou']:.3f} | "
                      f"{n['ece']:.3f} | {p['ece']:.3f} | {n['brier']:.3f} | {p['brier']:.3f} |")
-    lines += ["", "Reliability of the network (unknown cells per bin of predicted P(free); mean p / observed free "
-              "fraction):", "", "| bin | " + " | ".join(result["levels"]) + " |",
+    lines += ["", ("Reliability of the network (unknown cells per bin of predicted P(free); mean p / observed free "
+              "fraction):"), "", "| bin | " + " | ".join(result["levels"]) + " |",
               "|---|" + "---|" * len(result["levels"])]
     for b in range(N_BINS):
         cells = []
@@ -95,33 +95,33 @@ def model_card(result: dict[str, Any], summary: dict[str, Any] | None, config_pa
     sel = s.get("selection", {})
     lines = [
         "# Map predictor", "",
-        "Predicts, from a planner's belief (free / occupied / unknown cells), the probability that each unknown "
+        ("Predicts, from a planner's belief (free / occupied / unknown cells), the probability that each unknown "
         "cell is free. Used by the `predictive` planner (`predictor=learned`, the default) to score what each "
-        "view would reveal. Code: `shared/policy/predictor.py`; trainer: `services/trainer/predictor_train.py`.", "",
+        "view would reveal. Code: `shared/policy/predictor.py`; trainer: `services/trainer/predictor_train.py`."), "",
         "## Model", "",
-        f"- U-Net on 0.8 m coarse cells (2 x 2 cells pooled; inputs: fractions known free, known occupied, unknown, "
-        f"inside the map), one logit per coarse cell; **{s.get('parameters', 'n/a')} parameters**.",
-        f"- Temperature {s.get('temperature', float('nan')):.3f}, fitted on the calibration maps after training; "
-        f"prior mean (the ablation's P(free) of an unknown cell): {s.get('p_free_prior', float('nan')):.4f}.",
-        "- File: plain data (`torch.load(weights_only=True)`): configuration, float32 parameters, temperature, "
-        "prior.", "",
+        (f"- U-Net on 0.8 m coarse cells (2 x 2 cells pooled; inputs: fractions known free, known occupied, unknown, "
+        f"inside the map), one logit per coarse cell; **{s.get('parameters', 'n/a')} parameters**."),
+        (f"- Temperature {s.get('temperature', float('nan')):.3f}, fitted on the calibration maps after training; "
+        f"prior mean (the ablation's P(free) of an unknown cell): {s.get('p_free_prior', float('nan')):.4f}."),
+        ("- File: plain data (`torch.load(weights_only=True)`): configuration, float32 parameters, temperature, "
+        "prior."), "",
         "## Data and training", "",
         f"- Config: `{config_path}` (`marvel train --config {config_path}`)." if config_path else "- Config: -",
-        f"- Beliefs: {int(d.get('samples_total', 0))} from rollouts on `marvel_train[:3600]` (explorer and "
+        (f"- Beliefs: {int(d.get('samples_total', 0))} from rollouts on `marvel_train[:3600]` (explorer and "
         "nearest, 2 / 4 / 8 agents, FoV 90 / 120 / 180 deg, range 10 / 12 / 15 m, drawn per episode; 8 "
-        "coverage levels per episode), labelled by the ground truth; self-supervised.",
+        "coverage levels per episode), labelled by the ground truth; self-supervised."),
         f"- Data generation: {d.get('prepare_wall_s', float('nan')) / 60:.1f} min wall on 2 worker processes.",
-        f"- Training: {s.get('steps', 'n/a')} AdamW steps of 8 whole maps ({s.get('samples_seen', 'n/a')} beliefs "
+        (f"- Training: {s.get('steps', 'n/a')} AdamW steps of 8 whole maps ({s.get('samples_seen', 'n/a')} beliefs "
         f"seen), {s.get('train_time_s', float('nan')) / 60:.1f} min of step time on {s.get('torch_threads', 1)} "
-        f"torch thread(s) (one CPU core); best selection point: step {s.get('best_step')}.",
-        "- Model selection on `marvel_train[3600:3625]`, temperature on `marvel_train[3700:3725]`; `marvel_val` "
-        "was not read by training or selection.",
-        f"- Selection maps, all coverages: BCE {sel.get('net/bce', float('nan')):.4f} (prior mean "
+        f"torch thread(s) (one CPU core); best selection point: step {s.get('best_step')}."),
+        ("- Model selection on `marvel_train[3600:3625]`, temperature on `marvel_train[3700:3725]`; `marvel_val` "
+        "was not read by training or selection."),
+        (f"- Selection maps, all coverages: BCE {sel.get('net/bce', float('nan')):.4f} (prior mean "
         f"{sel.get('prior/bce', float('nan')):.4f}), IoU {sel.get('net/iou', float('nan')):.3f}, ECE "
-        f"{sel.get('net/ece', float('nan')):.4f}.", "",
+        f"{sel.get('net/ece', float('nan')):.4f}."), "",
         "## Accuracy on held-out maps", "", markdown(result),
-        "Produced by `python -m services.bench.predictor_accuracy --card` "
-        f"(`{result['maps']}`).", ""]
+        ("Produced by `python -m services.bench.predictor_accuracy --card` "
+        f"(`{result['maps']}`)."), ""]
     if config_text:
         lines += ["## Training config", "", "```toml", config_text.strip(), "```", ""]
     return "\n".join(lines)
