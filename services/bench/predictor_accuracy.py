@@ -27,7 +27,7 @@ COVERAGES = (0.25, 0.5, 0.75)
 N_BINS = 10
 
 
-def reliability(p: np.ndarray, y: np.ndarray, n_bins: int = N_BINS) -> list[dict[str, float]]:
+def reliability(p: np.ndarray, y: np.ndarray, n_bins: int = N_BINS) -> list[dict[str, Any]]:
     """Per equal-width bin of predicted P(free): cells, mean prediction and observed free fraction."""
     bins = np.minimum((p * n_bins).astype(np.int64), n_bins - 1)
     n = np.bincount(bins, minlength=n_bins)
