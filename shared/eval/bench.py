@@ -211,6 +211,31 @@ def kept_episode(out: Path, job: Job) -> dict[str, Any] | None:
     return d if isinstance(d, dict) and d.get("key") == job.key else None
 
 
+def run_jobs(all_jobs: list[Job], out: Path, workers: int = 1, ray_address: str | None = None, resume: bool = False,
+             progress: bool = True, on_episode: Callable[[dict[str, Any]], None] | None = None
+             ) -> list[dict[str, Any]]:
+    """Run jobs (those already in `out/episodes/` kept, with `resume`), writing `episodes/<key>.json` as each
+    finishes; returns every job's episode dict in the order of `all_jobs`."""
+    (out / "episodes").mkdir(parents=True, exist_ok=True)
+    results = [d for d in (kept_episode(out, j) for j in all_jobs) if d is not None] if resume else []
+    kept = {d["key"] for d in results}
+    jobs = [j for j in all_jobs if j.key not in kept]
+    if kept:
+        print(f"resuming: {len(kept)} of {len(all_jobs)} episodes kept from {out / 'episodes'}", file=sys.stderr)
+    bar = Progress(len(jobs)) if progress and jobs else None
+    source = _on_ray(jobs, ray_address) if ray_address else _local(jobs, workers)
+    for d in source:
+        (out / "episodes" / f"{d['key']}.json").write_text(json.dumps(d))
+        results.append(d)
+        if on_episode:
+            on_episode(d)
+        if bar:
+            bar.advance(f"{d['key']}: {d['trajectory_length_m']:.0f} m")
+    order = {j.key: i for i, j in enumerate(all_jobs)}
+    results.sort(key=lambda d: order[d["key"]])
+    return results
+
+
 def run_bench(s: BenchSettings, progress: bool = True,
               on_episode: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Run a benchmark and write its outputs.
@@ -221,27 +246,8 @@ def run_bench(s: BenchSettings, progress: bool = True,
     Returns:
         The summary dict (also in summary.json).
     """
-    all_jobs = make_jobs(s)
-    out = Path(s.out)
-    (out / "episodes").mkdir(parents=True, exist_ok=True)
-    results = [d for d in (kept_episode(out, j) for j in all_jobs) if d is not None] if s.resume else []
-    kept = {d["key"] for d in results}
-    jobs = [j for j in all_jobs if j.key not in kept]
-    if kept:
-        print(f"resuming: {len(kept)} of {len(all_jobs)} episodes kept from {out / 'episodes'}", file=sys.stderr)
-    bar = Progress(len(jobs)) if progress else None
     t0 = time.monotonic()
-    source = _on_ray(jobs, s.ray_address) if s.ray_address else _local(jobs, s.workers)
-    for d in source:
-        (out / "episodes" / f"{d['key']}.json").write_text(json.dumps(d))
-        results.append(d)
-        if on_episode:
-            on_episode(d)
-        if bar:
-            bar.advance(f"{d['key']}: {d['trajectory_length_m']:.0f} m")
-    order = {j.key: i for i, j in enumerate(all_jobs)}
-    results.sort(key=lambda d: order[d["key"]])
+    results = run_jobs(make_jobs(s), Path(s.out), s.workers, s.ray_address, s.resume, progress, on_episode)
     settings = {**asdict(s), "planners": list(s.planners), "agents": list(s.agents),
                 "combos": [list(c) for c in s.combos()]}
-    summary = write_report(results, out, settings, wall_time_s=time.monotonic() - t0, cpu_count=os.cpu_count())
-    return summary
+    return write_report(results, Path(s.out), settings, wall_time_s=time.monotonic() - t0, cpu_count=os.cpu_count())
