@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from services.bench.predictive_val import LEARNED, analyse, main, path_at
+from services.bench.predictive_val import LEARNED, analyse, main, path_at, stage_jobs
+from shared.eval.bench import BenchSettings, make_jobs
 
 
 def _row(planner: str, map_name: str, path_m: float, agents: int = 4) -> dict[str, object]:
@@ -49,3 +50,10 @@ def test_that_a_stage_runs_its_episodes_and_a_second_call_keeps_them(tmp_path: P
     assert {f.name: f.stat().st_mtime_ns for f in (tmp_path / "eps" / "episodes").glob("*.json")} == stamps
     assert json.loads((tmp_path / "res" / "val.json").read_text())["settings"] == first["settings"]
     assert len((tmp_path / "res" / "episodes.csv").read_text().splitlines()) == 4
+
+
+def test_that_a_stage_is_the_same_episodes_as_marvel_bench_of_its_planners_and_settings() -> None:
+    ours = {j.key: j for j in stage_jobs("table1", "generated:2", None)}
+    bench = {j.key: j for j in make_jobs(BenchSettings(planners=("explorer", LEARNED), maps="generated:2",
+                                                        suite="table1"))}
+    assert ours == bench and len(ours) == 12

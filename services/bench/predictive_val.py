@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from shared.eval.bench import Job, kept_episode, run_jobs
+from shared.world.config import WorldConfig
 from shared.world.mapspec import resolve_maps
 
 LEARNED = "predictive"
@@ -51,7 +52,8 @@ PHASES = (0.25, 0.5, 0.75, 0.9, 0.99)
 def stage_jobs(stage: str, maps: str, limit: int | None) -> list[Job]:
     """The jobs of a stage, map by map (every planner and setting of a map before the next map)."""
     planners, combos = STAGES[stage]
-    return [Job(p, src, n, fov, rng, 0, 0) for src in resolve_maps(maps, limit) for (n, fov, rng) in combos
+    sticky = WorldConfig().sticky_frontier_passes  # the world of `marvel bench`, so its episodes are the same
+    return [Job(p, src, n, fov, rng, 0, sticky) for src in resolve_maps(maps, limit) for (n, fov, rng) in combos
             for p in planners]
 
 
