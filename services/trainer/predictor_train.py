@@ -2,7 +2,8 @@
 
 One command runs the whole pipeline, resumably: (1) the self-supervised dataset (`predictor_data`: chunks that
 exist are kept), the prior-mean baseline's free fraction and the selection and calibration beliefs (cached in the
-run folder); (2) gradient steps (weighted BCE on the unknown cells of random crops, AdamW with cosine decay) with
+run folder); (2) gradient steps (weighted BCE on the unknown cells of whole maps, or of random crops with
+`optim.crop_cells`; AdamW with cosine decay) with
 selection scores every `selection.every` steps (BCE, IoU of predicted free space and calibration error at each
 coverage, for the network and the prior mean) and plain-data checkpoints every `run.checkpoint_every` steps;
 (3) the best selection point (lowest mean BCE), its temperature fitted on the calibration maps, its final scores,
@@ -12,8 +13,7 @@ Batches are a pure function of (seed, step) and of the dataset, so after an inte
 from the last checkpoint and gives the same next losses. The checkpoint is read with `torch.load(weights_only=True)`.
 Logs: TensorBoard under `<out>/tb`, the curve in `<out>/curve.json`, the final figures in `<out>/summary.json`.
 
-This is its own entry point rather than a `marvel train` config: `marvel train` loads every file as a policy
-`TrainConfig` before it dispatches, and giving it a second kind of file would change how the existing configs load.
+`marvel train --config FILE` runs the same pipeline for a predictor config (one with `[data]` or `[selection]`).
 """
 
 from __future__ import annotations
