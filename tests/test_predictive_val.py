@@ -9,6 +9,7 @@ import pytest
 
 from services.bench.predictive_val import LEARNED, analyse, main, path_at, stage_jobs
 from shared.eval.bench import BenchSettings, make_jobs
+from shared.policy.predictor import PredictorNet, PredictorNetConfig, save_predictor
 
 
 def _row(planner: str, map_name: str, path_m: float, agents: int = 4) -> dict[str, object]:
@@ -39,11 +40,13 @@ def test_that_the_path_at_a_rate_is_read_where_the_rate_is_first_reached() -> No
 
 
 def test_that_a_stage_runs_its_episodes_and_a_second_call_keeps_them(tmp_path: Path) -> None:
+    weights = save_predictor(tmp_path / "p.pt", PredictorNet(PredictorNetConfig()), 1.0, 0.3125)
     args = ["--maps", "generated:1", "--stages", "ablation", "--out", str(tmp_path / "eps"), "--results",
-            str(tmp_path / "res"), "--workers", "1", "--quiet"]
+            str(tmp_path / "res"), "--workers", "1", "--quiet", "--weights", str(weights)]
     assert main(args) == 0
     first = json.loads((tmp_path / "res" / "val.json").read_text())
     assert [s["agents"] for s in first["settings"]] == [2, 4, 8]
+    assert set(first["settings"][0]["planners"]) == {"predictive:predictor=prior,p_free=0.3125"}  # its prior mean
     stamps = {f.name: f.stat().st_mtime_ns for f in (tmp_path / "eps" / "episodes").glob("*.json")}
     assert len(stamps) == 3
     assert main([*args, "--analyse-only"]) == 0 and main(args) == 0

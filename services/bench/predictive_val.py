@@ -7,7 +7,7 @@ Stages (each resumable: episodes already in `--out/episodes/` are kept, so the c
 run was; the order runs map by map, so a partial stage already compares the planners on the same maps):
 
 - `table1`: `explorer` and `predictive` (the learned predictor) at 2 / 4 / 8 agents, 120 deg / 10 m;
-- `ablation`: `predictive:predictor=prior`, the same planner with every unknown cell "free with the prior mean"
+- `ablation`: `predictive:predictor=prior,p_free=P`, the same planner with every unknown cell "free with the prior mean"
   (the training data's free fraction of unknown cells), on the same episodes;
 - `oracle`: the clairvoyant planner on the same episodes, for the per-map ratio to it;
 - `tables23`: `explorer` and `predictive` at 4 agents with FoV 90 / 180 deg and range 12 / 15 m.
@@ -37,6 +37,7 @@ from shared.world.mapspec import resolve_maps
 
 LEARNED = "predictive"
 PRIOR = "predictive:predictor=prior"
+"""The ablation's spec without its P(free); `prior_spec` adds the learned predictor's prior mean."""
 TABLE1 = ((2, 120.0, 10.0), (4, 120.0, 10.0), (8, 120.0, 10.0))
 TABLES23 = ((4, 90.0, 10.0), (4, 180.0, 10.0), (4, 120.0, 12.0), (4, 120.0, 15.0))
 STAGES: dict[str, tuple[tuple[str, ...], tuple[tuple[int, float, float], ...]]] = {
@@ -49,9 +50,21 @@ PHASES = (0.25, 0.5, 0.75, 0.9, 0.99)
 """Explored rates at which the phase breakdown reads the longest path so far."""
 
 
-def stage_jobs(stage: str, maps: str, limit: int | None) -> list[Job]:
-    """The jobs of a stage, map by map (every planner and setting of a map before the next map)."""
+def prior_spec(weights: str | None = None) -> str:
+    """The ablation: `predictive` with every unknown cell free with the learned predictor's prior mean (the
+    training data's free fraction of unknown cells), read from its weights file."""
+    from shared.planning.predictive import PredictiveSettings
+    from shared.policy.predictor import load_predictor
+
+    path = PredictiveSettings(weights=weights).weights_path() if weights else PredictiveSettings().weights_path()
+    return f"{PRIOR},p_free={load_predictor(path).p_free_prior:.4f}"
+
+
+def stage_jobs(stage: str, maps: str, limit: int | None, prior: str = PRIOR, learned: str = LEARNED) -> list[Job]:
+    """The jobs of a stage, map by map (every planner and setting of a map before the next map); `prior` and
+    `learned` are the specs of the ablation and of the learned planner."""
     planners, combos = STAGES[stage]
+    planners = tuple({PRIOR: prior, LEARNED: learned}.get(p, p) for p in planners)
     sticky = WorldConfig().sticky_frontier_passes  # the world of `marvel bench`, so its episodes are the same
     return [Job(p, src, n, fov, rng, 0, sticky) for src in resolve_maps(maps, limit) for (n, fov, rng) in combos
             for p in planners]
@@ -121,8 +134,12 @@ def analyse(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def markdown(result: dict[str, Any], order: tuple[str, ...] = ("explorer", LEARNED, PRIOR, "oracle")) -> str:
-    """The tables of `analyse` as markdown."""
+def markdown(result: dict[str, Any]) -> str:
+    """The tables of `analyse` as markdown (planners in the order explorer, predictive, its ablation, oracle)."""
+    names = {n for s in result["settings"] for n in s["planners"]}
+    order = ["explorer", *sorted(n for n in names if n.startswith(LEARNED) and not n.startswith(PRIOR)),
+             *sorted(n for n in names if n.startswith(PRIOR)), "oracle"]
+    order += sorted(names - set(order))
     lines = [("| agents | FoV | range | planner | episodes | success | longest path (m) | / explorer (per map) | "
              "maps shorter | / oracle (per map) | decision ms p95 (median over episodes) |"),
              "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -166,6 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated, of: {', '.join(STAGES)}")
     p.add_argument("--out", default="runs/predictive_val", help="episodes folder (resumed)")
     p.add_argument("--results", default="deploy/results/predictive/val")
+    p.add_argument("--weights", default=None, help="the learned predictor (default: the shipped one); its prior mean "
+                   "is the ablation's P(free)")
     p.add_argument("--analyse-only", action="store_true", help="no new episodes: tables from what --out holds")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
@@ -176,9 +195,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = Path(a.out)
     t0 = time.monotonic()
+    prior = prior_spec(a.weights) if "ablation" in stages else PRIOR
+    learned = f"{LEARNED}:predictor=learned,weights={a.weights}" if a.weights else LEARNED
     episodes: list[dict[str, Any]] = []
     for stage in stages:
-        jobs = stage_jobs(stage, a.maps, a.limit)
+        jobs = stage_jobs(stage, a.maps, a.limit, prior, learned)
         if a.analyse_only:
             episodes += [d for d in (kept_episode(out, j) for j in jobs) if d is not None]
         else:
