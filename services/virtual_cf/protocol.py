@@ -430,11 +430,6 @@ class CrtpFirmware:
         with self._lock:
             return self._values[self._param_index[complete_name]]
 
-    def log_blocks(self) -> dict[int, float | None]:
-        """Block id -> period [s] of the started blocks, None for created but stopped ones."""
-        with self._lock:
-            return {i: (b.period_s if b.started else None) for i, b in self._blocks.items()}
-
     def timestamp_ms(self) -> int:
         """The firmware clock [ms] as it appears in log data (24 bits)."""
         return int((self._clock() - self._boot_s) * 1000.0) & 0xFFFFFF

@@ -186,7 +186,6 @@ class Bus:
         self._pubs: dict[str, Any] = {}
         self._decls: list[Any] = []
         self._token: Any = None
-        self._lock = threading.Lock()
 
     # ------------------------------------------------------------------ identity
     def live_instances(self, role: str, instance: str, timeout_s: float = 1.0) -> list[str]:

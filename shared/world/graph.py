@@ -247,11 +247,6 @@ class ViewpointGraph:
             return -1
         return int(self.slot_node[iy * self.lattice_shape[1] + ix])
 
-    def pos_m(self, nodes: np.ndarray | int) -> np.ndarray:
-        """Positions of nodes [m; map frame with the start cell at (0, 0), x right, y down]."""
-        xy = self.xy[np.asarray(nodes)]
-        return (xy - np.asarray(self.start_cell)) * self.cfg.cell_size_m
-
     def distances(self, sources: np.ndarray | list[int]) -> tuple[np.ndarray, np.ndarray]:
         """Shortest graph distances and predecessors from source nodes.
 

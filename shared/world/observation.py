@@ -14,8 +14,6 @@ critic's Q slots line up with the policy's actions; the ground-truth connectivit
 
 from __future__ import annotations
 
-from functools import cached_property
-
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
@@ -135,11 +133,6 @@ class GroundTruthGraph:
         s = graph.n_slots
         self.csr = csr_matrix((np.concatenate((w, w)), (np.concatenate((a, bb)), np.concatenate((bb, a)))),
                               shape=(s, s))
-
-    @cached_property
-    def n_free_slots(self) -> int:
-        """Number of ground-truth nodes."""
-        return int(np.count_nonzero(self.slot_free))
 
     def order(self) -> np.ndarray:
         """Slots in privileged-view order: belief nodes by node index, then the other free slots by slot."""
