@@ -2,7 +2,7 @@
 
     marvel sim      one team exploration in the lockstep world (about a second), summary + picture
     marvel bench    the lockstep benchmark over many maps, team sizes and seeds
-    marvel train    train the MARVEL policy (imitation, then SAC), resumable
+    marvel train    train the MARVEL policy (imitation, then SAC) or the map predictor, resumable
     marvel report   rebuild a benchmark report from its episode files (e.g. after merging runs)
     marvel perf     speed and memory figures of the exploration core
     marvel maps     generate reference-format maps, or check map files
@@ -12,6 +12,7 @@
     marvel service  one service process (map-server, planner, arbiter, bridge-sim, bridge-crazyflie, sensor-sim,
                     monitor)
     marvel virtual-cf  virtual Crazyflies over udp:// for `marvel up --bridge crazyflie` without hardware
+    marvel router   a Zenoh router for a base station (services connect to it)
     marvel fleet    check a fleet file (ours or Crazyswarm2's crazyflies.yaml): its notes and radio plan
     marvel dashboard  the live web dashboard of a mission (map, drones, coverage, health, e-stop)
     marvel estop    emergency-stop every drone of a mission (or land them: --land)
@@ -896,8 +897,8 @@ Handler = typing.Callable[[argparse.Namespace], int]
 COMMANDS: dict[str, tuple[str, typing.Callable[[argparse.ArgumentParser], None], Handler]] = {
     "sim": ("one simulated team exploration (default: 4 drones on generated map 0)", add_sim_arguments, cmd_sim),
     "bench": ("lockstep benchmark", add_bench_arguments, cmd_bench),
-    "train": ("train the MARVEL policy: imitation of explorer, then SAC (resumable)", add_train_arguments,
-              cmd_train),
+    "train": ("train the MARVEL policy (imitation of explorer, then SAC) or the map predictor (resumable)",
+              add_train_arguments, cmd_train),
     "report": ("rebuild a benchmark report from its episode files", add_report_arguments, cmd_report),
     "perf": ("speed and memory figures", add_perf_arguments, cmd_perf),
     "maps": ("generate or check maps", add_maps_arguments, cmd_maps),

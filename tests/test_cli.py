@@ -144,3 +144,10 @@ def test_that_bench_runs_the_same_episodes_on_a_ray_cluster(tmp_path: Path) -> N
         except subprocess.TimeoutExpired:
             os.killpg(head.pid, signal.SIGKILL)
             head.wait(10)
+
+
+def test_that_marvel_help_lists_every_subcommand() -> None:
+    from services import cli
+
+    doc = cli.__doc__ or ""
+    assert [c for c in cli.COMMANDS if f"    marvel {c} " not in doc] == []
