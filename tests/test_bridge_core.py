@@ -11,7 +11,7 @@ import pytest
 
 from services.bridge_cf.fleet import load_fleet
 from services.bridge_cf.placement import arena_placement, centred_origin, fleet_start_poses, map_fence
-from services.fleet.core import RECONNECT_FIRST_S, RECONNECT_MAX_S, Backoff, FleetCore
+from services.fleet.core import EVENTS_KEPT, RECONNECT_FIRST_S, RECONNECT_MAX_S, Backoff, FleetCore
 from services.fleet.settings import Fleet
 from services.fleet.transform import ArenaTransform
 from shared.errors import SwarmError
@@ -371,3 +371,12 @@ def test_that_a_drone_counts_as_landed_only_once_its_estimate_is_low_and_still_a
     stopped, t = _flying()
     stopped.emergency_stop(t)
     assert stopped.not_down(t) == {}  # e-stopped: its link may close
+
+
+def test_that_the_core_keeps_its_last_events_and_counts_them_all() -> None:
+    core = FleetCore(load_fleet(FLEET), ("cf1",))
+    for i in range(EVENTS_KEPT + 5):
+        core._event(float(i), "cf1", f"e{i}")
+    assert core.n_events == EVENTS_KEPT + 5 and len(core.events) == EVENTS_KEPT
+    assert core.events[0][2] == "e5" and [e[2] for e in core.events_since(EVENTS_KEPT + 3)] == ["e1003", "e1004"]
+    assert core.events_since(core.n_events) == []

@@ -452,10 +452,10 @@ def _loop(core: FleetCore, links: dict[str, CfLink], bus: Bus, rt: Runtime, sett
                 _send(links, n, cmds)
         if now >= next_tick:
             next_tick = now + tick
-            seen = len(core.events)
+            seen = core.n_events
             for n, cmds in core.tick(now).items():
                 _send(links, n, cmds)
-            for _, n, what in core.events[seen:]:  # what the clock decided: telemetry timeouts, goals lost
+            for _, n, what in core.events_since(seen):  # what the clock decided: telemetry timeouts, goals lost
                 log.info("%s: %s", n, what)
             _reopen_due(core, links, settings, now)
         if now >= next_link:

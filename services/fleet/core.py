@@ -41,12 +41,16 @@ Decisions recorded here:
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 from services.fleet.fsm import Command, CommandKind, FlightFsm, State
 from services.fleet.safety import BatteryWatch
 from services.fleet.settings import Fleet
 from shared.msgs.models import AgentState, Header, Mode
+
+EVENTS_KEPT = 1000
+"""Safety events a fleet core keeps in memory (the oldest go first)."""
 
 WATCHDOG_PERIOD_S = 0.25
 """How often the e-stop watchdog is renewed under the `emergency_stop_watchdog` link-loss policy [s]."""
@@ -160,8 +164,11 @@ class FleetCore:
     arrive_tol_deg: float = 5.0
     backoff: Backoff = field(default_factory=Backoff)
     drones: dict[str, DroneSlot] = field(default_factory=dict)
-    events: list[tuple[float, str, str]] = field(default_factory=list)
-    """(time [s], drone, what) of every safety event: refusals, losses, reconnects, battery, e-stop."""
+    events: deque[tuple[float, str, str]] = field(default_factory=lambda: deque(maxlen=EVENTS_KEPT))
+    """(time [s], drone, what) of the last `EVENTS_KEPT` safety events: refusals, losses, reconnects, battery,
+    e-stop (the mission report keeps them all; this is the back-end's short memory)."""
+    n_events: int = 0
+    """Safety events since the start (also those no longer in `events`)."""
     estop_latched: bool = False
     """An e-stop was given: a drone whose closed link comes back is stopped at once."""
     land_all_latched: bool = False
@@ -455,3 +462,9 @@ class FleetCore:
 
     def _event(self, now: float, name: str, what: str) -> None:
         self.events.append((now, name, what))
+        self.n_events += 1
+
+    def events_since(self, count: int) -> list[tuple[float, str, str]]:
+        """The events after the first `count` (`n_events` as it was), as far as `events` still holds them."""
+        new = self.n_events - count
+        return list(self.events)[-new:] if new > 0 else []
