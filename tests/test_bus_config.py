@@ -4,12 +4,13 @@ them; multicast scouting is off whatever the file says."""
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import pytest
 
 from shared.bus.exposure import check_exposure, is_exposed
-from shared.bus.zenoh_bus import BusSettings, zenoh_config
+from shared.bus.zenoh_bus import Bus, BusSettings, zenoh_config
 from shared.errors import SwarmError
 
 
@@ -49,3 +50,26 @@ def test_that_only_loopback_endpoints_count_as_not_exposed() -> None:
     assert check_exposure(["tcp/0.0.0.0:1"], insecure=True) == ["tcp/0.0.0.0:1"]
     with pytest.raises(SwarmError, match="--insecure"):
         check_exposure(["tcp/10.0.0.2:7447"], insecure=False)
+
+
+def test_that_the_shipped_zenoh_files_load_and_a_service_session_reaches_a_router_session() -> None:
+    from test_services import free_tcp_endpoint
+
+    deploy = Path(__file__).parents[1] / "deploy" / "zenoh"
+    ep = free_tcp_endpoint()
+    router = Bus(BusSettings(mission="zf", config_file=str(deploy / "router.json5"), listen=(ep,)), "router", "t")
+    service = Bus(BusSettings(mission="zf", config_file=str(deploy / "service.json5"), connect=(ep,)), "arbiter", "t")
+    try:
+        for name, mode in (("router", "router"), ("service", "client")):
+            c = zenoh_config(BusSettings(mission="zf", config_file=str(deploy / f"{name}.json5")))
+            assert json.loads(c.get_json("mode")) == mode
+            assert json.loads(c.get_json("transport/link/tx/lease")) == 2000
+            assert json.loads(c.get_json("scouting/multicast/enabled")) is False
+        service.claim()
+        deadline = time.monotonic() + 10
+        while not router.live_instances("arbiter", "t", 0.5) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert router.live_instances("arbiter", "t", 0.5)
+    finally:
+        service.close()
+        router.close()
