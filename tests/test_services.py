@@ -392,6 +392,22 @@ def test_that_the_shipped_marvel_policy_flies_a_service_mission(tmp_path: Path) 
     assert report["end_reason"] == "coverage" and report["planner"] == "marvel" and report["intents"] > 10
 
 
+@pytest.mark.timeout(400)
+def test_that_the_predictive_planner_flies_a_4_drone_mission_with_the_shipped_predictor(tmp_path: Path) -> None:
+    # each planner process runs the learned map predictor on its own replica of the map
+    proc, _ = start_up(tmp_path, "prd", 4, "generated:0", "--planner", "predictive", "--speed", "10",
+                       "--max-time", "300")
+    try:
+        rc = proc.wait(360)
+    finally:
+        stop([proc])
+    report = json.loads((tmp_path / "latest" / "report.json").read_text())
+    assert rc == 0, (tmp_path / "up.log").read_text()
+    assert report["end_reason"] == "coverage" and report["coverage"] >= 0.99 and report["planner"] == "predictive"
+    assert all(p["errors"] == 0 for p in report["planner_errors"].values()) and len(report["planner_errors"]) == 4
+    assert report["intents"] > 20 and report["plan_ms_p95"] > 0
+
+
 def _child_pid(pgid: int, marker: str) -> int | None:
     for pid in session_pids(pgid):
         try:

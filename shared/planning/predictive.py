@@ -51,8 +51,9 @@ DEFAULT_WEIGHTS = "policy_weights/predictor/predictor.pt"
 class PredictiveSettings(ExplorerSettings):
     """Tuning of the predictive planner (explorer's settings plus the prediction and the view score)."""
 
-    predictor: str = "prior"
-    """Where P(free) of unknown cells comes from: prior | learned | truth (lockstep only)."""
+    predictor: str = "learned"
+    """Where P(free) of unknown cells comes from: learned (the trained map predictor, `weights`) | prior (every
+    unknown cell `p_free`: the ablation) | truth (the ground truth, lockstep only)."""
     p_free: float = 0.5
     """The prior predictor's P(free) of every unknown cell."""
     weights: str = DEFAULT_WEIGHTS

@@ -1,4 +1,8 @@
-"""The lockstep exploration world as a PettingZoo `ParallelEnv` (the training environment).
+"""The lockstep exploration world as a PettingZoo `ParallelEnv`, for RL code written against PettingZoo.
+
+Our own trainer (`services/trainer/`) does not step through it: it drives the same step function directly, with
+batched policy calls. The env is the public contract for other training code (it passes PettingZoo's own API and
+seed tests) and gives the same transitions and rewards.
 
 Each agent's action is a flat index into its pruned action space (neighbour slot x heading candidate, see
 `shared.world.actions`); its observation is the padded policy view plus `action_mask`, and, with
