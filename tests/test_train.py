@@ -213,3 +213,28 @@ def test_that_the_learner_device_comes_from_the_config() -> None:
     else:
         with pytest.raises(SwarmError, match="no CUDA device"):
             learner_device("cuda")
+
+
+def test_that_the_validation_references_start_where_the_validation_rollouts_start(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from services.trainer import rollout
+    from services.trainer.rollout import RolloutJob, episode_draws, play, validation_job_keys
+    from shared.policy.checkpoint import NetConfig
+    from shared.world.config import WorldConfig
+    from shared.world.mapspec import resolve_maps
+    from shared.world.world import ExplorationWorld
+
+    seeds: list[int] = []
+
+    class Recording(ExplorationWorld):
+        def __init__(self, *args: object, seed: int = 0, **kwargs: object) -> None:
+            seeds.append(seed)
+            super().__init__(*args, seed=seed, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(rollout, "ExplorationWorld", Recording)
+    seed, episode = validation_job_keys(3)
+    play(RolloutJob(episode=episode, source=resolve_maps("generated:1", 1)[0], seed=seed,
+                    world=WorldConfig(max_steps=2), n_agents=2, net=NetConfig(dim=32, layers=2), weights=None,
+                    teacher="nearest"))
+    # the references (`Trainer.references`) give run_episode this world seed: the same start state
+    assert seeds == [episode_draws(seed, episode)[2]] and episode_draws(seed, episode)[2] != episode_draws(seed, 0)[2]

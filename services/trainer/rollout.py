@@ -187,6 +187,26 @@ class _TeacherStudentDecider:
         self._pending = None
 
 
+VALIDATION_SEED = 12345
+"""Run seed of every validation episode (the same start states for every run and every point of the curve)."""
+VALIDATION_EPISODE_BASE = 10_000_000
+"""Validation map k is episode VALIDATION_EPISODE_BASE + k (far from any training episode number)."""
+
+
+def episode_draws(seed: int, episode: int) -> tuple[np.random.Generator, int, int]:
+    """The random stream of an episode and its first two draws: (rng, torch seed, world seed). `play` and
+    anything that must reproduce an episode's start state (the validation references) use this one function."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, episode]))
+    torch_seed = int(rng.integers(2**31))
+    world_seed = int(rng.integers(2**31))
+    return rng, torch_seed, world_seed
+
+
+def validation_job_keys(k: int) -> tuple[int, int]:
+    """(seed, episode) of validation map k."""
+    return VALIDATION_SEED, VALIDATION_EPISODE_BASE + k
+
+
 def play(job: RolloutJob) -> EpisodeResult:
     """Play one episode and return its labelled records (runs in a worker with one torch thread).
 
@@ -195,10 +215,10 @@ def play(job: RolloutJob) -> EpisodeResult:
     """
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    rng = np.random.default_rng(np.random.SeedSequence([job.seed, job.episode]))
-    gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
+    rng, torch_seed, world_seed = episode_draws(job.seed, job.episode)
+    gen = torch.Generator().manual_seed(torch_seed)
     grid = job.source.load()
-    world = ExplorationWorld(grid, job.n_agents, job.world, seed=int(rng.integers(2**31)))
+    world = ExplorationWorld(grid, job.n_agents, job.world, seed=world_seed)
     teacher = make_planner(job.teacher) if job.teacher else None
     if teacher is not None:
         teacher.reset(job.n_agents, job.world, job.episode)

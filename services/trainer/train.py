@@ -36,7 +36,7 @@ import torch
 from services.trainer.card import write_card
 from services.trainer.config import TrainConfig
 from services.trainer.learner import SACLearner, Transition, bc_step, retain_freed_memory
-from services.trainer.rollout import Decision_, EpisodeResult, RolloutJob, play
+from services.trainer.rollout import Decision_, EpisodeResult, RolloutJob, episode_draws, play, validation_job_keys
 from services.trainer.store import (
     decisions_from_tensors,
     decisions_to_tensors,
@@ -177,7 +177,8 @@ class Trainer:
         cfg = WorldConfig(fov_deg=self.cfg.env.fov_deg, range_m=self.cfg.env.range_m)
         lengths, success = [], []
         for k, src in enumerate(self.val_maps):
-            job = RolloutJob(episode=10_000_000 + k, source=src, seed=12345, world=cfg, n_agents=self.cfg.env.n_agents,
+            seed, episode = validation_job_keys(k)
+            job = RolloutJob(episode=episode, source=src, seed=seed, world=cfg, n_agents=self.cfg.env.n_agents,
                              net=self.cfg.net, weights=self._weights(), beta=0.0, teacher="")
             r = play(job)
             lengths.append(r.trajectory_length_m)
@@ -198,10 +199,8 @@ class Trainer:
         for name in ("explorer", "nearest"):
             lengths = []
             for k, src in enumerate(self.val_maps):
-                rng = np.random.default_rng(np.random.SeedSequence([12345, 10_000_000 + k]))
-                rng.integers(2**31)  # the rollout's torch seed draw comes first (see `play`)
-                metrics, _ = run_episode(src.load(), make_planner(name), self.cfg.env.n_agents, cfg,
-                                         int(rng.integers(2**31)))
+                _rng, _torch_seed, world_seed = episode_draws(*validation_job_keys(k))  # the start state `play` gives
+                metrics, _ = run_episode(src.load(), make_planner(name), self.cfg.env.n_agents, cfg, world_seed)
                 lengths.append(metrics.trajectory_length_m)
             out[name] = float(np.mean(lengths))
         path.write_text(json.dumps(out, indent=1))
