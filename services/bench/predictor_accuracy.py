@@ -118,7 +118,12 @@ def model_card(result: dict[str, Any], summary: dict[str, Any] | None, config_pa
         "was not read by training or selection."),
         (f"- Selection maps, all coverages: BCE {sel.get('net/bce', float('nan')):.4f} (prior mean "
         f"{sel.get('prior/bce', float('nan')):.4f}), IoU {sel.get('net/iou', float('nan')):.3f}, ECE "
-        f"{sel.get('net/ece', float('nan')):.4f}."), "",
+        f"{sel.get('net/ece', float('nan')):.4f}."),
+        (f"- Wall time of the whole run (data and training): {s['wall_total_s'] / 60:.0f} min on a 2-core machine."
+         if "wall_total_s" in s else "- Wall time of the whole run: not recorded."),
+        (f"- Provenance of these training figures: {s['note']}" if "note" in s
+         else "- Training figures: the trainer's summary.json."),
+        "",
         "## Accuracy on held-out maps", "", markdown(result),
         ("Produced by `python -m services.bench.predictor_accuracy --card` "
         f"(`{result['maps']}`)."), ""]

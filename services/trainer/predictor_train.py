@@ -434,6 +434,8 @@ class PredictorTrainer:
         if cfg.run.export:
             save_predictor(cfg.run.export_path, net, temperature, prior, meta)
         (self.out / "summary.json").write_text(json.dumps(summary, indent=1))
+        if cfg.run.export:
+            Path(cfg.run.export_path).with_name("summary.json").write_text(json.dumps(summary, indent=1))
         return {"finished": True, **summary}
 
 

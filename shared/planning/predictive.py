@@ -62,7 +62,7 @@ class PredictiveSettings(ExplorerSettings):
     """Weight of a view's predicted information [per cell] in the cover score."""
     count_weight: float = 0.0
     """Weight of a view's frontier points in the cover score (explorer's score alone: info_weight 0)."""
-    min_info_cells: float = 16.0
+    min_info_cells: float = 32.0
     """A view whose remaining predicted information is below this many cells is not chosen."""
     confidence_weight: float = 0.0
     """How much an uncertain prediction counts less: value(p) = p (1 - confidence_weight H(p)), in [0, 1]."""

@@ -214,7 +214,8 @@ class LearnedPredictor:
     def predict_coarse(self, belief: np.ndarray) -> np.ndarray:
         """(H, W) uint8 cell codes -> (Hc, Wc) float32 P(free) of each coarse cell's unknown part (calibrated)."""
         z = self.logits_coarse(belief) / self.temperature
-        return (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
+        with np.errstate(over="ignore"):  # exp(-z) overflows to inf for very closed cells: P(free) is then 0
+            return (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
 
     def predict_cells(self, belief: np.ndarray) -> np.ndarray:
         """(H, W) uint8 cell codes -> (H, W) float32 P(free) (known cells 1 or 0)."""
