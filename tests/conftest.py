@@ -27,6 +27,23 @@ def _shared_val() -> Path | None:
 
 SHARED_VAL = _shared_val()
 
+SYSTEM_FILES = frozenset({
+    "test_bridge_e2e.py", "test_cli.py", "test_cli_settings.py", "test_dashboard.py", "test_disk_faults.py",
+    "test_estop_urgent.py", "test_failover.py", "test_faults.py", "test_multihost.py", "test_operator_safety.py",
+    "test_recording.py", "test_security.py", "test_services.py", "test_static_checks.py", "test_train.py",
+    "test_trainer_idle.py", "test_virtual_cf.py",
+})
+"""Files whose tests start processes, network namespaces, browsers or training runs: the `system` tier. Every other
+test is `unit` unless it is marked `system` itself (a slow test in a unit file)."""
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Give every test its tier marker (`unit` or `system`), so `pytest -m unit` runs the fast tier."""
+    for item in items:
+        if item.get_closest_marker("system") or item.get_closest_marker("unit"):
+            continue
+        item.add_marker(pytest.mark.system if item.path.name in SYSTEM_FILES else pytest.mark.unit)
+
 
 def room(width: int = 80, height: int = 80, wall: int = 2) -> np.ndarray:
     """A ground truth: one free rectangular room with walls `wall` cells thick at the border."""
