@@ -53,7 +53,7 @@ def test_that_only_loopback_endpoints_count_as_not_exposed() -> None:
 
 
 def test_that_the_shipped_zenoh_files_load_and_a_service_session_reaches_a_router_session() -> None:
-    from test_services import free_tcp_endpoint
+    from helpers import free_tcp_endpoint
 
     deploy = Path(__file__).parents[1] / "deploy" / "zenoh"
     ep = free_tcp_endpoint()

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from test_services import client, session_pids, spawn, start_up, stop
+from helpers import client, session_pids, spawn, start_up, stop
 
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, free_tcp_endpoint

@@ -317,7 +317,7 @@ def _keep_full(root: Path, hold_s: float, free_after: int, done: threading.Event
 @pytest.mark.timeout(300)
 def test_that_a_mission_on_a_2_mb_disk_kept_full_flies_to_coverage_and_reports_what_it_could_not_write(
         tmp_path: Path) -> None:
-    from test_services import spawn, stop
+    from helpers import spawn, stop
 
     from shared.bus.zenoh_bus import free_tcp_endpoint
     from shared.msgs.codec import decode
@@ -363,7 +363,7 @@ def test_that_a_mission_on_a_2_mb_disk_kept_full_flies_to_coverage_and_reports_w
 @pytest.mark.timeout(120)
 def test_that_a_report_that_cannot_be_written_is_one_error_line_and_a_non_zero_exit(tmp_path: Path) -> None:
     # a mission that would exit 0 (interrupted by the user) on a disk with no room even for the report
-    from test_services import await_for, spawn, stop
+    from helpers import await_for, spawn, stop
 
     from shared.bus.zenoh_bus import free_tcp_endpoint
 

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from helpers import await_for, sentinel_round_trip
 
 from services.bench.radio_mission import FAST_FLIGHT, free_udp_ports
 from services.runtime import Received, Runtime
@@ -45,15 +46,6 @@ s._handle = slow
 from services.cli import main
 sys.exit(main(["service", *rest]))
 """
-
-
-def await_for(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 @pytest.fixture
@@ -101,7 +93,7 @@ def test_that_an_urgent_handler_runs_on_arrival_and_what_it_declines_or_fails_on
 
     try:
         rt.subscribe_urgent(Streams.ESTOP, handler)
-        time.sleep(0.5)  # the subscription reaches the router
+        sentinel_round_trip(rt.bus, pub)
         # Test
         for reason in ("handled", "declined", "boom"):
             pub.publish(Streams.ESTOP, EStop(hdr=pub.stamp(), reason=reason))

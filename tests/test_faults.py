@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers import sentinel_round_trip, wait_until
 
 from shared.bus.faults import RESTART_WINDOW_S, Arrivals, FaultInjector, FaultSettings
 from shared.bus.streams import Streams
@@ -83,7 +84,7 @@ def test_that_subscribers_over_real_zenoh_see_each_message_once_and_never_an_old
 
         sub.subscribe(Streams.STATE, on_state)
         sub.subscribe(Streams.OBSERVATION, on_obs)
-        time.sleep(0.5)
+        sentinel_round_trip(sub, pub)
         n = 300
         for _ in range(n):
             h = pub.stamp()
@@ -91,7 +92,13 @@ def test_that_subscribers_over_real_zenoh_see_each_message_once_and_never_an_old
                         agent="cf1")
             pub.publish(Streams.OBSERVATION, Observation(hdr=h, agent="cf1", cells=b"", values=b""), agent="cf1")
             time.sleep(0.002)
-        time.sleep(0.5)
+        sentinel_round_trip(sub, pub)  # every put above has arrived; the reorder fault may still hold some back
+
+        def settled() -> bool:
+            with lock:
+                return len(obs) == n and len(states) + sub.rejections.snapshot().get("stale", 0) == n
+
+        wait_until(settled, 5.0)
         with lock:
             got_states, got_obs = list(states), list(obs)
         rej = sub.rejections.snapshot()
@@ -123,14 +130,11 @@ def test_that_a_drones_message_on_another_drones_key_is_refused_and_counted() ->
     try:
         got: list[tuple[str, str]] = []
         sub.subscribe(Streams.STATE, lambda m, k: got.append((m.agent, k)))
-        time.sleep(0.5)
+        sentinel_round_trip(sub, pub)
         st = AgentState(hdr=pub.stamp(), agent="cf1", x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0, mode="flying")
         pub.put_raw(pub.keys.of(Streams.STATE, agent="cf3"), encode(st))  # cf1's state on cf3's key
         pub.publish(Streams.STATE, st.model_copy(update={"hdr": pub.stamp()}), agent="cf1")
-        deadline = time.monotonic() + 5
-        while not got and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(0.3)
+        sentinel_round_trip(sub, pub)  # both puts have arrived
         assert got == [("cf1", "marvel/wk/agent/cf1/state")]
         assert sub.rejections.snapshot().get("wrong_key") == 1
     finally:
@@ -193,8 +197,8 @@ def test_that_a_mission_with_lossy_links_everywhere_recovers_its_scans_and_keeps
     campaign on val maps has the path-length figure)."""
     import re
 
+    from helpers import start_up, stop
     from safety import assert_safe
-    from test_services import start_up, stop
 
     proc, _ep = start_up(tmp_path, "lossy", 4, "generated:0", "--speed", "20", "--max-time", "250",
                          "--faults", "drop=0.05,duplicate=0.05,reorder=0.1,seed=4")

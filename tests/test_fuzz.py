@@ -36,6 +36,7 @@ from typing import Annotated, Any, Literal, Union
 import msgpack
 import numpy as np
 import pytest
+from helpers import queryable_ready, sentinel_round_trip
 from hypothesis import assume, event, example, given
 from hypothesis import strategies as st
 from pydantic import BaseModel, TypeAdapter, ValidationError
@@ -490,7 +491,7 @@ def fuzz_bus() -> Iterator[tuple[Bus, Deliveries]]:
     got = Deliveries()
     for s in SUBSCRIBED:
         bus.subscribe(s, got.handler(s))
-    time.sleep(0.2)
+    sentinel_round_trip(bus, bus)
     yield bus, got
     bus.close()
 
@@ -538,7 +539,8 @@ def fuzz_queryable() -> Iterator[tuple[Bus, list[bytes]]]:
     reply: list[bytes] = [b""]
     decls = [bus.session.declare_queryable(k, lambda q, k=k: q.reply(k, reply[0]))
              for k in (s.key(bus.keys.root) for s in QUERIED)]
-    time.sleep(0.2)
+    for s in QUERIED:
+        queryable_ready(bus, s.key(bus.keys.root))
     yield bus, reply
     for d in decls:
         d.undeclare()

@@ -17,7 +17,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from test_services import await_for, free_tcp_endpoint, session_pids, spawn
+from helpers import await_for, free_tcp_endpoint, session_pids, spawn
 
 from services.estop import Confirmations
 from services.launcher.ending import CommandEnd

@@ -13,8 +13,8 @@ from pathlib import Path
 import jsonschema
 import msgpack
 import pytest
+from helpers import client, spawn, start_up, stop
 from mcap.reader import make_reader
-from test_services import client, spawn, start_up, stop
 
 from services.monitor.foxglove import MAP_TOPIC, SCENE_TOPIC
 from services.monitor.recording import RAW_ENCODING, Recorder, RecordingReader, read_recording

@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 import zenoh
 from cryptography import x509
+from helpers import wait_until
 
 from services.cli import main as cli_main
 from shared.bus.exposure import check_exposure
@@ -244,15 +245,6 @@ def _settings(router: Router, sec: Path | str) -> BusSettings:
     return BusSettings(mission=MISSION, connect=(router.endpoint,), security=str(sec), connect_timeout_ms=1500)
 
 
-def _wait(cond: object, timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if callable(cond) and cond():
-            return True
-        time.sleep(0.02)
-    return False
-
-
 # ------------------------------------------------------------------------------------------ (b) who may connect
 def test_that_clients_without_a_certificate_of_the_ca_or_with_a_wrong_password_cannot_connect(
         router: Router, sec_dir: Path, tmp_path: Path) -> None:
@@ -296,9 +288,12 @@ def test_that_a_planners_forged_puts_are_dropped_and_its_own_and_the_operators_d
         router: Router, sec_dir: Path) -> None:
     got: collections.Counter[str] = collections.Counter()
     lock = threading.Lock()
-    end = threading.Event()
+    end, ready = threading.Event(), threading.Event()
 
     def on_sample(payload: bytes, key: str) -> None:
+        if payload == b"ready":  # the sentinel: not counted
+            ready.set()
+            return
         with lock:
             got[key.removeprefix(f"marvel/{MISSION}/")] += 1
         if payload == b"end":
@@ -307,8 +302,13 @@ def test_that_a_planners_forged_puts_are_dropped_and_its_own_and_the_operators_d
     with Bus(_settings(router, sec_dir), "monitor", "main") as mon, \
             Bus(_settings(router, sec_dir), "planner", "cf1") as planner:
         mon.subscribe_raw(f"marvel/{MISSION}/**", on_sample)
-        time.sleep(0.3)  # the subscription reaches the router
         root = f"marvel/{MISSION}"
+
+        def ping() -> bool:  # the sentinel round trip, on the planner's own key (the only kind it may write)
+            planner.put_raw(f"{root}/agent/cf1/intent", b"ready")
+            return ready.wait(0.05)
+
+        assert wait_until(ping, 10.0, 0.0), "the monitor's subscription never saw the planner's puts"
         for i in range(N_FORGED):
             body = i.to_bytes(4, "little") * 50  # 200 bytes
             planner.put_raw(f"{root}/agent/cf2/intent", body)
@@ -316,13 +316,12 @@ def test_that_a_planners_forged_puts_are_dropped_and_its_own_and_the_operators_d
             planner.put_raw(f"{root}/estop", body)
             planner.put_raw(f"{root}/agent/cf1/intent", body)  # positive control: its own key
         planner.put_raw(f"{root}/agent/cf1/intent", b"end")  # same session and priority: after every put above
-        assert end.wait(10), dict(got)
-        time.sleep(0.2)
+        assert end.wait(10), dict(got)  # and with it every put before it
         with lock:
             before = dict(got)
         with Bus(_settings(router, sec_dir), "operator", "cli") as op:
             op.publish(Streams.ESTOP, EStop(hdr=op.stamp(), reason="test"))
-            assert _wait(lambda: got["estop"] == 1), dict(got)
+            assert wait_until(lambda: got["estop"] == 1, 5.0), dict(got)
     assert before.get("agent/cf2/intent", 0) == 0
     assert before.get("agent/cf2/goal", 0) == 0
     assert before.get("estop", 0) == 0
@@ -341,7 +340,7 @@ def test_that_forged_liveliness_tokens_and_queryables_are_dropped(router: Router
         forged_q = planner.session.declare_queryable(key, lambda q: q.reply(key, b"forged"))
         legit_q = ms.session.declare_queryable(key, lambda q: q.reply(key, b"ok"))
         try:
-            assert _wait(lambda: planner.zid in mon.live_instances("planner", "cf1"))
+            assert wait_until(lambda: planner.zid in mon.live_instances("planner", "cf1"), 5.0)
             assert mon.live_instances("planner", "cf2") == []
             assert mon.live_instances("arbiter", "main") == []
             replies = [r.ok.payload.to_bytes() for r in mon.session.get(key, timeout=2.0) if r.ok is not None]
@@ -357,7 +356,7 @@ def test_that_the_router_log_names_the_denials(router: Router, sec_dir: Path) ->
         planner.put_raw(f"marvel/{MISSION}/agent/cf2/goal", b"forged")
         planner.put_raw(f"marvel/{MISSION}/land_all", b"forged")
         want = f"is unauthorized to Put (ingress) on marvel/{MISSION}/land_all"
-        assert _wait(lambda: want in router.text(), 5.0), router.text()[-3000:]
+        assert wait_until(lambda: want in router.text(), 5.0), router.text()[-3000:]
     denials = [line for line in router.text().splitlines() if "is unauthorized to Put (ingress)" in line]
     named = [line for line in denials if "CertCommonName(planner/cf1)" in line and "Username(planner/cf1)" in line]
     for k in ("agent/cf2/goal", "land_all"):

@@ -9,15 +9,15 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import msgpack
 import pytest
+from helpers import await_for, child_pid, client, session_pids, spawn, start_up, stop
 
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
@@ -25,69 +25,6 @@ from shared.msgs.codec import decode, encode
 from shared.msgs.models import AgentState, Header, Heartbeat, Intent, Mission, Observation
 
 HDR = Header(sender="test", seq=1, t_mono_ns=1, t_wall_ns=1)
-
-
-def await_for(cond: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-
-
-def spawn(*args: str, log: Path, cwd: Path | None = None) -> subprocess.Popen[bytes]:
-    f = log.open("wb")
-    p = subprocess.Popen([sys.executable, "-m", "services.cli", *args], stdout=f, stderr=subprocess.STDOUT,
-                         start_new_session=True, cwd=cwd)
-    f.close()
-    return p
-
-
-def stop(procs: list[subprocess.Popen[bytes]], grace: float = 5.0) -> None:
-    for p in procs:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGINT)
-    deadline = time.monotonic() + grace
-    for p in procs:
-        try:
-            p.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(5)
-
-
-def client(endpoint: str, mission: str, timeout: float = 30.0) -> Bus:
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            return Bus(BusSettings(mission=mission, connect=(endpoint,), mode="client", connect_timeout_ms=1000),
-                       "tester", "main")
-        except Exception:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(0.3)
-
-
-def session_pids(pgid: int) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[3]) == pgid and fields[0] != "Z":
-                out.append(int(d.name))
-    return out
-
-
-def start_up(tmp: Path, mission: str, agents: int, map_spec: str, *extra: str) -> tuple[subprocess.Popen[bytes], str]:
-    """`marvel up` as a subprocess on a fresh loopback endpoint (no monitor drawing)."""
-    ep = free_tcp_endpoint()
-    proc = spawn("up", "--agents", str(agents), "--map", map_spec, "--listen", ep, "--mission", mission,
-                 "--no-monitor", "--out", str(tmp), *extra, log=tmp / "up.log")
-    return proc, ep
 
 
 @pytest.fixture
@@ -408,17 +345,6 @@ def test_that_the_predictive_planner_flies_a_4_drone_mission_with_the_shipped_pr
     assert report["intents"] > 20 and report["plan_ms_p95"] > 0
 
 
-def _child_pid(pgid: int, marker: str) -> int | None:
-    for pid in session_pids(pgid):
-        try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        if marker in cmd:
-            return pid
-    return None
-
-
 @pytest.mark.timeout(400)
 def test_that_a_killed_map_server_is_restarted_and_the_mission_completes(tmp_path: Path) -> None:
     proc, ep = start_up(tmp_path, "rl13", 3, "generated:5", "--speed", "20", "--max-time", "300")
@@ -427,12 +353,12 @@ def test_that_a_killed_map_server_is_restarted_and_the_mission_completes(tmp_pat
         cov: list[float] = []
         bus.subscribe(Streams.MISSION, lambda m, _k: cov.append(m.coverage))
         await_for(lambda: bool(cov) and cov[-1] > 0.4, 200, "mission under way")
-        pid = _child_pid(proc.pid, "service map-server")
+        pid = child_pid(proc.pid, "service map-server")
         assert pid is not None
         before = cov[-1]
         os.kill(pid, signal.SIGKILL)
         t_kill = time.monotonic()
-        await_for(lambda: _child_pid(proc.pid, "service map-server") not in (None, pid), 10, "map server restarted")
+        await_for(lambda: child_pid(proc.pid, "service map-server") not in (None, pid), 10, "map server restarted")
         n = len(cov)
         await_for(lambda: len(cov) > n, 10, "mission state again")
         resumed_s = time.monotonic() - t_kill

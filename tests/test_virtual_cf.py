@@ -15,7 +15,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -27,6 +27,7 @@ from cflib.crazyflie.log import LogConfig, LogTocElement
 from cflib.crazyflie.param import ParamTocElement
 from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
 from cflib.crtp.crtpstack import CRTPPort
+from helpers import wait_until
 
 from services.bridge_cf.link_stats import LinkMeter
 from services.fleet.vehicle import Pose, Vehicle, VehicleSettings
@@ -106,15 +107,6 @@ def start_log(cf: Crazyflie, names: tuple[str, ...] = POSE_LOG, period_ms: int =
     lc.start()
     assert wait_until(lambda: len(samples.rows) >= 2, 3.0), "no log data"
     return samples
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.02) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(poll_s)
-    return predicate()
 
 
 def near(pose: dict[str, float], x: float, y: float, z: float, yaw: float | None = None, tol: float = 0.03) -> bool:
