@@ -1,9 +1,9 @@
 """arbiter: turns planner intents into approved goals (reservations, separation, crossings, geofence) and relays
-emergency stop and land-all.
+emergency stop and land-all. The decisions are `shared.coord.arbiter_loop.ArbiterLoop`'s; this module is its I/O.
 
 In: `Streams.INTENT`, `STATE`, `ESTOP`, `LAND_ALL`. Out: `GOAL` (one per intent: the intent
 itself or a hold at the drone's pose, with the reason), and, once latched, the e-stop or land-all again every
-second so a bridge that missed it still stops. The decisions are `shared.coord.arbiter.Arbiter`'s.
+second so a bridge that missed it still stops.
 
 Restart (RL-14, docs/reliability.md §2): while no arbiter runs, no goal is approved, so drones finish the goal in flight
 and hold; a (re)started arbiter approves nothing until it knows where every drone will be (`StartupGate`: it hears their
@@ -28,15 +28,11 @@ from dataclasses import dataclass, field
 
 from services.runtime import TeamWatch, service_runtime
 from shared.bus.streams import Streams
-from shared.bus.zenoh_bus import BusSettings
-from shared.coord.arbiter import Arbiter, ArbiterSettings, StartupGate
-from shared.coord.orphans import OrphanPolicy
+from shared.bus.zenoh_bus import Bus, BusSettings
+from shared.coord.arbiter import ArbiterSettings
+from shared.coord.arbiter_loop import ArbiterLoop
 from shared.msgs.models import AgentState, EStop, Goal, Intent, LandAll, Mission
 
-OBSTACLE = ("takeoff", "flying", "hovering")
-"""Modes of a drone the arbiter treats as in the air at its position (one taking off, first or again, included:
-nobody is sent over it; it takes goals once its planner sees it flying)."""
-AIRBORNE = ("takeoff", "flying", "hovering", "landing")
 log = logging.getLogger("marvel.arbiter")
 
 
@@ -56,94 +52,48 @@ class ArbiterServiceSettings:
 
 
 def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
-    """Run the arbiter until stopped."""
-    core = Arbiter(settings.rules)
+    """Run the arbiter until stopped: messages from the bus into `ArbiterLoop`, what it decides onto the bus."""
     with service_runtime(bus_settings, "arbiter", "main", stop) as rt:
         bus = rt.bus
         for stream in (Streams.INTENT, Streams.STATE, Streams.ESTOP, Streams.LAND_ALL, Streams.MISSION):
             rt.subscribe(stream)
         rt.announce()
-        latched_msg: EStop | LandAll | None = None
-        next_relay = 0.0
-        gate = StartupGate()
-        gate_open = False
-        waiting: dict[str, Intent] = {}  # intents that came before the gate opened, newest per drone
+        loop = ArbiterLoop(bus.stamp, bus.stamp.sender, settings.rules, settings.relay_every_s,
+                           settings.orphan_land_s, settings.orphan_steady_s)
         team = TeamWatch((), me="arbiter/main")
         team.attach(rt)
-        orphans = OrphanPolicy(land_after_s=settings.orphan_land_s, steady_s=settings.orphan_steady_s,
-                               clear_m=settings.rules.min_separation_m)
-        modes: dict[str, str] = {}
-        complete = False
-
-        def answer(it: Intent) -> None:
-            v = core.decide(it.agent, it.x_m, it.y_m, it.yaw_rad)
-            bus.publish(Streams.GOAL, Goal(
-                hdr=bus.stamp(), agent=it.agent, goal_id=v.goal_id, x_m=v.x_m, y_m=v.y_m,
-                z_m=settings.rules.flight_height_m, yaw_rad=v.yaw_rad, intent_seq=it.hdr.seq,
-                hold=not v.approved, reason=v.reason), agent=it.agent)
-
         while not rt.stop.is_set():
             item = rt.next(0.2)
             if item is not None and team.on_item(item.msg, item.t_s):
                 continue
+            now = time.monotonic()
             match item.msg if item is not None else None:
                 case AgentState() as st:
-                    core.update_pose(st.agent, st.x_m, st.y_m, st.yaw_rad, st.mode in OBSTACLE,
-                                     st.goal_id if st.at_goal else None, lost=st.mode == "lost", goal_id=st.goal_id)
-                    core.seen_goal(st.agent, st.goal_id)
-                    if st.agent not in modes:
-                        orphans.on_first_state(st.agent, st.mode, time.monotonic())
-                    modes[st.agent] = st.mode
-                    gate.on_state(st.agent, st.mode in AIRBORNE, st.at_goal, item.t_s if item else 0.0,
-                                  goal_id=st.goal_id)
+                    loop.on_state(st, item.t_s if item else now, now)
                 case Mission(state="complete"):
-                    complete = True
-                case Intent() as it if not gate.check(time.monotonic()):
-                    waiting[it.agent] = it
+                    loop.on_mission_complete()
                 case Intent() as it:
-                    answer(it)
-                case EStop() | LandAll() as cmd if cmd.hdr.sender != bus.stamp.sender:  # not our own relay
-                    core.latch("estop" if isinstance(cmd, EStop) else "landing")
-                    if isinstance(cmd, EStop) or not isinstance(latched_msg, EStop):
-                        latched_msg = cmd
-            if not gate_open and gate.check(time.monotonic()):
-                gate_open = True
-                log.info("knows where every drone will be (%.1f s after the first state): deciding %d waiting "
-                         "intents", time.monotonic() - (gate.started_s or 0.0), len(waiting))
-            if waiting and gate_open:
-                for it in waiting.values():
-                    answer(it)
-                waiting.clear()
-            now = time.monotonic()
-            lost = team.lost(now)
-            any_planner = bool(team.watch.alive(now, "planner/", team.me))
-            if lost and not any_planner and orphans.orphaned:
-                # No planner heard at all: the planning host is cut off (a partition looks like this, and heals),
-                # or every planner is gone. The drones hold by themselves (no goal comes); nobody is landed.
-                log.warning("no planner heard: every drone holds; none is landed while no planner is heard")
-            for agent, why in lost.items():
-                if any_planner and agent not in orphans.orphaned:
-                    log.warning("%s: its planner is lost (%s): it holds; landing in %.0f s unless a planner "
-                                "takes it over", agent, why, settings.orphan_land_s)
-            positions = {a: (p.x_m, p.y_m) for a, p in core.poses.items()}
-            for act in orphans.step(now, lost, any_planner, modes, positions, dict(core.targets), core.latched,
-                                    complete):
-                p = core.poses.get(act.agent)
-                x, y, yaw = (p.x_m, p.y_m, p.yaw_rad) if p else (0.0, 0.0, 0.0)
-                bus.publish(Streams.GOAL, Goal(hdr=bus.stamp(), agent=act.agent, goal_id=0, x_m=x, y_m=y,
-                                               z_m=0.0 if act.kind == "land" else settings.rules.flight_height_m,
-                                               yaw_rad=yaw, intent_seq=0, hold=True, land=act.kind == "land",
-                                               takeoff=act.kind == "takeoff", reason=act.reason), agent=act.agent)
-                log.warning("%s: %s (%s)", act.agent, "landing it" if act.kind == "land" else "taking it off again",
-                            act.reason)
-            now = time.monotonic()
-            if latched_msg is not None and now >= next_relay:
-                next_relay = now + settings.relay_every_s
-                if isinstance(latched_msg, EStop):
-                    bus.publish(Streams.ESTOP, EStop(hdr=bus.stamp(), reason=f"relay: {latched_msg.reason}"))
-                else:
-                    bus.publish(Streams.LAND_ALL, LandAll(hdr=bus.stamp(), reason=f"relay: {latched_msg.reason}"))
+                    publish(bus, loop.on_intent(it, now), [])
+                case EStop() | LandAll() as cmd:
+                    loop.on_command(cmd)
+            out = loop.tick(now, team.lost(now), bool(team.watch.alive(now, "planner/", team.me)))
+            for line in out.infos:
+                log.info("%s", line)
+            for line in out.warnings:
+                log.warning("%s", line)
+            publish(bus, out.goals, out.commands)
     return 0
+
+
+def publish(bus: Bus, goals: list[Goal], commands: list[EStop | LandAll]) -> None:
+    """Put the core's goals, each on its drone's key, and its relayed commands."""
+    for g in goals:
+        bus.publish(Streams.GOAL, g, agent=g.agent)
+    for c in commands:
+        if isinstance(c, EStop):
+            bus.publish(Streams.ESTOP, c)
+        else:
+            bus.publish(Streams.LAND_ALL, c)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
