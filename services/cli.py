@@ -40,7 +40,6 @@ from services.priority import reset_inherited_priority
 from shared.errors import SwarmError
 
 if TYPE_CHECKING:
-    from services.launcher.settings import UpSettings
     from shared.bus.zenoh_bus import BusSettings
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -299,7 +298,7 @@ def cmd_service(args: argparse.Namespace) -> int:
 
 def cmd_up(args: argparse.Namespace) -> int:
     """Run a whole mission on this machine (or print its service commands for several machines)."""
-
+    from services.launcher.print_commands import host_name, print_commands, print_placement
     from services.launcher.settings import UpSettings
     from services.launcher.up import up
 
@@ -320,15 +319,15 @@ def cmd_up(args: argparse.Namespace) -> int:
                    bridge=args.bridge, crazyflies=args.crazyflies, bridge_instance=args.bridge_instance,
                    resume=args.resume, insecure=args.insecure,
                    services=tuple(x for x in (args.services or "").split(",") if x), connect=args.connect,
-                   run_id=args.run_id, host=args.host or (_host_name() if args.services else "main"),
+                   run_id=args.run_id, host=args.host or (host_name() if args.services else "main"),
                    join_timeout_s=args.join_timeout, lead_lost_s=args.lead_lost,
                    security=args.security, faults=args.faults, max_restarts=args.max_restarts,
                    realtime=not args.no_realtime,
                    orphan_land_s=args.orphan_land, dashboard_port=_dashboard_port(args))
     if args.placement:
-        return _print_placement(s)
+        return print_placement(s)
     if args.print_commands:
-        return _print_commands(s, args)
+        return print_commands(s, args)
     fig = up(s)
     print(f"mission {s.mission}: {fig.end_reason}, coverage {100 * fig.coverage:.2f} %, longest path "
           f"{fig.max_path_m:.1f} m, " + ("no report (see the error above)" if fig.figures.get("report_error")
@@ -339,90 +338,11 @@ def cmd_up(args: argparse.Namespace) -> int:
     return fig.exit_code
 
 
-def _host_name() -> str:
-    """This machine's name as a key chunk (`marvel up --host` default)."""
-    import re
-    import socket
+def cmd_router(args: argparse.Namespace) -> int:
+    """Run a Zenoh router (the base station's) until Ctrl-C (`services/launcher/router.py`)."""
+    from services.launcher.router import run_router
 
-    return re.sub(r"[^a-z0-9_-]", "-", socket.gethostname().lower())[:32] or "main"
-
-
-HOSTS = (("base", "map-server,arbiter,monitor", "base station: the router, map server, arbiter and monitor"),
-         ("fleet", "bridge,sensor-sim", "fleet host: the drone bridge (radios) and the virtual sensor"),
-         ("planning", "planners", "planning host: one planner per drone"))
-"""The lab split `--print-commands` prints: host name, its services, what it is."""
-
-
-def _print_commands(s: UpSettings, args: argparse.Namespace) -> int:
-    """Print a mission split over three hosts (one `marvel up --services` line each, sharing one run id), then
-    the same as one `marvel service` line per process for those who start services by hand."""
-    import shlex
-    from pathlib import Path
-
-    from services.launcher.commands import service_commands
-    from shared.bus.exposure import is_exposed
-    from shared.msgs.identity import new_run_id
-
-    ep = args.listen or ("tls/127.0.0.1:7447" if s.security else "tcp/127.0.0.1:7447")
-    run_id = s.run_id or new_run_id()
-    mission = ["--map", s.map, "--agents", str(s.agents), "--planner", s.planner, "--fov", f"{s.fov_deg:g}",
-               "--range", f"{s.range_m:g}", "--seed", str(s.seed), "--speed", f"{s.time_scale:g}",
-               "--mission", s.mission, "--out", s.out, "--run-id", run_id]
-    if s.bridge == "crazyflie" and s.crazyflies:
-        mission += ["--bridge", "crazyflie", "--crazyflies", s.crazyflies]
-        if s.bridge_instance != "crazyflie":
-            mission += ["--bridge-instance", s.bridge_instance]
-    if s.security:
-        mission += ["--security", s.security]
-    insecure = ["--insecure"] if is_exposed(ep) and not (s.security and ep.startswith("tls/")) else []
-    if s.security:
-        addr = ep.partition("/")[2].rpartition(":")[0]
-        print(f"# secure profile: made once where certificates are issued, then each host gets ca.pem and its own "
-              f"folders (deploy/security.md):\n# marvel security init {s.security} --team "
-              f"{','.join(f'cf{i + 1}' for i in range(s.agents))} --hosts {addr} --launchers base,fleet,planning")
-    print(f"# mission run {run_id} over three hosts; start the base station first. Every host needs the map "
-          f"({s.map}){' and the fleet file' if s.crazyflies else ''}.")
-    for host, services, what in HOSTS:
-        net = ["--listen", ep, *insecure] if host == "base" else ["--connect", ep]
-        print(f"# {what}:\nmarvel up --host {host} --services {services} {shlex.join([*net, *mission])}")
-    snapshot = str(Path(s.out) / f"{run_id}-{s.mission}" / "map.snapshot")
-    print(f"\n# or one process at a time: the router (base station"
-          f"{'; --insecure: no TLS or authentication, use a network you trust' if insecure else ''}):\n"
-          f"marvel router --listen {ep}{' --insecure' if insecure else ''}"
-          f"{f' --security {s.security}' if s.security else ''}{' --realtime' if s.realtime else ''}")
-    print("# restarting the map server with the same command resumes its snapshot")
-    for name, cmd in service_commands(s, ep, run_id, snapshot):
-        print(f"# {name}:\nmarvel service {shlex.join(cmd)}")
-    print(f"# monitor (any machine):\nmarvel service monitor --connect {ep} --mission {s.mission}")
-    print(f"# web dashboard (any machine; prints its URL there, http://127.0.0.1:8050/login?key=...):\n"
-          f"marvel dashboard --connect {ep} --mission {s.mission}")
-    return 0
-
-
-def _print_placement(s: UpSettings) -> int:
-    """Where the map lies in the arena and where each drone should stand before take-off."""
-    from services.bridge_cf.fleet import load_fleet
-    from services.bridge_cf.placement import arena_placement, centred_origin
-    from services.launcher.settings import UpSettings
-    from services.launcher.team import start_poses
-    from shared.world.config import WorldConfig
-    from shared.world.mapspec import load_one
-
-    if not s.crazyflies:
-        print("marvel up --placement: needs --crazyflies FILE", file=sys.stderr)
-        return 2
-    fleet = load_fleet(s.crazyflies)
-    grid = load_one(s.map)
-    ox, oy = centred_origin(grid, fleet.transform, WorldConfig().cell_size_m)
-    print(f"# map {s.map}: transform.origin_m that centres it in the arena: [{ox:.3f}, {oy:.3f}]"
-          f" (the file has [{fleet.transform.origin_m[0]:.3f}, {fleet.transform.origin_m[1]:.3f}])")
-    sim = UpSettings(agents=len(fleet.drones), map=s.map, fov_deg=s.fov_deg, range_m=s.range_m, seed=s.seed)
-    names = [d.name for d in fleet.drones]
-    poses = [(names[i], x, y, yaw) for i, (_n, x, y, yaw) in enumerate(start_poses(sim))]
-    print("# take-off poses of the benchmark's start state, arena frame (initial_position, initial_yaw_deg):")
-    for name, x, y, yaw in arena_placement(fleet.transform, poses):
-        print(f"{name}: {{initial_position: [{x:.3f}, {y:.3f}, 0.0], initial_yaw_deg: {yaw:.1f}}}")
-    return 0
+    return run_router(args)
 
 
 def cmd_fleet(args: argparse.Namespace) -> int:
@@ -465,64 +385,6 @@ def cmd_virtual_cf(args: argparse.Namespace) -> int:
         return 2
     extra = ["--control-port", str(args.control_port)] if args.control_port is not None else []
     return serve(["--crazyflies", str(path), "--speedup", f"{args.speedup:g}", *extra])
-
-
-def cmd_router(args: argparse.Namespace) -> int:
-    """Run a Zenoh router (the base station's) until Ctrl-C."""
-    import signal
-    import threading
-
-    from shared.bus.exposure import check_exposure
-    from shared.bus.zenoh_bus import Bus, BusSettings, zenoh_config
-
-    default = () if args.zenoh_config else ("tls/127.0.0.1:7447" if args.security else "tcp/127.0.0.1:7447",)
-    settings = BusSettings(mission=args.mission, listen=tuple(args.listen or default),
-                           connect=tuple(args.connect or ()), mode="router", config_file=args.zenoh_config,
-                           security=args.security)
-    listen = json.loads(zenoh_config(settings, ("router", args.name)).get_json("listen/endpoints"))
-    exposed = check_exposure(listen, args.insecure, secured=args.security is not None)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    if args.security and "RUST_LOG" not in os.environ:
-        _keep_acl_denials_only()
-    if args.realtime:
-        from services.priority import raise_loop_priority
-
-        print(raise_loop_priority(True), flush=True)
-    with Bus(settings, "router", args.name):
-        print(f"zenoh router listening on {', '.join(listen)} (multicast scouting off); Ctrl-C to stop", flush=True)
-        if exposed:
-            print(f"INSECURE: {', '.join(exposed)} is reachable from other hosts with no TLS, authentication or "
-                  "access control", flush=True)
-        elif not args.security:
-            print("INSECURE: no TLS, authentication or access control: any user of this host can join "
-                  f"{', '.join(listen)}; --security DIR for the secure profile", flush=True)
-        if args.security:
-            print(f"secure profile {args.security}: mutual TLS, credentials and the access-control list of "
-                  f"router/{args.name}; access-control denials go to the log (RUST_LOG=... for more)", flush=True)
-        stop.wait()
-    return 0
-
-
-def _keep_acl_denials_only() -> None:
-    """Filter this process's stdout (where zenoh's log goes): zenoh logs every access-control decision at TRACE,
-    the allowed ones too (one line per message); keep the denials (and everything else), drop `is authorized`."""
-    import threading
-
-    sys.stdout.flush()
-    read_fd, write_fd = os.pipe()
-    original = os.dup(1)
-    os.dup2(write_fd, 1)
-    os.close(write_fd)
-
-    def pump() -> None:
-        with os.fdopen(read_fd, "rb") as src, os.fdopen(original, "wb", buffering=0) as dst:
-            for line in src:
-                if b" is authorized to " not in line:
-                    dst.write(line)
-
-    threading.Thread(target=pump, daemon=True, name="acl-log").start()
 
 
 def cmd_estop(args: argparse.Namespace) -> int:

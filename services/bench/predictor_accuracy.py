@@ -1,7 +1,7 @@
 """How well a trained map predictor predicts unseen space, per coverage, and its model card.
 
     python -m services.bench.predictor_accuracy [--weights policy_weights/predictor/predictor.pt] \
-        [--maps ../shared/maps/marvel_val] [--summary runs/train/predictor/summary.json] \
+        [--maps ../shared/maps/marvel_val] [--summary SUMMARY.json] \
         [--config deploy/train/predictor.toml] [--out deploy/results/predictor] [--card]
 
 Beliefs: one `explorer` episode per map (4 agents, 120 deg / 10 m, the benchmark's start state of the map), taken
@@ -138,7 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--weights", default="policy_weights/predictor/predictor.pt")
     p.add_argument("--maps", default="../shared/maps/marvel_val")
     p.add_argument("--limit", type=int, default=None, help="first N maps only")
-    p.add_argument("--summary", default="runs/train/predictor/summary.json", help="the trainer's summary.json")
+    p.add_argument("--summary", default=None, help="the trainer's summary.json (default: the one next to the "
+                   "weights, which the trainer's export writes, else runs/train/predictor/summary.json)")
     p.add_argument("--config", default="deploy/train/predictor.toml", help="the training config (for the card)")
     p.add_argument("--out", default="deploy/results/predictor")
     p.add_argument("--card", action="store_true", help="also write MODEL_CARD.md next to the weights")
@@ -167,7 +168,9 @@ def main(argv: list[str] | None = None) -> int:
     (out / "predictor_accuracy.md").write_text(markdown(result))
     print(markdown(result))
     if a.card:
-        summary_path = Path(a.summary)
+        beside = Path(a.weights).with_name("summary.json")
+        summary_path = Path(a.summary) if a.summary else (
+            beside if beside.is_file() else Path("runs/train/predictor/summary.json"))
         summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
         cfg = Path(a.config)
         card = model_card(result, summary, a.config if cfg.is_file() else None,

@@ -1,0 +1,94 @@
+"""`marvel up --print-commands` and `--placement`: a mission written out as the commands of each host and
+process, and where each drone stands in the arena before take-off. Printing only; nothing starts."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from services.launcher.settings import UpSettings
+
+
+def host_name() -> str:
+    """This machine's name as a key chunk (`marvel up --host` default)."""
+    import re
+    import socket
+
+    return re.sub(r"[^a-z0-9_-]", "-", socket.gethostname().lower())[:32] or "main"
+
+
+HOSTS = (("base", "map-server,arbiter,monitor", "base station: the router, map server, arbiter and monitor"),
+         ("fleet", "bridge,sensor-sim", "fleet host: the drone bridge (radios) and the virtual sensor"),
+         ("planning", "planners", "planning host: one planner per drone"))
+"""The lab split `--print-commands` prints: host name, its services, what it is."""
+
+
+def print_commands(s: UpSettings, args: argparse.Namespace) -> int:
+    """Print a mission split over three hosts (one `marvel up --services` line each, sharing one run id), then
+    the same as one `marvel service` line per process for those who start services by hand."""
+    import shlex
+    from pathlib import Path
+
+    from services.launcher.commands import service_commands
+    from shared.bus.exposure import is_exposed
+    from shared.msgs.identity import new_run_id
+
+    ep = args.listen or ("tls/127.0.0.1:7447" if s.security else "tcp/127.0.0.1:7447")
+    run_id = s.run_id or new_run_id()
+    mission = ["--map", s.map, "--agents", str(s.agents), "--planner", s.planner, "--fov", f"{s.fov_deg:g}",
+               "--range", f"{s.range_m:g}", "--seed", str(s.seed), "--speed", f"{s.time_scale:g}",
+               "--mission", s.mission, "--out", s.out, "--run-id", run_id]
+    if s.bridge == "crazyflie" and s.crazyflies:
+        mission += ["--bridge", "crazyflie", "--crazyflies", s.crazyflies]
+        if s.bridge_instance != "crazyflie":
+            mission += ["--bridge-instance", s.bridge_instance]
+    if s.security:
+        mission += ["--security", s.security]
+    insecure = ["--insecure"] if is_exposed(ep) and not (s.security and ep.startswith("tls/")) else []
+    if s.security:
+        addr = ep.partition("/")[2].rpartition(":")[0]
+        print(f"# secure profile: made once where certificates are issued, then each host gets ca.pem and its own "
+              f"folders (deploy/security.md):\n# marvel security init {s.security} --team "
+              f"{','.join(f'cf{i + 1}' for i in range(s.agents))} --hosts {addr} --launchers base,fleet,planning")
+    print(f"# mission run {run_id} over three hosts; start the base station first. Every host needs the map "
+          f"({s.map}){' and the fleet file' if s.crazyflies else ''}.")
+    for host, services, what in HOSTS:
+        net = ["--listen", ep, *insecure] if host == "base" else ["--connect", ep]
+        print(f"# {what}:\nmarvel up --host {host} --services {services} {shlex.join([*net, *mission])}")
+    snapshot = str(Path(s.out) / f"{run_id}-{s.mission}" / "map.snapshot")
+    print(f"\n# or one process at a time: the router (base station"
+          f"{'; --insecure: no TLS or authentication, use a network you trust' if insecure else ''}):\n"
+          f"marvel router --listen {ep}{' --insecure' if insecure else ''}"
+          f"{f' --security {s.security}' if s.security else ''}{' --realtime' if s.realtime else ''}")
+    print("# restarting the map server with the same command resumes its snapshot")
+    for name, cmd in service_commands(s, ep, run_id, snapshot):
+        print(f"# {name}:\nmarvel service {shlex.join(cmd)}")
+    print(f"# monitor (any machine):\nmarvel service monitor --connect {ep} --mission {s.mission}")
+    print(f"# web dashboard (any machine; prints its URL there, http://127.0.0.1:8050/login?key=...):\n"
+          f"marvel dashboard --connect {ep} --mission {s.mission}")
+    return 0
+
+
+def print_placement(s: UpSettings) -> int:
+    """Where the map lies in the arena and where each drone should stand before take-off."""
+    from services.bridge_cf.fleet import load_fleet
+    from services.bridge_cf.placement import arena_placement, centred_origin
+    from services.launcher.team import start_poses
+    from shared.world.config import WorldConfig
+    from shared.world.mapspec import load_one
+
+    if not s.crazyflies:
+        print("marvel up --placement: needs --crazyflies FILE", file=sys.stderr)
+        return 2
+    fleet = load_fleet(s.crazyflies)
+    grid = load_one(s.map)
+    ox, oy = centred_origin(grid, fleet.transform, WorldConfig().cell_size_m)
+    print(f"# map {s.map}: transform.origin_m that centres it in the arena: [{ox:.3f}, {oy:.3f}]"
+          f" (the file has [{fleet.transform.origin_m[0]:.3f}, {fleet.transform.origin_m[1]:.3f}])")
+    sim = UpSettings(agents=len(fleet.drones), map=s.map, fov_deg=s.fov_deg, range_m=s.range_m, seed=s.seed)
+    names = [d.name for d in fleet.drones]
+    poses = [(names[i], x, y, yaw) for i, (_n, x, y, yaw) in enumerate(start_poses(sim))]
+    print("# take-off poses of the benchmark's start state, arena frame (initial_position, initial_yaw_deg):")
+    for name, x, y, yaw in arena_placement(fleet.transform, poses):
+        print(f"{name}: {{initial_position: [{x:.3f}, {y:.3f}, 0.0], initial_yaw_deg: {yaw:.1f}}}")
+    return 0
