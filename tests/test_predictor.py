@@ -230,3 +230,17 @@ def test_that_the_accuracy_bench_scores_the_trained_weights_and_writes_their_mod
     card = (weights.parent / "MODEL_CARD.md").read_text()
     assert f"**{res['parameters']} parameters**" in card
     assert any(f"| {lvl} | {row['beliefs']} |" in card for lvl, row in acc["levels"].items())
+
+
+def test_that_a_benchmark_worker_gives_torch_one_thread() -> None:
+    import torch
+
+    from shared.policy.threads import one_torch_thread
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        one_torch_thread()
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)

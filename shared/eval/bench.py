@@ -26,6 +26,7 @@ from shared.eval.bounds import lower_bounds
 from shared.eval.episode import run_episode
 from shared.eval.report import write_report
 from shared.planning.registry import make_planner, parse_planner_spec
+from shared.policy.threads import one_torch_thread
 from shared.world.config import WorldConfig
 from shared.world.mapspec import MapSource, resolve_maps
 from shared.world.world import ExplorationWorld
@@ -140,7 +141,9 @@ def run_job(job: Job) -> dict[str, Any]:
     cfg = WorldConfig(fov_deg=job.fov_deg, range_m=job.range_m, sticky_frontier_passes=job.sticky)
     grid = job.source.load()
     bounds = lower_bounds(ExplorationWorld(grid, job.n_agents, cfg, job.episode_seed))
-    metrics, _ = run_episode(grid, make_planner(job.planner), job.n_agents, cfg, job.episode_seed)
+    planner = make_planner(job.planner)
+    one_torch_thread()
+    metrics, _ = run_episode(grid, planner, job.n_agents, cfg, job.episode_seed)
     d = metrics.to_dict()
     d.update(planner=job.planner, seed_index=job.seed_index, key=job.key, lower_bound_m=bounds.bound_m,
              lower_bound_parts={"area": bounds.area_m, "distance": bounds.distance_m,
