@@ -47,7 +47,6 @@ from shared.msgs.models import (
 from shared.planning.gain import MoveGain
 from shared.planning.protocol import Planner
 from shared.planning.registry import make_planner, needs_ground_truth
-from shared.policy.threads import one_torch_thread
 from shared.world.config import WorldConfig
 from shared.world.motion import allowable_heading
 from shared.world.replica import MapFrame, PlanningMap
@@ -615,7 +614,6 @@ def wait_for_orphan(settings: PlannerSettings, bus_settings: BusSettings, stop: 
 def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
     """Plan for one drone until stopped (a standby first waits for a drone whose planner is lost)."""
     planner = make_planner(settings.planner)
-    one_torch_thread()  # one planner process per drone: its predictor or policy gets one core's worth
     took_over = settings.standby
     if settings.standby:
         agent = wait_for_orphan(settings, bus_settings, stop)
