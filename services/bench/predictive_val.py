@@ -116,7 +116,7 @@ def analyse(rows: list[dict[str, Any]]) -> dict[str, Any]:
                         e[f"maps_vs_{ref}"] = len(common)
                         e[f"mean_{ref}_same_maps_m"] = float(np.mean([planners[ref][k]["longest_path_m"]
                                                                        for k in common]))
-                        e["mean_same_maps_m"] = float(np.mean([maps[k]["longest_path_m"] for k in common]))
+                        e[f"mean_same_maps_vs_{ref}_m"] = float(np.mean([maps[k]["longest_path_m"] for k in common]))
                         if ref == "explorer":
                             e["maps_shorter_than_explorer"] = int(sum(x < 1.0 for x in ratio))
             if "oracle" in planners and name != "oracle":
