@@ -3,6 +3,7 @@ client on the bus, the processes of a session."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -12,11 +13,24 @@ import time
 import uuid
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 
-__all__ = ["await_for", "child_pid", "client", "free_tcp_endpoint", "queryable_ready", "sentinel_round_trip",
-           "session_pids", "spawn", "start_up", "stop", "wait_until"]
+__all__ = [
+    "await_for",
+    "child_pid",
+    "client",
+    "free_tcp_endpoint",
+    "queryable_ready",
+    "run_mission",
+    "sentinel_round_trip",
+    "session_pids",
+    "spawn",
+    "start_up",
+    "stop",
+    "wait_until",
+]
 
 
 def wait_until(predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.02) -> bool:
@@ -131,3 +145,14 @@ def queryable_ready(bus: Bus, key: str, timeout_s: float = 10.0) -> None:
     while not any(True for _ in bus.session.get(key, timeout=0.5)):
         if time.monotonic() > deadline:
             raise AssertionError(f"no reply to a query on {key} in {timeout_s} s")
+
+
+def run_mission(tmp: Path, mission: str, agents: int, map_spec: str, *extra: str, wait_s: float = 360.0
+                ) -> tuple[int, dict[str, Any]]:
+    """`start_up` to its end (stopped after `wait_s` seconds): its exit code and its run's report.json."""
+    proc, _ = start_up(tmp, mission, agents, map_spec, *extra)
+    try:
+        rc = proc.wait(wait_s)
+    finally:
+        stop([proc])
+    return rc, json.loads((tmp / "latest" / "report.json").read_text())

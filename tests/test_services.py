@@ -17,7 +17,7 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from helpers import await_for, child_pid, client, session_pids, spawn, start_up, stop
+from helpers import await_for, child_pid, client, run_mission, session_pids, spawn, start_up, stop
 
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
@@ -319,12 +319,8 @@ def test_that_the_shipped_marvel_policy_flies_a_service_mission(tmp_path: Path) 
     weights = Path(__file__).parents[1] / "policy_weights" / "marvel" / "policy.pt"
     if not weights.is_file():
         pytest.skip("no shipped marvel weights in this checkout")
-    proc, _ = start_up(tmp_path, "pol", 2, "generated:4", "--planner", "marvel", "--speed", "20", "--max-time", "300")
-    try:
-        rc = proc.wait(360)
-    finally:
-        stop([proc])
-    report = json.loads((tmp_path / "latest" / "report.json").read_text())
+    rc, report = run_mission(tmp_path, "pol", 2, "generated:4", "--planner", "marvel", "--speed", "20",
+                             "--max-time", "300")
     assert rc == 0, (tmp_path / "up.log").read_text()
     assert report["end_reason"] == "coverage" and report["planner"] == "marvel" and report["intents"] > 10
 
@@ -332,13 +328,8 @@ def test_that_the_shipped_marvel_policy_flies_a_service_mission(tmp_path: Path) 
 @pytest.mark.timeout(400)
 def test_that_the_predictive_planner_flies_a_4_drone_mission_with_the_shipped_predictor(tmp_path: Path) -> None:
     # each planner process runs the learned map predictor on its own replica of the map
-    proc, _ = start_up(tmp_path, "prd", 4, "generated:0", "--planner", "predictive", "--speed", "10",
-                       "--max-time", "300")
-    try:
-        rc = proc.wait(360)
-    finally:
-        stop([proc])
-    report = json.loads((tmp_path / "latest" / "report.json").read_text())
+    rc, report = run_mission(tmp_path, "prd", 4, "generated:0", "--planner", "predictive", "--speed", "10",
+                             "--max-time", "300")
     assert rc == 0, (tmp_path / "up.log").read_text()
     assert report["end_reason"] == "coverage" and report["coverage"] >= 0.99 and report["planner"] == "predictive"
     assert all(p["errors"] == 0 for p in report["planner_errors"].values()) and len(report["planner_errors"]) == 4
