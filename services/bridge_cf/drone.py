@@ -30,7 +30,7 @@ from cflib.crazyflie.param import ParamTocElement
 from cflib.crtp.crtpstack import CRTPPacket, CRTPPort
 
 from services.bridge_cf.link_stats import LinkMeter
-from services.fleet.fsm import Command
+from services.fleet.fsm import Command, CommandKind
 from services.fleet.settings import ParamValue
 
 POSE_VARIABLES = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "stateEstimate.yaw")
@@ -161,23 +161,24 @@ class CflibDrone:
 
     def execute(self, cmd: Command) -> None:
         """Send one command (nothing once the link is lost; only e-stops once `stop_motors` latched)."""
-        if self.lost.is_set() or (self.estopped.is_set() and cmd.kind != "emergency_stop"):
+        if self.lost.is_set() or (self.estopped.is_set() and cmd.kind != CommandKind.EMERGENCY_STOP):
             return
         hlc = self.cf.high_level_commander
-        if cmd.kind == "arm":
-            self.cf.supervisor.send_arming_request(True)
-        elif cmd.kind == "takeoff":
-            hlc.takeoff(cmd.z_m, cmd.duration_s)
-        elif cmd.kind == "go_to":
-            hlc.go_to(cmd.x_m, cmd.y_m, cmd.z_m, cmd.yaw_rad, cmd.duration_s, relative=False)
-        elif cmd.kind == "land":
-            hlc.land(cmd.z_m, cmd.duration_s)
-        elif cmd.kind == "stop":
-            hlc.stop()
-        elif cmd.kind == "emergency_stop":
-            for _ in range(ESTOP_REPEATS):  # latching and unacknowledged on some links: repeat, it costs nothing
-                self.cf.supervisor.send_emergency_stop()
-        elif cmd.kind == "watchdog":
-            self.cf.supervisor.send_emergency_stop_watchdog()
-        else:
-            raise ValueError(f"unknown command {cmd.kind!r}")
+        match cmd.kind:
+            case CommandKind.ARM:
+                self.cf.supervisor.send_arming_request(True)
+            case CommandKind.TAKEOFF:
+                hlc.takeoff(cmd.z_m, cmd.duration_s)
+            case CommandKind.GO_TO:
+                hlc.go_to(cmd.x_m, cmd.y_m, cmd.z_m, cmd.yaw_rad, cmd.duration_s, relative=False)
+            case CommandKind.LAND:
+                hlc.land(cmd.z_m, cmd.duration_s)
+            case CommandKind.STOP:
+                hlc.stop()
+            case CommandKind.EMERGENCY_STOP:
+                for _ in range(ESTOP_REPEATS):  # latching and unacknowledged on some links: repeat, it costs nothing
+                    self.cf.supervisor.send_emergency_stop()
+            case CommandKind.WATCHDOG:
+                self.cf.supervisor.send_emergency_stop_watchdog()
+            case _:
+                raise ValueError(f"unknown command {cmd.kind!r}")
