@@ -18,6 +18,7 @@ LAYERS: list[set[str]] = [
     {"shared.eval"},
     {"services.runtime", "services.priority", "services.lifetime"},
     {"services.fleet"},  # the drone back-end core both bridges share
+    {"services.bridge"},  # the bridge server both bridges run over their back-ends
     {"services.arbiter", "services.bridge_cf", "services.bridge_sim", "services.map_server", "services.monitor",
      "services.planner", "services.sensor_sim", "services.trainer"},
     {"services.virtual_cf", "services.dashboard"},  # the dashboard draws with the monitor's scene
