@@ -5,16 +5,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from services.bridge_sim.service import (
-    BridgeSimSettings,
-    SimBackend,
-    SimClock,
-    SimDroneSpec,
-    black_box_path,
-    resume,
-    resume_states,
-    write_black_box,
-)
+from services.bridge_sim.backend import SimBackend, SimClock, black_box_path, resume, resume_states, write_black_box
+from services.bridge_sim.service import BridgeSimSettings, SimDroneSpec
 from services.fleet.core import FleetCore
 from shared.msgs.models import AgentState, Header
 
