@@ -14,10 +14,10 @@ from cflib.crazyflie import Crazyflie
 from cflib.crtp.crtpstack import CRTPPacket, CRTPPort
 from cflib.utils.callbacks import Caller
 
+from services.bridge_cf.backend import link_stats
 from services.bridge_cf.drone import ESTOP_REPEATS, POSE_VARIABLES, CflibDrone
 from services.bridge_cf.fleet import load_fleet
 from services.bridge_cf.link_stats import LOG_DATA_CHANNEL, LOG_PORT, PING_HEADER, WINDOW_S, LinkMeter
-from services.bridge_cf.service import link_stats
 from services.fleet.fsm import Command, FlightFsm, FlightSettings
 from services.fleet.safety import BatteryWatch, Geofence
 from services.fleet.transform import ArenaTransform
@@ -335,7 +335,7 @@ def _closing(monkeypatch: pytest.MonkeyPatch, samples: list[object], extra_s: fl
 
 def test_that_the_links_close_once_the_drone_reports_landed_and_an_error_names_one_that_never_does(
         monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
-    from services.bridge_cf.service import PoseSample
+    from services.bridge.server import PoseSample
 
     down = [PoseSample("cf1", 0.0, 0.0, z, 0.0, 4.0) for z in (0.3, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)]
     with caplog.at_level("INFO", logger="marvel.bridge-cf"):

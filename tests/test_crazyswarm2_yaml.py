@@ -14,6 +14,7 @@ from cflib.crazyflie import Crazyflie
 from cflib.crazyflie.param import ParamTocElement
 from cflib.utils.callbacks import Caller
 
+from services.bridge_cf.backend import _connect_all, _prepare
 from services.bridge_cf.drone import CflibDrone
 from services.bridge_cf.fleet import read_fleet
 from services.bridge_cf.radio_plan import (
@@ -22,7 +23,7 @@ from services.bridge_cf.radio_plan import (
     plan_radios,
     read_checked,
 )
-from services.bridge_cf.service import BridgeCfSettings, _connect_all, _prepare, check_fleet, settings_from
+from services.bridge_cf.service import BridgeCfSettings, check_fleet, settings_from
 from services.cli import build_parser
 from services.cli import main as marvel
 from services.fleet.core import FleetCore

@@ -34,7 +34,7 @@ BLOCK_S = 3.0
 """How long the patched service loop sleeps on a goal [s]."""
 BLOCKING_BRIDGE = """
 import sys, time, pathlib
-import services.{module}.service as s
+import services.bridge.server as s
 marker, rest = pathlib.Path(sys.argv[1]), sys.argv[2:]
 original = s._handle
 def slow(*args):

@@ -436,7 +436,8 @@ class _Inbox:
 def test_that_a_closed_port_makes_cflib_close_the_link_and_the_bridge_reopens_it_in_flight(
         vcf: VirtualCrazyflie, tmp_path: Path) -> None:
     # Fixture: the bridge's link object, connected, its pose log running, the drone hovering at 0.5 m
-    from services.bridge_cf.service import CfLink, LinkBack, LinkLost, PoseSample, ReopenFailed
+    from services.bridge.server import LinkBack, LinkLost, PoseSample, ReopenFailed
+    from services.bridge_cf.backend import CfLink
     from services.fleet.fsm import Command, CommandKind
 
     inbox = _Inbox()
