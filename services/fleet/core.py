@@ -1,7 +1,7 @@
 """The decisions of a drone back-end for its whole fleet, pure: bus events, telemetry and time in, high-level
-commands and drone states out. No cflib, no Zenoh and no kinematics here: the radio bridge
-(`services/bridge_cf/service.py`) sends the commands over cflib, the simulated bridge (`services/bridge_sim/`)
-plays them on kinematic vehicles; both publish `state_of`.
+commands and drone states out. No cflib, no Zenoh and no kinematics here: the radio bridge's back-end
+(`services/bridge_cf/backend.py`) sends the commands over cflib, the simulated bridge's (`services/bridge_sim/`)
+plays them on kinematic vehicles; the bridge server both run (`services/bridge/server.py`) publishes `state_of`.
 
 Frames: goals and published states are in the map frame; commands, samples, the geofence and the flight envelope
 are in the arena frame (`Fleet.transform` converts).
