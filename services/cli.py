@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING
 from services.lifetime import bind_to_launcher
 from services.priority import reset_inherited_priority
 from shared.errors import SwarmError
+from shared.options import add_options, from_options
 
 if TYPE_CHECKING:
     from shared.bus.zenoh_bus import BusSettings
@@ -238,43 +239,22 @@ def cmd_planners(args: argparse.Namespace) -> int:
 
 
 def _bus_settings(args: argparse.Namespace) -> BusSettings:
-    """The bus settings of `--connect/--listen/--mode/--mission/--lease-ms/--zenoh-config/--cfg`."""
+    """The bus settings of the parsed `BusSettings` options; without an endpoint or config file, a client joins
+    this user's mission on this host (shared/bus/local.py)."""
     from shared.bus.zenoh_bus import BusSettings
 
-    extra: list[tuple[str, str]] = []
-    for kv in args.cfg or []:
-        key, sep, value = kv.partition(":")
-        if not sep:
-            raise SwarmError(f"--cfg {kv!r}: use KEY:JSON5")
-        extra.append((key, value))
-    connect = tuple(args.connect or ())
-    if not connect and not args.listen and not args.zenoh_config and args.mode in (None, "client"):
+    s = from_options(BusSettings, args)
+    if not s.connect and not s.listen and not s.config_file and s.mode in (None, "client"):
         from shared.bus.local import local_mission_endpoint
 
-        connect = (local_mission_endpoint(args.mission),)  # this user's mission on this host (shared/bus/local.py)
-    return BusSettings(mission=args.mission, connect=connect, listen=tuple(args.listen or ()),
-                       mode=args.mode, lease_ms=args.lease_ms, config_file=args.zenoh_config, extra=tuple(extra),
-                       run_id=getattr(args, "run_id", None) or None, security=getattr(args, "security", None),
-                       faults=getattr(args, "faults", None))
+        s = replace(s, connect=(local_mission_endpoint(s.mission),))
+    return s
 
 
 def _add_bus_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable), e.g. "
-                   "tcp/192.168.1.10:7447 (default: the bus of this user's mission --mission on this host)")
-    p.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable)")
-    p.add_argument("--mode", default=None, choices=("client", "peer", "router"),
-                   help="Zenoh session mode (default: the --zenoh-config file's, else client)")
-    p.add_argument("--mission", default="up", help="mission id: scopes every key")
-    p.add_argument("--lease-ms", type=int, default=2000, help="Zenoh transport lease [ms]")
-    p.add_argument("--zenoh-config", default=None, help="JSON5 Zenoh config file (multicast scouting is forced off)")
-    p.add_argument("--cfg", action="append", metavar="KEY:JSON5", help="extra Zenoh config entry (repeatable)")
-    p.add_argument("--run-id", default=None, help="the mission run this process belongs to: it stops on that run's "
-                   "mission end (default: on any run's); the map server resumes only this run's snapshot")
-    p.add_argument("--nice", type=int, default=0, help="lower this process's priority by N (CPU-heavy services)")
-    p.add_argument("--faults", default=None, metavar="SPEC", help="tests only: inject message faults on receive, "
-                   "e.g. drop=0.05,duplicate=0.05,reorder=0.1,seed=1 (shared/bus/faults.py)")
-    p.add_argument("--security", default=None, metavar="DIR", help="secure profile (marvel security init): mutual "
-                   "TLS with this instance's certificate and credential from DIR; tls/ endpoints only")
+    from shared.bus.zenoh_bus import BusSettings
+
+    add_options(p, BusSettings)
 
 
 def cmd_service(args: argparse.Namespace) -> int:
@@ -298,11 +278,11 @@ def cmd_service(args: argparse.Namespace) -> int:
 
 def cmd_up(args: argparse.Namespace) -> int:
     """Run a whole mission on this machine (or print its service commands for several machines)."""
-    from services.launcher.print_commands import host_name, print_commands, print_placement
+    from services.launcher.print_commands import print_commands, print_placement
     from services.launcher.settings import UpSettings
     from services.launcher.up import up
 
-    agents, speed = args.agents, args.speed
+    given: dict[str, object] = {}
     if args.bridge == "crazyflie":
         from services.bridge_cf.radio_plan import read_checked
 
@@ -312,22 +292,16 @@ def cmd_up(args: argparse.Namespace) -> int:
         loaded, plan = read_checked(args.crazyflies)  # duplicate addresses refused here, before any process
         for warning in [n.text for n in loaded.notes if n.level == "warning"] + plan.warnings:
             print(f"marvel up: {args.crazyflies}: warning: {warning}", file=sys.stderr)
-        agents, speed = len(loaded.fleet.drones), 1.0  # real drones fly in real time
-    s = UpSettings(agents=agents, map=args.map, planner=args.planner, fov_deg=args.fov, range_m=args.range,
-                   seed=args.seed, time_scale=speed, mission=args.mission, endpoint=args.listen,
-                   out=args.out, max_time_s=args.max_time, monitor=not args.no_monitor, record=not args.no_record,
-                   bridge=args.bridge, crazyflies=args.crazyflies, bridge_instance=args.bridge_instance,
-                   resume=args.resume, insecure=args.insecure,
-                   services=tuple(x for x in (args.services or "").split(",") if x), connect=args.connect,
-                   run_id=args.run_id, host=args.host or (host_name() if args.services else "main"),
-                   join_timeout_s=args.join_timeout, lead_lost_s=args.lead_lost,
-                   security=args.security, faults=args.faults, max_restarts=args.max_restarts,
-                   realtime=not args.no_realtime,
-                   orphan_land_s=args.orphan_land, dashboard_port=_dashboard_port(args))
+        given.update(agents=len(loaded.fleet.drones), time_scale=1.0)  # real drones fly in real time
+    if args.dashboard and args.dashboard_port is None:
+        from shared.bus.zenoh_bus import free_tcp_endpoint
+
+        given["dashboard_port"] = int(free_tcp_endpoint().rsplit(":", 1)[1])
+    s = from_options(UpSettings, args, **given)
     if args.placement:
         return print_placement(s)
     if args.print_commands:
-        return print_commands(s, args)
+        return print_commands(s)
     fig = up(s)
     print(f"mission {s.mission}: {fig.end_reason}, coverage {100 * fig.coverage:.2f} %, longest path "
           f"{fig.max_path_m:.1f} m, " + ("no report (see the error above)" if fig.figures.get("report_error")
@@ -397,17 +371,6 @@ def cmd_estop(args: argparse.Namespace) -> int:
         return run_estop(bus, args.land, args.reason, args.timeout, extra_drones=args.drone or ())
 
 
-def _dashboard_port(args: argparse.Namespace) -> int | None:
-    """`marvel up --dashboard [--dashboard-port N]`: the port (0: a free one), or None."""
-    if not args.dashboard:
-        return None
-    if args.dashboard_port:
-        return int(args.dashboard_port)
-    from shared.bus.zenoh_bus import free_tcp_endpoint
-
-    return int(free_tcp_endpoint().rsplit(":", 1)[1])
-
-
 def cmd_dashboard(args: argparse.Namespace) -> int:
     """Serve the live dashboard of a mission (the `dashboard` service, from any host)."""
     import logging
@@ -433,11 +396,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from services.monitor.recording import RecordingReader
     from services.monitor.view import MissionView
 
-    if args.connect or args.listen:
+    if hasattr(args, "connect") or hasattr(args, "listen"):
         from services.monitor.replay import replay
 
         settings = _bus_settings(args)
-        if args.listen and args.mode is None:
+        if settings.listen and settings.mode is None:
             settings = replace(settings, mode="router")
         st = replay(args.file, settings, args.speed)
         for problem in st.problems:
@@ -582,73 +545,23 @@ def add_service_arguments(p: argparse.ArgumentParser, service: str | None = None
         sp = svs.add_parser(name, help=f"the {name} service")
         if service is None or name == service:
             _add_bus_arguments(sp)
+            sp.add_argument("--nice", type=int, default=0, help="lower this process's priority by N (CPU-heavy "
+                            "services)")
             _add_realtime_argument(sp)
             importlib.import_module(module).add_arguments(sp)
 
 
 def add_up_arguments(p: argparse.ArgumentParser) -> None:
-    """Options of `marvel up` (defaults: `UpSettings`'s)."""
-    from services.launcher.settings import UpSettings as U
+    """Options of `marvel up`: `UpSettings`' own, and what to do with them."""
+    from services.launcher.settings import UpSettings
 
-    p.add_argument("--agents", type=int, default=U.agents, help="team size")
-    p.add_argument("--map", default=U.map, help="map file, folder (first map) or generated:SEED")
-    p.add_argument("--planner", default=U.planner, help="planner spec for every drone (see `marvel planners`)")
-    p.add_argument("--fov", type=float, default=U.fov_deg, help="field of view [deg]")
-    p.add_argument("--range", type=float, default=U.range_m, help="sensor range [m]")
-    p.add_argument("--seed", type=int, default=U.seed, help="start-state seed (as the lockstep episode seed)")
-    p.add_argument("--speed", type=float, default=U.time_scale, help="simulated seconds per wall second")
-    p.add_argument("--mission", default=U.mission, help="mission id")
-    p.add_argument("--listen", default=U.endpoint, help="router endpoint (default: a free loopback port)")
-    p.add_argument("--insecure", action="store_true",
-                   help="allow a router endpoint on a non-loopback address without TLS or authentication")
-    p.add_argument("--out", default=U.out, help="parent of the run folders: each run writes its logs, "
-                   "snapshot, recording and report to OUT/<time>-<mission>/ (OUT/latest points at the newest)")
-    p.add_argument("--resume", nargs="?", const="latest", default=U.resume, metavar="RUN",
-                   help="continue the map of an earlier run of the same mission and map (a run folder, its name "
-                   "under --out, or its map.snapshot; default: latest) instead of an empty one")
-    p.add_argument("--max-time", type=float, default=U.max_time_s, help="wall-time limit [s]")
-    p.add_argument("--no-monitor", action="store_true", help="do not draw the live view")
-    p.add_argument("--no-realtime", action="store_true", help="keep the router, sensor, map server and arbiter at "
-                   "normal priority (default: SCHED_RR below the bridges where permitted; MARVEL_PRIORITY=0 also "
-                   "turns the bridges' off)")
-    p.add_argument("--no-record", action="store_true", help="do not record the mission's messages")
-    p.add_argument("--dashboard", action="store_true", help="serve the live web dashboard on a loopback port "
+    add_options(p, UpSettings)
+    p.add_argument("--dashboard", action="store_true", help="serve the live web dashboard on a free loopback port "
                    "(printed)")
-    p.add_argument("--dashboard-port", type=int, default=0, help="the dashboard's port (default: a free one)")
-    p.add_argument("--bridge", choices=("sim", "crazyflie"), default=U.bridge,
-                   help="simulated drones, or the Crazyflies of --crazyflies over cflib (real time)")
-    p.add_argument("--crazyflies", default=U.crazyflies,
-                   help="fleet file for --bridge crazyflie: deploy/crazyflies.yaml's format or Crazyswarm2's "
-                   "crazyflies.yaml (check it with `marvel fleet check FILE`)")
-    p.add_argument("--bridge-instance", default=U.bridge_instance, metavar="ID",
-                   help="the radio bridge's instance id; one per host when hosts split the radios (each with "
-                   "--services bridge and a --crazyflies file of its own drones)")
     p.add_argument("--placement", action="store_true",
                    help="with --crazyflies: print where the map lies in the arena and where to put each drone")
     p.add_argument("--print-commands", action="store_true",
                    help="print this mission's commands for three hosts (and one per service) and exit")
-    p.add_argument("--services", default=None, metavar="LIST",
-                   help="run only these services on this host, comma-separated: map-server, sensor-sim, arbiter, "
-                   "bridge, planners, planner-<agent>, monitor (default: all, with the router)")
-    p.add_argument("--connect", default=None, metavar="ENDPOINT",
-                   help="join the router at ENDPOINT (the base station's) instead of running one here")
-    p.add_argument("--run-id", default=None, help="the mission run's id, the same on every host (default: new)")
-    p.add_argument("--host", default=None, help="this host's name, unique in the mission (default: hostname)")
-    p.add_argument("--orphan-land", type=float, default=U.orphan_land_s,
-                   help="land a drone whose planner has been lost this long, unless a standby takes it over [s]")
-    p.add_argument("--max-restarts", type=int, default=U.max_restarts,
-                   help="restarts of a service that exits (then a planner is left out, another service ends the "
-                   "mission)")
-    p.add_argument("--faults", default=None, metavar="SPEC",
-                   help="tests only: every service injects these message faults on receive (shared/bus/faults.py)")
-    p.add_argument("--security", default=None, metavar="DIR",
-                   help="the secure profile (marvel security init DIR): mutual TLS, a credential per service, the "
-                   "router's access-control list; endpoints tls/")
-    p.add_argument("--lead-lost", type=float, default=U.lead_lost_s,
-                   help="on a host that does not run the map server: end this host's part once the map server "
-                   "has been gone this long [s]")
-    p.add_argument("--join-timeout", type=float, default=U.join_timeout_s,
-                   help="how long to wait for services on other hosts [s]")
 
 
 def add_fleet_arguments(p: argparse.ArgumentParser) -> None:
@@ -683,18 +596,14 @@ def _add_realtime_argument(p: argparse.ArgumentParser) -> None:
 
 
 def add_router_arguments(p: argparse.ArgumentParser) -> None:
-    """Options of `marvel router`."""
+    """Options of `marvel router`: the bus options a router uses, its name and the exposure switch."""
+    from shared.bus.zenoh_bus import BusSettings
+
     _add_realtime_argument(p)
-    p.add_argument("--listen", action="append", help="endpoint (repeatable; default tcp/127.0.0.1:7447)")
+    add_options(p, BusSettings, skip=("mode", "lease_ms", "connect_timeout_ms", "extra", "run_id", "faults"))
     p.add_argument("--insecure", action="store_true",
                    help="allow listening on a non-loopback address without TLS or authentication")
-    p.add_argument("--connect", action="append", help="another router to connect to (repeatable)")
-    p.add_argument("--mission", default="up")
-    p.add_argument("--name", default="base", help="instance id of this router")
-    p.add_argument("--zenoh-config", default=None, help="JSON5 Zenoh config file (multicast forced off)")
-    p.add_argument("--security", default=None, metavar="DIR", help="secure profile (marvel security init): mutual "
-                   "TLS, credentials and the access-control list of DIR/router/NAME; tls/ endpoints only, may "
-                   "listen on non-loopback addresses; logs every ACL decision unless RUST_LOG is set")
+    p.add_argument("--name", default="base", help="instance id of this router (its identity in --security DIR)")
 
 
 def add_estop_arguments(p: argparse.ArgumentParser) -> None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from services.launcher.commands import service_commands
+from services.launcher.commands import mission_fence
 from services.launcher.settings import UpSettings
 from services.monitor.invariants import InvariantReport, check_recording
 
@@ -17,8 +17,7 @@ MIN_SEPARATION_M = 1.0
 def assert_safe(run: Path, map_spec: str, agents: int, min_samples: int = 100) -> InvariantReport:
     """Check the recording of the `marvel up` run folder `run` (its `mission.mcap`) on `map_spec` with `agents`
     drones: no two drones closer than the separation, none outside the fence the launcher gave the arbiter."""
-    args = dict(service_commands(UpSettings(map=map_spec, agents=agents), "tcp/127.0.0.1:7447", "run"))["arbiter"]
-    fence = next(a.split("=", 1)[1] for a in args if a.startswith("--fence="))
+    fence = mission_fence(UpSettings(map=map_spec, agents=agents))
     report = check_recording(run / "mission.mcap", MIN_SEPARATION_M, fence)
     print(report.summary())  # the measured minimum separation, in the test log (-s)
     assert len(report.drones) == agents and report.samples >= min_samples, report.summary()

@@ -10,6 +10,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 LAYERS: list[set[str]] = [
     {"shared.errors"},
+    {"shared.options"},
     {"shared.msgs"},
     {"shared.bus", "shared.world", "shared.coord"},
     {"shared.policy"},

@@ -32,6 +32,7 @@ from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.coord.arbiter import ArbiterSettings
 from shared.coord.arbiter_loop import ArbiterLoop
 from shared.msgs.models import AgentState, EStop, Goal, Intent, LandAll, Mission
+from shared.options import add_options, from_options, option
 
 log = logging.getLogger("marvel.arbiter")
 
@@ -41,14 +42,16 @@ class ArbiterServiceSettings:
     """Settings of the arbiter service (rules in `rules`)."""
 
     rules: ArbiterSettings = field(default_factory=ArbiterSettings)
-    relay_every_s: float = 1.0
-    orphan_land_s: float = 2.0
-    """A drone whose planner has been lost this long (and no standby took it over) is landed where it is [s]; 2 s as
-    RL-01 asks (docs/reliability.md §1; the PX4 / Crazyflie hold-then-land pattern): a hovering orphan is an obstacle
-    its teammates must fly round (at 20 s the kill missions flew 1.57x the baseline on val 3801)."""
-    orphan_steady_s: float = 1.5
-    """A landed orphan takes off again once its planner has been heard again this long without a loss [s]
-    (`shared.coord.orphans.OrphanPolicy`)."""
+    relay_every_s: float = option(1.0, flag="--relay-every", unit="s",
+                                  help="period at which a latched e-stop or land-all is sent again")
+    orphan_land_s: float = option(2.0, flag="--orphan-land", unit="s",
+                                  help="land a drone whose planner has been lost this long (no standby took it over)")
+    """2 s as RL-01 asks (docs/reliability.md §1; the PX4 / Crazyflie hold-then-land pattern): a hovering orphan is
+    an obstacle its teammates must fly round (at 20 s the kill missions flew 1.57x the baseline on val 3801)."""
+    orphan_steady_s: float = option(1.5, flag="--orphan-steady", unit="s",
+                                    help="take a landed orphan off again once its planner has been heard again "
+                                    "this long without a loss")
+    """`shared.coord.orphans.OrphanPolicy`."""
 
 
 def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
@@ -97,21 +100,10 @@ def publish(bus: Bus, goals: list[Goal], commands: list[EStop | LandAll]) -> Non
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """CLI options of the arbiter."""
-    p.add_argument("--min-separation", type=float, default=1.0, help="minimum separation [m]")
-    p.add_argument("--fence", default=None, help="geofence x_min,y_min,x_max,y_max [m, map frame]")
-    p.add_argument("--height", type=float, default=1.0, help="flight height of goals [m]")
-    p.add_argument("--orphan-land", type=float, default=2.0,
-                   help="land a drone whose planner has been lost this long [s]")
-    p.add_argument("--orphan-steady", type=float, default=ArbiterServiceSettings.orphan_steady_s,
-                   help="take a landed orphan off again once its planner has been heard again this long [s]")
+    """CLI options of the arbiter (from `ArbiterServiceSettings`)."""
+    add_options(p, ArbiterServiceSettings)
 
 
 def settings_from(args: argparse.Namespace) -> ArbiterServiceSettings:
     """Settings from parsed CLI options."""
-    fence = tuple(float(v) for v in args.fence.split(",")) if args.fence else None
-    if fence is not None and len(fence) != 4:
-        raise SystemExit("--fence needs x_min,y_min,x_max,y_max")
-    return ArbiterServiceSettings(rules=ArbiterSettings(min_separation_m=args.min_separation, fence_m=fence,
-                                                        flight_height_m=args.height),
-                                  orphan_land_s=args.orphan_land, orphan_steady_s=args.orphan_steady)
+    return from_options(ArbiterServiceSettings, args)

@@ -261,12 +261,11 @@ def run_mission(map_path: str, out: Path, speed: float, kill_at: float | None, s
 
 def _safety(fig: Run, run: Path, map_path: str) -> None:
     """Separation (1 m) and geofence from the mission's recorded states, into `fig`."""
-    from services.launcher.commands import service_commands
+    from services.launcher.commands import mission_fence
     from services.launcher.settings import UpSettings
     from services.monitor.invariants import check_recording
 
-    args = dict(service_commands(UpSettings(map=map_path, agents=4), "tcp/127.0.0.1:7447", "run"))["arbiter"]
-    fence = next(a.split("=", 1)[1] for a in args if a.startswith("--fence="))
+    fence = mission_fence(UpSettings(map=map_path, agents=4))
     rep = check_recording(run / "mission.mcap", 1.0, fence)
     fig.min_separation_m = rep.min_distance_m
     fig.separation_violations = len(rep.close_encounters)

@@ -72,6 +72,7 @@ from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import SwarmError
 from shared.msgs.models import AgentState, EStop, Goal, Header, LandAll, LinkStats, Mission, goal_expired
+from shared.options import add_options, from_options, option
 
 log = logging.getLogger("marvel.bridge-cf")
 
@@ -133,19 +134,24 @@ class BridgeCfSettings:
             in the air (this bridge restarted mid-mission) is resumed there, not taken off.
     """
 
-    fleet_path: str
-    agents: tuple[str, ...] = ()
-    instance: str = "crazyflie"
-    cache_dir: str = "runs/cf-toc-cache"
-    connect_timeout_s: float = 20.0
-    state_hz: float = 20.0
-    link_hz: float = 1.0
-    reopen_timeout_s: float = 5.0
-    tick_hz: float = 50.0
-    reset_estimator: bool = True
-    realtime: bool = field(default_factory=priority_levers_on)
-    rt_priority: int = RT_PRIORITY
-    first_estimate_s: float = 2.0
+    fleet_path: str = option(flag="--crazyflies", help="fleet file: deploy/crazyflies.yaml's format, or "
+                             "Crazyswarm2's crazyflies.yaml (`marvel fleet check FILE` shows its radio plan)")
+    agents: tuple[str, ...] = option((), flag="--agents", help="comma-separated subset of the fleet (default: all)")
+    instance: str = option("crazyflie", flag="--instance", help="this bridge's instance id, one per bridge when "
+                           "several fly parts of one fleet (e.g. one per radio host, each with its own --crazyflies)")
+    cache_dir: str = option("runs/cf-toc-cache", flag="--cache-dir", help="cflib TOC cache folder")
+    connect_timeout_s: float = option(20.0, flag="--connect-timeout", help="longest wait for one link", unit="s")
+    state_hz: float = option(20.0, flag="--state-hz", help="agent-state rate", unit="Hz")
+    link_hz: float = option(1.0, flag="--link-hz", help="link-statistics rate per drone", unit="Hz")
+    reopen_timeout_s: float = option(5.0, flag="--reopen-timeout", help="longest wait for one attempt to reopen a "
+                                     "closed link", unit="s")
+    tick_hz: float = option(50.0, flag="--tick-hz", help="rate of the decision loop", unit="Hz")
+    reset_estimator: bool = option(True, flag="--no-estimator-reset", help="skip the Kalman reset after connecting")
+    realtime: bool = option(flag="--no-realtime", factory=priority_levers_on,
+                            help="keep normal priority (default: SCHED_RR where permitted, unless MARVEL_PRIORITY=0)")
+    rt_priority: int = option(RT_PRIORITY, flag="--rt-priority", help="SCHED_RR priority (1..99)")
+    first_estimate_s: float = option(2.0, flag="--first-estimate", help="longest wait for each drone's first pose "
+                                     "after connecting (one in the air is resumed there)", unit="s")
 
 
 def _short(msg: str) -> str:
@@ -514,28 +520,10 @@ def _land_before_exit(core: FleetCore, links: dict[str, CfLink], rt: Runtime, fl
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """CLI options of the radio bridge."""
-    p.add_argument("--crazyflies", required=True, help="fleet file: deploy/crazyflies.yaml's format, or "
-                   "Crazyswarm2's crazyflies.yaml (`marvel fleet check FILE` shows its radio plan)")
-    p.add_argument("--agents", default="", help="comma-separated subset of the fleet (default: all)")
-    p.add_argument("--instance", default=BridgeCfSettings.instance,
-                   help="this bridge's instance id, one per bridge when several fly parts of one fleet "
-                   "(e.g. one per radio host, each with its own --crazyflies file)")
-    p.add_argument("--cache-dir", default="runs/cf-toc-cache", help="cflib TOC cache folder")
-    p.add_argument("--connect-timeout", type=float, default=20.0, help="longest wait for one link [s]")
-    p.add_argument("--state-hz", type=float, default=20.0, help="agent-state rate [Hz]")
-    p.add_argument("--link-hz", type=float, default=BridgeCfSettings.link_hz,
-                   help="link-statistics rate per drone [Hz]")
-    p.add_argument("--no-estimator-reset", action="store_true", help="skip the Kalman reset after connecting")
-    p.add_argument("--no-realtime", action="store_true", help="keep normal priority (default: SCHED_RR where "
-                   "permitted, unless MARVEL_PRIORITY=0)")
-    p.add_argument("--rt-priority", type=int, default=RT_PRIORITY, help="SCHED_RR priority (1..99)")
+    """CLI options of the radio bridge (from `BridgeCfSettings`)."""
+    add_options(p, BridgeCfSettings)
 
 
 def settings_from(args: argparse.Namespace) -> BridgeCfSettings:
     """Settings from parsed CLI options."""
-    return BridgeCfSettings(fleet_path=args.crazyflies, agents=tuple(a for a in args.agents.split(",") if a),
-                            instance=args.instance,
-                            cache_dir=args.cache_dir, connect_timeout_s=args.connect_timeout,
-                            state_hz=args.state_hz, link_hz=args.link_hz, reset_estimator=not args.no_estimator_reset,
-                            **({"realtime": False} if args.no_realtime else {}), rt_priority=args.rt_priority)
+    return from_options(BridgeCfSettings, args)

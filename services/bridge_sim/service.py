@@ -55,6 +55,7 @@ from shared.bus.local import runtime_dir
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.msgs.models import AgentState, EStop, Goal, LandAll, Mission, goal_expired
+from shared.options import add_options, from_options, number_text, option
 
 log = logging.getLogger("marvel.bridge-sim")
 OPEN_FENCE_M = 1e6
@@ -89,17 +90,22 @@ class BridgeSimSettings:
         resume_max_age_s: A black box older than this is another mission's past, never resumed [s].
     """
 
-    drones: tuple[SimDroneSpec, ...] = ()
-    speed_m_s: float = 1.0
-    yaw_rate_deg_s: float = 35.0
-    state_hz: float = 20.0
-    time_scale: float = 1.0
-    height_m: float = 1.0
-    takeoff_s: float = 0.5
-    land_s: float = 2.0
-    realtime: bool = field(default_factory=priority_levers_on)
-    rt_priority: int = RT_PRIORITY
-    resume_max_age_s: float = 30.0
+    drones: tuple[SimDroneSpec, ...] = option(flag="--drones", parse=lambda t: parse_drones(t),  # noqa: PLW0108
+                                              show=lambda d: show_drones(d),  # noqa: PLW0108 (both defined below)
+                                              metavar="ID:X,Y,YAW;...",
+                                              help="take-off poses id:x_m,y_m,yaw_deg;... in the map frame")
+    speed_m_s: float = option(1.0, flag="--speed", help="cruise speed", unit="m/s")
+    yaw_rate_deg_s: float = option(35.0, flag="--yaw-rate", help="largest yaw rate", unit="deg/s")
+    state_hz: float = option(20.0, flag="--state-hz", help="state rate, wall clock", unit="Hz")
+    time_scale: float = option(1.0, flag="--time-scale", help="simulated seconds per wall second")
+    height_m: float = option(1.0, flag="--height", help="flight height", unit="m")
+    takeoff_s: float = option(0.5, flag="--takeoff-time", help="take-off duration, simulated time", unit="s")
+    land_s: float = option(2.0, flag="--land-time", help="landing duration, simulated time", unit="s")
+    realtime: bool = option(flag="--no-realtime", factory=priority_levers_on,
+                            help="keep normal priority (default: SCHED_RR where permitted, unless MARVEL_PRIORITY=0)")
+    rt_priority: int = option(RT_PRIORITY, flag="--rt-priority", help="SCHED_RR priority (1..99)")
+    resume_max_age_s: float = option(30.0, flag="--resume-max-age", unit="s",
+                                     help="a black box older than this is another mission's past, never resumed")
 
     def fleet(self) -> Fleet:
         """The simulated drones as a fleet for the fleet core: unit-scale transform, open fence, no battery or
@@ -392,21 +398,17 @@ def parse_drones(text: str) -> tuple[SimDroneSpec, ...]:
     return tuple(out)
 
 
+def show_drones(drones: tuple[SimDroneSpec, ...]) -> str:
+    """Drones as `parse_drones` reads them (yaw in degrees)."""
+    return ";".join(f"{d.agent}:{number_text(d.x_m)},{number_text(d.y_m)},{number_text(math.degrees(d.yaw_rad))}"
+                    for d in drones)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """CLI options of the simulated bridge."""
-    d = BridgeSimSettings
-    p.add_argument("--drones", required=True, help="id:x_m,y_m,yaw_deg;... take-off poses in the map frame")
-    p.add_argument("--speed", type=float, default=d.speed_m_s, help="cruise speed [m/s]")
-    p.add_argument("--yaw-rate", type=float, default=d.yaw_rate_deg_s, help="largest yaw rate [deg/s]")
-    p.add_argument("--state-hz", type=float, default=d.state_hz, help="state rate [Hz]")
-    p.add_argument("--time-scale", type=float, default=d.time_scale, help="simulated seconds per wall second")
-    p.add_argument("--no-realtime", action="store_true", help="keep normal priority (default: SCHED_RR where "
-                   "permitted, unless MARVEL_PRIORITY=0)")
-    p.add_argument("--rt-priority", type=int, default=RT_PRIORITY, help="SCHED_RR priority (1..99)")
+    """CLI options of the simulated bridge (from `BridgeSimSettings`)."""
+    add_options(p, BridgeSimSettings)
 
 
 def settings_from(args: argparse.Namespace) -> BridgeSimSettings:
     """Settings from parsed CLI options."""
-    return BridgeSimSettings(drones=parse_drones(args.drones), speed_m_s=args.speed, yaw_rate_deg_s=args.yaw_rate,
-                             state_hz=args.state_hz, time_scale=args.time_scale,
-                             **({"realtime": False} if args.no_realtime else {}), rt_priority=args.rt_priority)
+    return from_options(BridgeSimSettings, args)

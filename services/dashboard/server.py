@@ -51,6 +51,7 @@ from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.coord.liveness import HEARTBEAT_TIMEOUT_S
 from shared.msgs.codec import Rejections, decode
 from shared.msgs.models import EStop, Heartbeat, LandAll
+from shared.options import add_options, from_options, option
 
 log = logging.getLogger("dashboard")
 STATIC = Path(__file__).with_name("static")
@@ -71,12 +72,16 @@ class DashboardSettings:
         allow_hosts: More names the page may be opened by (`Host` header), besides loopback and `host`.
     """
 
-    host: str = "127.0.0.1"
-    port: int = 8050
-    rate_hz: float = 10.0
-    layers_period_s: float = 1.0
-    instance: str = "dashboard"
-    allow_hosts: tuple[str, ...] = ()
+    host: str = option("127.0.0.1", flag="--host", help="address to serve on (loopback by default: the page can "
+                       "e-stop the fleet, so serve it further only on a trusted network)")
+    port: int = option(8050, flag="--port", help="TCP port (0: any free one)")
+    rate_hz: float = option(10.0, flag="--rate", help="page updates per second", unit="Hz")
+    layers_period_s: float = option(1.0, flag="--layers-period", help="shortest time between two frontier/graph "
+                                    "layers", unit="s")
+    instance: str = option("dashboard", flag="--instance", help="instance id (several dashboards may watch a mission)")
+    allow_hosts: tuple[str, ...] = option((), flag="--allow-host", repeat=True, metavar="NAME",
+                                          help="another name the page may be opened by (its Host header; loopback "
+                                          "names and --host are always accepted; repeatable)")
 
 
 @dataclass
@@ -420,18 +425,10 @@ def main(settings: DashboardSettings, bus_settings: BusSettings, stop: threading
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """CLI options of the dashboard."""
-    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default loopback: the page can "
-                   "e-stop the fleet, so serve it further only on a trusted network)")
-    p.add_argument("--port", type=int, default=8050, help="TCP port (0: any free one)")
-    p.add_argument("--rate", type=float, default=10.0, help="page updates per second")
-    p.add_argument("--instance", default="dashboard", help="instance id (several dashboards may watch a mission)")
-    p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
-                   help="another name the page may be opened by (its Host header; loopback names and --host are "
-                   "always accepted; repeatable)")
+    """CLI options of the dashboard (from `DashboardSettings`)."""
+    add_options(p, DashboardSettings)
 
 
 def settings_from(args: argparse.Namespace) -> DashboardSettings:
     """Settings from parsed CLI options."""
-    return DashboardSettings(host=args.host, port=args.port, rate_hz=args.rate, instance=args.instance,
-                             allow_hosts=tuple(args.allow_host))
+    return from_options(DashboardSettings, args)

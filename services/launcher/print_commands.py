@@ -3,19 +3,9 @@ process, and where each drone stands in the arena before take-off. Printing only
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 from services.launcher.settings import UpSettings
-
-
-def host_name() -> str:
-    """This machine's name as a key chunk (`marvel up --host` default)."""
-    import re
-    import socket
-
-    return re.sub(r"[^a-z0-9_-]", "-", socket.gethostname().lower())[:32] or "main"
-
 
 HOSTS = (("base", "map-server,arbiter,monitor", "base station: the router, map server, arbiter and monitor"),
          ("fleet", "bridge,sensor-sim", "fleet host: the drone bridge (radios) and the virtual sensor"),
@@ -23,27 +13,23 @@ HOSTS = (("base", "map-server,arbiter,monitor", "base station: the router, map s
 """The lab split `--print-commands` prints: host name, its services, what it is."""
 
 
-def print_commands(s: UpSettings, args: argparse.Namespace) -> int:
+def print_commands(s: UpSettings) -> int:
     """Print a mission split over three hosts (one `marvel up --services` line each, sharing one run id), then
     the same as one `marvel service` line per process for those who start services by hand."""
     import shlex
+    from dataclasses import replace
     from pathlib import Path
 
     from services.launcher.commands import service_commands
     from shared.bus.exposure import is_exposed
     from shared.msgs.identity import new_run_id
+    from shared.options import to_argv
 
-    ep = args.listen or ("tls/127.0.0.1:7447" if s.security else "tcp/127.0.0.1:7447")
+    ep = s.endpoint or ("tls/127.0.0.1:7447" if s.security else "tcp/127.0.0.1:7447")
     run_id = s.run_id or new_run_id()
-    mission = ["--map", s.map, "--agents", str(s.agents), "--planner", s.planner, "--fov", f"{s.fov_deg:g}",
-               "--range", f"{s.range_m:g}", "--seed", str(s.seed), "--speed", f"{s.time_scale:g}",
-               "--mission", s.mission, "--out", s.out, "--run-id", run_id]
-    if s.bridge == "crazyflie" and s.crazyflies:
-        mission += ["--bridge", "crazyflie", "--crazyflies", s.crazyflies]
-        if s.bridge_instance != "crazyflie":
-            mission += ["--bridge-instance", s.bridge_instance]
-    if s.security:
-        mission += ["--security", s.security]
+    # the mission's own settings, the same on every host; each host adds its name, services and endpoint
+    mission = to_argv(replace(s, run_id=run_id), skip=("host", "services", "endpoint", "connect", "insecure",
+                                                       "dashboard_port"))
     insecure = ["--insecure"] if is_exposed(ep) and not (s.security and ep.startswith("tls/")) else []
     if s.security:
         addr = ep.partition("/")[2].rpartition(":")[0]

@@ -7,6 +7,7 @@ import argparse
 import json
 import os
 import sys
+from dataclasses import replace
 
 
 def run_router(args: argparse.Namespace) -> int:
@@ -16,11 +17,11 @@ def run_router(args: argparse.Namespace) -> int:
 
     from shared.bus.exposure import check_exposure
     from shared.bus.zenoh_bus import Bus, BusSettings, zenoh_config
+    from shared.options import from_options
 
-    default = () if args.zenoh_config else ("tls/127.0.0.1:7447" if args.security else "tcp/127.0.0.1:7447",)
-    settings = BusSettings(mission=args.mission, listen=tuple(args.listen or default),
-                           connect=tuple(args.connect or ()), mode="router", config_file=args.zenoh_config,
-                           security=args.security)
+    settings = from_options(BusSettings, args, mode="router")
+    if not settings.listen and not settings.config_file:
+        settings = replace(settings, listen=("tls/127.0.0.1:7447" if settings.security else "tcp/127.0.0.1:7447",))
     listen = json.loads(zenoh_config(settings, ("router", args.name)).get_json("listen/endpoints"))
     exposed = check_exposure(listen, args.insecure, secured=args.security is not None)
     stop = threading.Event()

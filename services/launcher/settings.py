@@ -5,10 +5,18 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from services.arbiter.service import ArbiterServiceSettings
 from services.bridge_cf.radio_plan import read_checked
+from services.bridge_cf.service import BridgeCfSettings
+from services.bridge_sim.service import BridgeSimSettings
 from services.fleet.settings import Fleet
+from services.map_server.service import MapServerSettings
+from services.planner.service import PlannerSettings
+from services.sensor_sim.service import SensorSettings
 from shared.bus.keys import ID_RE, RUN_ID_RE, check_id
+from shared.bus.zenoh_bus import BusSettings
 from shared.errors import ConfigError, SwarmError
+from shared.options import option, same_as
 from shared.planning.registry import needs_ground_truth
 from shared.world.config import WorldConfig
 
@@ -17,6 +25,14 @@ SNAPSHOT_FILE = "map.snapshot"
 
 SERVICE_NAMES = ("map-server", "sensor-sim", "arbiter", "bridge", "planners", "monitor", "dashboard")
 """What `services` may name (also `planner-<agent>` for one drone's planner)."""
+
+
+def host_name() -> str:
+    """This machine's name as a key chunk (`marvel up --host` default with `--services`)."""
+    import re
+    import socket
+
+    return re.sub(r"[^a-z0-9_-]", "-", socket.gethostname().lower())[:32] or "main"
 
 
 @dataclass(frozen=True)
@@ -84,43 +100,73 @@ class UpSettings:
             loop.
     """
 
-    agents: int = 4
-    map: str = "generated:0"
-    planner: str = "explorer"
-    fov_deg: float = WorldConfig.fov_deg
-    range_m: float = WorldConfig.range_m
-    seed: int = 0
-    time_scale: float = 1.0
-    mission: str = "up"
-    endpoint: str | None = None
-    out: str = "runs/up"
-    max_time_s: float = 1800.0
-    monitor: bool = True
-    record: bool = True
-    done_coverage: float = 0.99
-    grace_s: float = 4.0
-    stall_s: float = 60.0
-    planner_nice: int = 5
-    realtime: bool = True
-    max_restarts: int = 3
-    max_error_share: float = 0.1
-    orphan_land_s: float = 2.0
-    restart_delay_s: float = 1.0
-    bridge: Literal["sim", "crazyflie"] = "sim"
-    crazyflies: str | None = None
-    bridge_instance: str = "crazyflie"
-    resume: str | None = None
-    insecure: bool = False
-    services: tuple[str, ...] = ()
-    connect: str | None = None
-    run_id: str | None = None
-    host: str = "main"
-    join_timeout_s: float = 600.0
-    lead_lost_s: float = 30.0
-    security: str | None = None
-    faults: str | None = None
-    dashboard_port: int | None = None
-    dashboard_nice: int = 10
+    agents: int = option(4, flag="--agents", help="team size")
+    map: str = same_as(MapServerSettings, "map", also=((SensorSettings, "map"),),
+                       help="map file, folder (first map) or generated:SEED")
+    planner: str = same_as(PlannerSettings, "planner", help="planner spec for every drone (see `marvel planners`)")
+    fov_deg: float = same_as(MapServerSettings, "fov_deg", help="field of view")
+    range_m: float = same_as(MapServerSettings, "range_m", help="sensor range")
+    seed: int = option(0, flag="--seed", help="start-state seed (as the lockstep episode seed; planner i gets "
+                       "seed + i)")
+    time_scale: float = same_as(BridgeSimSettings, "time_scale", flag="--speed")
+    mission: str = same_as(BusSettings, "mission")
+    endpoint: str | None = option(None, flag="--listen", metavar="ENDPOINT",
+                                  help="router endpoint (default: a private Unix socket of this user's)")
+    out: str = option("runs/up", flag="--out", help="parent of the run folders: each run writes its logs, snapshot, "
+                      "recording and report to OUT/<time>-<mission>/ (OUT/latest points at the newest)")
+    max_time_s: float = option(1800.0, flag="--max-time", help="wall-time limit", unit="s")
+    monitor: bool = option(True, flag="--no-monitor", help="do not draw the live view")
+    record: bool = option(True, flag="--no-record", help="do not record the mission's messages")
+    done_coverage: float = same_as(MapServerSettings, "done_coverage")
+    grace_s: float = option(4.0, flag="--grace", unit="s",
+                            help="time children get to exit after SIGINT before SIGKILL")
+    stall_s: float = option(60.0, flag="--stall", unit="s", help="stop when the coverage has not grown this long")
+    planner_nice: int = option(5, flag="--planner-nice", help="planners run this many nice steps below the other "
+                               "services")
+    realtime: bool = option(True, flag="--no-realtime", help="keep the router, sensor, map server and arbiter at "
+                            "normal priority (default: SCHED_RR below the bridges where permitted; MARVEL_PRIORITY=0 "
+                            "also turns the bridges' off)")
+    max_restarts: int = option(3, flag="--max-restarts", help="restarts of a service that exits (then a planner is "
+                               "left out, another service ends the mission)")
+    max_error_share: float = option(0.1, flag="--max-error-share", help="a planner whose decisions failed more "
+                                    "often than this share makes the exit non-zero")
+    orphan_land_s: float = same_as(ArbiterServiceSettings, "orphan_land_s")
+    restart_delay_s: float = option(1.0, flag="--restart-delay", help="wait before a restart", unit="s")
+    bridge: Literal["sim", "crazyflie"] = option("sim", flag="--bridge", help="simulated drones, or the Crazyflies "
+                                                 "of --crazyflies over cflib (real time)")
+    crazyflies: str | None = option(None, flag="--crazyflies", metavar="FILE",
+                                    help="fleet file for --bridge crazyflie: deploy/crazyflies.yaml's format or "
+                                    "Crazyswarm2's crazyflies.yaml (check it with `marvel fleet check FILE`)")
+    bridge_instance: str = same_as(BridgeCfSettings, "instance", flag="--bridge-instance",
+                                   help="the radio bridge's instance id; one per host when hosts split the radios "
+                                   "(each with --services bridge and a --crazyflies file of its own drones)")
+    resume: str | None = option(None, flag="--resume", const="latest", metavar="RUN",
+                                help="continue the map of an earlier run of the same mission and map (a run folder, "
+                                "its name under --out, or its map.snapshot; default: latest) instead of an empty one")
+    insecure: bool = option(False, flag="--insecure", help="allow a router endpoint on a non-loopback address "
+                            "without TLS or authentication")
+    services: tuple[str, ...] = option((), flag="--services", metavar="LIST",
+                                       help="run only these services on this host, comma-separated: map-server, "
+                                       "sensor-sim, arbiter, bridge, planners, planner-<agent>, monitor, dashboard "
+                                       "(default: all, with the router)")
+    connect: str | None = option(None, flag="--connect", metavar="ENDPOINT",
+                                 help="join the router at ENDPOINT (the base station's) instead of running one here")
+    run_id: str | None = option(None, flag="--run-id", help="the mission run's id, the same on every host "
+                                "(default: new)")
+    host: str | None = option(None, flag="--host", help="this host's name, unique in the mission (default: the "
+                              "hostname with --services, else main)")
+    join_timeout_s: float = option(600.0, flag="--join-timeout", unit="s",
+                                   help="how long to wait for services on other hosts")
+    lead_lost_s: float = option(30.0, flag="--lead-lost", unit="s", help="on a host that does not run the map "
+                                "server: end this host's part once the map server has been gone this long")
+    security: str | None = same_as(BusSettings, "security", help="the secure profile (marvel security init DIR): "
+                                   "mutual TLS, a credential per service, the router's access-control list; "
+                                   "endpoints tls/")
+    faults: str | None = same_as(BusSettings, "faults")
+    dashboard_port: int | None = option(None, flag="--dashboard-port", help="serve the live web dashboard on this "
+                                        "loopback port (--dashboard: on a free one)")
+    dashboard_nice: int = option(10, flag="--dashboard-nice", help="the dashboard runs this many nice steps below "
+                                 "the launcher")
 
     def __post_init__(self) -> None:
         """Check every value that needs no file: team size, sensor, planner spec, mission id, times.
@@ -147,7 +193,7 @@ class UpSettings:
             raise ConfigError(f"done_coverage must be within (0, 1], got {self.done_coverage:g}")
         if self.max_restarts < 0:
             raise ConfigError(f"max_restarts must be >= 0, got {self.max_restarts}")
-        check_id(self.host, "host name")
+        check_id(self.host_id, "host name")
         check_id(self.bridge_instance, "bridge instance")
         for name in self.services:
             if name not in SERVICE_NAMES and not (name.startswith("planner-") and ID_RE.match(name[8:])):
@@ -171,6 +217,11 @@ class UpSettings:
         if self.dashboard_port is not None and self.security is not None:
             raise ConfigError("--dashboard with --security: run `marvel dashboard --security DIR` with an operator "
                               "credential instead")
+
+    @property
+    def host_id(self) -> str:
+        """This host's name: `host`, else this machine's name when it runs a part of the mission, else `main`."""
+        return self.host or (host_name() if self.services else "main")
 
     @property
     def leads(self) -> bool:

@@ -59,6 +59,7 @@ from shared.errors import SwarmError
 from shared.msgs.codec import decode
 from shared.msgs.identity import Resume, new_run_id, resume_choice
 from shared.msgs.models import LandAll, MapInfo, MapSnapshot, MissionEnd, MissionIdentity
+from shared.options import to_argv
 from shared.world.mapspec import load_one
 
 MISSION_END_REPEATS = 3
@@ -205,7 +206,7 @@ def _child_endpoint(endpoint: str) -> str:
 
 def _identities(settings: UpSettings, team: list[str]) -> list[tuple[str, str]]:
     """The (role, instance) of every session this host opens: its launcher, the router it hosts, its services."""
-    out = [("launcher", settings.host)]
+    out = [("launcher", settings.host_id)]
     if not settings.connect:
         out.append(("router", "base"))
     fixed = {"map-server": ("map-server", "main"), "sensor-sim": ("sensor-sim", "main"),
@@ -238,7 +239,7 @@ def refuse_foreign_services(bus: Bus, settings: UpSettings, team: list[str]) -> 
     Raises:
         SwarmError: naming the foreign services.
     """
-    mine = set(_identities(settings, team)) - {("launcher", settings.host), ("router", "base")}
+    mine = set(_identities(settings, team)) - {("launcher", settings.host_id), ("router", "base")}
     if settings.leads:
         mine |= {(r, "*") for r in ("map-server", "sensor-sim", "arbiter", "bridge")} | {("drone", a) for a in team}
     live: set[tuple[str, str, str]] = set()
@@ -300,14 +301,14 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
             bus_settings = BusSettings(mission=settings.mission, listen=(endpoint,), mode="router",
                                        run_id=settings.run_id)
         else:  # its own process, as router/base, logging its access-control decisions to logs/router.log
-            router = ["--listen", endpoint, "--security", sec, "--mission", settings.mission, "--name", "base",
-                      *(["--realtime"] if settings.realtime else [])]
+            router = [*to_argv(BusSettings(mission=settings.mission, listen=(endpoint,), security=sec)),
+                      "--name", "base", *(["--realtime"] if settings.realtime else [])]
             bus_settings = BusSettings(mission=settings.mission, connect=(_child_endpoint(endpoint),),
                                        run_id=settings.run_id, security=sec, connect_timeout_ms=15000)
     run_id = settings.run_id or new_run_id()
     # an unusable --out is a SwarmError here, before any process starts; `latest` moves once the mission started
     out = make_run_folder(Path(settings.out), settings.mission if not settings.services
-                          else f"{settings.mission}-{settings.host}", latest=False,
+                          else f"{settings.mission}-{settings.host_id}", latest=False,
                           reserve_bytes=REPORT_RESERVE_BYTES)
     snapshot = out / SNAPSHOT_FILE
     if source is not None:
@@ -322,7 +323,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     if bus_settings.mode == "router":  # this process routes every message; before the bus, for Zenoh's threads
         print(f"router: {raise_loop_priority(settings.realtime)}", file=sys.stderr, flush=True)
     try:
-        bus = Bus(bus_settings, "launcher", settings.host)
+        bus = Bus(bus_settings, "launcher", settings.host_id)
     except SwarmError as e:
         children.stop(2.0)
         discard_run_folder(out)  # a refused start (a busy port) leaves no empty run folder
@@ -491,7 +492,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
             "fov_deg": settings.fov_deg, "range_m": settings.range_m, "bridge": settings.bridge,
             "operator_command": operator.figures([d[0] for d in drones]),
             "run_id": run_id, "run_dir": str(out), "resumed_from": str(source) if source is not None else None,
-            "host": settings.host, "services": list(settings.services) or "all",
+            "host": settings.host_id, "services": list(settings.services) or "all",
             "faults": faults.items, "recording": rec.status() if rec is not None else None,
         }
         try:

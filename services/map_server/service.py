@@ -48,6 +48,7 @@ from shared.msgs.models import (
     Observation,
     ObservationNack,
 )
+from shared.options import add_options, from_options, option
 from shared.world.config import WorldConfig
 from shared.world.mapspec import load_one
 from shared.world.replica import MapReplica
@@ -78,16 +79,17 @@ class MapServerSettings:
         recovery: When to ask a sensor again for scans it numbered that never arrived.
     """
 
-    map: str = "generated:0"
-    snapshot_path: str | None = None
-    snapshot_every_s: float = 2.0
-    mission_hz: float = 2.0
-    done_coverage: float = 0.99
+    map: str = option("generated:0", flag="--map", help="map file, folder (first map) or generated:SEED")
+    snapshot_path: str | None = option(None, flag="--snapshot", help="snapshot file (this run's is resumed on restart)")
+    snapshot_every_s: float = option(2.0, flag="--snapshot-every", help="snapshot period", unit="s")
+    mission_hz: float = option(2.0, flag="--mission-hz", help="rate of mission-progress messages", unit="Hz")
+    done_coverage: float = option(0.99, flag="--done-coverage", help="coverage above which the mission is complete")
     run_id: str = ""
-    resume: bool = False
-    fov_deg: float = WorldConfig.fov_deg
-    range_m: float = WorldConfig.range_m
-    team: tuple[str, ...] = ()
+    resume: bool = option(False, flag="--resume",
+                          help="continue the belief of another run of the same mission and map found at --snapshot")
+    fov_deg: float = option(WorldConfig.fov_deg, flag="--fov", help="the mission's field of view", unit="deg")
+    range_m: float = option(WorldConfig.range_m, flag="--range", help="the mission's sensor range", unit="m")
+    team: tuple[str, ...] = option((), flag="--team", help="the mission's drone ids, comma-separated")
     recovery: RecoverySettings = field(default_factory=RecoverySettings)
 
     def __post_init__(self) -> None:
@@ -339,19 +341,10 @@ def main(settings: MapServerSettings, bus_settings: BusSettings, stop: threading
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """CLI options of the map server."""
-    p.add_argument("--map", default="generated:0", help="map file, folder (first map) or generated:SEED")
-    p.add_argument("--snapshot", default=None, help="snapshot file (this run's is resumed on restart)")
-    p.add_argument("--snapshot-every", type=float, default=2.0, help="snapshot period [s]")
-    p.add_argument("--resume", action="store_true",
-                   help="continue the belief of another run of the same mission and map found at --snapshot")
-    p.add_argument("--fov", type=float, default=WorldConfig.fov_deg, help="the mission's field of view [deg]")
-    p.add_argument("--range", type=float, default=WorldConfig.range_m, help="the mission's sensor range [m]")
-    p.add_argument("--team", default="", help="the mission's drone ids, comma-separated")
+    """CLI options of the map server (from `MapServerSettings`)."""
+    add_options(p, MapServerSettings)
 
 
 def settings_from(args: argparse.Namespace) -> MapServerSettings:
-    """Settings from parsed CLI options."""
-    return MapServerSettings(map=args.map, snapshot_path=args.snapshot, snapshot_every_s=args.snapshot_every,
-                             run_id=args.run_id or "", resume=args.resume, fov_deg=args.fov, range_m=args.range,
-                             team=tuple(a for a in args.team.split(",") if a))
+    """Settings from parsed CLI options (the run id is the bus option's)."""
+    return from_options(MapServerSettings, args, run_id=args.run_id or "")

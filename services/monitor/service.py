@@ -19,6 +19,7 @@ from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.msgs.codec import encode
 from shared.msgs.models import MapInfo
+from shared.options import add_options, from_options, option
 
 
 @dataclass(frozen=True)
@@ -32,10 +33,10 @@ class MonitorSettings:
         linger_s: A recording monitor keeps recording this long after the mission's end [s].
     """
 
-    record: str | None = None
-    refresh_s: float = 1.0
-    linger_s: float = 2.0
-    instance: str = "main"
+    record: str | None = option(None, flag="--record", help="record every message of the mission to this file")
+    refresh_s: float = option(1.0, flag="--refresh", help="redraw period", unit="s")
+    linger_s: float = option(2.0, flag="--linger", help="keep recording this long after the mission's end", unit="s")
+    instance: str = option("main", flag="--instance", help="instance id of this monitor")
 
 
 def attach(bus: Bus, view: MissionView, lock: threading.Lock, recorder: Recorder | None = None) -> None:
@@ -97,12 +98,10 @@ def main(settings: MonitorSettings, bus_settings: BusSettings, stop: threading.E
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """CLI options of the monitor."""
-    p.add_argument("--record", default=None, help="record every message of the mission to this file")
-    p.add_argument("--refresh", type=float, default=1.0, help="redraw period [s]")
-    p.add_argument("--instance", default="main", help="instance id of this monitor")
+    """CLI options of the monitor (from `MonitorSettings`)."""
+    add_options(p, MonitorSettings)
 
 
 def settings_from(args: argparse.Namespace) -> MonitorSettings:
     """Settings from parsed CLI options."""
-    return MonitorSettings(record=args.record, refresh_s=args.refresh, instance=args.instance)
+    return from_options(MonitorSettings, args)

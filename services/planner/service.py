@@ -44,6 +44,7 @@ from shared.msgs.models import (
     Mission,
     Observation,
 )
+from shared.options import add_options, from_options, option
 from shared.planning.gain import MoveGain
 from shared.planning.protocol import Planner
 from shared.planning.registry import make_planner, needs_ground_truth
@@ -82,7 +83,7 @@ class Phase(StrEnum):
     """Nothing left to explore that this drone can reach."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class PlannerSettings:
     """Settings of one drone's planner.
 
@@ -106,21 +107,29 @@ class PlannerSettings:
             or the mission's revision, shows they exist), and when to give up and re-sync from a snapshot.
     """
 
-    agent: str
-    team: tuple[str, ...]
-    planner: str = "explorer"
-    fov_deg: float | None = None
-    range_m: float | None = None
-    seed: int = 0
-    arrival_wait_s: float = 1.0
-    hold_backoff_s: float = 0.3
-    goal_timeout_s: float = 2.0
-    link_gap_s: float = 1.0
-    standby: bool = False
+    agent: str = option("", flag="--agent", help="drone id (required unless --standby)")
+    team: tuple[str, ...] = option(flag="--team", help="all drone ids, comma-separated, same order for every planner")
+    planner: str = option("explorer", flag="--planner", help="planner spec (see `marvel planners`)")
+    fov_deg: float | None = option(None, flag="--fov", unit="deg", help="sensor field of view (default: the "
+                                   "mission's, from the map server; a value given must agree with it)")
+    range_m: float | None = option(None, flag="--range", help="sensor range (default: the mission's)", unit="m")
+    seed: int = option(0, flag="--seed", help="planner seed")
+    arrival_wait_s: float = option(1.0, flag="--arrival-wait", unit="s",
+                                   help="longest wait for the arrival scan before deciding anyway")
+    hold_backoff_s: float = option(0.3, flag="--hold-backoff", unit="s",
+                                   help="wait after a refused intent before deciding again")
+    goal_timeout_s: float = option(2.0, flag="--goal-timeout", unit="s",
+                                   help="re-send an intent no goal answered (or not taken up) within this time")
+    link_gap_s: float = option(1.0, flag="--link-gap", unit="s",
+                               help="own states missing this long mean a link was down: re-send at once after")
+    standby: bool = option(False, flag="--standby",
+                           help="wait for a drone of --team whose planner is lost, then take it over")
     delta_recovery: RecoverySettings = field(
         default_factory=lambda: RecoverySettings(wait_s=0.05, retry_s=0.2, give_up_s=2.0))
 
     def __post_init__(self) -> None:
+        if not self.agent and not self.standby:
+            raise ConfigError("planner: --agent AGENT is required (or --standby)")
         if needs_ground_truth(self.planner):
             raise ConfigError(f"planner {self.planner!r} reads the ground truth, which a mission does not have: "
                               "it runs only in marvel bench")
@@ -688,22 +697,10 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """CLI options of a drone's planner."""
-    p.add_argument("--agent", default="", help="drone id (required unless --standby)")
-    p.add_argument("--standby", action="store_true",
-                   help="wait for a drone of --team whose planner is lost, then take it over")
-    p.add_argument("--team", required=True, help="all drone ids, comma-separated, same order for every planner")
-    p.add_argument("--planner", default="explorer", help="planner spec (see `marvel planners`)")
-    p.add_argument("--fov", type=float, default=None, help="sensor field of view [deg] (default: the mission's, "
-                   "from the map server; a value given must agree with it)")
-    p.add_argument("--range", type=float, default=None, help="sensor range [m] (default: the mission's)")
-    p.add_argument("--seed", type=int, default=0, help="planner seed")
+    """CLI options of a drone's planner (from `PlannerSettings`)."""
+    add_options(p, PlannerSettings)
 
 
 def settings_from(args: argparse.Namespace) -> PlannerSettings:
     """Settings from parsed CLI options."""
-    if not args.agent and not args.standby:
-        raise ConfigError("planner: --agent AGENT is required (or --standby)")
-    return PlannerSettings(agent=args.agent, team=tuple(a for a in args.team.split(",") if a),
-                           planner=args.planner, fov_deg=args.fov, range_m=args.range, seed=args.seed,
-                           standby=args.standby)
+    return from_options(PlannerSettings, args)

@@ -24,6 +24,7 @@ from shared.errors import ConfigError, SwarmError
 from shared.msgs.cells import pack_cells, pack_values
 from shared.msgs.identity import mission_sensor
 from shared.msgs.models import AgentState, MapInfo, Observation, ObservationNack
+from shared.options import add_options, from_options, option
 from shared.world.belief import Belief
 from shared.world.config import WorldConfig
 from shared.world.maps import GridMap
@@ -50,12 +51,13 @@ class SensorSettings:
         initial_scan: Send the 360-degree scan from the start cell first.
     """
 
-    map: str = "generated:0"
-    fov_deg: float | None = None
-    range_m: float | None = None
-    spacing_m: float = 4.0 / 6.0
-    yaw_step_deg: float = 20.0
-    initial_scan: bool = True
+    map: str = option("generated:0", flag="--map", help="ground-truth map file, folder or generated:SEED")
+    fov_deg: float | None = option(None, flag="--fov", unit="deg", help="field of view (default: the mission's, from "
+                                   "the map server; a value given must agree with it)")
+    range_m: float | None = option(None, flag="--range", help="sensor range (default: the mission's)", unit="m")
+    spacing_m: float = option(4.0 / 6.0, flag="--spacing", help="travel between scans", unit="m")
+    yaw_step_deg: float = option(20.0, flag="--yaw-step", help="turn between scans", unit="deg")
+    initial_scan: bool = option(True, flag="--no-initial-scan", help="skip the 360-degree scan from the start cell")
 
     def __post_init__(self) -> None:
         self.world_config()  # checks the sensor
@@ -231,14 +233,10 @@ def main(settings: SensorSettings, bus_settings: BusSettings, stop: threading.Ev
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """CLI options of the virtual sensor."""
-    p.add_argument("--map", default="generated:0", help="ground-truth map file, folder or generated:SEED")
-    p.add_argument("--fov", type=float, default=None, help="field of view [deg] (default: the mission's, from the "
-                   "map server; a value given must agree with it)")
-    p.add_argument("--range", type=float, default=None, help="sensor range [m] (default: the mission's)")
-    p.add_argument("--spacing", type=float, default=SensorSettings.spacing_m, help="travel between scans [m]")
+    """CLI options of the virtual sensor (from `SensorSettings`)."""
+    add_options(p, SensorSettings)
 
 
 def settings_from(args: argparse.Namespace) -> SensorSettings:
     """Settings from parsed CLI options."""
-    return SensorSettings(map=args.map, fov_deg=args.fov, range_m=args.range, spacing_m=args.spacing)
+    return from_options(SensorSettings, args)

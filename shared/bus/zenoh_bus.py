@@ -12,7 +12,7 @@ import json
 import socket
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal, Self, TypeVar
 
 import zenoh
@@ -21,9 +21,10 @@ from pydantic import BaseModel
 from shared.bus.faults import Arrivals, FaultInjector, FaultSettings
 from shared.bus.keys import RUN_ID_RE, Keys, check_id
 from shared.bus.streams import Stream
-from shared.errors import SwarmError
+from shared.errors import ConfigError, SwarmError
 from shared.msgs.codec import HeaderStamper, Rejections, decode, encode
 from shared.msgs.models import Header
+from shared.options import option
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -33,6 +34,18 @@ _PRIORITY = {"real_time": zenoh.Priority.REAL_TIME, "interactive_high": zenoh.Pr
 RAW_QUEUE = 65_536
 """Samples a raw subscription (`Bus.subscribe_raw`) holds for its handler thread."""
 _CONGESTION = {"drop": zenoh.CongestionControl.DROP, "block": zenoh.CongestionControl.BLOCK}
+
+
+def parse_cfg(text: str) -> tuple[str, str]:
+    """`KEY:JSON5` as (key, value).
+
+    Raises:
+        ConfigError: no `:`.
+    """
+    key, sep, value = text.partition(":")
+    if not sep or not key:
+        raise ConfigError(f"--cfg {text!r}: use KEY:JSON5")
+    return key, value
 
 
 @dataclass(frozen=True)
@@ -59,17 +72,30 @@ class BusSettings:
             endpoint must be `tls/`, and the mode must be client or router (peer links would bypass the router).
     """
 
-    mission: str = "default"
-    connect: tuple[str, ...] = ()
-    listen: tuple[str, ...] = ()
-    mode: Literal["peer", "client", "router"] | None = None
-    lease_ms: int = 2000
-    connect_timeout_ms: int = 5000
-    config_file: str | None = None
-    extra: tuple[tuple[str, str], ...] = field(default_factory=tuple)
-    run_id: str | None = None
-    security: str | None = None
-    faults: str | None = None
+    mission: str = option("up", flag="--mission", help="mission id: scopes every key")
+    connect: tuple[str, ...] = option((), flag="--connect", repeat=True, metavar="ENDPOINT",
+                                      help="Zenoh endpoint to connect to (repeatable), e.g. tcp/192.168.1.10:7447 "
+                                      "(default: the bus of this user's mission --mission on this host)")
+    listen: tuple[str, ...] = option((), flag="--listen", repeat=True, metavar="ENDPOINT",
+                                     help="Zenoh endpoint to listen on (repeatable)")
+    mode: Literal["peer", "client", "router"] | None = option(
+        None, flag="--mode", help="Zenoh session mode (default: the --zenoh-config file's, else client)")
+    lease_ms: int = option(2000, flag="--lease-ms", help="Zenoh transport lease", unit="ms")
+    connect_timeout_ms: int = option(5000, flag="--connect-timeout-ms", unit="ms",
+                                     help="how long opening the session may try the connect endpoints")
+    config_file: str | None = option(None, flag="--zenoh-config", metavar="FILE",
+                                     help="JSON5 Zenoh config file (multicast scouting is forced off)")
+    extra: tuple[tuple[str, str], ...] = option((), flag="--cfg", repeat=True, metavar="KEY:JSON5",
+                                                parse=lambda t: parse_cfg(t), show=":".join,  # noqa: PLW0108
+                                                help="extra Zenoh config entry (repeatable)")
+    run_id: str | None = option(None, flag="--run-id", help="the mission run this process belongs to: it stops on "
+                                "that run's mission end (default: on any run's); the map server resumes only this "
+                                "run's snapshot")
+    security: str | None = option(None, flag="--security", metavar="DIR",
+                                  help="secure profile (marvel security init): mutual TLS with this instance's "
+                                  "certificate and credential from DIR; tls/ endpoints only")
+    faults: str | None = option(None, flag="--faults", metavar="SPEC", help="tests only: inject message faults on "
+                                "receive, e.g. drop=0.05,duplicate=0.05,reorder=0.1,seed=1 (shared/bus/faults.py)")
 
     def __post_init__(self) -> None:
         check_id(self.mission, "mission id")

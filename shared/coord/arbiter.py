@@ -28,12 +28,30 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shared.errors import ConfigError
+from shared.options import number_text, option
+
 PATH_STEP_M = 0.1
 """Spacing of the points at which `paths_conflict` compares two paths [m]; the separation it checks is widened by
 the spacing used, so the sampling never lets a closer approach through."""
 MAX_PATH_POINTS = 400
 """Most points per path: a path longer than 40 m is sampled more coarsely (and the separation widened by as much),
 so an absurd intent costs no more than a long one (a fuzzed 1e300 m intent once asked for 1e301 points)."""
+
+
+def parse_fence(text: str) -> tuple[float, float, float, float]:
+    """`x_min,y_min,x_max,y_max` [m] as a fence.
+
+    Raises:
+        ConfigError: not four numbers, or an empty region.
+    """
+    try:
+        x0, y0, x1, y1 = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"fence {text!r}: use x_min,y_min,x_max,y_max [m]") from None
+    if not (x0 < x1 and y0 < y1):
+        raise ConfigError(f"fence {text!r}: x_min < x_max and y_min < y_max")
+    return x0, y0, x1, y1
 
 
 @dataclass(frozen=True)
@@ -48,11 +66,14 @@ class ArbiterSettings:
         crossing_window_s: Two drones reaching a crossing point closer in time than this conflict [s].
     """
 
-    min_separation_m: float = 1.0
-    fence_m: tuple[float, float, float, float] | None = None
-    flight_height_m: float = 1.0
-    speed_m_s: float = 1.0
-    crossing_window_s: float = 2.0
+    min_separation_m: float = option(1.0, flag="--min-separation", help="minimum separation", unit="m")
+    fence_m: tuple[float, float, float, float] | None = option(
+        None, flag="--fence", help="geofence x_min,y_min,x_max,y_max (map frame; none: no fence)", unit="m",
+        parse=parse_fence, show=lambda f: ",".join(number_text(v) for v in f), metavar="X0,Y0,X1,Y1")
+    flight_height_m: float = option(1.0, flag="--height", help="flight height of goals", unit="m")
+    speed_m_s: float = option(1.0, flag="--cruise-speed", help="cruise speed that times path crossings", unit="m/s")
+    crossing_window_s: float = option(2.0, flag="--crossing-window",
+                                      help="two drones at a crossing closer in time than this conflict", unit="s")
 
 
 @dataclass
