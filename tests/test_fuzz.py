@@ -46,7 +46,8 @@ from services.bridge_cf.fleet import load_fleet
 from services.fleet.core import FleetCore
 from services.fleet.fsm import CommandKind
 from services.map_server.service import MapServer, MapServerSettings
-from services.planner.service import DronePlanner, PlannerSettings
+from services.planner.drone import DronePlanner
+from services.planner.settings import PlannerSettings
 from shared.bus.streams import Stream, Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.coord.arbiter import Arbiter, ArbiterSettings
@@ -648,10 +649,10 @@ def _planner_cores() -> PlannerCores:
     fresh = DronePlanner(PlannerSettings(agent="cf1", team=("cf1", "cf2"), planner="explorer"), info,
                          make_planner("explorer"))
     snap = MapSnapshot(hdr=hdr, rev=1, height=h, width=w, data=data, passes=passes)
-    fresh.load_snapshot(snap)
+    fresh.sync.load_snapshot(snap)
     waiting = copy.deepcopy(fresh)
     waiting.on_state(AgentState(hdr=hdr, agent="cf1", x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0), now=0.0)
-    waiting.on_delta(MapDelta(hdr=hdr, rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    waiting.sync.on_delta(MapDelta(hdr=hdr, rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
     assert waiting.decide(HeaderStamper("planner-cf1"), now=0.0) is not None
     sc, sr = grid.start_cell
     c = cfg.cell_size_m
@@ -702,12 +703,12 @@ def test_that_the_planner_core_takes_hostile_messages_without_crashing_or_forget
             d = MapDelta(hdr=data.draw(headers), rev=base + data.draw(st.integers(1, 3)), base_rev=base, cells=cells,
                          values=data.draw(value_bytes(n_of(cells, n))), passed=data.draw(cell_bytes(n)),
                          source=data.draw(agents), arrival_goal_id=data.draw(goal_ids),
-                         epoch=core.epoch if data.draw(often) and core.epoch is not None
+                         epoch=core.sync.epoch if data.draw(often) and core.sync.epoch is not None
                          else data.draw(st.integers(0, 2**63)))
-            if core.synced and d.rev > m.rev and d.epoch == core.epoch:
+            if core.sync.synced and d.rev > m.rev and d.epoch == core.sync.epoch:
                 sent[d.base_rev] = d  # what the core applies now or buffers until its base revision is reached
             try:
-                core.on_delta(d)
+                core.sync.on_delta(d)
                 event("delta: " + ("applied" if m.rev > rev else "ignored, buffered or re-sync"))
             except ValueError:  # the service loop catches it and counts the delta as `content`
                 event("delta: ValueError")
@@ -743,9 +744,9 @@ def test_that_the_planner_core_takes_hostile_messages_without_crashing_or_forget
                 assert core.intents == kept_intents
         assert np.all(core.map.belief.belief[before != UNKNOWN] != UNKNOWN)  # the map never regresses
         assert core.map.rev >= rev
-        if core.need_snapshot and data.draw(often):  # the service loop re-syncs from the map server's snapshot
+        if core.sync.need_snapshot and data.draw(often):  # the service loop re-syncs from the map server's snapshot
             known = core.map.belief.belief != UNKNOWN
-            core.load_snapshot(snap)
+            core.sync.load_snapshot(snap)
             event("planner re-synced")
             assert np.all(core.map.belief.belief[known] != UNKNOWN)
         core.map.track_frontiers()  # the service loop's next steps: decide when ready, publish the intent
@@ -880,7 +881,7 @@ def test_that_a_planner_refuses_a_teammate_state_of_absurd_size_and_decides_on(p
     core = copy.deepcopy(planner_cores[0])
     hdr = Header(sender="bridge-sim", seq=2, t_mono_ns=2, t_wall_ns=2)
     core.on_state(AgentState(hdr=hdr, agent="cf1", x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0), now=0.0)
-    core.on_delta(MapDelta(hdr=hdr, rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    core.sync.on_delta(MapDelta(hdr=hdr, rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
     assert not core.on_state(AgentState(hdr=hdr, agent="cf2", x_m=1e300, y_m=0.0, z_m=1.0, yaw_rad=0.0), now=0.1)
     assert "cf2" not in core.states and core.ready(0.2)
     assert core.decide(HeaderStamper("planner-cf1"), 0.2) is not None
@@ -895,7 +896,7 @@ def test_that_a_planner_refuses_a_teammate_flying_off_the_map_and_decides_on(pla
     _x0, _y0, _x1, y1 = planner_cores[2]
     hdr = Header(sender="bridge-sim", seq=2, t_mono_ns=2, t_wall_ns=2)
     core.on_state(AgentState(hdr=hdr, agent="cf1", x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0), now=0.0)
-    core.on_delta(MapDelta(hdr=hdr, rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    core.sync.on_delta(MapDelta(hdr=hdr, rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
     assert not core.on_state(AgentState(hdr=hdr, agent="cf2", x_m=0.0, y_m=y1 + 3.0, z_m=1.0, yaw_rad=0.0,
                                         goal_id=3, at_goal=False), now=0.1)  # 3 m past the bottom edge
     assert core.on_goal(Goal(hdr=hdr, agent="cf2", goal_id=3, x_m=0.0, y_m=y1, z_m=1.0, yaw_rad=0.0, intent_seq=1),

@@ -7,7 +7,8 @@ import math
 
 import numpy as np
 
-from services.planner.service import DronePlanner, PlannerSettings
+from services.planner.drone import DronePlanner
+from services.planner.settings import PlannerSettings
 from shared.msgs.models import AgentState, Goal, Header, MapDelta, MapInfo, MapSnapshot
 from shared.planning.registry import make_planner
 from shared.world.belief import Belief
@@ -33,7 +34,7 @@ def setup(team: tuple[str, ...] = ("cf1", "cf2")) -> tuple[DronePlanner, MapFram
     info = MapInfo(hdr=hdr(), name=grid.name, height=h, width=w, cell_m=cfg.cell_size_m,
                    start_col=grid.start_cell[0], start_row=grid.start_cell[1], n_free=grid.n_free)
     core = DronePlanner(PlannerSettings(agent="cf1", team=team, planner="explorer"), info, make_planner("explorer"))
-    core.load_snapshot(MapSnapshot(hdr=hdr(), rev=1, height=h, width=w, data=data, passes=passes))
+    core.sync.load_snapshot(MapSnapshot(hdr=hdr(), rev=1, height=h, width=w, data=data, passes=passes))
     return core, MapFrame(grid.start_cell, cfg.cell_size_m)
 
 
@@ -46,7 +47,7 @@ def test_that_the_first_decision_waits_for_the_drones_own_scan() -> None:
     core, _ = setup()
     core.on_state(state("cf1", 0.0, 0.0), now=0.0)
     assert not core.ready(now=0.1)
-    core.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    core.sync.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
     assert core.ready(now=0.2)
     it = core.decide(lambda: hdr(5), now=0.2)
     assert it is not None and core.phase == "wait_goal" and it.trigger_t_mono_ns == 0  # first: not traced
@@ -55,7 +56,7 @@ def test_that_the_first_decision_waits_for_the_drones_own_scan() -> None:
 def test_that_after_arrival_it_waits_for_the_arrival_scan_then_decides() -> None:
     core, _ = setup()
     core.on_state(state("cf1", 0.0, 0.0), now=0.0)
-    core.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    core.sync.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
     it = core.decide(lambda: hdr(5), now=0.0)
     assert it is not None
     core.on_goal(Goal(hdr=hdr(), agent="cf1", goal_id=0, x_m=it.x_m, y_m=it.y_m, z_m=1, yaw_rad=it.yaw_rad,
@@ -63,7 +64,7 @@ def test_that_after_arrival_it_waits_for_the_arrival_scan_then_decides() -> None
     assert core.phase == "flying" and not core.ready(now=0.5)
     core.on_state(state("cf1", it.x_m, it.y_m, goal=0, at=True, seq=9), now=1.0)
     assert core.phase == "arrived" and not core.ready(now=1.01)
-    core.on_delta(MapDelta(hdr=hdr(), rev=3, base_rev=2, cells=b"", values=b"", source="cf1", arrival_goal_id=0))
+    core.sync.on_delta(MapDelta(hdr=hdr(), rev=3, base_rev=2, cells=b"", values=b"", source="cf1", arrival_goal_id=0))
     assert core.ready(now=1.02)
     it2 = core.decide(lambda: hdr(6), now=1.02)
     assert it2 is not None and it2.trigger_t_mono_ns == 9  # traced from the arrival state
@@ -72,7 +73,7 @@ def test_that_after_arrival_it_waits_for_the_arrival_scan_then_decides() -> None
 def test_that_a_pending_intent_is_sent_again_as_soon_as_states_come_back_after_a_gap() -> None:
     core, _ = setup()
     core.on_state(state("cf1", 0.0, 0.0), now=0.0)
-    core.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    core.sync.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
     it = core.decide(lambda: hdr(5), now=0.0)
     assert it is not None and core.phase == "wait_goal"
     core.on_state(state("cf1", 0.0, 0.0, seq=2), now=0.5)  # no gap: still waiting out goal_timeout_s
@@ -87,7 +88,7 @@ def test_that_a_pending_intent_is_sent_again_as_soon_as_states_come_back_after_a
 def test_that_a_goal_the_drone_never_took_up_is_asked_for_again() -> None:
     core, _ = setup()
     core.on_state(state("cf1", 0.0, 0.0), now=0.0)
-    core.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    core.sync.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
     it = core.decide(lambda: hdr(5), now=0.0)
     assert it is not None
     core.on_goal(Goal(hdr=hdr(), agent="cf1", goal_id=4, x_m=it.x_m, y_m=it.y_m, z_m=1, yaw_rad=it.yaw_rad,
@@ -119,7 +120,7 @@ def test_that_a_target_where_a_teammate_stands_is_replaced_by_a_free_neighbour()
 def test_that_a_refused_target_is_avoided_for_the_next_decisions() -> None:
     core, _ = setup()
     core.on_state(state("cf1", 0.0, 0.0), now=0.0)
-    core.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    core.sync.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
     it = core.decide(lambda: hdr(5), now=0.0)
     assert it is not None
     target = core.sent_node
@@ -185,7 +186,7 @@ def test_that_orphaned_and_landed_teammates_get_no_share_and_a_landed_one_blocks
 
 
 def test_that_deltas_arriving_out_of_order_wait_for_the_missing_one_and_an_overflowing_gap_re_syncs() -> None:
-    from services.planner.service import REORDER_WINDOW
+    from services.planner.replica_sync import REORDER_WINDOW
     from shared.msgs.cells import pack_cells, pack_values
 
     core, _ = setup()
@@ -195,16 +196,16 @@ def test_that_deltas_arriving_out_of_order_wait_for_the_missing_one_and_an_overf
         return MapDelta(hdr=hdr(base + 10), rev=base + 1, base_rev=base, cells=pack_cells(np.array([c])),
                         values=pack_values(np.array([255], dtype=np.uint8)), source="cf2")
 
-    core.on_delta(delta(2, cell + 1))  # early: rev 1 -> 2 has not come yet
-    core.on_delta(delta(3, cell + 2))
-    assert core.map.rev == 1 and core.synced
-    core.on_delta(delta(1, cell))  # the missing one: all three apply, in order
-    assert core.map.rev == 4 and not core.early
-    core.on_delta(delta(2, cell))  # a late copy of an applied one changes nothing
+    core.sync.on_delta(delta(2, cell + 1))  # early: rev 1 -> 2 has not come yet
+    core.sync.on_delta(delta(3, cell + 2))
+    assert core.map.rev == 1 and core.sync.synced
+    core.sync.on_delta(delta(1, cell))  # the missing one: all three apply, in order
+    assert core.map.rev == 4 and not core.sync.early
+    core.sync.on_delta(delta(2, cell))  # a late copy of an applied one changes nothing
     assert core.map.rev == 4
     for i in range(REORDER_WINDOW + 1):  # rev 4 -> 5 is lost and more deltas wait than are held: re-sync
-        core.on_delta(delta(5 + i, cell))
-    assert not core.synced and core.need_snapshot and core.resyncs == 1
+        core.sync.on_delta(delta(5 + i, cell))
+    assert not core.sync.synced and core.sync.need_snapshot and core.sync.resyncs == 1
 
 
 def test_that_a_lost_delta_is_asked_for_again_and_a_gap_that_stays_open_re_syncs() -> None:
@@ -219,26 +220,26 @@ def test_that_a_lost_delta_is_asked_for_again_and_a_gap_that_stays_open_re_syncs
                         values=pack_values(np.array([255], dtype=np.uint8)), source="cf2")
 
     # revisions 2 and 3 are lost, 4 and 5 arrive
-    core.on_delta(delta(3))
-    core.on_delta(delta(4))
-    assert core.missing_revs(0.0) == []  # noticed now; a reordered delta may still come
-    assert core.missing_revs(r.wait_s) == [2, 3]
-    assert core.missing_revs(r.wait_s + 0.01) == []  # asked already: again only after retry_s
-    core.on_delta(delta(1))  # the map server's answer for 2: the gap is partly filled
+    core.sync.on_delta(delta(3))
+    core.sync.on_delta(delta(4))
+    assert core.sync.missing_revs(0.0) == []  # noticed now; a reordered delta may still come
+    assert core.sync.missing_revs(r.wait_s) == [2, 3]
+    assert core.sync.missing_revs(r.wait_s + 0.01) == []  # asked already: again only after retry_s
+    core.sync.on_delta(delta(1))  # the map server's answer for 2: the gap is partly filled
     assert core.map.rev == 2
-    assert core.missing_revs(r.wait_s + r.retry_s + 0.01) == [3]  # what is left, asked again
-    core.on_delta(delta(2))
-    assert core.map.rev == 5 and core.missing_revs(1.0) == [] and core.revs_asked == 3
+    assert core.sync.missing_revs(r.wait_s + r.retry_s + 0.01) == [3]  # what is left, asked again
+    core.sync.on_delta(delta(2))
+    assert core.map.rev == 5 and core.sync.missing_revs(1.0) == [] and core.sync.revs_asked == 3
     # the newest delta lost and nothing after it: the mission's revision shows it
-    core.on_mission_rev(6)
-    assert core.missing_revs(2.0) == [] and core.missing_revs(2.0 + r.wait_s + 1e-6) == [6]
+    core.sync.on_mission_rev(6)
+    assert core.sync.missing_revs(2.0) == [] and core.sync.missing_revs(2.0 + r.wait_s + 1e-6) == [6]
     # never answered: a snapshot re-sync once the gap is older than give_up_s
-    assert core.missing_revs(2.0 + r.give_up_s + 0.01) == []
-    assert not core.synced and core.need_snapshot and core.resyncs == 1
+    assert core.sync.missing_revs(2.0 + r.give_up_s + 0.01) == []
+    assert not core.sync.synced and core.sync.need_snapshot and core.sync.resyncs == 1
 
 
 def test_that_a_standby_takes_over_lost_planners_and_drones_no_planner_was_heard_of() -> None:
-    from services.planner.service import FLYING_RECENT_S, NO_PLANNER_GRACE_S, orphans
+    from services.planner.standby import FLYING_RECENT_S, NO_PLANNER_GRACE_S, orphans
 
     team = ("cf1", "cf2", "cf3")
     flying = {"cf1": 10.0, "cf2": 10.0, "cf3": 10.0, "cf9": 10.0}
@@ -264,7 +265,7 @@ def test_that_a_standby_takes_over_lost_planners_and_drones_no_planner_was_heard
 def test_that_a_drone_flying_again_after_a_landing_starts_its_cycle_afresh_from_where_it_is() -> None:
     core, _ = setup()
     core.on_state(state("cf1", 0.0, 0.0), now=0.0)
-    core.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
+    core.sync.on_delta(MapDelta(hdr=hdr(), rev=2, base_rev=1, cells=b"", values=b"", source="cf1"))
     it = core.decide(lambda: hdr(5), now=0.0)
     assert it is not None and core.phase == "wait_goal"
     # orphan-landed meanwhile (its planner was stopped), then taken off again by the arbiter
@@ -280,7 +281,7 @@ def test_that_a_drone_flying_again_after_a_landing_starts_its_cycle_afresh_from_
 
 
 def test_that_a_standby_plans_for_a_flying_drone_or_one_landed_mid_mission_only() -> None:
-    from services.planner.service import wants_a_planner
+    from services.planner.standby import wants_a_planner
 
     st = state("cf2", 0.0, 0.0)
     assert wants_a_planner(st, complete=False)

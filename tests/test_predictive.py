@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from services.launcher.settings import UpSettings
-from services.planner.service import PlannerSettings
+from services.planner.settings import PlannerSettings
 from shared.errors import ConfigError, SwarmError, UnknownPlanner
 from shared.eval.episode import run_episode
 from shared.planning.predictive import (

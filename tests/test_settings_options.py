@@ -30,7 +30,7 @@ from services.launcher.settings import UpSettings
 from services.launcher.team import virtual_fleet_text
 from services.map_server.service import MapServerSettings
 from services.monitor.service import MonitorSettings
-from services.planner.service import PlannerSettings
+from services.planner.settings import PlannerSettings
 from services.sensor_sim.service import SensorSettings
 from shared.bus.zenoh_bus import BusSettings
 from shared.coord.arbiter import ArbiterSettings

@@ -21,7 +21,7 @@ from services.dashboard.server import DashboardSettings
 from services.launcher.settings import UpSettings
 from services.launcher.team import start_poses
 from services.map_server.service import MapServerSettings
-from services.planner.service import PlannerSettings
+from services.planner.settings import PlannerSettings
 from services.priority import REALTIME_ROLES
 from services.sensor_sim.service import SensorSettings
 from shared.bus.zenoh_bus import BusSettings

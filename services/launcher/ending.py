@@ -124,3 +124,66 @@ class LeadWatch:
     def gone_for_s(self, now_s: float) -> float:
         """How long no map server has been alive [s] (0 while one is)."""
         return 0.0 if self.gone_since_s is None else now_s - self.gone_since_s
+
+
+@dataclass(frozen=True)
+class End:
+    """Why a mission ends, and the line that tells the operator (None: the reason says it all)."""
+
+    reason: str
+    message: str | None = None
+
+
+@dataclass
+class MissionEnds:
+    """Every end condition of a mission run but the launcher's own supervision of its children, decided from what
+    the launcher has seen (pure; times in seconds of `time.monotonic()`, passed in).
+
+    Args:
+        leads: This host decides the mission's end (it runs the map server).
+        done_coverage, stall_s, max_time_s, lead_lost_s: `UpSettings`' thresholds.
+        t_start_s: When every service was up.
+        operator: The e-stop / land-all decision (`CommandEnd`).
+    """
+
+    leads: bool
+    done_coverage: float
+    stall_s: float
+    max_time_s: float
+    lead_lost_s: float
+    t_start_s: float
+    operator: CommandEnd
+    best_coverage: float = -1.0
+    last_change_s: float | None = None
+
+    def check(self, now_s: float, *, stopped: bool, lead_end: tuple[str, str] | None, lead_gone_s: float,
+              coverage: float | None, modes: Mapping[str, str], team: list[str]) -> End | None:
+        """The end, in order of precedence: Ctrl-C (`stopped`), the lead host's `MissionEnd` (`lead_end`: its sender
+        and reason), the lead lost, coverage reached, an operator's command carried out, no progress for `stall_s`,
+        the time limit; None while the mission goes on."""
+        if self.last_change_s is None:
+            self.last_change_s = self.t_start_s
+        if stopped:
+            return End("interrupted")
+        if lead_end is not None:
+            return End(lead_end[1], f"mission ended by {lead_end[0]}: {lead_end[1]}")
+        if not self.leads and lead_gone_s > self.lead_lost_s:
+            return End("lead lost", f"the map server (the lead host's) has been gone for {self.lead_lost_s:g} s: "
+                       "ending this host's part of the mission")
+        if self.leads and coverage is not None and coverage > self.done_coverage:
+            return End("coverage")
+        if self.leads:
+            by_command = self.operator.decide(modes, team, now_s - self.t_start_s)
+            if by_command is not None:
+                cmd = self.operator.command
+                assert cmd is not None
+                u = self.operator.unconfirmed(team)
+                return End(by_command, f"mission ended by {cmd.sender}'s {by_command} ({cmd.reason!r})"
+                           + (f"; not confirmed by {', '.join(u)}" if u else ""))
+        if coverage is not None and coverage > self.best_coverage:
+            self.best_coverage, self.last_change_s = coverage, now_s
+        elif self.leads and self.operator.command is None and now_s - self.last_change_s > self.stall_s:
+            return End("stalled")
+        if now_s - self.t_start_s > self.max_time_s:
+            return End("time_limit")
+        return None

@@ -11,7 +11,7 @@ from services.bridge_cf.service import BridgeCfSettings
 from services.bridge_sim.service import BridgeSimSettings
 from services.fleet.settings import Fleet
 from services.map_server.service import MapServerSettings
-from services.planner.service import PlannerSettings
+from services.planner.settings import PlannerSettings
 from services.sensor_sim.service import SensorSettings
 from shared.bus.keys import ID_RE, RUN_ID_RE, check_id
 from shared.bus.zenoh_bus import BusSettings

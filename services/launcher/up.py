@@ -30,9 +30,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from services.fleet.settings import Fleet
 from services.launcher.children import Children, wait_alive
 from services.launcher.commands import service_commands
-from services.launcher.ending import CommandEnd, LeadWatch
+from services.launcher.ending import CommandEnd, End, LeadWatch, MissionEnds
 from services.launcher.faults import RunFaults, drop_partial_json
 from services.launcher.report import write_report
 from services.launcher.run_folder import (
@@ -47,6 +48,7 @@ from services.launcher.run_folder import (
 from services.launcher.settings import SNAPSHOT_FILE, UpSettings
 from services.launcher.team import start_poses
 from services.lifetime import ORPHAN_GRACE_ENV
+from services.monitor.recording import Recorder
 from services.monitor.service import attach, open_recording, record_map_info
 from services.monitor.view import MissionView
 from services.priority import raise_loop_priority
@@ -267,44 +269,141 @@ def _duplicates_in(error: SwarmError) -> list[str]:
     return sorted({f"{m.group(1)}/{m.group(2)}" for m in _DUPLICATE.finditer(str(error))})
 
 
+@dataclass(frozen=True)
+class BusPlan:
+    """How this launcher joins its mission's bus.
+
+    Attributes:
+        endpoint: The router's endpoint (`_child_endpoint` of it is what children connect to).
+        bus: The launcher's own bus settings (a router itself, or a client of the router process or another host).
+        router_argv: `marvel router` arguments when the router runs as a child process (the secure profile).
+        notice: The line that tells the operator where the bus is and who can join it.
+    """
+
+    endpoint: str
+    bus: BusSettings
+    router_argv: list[str] | None
+    notice: str | None
+
+
+def plan_bus(settings: UpSettings) -> BusPlan:
+    """The bus of a mission: another host's router (`connect`), else this user's private socket, else (the secure
+    profile) TLS on a loopback port with the router as a child process."""
+    sec = settings.security
+    if settings.connect:
+        return BusPlan(settings.connect, BusSettings(mission=settings.mission, connect=(settings.connect,),
+                                                     run_id=settings.run_id, security=sec), None, None)
+    # one host by default: this user's private socket, or with the secure profile TLS on a loopback port
+    endpoint = settings.endpoint or (local_endpoint(settings.mission) if sec is None else free_tcp_endpoint())
+    if sec is not None and endpoint.startswith("tcp/"):
+        endpoint = "tls/" + endpoint[4:]
+    if check_exposure([endpoint], settings.insecure, secured=sec is not None):
+        notice = (f"INSECURE: the mission's router listens on {endpoint}, reachable from other hosts with no TLS, "
+                  "authentication or access control")
+    elif open_to_local_users(endpoint):
+        notice = (f"INSECURE: the mission's router listens on {endpoint}: any user of this host can command the "
+                  "drones (without --listen the bus is a socket of this user's only)")
+    elif sec is None:
+        notice = f"bus: {endpoint} (this user only; from another terminal: marvel estop --mission {settings.mission})"
+    else:
+        notice = (f"bus: {endpoint} (secure profile; from another terminal: marvel estop --security {sec} "
+                  f"--connect {_child_endpoint(endpoint)} --mission {settings.mission})")
+    if sec is None:
+        return BusPlan(endpoint, BusSettings(mission=settings.mission, listen=(endpoint,), mode="router",
+                                             run_id=settings.run_id), None, notice)
+    # its own process, as router/base, logging its access-control decisions to logs/router.log
+    router = [*to_argv(BusSettings(mission=settings.mission, listen=(endpoint,), security=sec)),
+              "--name", "base", *(["--realtime"] if settings.realtime else [])]
+    return BusPlan(endpoint, BusSettings(mission=settings.mission, connect=(_child_endpoint(endpoint),),
+                                         run_id=settings.run_id, security=sec, connect_timeout_ms=15000),
+                   router, notice)
+
+
+def _open_bus(plan: BusPlan, settings: UpSettings, children: Children, out: Path) -> Bus:
+    """The launcher's session; a refused one (a busy port, the mission already running here) leaves no run
+    folder and no child behind."""
+    if plan.router_argv is not None:
+        children.start("router", plan.router_argv, command="router")
+    if plan.bus.mode == "router":  # this process routes every message; before the bus, for Zenoh's threads
+        print(f"router: {raise_loop_priority(settings.realtime)}", file=sys.stderr, flush=True)
+    try:
+        return Bus(plan.bus, "launcher", settings.host_id)
+    except SwarmError as e:
+        children.stop(2.0)
+        discard_run_folder(out)  # a refused start (a busy port) leaves no empty run folder
+        if is_local_socket(plan.endpoint) and "Unable to acquire lock" in str(e):
+            raise SwarmError(f"mission {settings.mission!r} is already running on this host (its bus "
+                             f"{plan.endpoint} is held): end it (marvel estop --land --mission {settings.mission}) "
+                             "or use another --mission") from None
+        raise
+
+
+def _start_services(bus: Bus, settings: UpSettings, cmds: dict[str, list[str]], children: Children,
+                    fleet: Fleet | None, stop: threading.Event, rec: Recorder | None) -> MapInfo | None:
+    """Start this host's services stage by stage, each stage once the previous one's services are alive (here or
+    on other hosts); returns the map server's `MapInfo` (None on a host that does not wait for it)."""
+    info: MapInfo | None = None
+    radio = fleet is not None
+    for i, stage in enumerate((*STAGES, ())):
+        for name, args in cmds.items():
+            if _stage_of(name) != i:
+                continue
+            if name == "dashboard":  # a per-run key, in its environment (argv is world-readable)
+                from services.dashboard.access import KEY_ENV, login_url, new_key
+
+                key = new_key()
+                children.start(name, args, nice=_nice_of(name, settings), env={KEY_ENV: key})
+                print(f"dashboard: {login_url('127.0.0.1', int(settings.dashboard_port or 0), key)}",
+                      file=sys.stderr, flush=True)
+            elif name == "bridge-crazyflie" and fleet is not None:  # lands its drones if this process dies
+                children.start(name, args, nice=_nice_of(name, settings),
+                               env={ORPHAN_GRACE_ENV: f"{fleet.flight.land_s + LAND_MARGIN_S:g}"})
+            else:
+                children.start(name, args, nice=_nice_of(name, settings))
+        for role, inst in stage:
+            here = any(_stage_of(n) == i and (n == role or n.startswith(f"{role}-")) for n in cmds)
+            if not here:
+                print(f"waiting for {role} (another host)", file=sys.stderr, flush=True)
+            timeout = (90.0 if radio else 60.0) if here else settings.join_timeout_s
+            try:
+                wait_alive(bus, role, inst, timeout, children, stop)
+            except SwarmError as e:  # a service that found its twin on the bus: the same refusal as above
+                twins = _duplicates_in(e)
+                raise (_foreign(settings, twins) if twins else e) from None
+        if i == 0:
+            info = bus.query(Streams.MAP_INFO, timeout_s=5.0)
+            if info is None:
+                raise SwarmError("the map server does not answer map-info queries")
+            if rec is not None:
+                record_map_info(bus, rec, info)
+    return info
+
+
+def _supervise(children: Children, settings: UpSettings, now: float) -> End | None:
+    """Restart what exited (`Children.supervise`); a planner out of restarts is left out while others plan, any
+    other service out of restarts ends the mission."""
+    gone = children.supervise(now, settings.max_restarts, settings.restart_delay_s)
+    planners_left = [n for n in children.procs if n.startswith("planner-") and n not in gone]
+    for name in [g for g in gone if g.startswith("planner-")] if planners_left else []:
+        # the team goes on without it: its drone holds (the arbiter lands it after a while unless a standby
+        # planner takes it over) and the teammates re-plan its area
+        print(f"{name} exited for good (code {children.forget(name)}): the mission goes on without it",
+              file=sys.stderr, flush=True)
+        gone.remove(name)
+    return End(f"service exited: {','.join(gone)}") if gone else None
+
+
 def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     # everything that can be wrong is found before a folder is made or a process starts
     drones = start_poses(settings)  # the map loads, the fleet file reads, the team fits on the map
-    source = resume_source(settings, tuple(d[0] for d in drones)) if settings.leads else None
-    sec = settings.security
-    if sec is not None:
-        _check_credentials(settings, [d[0] for d in drones])
+    team = [d[0] for d in drones]
+    source = resume_source(settings, tuple(team)) if settings.leads else None
+    if settings.security is not None:
+        _check_credentials(settings, team)
     check_out_folder(Path(settings.out))  # --out is usable: one error line, not a traceback after the start
-    router: list[str] | None = None  # the router as a child process (secure profile)
-    if settings.connect:
-        endpoint = settings.connect
-        bus_settings = BusSettings(mission=settings.mission, connect=(endpoint,), run_id=settings.run_id,
-                                   security=sec)
-    else:
-        # one host by default: this user's private socket, or with the secure profile TLS on a loopback port
-        endpoint = settings.endpoint or (local_endpoint(settings.mission) if sec is None else free_tcp_endpoint())
-        if sec is not None and endpoint.startswith("tcp/"):
-            endpoint = "tls/" + endpoint[4:]
-        if check_exposure([endpoint], settings.insecure, secured=sec is not None):
-            print(f"INSECURE: the mission's router listens on {endpoint}, reachable from other hosts with no TLS, "
-                  "authentication or access control", file=sys.stderr, flush=True)
-        elif open_to_local_users(endpoint):
-            print(f"INSECURE: the mission's router listens on {endpoint}: any user of this host can command the "
-                  "drones (without --listen the bus is a socket of this user's only)", file=sys.stderr, flush=True)
-        elif sec is None:
-            print(f"bus: {endpoint} (this user only; from another terminal: marvel estop --mission "
-                  f"{settings.mission})", file=sys.stderr, flush=True)
-        else:
-            print(f"bus: {endpoint} (secure profile; from another terminal: marvel estop --security {sec} "
-                  f"--connect {_child_endpoint(endpoint)} --mission {settings.mission})", file=sys.stderr, flush=True)
-        if sec is None:
-            bus_settings = BusSettings(mission=settings.mission, listen=(endpoint,), mode="router",
-                                       run_id=settings.run_id)
-        else:  # its own process, as router/base, logging its access-control decisions to logs/router.log
-            router = [*to_argv(BusSettings(mission=settings.mission, listen=(endpoint,), security=sec)),
-                      "--name", "base", *(["--realtime"] if settings.realtime else [])]
-            bus_settings = BusSettings(mission=settings.mission, connect=(_child_endpoint(endpoint),),
-                                       run_id=settings.run_id, security=sec, connect_timeout_ms=15000)
+    plan = plan_bus(settings)
+    if plan.notice is not None:
+        print(plan.notice, file=sys.stderr, flush=True)
     run_id = settings.run_id or new_run_id()
     # an unusable --out is a SwarmError here, before any process starts; `latest` moves once the mission started
     out = make_run_folder(Path(settings.out), settings.mission if not settings.services
@@ -313,25 +412,12 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     snapshot = out / SNAPSHOT_FILE
     if source is not None:
         shutil.copyfile(source, snapshot)
-    cmds = {n: c for n, c in service_commands(settings, _child_endpoint(endpoint), run_id, str(snapshot),
+    cmds = {n: c for n, c in service_commands(settings, _child_endpoint(plan.endpoint), run_id, str(snapshot),
                                               resume=source is not None, drones=drones)
             if settings.runs(n)}
     fleet = settings.fleet()
     children = Children(out / "logs")
-    if router is not None:
-        children.start("router", router, command="router")
-    if bus_settings.mode == "router":  # this process routes every message; before the bus, for Zenoh's threads
-        print(f"router: {raise_loop_priority(settings.realtime)}", file=sys.stderr, flush=True)
-    try:
-        bus = Bus(bus_settings, "launcher", settings.host_id)
-    except SwarmError as e:
-        children.stop(2.0)
-        discard_run_folder(out)  # a refused start (a busy port) leaves no empty run folder
-        if is_local_socket(endpoint) and "Unable to acquire lock" in str(e):
-            raise SwarmError(f"mission {settings.mission!r} is already running on this host (its bus "
-                             f"{endpoint} is held): end it (marvel estop --land --mission {settings.mission}) "
-                             "or use another --mission") from None
-        raise
+    bus = _open_bus(plan, settings, children, out)
     freeze_startup_objects()  # this process routes every message (its router) and runs the monitor
     view, lock = MissionView(), threading.Lock()
     rec = open_recording(out / "mission.mcap") if settings.record and settings.runs("monitor") else None
@@ -348,7 +434,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
         bus.claim()
         attach(bus, view, lock, rec)
         bus.subscribe(Streams.MISSION_END, lambda m, _k: ended.append(m) if m.run_id == run_id else None)
-        refuse_foreign_services(bus, settings, [d[0] for d in drones])
+        refuse_foreign_services(bus, settings, team)
         lead = LeadWatch()
         if not settings.leads:
             def on_alive(key: str, alive: bool) -> None:  # marvel/<mission>/alive/map-server/main/<zid>
@@ -361,113 +447,40 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
                                                                     time.monotonic())))
         bus.subscribe(Streams.LAND_ALL, lambda m, _k: commands.append(("land", m.hdr.sender, m.reason,
                                                                        time.monotonic())))
-        radio = fleet is not None
-        for i, stage in enumerate((*STAGES, ())):
-            for name, args in cmds.items():
-                if _stage_of(name) == i:
-                    if name == "dashboard":  # a per-run key, in its environment (argv is world-readable)
-                        from services.dashboard.access import KEY_ENV, login_url, new_key
-
-                        key = new_key()
-                        children.start(name, args, nice=_nice_of(name, settings), env={KEY_ENV: key})
-                        print(f"dashboard: {login_url('127.0.0.1', int(settings.dashboard_port or 0), key)}",
-                              file=sys.stderr, flush=True)
-                    elif name == "bridge-crazyflie" and fleet is not None:  # lands its drones if this process dies
-                        children.start(name, args, nice=_nice_of(name, settings),
-                                       env={ORPHAN_GRACE_ENV: f"{fleet.flight.land_s + LAND_MARGIN_S:g}"})
-                    else:
-                        children.start(name, args, nice=_nice_of(name, settings))
-            for role, inst in stage:
-                here = any(_stage_of(n) == i and (n == role or n.startswith(f"{role}-")) for n in cmds)
-                if not here:
-                    print(f"waiting for {role} (another host)", file=sys.stderr, flush=True)
-                timeout = (90.0 if radio else 60.0) if here else settings.join_timeout_s
-                try:
-                    wait_alive(bus, role, inst, timeout, children, stop)
-                except SwarmError as e:  # a service that found its twin on the bus: the same refusal as above
-                    twins = _duplicates_in(e)
-                    raise (_foreign(settings, twins) if twins else e) from None
-            if i == 0:
-                info = bus.query(Streams.MAP_INFO, timeout_s=5.0)
-                if info is None:
-                    raise SwarmError("the map server does not answer map-info queries")
-                if rec is not None:
-                    record_map_info(bus, rec, info)
+        info = _start_services(bus, settings, cmds, children, fleet, stop, rec)
         t_start = faults.t0_s = time.monotonic()
         point_latest(out)  # every service is up: only a mission that started moves `latest`
         started = True
-        best_cov, last_change = -1.0, time.monotonic()
-        team = [d[0] for d in drones]
         operator.me = bus.stamp.sender
+        ends = MissionEnds(settings.leads, settings.done_coverage, settings.stall_s, settings.max_time_s,
+                           settings.lead_lost_s, t_start, operator)
         next_draw = 0.0
         while True:
-            if stop.wait(0.2):
-                end_reason = "interrupted"
-                break
-            if ended:
-                end_reason = ended[0].reason  # the lead's
-                print(f"mission ended by {ended[0].hdr.sender}: {end_reason}", file=sys.stderr, flush=True)
-                break
+            stopped = stop.wait(0.2)
             now = time.monotonic()
-            if not settings.leads and lead.gone_for_s(now) > settings.lead_lost_s:
-                end_reason = "lead lost"
-                print(f"the map server (the lead host's) has been gone for {settings.lead_lost_s:g} s: ending "
-                      "this host's part of the mission", file=sys.stderr, flush=True)
-                break
             with lock:
                 m = view.mission
-                draw = settings.monitor and settings.runs("monitor") and now >= next_draw
+                modes = {a: row.state.mode for a, row in view.agents.items() if row.state is not None}
+                draw = settings.monitor and settings.runs("monitor") and now >= next_draw and not stopped
                 text = view.render() if draw else None
             if text is not None:
                 sys.stdout.write(("\x1b[H\x1b[2J" if sys.stdout.isatty() else "") + text + "\n\n")
                 sys.stdout.flush()
                 next_draw = now + 1.0
-            if settings.leads and m is not None and m.coverage > settings.done_coverage:
-                end_reason = "coverage"
-                break
-            if settings.leads:
-                while commands:
-                    kind, sender, reason, t_seen = commands.pop(0)
-                    operator.on_command(kind, sender, reason, t_seen - t_start)
-                with lock:
-                    modes = {a: row.state.mode for a, row in view.agents.items() if row.state is not None}
-                by_command = operator.decide(modes, team, now - t_start)
-                if by_command is not None:
-                    end_reason = by_command
-                    cmd = operator.command
-                    assert cmd is not None
-                    print(f"mission ended by {cmd.sender}'s {end_reason} ({cmd.reason!r})"
-                          + (f"; not confirmed by {', '.join(u)}" if (u := operator.unconfirmed(team)) else ""),
-                          file=sys.stderr, flush=True)
-                    break
-            if m is not None and m.coverage > best_cov:
-                best_cov, last_change = m.coverage, now
-            elif settings.leads and operator.command is None and now - last_change > settings.stall_s:
-                end_reason = "stalled"
-                break
-            if now - t_start > settings.max_time_s:
-                end_reason = "time_limit"
-                break
-            gone = children.supervise(now, settings.max_restarts, settings.restart_delay_s)
-            planners_left = [n for n in children.procs if n.startswith("planner-") and n not in gone]
-            left_out = [g for g in gone if g.startswith("planner-")] if planners_left else []
-            for name in left_out:
-                # the team goes on without it: its drone holds (the arbiter lands it after a while unless a
-                # standby planner takes it over) and the teammates re-plan its area
-                print(f"{name} exited for good (code {children.forget(name)}): the mission goes on without it",
-                      file=sys.stderr, flush=True)
-                gone.remove(name)
-            if gone:
-                end_reason = f"service exited: {','.join(gone)}"
+            while settings.leads and commands:  # the lead decides the end: on another host the lead's end counts
+                kind, sender, reason, t_seen = commands.pop(0)
+                operator.on_command(kind, sender, reason, t_seen - t_start)
+            end = ends.check(now, stopped=stopped, lead_end=(ended[0].hdr.sender, ended[0].reason) if ended else None,
+                             lead_gone_s=lead.gone_for_s(now), coverage=m.coverage if m is not None else None,
+                             modes=modes, team=team) or _supervise(children, settings, now)
+            if end is not None:
+                end_reason = end.reason
+                if end.message:
+                    print(end.message, file=sys.stderr, flush=True)
                 break
         if settings.leads:
-            bus.publish(Streams.LAND_ALL, LandAll(hdr=bus.stamp(), reason=f"mission end: {end_reason}"))
-            snap = faults.attempt("the final map snapshot query",
-                                  lambda: bus.query(Streams.MAP_SNAPSHOT, timeout_s=2.0), None)
-            for _ in range(MISSION_END_REPEATS):  # a host that misses one still hears the next
-                bus.publish(Streams.MISSION_END, MissionEnd(hdr=bus.stamp(), run_id=run_id, reason=end_reason))
-                end_sent = True
-                time.sleep(0.2)
+            snap = _announce_end(bus, run_id, end_reason, faults)
+            end_sent = True
     finally:
         # the radio bridge lands its drones before it exits: give it the landing time
         grace = settings.grace_s + (fleet.flight.land_s + 3.0 if fleet is not None else 0.0)
@@ -480,6 +493,27 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
             rec.close()  # never raises: a recording that stopped early (disk full) is a fault in the report
         if not started:
             discard_run_folder(out)  # a refused start: no reserve left behind, no empty folder
+    return _report(settings, out, run_id, source, view, lock, info, snap, children, codes, operator, team, faults,
+                   rec, end_reason, t_start)
+
+
+def _announce_end(bus: Bus, run_id: str, end_reason: str, faults: RunFaults) -> MapSnapshot | None:
+    """The lead's end: land every drone, take the final map, and tell every host (`MissionEnd`, repeated)."""
+    bus.publish(Streams.LAND_ALL, LandAll(hdr=bus.stamp(), reason=f"mission end: {end_reason}"))
+    snap: MapSnapshot | None = faults.attempt("the final map snapshot query",
+                                              lambda: bus.query(Streams.MAP_SNAPSHOT, timeout_s=2.0), None)
+    for _ in range(MISSION_END_REPEATS):  # a host that misses one still hears the next
+        bus.publish(Streams.MISSION_END, MissionEnd(hdr=bus.stamp(), run_id=run_id, reason=end_reason))
+        time.sleep(0.2)
+    return snap
+
+
+def _report(settings: UpSettings, out: Path, run_id: str, source: Path | None, view: MissionView,
+            lock: threading.Lock, info: MapInfo | None, snap: MapSnapshot | None, children: Children,
+            codes: dict[str, int | None], operator: CommandEnd, team: list[str], faults: RunFaults,
+            rec: Recorder | None, end_reason: str, t_start: float) -> MissionResult:
+    """Write the run's report whatever failed before (a report that cannot be written is one error line) and
+    return the mission's result."""
     faults.recording(rec)
     release_reserve(out)  # the room kept for the report
     with lock:
@@ -490,7 +524,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
             "end_reason": end_reason, "wall_time_s": time.monotonic() - t_start, "exit_codes": codes,
             "restarts": children.restarts,
             "fov_deg": settings.fov_deg, "range_m": settings.range_m, "bridge": settings.bridge,
-            "operator_command": operator.figures([d[0] for d in drones]),
+            "operator_command": operator.figures(team),
             "run_id": run_id, "run_dir": str(out), "resumed_from": str(source) if source is not None else None,
             "host": settings.host_id, "services": list(settings.services) or "all",
             "faults": faults.items, "recording": rec.status() if rec is not None else None,
