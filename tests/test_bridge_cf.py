@@ -290,7 +290,7 @@ def test_that_bad_fleet_files_name_the_problem(tmp_path: Path, text: str, words:
 
 # ---------------------------------------------------------------- closing: links close only once the drones are down
 class _FakeRuntime:
-    """The inbox of `_land_before_exit`: pose samples a drone sends while it lands (none for a drone that hangs)."""
+    """The inbox of `land_before_close`: pose samples a drone sends while it lands (none for a drone that hangs)."""
 
     def __init__(self, samples: list[object]) -> None:
         self.samples = samples
@@ -314,13 +314,14 @@ class _FakeLink:
 
 
 def _closing(monkeypatch: pytest.MonkeyPatch, samples: list[object], extra_s: float) -> tuple[_FakeLink, float]:
+    import logging
     from dataclasses import replace
 
-    import services.bridge_cf.service as svc
+    from services.bridge.server import land_before_close
+    from services.bridge_cf.backend import CfBackend
     from services.bridge_cf.service import BridgeCfSettings
     from services.fleet.core import FleetCore
 
-    monkeypatch.setattr(svc, "LAND_WAIT_EXTRA_S", extra_s)
     fleet = load_fleet(Path(__file__).parents[1] / "deploy" / "crazyflies.yaml")
     fleet = replace(fleet, flight=replace(fleet.flight, land_s=0.2))
     core = FleetCore(fleet, ("cf1",))
@@ -328,8 +329,9 @@ def _closing(monkeypatch: pytest.MonkeyPatch, samples: list[object], extra_s: fl
     core.on_sample("cf1", 0.0, 0.0, 0.5, 0.0, 4.0, time.monotonic())
     link = _FakeLink()
     t0 = time.monotonic()
-    svc._land_before_exit(core, {"cf1": link}, _FakeRuntime(samples), fleet,  # type: ignore[arg-type]
-                          BridgeCfSettings(fleet_path=""))
+    backend = CfBackend({"cf1": link}, fleet, BridgeCfSettings(fleet_path=""))  # type: ignore[dict-item]
+    land_before_close(core, backend, _FakeRuntime(samples), logging.getLogger("marvel.bridge-cf"),  # type: ignore[arg-type]
+                      fleet.flight.land_s + extra_s)
     return link, time.monotonic() - t0
 
 
