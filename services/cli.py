@@ -55,34 +55,6 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"marvel: error: {self.prog}: {message} (see {self.prog} --help)\n")
 
 
-def _ints(text: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated whole numbers, got {text!r}") from None
-
-
-def _floats(text: str) -> tuple[float, ...]:
-    try:
-        return tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-
-
-def _planner_list(text: str) -> tuple[str, ...]:
-    """Planner specs separated by spaces or by commas that are not inside a spec's settings."""
-    out: list[str] = []
-    for raw in text.replace(" ", ",").split(","):
-        part = raw.strip()
-        if not part:
-            continue
-        if "=" in part and ":" not in part and out:
-            out[-1] += "," + part  # a further setting of the previous spec
-        else:
-            out.append(part)
-    return tuple(out)
-
-
 def cmd_sim(args: argparse.Namespace) -> int:
     """Run one episode, print a summary, write episode.json and run.png."""
     from pathlib import Path
@@ -119,13 +91,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from shared.eval.bench import BenchSettings, run_bench
     from shared.eval.report import markdown_table
 
-    s = BenchSettings(planners=_planner_list(args.planner), maps=args.maps, agents=args.agents,
-                      fov_deg=args.fov, range_m=args.range, suite=args.suite, seeds=args.seeds,
-                      workers=args.workers, ray_address=args.ray, out=args.out, limit=args.limit,
-                      sticky_frontier_passes=args.sticky_passes, resume=args.resume)
+    s = from_options(BenchSettings, args)
     summary = run_bench(s, progress=not args.quiet)
     print(markdown_table(summary["rows"]))
-    print(f"wrote {args.out}/summary.json, report.md, coverage.png and episodes/ in {summary['wall_time_s']:.0f} s")
+    print(f"wrote {s.out}/summary.json, report.md, coverage.png and episodes/ in {summary['wall_time_s']:.0f} s")
     return 0
 
 
@@ -469,27 +438,10 @@ def add_sim_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_bench_arguments(p: argparse.ArgumentParser) -> None:
-    """Options of `marvel bench` (defaults: `BenchSettings`'s, but one worker per core)."""
-    from shared.eval.bench import BenchSettings as B
+    """Options of `marvel bench`: `BenchSettings`' own, and the progress bar."""
+    from shared.eval.bench import BenchSettings
 
-    p.add_argument("--planner", default=",".join(B.planners),
-                   help="planner spec(s), comma-separated; a spec may carry settings: explorer:restarts=8")
-    p.add_argument("--suite", default=B.suite, help="named settings instead of --agents/--fov/--range: paper "
-                   "(Tables 1-3: 2/4/8 agents; FoV 90/180; range 12/15) or table1")
-    p.add_argument("--ray", default=B.ray_address, metavar="ADDRESS",
-                   help="run the episodes on an existing Ray cluster")
-    p.add_argument("--maps", default=B.maps, help="DIR | FILE | generated:N")
-    p.add_argument("--agents", type=_ints, default=B.agents, help="team sizes, e.g. 2,4,8")
-    p.add_argument("--fov", type=_floats, default=B.fov_deg, help="field(s) of view [deg], comma-separated")
-    p.add_argument("--range", type=_floats, default=B.range_m, help="sensor range(s) [m], comma-separated")
-    p.add_argument("--seeds", type=int, default=B.seeds, help="episodes per map and setting")
-    p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)), help="worker processes")
-    p.add_argument("--limit", type=int, default=B.limit, help="use the first N maps only")
-    p.add_argument("--sticky-passes", type=int, default=B.sticky_frontier_passes,
-                   help="sticky-frontier rule: scans through an unchanged frontier cell before it retires (0 = off)")
-    p.add_argument("--out", default=B.out, help="output folder")
-    p.add_argument("--resume", action="store_true",
-                   help="keep the episodes already in --out/episodes (same planner, setting, map, seed); run the rest")
+    add_options(p, BenchSettings)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

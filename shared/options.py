@@ -199,6 +199,9 @@ def _parser(spec: _Spec) -> Callable[[str], Any]:
         except (ValueError, ConfigError) as e:
             if spec.option.parse is None and not spec.many:
                 raise  # argparse's own "invalid float value: 'abc'"
+            if spec.option.parse is None:
+                what = {int: "whole numbers", float: "numbers"}.get(spec.kind or str, "values")
+                raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {text!r}") from None
             raise argparse.ArgumentTypeError(f"{text!r}: {e}") from None
         if bad:
             raise argparse.ArgumentTypeError(f"{bad[0]!r}: choose from {', '.join(spec.choices)}")

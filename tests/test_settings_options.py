@@ -34,6 +34,7 @@ from services.planner.settings import PlannerSettings
 from services.sensor_sim.service import SensorSettings
 from shared.bus.zenoh_bus import BusSettings
 from shared.coord.arbiter import ArbiterSettings
+from shared.eval.bench import BenchSettings
 from shared.options import OPTION_KEY, Option, add_options, from_options, option, option_fields, to_argv
 
 # Values for fields whose generic variation would be refused by the settings' own checks.
@@ -55,6 +56,9 @@ OVERRIDES: dict[type, dict[str, Any]] = {
     BusSettings: {"mode": "peer", "extra": (("scouting/gossip/enabled", "false"), ("a/b", "1")),
                   "connect": ("tcp/127.0.0.1:7001", "tcp/127.0.0.1:7002"), "run_id": "run-42"},
     DashboardSettings: {"allow_hosts": ("lab.local", "base")},
+    BenchSettings: {"planners": ("nearest", "explorer:restarts=8,max_views=9"), "maps": "generated:3", "agents": (2, 8),
+                    "fov_deg": (90.0, 180.0), "range_m": (12.0,), "suite": "table1", "workers": 1,
+                    "ray_address": "10.0.0.1:6379"},
 }
 
 
@@ -122,6 +126,13 @@ def test_that_every_service_setting_round_trips_through_its_generated_options(se
     assert same(back, s), (argv, back, s)
     n_fields = len(option_fields(cls))
     assert len({a for a in argv if a.startswith("--")}) >= n_fields - 1  # every field differs (run_id: bus)
+
+
+def test_that_the_benchmark_settings_round_trip_through_marvel_bench() -> None:
+    b = varied(BenchSettings)
+    argv = to_argv(b)
+    assert from_options(BenchSettings, parse("bench", argv)) == b
+    assert len([a for a in argv if a.startswith("--")]) == len(option_fields(BenchSettings))
 
 
 def test_that_the_bus_options_round_trip() -> None:

@@ -25,6 +25,7 @@ from shared.errors import ConfigError, SwarmError
 from shared.eval.bounds import lower_bounds
 from shared.eval.episode import run_episode
 from shared.eval.report import write_report
+from shared.options import option
 from shared.planning.registry import make_planner, parse_planner_spec
 from shared.policy.threads import one_torch_thread
 from shared.world.config import WorldConfig
@@ -45,38 +46,51 @@ SUITES: dict[str, tuple[Setting, ...]] = {
 """Named sets of settings; `paper` is the MARVEL paper's Tables 1-3."""
 
 
+def parse_planner_list(text: str) -> tuple[str, ...]:
+    """Planner specs separated by spaces or by commas that are not inside a spec's settings
+    (`nearest,explorer:restarts=8,seed=2` is two specs)."""
+    out: list[str] = []
+    for raw in text.replace(" ", ",").split(","):
+        part = raw.strip()
+        if not part:
+            continue
+        if "=" in part and ":" not in part and out:
+            out[-1] += "," + part  # a further setting of the previous spec
+        else:
+            out.append(part)
+    return tuple(out)
+
+
 @dataclass(frozen=True)
 class BenchSettings:
     """One benchmark run."""
 
-    planners: tuple[str, ...] = ("nearest",)
-    """Planner specs (`name` or `name:key=value,...`)."""
-    maps: str = "generated:10"
-    """Map specification: a folder of reference PNGs, a file, or generated:N."""
-    agents: tuple[int, ...] = (4,)
-    """Team sizes (crossed with fov_deg and range_m unless a suite is given)."""
-    fov_deg: tuple[float, ...] = (WorldConfig.fov_deg,)
-    """Sensor fields of view [deg]."""
-    range_m: tuple[float, ...] = (WorldConfig.range_m,)
-    """Sensor ranges [m]."""
-    suite: str | None = None
-    """A named suite of settings (see SUITES) instead of agents x fov x range."""
-    seeds: int = 1
-    """Episodes per map and setting (seed numbers 0..seeds-1)."""
-    workers: int = 1
-    """Local worker processes."""
-    ray_address: str | None = None
-    """Run the jobs on an existing Ray cluster at this address instead of local workers."""
-    out: str = "runs/bench"
-    """Output folder."""
-    limit: int | None = None
-    """Use only the first `limit` maps."""
-    sticky_frontier_passes: int = WorldConfig().sticky_frontier_passes
-    """World setting, see WorldConfig."""
-    resume: bool = False
-    """Keep the episodes already in `out/episodes/` (same key: planner spec, setting, map, seed) and run only the
-    others, so a long run stopped part-way goes on where it was. The files are trusted as they are: resume only a
-    run of the same code and weights."""
+    planners: tuple[str, ...] = option(("nearest",), flag="--planner", parse=parse_planner_list,
+                                       show=",".join, metavar="SPECS",
+                                       help="planner spec(s), comma-separated; a spec may carry settings: "
+                                       "explorer:restarts=8")
+    maps: str = option("generated:10", flag="--maps", help="DIR | FILE | generated:N (reference-format map PNGs)")
+    agents: tuple[int, ...] = option((4,), flag="--agents", help="team sizes, e.g. 2,4,8 (crossed with --fov and "
+                                     "--range unless a suite is given)")
+    fov_deg: tuple[float, ...] = option((WorldConfig.fov_deg,), flag="--fov", unit="deg",
+                                        help="field(s) of view, comma-separated")
+    range_m: tuple[float, ...] = option((WorldConfig.range_m,), flag="--range", unit="m",
+                                        help="sensor range(s), comma-separated")
+    suite: str | None = option(None, flag="--suite", help="named settings instead of --agents/--fov/--range: paper "
+                               "(Tables 1-3: 2/4/8 agents; FoV 90/180; range 12/15) or table1")
+    seeds: int = option(1, flag="--seeds", help="episodes per map and setting (seed numbers 0..seeds-1)")
+    workers: int = option(flag="--workers", factory=lambda: max(1, os.cpu_count() or 1),
+                          help="local worker processes (one per core unless given)")
+    ray_address: str | None = option(None, flag="--ray", metavar="ADDRESS",
+                                     help="run the episodes on an existing Ray cluster at this address")
+    out: str = option("runs/bench", flag="--out", help="output folder")
+    limit: int | None = option(None, flag="--limit", help="use the first N maps only")
+    sticky_frontier_passes: int = option(WorldConfig().sticky_frontier_passes, flag="--sticky-passes",
+                                         help="sticky-frontier rule: scans through an unchanged frontier cell before "
+                                         "it retires (0 = off; see WorldConfig)")
+    resume: bool = option(False, flag="--resume", help="keep the episodes already in --out/episodes (same planner, "
+                          "setting, map, seed) and run the rest")
+    """The files are trusted as they are: resume only a run of the same code and weights."""
 
     def __post_init__(self) -> None:
         """Check every setting before any episode runs.
