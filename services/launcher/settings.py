@@ -131,6 +131,7 @@ class UpSettings:
     max_error_share: float = option(0.1, flag="--max-error-share", help="a planner whose decisions failed more "
                                     "often than this share makes the exit non-zero")
     orphan_land_s: float = same_as(ArbiterServiceSettings, "orphan_land_s")
+    arrival_wait_s: float = same_as(PlannerSettings, "arrival_wait_s")
     restart_delay_s: float = option(1.0, flag="--restart-delay", help="wait before a restart", unit="s")
     bridge: Literal["sim", "crazyflie"] = option("sim", flag="--bridge", help="simulated drones, or the Crazyflies "
                                                  "of --crazyflies over cflib (real time)")
