@@ -19,13 +19,11 @@ from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 
 __all__ = [
     "await_for",
-    "child_pid",
     "client",
     "free_tcp_endpoint",
     "queryable_ready",
     "run_mission",
     "sentinel_round_trip",
-    "session_pids",
     "spawn",
     "start_up",
     "stop",
@@ -83,32 +81,6 @@ def client(endpoint: str, mission: str, timeout: float = 30.0) -> Bus:
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.3)
-
-
-def session_pids(pgid: int) -> list[int]:
-    """The live (not zombie) processes of process group `pgid`, from /proc."""
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[3]) == pgid and fields[0] != "Z":
-                out.append(int(d.name))
-    return out
-
-
-def child_pid(pgid: int, marker: str) -> int | None:
-    """The first process of group `pgid` whose command line contains `marker`."""
-    for pid in session_pids(pgid):
-        try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        if marker in cmd:
-            return pid
-    return None
 
 
 def start_up(tmp: Path, mission: str, agents: int, map_spec: str, *extra: str) -> tuple[subprocess.Popen[bytes], str]:

@@ -12,20 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from services.bench.procs import group_member_with
 from services.bench.radio_mission import start_radio_mission, wait_for
-
-
-def child_pid(pgid: int, marker: str) -> int | None:
-    """The process of `pgid`'s session whose command line holds `marker`."""
-    for d in Path("/proc").iterdir():
-        try:
-            if not d.name.isdigit() or os.getpgid(int(d.name)) != pgid:
-                continue
-            if marker in (d / "cmdline").read_bytes().replace(b"\0", b" ").decode():
-                return int(d.name)
-        except (OSError, ProcessLookupError):
-            continue
-    return None
 
 NAMES = ("cf1", "cf2", "cf3", "cf4")
 
@@ -43,7 +31,7 @@ def test_that_four_virtual_crazyflies_explore_a_generated_map_to_99_percent_and_
         # Test: the mission runs to its end on its own, except that its bridge is SIGKILLed once mid-mission: the
         # launcher restarts it, and it takes the drones over in the air (their own estimates), with no take-off
         wait_for(lambda: m.watch.coverage > 0.3, 120, "30 % coverage", m.proc)
-        pid = child_pid(m.proc.pid, "bridge-crazyflie")
+        pid = group_member_with(m.proc.pid, "bridge-crazyflie")
         assert pid is not None
         heights = {v.name: v.pose().z_m for v in m.fleet}
         os.kill(pid, signal.SIGKILL)

@@ -29,8 +29,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from helpers import client, session_pids, spawn, start_up, stop
+from helpers import client, spawn, start_up, stop
 
+from services.bench.procs import group_pids
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, free_tcp_endpoint
 
@@ -232,7 +233,7 @@ def test_that_no_page_of_another_origin_nor_a_forged_request_can_command_the_fle
     # the key is in no process's argv (world-readable) and not in the dashboard's log, only where the launcher
     # printed it
     argvs = []
-    for pid in session_pids(mission.proc.pid):
+    for pid in group_pids(mission.proc.pid):
         try:
             argvs.append((Path("/proc") / str(pid) / "cmdline").read_bytes())
         except OSError:

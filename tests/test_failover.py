@@ -15,10 +15,11 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import await_for, child_pid, client, spawn, start_up, stop
+from helpers import await_for, client, spawn, start_up, stop
 from safety import assert_safe
 
 from services.bench.failover_bench import lost_lines, lost_times
+from services.bench.procs import group_member_with
 from shared.bus.streams import Streams
 from shared.msgs.models import AgentState, Goal, Intent, Mission
 
@@ -66,7 +67,7 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path,
             procs.append(spawn("service", "planner", "--standby", "--team", TEAM, "--connect", ep, "--mission",
                                mission, log=tmp_path / "standby.log"))
         await_for(lambda: bool(cov) and cov[-1] > 0.3, 200, "a third of the map")
-        pid = child_pid(proc.pid, "--agent cf2")
+        pid = group_member_with(proc.pid, "--agent cf2")
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
         t_kill, wall_kill = time.monotonic(), time.time()
@@ -150,7 +151,7 @@ def test_that_a_killed_planner_arbiter_or_bridge_is_restarted_and_the_drones_go_
         bus.subscribe(Streams.GOAL, lambda m, _k: goals.append((time.monotonic(), m)))
         bus.subscribe(Streams.STATE, on_state)
         await_for(lambda: bool(cov) and cov[-1] > 0.15, 200, "mission under way")
-        pid = child_pid(proc.pid, "--agent cf2")
+        pid = group_member_with(proc.pid, "--agent cf2")
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
         t_planner = time.monotonic()
@@ -159,14 +160,14 @@ def test_that_a_killed_planner_arbiter_or_bridge_is_restarted_and_the_drones_go_
         with lock:
             at_up = {a: st.path_m for a, st in last.items()}
         await_for(lambda: bool(cov) and cov[-1] > 0.35, 200, "mission under way")
-        pid = child_pid(proc.pid, "service arbiter")
+        pid = group_member_with(proc.pid, "service arbiter")
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
         t_kill = time.monotonic()
-        await_for(lambda: child_pid(proc.pid, "service arbiter") not in (None, pid), 10, "arbiter restarted")
+        await_for(lambda: group_member_with(proc.pid, "service arbiter") not in (None, pid), 10, "arbiter restarted")
         t_back = time.monotonic()
         await_for(lambda: bool(cov) and cov[-1] > 0.6, 200, "most of the map")
-        pid = child_pid(proc.pid, "service bridge-sim")
+        pid = group_member_with(proc.pid, "service bridge-sim")
         assert pid is not None
         with lock:
             os.kill(pid, signal.SIGKILL)
@@ -251,7 +252,7 @@ def test_that_a_stopped_or_hung_planner_is_detected_within_3_heartbeat_periods_a
         await_for(lambda: cf1_log.is_file() and "the planner of cf4 is back" in cf1_log.read_text(), 200,
                   "cf4's planner back from its hang")
         await_for(lambda: bool(cov) and cov[-1] > 0.2, 200, "a fifth of the map")
-        pid = child_pid(proc.pid, "--agent cf2")
+        pid = group_member_with(proc.pid, "--agent cf2")
         assert pid is not None
         os.kill(pid, signal.SIGSTOP)  # connected, but its loop (and its heartbeats) stop
         wall_stop = time.time()

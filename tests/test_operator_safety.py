@@ -17,8 +17,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from helpers import await_for, free_tcp_endpoint, session_pids, spawn
+from helpers import await_for, free_tcp_endpoint, spawn
 
+from services.bench.procs import group_pids
 from services.estop import Confirmations
 from services.launcher.ending import CommandEnd
 from services.launcher.up import _duplicates_in
@@ -272,7 +273,7 @@ def test_that_a_sigkilled_launcher_takes_its_mission_with_it_and_the_next_run_is
         tmp_path: Path, private_dir: Path) -> None:
     first = _flying(tmp_path / "a", "os2", 0.1)
     try:
-        children = [p for p in session_pids(first.pid) if p != first.pid]
+        children = [p for p in group_pids(first.pid) if p != first.pid]
         assert len(children) >= 8, children  # map server, sensor, arbiter, bridge, 4 planners
         os.kill(first.pid, signal.SIGKILL)
         t_kill = time.monotonic()
@@ -280,7 +281,7 @@ def test_that_a_sigkilled_launcher_takes_its_mission_with_it_and_the_next_run_is
         await_for(lambda: not any(_alive(p) for p in children), 10, "every child of the killed launcher to end")
         gone_s = time.monotonic() - t_kill
     finally:
-        for p in session_pids(first.pid):
+        for p in group_pids(first.pid):
             os.kill(p, signal.SIGKILL)
     print(f"\nlast orphan gone {gone_s:.2f} s after the launcher's SIGKILL ({len(children)} children)")
     assert gone_s <= 3.0
@@ -378,8 +379,8 @@ def test_that_the_other_hosts_part_ends_when_the_lead_launcher_is_killed(tmp_pat
             await_for(lambda: watch.coverage > 0.1, 150, "10 % coverage")
         finally:
             watch.bus.close()
-        base_children = [p for p in session_pids(base.pid) if p != base.pid]
-        fleet_all = session_pids(fleet.pid)
+        base_children = [p for p in group_pids(base.pid) if p != base.pid]
+        fleet_all = group_pids(fleet.pid)
         os.kill(base.pid, signal.SIGKILL)
         t_kill = time.monotonic()
         await_for(lambda: not any(_alive(p) for p in base_children), 10, "the lead's services to end")
@@ -388,7 +389,7 @@ def test_that_the_other_hosts_part_ends_when_the_lead_launcher_is_killed(tmp_pat
         await_for(lambda: not any(_alive(p) for p in fleet_all), 10, "the fleet host's services to end")
         fleet_gone_s = time.monotonic() - t_kill
     finally:
-        for p in (*session_pids(base.pid), *session_pids(fleet.pid)):
+        for p in (*group_pids(base.pid), *group_pids(fleet.pid)):
             os.kill(p, signal.SIGKILL)
     print(f"\nlead killed: its services gone after {base_gone_s:.2f} s, the fleet host's part after "
           f"{fleet_gone_s:.2f} s (--lead-lost 3)")

@@ -17,8 +17,9 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from helpers import await_for, child_pid, client, run_mission, session_pids, spawn, start_up, stop
+from helpers import await_for, client, run_mission, spawn, start_up, stop
 
+from services.bench.procs import group_member_with, group_pids
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.msgs.codec import decode, encode
@@ -223,11 +224,11 @@ def test_that_ctrl_c_stops_every_process_within_5_s(tmp_path: Path) -> None:
         bus.subscribe(Streams.STATE, lambda m, _k: states.append(m))
         await_for(lambda: len({s.agent for s in states}) == 2 and len(states) > 40, 120, "drones flying")
         # launcher + map, sensor, arbiter, bridge, 2 planners (the planners start once the bridge is up)
-        await_for(lambda: len(session_pids(proc.pid)) >= 7, 30, f"every service started {session_pids(proc.pid)}")
+        await_for(lambda: len(group_pids(proc.pid)) >= 7, 30, f"every service started {group_pids(proc.pid)}")
         await_for(lambda: len(bus.live_instances("planner", "*", 0.3)) == 2, 60, "both planners live")
         if os.geteuid() == 0:  # the decision loop's light services and the router (the launcher) under SCHED_RR 5,
             # the bridge under SCHED_RR 10, the planners at normal priority
-            sched = {role_of(p): scheduling(p) for p in session_pids(proc.pid)}
+            sched = {role_of(p): scheduling(p) for p in group_pids(proc.pid)}
             rr, other = os.SCHED_RR, os.SCHED_OTHER
             assert {r: sched[r] for r in ("map-server", "sensor-sim", "arbiter")} == {
                 r: {(rr, 5)} for r in ("map-server", "sensor-sim", "arbiter")}, sched
@@ -239,7 +240,7 @@ def test_that_ctrl_c_stops_every_process_within_5_s(tmp_path: Path) -> None:
         proc.send_signal(signal.SIGINT)  # the launcher alone: it must stop its children itself
         proc.wait(10)
         took = time.monotonic() - t0
-        await_for(lambda: not session_pids(proc.pid), 2.0, "no process left")
+        await_for(lambda: not group_pids(proc.pid), 2.0, "no process left")
     finally:
         stop([proc])
     assert took <= 5.0, took
@@ -344,12 +345,13 @@ def test_that_a_killed_map_server_is_restarted_and_the_mission_completes(tmp_pat
         cov: list[float] = []
         bus.subscribe(Streams.MISSION, lambda m, _k: cov.append(m.coverage))
         await_for(lambda: bool(cov) and cov[-1] > 0.4, 200, "mission under way")
-        pid = child_pid(proc.pid, "service map-server")
+        pid = group_member_with(proc.pid, "service map-server")
         assert pid is not None
         before = cov[-1]
         os.kill(pid, signal.SIGKILL)
         t_kill = time.monotonic()
-        await_for(lambda: child_pid(proc.pid, "service map-server") not in (None, pid), 10, "map server restarted")
+        await_for(lambda: group_member_with(proc.pid, "service map-server") not in (None, pid), 10,
+                  "map server restarted")
         n = len(cov)
         await_for(lambda: len(cov) > n, 10, "mission state again")
         resumed_s = time.monotonic() - t_kill

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.bench.procs import child_with, cpu_seconds
 from shared.bus.zenoh_bus import free_tcp_endpoint
 
 PY = [sys.executable, "-m", "services.cli"]
@@ -47,25 +48,6 @@ class Mission:
     page_updates_per_s: float | None = None
     page_frames: int | None = None
     server_cpu_pct: float | None = None
-
-
-def _cpu_s(pid: int) -> float:
-    """User + system CPU time of a process [s]."""
-    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def _find(parent: int, needle: str) -> int | None:
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
-                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-            except OSError:
-                continue
-            if int(stat[1]) == parent and needle in cmd:
-                return int(d.name)
-    return None
 
 
 def run_mission(map_spec: str, out: Path, dashboard: bool, agents: int, speed: float,
@@ -105,7 +87,7 @@ def _server_up(proc: subprocess.Popen[bytes], port: int) -> int:
             if time.monotonic() > deadline or proc.poll() is not None:
                 raise
             time.sleep(0.3)
-    server = _find(proc.pid, "service dashboard")
+    server = child_with(proc.pid, "service dashboard")
     assert server is not None, "no dashboard process"
     return server
 
@@ -117,7 +99,7 @@ def _read_feed(proc: subprocess.Popen[bytes], port: int) -> dict[str, float | in
     from websockets.sync.client import connect
 
     server = _server_up(proc, port)
-    frames, t0, cpu0 = 0, time.monotonic(), _cpu_s(server)
+    frames, t0, cpu0 = 0, time.monotonic(), cpu_seconds(server)
     cpu1, t1 = cpu0, t0
     with connect(f"ws://127.0.0.1:{port}/ws", max_size=None) as ws:
         ws.send(json.dumps({"layers": True}))
@@ -125,7 +107,7 @@ def _read_feed(proc: subprocess.Popen[bytes], port: int) -> dict[str, float | in
             try:
                 json.loads(ws.recv(timeout=2.0))
                 frames += 1
-                cpu1, t1 = _cpu_s(server), time.monotonic()
+                cpu1, t1 = cpu_seconds(server), time.monotonic()
             except (TimeoutError, WebSocketException, OSError):
                 break
     span = max(t1 - t0, 1e-9)
@@ -146,14 +128,14 @@ def _watch(proc: subprocess.Popen[bytes], port: int, screenshot: Path | None) ->
         page.goto(url)
         page.wait_for_function("window.marvelDash.frames > 0", timeout=60_000)
         page.check("#layers")
-        cpu0, t0 = _cpu_s(server), time.monotonic()
+        cpu0, t0 = cpu_seconds(server), time.monotonic()
         frames0 = int(page.evaluate("window.marvelDash.frames"))
         shot_at = None
         cpu1, t1, frames1 = cpu0, t0, frames0
         while proc.poll() is None:
             page.wait_for_timeout(1000)
             try:
-                cpu1, t1 = _cpu_s(server), time.monotonic()
+                cpu1, t1 = cpu_seconds(server), time.monotonic()
                 frames1 = int(page.evaluate("window.marvelDash.frames"))
                 cov = page.evaluate("window.marvelDash.coverage.length ? window.marvelDash.coverage.at(-1)[1] : 0")
             except (OSError, ValueError):

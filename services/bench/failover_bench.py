@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.bench.procs import child_with
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.msgs.models import Goal, Intent, Mission
@@ -76,30 +77,6 @@ class Run:
     """Map revisions the planners asked the map server for again (a delta lost on the way)."""
     resyncs: int | None = None
     """Snapshot re-syncs of the planners' replicas after a gap."""
-
-
-def _children(pid: int) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                stat = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(stat[1]) == pid:
-                out.append(int(d.name))
-    return out
-
-
-def _child_pid(launcher: int, needle: str) -> int | None:
-    """The launcher's child whose command line holds `needle`."""
-    for pid in _children(launcher):
-        try:
-            if needle in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode():
-                return pid
-        except OSError:
-            continue
-    return None
 
 
 def lost_lines(run: Path, agent: str, watchers: tuple[str, ...] = ()) -> list[str]:
@@ -191,16 +168,16 @@ def run_mission(map_path: str, out: Path, speed: float, kill_at: float | None, s
                                           stdout=(out / "standby.log").open("wb"), stderr=subprocess.STDOUT))
         while arbiter_kill_at is not None and t_arbiter_back is None and proc.poll() is None:
             if t_arbiter_kill is None and cov and cov[-1] >= arbiter_kill_at:
-                old = _child_pid(proc.pid, "service arbiter")
+                old = child_with(proc.pid, "service arbiter")
                 if old is not None:
                     os.kill(old, signal.SIGKILL)
                     t_arbiter_kill = time.monotonic()
-            elif t_arbiter_kill is not None and _child_pid(proc.pid, "service arbiter") not in (None, old):
+            elif t_arbiter_kill is not None and child_with(proc.pid, "service arbiter") not in (None, old):
                 t_arbiter_back = time.monotonic()
             time.sleep(0.02)
         while kill_at is not None and t_kill is None and proc.poll() is None:
             if cov and cov[-1] >= kill_at:
-                pid = _child_pid(proc.pid, "--agent cf2")
+                pid = child_with(proc.pid, "--agent cf2")
                 if pid is not None:
                     os.kill(pid, signal.SIGKILL)
                     t_kill, wall_kill = time.monotonic(), time.time()

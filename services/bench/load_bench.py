@@ -57,6 +57,7 @@ from typing import Any
 
 import numpy as np
 
+from services.bench.procs import cpu_seconds, group_pids
 from services.bench.radio_mission import RadioWatch, start_radio_mission, wait_for
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
@@ -99,28 +100,6 @@ every = 5000
 
 
 # ---------------------------------------------------------------------------------------------------- processes
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process so far [s] (0 once it is gone)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def group_pids(pgid: int) -> list[int]:
-    """Live processes of process group `pgid`."""
-    out = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                if os.getpgid(int(entry.name)) == pgid:
-                    out.append(int(entry.name))
-            except OSError:
-                continue
-    return out
-
-
 def sched_of(pid: int) -> dict[str, Any]:
     """Scheduling policy, nice and autogroup of a process as the kernel reports them."""
     try:

@@ -31,6 +31,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from services.bench.procs import group_pids
 from shared.bus.local import local_endpoint, runtime_dir
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
@@ -38,21 +39,6 @@ from shared.errors import SwarmError
 
 PY = [sys.executable, "-m", "services.cli"]
 CONFIRMED = re.compile(r"^(?:e-stop|land-all): (\w+): confirmed \w+ after (\d+) ms$", re.MULTILINE)
-
-
-def _group(pid: int) -> list[int]:
-    """Live (not zombie) processes of process group `pid`."""
-    out = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == pid and fields[0] != "Z":
-            out.append(int(d.name))
-    return out
 
 
 def _wait_coverage(endpoint: str, mission: str, target: float, timeout_s: float) -> None:
@@ -88,15 +74,15 @@ def one_run(kind: str, work: Path, mission: str) -> dict[str, Any]:
     try:
         _wait_coverage(local_endpoint(mission, create=False), mission, 0.15, 200)
         if kind == "kill":
-            children = [p for p in _group(proc.pid) if p != proc.pid]
+            children = [p for p in group_pids(proc.pid) if p != proc.pid]
             t0 = time.monotonic()
             os.kill(proc.pid, signal.SIGKILL)
-            while any(p in _group(proc.pid) for p in children):
+            while any(p in group_pids(proc.pid) for p in children):
                 if time.monotonic() - t0 > 30:
                     break
                 time.sleep(0.02)
             return {"kind": kind, "children": len(children), "orphans_gone_s": time.monotonic() - t0,
-                    "left": len(_group(proc.pid))}
+                    "left": len(group_pids(proc.pid))}
         attack = _attack(local_endpoint(mission, create=False), mission) if kind == "estop" else None
         t0 = time.monotonic()
         r = subprocess.run([*PY, "estop", "--mission", mission, *(["--land"] if kind == "land" else [])],
@@ -110,7 +96,7 @@ def one_run(kind: str, work: Path, mission: str) -> dict[str, Any]:
                 "launcher_exit_s": exit_s, "end_reason": report["end_reason"], "exit_code": code,
                 "sender": (report.get("operator_command") or {}).get("sender"), "attack": attack}
     finally:
-        for p in _group(proc.pid):
+        for p in group_pids(proc.pid):
             os.kill(p, signal.SIGKILL)
         proc.wait(10)
 
