@@ -132,6 +132,7 @@ class UpSettings:
                                     "often than this share makes the exit non-zero")
     orphan_land_s: float = same_as(ArbiterServiceSettings, "orphan_land_s")
     arrival_wait_s: float = same_as(PlannerSettings, "arrival_wait_s")
+    takeoff_field_m: float | None = same_as(SensorSettings, "takeoff_field_m")
     restart_delay_s: float = option(1.0, flag="--restart-delay", help="wait before a restart", unit="s")
     bridge: Literal["sim", "crazyflie"] = option("sim", flag="--bridge", help="simulated drones, or the Crazyflies "
                                                  "of --crazyflies over cflib (real time)")
@@ -242,7 +243,7 @@ class UpSettings:
 
     def world_config(self) -> WorldConfig:
         """The world settings of this mission's sensor."""
-        return WorldConfig(fov_deg=self.fov_deg, range_m=self.range_m)
+        return WorldConfig(fov_deg=self.fov_deg, range_m=self.range_m, takeoff_field_m=self.takeoff_field_m)
 
     def fleet(self) -> Fleet | None:
         """The radio bridge's fleet file, read and checked with its radio plan (None with the simulated bridge).

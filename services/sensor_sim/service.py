@@ -58,6 +58,9 @@ class SensorSettings:
     spacing_m: float = option(4.0 / 6.0, flag="--spacing", help="travel between scans", unit="m")
     yaw_step_deg: float = option(20.0, flag="--yaw-step", help="turn between scans", unit="deg")
     initial_scan: bool = option(True, flag="--no-initial-scan", help="skip the 360-degree scan from the start cell")
+    takeoff_field_m: float | None = option(None, flag="--takeoff-field", unit="m",
+                                           help="send every cell within this radius of the start cell first, walls "
+                                           "included: the take-off field a large team starts on (none: no field)")
 
     def __post_init__(self) -> None:
         self.world_config()  # checks the sensor
@@ -68,7 +71,7 @@ class SensorSettings:
     def world_config(self) -> WorldConfig:
         """World settings with this sensor (protocol defaults for values not given)."""
         given = {k: v for k, v in (("fov_deg", self.fov_deg), ("range_m", self.range_m)) if v is not None}
-        return WorldConfig().with_(**given)
+        return WorldConfig().with_(takeoff_field_m=self.takeoff_field_m, **given)
 
 
 @dataclass
@@ -115,6 +118,15 @@ class VirtualSensor:
         if nack.sensor != me or nack.scan_epoch != self.epoch_ns:
             return []
         return self.history.get(nack.seqs)
+
+    def field(self, bus: Bus) -> Observation | None:
+        """The take-off field (`WorldConfig.takeoff_field_m`) as one observation of the start cell (None: none)."""
+        if self.cfg.takeoff_field_m is None:
+            return None
+        b = self.belief
+        cells = b.disc_cells(self.grid.start_cell, self.cfg.takeoff_field_m / self.cfg.cell_size_m)
+        return self.numbered(Observation(hdr=bus.stamp(), agent="base", cells=pack_cells(b.interior_index(cells)),
+                                         values=pack_values(b.gt_pad.ravel()[cells])))
 
     def poses_for(self, st: AgentState) -> tuple[list[tuple[float, float, float]], bool]:
         """Scan poses (x_m, y_m, yaw_deg) that a new state calls for, and whether it marks an arrival (the last
@@ -211,9 +223,10 @@ def main(settings: SensorSettings, bus_settings: BusSettings, stop: threading.Ev
         log.info("sensing with FoV %g deg, range %g m on %s", sensor.cfg.fov_deg, sensor.cfg.range_m, grid.name)
         rt.announce()
         if settings.initial_scan:
-            obs = sensor.observe(bus, "base", (0.0, 0.0, 0.0), sensor.cfg.initial_scan_fov_deg)
-            if obs is not None and not rt.stop.is_set():
-                bus.publish(Streams.OBSERVATION, obs, agent="base")
+            for obs in (sensor.observe(bus, "base", (0.0, 0.0, 0.0), sensor.cfg.initial_scan_fov_deg),
+                        sensor.field(bus)):
+                if obs is not None and not rt.stop.is_set():
+                    bus.publish(Streams.OBSERVATION, obs, agent="base")
         me = bus.stamp.sender
         while not rt.stop.is_set():
             items = [it.msg for it in rt.drain(0.2)]

@@ -92,6 +92,19 @@ class Belief:
         idx, written, _ = self._walk_gt(cell_xy, heading_deg, fov_deg, range_cells, step_deg)
         return np.unique(idx[written])
 
+    def disc_cells(self, cell_xy: tuple[int, int], radius_cells: float) -> np.ndarray:
+        """Sorted padded flat indices of the map's cells within `radius_cells` of a cell (centre to centre)."""
+        r = int(np.floor(radius_cells))
+        x0, y0 = int(cell_xy[0]), int(cell_xy[1])
+        ys, xs = np.mgrid[max(0, y0 - r):min(self.height, y0 + r + 1), max(0, x0 - r):min(self.width, x0 + r + 1)]
+        inside = (xs - x0) ** 2 + (ys - y0) ** 2 <= radius_cells ** 2
+        return np.sort(self.flat_index(xs[inside], ys[inside]).astype(np.int64))
+
+    def reveal(self, flat_pad: np.ndarray) -> None:
+        """Make these cells (padded flat indices) known as they are in the ground truth, without a scan (no pass
+        counts)."""
+        self._belief_flat[flat_pad] = self._gt_flat[flat_pad]
+
     def interior_index(self, flat_pad: np.ndarray) -> np.ndarray:
         """Flat indices `y * width + x` of the interior for padded-grid flat indices (inverse of `flat_index`)."""
         y, x = np.divmod(flat_pad, self.padded_width)

@@ -26,6 +26,11 @@ class WorldConfig:
     """Angular spacing of the sensor rays [deg]."""
     initial_scan_fov_deg: float = 360.0
     """Field of view of the scan from the start cell before the agents are placed [deg]."""
+    takeoff_field_m: float | None = None
+    """Radius of the take-off field [m]: every cell within it of the start cell, walls included, is known before the
+    agents are placed, as a lab knows the floor it sets its drones on (None: no field, as in the reference). The
+    agents start on distinct lattice nodes of the known start area, and one 360-degree scan reveals about 20 (fewer
+    indoors), so a larger team needs the field."""
     utility_range_factor: float = 0.9
     """A frontier counts toward a node's utility within `factor * range_m` (9 m at 10 m), strictly."""
     min_utility: int = 1
@@ -74,6 +79,9 @@ class WorldConfig:
             raise ConfigError(f"field of view must be within 1..360 deg, got {self.fov_deg:g}")
         if not 0.0 < self.range_m < float("inf"):
             raise ConfigError(f"sensor range must be a positive number of metres, got {self.range_m:g}")
+        if self.takeoff_field_m is not None and not 0.0 < self.takeoff_field_m < float("inf"):
+            raise ConfigError(f"take-off field radius must be a positive number of metres, got "
+                              f"{self.takeoff_field_m:g}")
         if not 0.0 < self.cell_size_m < float("inf"):
             raise ConfigError(f"cell size must be a positive number of metres, got {self.cell_size_m:g}")
         for name in ("node_resolution_m", "frontier_cell_m"):

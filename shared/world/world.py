@@ -36,6 +36,7 @@ from shared.world.maps import GridMap
 from shared.world.metrics import EpisodeMetrics, overlap_ratio, polygon_cells, sector_polygon
 from shared.world.motion import allowable_heading, sub_poses
 from shared.world.observation import GroundTruthGraph, policy_observation, privileged_observation
+from shared.world.replica import reach_cells
 from shared.world.view import AgentView, Decision
 
 
@@ -90,9 +91,7 @@ class ExplorationWorld:
         self.seed = int(seed)
         self.rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0x776F726C64]))
         c = self.cfg
-        reach = max(int(np.ceil(c.range_cells)) + 1, int(np.ceil(c.utility_range_cells)) + 1,
-                    c.neighbour_span * c.node_cells)
-        self.belief = Belief(grid.gt, reach)
+        self.belief = Belief(grid.gt, reach_cells(c))
         self.tracker = FrontierTracker(self.belief, grid.start_cell, c.frontier_voxel_cells, c.sticky_frontier_passes)
         self.graph = ViewpointGraph(c, self.belief, grid.start_cell)
         self.step_count = 0
@@ -112,9 +111,12 @@ class ExplorationWorld:
         if self.grid.gt[sy, sx] != FREE:
             raise WorldError(f"{self.grid.name}: start cell {self.grid.start_cell} is not free")
         self.belief.scan((sx, sy), 0.0, c.initial_scan_fov_deg, c.range_cells, c.ray_step_deg)
+        if c.takeoff_field_m is not None:
+            self.belief.reveal(self.belief.disc_cells((sx, sy), c.takeoff_field_m / c.cell_size_m))
         self._refresh()
         if g.n_nodes < self.n_agents:
-            raise WorldError(f"{self.grid.name}: {g.n_nodes} start nodes for {self.n_agents} agents")
+            raise WorldError(f"{self.grid.name}: {g.n_nodes} start nodes for {self.n_agents} agents (a take-off "
+                             "field, WorldConfig.takeoff_field_m, makes more of the start area known)")
         if start_cells is None:
             self.nodes = self.rng.choice(g.n_nodes, size=self.n_agents, replace=False).astype(np.int64)
         else:
