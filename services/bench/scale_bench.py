@@ -7,7 +7,8 @@ and in total (each process's high-water mark, read from /proc once a second), me
 every message published on the mission's keys once), the drones' moving share (path flown over what the mission's
 time at the commanded speed allows) and the longest path against the lockstep run of the same start.
 
-    python -m services.bench.scale_bench --teams 4,8,16 --maps generated:3 --speed 1 --out deploy/results/scale/before
+    python -m services.bench.scale_bench --teams 4,8,16,32,49 --maps generated:3 --takeoff-field 25 \
+        --out deploy/results/scale/before
 """
 
 from __future__ import annotations
@@ -99,14 +100,15 @@ def time_to(curve: list[list[float]], level: float) -> float | None:
 
 
 def run_one(map_spec: str, agents: int, planner: str, speed: float, max_time_s: float, out: Path,
-            lockstep: bool) -> dict[str, Any]:
+            lockstep: bool, field_m: float | None) -> dict[str, Any]:
     """One mission (and its lockstep twin) at one team size; the figures."""
     grid = load_one(map_spec)
     seed = episode_seed(grid.name)
     run_dir = out / f"n{agents}-{grid.name}"
     cmd = [sys.executable, "-m", "services.cli", "up", "--agents", str(agents), "--map", map_spec, "--planner",
            planner, "--seed", str(seed), "--speed", f"{speed:g}", "--mission", f"scale{agents}", "--no-monitor",
-           "--out", str(run_dir), "--max-time", f"{max_time_s:g}"]
+           "--out", str(run_dir), "--max-time", f"{max_time_s:g}",
+           *(["--takeoff-field", f"{field_m:g}"] if field_m is not None else [])]
     t0 = time.monotonic()
     with (out / f"n{agents}-{grid.name}.log").open("wb") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
@@ -138,7 +140,7 @@ def run_one(map_spec: str, agents: int, planner: str, speed: float, max_time_s: 
         "rss_mb": sum(r["rss_mb"] for r in kinds.values()),
     }
     if lockstep:
-        lock = run_episode(grid, make_planner(planner), agents, WorldConfig(), seed)[0]
+        lock = run_episode(grid, make_planner(planner), agents, WorldConfig(takeoff_field_m=field_m), seed)[0]
         row["lockstep_m"] = lock.trajectory_length_m
         row["lockstep_success"] = lock.success
         row["path_vs_lockstep"] = report["max_path_m"] / lock.trajectory_length_m
@@ -199,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--planner", default="explorer")
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second (1: real time)")
     p.add_argument("--max-time", type=float, default=900.0, help="wall-time limit of one mission [s]")
+    p.add_argument("--takeoff-field", type=float, default=None, metavar="M",
+                   help="take-off field radius for every team size (marvel up --takeoff-field; the lockstep twin too)")
     p.add_argument("--no-lockstep", action="store_true", help="skip the lockstep twin of each mission")
     p.add_argument("--out", default="runs/scale")
     args = p.parse_args(argv)
@@ -207,7 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     for n in (int(v) for v in args.teams.split(",")):
         for m in args.maps.split(","):
-            rows.append(run_one(m, n, args.planner, args.speed, args.max_time, out, not args.no_lockstep))
+            rows.append(run_one(m, n, args.planner, args.speed, args.max_time, out, not args.no_lockstep,
+                                args.takeoff_field))
             r = rows[-1]
             print(f"{n} drones on {m}: {r['end']}, {100 * r['coverage']:.2f} %, loop p99 {_f(r['loop_ms_p99'])} ms, "
                   f"plan p95 {_f(r['plan_ms_p95'])} ms, longest {r['max_path_m']:.1f} m "
