@@ -414,8 +414,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     as GIFs; damage and mismatches go to stderr."""
     from services.monitor.render import RenderSettings, render
 
-    s = RenderSettings(fps=args.fps, speed=args.speed, max_frames=args.max_frames, limit=args.limit,
-                       maps=None if args.maps is None else Path(args.maps))
+    s = from_options(RenderSettings, args)
     result = render(Path(args.target), None if args.out is None else Path(args.out), s)
     for f in result.files:
         frames = result.frames.get(f.name)
@@ -587,19 +586,11 @@ def add_render_arguments(p: argparse.ArgumentParser) -> None:
     """Options of `marvel render` (defaults: `RenderSettings`'s)."""
     from services.monitor.render import RenderSettings
 
-    d = RenderSettings()
     p.add_argument("target", metavar="FILE|RESULTS_DIR",
                    help="mission recording (mission.mcap / .rec), or a `marvel sim` / `marvel bench` output folder")
     p.add_argument("--out", default=None, help="folder for the pictures (default: render/ beside the recording, "
                                                "or inside RESULTS_DIR)")
-    p.add_argument("--fps", type=float, default=d.fps, help="frames per second of the animation")
-    p.add_argument("--speed", type=float, default=d.speed,
-                   help="recorded seconds per animation second (a frame each speed/fps s of a recording)")
-    p.add_argument("--max-frames", type=int, default=d.max_frames,
-                   help="most frames of one animation (subsampled evenly)")
-    p.add_argument("--maps", default=None, help="folder of the episodes' map files (<map_name>.png)")
-    p.add_argument("--limit", type=int, default=d.limit,
-                   help="episodes of a results folder to re-run (the first ones)")
+    add_options(p, RenderSettings)
 
 
 def _add_security_arguments(p: argparse.ArgumentParser) -> None:

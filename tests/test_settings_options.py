@@ -29,6 +29,7 @@ from services.launcher.commands import mission_children
 from services.launcher.settings import UpSettings
 from services.launcher.team import virtual_fleet_text
 from services.map_server.service import MapServerSettings
+from services.monitor.render import RenderSettings
 from services.monitor.service import MonitorSettings
 from services.planner.settings import PlannerSettings
 from services.sensor_sim.service import SensorSettings
@@ -56,6 +57,7 @@ OVERRIDES: dict[type, dict[str, Any]] = {
     BusSettings: {"mode": "peer", "extra": (("scouting/gossip/enabled", "false"), ("a/b", "1")),
                   "connect": ("tcp/127.0.0.1:7001", "tcp/127.0.0.1:7002"), "run_id": "run-42"},
     DashboardSettings: {"allow_hosts": ("lab.local", "base")},
+    RenderSettings: {"maps": Path("maps/val")},
     BenchSettings: {"planners": ("nearest", "explorer:restarts=8,max_views=9"), "maps": "generated:3", "agents": (2, 8),
                     "fov_deg": (90.0, 180.0), "range_m": (12.0,), "suite": "table1", "workers": 1,
                     "ray_address": "10.0.0.1:6379"},
@@ -133,6 +135,11 @@ def test_that_the_benchmark_settings_round_trip_through_marvel_bench() -> None:
     argv = to_argv(b)
     assert from_options(BenchSettings, parse("bench", argv)) == b
     assert len([a for a in argv if a.startswith("--")]) == len(option_fields(BenchSettings))
+
+
+def test_that_the_render_settings_round_trip_through_marvel_render() -> None:
+    r = varied(RenderSettings)
+    assert from_options(RenderSettings, parse("render", ["runs/x/mission.mcap", *to_argv(r)])) == r
 
 
 def test_that_the_bus_options_round_trip() -> None:

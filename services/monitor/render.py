@@ -30,6 +30,7 @@ from PIL import Image, ImageDraw, ImageFont
 from services.monitor.recording import RecordingReader
 from services.monitor.scene import MissionScene
 from shared.errors import ConfigError, MapError, SwarmError
+from shared.options import option
 from shared.planning.registry import make_planner
 from shared.sim.loop import PlannerDecider, run_loop
 from shared.world.cells import FREE, OCCUPIED
@@ -60,20 +61,16 @@ LAST_FRAME_HOLD_MS = 1500
 class RenderSettings:
     """What `marvel render` draws and how."""
 
-    fps: float = 10.0
-    """Frames per second of the animation."""
-    speed: float = 20.0
-    """Recorded seconds per animation second: a frame each `speed / fps` s of a recording."""
-    max_frames: int = 150
-    """Most frames of one animation (more are subsampled evenly; the first and last are kept)."""
-    limit: int = 4
-    """Episodes of a results folder to re-run (the first ones, by file name)."""
-    maps: Path | None = None
-    """Folder of the episodes' map files (`<map_name>.png`); generated maps (`gen-K`) need none."""
-    target_px: int = 600
-    """Longest side of an animation frame's map, roughly (an integer scale of the crop)."""
-    colours: int = 64
-    """Palette size of the GIF."""
+    fps: float = option(10.0, flag="--fps", help="frames per second of the animation", unit="Hz")
+    speed: float = option(20.0, flag="--speed", help="recorded seconds per animation second (a frame each "
+                          "speed/fps s of a recording)")
+    max_frames: int = option(150, flag="--max-frames", help="most frames of one animation (more are subsampled "
+                             "evenly; the first and last are kept)")
+    limit: int = option(4, flag="--limit", help="episodes of a results folder to re-run (the first ones, by file name)")
+    maps: Path | None = option(None, flag="--maps", parse=Path, show=str, metavar="DIR",
+                               help="folder of the episodes' map files (<map_name>.png); generated maps need none")
+    target_px: int = option(600, flag="--size", help="longest side of an animation frame's map, roughly", unit="px")
+    colours: int = option(64, flag="--colours", help="palette size of the GIF")
 
     def __post_init__(self) -> None:
         """Check the settings.
