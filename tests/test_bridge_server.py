@@ -216,3 +216,23 @@ def test_that_the_server_starts_after_the_estop_path_is_live_catches_up_and_land
     assert codes == [0] and backend.estops == [NAMES] and backend.calls[-1] == "close"
     assert all(backend.sent[n] == [CommandKind.ARM, CommandKind.TAKEOFF, CommandKind.EMERGENCY_STOP] for n in NAMES)
     assert {s.agent for s in rt.bus.states("estop")} == set(NAMES) and rt.bus.alive == list(NAMES)
+
+
+def test_that_a_team_state_goes_out_at_its_rate_and_at_once_on_every_change() -> None:
+    from services.bridge.server import TeamStateTimer
+    from shared.msgs.models import AgentState, Header
+
+    def st(mode: str = "flying", goal: int = 3, at: bool = False, seq: int = 1) -> AgentState:
+        return AgentState(hdr=Header(sender="bridge-sim", seq=seq, t_mono_ns=seq, t_wall_ns=seq), agent="cf1",
+                          x_m=0.0, y_m=0.0, z_m=1.0, yaw_rad=0.0, mode=mode, goal_id=goal, at_goal=at)
+
+    t = TeamStateTimer(hz=2.0)
+    sent = [now for now in (0.0, 0.05, 0.1, 0.45, 0.5, 0.55) if t.due(st(), now)]
+    assert sent == [0.0, 0.5]  # 20 Hz in, 2 Hz out
+    assert t.due(st(at=True), 0.6)  # an arrival: at once
+    assert not t.due(st(at=True), 0.65)
+    assert t.due(st(goal=4), 0.7)  # a new goal: at once
+    assert t.due(st(mode="landing", goal=4), 0.75)  # a mode change: at once
+    other = AgentState(hdr=Header(sender="bridge-sim", seq=9, t_mono_ns=9, t_wall_ns=9), agent="cf2", x_m=0.0,
+                       y_m=0.0, z_m=1.0, yaw_rad=0.0)
+    assert t.due(other, 0.76)  # each drone on its own clock

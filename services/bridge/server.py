@@ -5,8 +5,9 @@ each build a `Backend` and run a `BridgeServer` over it; everything else a bridg
 
 In: `Streams.GOAL` (approved goals, map frame), `ESTOP`, `LAND_ALL`, `MISSION`, and the back-end's own events in
 the runtime's inbox (`PoseSample`, `LinkLost`, `LinkBack`, `ReopenFailed`, posted from its threads). Out: `STATE`
-per drone at `state_hz`, `LINK` per drone at `link_hz` where the back-end measures its links, one liveliness token
-per drone.
+per drone at `state_hz`; the same state as `TEAM_STATE` at `TEAM_STATE_HZ` and at each change of mode, goal or
+arrival (what the teammates' planners read, so their input grows with the team at 2 Hz, not 20); `LINK` per drone
+at `link_hz` where the back-end measures its links; one liveliness token per drone.
 
 Frames and time: the bus speaks the map frame; the core's commands, the samples and `Backend` speak the arena frame
 (the core converts, `Fleet.transform`). The core runs on the back-end's clock (`Backend.clock`: simulated seconds
@@ -182,6 +183,30 @@ class Backend(Protocol):
         ...
 
 
+TEAM_STATE_HZ = 2.0
+"""Rate of a drone's team state when nothing changes, on the drones' clock (simulated seconds for bridge-sim) [Hz]:
+teammates plan on where a drone is and where it goes, which its goal and arrivals say at once; its pose in between
+matters to them at this rate."""
+
+
+@dataclass
+class TeamStateTimer:
+    """When a drone's team state is due: every `1 / hz` s, and at once when its mode, goal or arrival changed
+    since the last one sent (pure; the drones' time passed in) [s]."""
+
+    hz: float = TEAM_STATE_HZ
+    sent: dict[str, tuple[float, tuple[str, int, bool]]] = field(default_factory=dict)
+
+    def due(self, st: AgentState, wall_s: float) -> bool:
+        """Whether `st` should go out as the drone's team state now (and if so, it counts as sent)."""
+        mark = (st.mode, st.goal_id, st.at_goal)
+        last = self.sent.get(st.agent)
+        if last is not None and last[1] == mark and wall_s - last[0] < 1.0 / self.hz:
+            return False
+        self.sent[st.agent] = (wall_s, mark)
+        return True
+
+
 @dataclass(frozen=True)
 class ServerSettings:
     """How a bridge server runs.
@@ -353,6 +378,7 @@ class BridgeServer:
         self.path = EStopPath()
         self._reported: dict[str, str] = {}
         self._next_pub = time.monotonic()
+        self._team = TeamStateTimer()
 
     def run(self) -> int:
         """Fly the back-end's drones until stopped; 0, or 2 after a `SwarmError` (logged). The links are closed
@@ -423,7 +449,8 @@ class BridgeServer:
             self._publish_due(wall, now)
 
     def _publish_due(self, wall: float, now: float) -> None:
-        """Publish every drone's state if the state period is up [wall clock s; core clock s]."""
+        """Publish every drone's state if the state period is up, and its team state where that is due (`TEAM_STATE`:
+        the teammates' planners read that one) [wall clock s; core clock s]."""
         if wall < self._next_pub:
             return
         self._next_pub = wall + 1.0 / self.settings.state_hz
@@ -438,5 +465,7 @@ class BridgeServer:
             msg = st.agent_state(bus.stamp())
             self.path.published[n] = msg
             bus.publish(Streams.STATE, msg, agent=n)
+            if self._team.due(msg, now):  # on the drones' clock: the rate planning needs is in their time
+                bus.publish(Streams.TEAM_STATE, msg, agent=n)
         if self.on_states is not None and self.path.published:
             self.on_states(self.path.published)

@@ -56,8 +56,11 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
         core.scan_wait_over = took_over  # the drone's surroundings are in the map already: decide at once
         team = TeamWatch(settings.team, me=f"planner/{settings.agent}")
         team.attach(rt)
-        for stream in (Streams.MAP_DELTA, Streams.STATE, Streams.GOAL, Streams.INTENT, Streams.MISSION):
+        for stream in (Streams.MAP_DELTA, Streams.GOAL, Streams.INTENT, Streams.MISSION):
             rt.subscribe(stream)
+        rt.subscribe(Streams.STATE, agent=settings.agent)  # our drone at the full rate: its arrivals start a decision
+        me = settings.agent  # the teammates at the rate planning needs (`Streams.TEAM_STATE`)
+        bus.subscribe(Streams.TEAM_STATE, lambda m, _k: None if m.agent == me else rt.post(m))
         while not rt.stop.is_set():
             if core.sync.need_snapshot:
                 snap = bus.query(Streams.MAP_SNAPSHOT, timeout_s=1.0)

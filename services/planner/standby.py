@@ -60,7 +60,7 @@ def wait_for_orphan(settings: PlannerSettings, bus_settings: BusSettings, stop: 
     with service_runtime(bus_settings, "planner", f"standby-{os.getpid() % 1_000_000}", stop) as rt:
         watch = TeamWatch(settings.team, me=f"planner/{rt.bus.instance}")
         watch.attach(rt)
-        rt.subscribe(Streams.STATE)
+        rt.subscribe(Streams.TEAM_STATE)  # 2 Hz and every change: within FLYING_RECENT_S of a flying drone
         rt.subscribe(Streams.MISSION)
         rt.announce()
         flying: dict[str, float] = {}
