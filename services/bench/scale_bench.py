@@ -101,7 +101,7 @@ def time_to(curve: list[list[float]], level: float) -> float | None:
 
 def run_one(map_spec: str, agents: int, planner: str, speed: float, max_time_s: float, out: Path,
             lockstep: bool, field_m: float | None) -> dict[str, Any]:
-    """One mission (and its lockstep twin) at one team size; the figures."""
+    """One mission (and its lockstep twin) at one team size, its run folder and log under `out`; the figures."""
     grid = load_one(map_spec)
     seed = episode_seed(grid.name)
     run_dir = out / f"n{agents}-{grid.name}"
@@ -204,14 +204,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--takeoff-field", type=float, default=None, metavar="M",
                    help="take-off field radius for every team size (marvel up --takeoff-field; the lockstep twin too)")
     p.add_argument("--no-lockstep", action="store_true", help="skip the lockstep twin of each mission")
-    p.add_argument("--out", default="runs/scale")
+    p.add_argument("--out", default="runs/scale", help="folder for scale.json and scale.md")
+    p.add_argument("--runs", default="runs/scale", help="folder for the missions' run folders and logs")
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    Path(args.runs).mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
     for n in (int(v) for v in args.teams.split(",")):
         for m in args.maps.split(","):
-            rows.append(run_one(m, n, args.planner, args.speed, args.max_time, out, not args.no_lockstep,
+            rows.append(run_one(m, n, args.planner, args.speed, args.max_time, Path(args.runs), not args.no_lockstep,
                                 args.takeoff_field))
             r = rows[-1]
             print(f"{n} drones on {m}: {r['end']}, {100 * r['coverage']:.2f} %, loop p99 {_f(r['loop_ms_p99'])} ms, "
