@@ -6,22 +6,14 @@ Without them a replayed or misplaced message (the hostile flood's) would move a 
 
 from __future__ import annotations
 
-import re
-
 from pydantic import BaseModel
 
 from shared.bus.faults import Arrivals
-from shared.bus.streams import Stream, Streams
+from shared.bus.streams import Streams
 from shared.msgs.models import Header
 
-_BY_MODEL: dict[type[BaseModel], Stream[BaseModel]] = {s.model: s for s in Streams.all() if not s.queryable}
-
-
-def _pattern(stream: Stream[BaseModel]) -> re.Pattern[str]:
-    return re.compile("^marvel/[^/]+/" + re.sub(r"\\\{[a-z_]+\\\}", "[^/]+", re.escape(stream.pattern)) + "$")
-
-
-_KEY_RE = {s.name: _pattern(s) for s in _BY_MODEL.values()}
+_MODELS = frozenset(s.model for s in Streams.all() if not s.queryable)
+"""Models that travel on published streams (one model may have several: a drone's state and its team state)."""
 
 
 class Admission:
@@ -33,10 +25,10 @@ class Admission:
     def check(self, key: str, msg: BaseModel) -> str | None:
         """None to take `msg` (decoded from a sample on `key`), else why not: `unexpected` (not this key's
         stream), `wrong_key` (a drone's message on another drone's key), `stale` or `duplicate`."""
-        stream = _BY_MODEL.get(type(msg))
-        if stream is None:
+        if type(msg) not in _MODELS:
             return None
-        if not _KEY_RE[stream.name].match(key):
+        stream = Streams.for_key(key)
+        if stream is None or stream.queryable or type(msg) is not stream.model:
             return "unexpected"
         if "agent" in stream.parts and getattr(msg, "agent", None) != stream.part_of(
                 "/".join(key.split("/")[:2]), key, "agent"):
