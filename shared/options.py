@@ -283,21 +283,22 @@ def from_options(cls: type, ns: argparse.Namespace, **given: Any) -> Any:
     return _build(cls, (), values, given)
 
 
-def _build(cls: type, path: tuple[str, ...], values: dict[tuple[str, ...], Any], given: dict[str, Any]) -> Any:
-    kwargs: dict[str, Any] = dict(given)
+def _changes(cls: type, path: tuple[str, ...], values: dict[tuple[str, ...], Any], base: Any) -> dict[str, Any]:
+    """Field name -> value for the fields of `cls` at `path` that `values` sets: directly, or inside a nested
+    settings class (that field's `base` value, or its default, with the given ones replaced)."""
+    out: dict[str, Any] = {}
     for f in dataclasses.fields(cls):
-        if f.name in kwargs:
-            continue
         here = (*path, f.name)
         if here in values:
-            kwargs[f.name] = values[here]
+            out[f.name] = values[here]
         elif any(k[:len(here)] == here for k in values):  # a nested settings class with options given
-            base = _default(f)
-            sub = _build(type(base), here, values, {})
-            kwargs[f.name] = dataclasses.replace(base, **{
-                g.name: getattr(sub, g.name) for g in dataclasses.fields(sub)
-                if any(k[:len(here) + 1] == (*here, g.name) for k in values)})
-    return cls(**kwargs)
+            inner = getattr(base, f.name) if base is not None else _default(f)
+            out[f.name] = dataclasses.replace(inner, **_changes(type(inner), here, values, inner))
+    return out
+
+
+def _build(cls: type, path: tuple[str, ...], values: dict[tuple[str, ...], Any], given: dict[str, Any]) -> Any:
+    return cls(**{**_changes(cls, path, values, None), **given})
 
 
 def to_argv(settings: Any, skip: tuple[str, ...] = ()) -> list[str]:
@@ -332,13 +333,11 @@ def _pair(flag: str, text: str) -> list[str]:
 
 
 def _nested_default(cls: type, path: tuple[str, ...]) -> Any:
-    obj: Any = None
-    for i, name in enumerate(path):
-        f = _field(cls if obj is None else type(obj), name)
-        if i == len(path) - 1:
-            return _default(f) if obj is None else getattr(obj, name)
-        obj = _default(f) if obj is None else getattr(obj, name)
-    return MISSING
+    """The default of an option field: of a nested one, the attribute of its outer field's default instance."""
+    value = _default(_field(cls, path[0]))
+    for name in path[1:]:
+        value = getattr(value, name)
+    return value
 
 
 def forwarded_to(settings: Any, target: type) -> dict[str, Any]:
