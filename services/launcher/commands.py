@@ -18,6 +18,7 @@ from services.bridge_cf.placement import map_fence
 from services.bridge_cf.service import BridgeCfSettings
 from services.bridge_sim.service import BridgeSimSettings, SimDroneSpec
 from services.dashboard.server import DashboardSettings
+from services.fleet.settings import Fleet
 from services.launcher.settings import UpSettings
 from services.launcher.team import start_poses
 from services.map_server.service import MapServerSettings
@@ -28,6 +29,7 @@ from shared.bus.zenoh_bus import BusSettings
 from shared.coord.arbiter import ArbiterSettings
 from shared.options import forwarded_to, to_argv
 from shared.world.config import WorldConfig
+from shared.world.maps import GridMap
 from shared.world.mapspec import load_one
 
 
@@ -68,15 +70,12 @@ def mission_children(settings: UpSettings, endpoint: str, run_id: str, snapshot:
     """
     grid = load_one(settings.map)
     drones = drones if drones is not None else start_poses(settings)
-    cell = WorldConfig().cell_size_m
-    (h, w), (sc, sr) = grid.shape, grid.start_cell
-    fence: tuple[float, float, float, float] = (-sc * cell, -sr * cell, (w - 1 - sc) * cell, (h - 1 - sr) * cell)
+    fleet = settings.fleet()
+    fence = _fence(grid, fleet if settings.crazyflies else None)
     bus = BusSettings(connect=(endpoint,), run_id=run_id, **forwarded_to(settings, BusSettings))
     team = tuple(d[0] for d in drones)
-    fleet = settings.fleet()
     bridge: Child
     if fleet is not None and settings.crazyflies:
-        fence = map_fence(fleet, grid, cell)  # the map cut to the arena
         bridge = Child("bridge-crazyflie", "bridge-crazyflie", BridgeCfSettings(
             fleet_path=settings.crazyflies, cache_dir=str(Path(settings.out) / "cf-toc-cache"),
             **forwarded_to(settings, BridgeCfSettings)), bus)
@@ -104,11 +103,19 @@ def mission_children(settings: UpSettings, endpoint: str, run_id: str, snapshot:
     return children
 
 
+def _fence(grid: GridMap, fleet: Fleet | None) -> tuple[float, float, float, float]:
+    """The arbiter's geofence [m, map frame: x_min, y_min, x_max, y_max]: the map's extent, cut to the arena of a
+    radio fleet."""
+    cell = WorldConfig().cell_size_m
+    if fleet is not None:
+        return map_fence(fleet, grid, cell)
+    (h, w), (sc, sr) = grid.shape, grid.start_cell
+    return -sc * cell, -sr * cell, (w - 1 - sc) * cell, (h - 1 - sr) * cell
+
+
 def mission_fence(settings: UpSettings) -> tuple[float, float, float, float]:
     """The geofence the mission's arbiter gets [m, map frame: x_min, y_min, x_max, y_max]."""
-    arbiter = next(c for c in mission_children(settings, "tcp/127.0.0.1:7447", "fence") if c.name == "arbiter")
-    fence: tuple[float, float, float, float] = arbiter.settings.rules.fence_m
-    return fence
+    return _fence(load_one(settings.map), settings.fleet() if settings.crazyflies else None)
 
 
 def service_commands(settings: UpSettings, endpoint: str, run_id: str, snapshot: str | None = None,
