@@ -392,7 +392,8 @@ def test_that_a_planner_or_sensor_that_disagrees_with_the_map_servers_mission_ex
                     "field of view 90 deg differs from the mission's 120 deg"),
             "range": (["planner", "--agent", "cf2", "--team", "cf1,cf2", "--range", "12"],
                       "sensor range 12 m differs from the mission's 10 m"),
-            "team": (["planner", "--agent", "cf1", "--team", "cf1,cf3,cf2"], "team cf1,cf3,cf2 differs"),
+            # each planner case flies its own id: two cases on one id race for it ("already running")
+            "team": (["planner", "--agent", "cf3", "--team", "cf1,cf3,cf2"], "team cf1,cf3,cf2 differs"),
             "sensor-map": (["sensor-sim", "--map", "generated:2"], "is not the mission's gen-1"),
             "sensor-fov": (["sensor-sim", "--map", "generated:1", "--fov", "90"], "field of view 90 deg differs"),
         }
