@@ -43,6 +43,7 @@ from typing import Any, Generic, TypeVar
 from shared.bus.streams import Stream, Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.coord.liveness import PeerWatch
+from shared.msgs.codec import HeaderStamper
 from shared.msgs.models import Heartbeat, MissionEnd
 
 INBOX_SIZE = 10_000
@@ -90,6 +91,10 @@ class Runtime:
         """Units of work done (counted by the service; sent in every heartbeat)."""
         self.ended: MissionEnd | None = None
         """The `MissionEnd` that stopped this service, if one did."""
+        self.also: dict[str, HeaderStamper] = {}
+        """Further instances of this service's role that this process serves (`serve_also`), with their stampers."""
+        self.counts: dict[str, tuple[int, int]] = {}
+        """(errors, decisions) of each of `also` (set by the service; sent in their heartbeats)."""
         self._loops = 0
         self._last_hb = -1e9
         self._hb_loops = 0
@@ -136,8 +141,19 @@ class Runtime:
         self.bus.subscribe(stream, on_msg, **parts)
 
     def announce(self) -> None:
-        """Declare this instance's liveliness token (once it listens; others wait for it)."""
+        """Declare this instance's liveliness token (once it listens; others wait for it), and those of `also`."""
         self.bus.claim(unique=False)
+        for instance in self.also:
+            self.bus.declare_alive(self.bus.role, instance)
+
+    def serve_also(self, instance: str) -> HeaderStamper:
+        """Serve a further instance of this role from this process (a planner process that plans for several
+        drones): `announce` declares its liveliness token and every heartbeat goes out for it too, from the stamper
+        returned (its messages' sender, `<role>-<instance>`). Check it is free first (`service_runtime`'s
+        `unique`)."""
+        stamp = HeaderStamper(f"{self.bus.role}-{instance}"[:32])
+        self.also[instance] = stamp
+        return stamp
 
     def next(self, timeout_s: float) -> Received[Any] | None:
         """The next inbox item, or None after `timeout_s`; also sends the heartbeat when due."""
@@ -171,10 +187,16 @@ class Runtime:
         hz = (self._loops - self._hb_loops) / dt if self._last_hb > 0 else 0.0
         self._last_hb, self._hb_loops = now, self._loops
         b = self.bus
+        rejected = b.rejections.total + self.dropped
         b.publish(Streams.HEARTBEAT, Heartbeat(hdr=b.stamp(), role=b.role, ok=True, loop_hz=float(hz),
-                                               rejected=b.rejections.total + self.dropped, progress=self._loops,
+                                               rejected=rejected, progress=self._loops,
                                                errors=self.errors, decisions=self.decisions),
                   role=b.role, instance=b.instance)
+        for instance, stamp in self.also.items():
+            errors, decisions = self.counts.get(instance, (0, 0))
+            b.publish(Streams.HEARTBEAT, Heartbeat(hdr=stamp(), role=b.role, ok=True, loop_hz=float(hz),
+                                                   rejected=rejected, progress=self._loops, errors=errors,
+                                                   decisions=decisions), role=b.role, instance=instance)
 
 
 def freeze_startup_objects() -> None:

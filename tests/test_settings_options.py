@@ -35,6 +35,7 @@ from services.planner.settings import PlannerSettings
 from services.sensor_sim.service import SensorSettings
 from shared.bus.zenoh_bus import BusSettings
 from shared.coord.arbiter import ArbiterSettings
+from shared.errors import ConfigError
 from shared.eval.bench import BenchSettings
 from shared.options import OPTION_KEY, Option, add_options, from_options, option, option_fields, to_argv
 
@@ -44,11 +45,11 @@ OVERRIDES: dict[type, dict[str, Any]] = {
                  "max_error_share": 0.25, "bridge": "sim", "crazyflies": None, "bridge_instance": "radio-b",
                  "services": (), "connect": None, "endpoint": "tcp/127.0.0.1:7999", "security": None,
                  "faults": "drop=0.05,seed=3", "dashboard_port": 8123, "host": "base-1", "run_id": "run-42",
-                 "mission": "m2", "resume": None},
+                 "mission": "m2", "resume": None, "planner_processes": None},
     MapServerSettings: {"map": "generated:7", "fov_deg": 90.0, "range_m": 12.5, "done_coverage": 0.95,
                         "team": ("cf1", "cf2")},
     SensorSettings: {"fov_deg": 90.0, "range_m": 12.5},
-    PlannerSettings: {"agent": "cf2", "team": ("cf1", "cf2"), "planner": "nearest", "fov_deg": 90.0,
+    PlannerSettings: {"agent": "cf2", "agents": (), "team": ("cf1", "cf2"), "planner": "nearest", "fov_deg": 90.0,
                       "range_m": 12.5},
     BridgeSimSettings: {"drones": (SimDroneSpec("cf1", -4.0, 0.5, math.radians(270.0)), SimDroneSpec("cf2", 3.0, 4.0)),
                         "rt_priority": 20, "realtime": False},
@@ -168,7 +169,7 @@ LAUNCHER_ONLY = {
 }
 """`UpSettings` fields the launcher itself uses (the run id and resume reach children as the launcher's own
 `run_id` argument and the snapshot it copies)."""
-DERIVED = {"agents", "seed", "crazyflies", "dashboard_port", "realtime"}
+DERIVED = {"agents", "seed", "crazyflies", "dashboard_port", "realtime", "planner_processes"}
 """Fields a child gets through what the launcher works out from them (checked below one by one)."""
 
 
@@ -232,6 +233,25 @@ def test_that_every_forwarded_up_setting_reaches_the_child_that_uses_it() -> Non
     rt = [c.name for c in mission_children(dataclasses.replace(s, realtime=True), "tcp/127.0.0.1:7447", "run-42")
           if parse("service", c.argv()[1:], c.service).realtime]
     assert sorted(rt) == ["arbiter", "map-server", "sensor-sim"]
+
+
+def test_that_planner_processes_split_the_team_in_order_and_each_drone_keeps_its_seed() -> None:
+    s = UpSettings(agents=10, map="generated:0", seed=5, planner_processes=3)
+    planners = {n: read for n, (read, _bus, _m) in _children_read_back(s).items() if n.startswith("planner-")}
+    team = tuple(f"cf{i + 1}" for i in range(10))
+    assert {n: p.served for n, p in planners.items()} == {
+        "planner-cf1": team[0:3], "planner-cf4": team[3:7], "planner-cf8": team[7:10]}
+    for p in planners.values():
+        assert p.team == team
+        assert [p.for_drone(a).seed for a in p.served] == [s.seed + team.index(a) for a in p.served]
+    alone = _children_read_back(dataclasses.replace(s, planner_processes=None, agents=8))
+    assert sorted(n for n in alone if n.startswith("planner-")) == sorted(f"planner-cf{i + 1}" for i in range(8))
+    assert all(alone[f"planner-cf{i + 1}"][0].agent == f"cf{i + 1}" for i in range(8))  # --agent, as ever
+    sizes = [len(g) for g in dataclasses.replace(s, planner_processes=None, agents=49).planner_groups(
+        [f"cf{i + 1}" for i in range(49)])]
+    assert len(sizes) == 13 and sum(sizes) == 49 and max(sizes) - min(sizes) <= 1  # 4 per process, evened out
+    with pytest.raises(ConfigError, match="secure profile runs one planner per drone"):
+        dataclasses.replace(s, security="/tmp/sec", endpoint="tls/127.0.0.1:7447")
 
 
 def test_that_the_radio_bridge_gets_the_fleet_file_and_instance(tmp_path: Path) -> None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import subprocess
 import sys
@@ -100,15 +101,17 @@ def time_to(curve: list[list[float]], level: float) -> float | None:
 
 
 def run_one(map_spec: str, agents: int, planner: str, speed: float, max_time_s: float, out: Path,
-            lockstep: bool, field_m: float | None) -> dict[str, Any]:
-    """One mission (and its lockstep twin) at one team size, its run folder and log under `out`; the figures."""
+            lockstep: bool, field_m: float | None, drones_per_planner: int | None = None) -> dict[str, Any]:
+    """One mission (and its lockstep twin) at one team size, its run folder and log under `out`; the figures.
+    `drones_per_planner`: drones per planner process (`marvel up --planner-processes`; None: marvel's default)."""
     grid = load_one(map_spec)
     seed = episode_seed(grid.name)
     run_dir = out / f"n{agents}-{grid.name}"
     cmd = [sys.executable, "-m", "services.cli", "up", "--agents", str(agents), "--map", map_spec, "--planner",
            planner, "--seed", str(seed), "--speed", f"{speed:g}", "--mission", f"scale{agents}", "--no-monitor",
            "--out", str(run_dir), "--max-time", f"{max_time_s:g}",
-           *(["--takeoff-field", f"{field_m:g}"] if field_m is not None else [])]
+           *(["--takeoff-field", f"{field_m:g}"] if field_m is not None else []),
+           *(["--planner-processes", str(math.ceil(agents / drones_per_planner))] if drones_per_planner else [])]
     t0 = time.monotonic()
     with (out / f"n{agents}-{grid.name}.log").open("wb") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
@@ -126,7 +129,8 @@ def run_one(map_spec: str, agents: int, planner: str, speed: float, max_time_s: 
     kinds = watch.by_kind()
     cpu_total = sum(r["cpu_s"] for r in kinds.values())
     row: dict[str, Any] = {
-        "agents": agents, "map": map_spec, "seed": seed, "planner": planner, "speed": speed, "exit_code": code,
+        "agents": agents, "planner_processes": kinds.get("planner", {}).get("processes"),
+        "map": map_spec, "seed": seed, "planner": planner, "speed": speed, "exit_code": code,
         "end": report["end_reason"], "coverage": report["coverage"], "wall_s": wall_s, "duration_s": duration_s,
         "time_to_99_s": time_to(report["coverage_curve"], 0.99),
         "loop_ms_p50": report.get("loop_ms_p50"), "loop_ms_p99": report.get("loop_ms_p99"),
@@ -203,6 +207,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-time", type=float, default=900.0, help="wall-time limit of one mission [s]")
     p.add_argument("--takeoff-field", type=float, default=None, metavar="M",
                    help="take-off field radius for every team size (marvel up --takeoff-field; the lockstep twin too)")
+    p.add_argument("--drones-per-planner", type=int, default=None, metavar="K",
+                   help="drones per planner process at every team size (default: marvel up's own split)")
     p.add_argument("--no-lockstep", action="store_true", help="skip the lockstep twin of each mission")
     p.add_argument("--out", default="runs/scale", help="folder for scale.json and scale.md")
     p.add_argument("--runs", default="runs/scale", help="folder for the missions' run folders and logs")
@@ -214,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     for n in (int(v) for v in args.teams.split(",")):
         for m in args.maps.split(","):
             rows.append(run_one(m, n, args.planner, args.speed, args.max_time, Path(args.runs), not args.no_lockstep,
-                                args.takeoff_field))
+                                args.takeoff_field, args.drones_per_planner))
             r = rows[-1]
             print(f"{n} drones on {m}: {r['end']}, {100 * r['coverage']:.2f} %, loop p99 {_f(r['loop_ms_p99'])} ms, "
                   f"plan p95 {_f(r['plan_ms_p95'])} ms, longest {r['max_path_m']:.1f} m "

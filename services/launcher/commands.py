@@ -97,9 +97,11 @@ def mission_children(settings: UpSettings, endpoint: str, run_id: str, snapshot:
     ]
     if settings.dashboard_port is not None:
         children.append(Child("dashboard", "dashboard", DashboardSettings(port=settings.dashboard_port), bus))
-    for i, a in enumerate(team):
-        children.append(Child(f"planner-{a}", "planner", PlannerSettings(
-            agent=a, team=team, seed=settings.seed + i, **forwarded_to(settings, PlannerSettings)), bus))
+    for group in settings.planner_groups(team):  # drone i's planner seed: seed + i, also within a group
+        served = {"agent": group[0]} if len(group) == 1 else {"agents": group}
+        children.append(Child(f"planner-{group[0]}", "planner", PlannerSettings(
+            team=team, seed=settings.seed + team.index(group[0]), **served,
+            **forwarded_to(settings, PlannerSettings)), bus))
     return children
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -23,8 +25,14 @@ from shared.world.config import WorldConfig
 SNAPSHOT_FILE = "map.snapshot"
 """The map server's snapshot in a run folder."""
 
+DRONES_ALONE = 8
+"""Up to this many drones, each has a planner process of its own by default (`UpSettings.planner_processes`)."""
+DRONES_PER_PLANNER = 4
+"""Beyond `DRONES_ALONE` drones, a planner process plans for this many by default: the map replica, its graph and
+the bus session are paid once per process, not per drone."""
+
 SERVICE_NAMES = ("map-server", "sensor-sim", "arbiter", "bridge", "planners", "monitor", "dashboard")
-"""What `services` may name (also `planner-<agent>` for one drone's planner)."""
+"""What `services` may name (also `planner-<agent>` for one planner process, named for its first drone)."""
 
 
 def host_name() -> str:
@@ -64,6 +72,11 @@ class UpSettings:
         orphan_land_s: The arbiter lands a drone whose planner has been lost this long (no standby took it over).
         max_error_share: A mission in which a planner's decisions failed (exceptions; the drone stepped to a
             neighbour instead) more often than this share ends with a non-zero exit, naming the planner.
+        planner_processes: Planner processes for the team: each plans for a contiguous share of the drones (sizes
+            within one of each other) on one map replica (`marvel service planner --agents`), named for its
+            first drone (`planner-cf1`). None: one process per drone up to `DRONES_ALONE` drones, beyond that
+            `DRONES_PER_PLANNER` drones per process. The secure profile keeps one per drone: each planner's
+            credential may write only its own drone's keys.
         planner_nice: Planners run this many nice steps below the other services: they are the CPU-heavy ones,
             the map, sensor, arbiter and bridge carry the latency-critical message loop.
         realtime: The router (this launcher, or its router process) and the services of
@@ -121,6 +134,10 @@ class UpSettings:
     grace_s: float = option(4.0, flag="--grace", unit="s",
                             help="time children get to exit after SIGINT before SIGKILL")
     stall_s: float = option(60.0, flag="--stall", unit="s", help="stop when the coverage has not grown this long")
+    planner_processes: int | None = option(None, flag="--planner-processes", metavar="N",
+                                           help="planner processes for the team, each planning for a share of the "
+                                           f"drones on one map replica (default: one per drone up to "
+                                           f"{DRONES_ALONE} drones, then {DRONES_PER_PLANNER} drones per process)")
     planner_nice: int = option(5, flag="--planner-nice", help="planners run this many nice steps below the other "
                                "services")
     realtime: bool = option(True, flag="--no-realtime", help="keep the router, sensor, map server and arbiter at "
@@ -214,6 +231,12 @@ class UpSettings:
                     raise ConfigError(f"--security: endpoint {ep} is not TLS: use tls/{ep.partition('/')[2]}")
         if self.run_id is not None and not RUN_ID_RE.match(self.run_id):
             raise ConfigError(f"invalid run id {self.run_id!r}")
+        if self.planner_processes is not None and not 1 <= self.planner_processes <= self.agents:
+            raise ConfigError(f"--planner-processes must be within 1-{self.agents} (the team), got "
+                              f"{self.planner_processes}")
+        if self.security is not None and self.planner_processes not in (None, self.agents):
+            raise ConfigError("--planner-processes with --security: the secure profile runs one planner per drone "
+                              "(each planner's credential writes only its own drone's keys)")
         if self.dashboard_port is not None and not 0 < self.dashboard_port < 65536:
             raise ConfigError(f"dashboard port must be within 1-65535, got {self.dashboard_port}")
         if self.dashboard_port is not None and self.security is not None:
@@ -240,6 +263,15 @@ class UpSettings:
         if name.startswith("bridge-"):
             return "bridge" in self.services
         return name.startswith("planner-") and "planners" in self.services
+
+    def planner_groups(self, team: Sequence[str]) -> list[tuple[str, ...]]:
+        """The drones of each planner process, in team order (`planner_processes`)."""
+        n = len(team)
+        k = self.planner_processes or (n if n <= DRONES_ALONE or self.security is not None
+                                       else math.ceil(n / DRONES_PER_PLANNER))
+        k = max(1, min(k, n))
+        edges = [round(i * n / k) for i in range(k + 1)]
+        return [tuple(team[edges[i]:edges[i + 1]]) for i in range(k)]
 
     def world_config(self) -> WorldConfig:
         """The world settings of this mission's sensor."""

@@ -216,7 +216,8 @@ def _identities(settings: UpSettings, team: list[str]) -> list[tuple[str, str]]:
              "bridge-sim" if settings.bridge == "sim" else "bridge-crazyflie":
                  ("bridge", "sim" if settings.bridge == "sim" else settings.bridge_instance)}
     out += [ident for name, ident in fixed.items() if settings.runs(name)]
-    return out + [("planner", a) for a in team if settings.runs(f"planner-{a}")]
+    return out + [("planner", a) for g in settings.planner_groups(team) if settings.runs(f"planner-{g[0]}")
+                  for a in g]
 
 
 def _check_credentials(settings: UpSettings, team: list[str]) -> None:

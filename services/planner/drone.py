@@ -51,7 +51,9 @@ class DronePlanner:
     """One drone's decision cycle over its map replica (`sync`) and the team's states, goals and intents (no
     threads; messages and time passed in)."""
 
-    def __init__(self, settings: PlannerSettings, info: MapInfo, planner: Planner) -> None:
+    def __init__(self, settings: PlannerSettings, info: MapInfo, planner: Planner,
+                 sync: ReplicaSync | None = None) -> None:
+        """`sync`: the map replica of the process, shared by the drones it plans for (one of our own if None)."""
         self.s = settings
         self.cfg = settings.world_config()
         self.frame = MapFrame((info.start_col, info.start_row), info.cell_m)
@@ -64,7 +66,7 @@ class DronePlanner:
         self.orphans: set[str] = set()
         """Teammates whose planner is lost: their drones hold where they are; their targets, claims and expected
         views are dropped so that this planner re-plans their area."""
-        self.sync = ReplicaSync(info, self.cfg, settings.agent, settings.delta_recovery)
+        self.sync = sync or ReplicaSync(info, self.cfg, (settings.agent,), settings.delta_recovery)
         """The map replica and its synchronisation with the map server."""
         self.phase = Phase.START
         """START -> (decide) -> WAIT_GOAL -> FLYING -> ARRIVED -> (decide) ...; DONE once nothing is left."""
@@ -176,11 +178,11 @@ class DronePlanner:
         if now < self.hold_until:
             return False
         if self.phase == Phase.START:
-            scan_in = self.scan_wait_over or self.sync.own_scan_seen
+            scan_in = self.scan_wait_over or self.s.agent in self.sync.scanned
             return scan_in or now - self.arrived_at > self.s.arrival_wait_s
         if self.phase == Phase.ARRIVED:
             gid = self.goal.goal_id if self.goal is not None else -1
-            return gid in self.sync.seen_arrival or now - self.arrived_at > self.s.arrival_wait_s
+            return gid in self.sync.arrivals[self.s.agent] or now - self.arrived_at > self.s.arrival_wait_s
         return False
 
     def _goal_of(self, agent: str) -> Goal | None:

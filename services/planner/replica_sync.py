@@ -23,12 +23,14 @@ that, or once a gap stays open for `RecoverySettings.give_up_s`, the replica re-
 
 
 class ReplicaSync:
-    """One planner's replica of the mission map and where it stands against the map server's."""
+    """One planner process's replica of the mission map, shared by the drones it plans for, and where it stands
+    against the map server's."""
 
-    def __init__(self, info: MapInfo, cfg: WorldConfig, agent: str, recovery: RecoverySettings) -> None:
+    def __init__(self, info: MapInfo, cfg: WorldConfig, agents: tuple[str, ...], recovery: RecoverySettings) -> None:
         self.map = PlanningMap(info.height, info.width, (info.start_col, info.start_row), cfg)
-        self.agent = agent
-        """The drone whose scans `own_scan_seen` and `seen_arrival` follow."""
+        self.agents = agents
+        """The drones whose scans `scanned` and `arrivals` follow (those the planner process plans for)."""
+        self.name = ",".join(agents)
         self.recovery = recovery
         self.synced = False
         self.need_snapshot = True
@@ -45,10 +47,10 @@ class ReplicaSync:
         """Revisions asked for again (`MapDeltaNack`), over the run."""
         self.resyncs = 0
         """Snapshot re-syncs after a gap (not the first load, not a map-server restart)."""
-        self.own_scan_seen = False
-        """A scan of `agent` is in the replica."""
-        self.seen_arrival: set[int] = set()
-        """Goal ids whose arrival scan (of `agent`) is in the replica."""
+        self.scanned: set[str] = set()
+        """Drones of `agents` with a scan in the replica."""
+        self.arrivals: dict[str, set[int]] = {a: set() for a in agents}
+        """Per drone of `agents`: goal ids whose arrival scan is in the replica."""
 
     def load_snapshot(self, snap: MapSnapshot) -> tuple[np.ndarray, np.ndarray]:
         """Start from a snapshot, or re-sync after a gap or a map-server restart: the first load takes the snapshot
@@ -75,7 +77,7 @@ class ReplicaSync:
         the missing ones (`missing_revs` asks for them), up to `REORDER_WINDOW` deltas."""
         m = self.map
         if self.epoch is not None and d.epoch != self.epoch:
-            log.warning("%s: the map server restarted (new epoch); re-syncing", self.agent)
+            log.warning("%s: the map server restarted (new epoch); re-syncing", self.name)
             self.synced, self.need_snapshot = False, True
             self.early.clear()
             return
@@ -122,7 +124,7 @@ class ReplicaSync:
         return revs
 
     def _resync(self, why: str) -> None:
-        log.warning("%s: map delta gap (%s); re-syncing from a snapshot", self.agent, why)
+        log.warning("%s: map delta gap (%s); re-syncing from a snapshot", self.name, why)
         self.synced, self.need_snapshot = False, True
         self.early.clear()
         self.gap = None
@@ -133,7 +135,8 @@ class ReplicaSync:
         cells = unpack_cells(d.cells, m.n_cells)
         m.apply(cells, unpack_values(d.values, int(cells.size)), unpack_cells(d.passed, m.n_cells))
         m.rev = d.rev
-        if d.source == self.agent:
-            self.own_scan_seen = True
+        seen = self.arrivals.get(d.source)
+        if seen is not None:
+            self.scanned.add(d.source)
             if d.arrival_goal_id >= 0:
-                self.seen_arrival.add(d.arrival_goal_id)
+                seen.add(d.arrival_goal_id)

@@ -1,6 +1,8 @@
-"""planner: one per drone. Follows the map deltas and the team's states, keeps its own viewpoint graph, and
-publishes the drone's next viewpoint (an intent) each time the drone reaches its current one: asynchronous, each
-drone on its own clock, never lockstep.
+"""planner: for one drone, or several (`--agents`) on one map replica and viewpoint graph. Follows the map deltas
+and the team's states, keeps its own viewpoint graph, and publishes each served drone's next viewpoint (an intent)
+each time that drone reaches its current one: asynchronous, each drone on its own clock, never lockstep, also
+within one process (a drone's decision starts on its own arrival; drones that arrive together are decided one
+after the other in the process's loop).
 
 Cycle: decide -> intent -> the arbiter's goal (approved, or a hold at the drone's pose) -> the drone flies it ->
 `at_goal` -> wait until the map holds the arrival scan (`MapDelta.arrival_goal_id`, at most `arrival_wait_s`)
@@ -20,8 +22,9 @@ import time
 from dataclasses import replace
 
 from services.planner.drone import DronePlanner
+from services.planner.replica_sync import ReplicaSync
 from services.planner.settings import PlannerSettings
-from services.planner.standby import wait_for_orphan
+from services.planner.standby import wait_for_orphans
 from services.runtime import TeamWatch, service_runtime
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import BusSettings
@@ -34,16 +37,19 @@ log = logging.getLogger("marvel.planner")
 
 
 def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.Event | None = None) -> int:
-    """Plan for one drone until stopped (a standby first waits for a drone whose planner is lost)."""
-    planner = make_planner(settings.planner)
+    """Plan for the served drones until stopped (a standby first waits for drones whose planner is lost)."""
     took_over = settings.standby
     if settings.standby:
-        agent = wait_for_orphan(settings, bus_settings, stop)
-        if agent is None:
+        taken = wait_for_orphans(settings, bus_settings, stop)
+        if not taken:
             return 0
-        settings = replace(settings, agent=agent, standby=False)
-    with service_runtime(bus_settings, "planner", settings.agent, stop) as rt:
+        one = {"agent": taken[0]} if len(taken) == 1 else {"agents": taken}
+        settings = replace(settings, standby=False, **one)
+    served = settings.served
+    lead = served[0]
+    with service_runtime(bus_settings, "planner", lead, stop, unique=tuple(("planner", a) for a in served[1:])) as rt:
         bus = rt.bus
+        stamps = {lead: bus.stamp, **{a: rt.serve_also(a) for a in served[1:]}}
         rt.announce()
         info = None
         while info is None and not rt.stop.is_set():
@@ -52,64 +58,85 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
         if info is None:
             return 0
         settings = settings.for_mission(info)
-        core = DronePlanner(settings, info, planner)
-        core.scan_wait_over = took_over  # the drone's surroundings are in the map already: decide at once
-        team = TeamWatch(settings.team, me=f"planner/{settings.agent}")
+        sync = ReplicaSync(info, settings.world_config(), served, settings.delta_recovery)
+        cores = {a: DronePlanner(settings.for_drone(a), info, make_planner(settings.planner), sync) for a in served}
+        for core in cores.values():
+            core.scan_wait_over = took_over  # the drone's surroundings are in the map already: decide at once
+        team = TeamWatch(settings.team, me=f"planner/{lead}")
         team.attach(rt)
         for stream in (Streams.MAP_DELTA, Streams.GOAL, Streams.INTENT, Streams.MISSION):
             rt.subscribe(stream)
-        rt.subscribe(Streams.STATE, agent=settings.agent)  # our drone at the full rate: its arrivals start a decision
-        me = settings.agent  # the teammates at the rate planning needs (`Streams.TEAM_STATE`)
-        bus.subscribe(Streams.TEAM_STATE, lambda m, _k: None if m.agent == me else rt.post(m))
+        for a in served:  # our drones at the full rate: their arrivals start decisions
+            rt.subscribe(Streams.STATE, agent=a)
+        # the teammates at the rate planning needs (`Streams.TEAM_STATE`)
+        bus.subscribe(Streams.TEAM_STATE, lambda m, _k: None if m.agent in cores else rt.post(m))
+        name = ",".join(served)
         while not rt.stop.is_set():
-            if core.sync.need_snapshot:
+            if sync.need_snapshot:
                 snap = bus.query(Streams.MAP_SNAPSHOT, timeout_s=1.0)
                 if snap is not None:
-                    cells, values = core.sync.load_snapshot(snap)
+                    cells, values = sync.load_snapshot(snap)
                     if cells.size:  # the server lost these (restart): give them back
                         bus.publish(Streams.OBSERVATION, Observation(
-                            hdr=bus.stamp(), agent=settings.agent, cells=pack_cells(cells),
-                            values=pack_values(values)), agent=settings.agent)
-                        log.info("%s: sent %d cells the map server had lost", settings.agent, cells.size)
+                            hdr=bus.stamp(), agent=lead, cells=pack_cells(cells), values=pack_values(values)),
+                            agent=lead)
+                        log.info("%s: sent %d cells the map server had lost", name, cells.size)
             for item in rt.drain(0.02):
-                if team.on_item(item.msg, item.t_s):
+                if team.on_item(item.msg, item.t_s) or _take(item.msg, item.t_s, cores, sync):
                     continue
-                match item.msg:
-                    case MapDelta() as delta:
-                        try:
-                            core.sync.on_delta(delta)
-                        except ValueError as e:
-                            bus.rejections.add("content")
-                            log.warning("%s: bad map delta refused: %s", settings.agent, e)
-                    case AgentState() as st if not core.on_state(st, item.t_s):
-                        bus.rejections.add("content")
-                    case Goal() as g if not core.on_goal(g, item.t_s):
-                        bus.rejections.add("content")
-                    case Intent() as it if it.agent != settings.agent and not core.on_intent(it):
-                        bus.rejections.add("content")
-                    case Mission() as ms:
-                        core.sync.on_mission_rev(ms.rev)
-            core.map.track_frontiers()  # once per batch of deltas
+                bus.rejections.add("content")
+            sync.map.track_frontiers()  # once per batch of deltas
             now = time.monotonic()
-            revs = core.sync.missing_revs(now)
-            if revs and core.sync.epoch is not None:
-                nack = MapDeltaNack(hdr=bus.stamp(), agent=settings.agent, epoch=core.sync.epoch, revs=revs)
-                bus.publish(Streams.MAP_DELTA_NACK, nack, agent=settings.agent)
-            before = set(core.orphans)
-            gone = team.lost(now)
-            for agent in core.set_orphans(set(gone) - {settings.agent}):
-                log.warning("%s: the planner of %s is lost (%s): its area is free to re-plan", settings.agent, agent,
-                            gone[agent])
-            for agent in before - core.orphans:
-                log.info("%s: the planner of %s is back", settings.agent, agent)
-            if core.ready(now):
-                intent = core.decide(bus.stamp, now)
-                if intent is not None:
-                    bus.publish(Streams.INTENT, intent, agent=settings.agent)
-                rt.errors, rt.decisions = core.errors, core.n_decisions  # in the next heartbeat
-        log.info("%s: map deltas: %d revisions asked for again, %d snapshot re-syncs after a gap", settings.agent,
-                 core.sync.revs_asked, core.sync.resyncs)
+            revs = sync.missing_revs(now)
+            if revs and sync.epoch is not None:
+                bus.publish(Streams.MAP_DELTA_NACK, MapDeltaNack(hdr=bus.stamp(), agent=lead, epoch=sync.epoch,
+                                                                 revs=revs), agent=lead)
+            _follow_team(team.lost(now), cores, name)
+            for a, core in cores.items():
+                if core.ready(now):
+                    intent = core.decide(stamps[a], now)
+                    if intent is not None:
+                        bus.publish(Streams.INTENT, intent, agent=a)
+            rt.errors, rt.decisions = cores[lead].errors, cores[lead].n_decisions  # in the next heartbeats
+            rt.counts = {a: (c.errors, c.n_decisions) for a, c in cores.items() if a != lead}
+        log.info("%s: map deltas: %d revisions asked for again, %d snapshot re-syncs after a gap", name,
+                 sync.revs_asked, sync.resyncs)
     return 0
+
+
+def _take(msg: object, t_s: float, cores: dict[str, DronePlanner], sync: ReplicaSync) -> bool:
+    """Hand one message to the replica or to every drone's cycle; False for one refused (bad content: the cycles'
+    checks are the same, so the first refusal stands for all)."""
+    match msg:
+        case MapDelta() as delta:
+            try:
+                sync.on_delta(delta)
+            except ValueError as e:
+                log.warning("%s: bad map delta refused: %s", sync.name, e)
+                return False
+        case AgentState() as st:
+            return all(c.on_state(st, t_s) for c in cores.values())
+        case Goal() as g:
+            return all(c.on_goal(g, t_s) for c in cores.values())
+        case Intent() as it:  # a drone's own intent is its cycle's already
+            return all(c.on_intent(it) for a, c in cores.items() if a != it.agent)
+        case Mission() as ms:
+            sync.on_mission_rev(ms.rev)
+    return True
+
+
+def _follow_team(gone: dict[str, str], cores: dict[str, DronePlanner], name: str) -> None:
+    """Tell every drone's cycle which teammates' planners are lost (their areas are free to re-plan), logged
+    once per process."""
+    lost = set(gone) - set(cores)
+    first = next(iter(cores.values()))
+    before = set(first.orphans)
+    for core in cores.values():
+        core.set_orphans(lost)
+    for agent in sorted(lost - before):
+        log.warning("%s: the planner of %s is lost (%s): its area is free to re-plan", name, agent, gone[agent])
+    for agent in sorted(before - lost):
+        log.info("%s: the planner of %s is back", name, agent)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -1,4 +1,5 @@
-"""Settings of one drone's planner process (`marvel service planner`), each field its command-line option."""
+"""Settings of a planner process (`marvel service planner`: one drone, or several sharing one map replica), each
+field its command-line option."""
 
 from __future__ import annotations
 
@@ -15,10 +16,15 @@ from shared.world.config import WorldConfig
 
 @dataclass(frozen=True, kw_only=True)
 class PlannerSettings:
-    """Settings of one drone's planner.
+    """Settings of a planner process.
 
     Attributes:
-        agent: The drone this planner serves.
+        agent: The drone this planner serves (one drone per process).
+        agents: The drones this process plans for (several per process, instead of `agent`): one map replica,
+            one viewpoint graph and one bus session for all, while each drone decides on its own arrivals, as
+            with a process each. Its bus identity is the first drone's; every drone keeps its own liveliness
+            token, heartbeat and message sender (`planner-<agent>`), so teammates, the arbiter and standbys see
+            one planner per drone.
         team: Every drone of the mission, in a fixed order (planners index teammates by it).
         planner: Planner spec (`explorer`, `nearest`, `marvel`, `explorer:restarts=8`, ...).
         fov_deg, range_m: Sensor of the mission (planners score headings with it); None: the mission's, from the
@@ -37,7 +43,9 @@ class PlannerSettings:
             or the mission's revision, shows they exist), and when to give up and re-sync from a snapshot.
     """
 
-    agent: str = option("", flag="--agent", help="drone id (required unless --standby)")
+    agent: str = option("", flag="--agent", help="drone id (required unless --agents or --standby)")
+    agents: tuple[str, ...] = option((), flag="--agents", help="several drone ids, comma-separated: one process "
+                                     "plans for them all on one map replica (instead of --agent)")
     team: tuple[str, ...] = option(flag="--team", help="all drone ids, comma-separated, same order for every planner")
     planner: str = option("explorer", flag="--planner", help="planner spec (see `marvel planners`)")
     fov_deg: float | None = option(None, flag="--fov", unit="deg", help="sensor field of view (default: the "
@@ -58,16 +66,31 @@ class PlannerSettings:
         default_factory=lambda: RecoverySettings(wait_s=0.05, retry_s=0.2, give_up_s=2.0))
 
     def __post_init__(self) -> None:
-        if not self.agent and not self.standby:
-            raise ConfigError("planner: --agent AGENT is required (or --standby)")
+        if self.agent and self.agents:
+            raise ConfigError("planner: give --agent AGENT or --agents A,B,..., not both")
+        if not self.agent and not self.agents and not self.standby:
+            raise ConfigError("planner: --agent AGENT is required (or --agents, or --standby)")
+        if len(set(self.agents)) != len(self.agents):
+            raise ConfigError(f"planner: --agents {','.join(self.agents)} names a drone twice")
         if needs_ground_truth(self.planner):
             raise ConfigError(f"planner {self.planner!r} reads the ground truth, which a mission does not have: "
                               "it runs only in marvel bench")
-        if self.standby and not self.agent:
+        if self.standby and not self.served:
             return
-        if self.agent not in self.team:
-            raise SwarmError(f"agent {self.agent!r} is not in the team {list(self.team)}")
+        for a in self.served:
+            if a not in self.team:
+                raise SwarmError(f"agent {a!r} is not in the team {list(self.team)}")
         self.world_config()  # checks the sensor
+
+    @property
+    def served(self) -> tuple[str, ...]:
+        """The drones this process plans for (`agents`, or the one `agent`; none for a standby that waits)."""
+        return self.agents or ((self.agent,) if self.agent else ())
+
+    def for_drone(self, agent: str) -> PlannerSettings:
+        """The settings of one served drone's decision cycle (`DronePlanner`): `agent` set, `agents` empty, and
+        the drone's own seed (the process's seed plus the drone's place among those it serves)."""
+        return replace(self, agent=agent, agents=(), seed=self.seed + self.served.index(agent))
 
     def world_config(self) -> WorldConfig:
         """World settings with this sensor (protocol defaults for values not given)."""
@@ -81,7 +104,7 @@ class PlannerSettings:
         Raises:
             SwarmError: a FoV, range or team that differs from the map server's (both named).
         """
-        who = f"planner {self.agent}"
+        who = f"planner {','.join(self.served)}"
         fov, rng = mission_sensor(info.identity, self.fov_deg, self.range_m, who)
         team = info.identity.team if info.identity is not None else []
         if team and list(self.team) != team:

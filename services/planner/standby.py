@@ -23,6 +23,9 @@ nothing after watching this long [s]: a standby that starts after a planner died
 go, so "lost" alone would never name it (a drone that has had no goal yet is left alone: its planner may still be
 starting). With the arbiter's default `--orphan-land` of 2 s, a standby started by hand after a planner was lost
 finds the drone landed; raise `--orphan-land` to leave time for that."""
+ORPHAN_GATHER_S = 0.5
+"""After the first orphan, a standby watches this much longer for others [s]: the drones of one planner process
+that plans for several lose their planner together, and the standby takes them over together."""
 FLYING_RECENT_S = 1.0
 """A drone counts as flying if a state in a flying mode came in this recently [s] (a landed one is left alone)."""
 
@@ -53,10 +56,12 @@ def wants_a_planner(st: AgentState, complete: bool) -> bool:
     return st.mode in FLYING or (st.mode == "landed" and not complete)
 
 
-def wait_for_orphan(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.Event | None) -> str | None:
-    """A standby planner: wait until a drone of the team flies without a planner (`orphans`), or stands where the
-    arbiter landed it as an orphan (the arbiter takes it off again once the standby plans for it), confirm with a
-    liveliness query that none is there, and return its id (None if stopped first)."""
+def wait_for_orphans(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.Event | None
+                     ) -> tuple[str, ...]:
+    """A standby planner: wait until drones of the team fly without a planner (`orphans`), or stand where the
+    arbiter landed them as orphans (the arbiter takes them off again once the standby plans for them), gather
+    those that go within `ORPHAN_GATHER_S` of the first (one planner process's drones), confirm with a liveliness
+    query that no planner is there, and return their ids in team order (none if stopped first)."""
     with service_runtime(bus_settings, "planner", f"standby-{os.getpid() % 1_000_000}", stop) as rt:
         watch = TeamWatch(settings.team, me=f"planner/{rt.bus.instance}")
         watch.attach(rt)
@@ -67,6 +72,8 @@ def wait_for_orphan(settings: PlannerSettings, bus_settings: BusSettings, stop: 
         planned: set[str] = set()
         complete = False
         since = time.monotonic()
+        found: dict[str, str] = {}
+        first_at = 0.0
         while not rt.stop.is_set():
             for item in rt.drain(0.1):
                 msg = item.msg
@@ -81,7 +88,16 @@ def wait_for_orphan(settings: PlannerSettings, bus_settings: BusSettings, stop: 
             now = time.monotonic()
             for agent, why in orphans(watch.lost(now), flying, watch.known(), settings.team, now, since,
                                       planned).items():
-                if not rt.bus.live_instances("planner", agent, 0.3):
-                    log.warning("standby: taking over %s (its planner: %s)", agent, why)
-                    return agent
-    return None
+                if agent not in found and not rt.bus.live_instances("planner", agent, 0.3):
+                    first_at = first_at or now
+                    found[agent] = why
+            if found and now - first_at >= ORPHAN_GATHER_S:
+                taken = tuple(a for a in (settings.team or sorted(found))  # still free: not taken meanwhile
+                              if a in found and not rt.bus.live_instances("planner", a, 0.3))
+                if not taken:
+                    found, first_at = {}, 0.0
+                    continue
+                for agent in taken:
+                    log.warning("standby: taking over %s (its planner: %s)", agent, found[agent])
+                return taken
+    return ()
