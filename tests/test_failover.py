@@ -114,6 +114,64 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path,
         assert min(taken) <= 2.0 + 1.0  # target 2 s; measured figure in the campaign
 
 
+@pytest.mark.timeout(400)
+def test_that_a_standby_takes_over_every_drone_of_a_killed_planner_process_that_served_two(tmp_path: Path) -> None:
+    """Per-host planning: four drones in two planner processes (cf1,cf2 and cf3,cf4). SIGKILL of the second:
+    one standby takes both drones over together, neither is landed as an orphan, and the team finishes."""
+    mission = "fo3"
+    proc, ep = start_up(tmp_path, mission, 4, "generated:3", "--speed", "20", "--max-time", "300",
+                        "--max-restarts", "0", "--orphan-land", "3", "--planner-processes", "2")
+    procs = [proc]
+    try:
+        bus = client(ep, mission)
+        cov: list[float] = []
+        intents: list[tuple[float, Intent]] = []
+        goals: list[tuple[float, Goal]] = []
+        lock = threading.Lock()
+        bus.subscribe(Streams.MISSION, lambda m, _k: cov.append(m.coverage))
+
+        def on_intent(m: Intent, _k: str) -> None:
+            with lock:
+                intents.append((time.monotonic(), m))
+
+        def on_goal(m: Goal, _k: str) -> None:
+            with lock:
+                goals.append((time.monotonic(), m))
+
+        bus.subscribe(Streams.INTENT, on_intent)
+        bus.subscribe(Streams.GOAL, on_goal)
+        procs.append(spawn("service", "planner", "--standby", "--team", TEAM, "--connect", ep, "--mission",
+                           mission, log=tmp_path / "standby.log"))
+        await_for(lambda: bool(cov) and cov[-1] > 0.3, 200, "a third of the map")
+        assert group_member_with(proc.pid, "--agent cf") is None  # no process of a single drone
+        pid = group_member_with(proc.pid, "--agents cf3,cf4")
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        rc = proc.wait(300)
+        bus.close()
+    finally:
+        stop(procs)
+    run = tmp_path / "latest"
+    report = json.loads((run / "report.json").read_text())
+    assert_safe(run, "generated:3", 4)
+    assert rc == 0, (tmp_path / "up.log").read_text()[-2000:]
+    assert report["end_reason"] == "coverage" and report["coverage"] > 0.99
+    assert report["exit_codes"]["planner-cf3"] == -signal.SIGKILL and "planner-cf4" not in report["exit_codes"]
+    standby_log = (tmp_path / "standby.log").read_text()
+    assert "standby: taking over cf3" in standby_log and "standby: taking over cf4" in standby_log
+    assert "landing it" not in (run / "logs" / "arbiter.log").read_text()  # no orphan landing
+    events = [(e["kind"], e["who"]) for e in report["events"]]
+    for agent in ("cf3", "cf4"):  # each drone's planner came back in the standby, and its drone flew on
+        assert ("standby_takeover", f"planner-{agent}") in events, report["events"]
+        new = {it.hdr.seq for t, it in intents if t > t_kill and it.agent == agent}
+        taken = [t - t_kill for t, g in goals if t > t_kill and g.agent == agent and not g.hold
+                 and g.intent_seq in new]
+        assert taken, f"{agent} never flew again"
+        print(f"standby: {agent}'s first approved goal {min(taken):.2f} s after the kill")
+        assert min(taken) <= 3.0
+
+
 def _fair_share(paths: dict[str, float], agent: str) -> tuple[float, float]:
     """(agent's path, mean of its teammates') [m]."""
     others = [v for a, v in paths.items() if a != agent]

@@ -9,7 +9,7 @@ from services.launcher.settings import UpSettings
 
 HOSTS = (("base", "map-server,arbiter,monitor", "base station: the router, map server, arbiter and monitor"),
          ("fleet", "bridge,sensor-sim", "fleet host: the drone bridge (radios) and the virtual sensor"),
-         ("planning", "planners", "planning host: one planner per drone"))
+         ("planning", "planners", "planning host: the planners (per drone, or per share: --planner-processes)"))
 """The lab split `--print-commands` prints: host name, its services, what it is."""
 
 

@@ -77,8 +77,8 @@ def write_report(out: Path, view: MissionView, info: MapInfo | None, snap: MapSn
         fig.savefig(out / "map.png", dpi=110)
         plt.close(fig)
     lines = [f"# Mission {extra.get('mission', '')}", "",
-             (f"map {extra.get('map', '')}, {extra.get('agents', '')} drones, planner {extra.get('planner', '')}, "
-              f"end: {extra.get('end_reason', '')}"), "",
+             (f"map {extra.get('map', '')}, {extra.get('agents', '')} drones, planner {extra.get('planner', '')}"
+              f"{_processes(extra.get('planner_processes'))}, end: {extra.get('end_reason', '')}"), "",
              f"run {extra.get('run_id', '')}, "
              + (f"resumed from {extra['resumed_from']}" if extra.get("resumed_from") else "from an empty belief"),
              "",
@@ -161,6 +161,14 @@ def exit_text(code: int | None) -> str:
 def _cell(text: str) -> str:
     """Text for a markdown table cell (no bars, no line breaks)."""
     return text.replace("|", "\\|").replace("\n", " ")
+
+
+def _processes(groups: list[list[str]] | None) -> str:
+    """`` in N planner processes (cf1-cf4, ...)`` when a process plans for several drones; nothing otherwise."""
+    if not groups or all(len(g) == 1 for g in groups):
+        return ""
+    names = [g[0] if len(g) == 1 else f"{g[0]}-{g[-1]}" for g in groups]
+    return f" in {len(groups)} planner processes ({', '.join(names)})"
 
 
 def _modes_line(modes: dict[str, str]) -> str:

@@ -13,7 +13,7 @@ Every setting is checked before any process starts (a bad one is a `SwarmError`)
 folder `out/<time>-<mission>/` (`out/latest` points at it) and has a unique run id; its map server resumes only its
 own snapshot (after a restart by the launcher), or, with `resume`, an earlier run's of the same mission and map.
 
-Start-up order: map server (its token means it listens) -> sensor, arbiter, bridge -> one planner per drone.
+Start-up order: map server (its token means it listens) -> sensor, arbiter, bridge -> the planners.
 Take-off poses are the lockstep benchmark's start state for the same map and seed, so service-mode and lockstep
 runs start alike. Shutdown: land-all, SIGINT to every child, SIGKILL after `grace_s`; nothing is left behind.
 """
@@ -522,6 +522,7 @@ def _report(settings: UpSettings, out: Path, run_id: str, source: Path | None, v
         extra = {
             "mission": settings.mission, "map": settings.map, "agents": settings.agents,
             "planner": settings.planner, "seed": settings.seed, "time_scale": settings.time_scale,
+            "planner_processes": [list(g) for g in settings.planner_groups(team)],
             "end_reason": end_reason, "wall_time_s": time.monotonic() - t_start, "exit_codes": codes,
             "restarts": children.restarts,
             "fov_deg": settings.fov_deg, "range_m": settings.range_m, "bridge": settings.bridge,
