@@ -4,14 +4,16 @@ broken by detours, refused targets are avoided, teammates' flights are claimed."
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
-from services.planner.drone import DronePlanner
+from services.planner.drone import DronePlanner, TeammateViews
 from services.planner.settings import PlannerSettings
 from shared.msgs.models import AgentState, Goal, Header, MapDelta, MapInfo, MapSnapshot
 from shared.planning.registry import make_planner
 from shared.world.belief import Belief
+from shared.world.cells import FREE
 from shared.world.config import WorldConfig
 from shared.world.mapgen import generate_map
 from shared.world.replica import MapFrame, MapReplica, reach_cells
@@ -141,6 +143,42 @@ def test_that_a_flying_teammates_view_is_claimed() -> None:
     v = core.view()
     assert v.claimed_cells is not None and v.claimed_cells.size > 0
     assert v.team_nodes[1] == nb and np.isclose(v.team_headings_deg[1], 90.0) and 1 in v.claims
+
+
+def test_that_a_teammates_expected_view_is_worked_out_once_per_goal_and_keeps_only_cells_still_unknown() -> None:
+    # Fixture: cf2 flies to a neighbour of cf1's start; count the move-gains the view works out
+    core, frame = setup()
+    core.on_state(state("cf1", 0.0, 0.0), now=0.0)
+    v = core.view()
+    nb = int(v.graph.neighbours(v.node)[0])
+    gx, gy = frame.to_m(v.graph.xy[nb])
+    computed: list[str] = []
+
+    class Counting(TeammateViews):
+        def cells(self, agent: str, g: Goal, compute: Callable[[], np.ndarray]) -> np.ndarray:
+            def counted() -> np.ndarray:
+                computed.append(agent)
+                return compute()
+            return super().cells(agent, g, counted)
+
+    core.teammate_views = Counting()
+    goal = Goal(hdr=hdr(), agent="cf2", goal_id=3, x_m=gx, y_m=gy, z_m=1, yaw_rad=math.radians(90), intent_seq=1)
+    core.on_goal(goal, now=0.0)
+    # Test: three decisions' views while cf2 flies on, then a new goal
+    core.on_state(state("cf2", 0.0, 0.0, goal=3, at=False), now=0.0)
+    first = core.view().claimed_cells
+    core.on_state(state("cf2", gx / 2, gy / 2, goal=3, at=False, seq=2), now=0.5)
+    assert first is not None and first.size > 0
+    again = core.view().claimed_cells
+    assert again is not None and np.array_equal(again, first) and computed == ["cf2"]  # once per goal
+    flat = core.map.belief.belief_pad.ravel()
+    flat[first[: first.size // 2]] = FREE  # half of them seen meanwhile
+    left = core.view().claimed_cells
+    assert left is not None and np.array_equal(left, first[first.size // 2:]) and computed == ["cf2"]
+    core.on_goal(goal.model_copy(update={"goal_id": 4, "intent_seq": 2}), now=1.0)
+    core.on_state(state("cf2", gx / 2, gy / 2, goal=4, at=False, seq=3), now=1.0)
+    core.view()
+    assert computed == ["cf2", "cf2"]  # a new goal: worked out again
 
 
 def test_that_a_lost_teammate_blocks_its_last_pose_but_has_no_share_target_claim_or_view() -> None:

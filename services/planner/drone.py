@@ -17,6 +17,7 @@ from shared.errors import SwarmError
 from shared.msgs.models import AgentState, Goal, Header, Intent, MapInfo
 from shared.planning.gain import MoveGain
 from shared.planning.protocol import Planner
+from shared.world.cells import UNKNOWN
 from shared.world.motion import allowable_heading
 from shared.world.replica import MapFrame, PlanningMap
 from shared.world.view import AgentView, Decision
@@ -47,13 +48,33 @@ class Phase(StrEnum):
     """Nothing left to explore that this drone can reach."""
 
 
+class TeammateViews:
+    """Unknown cells each teammate flying to an approved goal is expected to reveal on its way there, worked out
+    once per goal (from where the teammate was when this process first planned with that goal) and shared by the
+    drones of one planner process; each use keeps the cells that are still unknown. Working them out at every
+    decision, from every teammate's current pose, cost one move-gain per teammate per decision: at 16 drones,
+    the largest part of a decision."""
+
+    def __init__(self) -> None:
+        self._by_agent: dict[str, tuple[tuple[int, float, float, float], np.ndarray]] = {}
+
+    def cells(self, agent: str, g: Goal, compute: Callable[[], np.ndarray]) -> np.ndarray:
+        """The padded flat indices for `agent` flying to `g` (`compute` them the first time)."""
+        key = (g.goal_id, g.x_m, g.y_m, g.yaw_rad)  # the id alone could repeat after an arbiter restart
+        kept = self._by_agent.get(agent)
+        if kept is None or kept[0] != key:
+            kept = self._by_agent[agent] = (key, compute())
+        return kept[1]
+
+
 class DronePlanner:
     """One drone's decision cycle over its map replica (`sync`) and the team's states, goals and intents (no
     threads; messages and time passed in)."""
 
     def __init__(self, settings: PlannerSettings, info: MapInfo, planner: Planner,
-                 sync: ReplicaSync | None = None) -> None:
-        """`sync`: the map replica of the process, shared by the drones it plans for (one of our own if None)."""
+                 sync: ReplicaSync | None = None, teammate_views: TeammateViews | None = None) -> None:
+        """`sync` and `teammate_views`: the map replica and expected views of the process, shared by the drones it
+        plans for (our own if None)."""
         self.s = settings
         self.cfg = settings.world_config()
         self.frame = MapFrame((info.start_col, info.start_row), info.cell_m)
@@ -68,6 +89,7 @@ class DronePlanner:
         views are dropped so that this planner re-plans their area."""
         self.sync = sync or ReplicaSync(info, self.cfg, (settings.agent,), settings.delta_recovery)
         """The map replica and its synchronisation with the map server."""
+        self.teammate_views = teammate_views or TeammateViews()
         self.phase = Phase.START
         """START -> (decide) -> WAIT_GOAL -> FLYING -> ARRIVED -> (decide) ...; DONE once nothing is left."""
         self.sent: Intent | None = None
@@ -260,6 +282,7 @@ class DronePlanner:
         """Unknown cells the teammates flying to approved goals are expected to reveal on the way (the async
         counterpart of lockstep's claims: this drone's heading choice does not count them)."""
         parts = []
+        belief = self.map.belief
         for a in self.s.team:
             st, g = self.states.get(a), self._goal_of(a)
             if a == self.s.agent or st is None or g is None or g.hold or (st.at_goal and st.goal_id == g.goal_id):
@@ -267,9 +290,17 @@ class DronePlanner:
             start, end = self.frame.to_cell(st.x_m, st.y_m), self.frame.to_cell(g.x_m, g.y_m)
             if start == end:
                 continue
-            move = MoveGain(self.map.belief, self.cfg, start, end, math.degrees(st.yaw_rad) % 360.0)
-            parts.append(move.seen_cells(math.degrees(g.yaw_rad) % 360.0))
-        return np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
+
+            def seen(st: AgentState = st, g: Goal = g, start: tuple[int, int] = start,
+                     end: tuple[int, int] = end) -> np.ndarray:
+                move = MoveGain(belief, self.cfg, start, end, math.degrees(st.yaw_rad) % 360.0)
+                return move.seen_cells(math.degrees(g.yaw_rad) % 360.0)
+
+            parts.append(self.teammate_views.cells(a, g, seen))
+        if not parts:
+            return np.zeros(0, dtype=np.int64)
+        cells = np.unique(np.concatenate(parts))
+        return cells[belief.belief_pad.ravel()[cells] == UNKNOWN]
 
     def decide(self, stamp: Callable[[], Header], now: float) -> Intent | None:
         """The next intent (None when no frontier is left: the drone holds); `stamp` makes its header."""

@@ -21,7 +21,7 @@ import threading
 import time
 from dataclasses import replace
 
-from services.planner.drone import DronePlanner
+from services.planner.drone import DronePlanner, TeammateViews
 from services.planner.replica_sync import ReplicaSync
 from services.planner.settings import PlannerSettings
 from services.planner.standby import wait_for_orphans
@@ -59,7 +59,9 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
             return 0
         settings = settings.for_mission(info)
         sync = ReplicaSync(info, settings.world_config(), served, settings.delta_recovery)
-        cores = {a: DronePlanner(settings.for_drone(a), info, make_planner(settings.planner), sync) for a in served}
+        views = TeammateViews()
+        cores = {a: DronePlanner(settings.for_drone(a), info, make_planner(settings.planner), sync, views)
+                 for a in served}
         for core in cores.values():
             core.scan_wait_over = took_over  # the drone's surroundings are in the map already: decide at once
         team = TeamWatch(settings.team, me=f"planner/{lead}")
