@@ -4,6 +4,8 @@ planner's decision-loop latency with a training run on the same cores; each with
     python -m services.bench.load_bench estop --bridge crazyflie --trials 10 --hogs 2   # e-stop, radio path
     python -m services.bench.load_bench estop --bridge crazyflie --trials 10 --hogs 0   # its baseline
     python -m services.bench.load_bench estop --bridge sim --trials 10 --hogs 2         # e-stop, simulated bridge
+    python -m services.bench.load_bench estop --bridge sim --agents 49 --map generated:3 --takeoff-field 25 \
+        --speed 1 --trials 3 --hogs 2                                                   # 49 drones, real time
     python -m services.bench.load_bench loop --train idle                               # decision loop + training
     python -m services.bench.load_bench loop --train none                               # its baseline
     python -m services.bench.load_bench pool --label pairs_before deploy/results/load/pairs/before_*.json
@@ -306,15 +308,17 @@ def radio_trial(work: Path, map_spec: str, k: int, estop_at: float, separate: bo
             "bridge_where": line[0] if line else None, "bridge_ms": line[1] if line else None}
 
 
-def sim_trial(work: Path, map_spec: str, k: int, estop_at: float, speed: float, separate: bool) -> dict[str, Any]:
-    """One `marvel up --bridge sim` mission: e-stop at `estop_at` coverage; per drone, state-at-a-subscriber
-    latency [s]."""
+def sim_trial(work: Path, map_spec: str, k: int, estop_at: float, speed: float, separate: bool, agents: int = 4,
+              extra: tuple[str, ...] = ()) -> dict[str, Any]:
+    """One `marvel up --bridge sim` mission of `agents` drones (`extra`: more `marvel up` options): e-stop at
+    `estop_at` coverage; per drone, state-at-a-subscriber latency [s]."""
     work.mkdir(parents=True, exist_ok=True)
     ep, mission = free_tcp_endpoint(), f"loadsim{k}"
     log = (work / "up.log").open("wb")
-    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--bridge", "sim", "--agents", "4",
+    names = [f"cf{i + 1}" for i in range(agents)]
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--bridge", "sim", "--agents", str(agents),
                              "--map", map_spec, "--speed", f"{speed:g}", "--listen", ep, "--mission", mission,
-                             "--no-monitor", "--no-record", "--out", str(work), "--max-time", "300"],
+                             "--no-monitor", "--no-record", "--out", str(work), "--max-time", "300", *extra],
                             stdout=log, stderr=subprocess.STDOUT, **_session(separate))
     log.close()
     watch, bus = RadioWatch(), None
@@ -333,8 +337,8 @@ def sim_trial(work: Path, map_spec: str, k: int, estop_at: float, speed: float, 
         wait_for(lambda: watch.coverage > estop_at, 240, f"{100 * estop_at:.0f} % coverage", proc)
         t0 = time.monotonic()
         bus.publish(Streams.ESTOP, EStop(hdr=bus.stamp(), reason="load bench"))
-        wait_for(lambda: all(watch.first(n, "estop", t0) is not None for n in NAMES), 10, "estop states", proc)
-        state = {n: float(watch.first(n, "estop", t0) or 0.0) - t0 for n in NAMES}
+        wait_for(lambda: all(watch.first(n, "estop", t0) is not None for n in names), 10, "estop states", proc)
+        state = {n: float(watch.first(n, "estop", t0) or 0.0) - t0 for n in names}
     finally:
         if bus is not None:
             bus.close()
@@ -363,7 +367,9 @@ def run_estop(args: argparse.Namespace) -> int:
             if args.bridge == "crazyflie":
                 r = radio_trial(work / f"trial{k}", args.map, k, args.estop_at, separate)
             else:
-                r = sim_trial(work / f"trial{k}", args.map, k, args.estop_at, args.speed, separate)
+                extra = ("--takeoff-field", f"{args.takeoff_field:g}") if args.takeoff_field is not None else ()
+                r = sim_trial(work / f"trial{k}", args.map, k, args.estop_at, args.speed, separate, args.agents,
+                              extra)
             rows.append(r)
             worst = max((r.get("packet_s") or r["state_s"]).values())
             print(f"trial {k}: worst drone {1e3 * worst:.1f} ms, bridge {r['bridge_where']} {r['bridge_ms']} ms",
@@ -498,6 +504,9 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--estop-at", type=float, default=0.2, help="coverage at which the e-stop is sent")
     e.add_argument("--map", default="generated:0")
     e.add_argument("--speed", type=float, default=10.0, help="time scale of the simulated bridge")
+    e.add_argument("--agents", type=int, default=4, help="team size (--bridge sim)")
+    e.add_argument("--takeoff-field", type=float, default=None, metavar="M",
+                   help="marvel up --takeoff-field (a take-off field for a large team; --bridge sim)")
     lp = sub.add_parser("loop", help="decision-loop latency with a training run on the cores")
     lp.add_argument("--train", choices=("idle", "nice", "none"), default="idle")
     lp.add_argument("--train-nice", type=int, default=15, help="run.nice of `--train nice`")

@@ -26,6 +26,8 @@ from pathlib import Path
 from typing import Any
 
 from services.bench.procs import cmdline, group_pids, read_proc
+from services.monitor.recording import RecordingReader
+from shared.bus.streams import Streams
 from shared.eval.bench import episode_seed
 from shared.eval.episode import run_episode
 from shared.planning.registry import make_planner
@@ -95,6 +97,19 @@ class ProcWatch:
         return out
 
 
+def stream_rates(recording: Path, duration_s: float) -> dict[str, dict[str, float]]:
+    """Per stream of the recording (`Streams.for_key`): messages per second over the mission and mean payload
+    [bytes]; every message published on the mission's keys once, as the monitor received it."""
+    counts: dict[str, list[int]] = {}
+    for sample in RecordingReader(recording).samples():
+        stream = Streams.for_key(sample.key)
+        row = counts.setdefault(stream.name if stream is not None else "other", [0, 0])
+        row[0] += 1
+        row[1] += len(sample.payload)
+    return {name: {"per_s": n / duration_s if duration_s > 0 else 0.0, "bytes": b / n}
+            for name, (n, b) in sorted(counts.items())}
+
+
 def time_to(curve: list[list[float]], level: float) -> float | None:
     """The first time the coverage curve ([t_s, coverage] pairs) passes `level` [s]."""
     return next((t for t, c in curve if c >= level), None)
@@ -143,6 +158,8 @@ def run_one(map_spec: str, agents: int, planner: str, speed: float, max_time_s: 
         "cpu_s_per_drone_minute": cpu_total / (agents * duration_s / 60.0) if duration_s > 0 else None,
         "rss_mb": sum(r["rss_mb"] for r in kinds.values()),
     }
+    mcap = run_dir / "latest" / "mission.mcap"
+    row["streams"] = stream_rates(mcap, duration_s) if mcap.exists() else {}
     if lockstep:
         lock = run_episode(grid, make_planner(planner), agents, WorldConfig(takeoff_field_m=field_m), seed)[0]
         row["lockstep_m"] = lock.trajectory_length_m
@@ -178,6 +195,14 @@ def write(out: Path, rows: list[dict[str, Any]], args: argparse.Namespace) -> No
             v = r["by_kind"].get(k)
             cells.append("-" if v is None else f"{v['cpu_s']:.0f} s, {v['rss_mb']:.0f} MiB ({v['rss_max_mb']:.0f})")
         lines.append(f"| {r['agents']} | {r['map']} | " + " | ".join(cells) + " |")
+    streams = sorted({k for r in rows for k in r.get("streams", {})})
+    if streams:
+        lines += ["", "Messages per second on each stream (mean payload in bytes), from each mission's recording:", "",
+                  "| drones | " + " | ".join(streams) + " |", "|---:|" + "---:|" * len(streams)]
+        for r in rows:
+            st = r.get("streams", {})
+            lines.append(f"| {r['agents']} | " + " | ".join(
+                f"{st[k]['per_s']:.1f} ({st[k]['bytes']:.0f} B)" if k in st else "-" for k in streams) + " |")
     teams = sorted({r["agents"] for r in rows})
     if any(len([r for r in rows if r["agents"] == n]) > 1 for n in teams):
         lines += ["", "Mean per team size:", "",
