@@ -164,6 +164,12 @@ class Runtime:
         except queue.Empty:
             return None
 
+    def tick(self) -> None:
+        """Count a unit of the loop's work done between two `next` calls (one decision of several in a long loop
+        body) as progress, and send the heartbeat when due: a loop that works on is not taken for a hung one."""
+        self._loops += 1
+        self.heartbeat()
+
     def drain(self, timeout_s: float) -> list[Received[Any]]:
         """Everything in the inbox (waiting up to `timeout_s` for the first item); also sends the heartbeat."""
         first = self.next(timeout_s)

@@ -95,12 +95,14 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
                                                                  revs=revs), agent=lead)
             _follow_team(team.lost(now), cores, name)
             for a, core in cores.items():
+                now = time.monotonic()  # the decisions before this one took time
                 if core.ready(now):
                     intent = core.decide(stamps[a], now)
                     if intent is not None:
                         bus.publish(Streams.INTENT, intent, agent=a)
-            rt.errors, rt.decisions = cores[lead].errors, cores[lead].n_decisions  # in the next heartbeats
-            rt.counts = {a: (c.errors, c.n_decisions) for a, c in cores.items() if a != lead}
+                    rt.errors, rt.decisions = cores[lead].errors, cores[lead].n_decisions  # in the next heartbeats
+                    rt.counts = {b: (c.errors, c.n_decisions) for b, c in cores.items() if b != lead}
+                    rt.tick()  # decisions one after the other must not starve the heartbeats
         log.info("%s: map deltas: %d revisions asked for again, %d snapshot re-syncs after a gap", name,
                  sync.revs_asked, sync.resyncs)
     return 0
