@@ -270,7 +270,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     if args.placement:
         return print_placement(s)
     if args.print_commands:
-        return print_commands(s)
+        return print_commands(s, args.planning_hosts)
     fig = up(s)
     print(f"mission {s.mission}: {fig.end_reason}, coverage {100 * fig.coverage:.2f} %, longest path "
           f"{fig.max_path_m:.1f} m, " + ("no report (see the error above)" if fig.figures.get("report_error")
@@ -513,6 +513,8 @@ def add_up_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --crazyflies: print where the map lies in the arena and where to put each drone")
     p.add_argument("--print-commands", action="store_true",
                    help="print this mission's commands for three hosts (and one per service) and exit")
+    p.add_argument("--planning-hosts", type=int, default=1, metavar="N",
+                   help="with --print-commands: share the planner processes out over N planning hosts")
 
 
 def add_fleet_arguments(p: argparse.ArgumentParser) -> None:

@@ -57,6 +57,7 @@ BAD = [
     pytest.param(("--mission", "Bad Mission"), "invalid mission id", id="mission-id"),
     pytest.param(("--speed", "0"), "time_scale", id="speed-0"),
     pytest.param(("--fov", "abc"), "invalid float value", id="fov-not-a-number"),
+    pytest.param(("--planner-processes", "5"), "--planner-processes must be within 1-4", id="planner-processes"),
 ]
 
 
@@ -81,6 +82,7 @@ def test_that_a_bad_mission_setting_stops_marvel_up_before_any_process(tmp_path:
     (("bench", "--workers", "2"), ("--planner", "nearest,nope"), "unknown planner 'nope'"),
     (("bench", "--workers", "2"), ("--agents", "2,x"), "whole numbers"),
     (("up", "--print-commands"), ("--fov", "400"), "field of view"),
+    (("up", "--print-commands", "--agents", "16"), ("--planning-hosts", "5"), "--planning-hosts must be within 1-4"),
     (("service", "map-server", "--connect", "tcp/127.0.0.1:9"), ("--fov", "0"), "field of view"),
     (("router",), ("--listen", "tcp/0.0.0.0:7447"), "--insecure"),
     (("up", "--no-monitor"), ("--listen", "tcp/0.0.0.0:7447"), "--insecure"),

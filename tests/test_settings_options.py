@@ -250,6 +250,14 @@ def test_that_planner_processes_split_the_team_in_order_and_each_drone_keeps_its
     sizes = [len(g) for g in dataclasses.replace(s, planner_processes=None, agents=49).planner_groups(
         [f"cf{i + 1}" for i in range(49)])]
     assert len(sizes) == 13 and sum(sizes) == 49 and max(sizes) - min(sizes) <= 1  # 4 per process, evened out
+    # --print-commands --planning-hosts: each planner process on exactly one planning host
+    from services.launcher.print_commands import host_services
+
+    big = dataclasses.replace(s, agents=49, planner_processes=None)
+    hosts = {h: svc for h, svc, _what in host_services(big, 3)}
+    assert list(hosts) == ["base", "fleet", "planning-1", "planning-2", "planning-3"]
+    leads = [n for h in ("planning-1", "planning-2", "planning-3") for n in hosts[h].split(",")]
+    assert leads == [f"planner-{g[0]}" for g in big.planner_groups([f"cf{i + 1}" for i in range(49)])]
     with pytest.raises(ConfigError, match="secure profile runs one planner per drone"):
         dataclasses.replace(s, security="/tmp/sec", endpoint="tls/127.0.0.1:7447")
 

@@ -52,10 +52,22 @@ class MissionSpec:
     max_time_s: float = 240.0
     security: str | None = None
     """The secure profile's folder (made for the base station's address), or None for plain TCP."""
+    planning_hosts: int = 1
+    """Planning hosts the planner processes are shared out over (`marvel up --print-commands --planning-hosts`)."""
+    takeoff_field_m: float | None = None
+    """`marvel up --takeoff-field` (a large team's take-off field)."""
 
     def args(self) -> list[str]:
         return ["--map", self.map, "--agents", str(self.agents), "--speed", f"{self.speed:g}", "--seed",
-                str(self.seed), "--mission", self.mission, *(["--security", self.security] if self.security else [])]
+                str(self.seed), "--mission", self.mission, *(["--security", self.security] if self.security else []),
+                *(["--takeoff-field", f"{self.takeoff_field_m:g}"] if self.takeoff_field_m is not None else [])]
+
+    @property
+    def hosts(self) -> tuple[str, ...]:
+        """The hosts' names, the base station first (as `--print-commands` names them)."""
+        if self.planning_hosts == 1:
+            return HOSTS
+        return ("base", "fleet", *(f"planning-{i + 1}" for i in range(self.planning_hosts)))
 
     @property
     def proto(self) -> str:
@@ -121,7 +133,8 @@ class Row:
 
 def host_commands(spec: MissionSpec, base_addr: str) -> dict[str, list[str]]:
     """The `marvel up --host H ...` arguments `--print-commands` prints, by host (without the leading `marvel`)."""
-    r = subprocess.run([*PY, "up", "--print-commands", "--listen", f"{spec.proto}/{base_addr}:7447", *spec.args()],
+    r = subprocess.run([*PY, "up", "--print-commands", "--listen", f"{spec.proto}/{base_addr}:7447", *spec.args(),
+                        "--planning-hosts", str(spec.planning_hosts)],
                        capture_output=True, text=True, timeout=60, check=False)
     if r.returncode != 0:
         raise RuntimeError(f"marvel up --print-commands failed: {r.stderr}")
@@ -155,10 +168,10 @@ def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cuts: tuple[tu
     t0 = time.monotonic()
     snap_file = out / "base" / "latest" / "map.snapshot"
     befores: list[tuple[Cut, MapSnapshot, int, int, int]] = []  # cut, snapshot before it, t_cut, t_heal, wall
-    with NetHosts(HOSTS, subnet=subnet) as hosts:
+    with NetHosts(spec.hosts, subnet=subnet) as hosts:
         cmds = host_commands(spec, hosts.addr("base"))
         procs = {}
-        for host in HOSTS:  # the base station first, as the printed note says
+        for host in spec.hosts:  # the base station first, as the printed note says
             argv = [*PY, *cmds[host], "--out", str(out / host), "--max-time", f"{spec.max_time_s:g}",
                     "--join-timeout", "120"]
             procs[host] = hosts.popen(host, argv, log=out / f"{host}.out")
@@ -212,10 +225,10 @@ def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cuts: tuple[tu
                 p.wait(max(0.0, deadline - time.monotonic()))
         codes = {h: p.poll() for h, p in procs.items()}
     reports = {}
-    for host in HOSTS:
+    for host in spec.hosts:
         with contextlib.suppress(OSError, ValueError):
             reports[host] = json.loads((out / host / "latest" / "report.json").read_text())
-    logs = {h: (out / f"{h}.out").read_text(errors="replace") for h in HOSTS}
+    logs = {h: (out / f"{h}.out").read_text(errors="replace") for h in spec.hosts}
     run = HostRun(codes, reports, logs, time.monotonic() - t0)
     if hostile:
         for name, attr, key in (("forger", "forged_sent", "sent"), ("witness", "forged_received", "received")):
@@ -298,12 +311,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", type=int, default=3)
     p.add_argument("--map", default="generated:3")
     p.add_argument("--speed", type=float, default=10.0)
+    p.add_argument("--agents", type=int, default=4)
+    p.add_argument("--planning-hosts", type=int, default=1, help="planning hosts the planner processes share")
+    p.add_argument("--takeoff-field", type=float, default=None, metavar="M", help="marvel up --takeoff-field")
+    p.add_argument("--max-time", type=float, default=240.0, help="wall-time limit of one mission [s]")
     p.add_argument("--cuts", default="3,15", help="partition lengths [s], comma-separated ('' for none)")
     p.add_argument("--work", default="/tmp/marvel-multihost")
     p.add_argument("--out", default="deploy/results/multihost")
     a = p.parse_args(argv)
     t0 = time.monotonic()
-    spec = MissionSpec(map=a.map, speed=a.speed)
+    spec = MissionSpec(map=a.map, speed=a.speed, agents=a.agents, planning_hosts=a.planning_hosts,
+                       takeoff_field_m=a.takeoff_field, max_time_s=a.max_time)
     work = Path(a.work)
     rows: dict[str, list[Row]] = {"three_hosts": [], "one_host": []}
     for i in range(a.runs):
@@ -322,7 +340,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{c.regressed_cells}", flush=True)
     multi = [r.max_path_m for r in rows["three_hosts"]]
     single = [r.max_path_m for r in rows["one_host"]]
-    result = {"map": a.map, "agents": spec.agents, "speed": a.speed, "seed": spec.seed,
+    result = {"map": a.map, "agents": spec.agents, "planning_hosts": spec.planning_hosts, "speed": a.speed,
+              "seed": spec.seed,
               "runs": {k: [asdict(r) for r in v] for k, v in rows.items()},
               "three_hosts_mean_m": statistics.mean(multi), "one_host_mean_m": statistics.mean(single),
               "delta_pct": 100 * (statistics.mean(multi) / statistics.mean(single) - 1),
@@ -332,9 +351,12 @@ def main(argv: list[str] | None = None) -> int:
     outdir = Path(a.out)
     outdir.mkdir(parents=True, exist_ok=True)
     (outdir / "multihost.json").write_text(json.dumps(result, indent=1))
-    lines = [f"# Multi-host missions ({a.map}, 4 drones, explorer, --speed {a.speed:g}, seed 0)", "",
-             (f"Three network-namespace hosts (base: router, map server, arbiter, monitor; fleet: bridge, sensor; "
-             f"planning: 4 planners) started from `marvel up --print-commands`, against `marvel up` on one host. "
+    n_hosts = len(spec.hosts)
+    lines = [f"# Multi-host missions ({a.map}, {spec.agents} drones, explorer, --speed {a.speed:g}, seed 0)", "",
+             f"`python -m services.bench.multihost {' '.join(sys.argv[1:])}`", "",
+             (f"{n_hosts} network-namespace hosts (base: router, map server, arbiter, monitor; fleet: bridge, sensor; "
+             f"{spec.planning_hosts} planning host(s): the planner processes) started from `marvel up "
+             f"--print-commands`, against `marvel up` on one host. "
              f"Wall time of this report: {result['wall_time_s']:.0f} s on 2 cores."), "",
              "| run | three hosts: coverage | longest path [m] | one host: coverage | longest path [m] |",
              "|---|---|---|---|---|"]

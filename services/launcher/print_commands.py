@@ -6,6 +6,7 @@ from __future__ import annotations
 import sys
 
 from services.launcher.settings import UpSettings
+from shared.errors import ConfigError
 
 HOSTS = (("base", "map-server,arbiter,monitor", "base station: the router, map server, arbiter and monitor"),
          ("fleet", "bridge,sensor-sim", "fleet host: the drone bridge (radios) and the virtual sensor"),
@@ -13,9 +14,29 @@ HOSTS = (("base", "map-server,arbiter,monitor", "base station: the router, map s
 """The lab split `--print-commands` prints: host name, its services, what it is."""
 
 
-def print_commands(s: UpSettings) -> int:
-    """Print a mission split over three hosts (one `marvel up --services` line each, sharing one run id), then
-    the same as one `marvel service` line per process for those who start services by hand."""
+def host_services(s: UpSettings, planning_hosts: int = 1) -> list[tuple[str, str, str]]:
+    """The hosts of the lab split (name, `--services`, what it is): `HOSTS`, the planning host replaced by
+    `planning_hosts` hosts (`planning-1`, ...) that share the planner processes out in team order.
+
+    Raises:
+        ConfigError: more planning hosts than planner processes.
+    """
+    leads = [g[0] for g in s.planner_groups([f"cf{i + 1}" for i in range(s.agents)])]
+    if not 1 <= planning_hosts <= len(leads):
+        raise ConfigError(f"--planning-hosts must be within 1-{len(leads)} (the planner processes), got "
+                          f"{planning_hosts}")
+    if planning_hosts == 1:
+        return list(HOSTS)
+    edges = [round(i * len(leads) / planning_hosts) for i in range(planning_hosts + 1)]
+    planning = [(f"planning-{i + 1}", ",".join(f"planner-{a}" for a in leads[edges[i]:edges[i + 1]]),
+                 f"planning host {i + 1} of {planning_hosts}") for i in range(planning_hosts)]
+    return [h for h in HOSTS if h[0] != "planning"] + planning
+
+
+def print_commands(s: UpSettings, planning_hosts: int = 1) -> int:
+    """Print a mission split over hosts (one `marvel up --services` line each, sharing one run id: base station,
+    fleet host, `planning_hosts` planning hosts), then the same as one `marvel service` line per process for
+    those who start services by hand."""
     import shlex
     from dataclasses import replace
     from pathlib import Path
@@ -25,6 +46,7 @@ def print_commands(s: UpSettings) -> int:
     from shared.msgs.identity import new_run_id
     from shared.options import to_argv
 
+    hosts = host_services(s, planning_hosts)
     ep = s.endpoint or ("tls/127.0.0.1:7447" if s.security else "tcp/127.0.0.1:7447")
     run_id = s.run_id or new_run_id()
     # the mission's own settings, the same on every host; each host adds its name, services and endpoint
@@ -35,10 +57,11 @@ def print_commands(s: UpSettings) -> int:
         addr = ep.partition("/")[2].rpartition(":")[0]
         print(f"# secure profile: made once where certificates are issued, then each host gets ca.pem and its own "
               f"folders (deploy/security.md):\n# marvel security init {s.security} --team "
-              f"{','.join(f'cf{i + 1}' for i in range(s.agents))} --hosts {addr} --launchers base,fleet,planning")
-    print(f"# mission run {run_id} over three hosts; start the base station first. Every host needs the map "
-          f"({s.map}){' and the fleet file' if s.crazyflies else ''}.")
-    for host, services, what in HOSTS:
+              f"{','.join(f'cf{i + 1}' for i in range(s.agents))} --hosts {addr} --launchers "
+              f"{','.join(h[0] for h in hosts)}")
+    print(f"# mission run {run_id} over {len(hosts)} hosts; start the base station first. Every host needs the "
+          f"map ({s.map}){' and the fleet file' if s.crazyflies else ''}.")
+    for host, services, what in hosts:
         net = ["--listen", ep, *insecure] if host == "base" else ["--connect", ep]
         print(f"# {what}:\nmarvel up --host {host} --services {services} {shlex.join([*net, *mission])}")
     snapshot = str(Path(s.out) / f"{run_id}-{s.mission}" / "map.snapshot")
