@@ -131,3 +131,47 @@ def test_that_the_matrix_priced_2_opt_takes_the_same_reversals_as_the_plain_doub
         start = np.linalg.norm(agents[:, None] - pts[None], axis=2)
         tour = [int(x) for x in rng.permutation(v)]
         assert _two_opt(start, between, 1, tour) == _two_opt_plain(start, between, 1, tour), k
+
+
+def _construct_plain(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray, tie_weight: float,
+                     order: list[int]) -> list[list[int]]:
+    """Cheapest insertion, one tour and one position at a time, with the objective of each choice in full."""
+    from shared.planning.allocation import tour_length
+
+    n_agents = start_cost.shape[0]
+    tours: list[list[int]] = [[] for _ in range(n_agents)]
+    for v in order:
+        best: tuple[float, float, int, int] | None = None
+        for a in range(n_agents):
+            t = tours[a]
+            for pos in range(len(t) + 1):
+                before = start_cost[a, v] if pos == 0 else between[t[pos - 1], v]
+                if pos == len(t):
+                    add = float(before)
+                else:
+                    old = start_cost[a, t[pos]] if pos == 0 else between[t[pos - 1], t[pos]]
+                    add = float((before + between[v, t[pos]]) - old)
+                new = np.array([tour_length(start_cost, between, b, tours[b]) for b in range(n_agents)])
+                new[a] += add
+                key = (float((base + new).max()) + tie_weight * float(new.sum()), add, a, pos)
+                if best is None or key < best:
+                    best = key
+        assert best is not None
+        tours[best[2]].insert(best[3], v)
+    return tours
+
+
+def test_that_the_matrix_priced_construction_inserts_like_one_tour_at_a_time() -> None:
+    from shared.planning.allocation import _construct
+
+    rng = np.random.default_rng(11)
+    for k in range(150):  # 1-12 agents, 0-25 viewpoints; real, whole-metre (tied) costs, flown paths or none
+        n_agents, v = int(rng.integers(1, 13)), int(rng.integers(0, 26))
+        start, between = rng.uniform(0, 40, (n_agents, v)), rng.uniform(0, 40, (v, v))
+        if k % 2:
+            start, between = np.round(start / 8), np.round(between / 8)
+        np.fill_diagonal(between, 0.0)
+        base = rng.uniform(0, 10, n_agents) if k % 3 else np.zeros(n_agents)
+        order = [int(x) for x in rng.permutation(v)]
+        got = _construct(start, between, base, 0.05, [[] for _ in range(n_agents)], order)
+        assert got == _construct_plain(start, between, base, 0.05, order), k

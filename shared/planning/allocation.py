@@ -85,23 +85,50 @@ def _two_opt(start_cost: np.ndarray, between: np.ndarray, agent: int, tour: list
 
 def _construct(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray, tie_weight: float,
                tours: list[list[int]], order: list[int]) -> list[list[int]]:
-    """Insert viewpoints in `order`, each where it raises the objective least."""
+    """Insert viewpoints in `order`, each where it raises the objective least (ties: the smaller added length,
+    then the lower agent, then the earlier position).
+
+    Each viewpoint's insertion is priced at every position of every tour at once: one row per slot between two
+    consecutive stops (the start, each viewpoint, the open end), with the same float operations as pricing one
+    tour at a time, so the tours are the same; the objective of each choice comes from an agents x agents matrix
+    (row a: the lengths with agent a's tour grown), summed and maximised per row.
+    """
     n_agents = start_cost.shape[0]
     lengths = np.array([tour_length(start_cost, between, a, t) for a, t in enumerate(tours)])
+    agents = np.arange(n_agents)
     for v in order:
-        best: tuple[float, float, int, int] | None = None
-        for a in range(n_agents):
-            add, pos = _best_insertion(start_cost, between, a, tours[a], int(v))
-            new = lengths.copy()
-            new[a] += add
-            key = (float((base + new).max()) + tie_weight * float(new.sum()), add, a, pos)
-            if best is None or key < best:
-                best = key
-        assert best is not None
-        _, add, a, pos = best
-        tours[a].insert(pos, int(v))
-        lengths[a] += add
+        slot_agent, prev, nxt, pos = _slots(tours)
+        first = np.where(prev < 0, start_cost[slot_agent, v], between[np.maximum(prev, 0), v])
+        ends = nxt < 0
+        after = np.where(ends, 0.0, between[v, np.maximum(nxt, 0)])
+        removed = np.where(ends, 0.0, np.where(prev < 0, start_cost[slot_agent, np.maximum(nxt, 0)],
+                                                 between[np.maximum(prev, 0), np.maximum(nxt, 0)]))
+        cost = (first + after) - removed
+        by_agent = np.lexsort((pos, cost, slot_agent))  # per agent: cheapest slot first, earliest on ties
+        offsets = np.concatenate(([0], np.cumsum([len(t) + 1 for t in tours])[:-1]))
+        best = by_agent[offsets]
+        add, at = cost[best], pos[best]
+        grown = np.tile(lengths, (n_agents, 1))
+        grown[agents, agents] += add
+        value = (base[None, :] + grown).max(axis=1) + tie_weight * grown.sum(axis=1)
+        a = int(np.lexsort((agents, add, value))[0])
+        tours[a].insert(int(at[a]), int(v))
+        lengths[a] += add[a]
     return tours
+
+
+def _slots(tours: list[list[int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every insertion slot of every tour, agent by agent: (agent, stop before (-1: the start), stop after (-1:
+    the open end), position in the tour)."""
+    agent, prev, nxt, pos = [], [], [], []
+    for a, t in enumerate(tours):
+        stops = [-1, *t]
+        agent += [a] * (len(t) + 1)
+        prev += stops
+        nxt += [*t, -1]
+        pos += range(len(t) + 1)
+    return (np.asarray(agent, dtype=np.int64), np.asarray(prev, dtype=np.int64), np.asarray(nxt, dtype=np.int64),
+            np.asarray(pos, dtype=np.int64))
 
 
 def _improve(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray, tie_weight: float,
