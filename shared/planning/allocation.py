@@ -120,7 +120,10 @@ def _construct(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray, ti
 def _slots(tours: list[list[int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Every insertion slot of every tour, agent by agent: (agent, stop before (-1: the start), stop after (-1:
     the open end), position in the tour)."""
-    agent, prev, nxt, pos = [], [], [], []
+    agent: list[int] = []
+    prev: list[int] = []
+    nxt: list[int] = []
+    pos: list[int] = []
     for a, t in enumerate(tours):
         stops = [-1, *t]
         agent += [a] * (len(t) + 1)
