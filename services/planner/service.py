@@ -19,7 +19,7 @@ import argparse
 import logging
 import threading
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 from services.planner.drone import DronePlanner, TeammateViews
 from services.planner.replica_sync import ReplicaSync
@@ -68,10 +68,10 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
         team.attach(rt)
         for stream in (Streams.MAP_DELTA, Streams.GOAL, Streams.INTENT, Streams.MISSION):
             rt.subscribe(stream)
-        for a in served:  # our drones at the full rate: their arrivals start decisions
-            rt.subscribe(Streams.STATE, agent=a)
-        # the teammates at the rate planning needs (`Streams.TEAM_STATE`)
-        bus.subscribe(Streams.TEAM_STATE, lambda m, _k: None if m.agent in cores else rt.post(m))
+        for a in served:  # each of our drones at the full rate to its own cycle: its arrivals start decisions
+            bus.subscribe(Streams.STATE, lambda m, _k: rt.post(OwnState(m)), agent=a)
+        # every drone at the rate planning needs (`Streams.TEAM_STATE`) to the others' cycles
+        rt.subscribe(Streams.TEAM_STATE)
         name = ",".join(served)
         while not rt.stop.is_set():
             if sync.need_snapshot:
@@ -108,6 +108,13 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
     return 0
 
 
+@dataclass(frozen=True)
+class OwnState:
+    """A state of a drone this process plans for, from its full-rate stream (its own cycle's)."""
+
+    state: AgentState
+
+
 def _take(msg: object, t_s: float, cores: dict[str, DronePlanner], sync: ReplicaSync) -> bool:
     """Hand one message to the replica or to every drone's cycle; False for one refused (bad content: the cycles'
     checks are the same, so the first refusal stands for all)."""
@@ -118,8 +125,11 @@ def _take(msg: object, t_s: float, cores: dict[str, DronePlanner], sync: Replica
             except ValueError as e:
                 log.warning("%s: bad map delta refused: %s", sync.name, e)
                 return False
-        case AgentState() as st:
-            return all(c.on_state(st, t_s) for c in cores.values())
+        case OwnState(state=st):
+            own = cores.get(st.agent)
+            return own is not None and own.on_state(st, t_s)
+        case AgentState() as st:  # a team state: for the cycles of the other drones
+            return all(c.on_state(st, t_s) for a, c in cores.items() if a != st.agent)
         case Goal() as g:
             return all(c.on_goal(g, t_s) for c in cores.values())
         case Intent() as it:  # a drone's own intent is its cycle's already
