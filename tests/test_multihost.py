@@ -14,24 +14,30 @@ from pathlib import Path
 
 import pytest
 
-from services.bench.multihost import HOSTS, HostRun, MissionSpec, run_multihost
+from services.bench.multihost import HostRun, MissionSpec, run_multihost
 from services.bench.netns import netns_available
+from services.launcher.settings import UpSettings
 
 pytestmark = pytest.mark.skipif(netns_available() is not None, reason=str(netns_available()))
 
 
-def _check_split_mission(run: HostRun, secure: bool = False) -> None:
-    """What every three-host mission must show: each host exits 0, the team reaches 99 %, the hosts that do not
-    lead heard the lead's mission end and stopped their services, and each host ran its own part."""
-    assert run.exit_codes == {"base": 0, "fleet": 0, "planning": 0}, {h: run.logs[h][-800:] for h in HOSTS}
+def _check_split_mission(run: HostRun, secure: bool = False, spec: MissionSpec | None = None) -> None:
+    """What every split mission must show: each host exits 0, the team reaches 99 %, the hosts that do not lead
+    heard the lead's mission end and stopped their services, and each host ran its own part (the planning hosts
+    together: every planner process once)."""
+    spec = spec or MissionSpec()
+    hosts = spec.hosts
+    assert run.exit_codes == dict.fromkeys(hosts, 0), {h: run.logs[h][-800:] for h in hosts}
     assert run.base["end_reason"] == "coverage" and float(str(run.base["coverage"])) > 0.99
-    for host in ("fleet", "planning"):  # they heard the lead's mission end and stopped their services
+    for host in hosts[1:]:  # they heard the lead's mission end and stopped their services
         rep = run.reports[host]
         assert rep["end_reason"] == "coverage", rep["end_reason"]
         assert "mission ended by launcher-base" in run.logs[host]
         assert all(c is not None for c in rep["exit_codes"].values()), rep["exit_codes"]
     assert sorted(run.reports["fleet"]["exit_codes"]) == ["bridge-sim", "sensor-sim"]
-    assert sorted(run.reports["planning"]["exit_codes"]) == [f"planner-cf{i}" for i in range(1, 5)]
+    planners = sorted(name for h in hosts if h.startswith("planning") for name in run.reports[h]["exit_codes"])
+    up = UpSettings(agents=spec.agents, map=spec.map)
+    assert planners == sorted(f"planner-{g[0]}" for g in up.planner_groups([f"cf{i + 1}" for i in range(spec.agents)]))
     # the secure profile runs the base station's router as a process of its own (its denial log)
     assert sorted(run.reports["base"]["exit_codes"]) == ["arbiter", "map-server", *(["router"] if secure else [])]
 
@@ -39,8 +45,12 @@ def _check_split_mission(run: HostRun, secure: bool = False) -> None:
 def test_partitions_of_3_s_and_15_s_heal_without_map_regression(tmp_path: Path) -> None:
     # one mission, cut twice (the first cut healed before the second): it is also the plain three-host mission's
     # test (cuts that heal leave it the same mission)
-    run = run_multihost(MissionSpec(mission="mp", speed=20.0), tmp_path, subnet=72, cuts=((0.25, 3.0), (0.5, 15.0)))
-    _check_split_mission(run)
+    # twelve drones in three planner processes (four each) over two planning hosts
+    spec = MissionSpec(mission="mp", speed=20.0, agents=12, planning_hosts=2)
+    run = run_multihost(spec, tmp_path, subnet=72, cuts=((0.25, 3.0), (0.5, 15.0)))
+    _check_split_mission(run, spec=spec)
+    assert sorted(run.reports["planning-1"]["exit_codes"]) == ["planner-cf1", "planner-cf5"]
+    assert sorted(run.reports["planning-2"]["exit_codes"]) == ["planner-cf9"]
     assert "INSECURE: the mission's router listens on tcp/10.77.7" in run.logs["base"]  # --insecure, said
     assert [c.cut_s for c in run.cuts] == [3.0, 15.0]
     for c in run.cuts:

@@ -198,8 +198,8 @@ def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cuts: tuple[tu
                                            *sec, "--identity", "monitor/main", "--seconds", "20"],
                                   log=out / "witness.out")
             time.sleep(2.0)
-            forger = hosts.popen("planning", [*hostile_cmd, "forge", "--connect", ep, "--mission", spec.mission,
-                                              *sec, "--identity", "planner/cf1", "--victim", "cf2"],
+            forger = hosts.popen(spec.hosts[2], [*hostile_cmd, "forge", "--connect", ep, "--mission",
+                                                 spec.mission, *sec, "--identity", "planner/cf1", "--victim", "cf2"],
                                  log=out / "forger.out")
         for share, seconds in cuts:
             before = known_at(share)
@@ -207,11 +207,12 @@ def run_multihost(spec: MissionSpec, out: Path, subnet: int = 77, cuts: tuple[tu
             t_cut = time.monotonic_ns()
             hosts.cut("fleet")
             fleet_cut_wall_ns = time.time_ns()  # no goal published after this reaches the drones in time
-            hosts.cut("planning")
+            for host in spec.hosts[2:]:  # the planning hosts
+                hosts.cut(host)
             time.sleep(seconds)
             t_heal = time.monotonic_ns()
-            hosts.heal("fleet")
-            hosts.heal("planning")
+            for host in spec.hosts[1:]:
+                hosts.heal(host)
             if before is not None:
                 cut.at_coverage = float((_grid(before) == FREE).sum() / n_free)
                 befores.append((cut, before, t_cut, t_heal, fleet_cut_wall_ns))
