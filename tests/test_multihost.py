@@ -36,7 +36,7 @@ def _check_split_mission(run: HostRun, secure: bool = False, spec: MissionSpec |
         assert all(c is not None for c in rep["exit_codes"].values()), rep["exit_codes"]
     assert sorted(run.reports["fleet"]["exit_codes"]) == ["bridge-sim", "sensor-sim"]
     planners = sorted(name for h in hosts if h.startswith("planning") for name in run.reports[h]["exit_codes"])
-    up = UpSettings(agents=spec.agents, map=spec.map)
+    up = UpSettings(agents=spec.agents, map=spec.map, planner_processes=spec.planner_processes)
     assert planners == sorted(f"planner-{g[0]}" for g in up.planner_groups([f"cf{i + 1}" for i in range(spec.agents)]))
     # the secure profile runs the base station's router as a process of its own (its denial log)
     assert sorted(run.reports["base"]["exit_codes"]) == ["arbiter", "map-server", *(["router"] if secure else [])]
@@ -46,7 +46,7 @@ def test_partitions_of_3_s_and_15_s_heal_without_map_regression(tmp_path: Path) 
     # one mission, cut twice (the first cut healed before the second): it is also the plain three-host mission's
     # test (cuts that heal leave it the same mission)
     # twelve drones in three planner processes (four each) over two planning hosts
-    spec = MissionSpec(mission="mp", speed=20.0, agents=12, planning_hosts=2)
+    spec = MissionSpec(mission="mp", speed=20.0, agents=12, planning_hosts=2, planner_processes=3)
     run = run_multihost(spec, tmp_path, subnet=72, cuts=((0.25, 3.0), (0.5, 15.0)))
     _check_split_mission(run, spec=spec)
     assert sorted(run.reports["planning-1"]["exit_codes"]) == ["planner-cf1", "planner-cf5"]

@@ -249,7 +249,7 @@ def test_that_planner_processes_split_the_team_in_order_and_each_drone_keeps_its
     assert all(alone[f"planner-cf{i + 1}"][0].agent == f"cf{i + 1}" for i in range(8))  # --agent, as ever
     sizes = [len(g) for g in dataclasses.replace(s, planner_processes=None, agents=49).planner_groups(
         [f"cf{i + 1}" for i in range(49)])]
-    assert len(sizes) == 13 and sum(sizes) == 49 and max(sizes) - min(sizes) <= 1  # 4 per process, evened out
+    assert len(sizes) == 4 and sum(sizes) == 49 and max(sizes) - min(sizes) <= 1  # up to 16 each, evened out
     # --print-commands --planning-hosts: each planner process on exactly one planning host
     from services.launcher.print_commands import host_services
 

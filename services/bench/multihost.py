@@ -56,11 +56,14 @@ class MissionSpec:
     """Planning hosts the planner processes are shared out over (`marvel up --print-commands --planning-hosts`)."""
     takeoff_field_m: float | None = None
     """`marvel up --takeoff-field` (a large team's take-off field)."""
+    planner_processes: int | None = None
+    """`marvel up --planner-processes` (None: its default split)."""
 
     def args(self) -> list[str]:
         return ["--map", self.map, "--agents", str(self.agents), "--speed", f"{self.speed:g}", "--seed",
                 str(self.seed), "--mission", self.mission, *(["--security", self.security] if self.security else []),
-                *(["--takeoff-field", f"{self.takeoff_field_m:g}"] if self.takeoff_field_m is not None else [])]
+                *(["--takeoff-field", f"{self.takeoff_field_m:g}"] if self.takeoff_field_m is not None else []),
+                *(["--planner-processes", str(self.planner_processes)] if self.planner_processes else [])]
 
     @property
     def hosts(self) -> tuple[str, ...]:
@@ -316,13 +319,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--planning-hosts", type=int, default=1, help="planning hosts the planner processes share")
     p.add_argument("--takeoff-field", type=float, default=None, metavar="M", help="marvel up --takeoff-field")
     p.add_argument("--max-time", type=float, default=240.0, help="wall-time limit of one mission [s]")
+    p.add_argument("--planner-processes", type=int, default=None, help="marvel up --planner-processes")
     p.add_argument("--cuts", default="3,15", help="partition lengths [s], comma-separated ('' for none)")
     p.add_argument("--work", default="/tmp/marvel-multihost")
     p.add_argument("--out", default="deploy/results/multihost")
     a = p.parse_args(argv)
     t0 = time.monotonic()
     spec = MissionSpec(map=a.map, speed=a.speed, agents=a.agents, planning_hosts=a.planning_hosts,
-                       takeoff_field_m=a.takeoff_field, max_time_s=a.max_time)
+                       takeoff_field_m=a.takeoff_field, max_time_s=a.max_time, planner_processes=a.planner_processes)
     work = Path(a.work)
     rows: dict[str, list[Row]] = {"three_hosts": [], "one_host": []}
     for i in range(a.runs):

@@ -27,9 +27,12 @@ SNAPSHOT_FILE = "map.snapshot"
 
 DRONES_ALONE = 8
 """Up to this many drones, each has a planner process of its own by default (`UpSettings.planner_processes`)."""
-DRONES_PER_PLANNER = 4
-"""Beyond `DRONES_ALONE` drones, a planner process plans for this many by default: the map replica, its graph and
-the bus session are paid once per process, not per drone."""
+DRONES_PER_PLANNER = 16
+"""Beyond `DRONES_ALONE` drones, a planner process plans for up to this many by default: the map replica, its graph
+and the bus session are paid once per process, not per drone. Measured on a 2-core host
+(deploy/results/scale/README.md): at 49 drones, 4 processes of 12-13 drones flew with 0 orphan landings and
+0.85 of the commanded speed, 7 of 7 drones 0.76, 13 of 4 drones 0.45-0.53 (hundreds of orphan landings: the
+processes' heartbeats fell behind); at 16 drones one process had the lowest decision times."""
 
 SERVICE_NAMES = ("map-server", "sensor-sim", "arbiter", "bridge", "planners", "monitor", "dashboard")
 """What `services` may name (also `planner-<agent>` for one planner process, named for its first drone)."""
