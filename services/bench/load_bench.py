@@ -388,7 +388,8 @@ def run_estop(args: argparse.Namespace) -> int:
             else "e-stop published -> `estop` state of each drone at a subscriber (round trip)")
     lines = [f"# E-stop under load: {args.bridge} bridge, {load.what}", "",
              f"`{doc['command']}`", "",
-             (f"{len(rows)} missions on {args.map}, 4 drones, e-stop at {100 * args.estop_at:.0f} % coverage; "
+             (f"{len(rows)} missions on {args.map}, {len(rows[0]['state_s']) if rows else 0} drones, e-stop at "
+              f"{100 * args.estop_at:.0f} % coverage; "
               f"{wall:.0f} s wall time on {before['cpus']} CPUs (autogroup {'on' if before['autogroup'] else 'off'}); "
               f"load average before {before['loadavg']}, after {doc['machine_after']['loadavg']}"), "",
              (f"* {what}: {_fmt(figures['packet'] if args.bridge == 'crazyflie' else figures['state'])} "
