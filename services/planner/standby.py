@@ -61,7 +61,8 @@ def wait_for_orphans(settings: PlannerSettings, bus_settings: BusSettings, stop:
     """A standby planner: wait until drones of the team fly without a planner (`orphans`), or stand where the
     arbiter landed them as orphans (the arbiter takes them off again once the standby plans for them), gather
     those that go within `ORPHAN_GATHER_S` of the first (one planner process's drones), confirm with a liveliness
-    query that no planner is there, and return their ids in team order (none if stopped first)."""
+    query that no planner is there, and return their ids in team order (none if stopped first; one only in the
+    secure profile, where a planner's credential writes for one drone)."""
     with service_runtime(bus_settings, "planner", f"standby-{os.getpid() % 1_000_000}", stop) as rt:
         watch = TeamWatch(settings.team, me=f"planner/{rt.bus.instance}")
         watch.attach(rt)
@@ -97,6 +98,8 @@ def wait_for_orphans(settings: PlannerSettings, bus_settings: BusSettings, stop:
                 if not taken:
                     found, first_at = {}, 0.0
                     continue
+                if bus_settings.security is not None:  # a credential writes for one drone: take the first only
+                    taken = taken[:1]
                 for agent in taken:
                     log.warning("standby: taking over %s (its planner: %s)", agent, found[agent])
                 return taken
