@@ -1,6 +1,6 @@
-"""Missions over three hosts made of network namespaces (base station, fleet host, planning host), each host
+"""Missions over hosts made of network namespaces (base station, fleet host, planning hosts), each host
 started from the line `marvel up --print-commands` prints for it, optionally with the network cut mid-mission;
-and the figure: longest path over three hosts against the same mission on one host.
+and the figure: longest path over the hosts against the same mission on one host.
 
     sudo python -m services.bench.multihost --runs 3 --out deploy/results/multihost
 
@@ -334,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
         rows["three_hosts"].append(Row.of(mh.base, str(mh.exit_codes), mh.wall_s))
         one = run_one_host(spec, work / f"one-{i}")
         rows["one_host"].append(Row.of(one, str(one.get("exit_code")), float(str(one.get("bench_wall_s")))))
-        print(f"run {i}: three hosts {rows['three_hosts'][-1].max_path_m:.1f} m, one host "
+        print(f"run {i}: {len(spec.hosts)} hosts {rows['three_hosts'][-1].max_path_m:.1f} m, one host "
               f"{rows['one_host'][-1].max_path_m:.1f} m", flush=True)
     cut_runs: list[tuple[HostRun, Cut]] = []
     for j, cut_s in enumerate(float(x) for x in a.cuts.split(",") if x):
@@ -363,16 +363,18 @@ def main(argv: list[str] | None = None) -> int:
              f"{spec.planning_hosts} planning host(s): the planner processes) started from `marvel up "
              f"--print-commands`, against `marvel up` on one host. "
              f"Wall time of this report: {result['wall_time_s']:.0f} s on 2 cores."), "",
-             "| run | three hosts: coverage | longest path [m] | one host: coverage | longest path [m] |",
+             f"| run | {n_hosts} hosts: coverage | longest path [m] | one host: coverage | longest path [m] |",
              "|---|---|---|---|---|"]
     for i, (m_, o_) in enumerate(zip(rows["three_hosts"], rows["one_host"], strict=True)):
         lines.append(f"| {i} | {100 * m_.coverage:.2f} % | {m_.max_path_m:.1f} | {100 * o_.coverage:.2f} % | "
                      f"{o_.max_path_m:.1f} |")
-    lines += ["", (f"Mean longest path: three hosts {result['three_hosts_mean_m']:.1f} m, one host "
-              f"{result['one_host_mean_m']:.1f} m ({result['delta_pct']:+.1f} %; target within 10 %)."), "",
-              "## Partitions (fleet and planning hosts cut from the base station at ~30 % of the free cells)", "",
-              ("| cut [s] | coverage | end | states back [s] | first approved goal [s] | resume [s] | "
-              "cells regressed | drones checked held | off-path states |"), "|---|---|---|---|---|---|---|---|---|"]
+    lines += ["", (f"Mean longest path: {n_hosts} hosts {result['three_hosts_mean_m']:.1f} m, one host "
+              f"{result['one_host_mean_m']:.1f} m ({result['delta_pct']:+.1f} %; target within 10 %).")]
+    if cut_runs:
+        lines += ["", "## Partitions (fleet and planning hosts cut from the base station at ~30 % of the free cells)",
+                  "", ("| cut [s] | coverage | end | states back [s] | first approved goal [s] | resume [s] | "
+                       "cells regressed | drones checked held | off-path states |"),
+                  "|---|---|---|---|---|---|---|---|---|"]
     for cr, c in cut_runs:
         cov = float(str(cr.base.get("coverage", 0.0)))
         lines.append(f"| {c.cut_s:g} | {100 * cov:.2f} % | {cr.base.get('end_reason')} | {_f(c.states_back_s)} | "
