@@ -18,10 +18,10 @@ import pytest
 from helpers import await_for, client, spawn, start_up, stop
 from safety import assert_safe
 
-from services.bench.failover_bench import lost_lines, lost_times
+from services.bench.failover_bench import Heard, lost_lines, lost_times
 from services.bench.procs import group_member_with
 from shared.bus.streams import Streams
-from shared.msgs.models import AgentState, Goal, Intent, Mission
+from shared.msgs.models import AgentState, Goal, Intent
 
 TEAM = "cf1,cf2,cf3,cf4"
 
@@ -41,25 +41,9 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path,
     procs = [proc]
     try:
         bus = client(ep, mission)
-        cov: list[float] = []
-        intents: list[tuple[float, Intent]] = []
-        goals: list[tuple[float, Goal]] = []
-        lock = threading.Lock()
-
-        def on_mission(m: Mission, _k: str) -> None:
-            cov.append(m.coverage)
-
-        def on_intent(m: Intent, _k: str) -> None:
-            with lock:
-                intents.append((time.monotonic(), m))
-
-        def on_goal(m: Goal, _k: str) -> None:
-            with lock:
-                goals.append((time.monotonic(), m))
-
-        bus.subscribe(Streams.MISSION, on_mission)
-        bus.subscribe(Streams.INTENT, on_intent)
-        bus.subscribe(Streams.GOAL, on_goal)
+        heard = Heard()
+        heard.attach(bus)
+        cov, intents, goals = heard.coverage, heard.intents, heard.goals
         modes: dict[str, set[str]] = {}
         bus.subscribe(Streams.STATE, lambda m, _k: modes.setdefault(m.agent, set()).add(m.mode)
                       if not cov or cov[-1] < 0.99 else None)  # until the mission's own landing
@@ -124,22 +108,9 @@ def test_that_a_standby_takes_over_every_drone_of_a_killed_planner_process_that_
     procs = [proc]
     try:
         bus = client(ep, mission)
-        cov: list[float] = []
-        intents: list[tuple[float, Intent]] = []
-        goals: list[tuple[float, Goal]] = []
-        lock = threading.Lock()
-        bus.subscribe(Streams.MISSION, lambda m, _k: cov.append(m.coverage))
-
-        def on_intent(m: Intent, _k: str) -> None:
-            with lock:
-                intents.append((time.monotonic(), m))
-
-        def on_goal(m: Goal, _k: str) -> None:
-            with lock:
-                goals.append((time.monotonic(), m))
-
-        bus.subscribe(Streams.INTENT, on_intent)
-        bus.subscribe(Streams.GOAL, on_goal)
+        heard = Heard()
+        heard.attach(bus)
+        cov, intents, goals = heard.coverage, heard.intents, heard.goals
         procs.append(spawn("service", "planner", "--standby", "--team", TEAM, "--connect", ep, "--mission",
                            mission, log=tmp_path / "standby.log"))
         await_for(lambda: bool(cov) and cov[-1] > 0.3, 200, "a third of the map")

@@ -27,16 +27,17 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from datetime import datetime
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from services.bench.procs import child_with
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
-from shared.msgs.models import Goal, Intent, Mission
+from shared.msgs.models import Goal, Intent
 from shared.world.mapspec import resolve_maps
 
 PY = [sys.executable, "-m", "services.cli"]
@@ -122,6 +123,27 @@ def join_when_up(ep: str, mission: str, instance: str, timeout_s: float = 60.0) 
             time.sleep(0.3)
 
 
+@dataclass
+class Heard:
+    """What a watcher of a mission heard: the coverage of each mission message, and every intent and goal with
+    its arrival time [s, monotonic clock]."""
+
+    coverage: list[float] = field(default_factory=list)
+    intents: list[tuple[float, Intent]] = field(default_factory=list)
+    goals: list[tuple[float, Goal]] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def attach(self, bus: Bus) -> None:
+        """Subscribe `bus` to the mission, intent and goal streams."""
+        bus.subscribe(Streams.MISSION, lambda m, _k: self.coverage.append(m.coverage))
+        bus.subscribe(Streams.INTENT, lambda m, _k: self._add(self.intents, m))
+        bus.subscribe(Streams.GOAL, lambda m, _k: self._add(self.goals, m))
+
+    def _add(self, into: list[Any], msg: object) -> None:
+        with self.lock:
+            into.append((time.monotonic(), msg))
+
+
 def run_mission(map_path: str, out: Path, speed: float, kill_at: float | None, standby: bool,
                 faults: str | None = None, arbiter_kill_at: float | None = None) -> Run:
     """One mission (killing `cf2`'s planner at coverage `kill_at`, with a standby if asked, with message `faults`
@@ -137,31 +159,15 @@ def run_mission(map_path: str, out: Path, speed: float, kill_at: float | None, s
                              *(["--faults", faults] if faults else [])],
                             stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     extra: list[subprocess.Popen[bytes]] = []
-    cov: list[float] = []
-    intents: list[tuple[float, Intent]] = []
-    goals: list[tuple[float, Goal]] = []
-    lock = threading.Lock()
+    heard = Heard()
+    cov, intents, goals = heard.coverage, heard.intents, heard.goals
     t_kill = wall_kill = None
     t_arbiter_kill = t_arbiter_back = None
     old: int | None = None
     bus = None
     try:
         bus = join_when_up(ep, mission, "failover")
-
-        def on_intent(m: Intent, _k: str) -> None:
-            with lock:
-                intents.append((time.monotonic(), m))
-
-        def on_goal(m: Goal, _k: str) -> None:
-            with lock:
-                goals.append((time.monotonic(), m))
-
-        def on_mission(m: Mission, _k: str) -> None:
-            cov.append(m.coverage)
-
-        bus.subscribe(Streams.MISSION, on_mission)
-        bus.subscribe(Streams.INTENT, on_intent)
-        bus.subscribe(Streams.GOAL, on_goal)
+        heard.attach(bus)
         if standby:
             extra.append(subprocess.Popen([*PY, "service", "planner", "--standby", "--team", ",".join(TEAM),
                                            "--connect", ep, "--mission", mission],
