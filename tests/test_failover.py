@@ -1,6 +1,7 @@
 """Failover (RL-01, docs/reliability.md §1): a planner SIGKILLed mid-mission and not restarted. Its teammates see it
-lost within 0.5 s and finish the map; with a standby planner on the bus, the standby takes the drone over and it flies
-again."""
+lost within 0.5 s and finish the map; with a standby planner on the bus, the standby takes the drones of the killed
+process over (two drones in one planner process: the standby's gathering and the one-drone case run the same code)
+and they fly again."""
 
 from __future__ import annotations
 
@@ -33,9 +34,8 @@ def spawn_module(module: str, *args: str, log: Path) -> subprocess.Popen[bytes]:
 
 
 @pytest.mark.timeout(400)
-@pytest.mark.parametrize("standby", [False, True])
-def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path, standby: bool) -> None:
-    mission = "fo1" if standby else "fo0"
+def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path) -> None:
+    mission = "fo0"
     proc, ep = start_up(tmp_path, mission, 4, "generated:3", "--speed", "20", "--max-time", "300",
                         "--max-restarts", "0", "--orphan-land", "3")
     procs = [proc]
@@ -43,13 +43,10 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path,
         bus = client(ep, mission)
         heard = Heard()
         heard.attach(bus)
-        cov, intents, goals = heard.coverage, heard.intents, heard.goals
+        cov, intents = heard.coverage, heard.intents
         modes: dict[str, set[str]] = {}
         bus.subscribe(Streams.STATE, lambda m, _k: modes.setdefault(m.agent, set()).add(m.mode)
                       if not cov or cov[-1] < 0.99 else None)  # until the mission's own landing
-        if standby:
-            procs.append(spawn("service", "planner", "--standby", "--team", TEAM, "--connect", ep, "--mission",
-                               mission, log=tmp_path / "standby.log"))
         await_for(lambda: bool(cov) and cov[-1] > 0.3, 200, "a third of the map")
         pid = group_member_with(proc.pid, "--agent cf2")
         assert pid is not None
@@ -69,33 +66,21 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path,
     seen = [t for t in every if t >= wall_kill - 0.01]
     if len(seen) < len(every):  # a teammate that thought it lost while it was there (a loaded machine): reported
         print(f"false alarms before the kill: {len(every) - len(seen)}; lines: {lost_lines(run, 'cf2')}")
-    # each teammate noticed it, once; with a standby, a teammate whose loop was late may see the standby's token
-    # (about 0.2 s after the kill) before it sees the old one gone, and then has nothing to report
-    assert len(seen) == 3 or (standby and 1 <= len(seen) <= 3), (seen, lost_lines(run, "cf2"))
+    assert len(seen) == 3, (seen, lost_lines(run, "cf2"))  # each teammate noticed it, once
     detect_s = max(seen) - wall_kill
     assert detect_s <= 0.5 + 0.01, detect_s  # (log stamps have 1 ms resolution)
     after = [t - t_kill for t, it in intents if t > t_kill and it.agent != "cf2"]
     print(f"detected after {detect_s:.3f} s (latest teammate); first teammate intent {min(after):.2f} s after the kill")
     arbiter_log = (run / "logs" / "arbiter.log").read_text()
-    # the report's event log tells it: the planner's exit for good, then the orphan landing or the takeover
+    # the report's event log tells it: the planner's exit for good, then the orphan landing
     events = [(e["kind"], e["who"]) for e in report["events"]]
     md = (run / "report.md").read_text()
     assert ("exited_for_good", "planner-cf2") in events and "| exited_for_good | planner-cf2 | code -9 (SIGKILL)" in md
-    landing = ("orphan_landing", "cf2") in events
-    assert landing != standby and (("standby_takeover", "planner-cf2") in events) == standby, report["events"]
-    if not standby:  # held, then landed by the arbiter after --orphan-land 3 s; the others never
-        assert "cf2: landing it (orphan landing: planner lost" in arbiter_log and "landed" in modes["cf2"]
-        assert "taking it off again" not in arbiter_log  # its planner never came back
-        assert all("landed" not in modes[a] for a in ("cf1", "cf3", "cf4")), modes
-    if standby:
-        assert "landing it" not in arbiter_log
-        new_seqs = {it.hdr.seq for t, it in intents if t > t_kill and it.agent == "cf2"}  # the standby's
-        taken = [t - t_kill for t, g in goals if t > t_kill and g.agent == "cf2" and not g.hold
-                 and g.intent_seq in new_seqs]
-        assert "standby: taking over cf2" in (tmp_path / "standby.log").read_text()
-        assert taken, "cf2 never flew again"
-        print(f"standby: cf2's first approved goal {min(taken):.2f} s after the kill")
-        assert min(taken) <= 2.0 + 1.0  # target 2 s; measured figure in the campaign
+    assert ("orphan_landing", "cf2") in events and ("standby_takeover", "planner-cf2") not in events, report["events"]
+    # held, then landed by the arbiter after --orphan-land 3 s; the others never
+    assert "cf2: landing it (orphan landing: planner lost" in arbiter_log and "landed" in modes["cf2"]
+    assert "taking it off again" not in arbiter_log  # its planner never came back
+    assert all("landed" not in modes[a] for a in ("cf1", "cf3", "cf4")), modes
 
 
 @pytest.mark.timeout(400)
@@ -140,7 +125,7 @@ def test_that_a_standby_takes_over_every_drone_of_a_killed_planner_process_that_
                  and g.intent_seq in new]
         assert taken, f"{agent} never flew again"
         print(f"standby: {agent}'s first approved goal {min(taken):.2f} s after the kill")
-        assert min(taken) <= 3.0
+        assert min(taken) <= 2.0 + 1.0  # target 2 s; measured figure in the campaign
 
 
 def _fair_share(paths: dict[str, float], agent: str) -> tuple[float, float]:
