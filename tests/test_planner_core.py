@@ -45,6 +45,15 @@ def state(agent: str, x: float, y: float, goal: int = -1, at: bool = True, seq: 
                       at_goal=at)
 
 
+def cf1_at_start_and_a_neighbour() -> tuple[DronePlanner, int, tuple[float, float]]:
+    """cf1's core with cf1 at the start, a neighbour node of cf1's node, and that node's map position [m]."""
+    core, frame = setup()
+    core.on_state(state("cf1", 0.0, 0.0), now=0.0)
+    v = core.view()
+    nb = int(v.graph.neighbours(v.node)[0])
+    return core, nb, frame.to_m(v.graph.xy[nb])
+
+
 def test_that_the_first_decision_waits_for_the_drones_own_scan() -> None:
     core, _ = setup()
     core.on_state(state("cf1", 0.0, 0.0), now=0.0)
@@ -132,11 +141,7 @@ def test_that_a_refused_target_is_avoided_for_the_next_decisions() -> None:
 
 
 def test_that_a_flying_teammates_view_is_claimed() -> None:
-    core, frame = setup()
-    core.on_state(state("cf1", 0.0, 0.0), now=0.0)
-    v = core.view()
-    nb = int(v.graph.neighbours(v.node)[0])
-    gx, gy = frame.to_m(v.graph.xy[nb])
+    core, nb, (gx, gy) = cf1_at_start_and_a_neighbour()
     core.on_state(state("cf2", 0.0, 0.0, goal=3, at=False), now=0.0)
     core.on_goal(Goal(hdr=hdr(), agent="cf2", goal_id=3, x_m=gx, y_m=gy, z_m=1, yaw_rad=math.radians(90),
                       intent_seq=1), now=0.0)
@@ -147,11 +152,7 @@ def test_that_a_flying_teammates_view_is_claimed() -> None:
 
 def test_that_a_teammates_expected_view_is_worked_out_once_per_goal_and_keeps_only_cells_still_unknown() -> None:
     # Fixture: cf2 flies to a neighbour of cf1's start; count the move-gains the view works out
-    core, frame = setup()
-    core.on_state(state("cf1", 0.0, 0.0), now=0.0)
-    v = core.view()
-    nb = int(v.graph.neighbours(v.node)[0])
-    gx, gy = frame.to_m(v.graph.xy[nb])
+    core, _nb, (gx, gy) = cf1_at_start_and_a_neighbour()
     computed: list[str] = []
 
     class Counting(TeammateViews):
@@ -183,11 +184,7 @@ def test_that_a_teammates_expected_view_is_worked_out_once_per_goal_and_keeps_on
 
 def test_that_a_lost_teammate_blocks_its_last_pose_but_has_no_share_target_claim_or_view() -> None:
     # Fixture: cf2 flies to a neighbour of the start, then its link is lost on the way
-    core, frame = setup()
-    core.on_state(state("cf1", 0.0, 0.0), now=0.0)
-    v = core.view()
-    nb = int(v.graph.neighbours(v.node)[0])
-    gx, gy = frame.to_m(v.graph.xy[nb])
+    core, _nb, (gx, gy) = cf1_at_start_and_a_neighbour()
     core.on_goal(Goal(hdr=hdr(), agent="cf2", goal_id=3, x_m=gx, y_m=gy, z_m=1, yaw_rad=math.radians(90),
                       intent_seq=1), now=0.0)
     lost = state("cf2", 0.0, 0.0, goal=3, at=False).model_copy(update={"mode": "lost"})
