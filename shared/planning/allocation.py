@@ -105,8 +105,7 @@ def _construct(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray, ti
                                                  between[np.maximum(prev, 0), np.maximum(nxt, 0)]))
         cost = (first + after) - removed
         by_agent = np.lexsort((pos, cost, slot_agent))  # per agent: cheapest slot first, earliest on ties
-        offsets = np.concatenate(([0], np.cumsum([len(t) + 1 for t in tours])[:-1]))
-        best = by_agent[offsets]
+        best = by_agent[np.searchsorted(slot_agent, agents)]  # each agent's first slot in that order
         add, at = cost[best], pos[best]
         grown = np.tile(lengths, (n_agents, 1))
         grown[agents, agents] += add
