@@ -193,15 +193,14 @@ class Runtime:
         hz = (self._loops - self._hb_loops) / dt if self._last_hb > 0 else 0.0
         self._last_hb, self._hb_loops = now, self._loops
         b = self.bus
-        rejected = b.rejections.total + self.dropped
         b.publish(Streams.HEARTBEAT, Heartbeat(hdr=b.stamp(), role=b.role, ok=True, loop_hz=float(hz),
-                                               rejected=rejected, progress=self._loops,
+                                               rejected=b.rejections.total + self.dropped, progress=self._loops,
                                                errors=self.errors, decisions=self.decisions),
                   role=b.role, instance=b.instance)
-        for instance, stamp in self.also.items():
+        for instance, stamp in self.also.items():  # the process's rejections count once, in its own heartbeat
             errors, decisions = self.counts.get(instance, (0, 0))
             b.publish(Streams.HEARTBEAT, Heartbeat(hdr=stamp(), role=b.role, ok=True, loop_hz=float(hz),
-                                                   rejected=rejected, progress=self._loops, errors=errors,
+                                                   rejected=0, progress=self._loops, errors=errors,
                                                    decisions=decisions), role=b.role, instance=instance)
 
 
