@@ -72,7 +72,7 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
             bus.subscribe(Streams.STATE, lambda m, _k: rt.post(OwnState(m)), agent=a)
         # every drone at the rate planning needs (`Streams.TEAM_STATE`) to the others' cycles
         rt.subscribe(Streams.TEAM_STATE)
-        name = ",".join(served)
+        name = sync.name
         while not rt.stop.is_set():
             if sync.need_snapshot:
                 snap = bus.query(Streams.MAP_SNAPSHOT, timeout_s=1.0)
