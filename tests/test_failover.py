@@ -14,6 +14,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 from helpers import await_for, client, spawn, start_up, stop
@@ -33,6 +34,23 @@ def spawn_module(module: str, *args: str, log: Path) -> subprocess.Popen[bytes]:
                                 start_new_session=True)
 
 
+def _kill_planner(launcher: subprocess.Popen[bytes], needle: str) -> tuple[float, float]:
+    """SIGKILL the launcher's planner process whose command line holds `needle`; when (monotonic, wall) [s]."""
+    pid = group_member_with(launcher.pid, needle)
+    assert pid is not None, needle
+    os.kill(pid, signal.SIGKILL)
+    return time.monotonic(), time.time()
+
+
+def _finished(tmp_path: Path, rc: int) -> tuple[Path, dict[str, Any]]:
+    """The run folder and report of a 4-drone generated:3 mission that exited `rc`, checked safe and exit 0."""
+    run = tmp_path / "latest"
+    report = json.loads((run / "report.json").read_text())
+    assert_safe(run, "generated:3", 4)  # whatever failed, no drone came too close to another or left the fence
+    assert rc == 0, (tmp_path / "up.log").read_text()[-2000:]
+    return run, report
+
+
 @pytest.mark.timeout(400)
 def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path) -> None:
     mission = "fo0"
@@ -48,18 +66,12 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path)
         bus.subscribe(Streams.STATE, lambda m, _k: modes.setdefault(m.agent, set()).add(m.mode)
                       if not cov or cov[-1] < 0.99 else None)  # until the mission's own landing
         await_for(lambda: bool(cov) and cov[-1] > 0.3, 200, "a third of the map")
-        pid = group_member_with(proc.pid, "--agent cf2")
-        assert pid is not None
-        os.kill(pid, signal.SIGKILL)
-        t_kill, wall_kill = time.monotonic(), time.time()
+        t_kill, wall_kill = _kill_planner(proc, "--agent cf2")
         rc = proc.wait(300)
         bus.close()
     finally:
         stop(procs)
-    run = tmp_path / "latest"
-    report = json.loads((run / "report.json").read_text())
-    assert_safe(run, "generated:3", 4)  # whatever failed, no drone came too close to another or left the fence
-    assert rc == 0, (tmp_path / "up.log").read_text()[-2000:]
+    run, report = _finished(tmp_path, rc)
     assert report["end_reason"] == "coverage" and report["coverage"] > 0.99
     assert report["exit_codes"]["planner-cf2"] == -signal.SIGKILL
     every = lost_times(run, "cf2")
@@ -100,18 +112,12 @@ def test_that_a_standby_takes_over_every_drone_of_a_killed_planner_process_that_
                            mission, log=tmp_path / "standby.log"))
         await_for(lambda: bool(cov) and cov[-1] > 0.3, 200, "a third of the map")
         assert group_member_with(proc.pid, "--agent cf") is None  # no process of a single drone
-        pid = group_member_with(proc.pid, "--agents cf3,cf4")
-        assert pid is not None
-        os.kill(pid, signal.SIGKILL)
-        t_kill = time.monotonic()
+        t_kill, _wall = _kill_planner(proc, "--agents cf3,cf4")
         rc = proc.wait(300)
         bus.close()
     finally:
         stop(procs)
-    run = tmp_path / "latest"
-    report = json.loads((run / "report.json").read_text())
-    assert_safe(run, "generated:3", 4)
-    assert rc == 0, (tmp_path / "up.log").read_text()[-2000:]
+    run, report = _finished(tmp_path, rc)
     assert report["end_reason"] == "coverage" and report["coverage"] > 0.99
     assert report["exit_codes"]["planner-cf3"] == -signal.SIGKILL and "planner-cf4" not in report["exit_codes"]
     standby_log = (tmp_path / "standby.log").read_text()
