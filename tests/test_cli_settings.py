@@ -58,6 +58,8 @@ BAD = [
     pytest.param(("--speed", "0"), "time_scale", id="speed-0"),
     pytest.param(("--fov", "abc"), "invalid float value", id="fov-not-a-number"),
     pytest.param(("--planner-processes", "5"), "--planner-processes must be within 1-4", id="planner-processes"),
+    pytest.param(("--agents", "8", "--planner-processes", "2", "--services", "planner-cf2"),
+                 "--services planner-cf2: no such planner process", id="planner-not-a-process"),
 ]
 
 

@@ -254,7 +254,7 @@ def test_that_planner_processes_split_the_team_in_order_and_each_drone_keeps_its
     from services.launcher.print_commands import host_services
 
     big = dataclasses.replace(s, agents=49, planner_processes=None)
-    hosts = {h: svc for h, svc, _what in host_services(big, 3)}
+    hosts = {h: svc for h, svc, _what in host_services(big, [f"cf{i + 1}" for i in range(49)], 3)}
     assert list(hosts) == ["base", "fleet", "planning-1", "planning-2", "planning-3"]
     leads = [n for h in ("planning-1", "planning-2", "planning-3") for n in hosts[h].split(",")]
     assert leads == [f"planner-{g[0]}" for g in big.planner_groups([f"cf{i + 1}" for i in range(49)])]

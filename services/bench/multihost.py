@@ -30,13 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from services.bench.netns import NetHosts
+from services.launcher.print_commands import planning_host_names
 from services.monitor.recording import read_recording
 from shared.msgs.codec import decode
 from shared.msgs.models import AgentState, Goal, MapSnapshot
 from shared.world.cells import FREE, UNKNOWN
 from shared.world.mapspec import load_one
 
-HOSTS = ("base", "fleet", "planning")
 PY = [sys.executable, "-m", "services.cli"]
 
 
@@ -68,9 +68,7 @@ class MissionSpec:
     @property
     def hosts(self) -> tuple[str, ...]:
         """The hosts' names, the base station first (as `--print-commands` names them)."""
-        if self.planning_hosts == 1:
-            return HOSTS
-        return ("base", "fleet", *(f"planning-{i + 1}" for i in range(self.planning_hosts)))
+        return ("base", "fleet", *planning_host_names(self.planning_hosts))
 
     @property
     def proto(self) -> str:

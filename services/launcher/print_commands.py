@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import sys
 
-from services.launcher.settings import UpSettings
+from services.launcher.settings import UpSettings, shares
 from shared.errors import ConfigError
 
 HOSTS = (("base", "map-server,arbiter,monitor", "base station: the router, map server, arbiter and monitor"),
@@ -14,22 +14,27 @@ HOSTS = (("base", "map-server,arbiter,monitor", "base station: the router, map s
 """The lab split `--print-commands` prints: host name, its services, what it is."""
 
 
-def host_services(s: UpSettings, planning_hosts: int = 1) -> list[tuple[str, str, str]]:
+def planning_host_names(n: int) -> tuple[str, ...]:
+    """The planning hosts' names: `planning` alone, else `planning-1` ... `planning-N`."""
+    return ("planning",) if n == 1 else tuple(f"planning-{i + 1}" for i in range(n))
+
+
+def host_services(s: UpSettings, team: list[str], planning_hosts: int = 1) -> list[tuple[str, str, str]]:
     """The hosts of the lab split (name, `--services`, what it is): `HOSTS`, the planning host replaced by
-    `planning_hosts` hosts (`planning-1`, ...) that share the planner processes out in team order.
+    `planning_hosts` hosts (`planning_host_names`) that share the planner processes of `team` out in team order.
 
     Raises:
         ConfigError: more planning hosts than planner processes.
     """
-    leads = [g[0] for g in s.planner_groups([f"cf{i + 1}" for i in range(s.agents)])]
+    leads = [g[0] for g in s.planner_groups(team)]
     if not 1 <= planning_hosts <= len(leads):
         raise ConfigError(f"--planning-hosts must be within 1-{len(leads)} (the planner processes), got "
                           f"{planning_hosts}")
     if planning_hosts == 1:
         return list(HOSTS)
-    edges = [round(i * len(leads) / planning_hosts) for i in range(planning_hosts + 1)]
-    planning = [(f"planning-{i + 1}", ",".join(f"planner-{a}" for a in leads[edges[i]:edges[i + 1]]),
-                 f"planning host {i + 1} of {planning_hosts}") for i in range(planning_hosts)]
+    planning = [(name, ",".join(f"planner-{a}" for a in part), f"planning host {i + 1} of {planning_hosts}")
+                for i, (name, part) in enumerate(zip(planning_host_names(planning_hosts),
+                                                     shares(leads, planning_hosts), strict=True))]
     return [h for h in HOSTS if h[0] != "planning"] + planning
 
 
@@ -42,11 +47,13 @@ def print_commands(s: UpSettings, planning_hosts: int = 1) -> int:
     from pathlib import Path
 
     from services.launcher.commands import service_commands
+    from services.launcher.team import start_poses
     from shared.bus.exposure import is_exposed
     from shared.msgs.identity import new_run_id
     from shared.options import to_argv
 
-    hosts = host_services(s, planning_hosts)
+    drones = start_poses(s)  # the map loads and the team fits, once for the hosts' lines and the processes'
+    hosts = host_services(s, [d[0] for d in drones], planning_hosts)
     ep = s.endpoint or ("tls/127.0.0.1:7447" if s.security else "tcp/127.0.0.1:7447")
     run_id = s.run_id or new_run_id()
     # the mission's own settings, the same on every host; each host adds its name, services and endpoint
@@ -70,7 +77,7 @@ def print_commands(s: UpSettings, planning_hosts: int = 1) -> int:
           f"marvel router --listen {ep}{' --insecure' if insecure else ''}"
           f"{f' --security {s.security}' if s.security else ''}{' --realtime' if s.realtime else ''}")
     print("# restarting the map server with the same command resumes its snapshot")
-    for name, cmd in service_commands(s, ep, run_id, snapshot):
+    for name, cmd in service_commands(s, ep, run_id, snapshot, drones=drones):
         print(f"# {name}:\nmarvel service {shlex.join(cmd)}")
     print(f"# monitor (any machine):\nmarvel service monitor --connect {ep} --mission {s.mission}")
     print(f"# web dashboard (any machine; prints its URL there, http://127.0.0.1:8050/login?key=...):\n"

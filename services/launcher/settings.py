@@ -30,12 +30,18 @@ DRONES_ALONE = 8
 DRONES_PER_PLANNER = 16
 """Beyond `DRONES_ALONE` drones, a planner process plans for up to this many by default: the map replica, its graph
 and the bus session are paid once per process, not per drone. Measured on a 2-core host
-(deploy/results/scale/README.md): at 49 drones, 4 processes of 12-13 drones flew with 0 orphan landings and
-0.85 of the commanded speed, 7 of 7 drones 0.76, 13 of 4 drones 0.45-0.53 (hundreds of orphan landings: the
-processes' heartbeats fell behind); at 16 drones one process had the lowest decision times."""
+(deploy/results/scale/README.md): at 49 drones, 4 processes of 12-13 drones flew with no orphan landing at 0.85
+of the commanded speed, 7 processes of 7 drones at 0.76, 13 processes of 3-4 drones at 0.45-0.53 (hundreds of
+orphan landings: the processes' heartbeats fell behind); at 16 drones one process had the lowest decision times."""
 
 SERVICE_NAMES = ("map-server", "sensor-sim", "arbiter", "bridge", "planners", "monitor", "dashboard")
 """What `services` may name (also `planner-<agent>` for one planner process, named for its first drone)."""
+
+
+def shares(items: Sequence[str], k: int) -> list[tuple[str, ...]]:
+    """`items` cut into `k` contiguous shares, in order, whose sizes differ by at most one."""
+    edges = [round(i * len(items) / k) for i in range(k + 1)]
+    return [tuple(items[edges[i]:edges[i + 1]]) for i in range(k)]
 
 
 def host_name() -> str:
@@ -272,9 +278,19 @@ class UpSettings:
         n = len(team)
         k = self.planner_processes or (n if n <= DRONES_ALONE or self.security is not None
                                        else math.ceil(n / DRONES_PER_PLANNER))
-        k = max(1, min(k, n))
-        edges = [round(i * n / k) for i in range(k + 1)]
-        return [tuple(team[edges[i]:edges[i + 1]]) for i in range(k)]
+        return shares(team, max(1, min(k, n)))
+
+    def check_planner_names(self, team: Sequence[str]) -> None:
+        """Every `planner-<id>` in `services` names a planner process of this mission's split.
+
+        Raises:
+            ConfigError: one that does not (a process is named for its first drone), with the names there are.
+        """
+        names = [f"planner-{g[0]}" for g in self.planner_groups(team)]
+        wrong = [n for n in self.services if n.startswith("planner-") and n not in names]
+        if wrong:
+            raise ConfigError(f"--services {','.join(wrong)}: no such planner process in this mission (a process is "
+                              f"named for its first drone: {','.join(names)})")
 
     def world_config(self) -> WorldConfig:
         """The world settings of this mission's sensor."""

@@ -398,6 +398,7 @@ def _run(settings: UpSettings, stop: threading.Event) -> MissionResult:
     # everything that can be wrong is found before a folder is made or a process starts
     drones = start_poses(settings)  # the map loads, the fleet file reads, the team fits on the map
     team = [d[0] for d in drones]
+    settings.check_planner_names(team)
     source = resume_source(settings, tuple(team)) if settings.leads else None
     if settings.security is not None:
         _check_credentials(settings, team)
