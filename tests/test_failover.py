@@ -43,11 +43,13 @@ def _kill_planner(launcher: subprocess.Popen[bytes], needle: str) -> tuple[float
 
 
 def _finished(tmp_path: Path, rc: int) -> tuple[Path, dict[str, Any]]:
-    """The run folder and report of a 4-drone generated:3 mission that exited `rc`, checked safe and exit 0."""
+    """The run folder and report of a 4-drone generated:3 mission that exited `rc`, checked safe, exit 0 and
+    ended at 99 % coverage."""
     run = tmp_path / "latest"
     report = json.loads((run / "report.json").read_text())
     assert_safe(run, "generated:3", 4)  # whatever failed, no drone came too close to another or left the fence
     assert rc == 0, (tmp_path / "up.log").read_text()[-2000:]
+    assert report["end_reason"] == "coverage" and report["coverage"] > 0.99
     return run, report
 
 
@@ -72,7 +74,6 @@ def test_that_a_killed_planner_is_detected_and_the_team_finishes(tmp_path: Path)
     finally:
         stop(procs)
     run, report = _finished(tmp_path, rc)
-    assert report["end_reason"] == "coverage" and report["coverage"] > 0.99
     assert report["exit_codes"]["planner-cf2"] == -signal.SIGKILL
     every = lost_times(run, "cf2")
     seen = [t for t in every if t >= wall_kill - 0.01]
@@ -118,7 +119,6 @@ def test_that_a_standby_takes_over_every_drone_of_a_killed_planner_process_that_
     finally:
         stop(procs)
     run, report = _finished(tmp_path, rc)
-    assert report["end_reason"] == "coverage" and report["coverage"] > 0.99
     assert report["exit_codes"]["planner-cf3"] == -signal.SIGKILL and "planner-cf4" not in report["exit_codes"]
     standby_log = (tmp_path / "standby.log").read_text()
     assert "standby: taking over cf3" in standby_log and "standby: taking over cf4" in standby_log
