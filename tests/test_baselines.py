@@ -116,9 +116,13 @@ def _two_opt_plain(start_cost: np.ndarray, between: np.ndarray, agent: int, tour
     return best
 
 
-def test_that_the_matrix_priced_2_opt_takes_the_same_reversals_as_the_plain_double_loop() -> None:
+@pytest.mark.parametrize("small_tour", [0, 100], ids=["priced-as-matrices", "priced-one-by-one"])
+def test_that_the_priced_2_opt_takes_the_same_reversals_as_the_plain_double_loop(
+        small_tour: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    from shared.planning import allocation
     from shared.planning.allocation import _two_opt
 
+    monkeypatch.setattr(allocation, "SMALL_TOUR", small_tour)
     rng = np.random.default_rng(7)
     for k in range(120):  # symmetric, asymmetric and tied (whole-metre) costs, 1-30 viewpoints
         v = int(rng.integers(1, 31))
@@ -175,3 +179,81 @@ def test_that_the_matrix_priced_construction_inserts_like_one_tour_at_a_time() -
         order = [int(x) for x in rng.permutation(v)]
         got = _construct(start, between, base, 0.05, [[] for _ in range(n_agents)], order)
         assert got == _construct_plain(start, between, base, 0.05, order), k
+
+
+def _improve_plain(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray, tie_weight: float,
+                   tours: list[list[int]], max_rounds: int) -> list[list[int]]:
+    """Relocation off the worst tour with every trial built and priced in full (first helping trial taken)."""
+    from shared.planning.allocation import _two_opt, tour_length
+
+    tours = [_two_opt(start_cost, between, a, t) for a, t in enumerate(tours)]
+    current = objective(start_cost, between, base, tours, tie_weight)
+    for _ in range(max_rounds):
+        flown = [float(base[a]) + tour_length(start_cost, between, a, t) for a, t in enumerate(tours)]
+        worst = int(np.argmax(flown))
+        trials = []
+        for v in tours[worst]:
+            for a in range(len(tours)):
+                if a != worst:
+                    adds = []
+                    for pos in range(len(tours[a]) + 1):
+                        t = [*tours[a][:pos], v, *tours[a][pos:]]
+                        adds.append(tour_length(start_cost, between, a, t) - tour_length(start_cost, between, a,
+                                                                                          tours[a]))
+                    pos = int(np.argmin(adds)) if adds else 0
+                    trial = [list(t) for t in tours]
+                    trial[worst] = [x for x in tours[worst] if x != v]
+                    trial[a] = _two_opt(start_cost, between, a, [*tours[a][:pos], v, *tours[a][pos:]])
+                    trials.append(trial)
+        better = [t for t in trials if objective(start_cost, between, base, t, tie_weight) < current - 1e-6]
+        if not better:
+            return tours
+        tours = better[0]
+        current = objective(start_cost, between, base, tours, tie_weight)
+    return tours
+
+
+def test_that_the_relocation_step_moves_what_pricing_every_trial_in_full_moves() -> None:
+    from shared.planning.allocation import _construct, _improve
+
+    rng = np.random.default_rng(13)
+    for k in range(150):  # 1-12 agents, 0-30 viewpoints; Euclidean and whole-metre (tied) costs, flown paths or none
+        n_agents, v = int(rng.integers(1, 13)), int(rng.integers(0, 31))
+        pts, agents = rng.uniform(0, 60, (v, 2)), rng.uniform(0, 60, (n_agents, 2))
+        between = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+        start = np.linalg.norm(agents[:, None] - pts[None], axis=2)
+        if k % 2:
+            start, between = np.round(start / 8), np.round(between / 8)
+        base = rng.uniform(0, 30, n_agents) if k % 3 else np.zeros(n_agents)
+        tours = _construct(start, between, base, 0.05, [[] for _ in range(n_agents)],
+                           [int(x) for x in rng.permutation(v)])
+        got = _improve(start, between, base, 0.05, [list(t) for t in tours], 30)
+        assert got == _improve_plain(start, between, base, 0.05, tours, 30), k
+
+
+def test_that_the_gains_of_all_headings_at_once_count_each_headings_cells() -> None:
+    from shared.planning.gain import MoveGain
+    from shared.world.config import WorldConfig
+
+    world = ExplorationWorld(generate_map(3), 2, WorldConfig(), seed=1)
+    planner = make_planner("nearest")
+    planner.reset(2, world.cfg, 1)
+    for _ in range(4):  # a partly known map: some cells unknown, some already seen
+        world.step([planner.plan(world.view(i)) for i in range(2)])
+    g = world.graph
+    rng = np.random.default_rng(3)
+    checked = 0
+    for _ in range(30):
+        a = int(rng.integers(g.n_nodes))
+        nbrs = g.neighbours(a)
+        if not nbrs.size:
+            continue
+        move = MoveGain(world.belief, world.cfg, g.cell_of(a), g.cell_of(int(nbrs[0])), float(rng.uniform(0, 360)))
+        heads = move.feasible_headings([float(rng.uniform(0, 360))])
+        claimed = rng.random(world.belief.belief_pad.size) < 0.3
+        for mask in (None, claimed):
+            seen = [move.seen_cells(float(h)) for h in heads]
+            want = [c.size if mask is None else np.count_nonzero(~mask[c]) for c in seen]
+            assert move.gains(heads, mask).tolist() == want
+        checked += int(max(want) > 0)
+    assert checked >= 10  # moves that could reveal something

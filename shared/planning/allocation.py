@@ -10,6 +10,7 @@ this is the benchmark's metric (the longest agent path) with a small preference 
 from __future__ import annotations
 
 import itertools
+import operator
 
 import numpy as np
 
@@ -27,25 +28,28 @@ def tour_length(start_cost: np.ndarray, between: np.ndarray, agent: int, tour: l
 def objective(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray, tours: list[list[int]],
               tie_weight: float = 0.05) -> float:
     """max over agents of base + tour, plus `tie_weight` times the sum of tours."""
-    lengths = [tour_length(start_cost, between, a, t) for a, t in enumerate(tours)]
-    return max(float(base[a]) + lengths[a] for a in range(len(tours))) + tie_weight * float(sum(lengths))
+    return _value(base, [tour_length(start_cost, between, a, t) for a, t in enumerate(tours)], tie_weight)
 
 
 def _best_insertion(start_cost: np.ndarray, between: np.ndarray, agent: int, tour: list[int], v: int
                     ) -> tuple[float, int]:
-    """Cheapest position to insert v into one tour: (added length, position)."""
+    """Cheapest position to insert v into one tour: (added length, position; the first of equal ones)."""
     if not tour:
         return float(start_cost[agent, v]), 0
-    prev = np.concatenate(([-1], tour))
-    nxt = np.concatenate((tour, [-1]))
-    add = np.empty(len(prev))
-    add[0] = start_cost[agent, v] + between[v, nxt[0]] - start_cost[agent, nxt[0]]
-    mid = np.arange(1, len(prev) - 1)
-    if mid.size:
-        add[mid] = between[prev[mid], v] + between[v, nxt[mid]] - between[prev[mid], nxt[mid]]
-    add[-1] = between[prev[-1], v] if len(prev) > 1 else add[-1]
-    p = int(np.argmin(add))
-    return float(add[p]), p
+    row = between[v]
+    to_v = between[:, v]
+    best = (float(start_cost[agent, v] + row[tour[0]] - start_cost[agent, tour[0]]), 0)
+    for p in range(1, len(tour)):
+        u, w = tour[p - 1], tour[p]
+        add = float(to_v[u] + row[w] - between[u, w])
+        if add < best[0]:
+            best = (add, p)
+    last = float(to_v[tour[-1]])
+    return (last, len(tour)) if last < best[0] else best
+
+
+SMALL_TOUR = 12
+"""Tours up to this many viewpoints are 2-opted in plain Python (numpy's per-call overhead dominates below it)."""
 
 
 def _two_opt(start_cost: np.ndarray, between: np.ndarray, agent: int, tour: list[int]) -> list[int]:
@@ -53,34 +57,67 @@ def _two_opt(start_cost: np.ndarray, between: np.ndarray, agent: int, tour: list
 
     The reversals of `tour[i..j]` are scanned in (i, j) order and the first that shortens the tour is taken, then
     the scan goes on from (i, j + 1) over the new tour, as the plain double loop does; but every reversal is priced
-    at once, as a matrix, from its two changed end edges and prefix sums of the edges in both directions (so
-    `between` need not be symmetric): O(n^2) numpy work per reversal taken instead of O(n^3) Python work per pass.
+    from its two changed end edges and prefix sums of the edges in both directions (so `between` need not be
+    symmetric), in O(1) each: all at once as a matrix for long tours, one by one in Python for short ones (the
+    same float operations either way, so the same reversals).
     """
-    t = np.asarray(tour, dtype=np.int64)
-    n = t.size
+    t = [int(v) for v in tour]
+    n = len(t)
     if n <= 2:
-        return [int(v) for v in t]
-    rows, cols = np.indices((n, n))
-    upper = cols > rows
+        return t
+    price = _reversal_prices_small if n <= SMALL_TOUR else _reversal_prices
     improved, cursor = False, 0  # cursor: the first (i, j) still to try, as a row-major index
     while True:
-        edges = between[t[:-1], t[1:]]
-        fwd = np.concatenate(([0.0], np.cumsum(edges)))  # fwd[k]: along the tour from t[0] to t[k]
-        bwd = np.concatenate(([0.0], np.cumsum(between[t[1:], t[:-1]])))  # the same edges, flown backwards
-        into = np.vstack((start_cost[agent, t][None, :], between[t[:-1]][:, t]))  # [i, j]: before i -> t[j]
-        out = np.hstack((between[t][:, t[1:]], np.zeros((n, 1))))  # [i, j]: t[i] -> after j (0 at the end)
-        old_out = np.concatenate((edges, [0.0]))
-        delta = (into - np.diag(into)[:, None]) + (out - old_out[None, :]) \
-            + (bwd[None, :] - bwd[:, None]) - (fwd[None, :] - fwd[:, None])
-        hits = np.flatnonzero((upper & (delta < -1e-9)).ravel()[cursor:])
-        if hits.size == 0:
+        ta = np.asarray(t, dtype=np.int64)
+        hit = price(start_cost[agent, ta], between[ta[:, None], ta], cursor)
+        if hit < 0:
             if not improved:
-                return [int(v) for v in t]
+                return t
             improved, cursor = False, 0  # another pass over the improved tour
             continue
-        i, j = divmod(cursor + int(hits[0]), n)
-        t[i : j + 1] = t[i : j + 1][::-1].copy()
-        improved, cursor = True, i * n + j + 1
+        i, j = divmod(hit, n)
+        t[i : j + 1] = t[i : j + 1][::-1]
+        improved, cursor = True, hit + 1
+
+
+def _reversal_prices(start: np.ndarray, sub: np.ndarray, cursor: int) -> int:
+    """The first reversal at or after row-major index `cursor` that shortens the tour (-1: none), all priced at once.
+
+    `start`: (n,) cost from the agent to each stop; `sub`: (n, n) costs between the stops, in tour order."""
+    n = start.size
+    edges = np.diagonal(sub, 1)
+    fwd = np.concatenate(([0.0], np.cumsum(edges)))  # fwd[k]: along the tour from t[0] to t[k]
+    bwd = np.concatenate(([0.0], np.cumsum(np.diagonal(sub, -1))))  # the same edges, flown backwards
+    into = np.vstack((start[None, :], sub[:-1]))  # [i, j]: before i -> t[j]
+    out = np.hstack((sub[:, 1:], np.zeros((n, 1))))  # [i, j]: t[i] -> after j (0 at the end)
+    old_out = np.concatenate((edges, [0.0]))
+    delta = (into - np.diag(into)[:, None]) + (out - old_out[None, :]) \
+        + (bwd[None, :] - bwd[:, None]) - (fwd[None, :] - fwd[:, None])
+    rows, cols = np.indices((n, n))
+    hits = np.flatnonzero(((cols > rows) & (delta < -1e-9)).ravel()[cursor:])
+    return cursor + int(hits[0]) if hits.size else -1
+
+
+def _reversal_prices_small(start: np.ndarray, sub: np.ndarray, cursor: int) -> int:
+    """`_reversal_prices`, one reversal at a time (faster for short tours)."""
+    n = start.size
+    c = sub.tolist()
+    s = start.tolist()
+    fwd, bwd = [0.0], [0.0]
+    for k in range(n - 1):
+        fwd.append(fwd[-1] + c[k][k + 1])
+        bwd.append(bwd[-1] + c[k + 1][k])
+    i0, j0 = divmod(cursor, n)
+    for i in range(i0, n - 1):
+        into_row = s if i == 0 else c[i - 1]
+        into_ii = into_row[i]
+        row_i = c[i]
+        for j in range(max(i + 1, j0) if i == i0 else i + 1, n):
+            out, old_out = (row_i[j + 1], c[j][j + 1]) if j < n - 1 else (0.0, 0.0)
+            delta = (into_row[j] - into_ii) + (out - old_out) + (bwd[j] - bwd[i]) - (fwd[j] - fwd[i])
+            if delta < -1e-9:
+                return i * n + j
+    return -1
 
 
 def _construct(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray, tie_weight: float,
@@ -135,32 +172,66 @@ def _slots(tours: list[list[int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
 
 def _improve(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray, tie_weight: float,
              tours: list[list[int]], max_rounds: int) -> list[list[int]]:
-    """2-opt every tour, then relocate viewpoints off the agent that sets the maximum while that helps."""
+    """2-opt every tour, then relocate viewpoints off the agent that sets the maximum while that helps.
+
+    A relocation of v from the worst tour to agent a's (at its cheapest insertion, then 2-opt) is taken if it lowers
+    the objective; trials are tried in the worst tour's order, then agent order, and the first that helps is
+    taken. Each trial's objective comes from the tour lengths kept per agent (only the two changed tours are
+    priced again), and a trial is skipped without building it when the tours other than a's already reach the
+    current objective: a's tour can only add to the maximum and the sum (costs are non-negative), so such a
+    trial cannot help. The moves taken are those of pricing every trial in full.
+    """
     n_agents = start_cost.shape[0]
     tours = [_two_opt(start_cost, between, a, t) for a, t in enumerate(tours)]
-    current = objective(start_cost, between, base, tours, tie_weight)
+    lengths = [tour_length(start_cost, between, a, t) for a, t in enumerate(tours)]
+    flown = base.tolist()
+    current = _value(flown, lengths, tie_weight)
     for _ in range(max_rounds):
-        lengths = np.array([tour_length(start_cost, between, a, t) for a, t in enumerate(tours)])
-        worst = int(np.argmax(base + lengths))
+        worst = int(np.argmax(base + np.asarray(lengths)))
         moved = False
         for v in list(tours[worst]):
-            trial_src = [x for x in tours[worst] if x != v]
+            src = [x for x in tours[worst] if x != v]
+            trial_lengths = list(lengths)
+            trial_lengths[worst] = tour_length(start_cost, between, worst, src)
+            floors = _floors_without_each(base, trial_lengths, tie_weight)
             for a in range(n_agents):
-                if a == worst:
+                if a == worst or floors[a] - 1e-9 >= current - 1e-6:
                     continue
                 _, pos = _best_insertion(start_cost, between, a, tours[a], v)
-                trial = [list(t) for t in tours]
-                trial[worst] = trial_src
-                trial[a] = _two_opt(start_cost, between, a, [*tours[a][:pos], v, *tours[a][pos:]])
-                value = objective(start_cost, between, base, trial, tie_weight)
+                grown = _two_opt(start_cost, between, a, [*tours[a][:pos], v, *tours[a][pos:]])
+                trial_lengths[a] = tour_length(start_cost, between, a, grown)
+                value = _value(flown, trial_lengths, tie_weight)
                 if value < current - 1e-6:
-                    tours, current, moved = trial, value, True
+                    tours = [list(t) for t in tours]
+                    tours[worst], tours[a] = src, grown
+                    lengths, current, moved = trial_lengths, value, True
                     break
+                trial_lengths[a] = lengths[a]
             if moved:
                 break
         if not moved:
             break
     return tours
+
+
+def _value(base: np.ndarray | list[float], lengths: list[float], tie_weight: float) -> float:
+    """`objective` from the agents' tour lengths."""
+    flown = base.tolist() if isinstance(base, np.ndarray) else base
+    return max(map(operator.add, flown, lengths)) + tie_weight * float(sum(lengths))
+
+
+def _floors_without_each(base: np.ndarray, lengths: list[float], tie_weight: float) -> np.ndarray:
+    """Per agent a: the objective of the other agents' tours alone (a lower bound of any objective with a's tour
+    changed, for non-negative costs)."""
+    with_base = base + np.asarray(lengths)
+    n = with_base.size
+    if n == 1:
+        return np.zeros(1)
+    order = np.argsort(-with_base, kind="stable")
+    top = np.full(n, with_base[order[0]])
+    top[order[0]] = with_base[order[1]]
+    total = float(sum(lengths))
+    return top + tie_weight * (total - np.asarray(lengths))
 
 
 def minmax_tours(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray | None = None,

@@ -34,6 +34,7 @@ class MoveGain:
         self.cells, _ = sub_poses(start_xy, end_xy, start_deg, start_deg, cfg.n_substeps)
         self.idx: list[np.ndarray] = []
         self.bearing: list[np.ndarray] = []
+        self._flat: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         w, p = belief.padded_width, belief.pad
         if visible is None:
             def visible(c: tuple[int, int]) -> np.ndarray:
@@ -71,9 +72,27 @@ class MoveGain:
         return np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
 
     def gains(self, headings: np.ndarray, claimed: np.ndarray | None = None) -> np.ndarray:
-        """Cells each final heading could reveal, not counting cells in the boolean flat mask `claimed`."""
-        out = np.zeros(len(headings))
-        for i, h in enumerate(headings):
-            s = self.seen_cells(float(h))
-            out[i] = s.size if claimed is None else np.count_nonzero(~claimed[s])
-        return out
+        """Cells each final heading could reveal, not counting cells in the boolean flat mask `claimed`: every
+        heading at once (the cells of `seen_cells` for each, counted)."""
+        headings = np.asarray(headings, dtype=np.float64)
+        n = len(self.idx)
+        if n == 0 or headings.size == 0:
+            return np.zeros(headings.size)
+        cells, sub, bearing = self._all_cells()
+        uniq, which = np.unique(cells, return_inverse=True)
+        d = wrap_deg(headings - self.start_deg)
+        sub_heading = (self.start_deg + d[:, None] * np.arange(1, n + 1)[None, :] / n) % 360.0  # (H, sub-poses)
+        inside = in_wedge(bearing[None, :], sub_heading[:, sub], self.cfg.fov_deg)  # (H, cells)
+        rows, cols = np.nonzero(inside)
+        hit = np.zeros((headings.size, uniq.size), dtype=bool)
+        hit[rows, which[cols]] = True
+        if claimed is not None:
+            hit &= ~claimed[uniq][None, :]
+        return np.count_nonzero(hit, axis=1).astype(np.float64)
+
+    def _all_cells(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every sub-pose's cells in one array: (flat index, sub-pose number, bearing [deg])."""
+        if self._flat is None:
+            self._flat = (np.concatenate(self.idx), np.repeat(np.arange(len(self.idx)), [i.size for i in self.idx]),
+                          np.concatenate(self.bearing))
+        return self._flat
