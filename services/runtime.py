@@ -250,12 +250,18 @@ class TeamWatch:
     arbiter the drones whose planner is gone), from their liveliness tokens (every session of an instance) and
     heartbeats (`shared.coord.liveness.PeerWatch` decides)."""
 
+    CHECK_PERIOD_S = 0.05
+    """The peers are judged at most this often [s]: a service asks after every message (the arbiter some 1,000 times
+    a second at 49 drones, each a pass over every peer), while losses are confirmed over 0.2 s or more."""
+
     def __init__(self, team: tuple[str, ...], me: str = "") -> None:
         """`me`: the watching instance (`planner/cf1`), whose own token and heartbeat prove nothing."""
         self.team = team
         self.me = me
         self.watch = PeerWatch()
         self._zids: dict[str, set[str]] = {}
+        self._judged: tuple[float, dict[str, str], bool] | None = None
+        """(when, the lost team drones, whether any planner is alive) of the last judgement."""
 
     def attach(self, rt: Runtime) -> None:
         """Feed the watch from `rt`'s bus through its inbox."""
@@ -286,5 +292,19 @@ class TeamWatch:
 
     def lost(self, now: float) -> dict[str, str]:
         """Team drones (every drone with an empty team) whose planner is lost, with why."""
-        return {p.removeprefix("planner/"): why for p, why in self.watch.lost(now, "planner/", self.me).items()
-                if not self.team or p.removeprefix("planner/") in self.team}
+        return dict(self._judge(now)[1])
+
+    def any_alive(self, now: float) -> bool:
+        """Whether some planner other than the watcher's own is alive."""
+        return self._judge(now)[2]
+
+    def _judge(self, now: float) -> tuple[float, dict[str, str], bool]:
+        """The last judgement, made again when `CHECK_PERIOD_S` has passed (or the clock went back)."""
+        if self._judged is None or not 0.0 <= now - self._judged[0] < self.CHECK_PERIOD_S:
+            gone = self.watch.lost(now, "planner/", self.me)
+            lost = {p.removeprefix("planner/"): why for p, why in gone.items()
+                    if not self.team or p.removeprefix("planner/") in self.team}
+            alive = any(n.startswith("planner/") and n != self.me and n not in gone
+                        and (p.token or p.heartbeat_s is not None) for n, p in self.watch.peers.items())
+            self._judged = (now, lost, alive)
+        return self._judged

@@ -329,3 +329,15 @@ def test_that_a_take_off_the_bridge_never_takes_up_is_asked_at_most_max_tries_ti
     here = {"cf2": (5.0, 5.0)}
     asked = [t for t in range(3, 30) if p.step(float(t), {}, True, {"cf2": "landed"}, here, {})]
     assert asked == [4, 6, 8]  # back (heard) from 3 s, steady from 4 s, then every retry_s, three times
+
+
+def test_that_the_bounding_box_test_skips_only_pairs_the_full_check_finds_clear(monkeypatch) -> None:
+    from shared.coord import arbiter
+
+    rng = np.random.default_rng(21)
+    cases = [tuple(tuple(p) for p in rng.uniform(0, 12, (4, 2)) * rng.choice([0.3, 1.0, 3.0])) for _ in range(3000)]
+    fast = [paths_conflict(*c, 1.0, 2.0, 1.0) for c in cases]
+    monkeypatch.setattr(arbiter, "_box_gap", lambda *_: 0.0)  # never skip: every pair priced point by point
+    full = [paths_conflict(*c, 1.0, 2.0, 1.0) for c in cases]
+    assert fast == full
+    assert 100 < sum(full) < 2900  # both outcomes are exercised

@@ -148,6 +148,7 @@ def test_that_bad_messages_on_every_key_are_counted_and_change_nothing(router, t
         targets = {
             k.of(Streams.OBSERVATION, agent="cf1"): [*_bad_payloads(state), bad_obs],
             k.of(Streams.STATE, agent="cf1"): _bad_payloads(intent),
+            k.of(Streams.TEAM_STATE, agent="cf1"): _bad_payloads(intent),
             k.of(Streams.INTENT, agent="cf1"): _bad_payloads(state),
             k.of(Streams.GOAL, agent="cf1"): _bad_payloads(state),
             k.of(Streams.MAP_DELTA): _bad_payloads(state),
@@ -160,7 +161,7 @@ def test_that_bad_messages_on_every_key_are_counted_and_change_nothing(router, t
             for p in payloads:
                 bus.put_raw(key, p)
         # each service counts the keys it listens to: the map server observations and delta nacks; the planner
-        # states, intents, goals, deltas and the mission; the arbiter intents, states, e-stop, land-all and the
+        # team states, intents, goals, deltas and the mission; the arbiter intents, states, e-stop, land-all and the
         # mission (whose completion ends its re-take-offs of orphan-landed drones)
         expected = {"map-server-main": 7 + 6, "sensor-sim-main": 6, "arbiter-main": 6 * 5, "bridge-sim": 6 * 4,
                     "planner-cf1": 6 * 5}

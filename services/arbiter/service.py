@@ -79,7 +79,7 @@ def main(settings: ArbiterServiceSettings, bus_settings: BusSettings, stop: thre
                     publish(bus, loop.on_intent(it, now), [])
                 case EStop() | LandAll() as cmd:
                     loop.on_command(cmd)
-            out = loop.tick(now, team.lost(now), bool(team.watch.alive(now, "planner/", team.me)))
+            out = loop.tick(now, team.lost(now), team.any_alive(now))
             for line in out.infos:
                 log.info("%s", line)
             for line in out.warnings:

@@ -19,7 +19,7 @@ import argparse
 import logging
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 from services.planner.drone import DronePlanner, TeammateViews
 from services.planner.replica_sync import ReplicaSync
@@ -60,17 +60,16 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
         settings = settings.for_mission(info)
         sync = ReplicaSync(info, settings.world_config(), served, settings.delta_recovery)
         views = TeammateViews()
-        cores = {a: DronePlanner(settings.for_drone(a), info, make_planner(settings.planner), sync, views)
-                 for a in served}
+        planner = make_planner(settings.planner)  # one for the process: one copy of the team's plan
+        cores = {a: DronePlanner(settings.for_drone(a), info, planner, sync, views) for a in served}
         for core in cores.values():
             core.scan_wait_over = took_over  # the drone's surroundings are in the map already: decide at once
         team = TeamWatch(settings.team, me=f"planner/{lead}")
         team.attach(rt)
         for stream in (Streams.MAP_DELTA, Streams.GOAL, Streams.INTENT, Streams.MISSION):
             rt.subscribe(stream)
-        for a in served:  # each of our drones at the full rate to its own cycle: its arrivals start decisions
-            bus.subscribe(Streams.STATE, lambda m, _k: rt.post(OwnState(m)), agent=a)
-        # every drone at the rate planning needs (`Streams.TEAM_STATE`) to the others' cycles
+        # every drone, ours too, at the rate planning needs (`Streams.TEAM_STATE`: 2 Hz, and at once when a drone
+        # arrives, changes goal or mode): an arrival starts its decision as soon as the 20 Hz stream would have
         rt.subscribe(Streams.TEAM_STATE)
         name = sync.name
         while not rt.stop.is_set():
@@ -108,13 +107,6 @@ def main(settings: PlannerSettings, bus_settings: BusSettings, stop: threading.E
     return 0
 
 
-@dataclass(frozen=True)
-class OwnState:
-    """A state of a drone this process plans for, from its full-rate stream (its own cycle's)."""
-
-    state: AgentState
-
-
 def _take(msg: object, t_s: float, cores: dict[str, DronePlanner], sync: ReplicaSync) -> bool:
     """Hand one message to the replica or to every drone's cycle; False for one refused (bad content: the cycles'
     checks are the same, so the first refusal stands for all)."""
@@ -125,11 +117,8 @@ def _take(msg: object, t_s: float, cores: dict[str, DronePlanner], sync: Replica
             except ValueError as e:
                 log.warning("%s: bad map delta refused: %s", sync.name, e)
                 return False
-        case OwnState(state=st):
-            own = cores.get(st.agent)
-            return own is not None and own.on_state(st, t_s)
-        case AgentState() as st:  # a team state: for the cycles of the other drones
-            return all(c.on_state(st, t_s) for a, c in cores.items() if a != st.agent)
+        case AgentState() as st:
+            return all(c.on_state(st, t_s) for c in cores.values())
         case Goal() as g:
             return all(c.on_goal(g, t_s) for c in cores.values())
         case Intent() as it:  # a drone's own intent is its cycle's already

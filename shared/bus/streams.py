@@ -120,12 +120,13 @@ class Streams:
     """Every stream of a mission (the architecture table of the README lists the same)."""
 
     STATE = Stream("state", "agent/{agent}/state", AgentState, QoS("data", "drop"), writers=("bridge",), order="latest",
-                   doc="drone pose, mode and goal progress; bridge -> the arbiter, the sensor, monitors and the "
-                   "drone's own planner, 20 Hz per drone")
+                   doc="drone pose, mode and goal progress; bridge -> the arbiter, the sensor and monitors, 20 Hz per "
+                   "drone")
     TEAM_STATE = Stream("team_state", "agent/{agent}/team_state", AgentState, QoS("data", "drop"), writers=("bridge",),
                         order="latest",
-                        doc="the same state for the teammates' planners and standbys, at the rate planning needs: "
-                        "2 Hz per drone and at once when its mode, goal or arrival changes; bridge -> planners")
+                        doc="the same state for the planners (the drone's own and its teammates') and standbys, at the "
+                        "rate planning needs: 2 Hz per drone and at once when its mode, goal or arrival changes; "
+                        "bridge -> planners")
     LINK = Stream("link", "agent/{agent}/link", LinkStats, QoS("data", "drop"), writers=("bridge",), order="latest",
                   doc="radio link of a drone: ping round trips, packet rates, reopened links; bridge-crazyflie -> "
                   "monitors, 1 Hz per drone")

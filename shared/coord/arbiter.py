@@ -233,6 +233,21 @@ def _timed_points(p0: tuple[float, float], p1: tuple[float, float], speed_m_s: f
     return pts, t, until, length / n
 
 
+def _spacing(p0: tuple[float, float], p1: tuple[float, float]) -> float:
+    """The spacing of `_timed_points` along p0 -> p1 [m]."""
+    length = math.hypot(p1[0] - p0[0], p1[1] - p0[1])
+    return length / max(1, math.ceil(min(length / PATH_STEP_M, MAX_PATH_POINTS - 1)))
+
+
+def _box_gap(a0: tuple[float, float], a1: tuple[float, float], b0: tuple[float, float],
+             b1: tuple[float, float]) -> float:
+    """Distance between the bounding boxes of two segments (0 when they overlap) [m]: no point of one segment is
+    closer than this to a point of the other."""
+    gx = max(0.0, min(b0[0], b1[0]) - max(a0[0], a1[0]), min(a0[0], a1[0]) - max(b0[0], b1[0]))
+    gy = max(0.0, min(b0[1], b1[1]) - max(a0[1], a1[1]), min(a0[1], a1[1]) - max(b0[1], b1[1]))
+    return math.hypot(gx, gy)
+
+
 def paths_conflict(a0: tuple[float, float], a1: tuple[float, float], b0: tuple[float, float],
                    b1: tuple[float, float], speed_m_s: float, window_s: float, separation_m: float) -> bool:
     """Whether drone A flying a0 -> a1 and drone B flying b0 -> b1, both starting now at `speed_m_s` and holding at
@@ -242,6 +257,9 @@ def paths_conflict(a0: tuple[float, float], a1: tuple[float, float], b0: tuple[f
     if not all(math.isfinite(v) for v in (*a0, *a1, *b0, *b1)) or not math.isfinite(
             math.hypot(a1[0] - a0[0], a1[1] - a0[1]) + math.hypot(b1[0] - b0[0], b1[1] - b0[1])):
         return True  # a path that cannot be measured cannot be shown clear
+    reach = separation_m + max(_spacing(a0, a1), _spacing(b0, b1), PATH_STEP_M)
+    if _box_gap(a0, a1, b0, b1) >= reach + 1e-6:
+        return False  # the cheap test first: no two points of the paths are that close
     pa, fa, ua, step_a = _timed_points(a0, a1, speed_m_s)
     pb, fb, ub, step_b = _timed_points(b0, b1, speed_m_s)
     d = np.hypot(pa[:, None, 0] - pb[None, :, 0], pa[:, None, 1] - pb[None, :, 1])
