@@ -47,12 +47,6 @@ class ExplorerSettings:
     """Count the path each agent has already flown in the min-max objective."""
     restarts: int = 4
     """Random-order restarts of the min-max tour construction."""
-    fresh_every: int = 1
-    """A fresh plan (a new construction and `restarts` random ones, kept only if better than the last plan
-    repaired, see `hysteresis`) at every `fresh_every`-th team plan; in between, the last plan is only repaired (its
-    tours completed with the new viewpoints and improved), a sixth of the work. 1: a fresh plan every time (the
-    lockstep protocol: once per step). Live missions, where every arrival of every drone makes a team plan, take a
-    larger value for large teams."""
     idle_short_steps: bool = True
     """Agents without a viewpoint of their own move along the shortest edges toward the nearest viewpoint."""
     path_slack_m: float = 0.5
@@ -88,8 +82,6 @@ class ExplorerPlanner:
         """Frontier cells looked at from their viewpoint without resolving: no longer planned for."""
         self._prev_tours: list[list[tuple[int, int]]] | None = None
         """Last plan's tours as (node, heading bin) keys, for the plan hysteresis."""
-        self._repairs = 0
-        """Team plans made since the last fresh one."""
 
     def reset(self, n_agents: int, cfg: WorldConfig, seed: int) -> None:
         """Forget plans and goals of a previous episode."""
@@ -98,7 +90,6 @@ class ExplorerPlanner:
         self._looked = {}
         self._ghosts = set()
         self._prev_tours = None
-        self._repairs = 0
 
     # ------------------------------------------------------------------ team plan
     def _team_plan(self, view: AgentView) -> _TeamPlan:
@@ -136,23 +127,15 @@ class ExplorerPlanner:
             start[~np.isfinite(start)] = 1e6
             between[~np.isfinite(between)] = 1e6
             base = view.team_lengths_m if s.balance_flown else np.zeros(view.n_agents)
+            tours = minmax_tours(start, between, base, s.tie_weight, restarts=s.restarts, seed=view.step)
             keyed = {(v.node, v.bin): i for i, v in enumerate(views)}
             # (a team that changed size, a teammate gone from a service mission, keeps no tours to compare)
-            comparable = self._prev_tours is not None and len(self._prev_tours) == view.n_agents
-            kept = None
-            if comparable and self._prev_tours is not None and (s.hysteresis > 0 or s.fresh_every > 1):
+            if self._prev_tours is not None and len(self._prev_tours) == view.n_agents and s.hysteresis > 0:
                 initial = [[keyed[k] for k in t if k in keyed] for t in self._prev_tours]
                 kept = minmax_tours(start, between, base, s.tie_weight, initial=initial)
-            self._repairs += 1
-            if kept is not None and self._repairs < s.fresh_every:
-                tours = kept  # a repair
-            else:
-                self._repairs = 0
-                tours = minmax_tours(start, between, base, s.tie_weight, restarts=s.restarts, seed=view.step)
-                if kept is not None and s.hysteresis > 0:
-                    fresh_value = objective(start, between, base, tours, s.tie_weight)
-                    if fresh_value >= (1.0 - s.hysteresis) * objective(start, between, base, kept, s.tie_weight):
-                        tours = kept
+                fresh_value = objective(start, between, base, tours, s.tie_weight)
+                if fresh_value >= (1.0 - s.hysteresis) * objective(start, between, base, kept, s.tie_weight):
+                    tours = kept
             self._prev_tours = [[(views[i].node, views[i].bin) for i in t] for t in tours]
             for a, t in enumerate(tours):
                 if t:
