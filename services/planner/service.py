@@ -1,8 +1,8 @@
-"""planner: for one drone, or several (`--agents`) on one map replica, viewpoint graph and planner object. Follows
-the map deltas and the team's states (`team_state`, its own drones' too), keeps its own viewpoint graph, and
-publishes each served drone's next viewpoint (an intent) each time that drone reaches its current one:
-asynchronous, each drone on its own clock, never lockstep, also within one process (a drone's decision starts on its own arrival; drones that arrive together are decided one
-after the other in the process's loop).
+"""planner: for one drone, or several (`--agents`) on one map replica, viewpoint graph and planner object. Follows the
+map deltas and the team's states (`team_state`, its own drones' too), keeps its own viewpoint graph, and publishes
+each served drone's next viewpoint (an intent) each time that drone reaches its current one: asynchronous, each
+drone on its own clock, never lockstep, also within one process (a drone's decision starts on its own arrival;
+drones that arrive together are decided one after the other in the process's loop).
 
 Cycle: decide -> intent -> the arbiter's goal (approved, or a hold at the drone's pose) -> the drone flies it ->
 `at_goal` -> wait until the map holds the arrival scan (`MapDelta.arrival_goal_id`, at most `arrival_wait_s`)
