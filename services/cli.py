@@ -52,7 +52,30 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> typing.NoReturn:
         """Print the error on one line and exit 2."""
-        self.exit(2, f"marvel: error: {self.prog}: {message} (see {self.prog} --help)\n")
+        command = self.prog.removeprefix("marvel").strip()
+        self.exit(2, f"marvel: error: {command + ': ' if command else ''}{message} (see {self.prog} --help)\n")
+
+
+class _Help(argparse.HelpFormatter):
+    """Help that shows each option's default (the settings' own options say theirs already)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if (not action.option_strings or "default" in text or text == argparse.SUPPRESS
+                or action.default is None or action.default is False or action.default == ""
+                or action.default is argparse.SUPPRESS):
+            return action.help
+        return f"{text} (default: %(default)s)"
+
+
+def _version() -> str:
+    """The installed distribution's version."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("marvel-swarm")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -493,11 +516,11 @@ def add_service_arguments(p: argparse.ArgumentParser, service: str | None = None
 
     svs = p.add_subparsers(dest="service", required=True)
     for name, module in SERVICES.items():
-        sp = svs.add_parser(name, help=f"the {name} service")
+        sp = svs.add_parser(name, help=f"the {name} service", description=f"The {name} service.",
+                            formatter_class=_Help)
         if service is None or name == service:
             _add_bus_arguments(sp)
-            sp.add_argument("--nice", type=int, default=0, help="lower this process's priority by N (CPU-heavy "
-                            "services)")
+            sp.add_argument("--nice", type=int, default=0, help=argparse.SUPPRESS)  # the launcher's, for planners
             _add_realtime_argument(sp)
             importlib.import_module(module).add_arguments(sp)
 
@@ -644,9 +667,11 @@ def build_parser(only: str | None = None, service: str | None = None) -> argpars
     """The argument parser of `marvel`. With `only`, just that subcommand's options are built, and with `service`
     just that service's, so a service child does not import every other service to parse its command line."""
     p = _Parser(prog="marvel", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--version", action="version", version=f"marvel (marvel-swarm) {_version()}")
     sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
     for name, (help_text, add_arguments, handler) in COMMANDS.items():
-        sp = sub.add_parser(name, help=help_text)
+        sp = sub.add_parser(name, help=help_text, description=help_text[:1].upper() + help_text[1:] + ".",
+                            formatter_class=_Help)
         if name == "service" and (only is None or only == name):
             add_service_arguments(sp, service)
         elif only is None or name == only:

@@ -53,6 +53,7 @@ class Option:
         repeat: A tuple given as one flag per item (`--connect A --connect B`), not comma-separated.
         const: The value of the flag given without one (`--resume` alone: `latest`).
         forward: Where a launcher's copy of a child's setting goes: (settings class name, field name), in order.
+        hidden: Left out of `--help` (settings for tests and for the launcher's own children, not for operators).
     """
 
     flag: str
@@ -64,13 +65,14 @@ class Option:
     repeat: bool = False
     const: str | None = None
     forward: tuple[tuple[str, str], ...] = ()
+    hidden: bool = False
 
 
 def option(default: Any = MISSING, *, flag: str, help: str, unit: str = "", factory: Callable[[], Any] | None = None,
            parse: Callable[[str], Any] | None = None, show: Callable[[Any], str] | None = None,
-           metavar: str | None = None, repeat: bool = False, const: str | None = None) -> Any:
+           metavar: str | None = None, repeat: bool = False, const: str | None = None, hidden: bool = False) -> Any:
     """A dataclass field that is also a command-line option (no default and no `factory`: a required option)."""
-    meta = {OPTION_KEY: Option(flag, help, unit, parse, show, metavar, repeat, const)}
+    meta = {OPTION_KEY: Option(flag, help, unit, parse, show, metavar, repeat, const, hidden=hidden)}
     if factory is not None:
         return dataclasses.field(default_factory=factory, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
@@ -256,7 +258,7 @@ def add_options(p: argparse.ArgumentParser | Any, cls: type, skip: tuple[str, ..
         opt, default = spec.option, _nested_default(cls, spec.path)
         fixed = default is not MISSING and spec.field.default_factory is MISSING and not opt.repeat
         common: dict[str, Any] = {"dest": spec.dest, "default": default if fixed else argparse.SUPPRESS,
-                                  "help": _help(spec, default)}
+                                  "help": argparse.SUPPRESS if opt.hidden else _help(spec, default)}
         if spec.kind is bool:
             p.add_argument(opt.flag, action="store_const", const=not opt.flag.startswith("--no-"), **common)
             continue

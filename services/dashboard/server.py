@@ -27,6 +27,7 @@ import threading
 import time
 from collections import defaultdict, deque
 from dataclasses import dataclass, field
+from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +55,8 @@ from shared.msgs.models import EStop, Heartbeat, LandAll
 from shared.options import add_options, from_options, option
 
 log = logging.getLogger("dashboard")
-STATIC = Path(__file__).with_name("static")
+STATIC = Path(str(files("services.dashboard") / "static"))
+"""The page: package data of this package."""
 DELTA_HISTORY = 200
 """Map deltas kept for pages that fall behind (older: the page gets the whole map again)."""
 

@@ -95,7 +95,8 @@ class BusSettings:
                                   help="secure profile (marvel security init): mutual TLS with this instance's "
                                   "certificate and credential from DIR; tls/ endpoints only")
     faults: str | None = option(None, flag="--faults", metavar="SPEC", help="tests only: inject message faults on "
-                                "receive, e.g. drop=0.05,duplicate=0.05,reorder=0.1,seed=1 (shared/bus/faults.py)")
+                                "receive, e.g. drop=0.05,duplicate=0.05,reorder=0.1,seed=1 (shared/bus/faults.py)",
+                                hidden=True)
 
     def __post_init__(self) -> None:
         check_id(self.mission, "mission id")

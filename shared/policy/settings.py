@@ -4,10 +4,12 @@ before any process starts)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from importlib.resources import files
 from pathlib import Path
 
-WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "policy_weights"
-"""The project's shipped checkpoints, one folder per planner name."""
+WEIGHTS_DIR = Path(str(files("policy_weights")))
+"""The shipped checkpoints, one folder per planner name: the `policy_weights` package (the repository's folder in
+an editable install, the installed package's otherwise)."""
 
 
 @dataclass(frozen=True)
