@@ -414,8 +414,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def cmd_recording(args: argparse.Namespace) -> int:
     """Check a recording for damage, or convert a first-format recording to MCAP."""
+    from collections import Counter
+
     from services.monitor.foxglove import FoxgloveViews
-    from services.monitor.recording import RecordingReader, convert_legacy
+    from services.monitor.recording import RAW_ENCODING, RecordingReader, convert_legacy
 
     if args.action == "convert":
         if args.out is None:
@@ -424,11 +426,14 @@ def cmd_recording(args: argparse.Namespace) -> int:
         print(f"{args.out}: {n} messages")
         return 0
     reader = RecordingReader(Path(args.file))
-    n = sum(1 for _ in reader.samples())
+    if reader.is_mcap():
+        kinds = Counter("mission" if ch.message_encoding == RAW_ENCODING else "view" for ch, _, _ in reader.messages())
+        what = f"MCAP, {sum(kinds.values())} messages ({kinds['mission']} of the mission, {kinds['view']} of the views)"
+    else:
+        what = f"first format (msgpack), {sum(1 for _ in reader.samples())} messages"
     for problem in reader.problems:
         print(f"damaged: {problem}")
-    print(f"{args.file}: {'MCAP' if reader.is_mcap() else 'first format (msgpack)'}, {n} messages, "
-          f"{len(reader.problems)} problems")
+    print(f"{args.file}: {what}, {len(reader.problems)} problems")
     return 1 if reader.problems else 0
 
 

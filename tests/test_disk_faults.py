@@ -352,7 +352,8 @@ def test_that_a_mission_on_a_2_mb_disk_kept_full_flies_to_coverage_and_reports_w
     # the recording says it stopped, and what it holds is readable to its end
     rec = report["recording"]
     assert rec["failed"] == ENOSPC and rec["dropped"] > 0 and rec["messages"] > 0, rec
-    assert check.returncode == 0 and f"MCAP, {rec['messages']} messages, 0 problems" in check.stdout, check.stdout
+    assert check.returncode == 0 and f"({rec['messages']} of the mission, " in check.stdout \
+        and check.stdout.rstrip().endswith(", 0 problems"), check.stdout
     assert any(f.startswith("recording stopped at ") and ENOSPC in f for f in faults), faults
     # the map server counted its failed snapshot writes and wrote again once there was room
     assert any(f.startswith("map-server-main: ") and "snapshot writes failed" in f for f in faults), faults

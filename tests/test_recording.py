@@ -65,6 +65,27 @@ def test_that_the_mcap_library_reads_the_recording_and_every_message_fits_its_re
     print(f"{mission_mcap.stat().st_size / 1e6:.1f} MB, {dict(per_encoding)}, {len(topics)} channels")
 
 
+def test_that_every_view_message_is_valid_against_foxgloves_own_schemas(mission_mcap: Path) -> None:
+    """The views against the pinned copy of `@foxglove/schemas` (a plain JSON Schema validator: no leniency)."""
+    from importlib.resources import files
+
+    official = files("services.monitor") / "foxglove_schemas"
+    validators = {MAP_TOPIC: jsonschema.Draft202012Validator(json.loads((official / "Grid.json").read_text())),
+                  SCENE_TOPIC: jsonschema.Draft202012Validator(json.loads((official / "SceneUpdate.json").read_text()))}
+    checked: Counter[str] = Counter()
+    failures: Counter[str] = Counter()
+    with mission_mcap.open("rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages(topics=list(validators)):
+            assert schema is not None and schema.data == (official / (
+                "Grid.json" if channel.topic == MAP_TOPIC else "SceneUpdate.json")).read_bytes()  # recorded as is
+            checked[channel.topic] += 1
+            errors = list(validators[channel.topic].iter_errors(json.loads(message.data)))
+            failures[channel.topic] += bool(errors)
+            assert not errors, (channel.topic, [e.message for e in errors[:5]])
+    print(f"checked per channel {dict(checked)}, failures {dict(failures)}")
+    assert checked[MAP_TOPIC] >= 3 and checked[SCENE_TOPIC] >= 10, checked
+
+
 @pytest.mark.timeout(240)
 def test_that_a_replay_at_4x_into_a_fresh_router_is_the_same_messages_in_order_in_a_quarter_of_the_time(
         mission_mcap: Path, tmp_path: Path) -> None:
@@ -151,7 +172,8 @@ def test_that_a_first_format_recording_converts_to_mcap(tmp_path: Path) -> None:
     assert [(a, b) for a, b, _, _ in read_recording(tmp_path / "m.mcap")] == [(5, 6), (6, 7), (7, 8)]
     check = subprocess.run([*_marvel(), "recording", "check", str(tmp_path / "m.mcap")], capture_output=True,
                            text=True, check=False)
-    assert check.returncode == 0 and "MCAP, 3 messages, 0 problems" in check.stdout
+    assert check.returncode == 0 and "(3 of the mission, " in check.stdout and "0 problems" in check.stdout, \
+        check.stdout
 
 
 def _marvel() -> list[str]:

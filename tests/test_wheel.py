@@ -31,7 +31,8 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Pat
     """(the wheel, the fresh venv's python, a working folder outside the repository)."""
     tmp = tmp_path_factory.mktemp("wheel")
     built = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                            "-w", str(tmp / "dist"), str(ROOT)], capture_output=True, text=True, timeout=300)
+                            "-w", str(tmp / "dist"), str(ROOT)], capture_output=True, text=True, timeout=300,
+                           check=False)
     assert built.returncode == 0, built.stdout + built.stderr
     (wheel,) = (tmp / "dist").glob("marvel_swarm-*.whl")
     venv = tmp / "venv"
@@ -41,7 +42,7 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Pat
                                capture_output=True, text=True, check=True).stdout.strip())
     (site / "test-venv-deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     inst = subprocess.run([str(python), "-m", "pip", "install", "--no-deps", "--no-index", "-q", str(wheel)],
-                          capture_output=True, text=True, timeout=300)
+                          capture_output=True, text=True, timeout=300, check=False)
     assert inst.returncode == 0, inst.stdout + inst.stderr
     work = tmp / "elsewhere"
     work.mkdir()
@@ -52,15 +53,15 @@ def _marvel(python: Path, work: Path, *args: str, timeout_s: float) -> subproces
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
     env["PATH"] = f"{python.parent}{os.pathsep}{env.get('PATH', '')}"
     return subprocess.run([str(python.parent / "marvel"), *args], cwd=work, env=env, capture_output=True,
-                          text=True, timeout=timeout_s)
+                          text=True, timeout=timeout_s, check=False)
 
 
 def test_that_the_wheel_carries_the_weights_and_the_dashboard_page(installed: tuple[Path, Path, Path]) -> None:
     wheel, python, work = installed
     names = set(zipfile.ZipFile(wheel).namelist())
     assert not [p for p in PACKAGE_DATA if p not in names], sorted(names)
-    where = subprocess.run([str(python), "-c", "import services, policy_weights; print(services.__file__); "
-                            "print(policy_weights.__file__)"], cwd=work, capture_output=True, text=True, check=True)
+    code = "import services, policy_weights; print(services.__file__); print(policy_weights.__file__)"
+    where = subprocess.run([str(python), "-c", code], cwd=work, capture_output=True, text=True, check=True)
     assert all(str(python.parents[1]) in line for line in where.stdout.split()), where.stdout  # not the repo's
     version = _marvel(python, work, "--version", timeout_s=60)
     assert version.returncode == 0 and version.stdout.strip().startswith("marvel (marvel-swarm) "), version

@@ -1,9 +1,10 @@
 """The recording's views for Foxglove and Lichtblick (no plugins): the belief map as `foxglove.Grid`, the drones
 (pose arrow, FoV wedge, trail, goal, label) as `foxglove.SceneUpdate`, and coverage as a plottable message.
 
-JSON-encoded, under the `foxglove.*` schema names those tools render, in the `map` frame (metres, origin at the
-start cell; `shared.msgs.models`). The schemas here list the fields these views fill (the tools key on the name).
-Grid values are the belief codes of `shared.world.cells`: 0 unknown, 1 obstacle, 255 free.
+JSON-encoded, recorded with Foxglove's own JSON schemas of `foxglove.Grid` and `foxglove.SceneUpdate` (a pinned
+copy of `@foxglove/schemas`, `foxglove_schemas/`), every field those schemas require filled in, in the `map` frame
+(metres, origin at the start cell; `shared.msgs.models`). Grid values are one byte per cell, the belief codes of
+`shared.world.cells`: 255 free, 1 obstacle, 127 unknown, 0 outside the map.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+from importlib.resources import files
 from typing import Any
 
 from services.monitor.scene import MissionScene
@@ -21,47 +23,17 @@ MAP_PERIOD_NS, SCENE_PERIOD_NS = 1_000_000_000, 500_000_000
 TRAIL_POINTS = 150
 """Latest trail points drawn per drone (the views are most of a recording's bytes otherwise)."""
 
+_OFFICIAL = files("services.monitor") / "foxglove_schemas"
+GRID_SCHEMA = ("foxglove.Grid", (_OFFICIAL / "Grid.json").read_bytes())
+SCENE_SCHEMA = ("foxglove.SceneUpdate", (_OFFICIAL / "SceneUpdate.json").read_bytes())
+"""Foxglove's own JSON schemas of the two views (`foxglove_schemas/`, from `@foxglove/schemas`), recorded with them."""
+
 _TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
-_VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
-_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
-_POSE = {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}}
-_COLOR = {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}}
-_POINTS = {"type": "array", "items": _VEC3}
-
-GRID_SCHEMA = ("foxglove.Grid", json.dumps({
-    "title": "foxglove.Grid", "type": "object",
-    "properties": {
-        "timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE,
-        "column_count": {"type": "integer"},
-        "cell_size": {"type": "object", "properties": {"x": {"type": "number"}, "y": {"type": "number"}}},
-        "row_stride": {"type": "integer"}, "cell_stride": {"type": "integer"},
-        "fields": {"type": "array", "items": {"type": "object", "properties": {
-            "name": {"type": "string"}, "offset": {"type": "integer"}, "type": {"type": "integer"}}}},
-        "data": {"type": "string", "contentEncoding": "base64"}}}).encode())
-
-SCENE_SCHEMA = ("foxglove.SceneUpdate", json.dumps({
-    "title": "foxglove.SceneUpdate", "type": "object",
-    "properties": {
-        "deletions": {"type": "array"},
-        "entities": {"type": "array", "items": {"type": "object", "properties": {
-            "timestamp": _TIME, "frame_id": {"type": "string"}, "id": {"type": "string"},
-            "lifetime": _TIME, "frame_locked": {"type": "boolean"},
-            "arrows": {"type": "array", "items": {"type": "object", "properties": {
-                "pose": _POSE, "shaft_length": {"type": "number"}, "shaft_diameter": {"type": "number"},
-                "head_length": {"type": "number"}, "head_diameter": {"type": "number"}, "color": _COLOR}}},
-            "lines": {"type": "array", "items": {"type": "object", "properties": {
-                "type": {"type": "integer"}, "pose": _POSE, "thickness": {"type": "number"},
-                "scale_invariant": {"type": "boolean"}, "points": _POINTS, "color": _COLOR}}},
-            "spheres": {"type": "array", "items": {"type": "object", "properties": {
-                "pose": _POSE, "size": _VEC3, "color": _COLOR}}},
-            "texts": {"type": "array", "items": {"type": "object", "properties": {
-                "pose": _POSE, "billboard": {"type": "boolean"}, "font_size": {"type": "number"},
-                "scale_invariant": {"type": "boolean"}, "color": _COLOR, "text": {"type": "string"}}}}}}}}}).encode())
-
 COVERAGE_SCHEMA = ("marvel.Coverage", json.dumps({
     "title": "marvel.Coverage", "type": "object",
     "properties": {"timestamp": _TIME, "t_s": {"type": "number"}, "coverage": {"type": "number"},
-                   "max_path_m": {"type": "number"}}}).encode())
+                   "max_path_m": {"type": "number"}},
+    "required": ["timestamp", "t_s", "coverage", "max_path_m"]}).encode())
 
 MODE_RGBA = {"flying": (0.1, 0.5, 1.0, 1.0), "hovering": (0.1, 0.7, 0.4, 1.0), "lost": (1.0, 0.55, 0.0, 1.0),
              "estop": (0.9, 0.0, 0.0, 1.0), "landed": (0.5, 0.5, 0.5, 1.0), "landing": (0.6, 0.4, 0.8, 1.0)}
@@ -117,13 +89,15 @@ def scene_message(scene: MissionScene, t_ns: int) -> dict[str, Any]:
         color = _rgba(MODE_RGBA.get(d.mode, (0.2, 0.2, 0.2, 1.0)))
         lines = [{"type": 0, "pose": _IDENTITY, "thickness": 2.0, "scale_invariant": True,
                   "points": [_pt(px, py) for px, py in wedge_m(d.x_m, d.y_m, d.yaw_rad, fov, rng)],
-                  "color": color},
+                  "color": color, "colors": [], "indices": []},
                  {"type": 0, "pose": _IDENTITY, "thickness": 1.5, "scale_invariant": True,
-                  "points": [_pt(px, py) for px, py in d.trail[-TRAIL_POINTS:]], "color": color}]
+                  "points": [_pt(px, py) for px, py in d.trail[-TRAIL_POINTS:]], "color": color, "colors": [],
+                  "indices": []}]
         spheres = [] if d.goal is None else [{"pose": _pose(d.goal[0], d.goal[1], 1.0, d.goal[2]),
                                               "size": {"x": 0.6, "y": 0.6, "z": 0.6}, "color": color}]
         ents.append({"timestamp": _time(t_ns), "frame_id": "map", "id": a, "lifetime": {"sec": 0, "nsec": 0},
-                     "frame_locked": False,
+                     "frame_locked": False, "metadata": [{"key": "mode", "value": d.mode}],
+                     "cubes": [], "cylinders": [], "triangles": [], "models": [],
                      "arrows": [{"pose": _pose(d.x_m, d.y_m, 1.0, d.yaw_rad), "shaft_length": 0.8,
                                  "shaft_diameter": 0.15, "head_length": 0.4, "head_diameter": 0.35, "color": color}],
                      "lines": lines, "spheres": spheres,
