@@ -117,25 +117,37 @@ def test_that_a_crazyswarm2_file_loads_its_enabled_robots_with_their_types_thres
     assert (loaded.format, loaded.fileversion) == ("crazyswarm2", 3)
     assert [d.name for d in f.drones] == ["cf1", "cf2", "cf4"]  # cf3 is disabled
     common = {"commander.enHighLevel": 1, "locSrv.extPosStdDev": 0.001}
-    assert f.drones[0] == DroneEntry("cf1", "radio://0/80/2M/E7E7E7E701", (-0.5, 0.5, 0.0), 0.0, 3.8, 3.7,
-                                     {**common, "stabilizer.estimator": 1, "stabilizer.controller": 1})
+    assert f.drones[0] == DroneEntry("cf1", "radio://0/80/2M/E7E7E7E701", (-0.5, 0.5, 0.0), 0.0, None, None,
+                                     {**common, "stabilizer.estimator": 1, "stabilizer.controller": 1},
+                                     preflight_warn_v=3.8, preflight_min_v=3.7)
     # all < robot type < robot
-    assert f.drones[1] == DroneEntry("cf2", "radio://0/80/2M/E7E7E7E702", (0.5, 0.5, 0.0), 0.0, 3.6, 3.4,
+    assert f.drones[1] == DroneEntry("cf2", "radio://0/80/2M/E7E7E7E702", (0.5, 0.5, 0.0), 0.0, None, None,
                                      {**common, "stabilizer.estimator": 2, "stabilizer.controller": 2,
-                                      "kalman.pNAcc_xy": 1.5})
+                                      "kalman.pNAcc_xy": 1.5}, preflight_warn_v=3.6, preflight_min_v=3.4)
     assert f.drones[2].firmware_params == f.drones[0].firmware_params
-    assert [f.battery_thresholds(n) for n in ("cf1", "cf2", "cf4")] == [(3.8, 3.7), (3.6, 3.4), (3.8, 3.7)]
+    # Crazyswarm2's battery levels are its pre-flight checks: the in-flight thresholds are the fleet's
+    assert [f.battery_thresholds(n) for n in ("cf1", "cf2", "cf4")] == [(3.5, 3.3)] * 3
     # what Crazyswarm2 has not: our defaults
     assert f.geofence == Geofence() and f.transform == ArenaTransform() and f.flight == FlightSettings()
     assert (f.battery_warn_v, f.battery_land_v, f.telemetry_timeout_s, f.on_link_loss, f.log_period_ms) == (
         3.5, 3.3, 1.0, "hover", 50)
 
 
-def test_that_the_fleet_core_watches_each_drone_with_its_own_thresholds(tmp_path: Path) -> None:
+def test_that_the_idle_voltage_is_checked_before_take_off_against_crazyswarm2s_levels(tmp_path: Path) -> None:
     core = FleetCore(read_fleet(write(tmp_path, LAB)).fleet)
+    assert {n: (s.battery.warn_v, s.battery.land_v) for n, s in core.drones.items()} == dict.fromkeys(("cf1", "cf2", "cf4"), (3.5, 3.3))  # in flight: the fleet's thresholds
+    # cf1 (mocap_marker: warning 3.8, critical 3.7) reads 3.65 V at rest, cf2 (lighthouse: 3.6 / 3.4) 3.5 V,
+    # cf4 (mocap_marker) 4.1 V
+    for name, vbat in (("cf1", 3.65), ("cf2", 3.5), ("cf4", 4.1)):
+        core.on_sample(name, 0.0, 0.0, 0.0, 0.0, vbat, now=0.0)
+    starts = {n: [c.kind for c in core.start(n, now=0.1)] for n in ("cf1", "cf2", "cf4")}
 
-    assert {n: (s.battery.warn_v, s.battery.land_v) for n, s in core.drones.items()} == {
-        "cf1": (3.8, 3.7), "cf2": (3.6, 3.4), "cf4": (3.8, 3.7)}
+    assert starts["cf1"] == [] and core.drones["cf1"].fsm.state == "landed"  # below critical: stays down
+    assert starts["cf2"] == starts["cf4"] and starts["cf4"]  # arms and takes off
+    events = [what for _t, n, what in core.events_since(0)]
+    assert "take-off refused: idle battery 3.65 V below the pre-flight minimum 3.70 V" in events, events
+    assert "idle battery 3.50 V below the pre-flight warning level 3.60 V: taking off" in events, events
+    assert core.on_goal("cf1", 1.0, 1.0, 0.0, 0, now=0.2) == "retired"
 
 
 def test_that_keys_crazyswarm2_defines_but_marvel_does_not_use_are_reported_one_line_each(tmp_path: Path) -> None:
@@ -175,17 +187,17 @@ def test_that_the_marvel_section_holds_our_own_sections(tmp_path: Path) -> None:
     assert f.geofence == Geofence(-1.5, 1.5, -1.5, 1.5, 1.2) and f.transform == ArenaTransform(0.03)
     assert f.flight == FlightSettings(height_m=0.6) and f.on_link_loss == "emergency_stop_watchdog"
     assert (f.battery_warn_v, f.battery_land_v, f.log_period_ms) == (3.55, 3.35, 100)
-    assert f.battery_thresholds("cf2") == (3.6, 3.4)  # the type's thresholds win over the fleet's
+    assert f.battery_thresholds("cf2") == (3.55, 3.35)  # in flight: marvel.battery (the type's are pre-flight)
 
 
-def test_that_a_type_without_battery_takes_the_fleets_thresholds(tmp_path: Path) -> None:
+def test_that_a_type_with_one_battery_level_checks_only_that_one_before_take_off(tmp_path: Path) -> None:
     text = ("robots:\n  cf1: {enabled: true, uri: u1, initial_position: [0, 0, 0], type: t}\n"
             "robot_types:\n  t: {battery: {voltage_critical: 3.2}}\nmarvel:\n  battery: {warn_v: 3.6, land_v: 3.4}\n")
 
     f = read_fleet(write(tmp_path, text)).fleet
 
-    assert (f.drones[0].battery_warn_v, f.drones[0].battery_land_v) == (None, 3.2)
-    assert f.battery_thresholds("cf1") == (3.6, 3.2)
+    assert (f.drones[0].preflight_warn_v, f.drones[0].preflight_min_v) == (None, 3.2)
+    assert f.battery_thresholds("cf1") == (3.6, 3.4)
 
 
 def test_that_upper_case_names_become_drone_ids_with_a_note(tmp_path: Path) -> None:
@@ -197,16 +209,52 @@ def test_that_upper_case_names_become_drone_ids_with_a_note(tmp_path: Path) -> N
     assert "robots.C23 flies as drone 'c23' (drone names are lower case)" in [n.text for n in loaded.notes]
 
 
-def test_that_robots_of_a_type_that_is_no_crazyflie_are_left_out(tmp_path: Path) -> None:
+def test_that_robots_of_a_type_that_is_no_crazyflie_are_left_out_and_listed(tmp_path: Path) -> None:
     text = ("robots:\n  cf1: {enabled: true, uri: u, initial_position: [0, 0, 0], type: t}\n"
-            "  box: {enabled: true, uri: none, initial_position: [1, 0, 0], type: obj, id: 7}\n"
+            "  box: {enabled: true, initial_position: [1, 0, 0], type: obj, id: 7}\n"  # a marker: no uri
             "robot_types:\n  t: {}\n  obj: {connection: none}\n")
 
     loaded = read_fleet(write(tmp_path, text))
 
     assert [d.name for d in loaded.fleet.drones] == ["cf1"]
-    assert ("robots.box not flown: its type's connection is 'none' (a tracked object, not a Crazyflie)"
-            in [n.text for n in loaded.notes])
+    assert "no Crazyflie radio (their type's connection), not flown: box (none)" in [n.text for n in loaded.notes]
+
+
+UPSTREAM = Path(__file__).parent / "data" / "crazyswarm2" / "crazyflies.yaml"
+MARKER = """\
+  obstacle:
+    enabled: true
+    initial_position: [1.0, 0.5, 0.0]
+    type: marker
+"""
+MARKER_TYPE = """\
+  marker:
+    connection: none
+    motion_capture: {enabled: true, marker: default_single_marker, dynamics: default}
+"""
+
+
+def test_that_crazyswarm2s_own_file_loads_and_with_a_marker_robot_added_lists_it(tmp_path: Path) -> None:
+    plain = read_fleet(UPSTREAM)
+    assert [d.name for d in plain.fleet.drones] == ["c23", "c24", "c25", "c26"]
+    assert plain.format == "crazyswarm2"
+    text = UPSTREAM.read_text().replace("# Definition of the various robot types\nrobot_types:\n",
+                                        MARKER + "# Definition of the various robot types\nrobot_types:\n" + MARKER_TYPE)
+    assert text.count("obstacle:") == 1 and text.count("connection: none") == 1
+
+    loaded = read_fleet(write(tmp_path, text))
+
+    assert [d.name for d in loaded.fleet.drones] == ["c23", "c24", "c25", "c26"]
+    notes = [n.text for n in loaded.notes]
+    assert "no Crazyflie radio (their type's connection), not flown: obstacle (none)" in notes, notes
+    assert any(n.startswith("disabled, not flown: C04, C05") for n in notes), notes
+
+
+def test_that_every_robots_type_is_looked_up_a_disabled_ones_too(tmp_path: Path) -> None:
+    text = ("robots:\n  cf1: {enabled: true, uri: u, initial_position: [0, 0, 0], type: t}\n"
+            "  cf2: {enabled: false, uri: v, initial_position: [1, 0, 0], type: gone}\n"
+            "robot_types:\n  t: {}\n")
+    assert error_of(tmp_path, text).endswith("robots.cf2.type: unknown robot type 'gone' (robot_types: t)")
 
 
 @pytest.mark.parametrize(("text", "where"), [
@@ -218,8 +266,7 @@ def test_that_robots_of_a_type_that_is_no_crazyflie_are_left_out(tmp_path: Path)
     (robots("u").replace("type: t}", "type: nope}"), "robots.cf1.type: unknown robot type 'nope' (robot_types: t)"),
     (robots("u").replace("enabled: true", "enabled: false"), "robots: no enabled Crazyflie"),
     (robots("u").replace("voltage_critical: 3.4", "voltage_critical: 3.9"),
-     ("robot_types.t.battery: the landing threshold 3.9 V (voltage_critical) must be below the warning threshold "
-     "3.6 V (voltage_warning)")),
+     "robot_types.t.battery: voltage_critical 3.9 V must be below voltage_warning 3.6 V"),
     (robots("u").replace("3.6", "fast"), "robot_types.t.battery.voltage_warning: Input should be a valid number"),
     (robots("u") + "all: {firmware_params: {stabilizer: {estimator: kalman}}}\n",
      "all.firmware_params.stabilizer.estimator: a firmware parameter must be a finite number or a bool, got 'kalman'"),
@@ -267,7 +314,10 @@ def test_that_placement_prints_the_enabled_drones_only(tmp_path: Path, capsys: p
 
     out = capsys.readouterr().out.splitlines()
     assert rc == 0
-    assert [line.split(":")[0] for line in out if not line.startswith("#")] == ["cf1", "cf2", "cf4"]
+    lines = [line for line in out if not line.startswith("#")]
+    assert [line.split(":")[0] for line in lines] == ["cf1", "cf2", "cf4"]
+    # advice in keys the file's own format reads (Crazyswarm2's robots have initial_position, and no yaw)
+    assert all("initial_yaw_deg" not in line and "{initial_position: [" in line for line in lines), lines
 
 
 # ---------------------------------------------------------------------------------------------- radio plan

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -30,8 +31,14 @@ PACKAGE_DATA = ("policy_weights/marvel/policy.pt", "policy_weights/marvel/MODEL_
 def installed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
     """(the wheel, the fresh venv's python, a working folder outside the repository)."""
     tmp = tmp_path_factory.mktemp("wheel")
+    src = tmp / "src"  # the tracked files only: a build leaves nothing in the checkout, and takes nothing stale
+    files = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout
+    for name in files.decode().split("\0"):
+        if name and (ROOT / name).is_file():
+            (src / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / name, src / name)
     built = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                            "-w", str(tmp / "dist"), str(ROOT)], capture_output=True, text=True, timeout=300,
+                            "-w", str(tmp / "dist"), str(src)], capture_output=True, text=True, timeout=300,
                            check=False)
     assert built.returncode == 0, built.stdout + built.stderr
     (wheel,) = (tmp / "dist").glob("marvel_swarm-*.whl")

@@ -13,11 +13,16 @@ The layout read (Crazyswarm2's fileversion 1 to 3; the keys used here are the sa
 What is used:
 
 * Only robots with `enabled: true`, and only where their type's `connection` is `crazyflie` (Crazyswarm2's
-  default). Crazyswarm2 uses `none` for a tracked object that is not a Crazyflie, and leaves such robots out; so
-  does this loader. Each robot's `uri` and `initial_position` are read; the initial yaw is 0, because Crazyswarm2
+  default). Crazyswarm2 uses `none` for a tracked object that is not a Crazyflie (a motion-capture marker, with no
+  `uri`), and leaves such robots out; so does this loader, listing them in a note. Every robot's `type`, a
+  disabled one's too, must name an entry of `robot_types`, as Crazyswarm2's server requires. Each flown robot's
+  `uri` and `initial_position` are read; the initial yaw is 0, because Crazyswarm2
   has none. A name is made lower case (drone ids are `[a-z0-9_-]`), and a note says so.
-* `robot_types.<type>.battery`: `voltage_warning` becomes the drone's warning threshold and `voltage_critical` its
-  landing threshold. If one is missing, the fleet's value is used: from `marvel.battery`, or its default.
+* `robot_types.<type>.battery`: as in Crazyswarm2, where its chooser checks them before a flight, they are
+  pre-flight levels of the idle voltage: below `voltage_critical` the drone does not take off, below
+  `voltage_warning` the report says so. The in-flight thresholds (warn, land) are the fleet's, from
+  `marvel.battery` or their defaults: a resting cell reads higher than one under the motors' load, so an idle
+  level is no in-flight one.
 * The `firmware_params` of `all`, of the robot's type and of the robot, merged in that order into
   `{"group.name": value}` per drone. The later one wins, as in Crazyswarm2's server. The bridge sets them after
   connecting.
@@ -222,20 +227,16 @@ def _drone_name(name: object, where: str, taken: Mapping[str, str], report: _Rep
     return drone
 
 
-def _battery(kind: Cs2RobotType, type_name: str, fleet_warn: float, fleet_land: float, where: str
-             ) -> tuple[float | None, float | None]:
-    """The drone's (warn_v, land_v) from its type's battery (None: the fleet's), checked: land below warn."""
+def _preflight(kind: Cs2RobotType, type_name: str, where: str) -> tuple[float | None, float | None]:
+    """The drone's pre-flight levels (warn_v, min_v) from its type's battery, as Crazyswarm2 means them: checks of
+    the idle voltage before take-off (None: no such check), checked: critical below warning."""
     b = kind.battery
     warn = b.voltage_warning if b else None
-    land = b.voltage_critical if b else None
-    w = fleet_warn if warn is None else warn
-    c = fleet_land if land is None else land
-    if c >= w:
-        src_c = "voltage_critical" if land is not None else "the fleet's battery.land_v"
-        src_w = "voltage_warning" if warn is not None else "the fleet's battery.warn_v"
-        raise SwarmError(f"{where}: robot_types.{type_name}.battery: the landing threshold {c:g} V ({src_c}) must "
-                         f"be below the warning threshold {w:g} V ({src_w})")
-    return warn, land
+    low = b.voltage_critical if b else None
+    if warn is not None and low is not None and low >= warn:
+        raise SwarmError(f"{where}: robot_types.{type_name}.battery: voltage_critical {low:g} V must be below "
+                         f"voltage_warning {warn:g} V")
+    return warn, low
 
 
 def _fileversion(raw: dict[str, Any], where: str) -> int | None:
@@ -295,6 +296,7 @@ def from_crazyswarm2(raw: dict[str, Any], where: str) -> LoadedFleet:
     drones: dict[str, DroneSpec] = {}
     extras: dict[str, tuple[str, dict[str, ParamValue]]] = {}  # drone -> (its type, its merged parameters)
     taken: dict[str, str] = {}
+    radioless: list[str] = []
     for name, entry in robots.items():
         path = f"robots.{name}"
         if not isinstance(entry, dict):
@@ -303,27 +305,29 @@ def from_crazyswarm2(raw: dict[str, Any], where: str) -> LoadedFleet:
         if not isinstance(enabled, bool):
             why = "Field required" if enabled is None else f"Input should be a valid boolean, got {enabled!r}"
             raise SwarmError(f"{where}: {path}.enabled: {why}")
-        if not enabled:
-            disabled.append(str(name))
-            continue
-        robot = _section(Cs2Robot, entry, where, path)
-        if robot.type not in types_raw:
+        # every robot's type is looked up, a disabled one's too, as Crazyswarm2's server does
+        type_name = entry.get("type")
+        if not isinstance(type_name, str) or type_name not in types_raw:
             known = ", ".join(map(str, types_raw)) or "none"
-            raise SwarmError(f"{where}: {path}.type: unknown robot type {robot.type!r} (robot_types: {known})")
-        if robot.type not in kinds:
-            tpath = f"robot_types.{robot.type}"
-            kind = kinds[robot.type] = _section(Cs2RobotType, types_raw[robot.type], where, tpath)
+            why = "Field required" if type_name is None else f"unknown robot type {type_name!r}"
+            raise SwarmError(f"{where}: {path}.type: {why} (robot_types: {known})")
+        if type_name not in kinds:
+            tpath = f"robot_types.{type_name}"
+            kind = kinds[type_name] = _section(Cs2RobotType, types_raw[type_name], where, tpath)
             report.keys_of(kind, tpath)
             if kind.battery is not None:
                 report.keys_of(kind.battery, f"{tpath}.battery")
-            type_params[robot.type] = firmware_params(kind.firmware_params, where, f"{tpath}.firmware_params", report)
+            type_params[type_name] = firmware_params(kind.firmware_params, where, f"{tpath}.firmware_params", report)
             if kind.connection not in ("crazyflie", "none"):
                 report.unknown.append(f"{tpath}.connection: {kind.connection!r}")
-        connection = kinds[robot.type].connection
-        if connection != "crazyflie":  # Crazyswarm2 connects only to these, too
-            report.info(f"{path} not flown: its type's connection is {connection!r}"
-                        + (" (a tracked object, not a Crazyflie)" if connection == "none" else ""))
+        if not enabled:
+            disabled.append(str(name))
             continue
+        connection = kinds[type_name].connection
+        if connection != "crazyflie":  # no radio to fly it by (a motion-capture marker, say): Crazyswarm2 skips it
+            radioless.append(f"{name} ({connection})")
+            continue
+        robot = _section(Cs2Robot, entry, where, path)
         report.keys_of(robot, path)
         drone = _drone_name(name, where, taken, report)
         taken[drone] = str(name)
@@ -333,9 +337,11 @@ def from_crazyswarm2(raw: dict[str, Any], where: str) -> LoadedFleet:
         extras[drone] = (robot.type, params)
     if disabled:
         report.info(f"disabled, not flown: {', '.join(disabled)}")
+    if radioless:
+        report.info(f"no Crazyflie radio (their type's connection), not flown: {', '.join(radioless)}")
     unused = [str(t) for t in types_raw if t not in kinds]
     if unused:
-        report.info(f"robot types no enabled robot uses (not read): {', '.join(unused)}")
+        report.info(f"robot types no robot uses (not read): {', '.join(unused)}")
     if not drones:
         raise SwarmError(f"{where}: robots: no enabled Crazyflie (enabled: true, its type's connection crazyflie)")
 
@@ -345,6 +351,6 @@ def from_crazyswarm2(raw: dict[str, Any], where: str) -> LoadedFleet:
     entries = []
     for d in fleet.drones:
         type_name, params = extras[d.name]
-        warn, land = _battery(kinds[type_name], type_name, fleet.battery_warn_v, fleet.battery_land_v, where)
-        entries.append(replace(d, battery_warn_v=warn, battery_land_v=land, firmware_params=params))
+        warn, low = _preflight(kinds[type_name], type_name, where)
+        entries.append(replace(d, preflight_warn_v=warn, preflight_min_v=low, firmware_params=params))
     return LoadedFleet(replace(fleet, drones=tuple(entries)), "crazyswarm2", version, report.done())

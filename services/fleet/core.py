@@ -26,7 +26,9 @@ Decisions recorded here:
   link (TOCs from the cache, the pose log): no arming, take-off or estimator reset, since the drone is still in
   the air. Once reopened, its telemetry makes it rejoin as above; an e-stop given while the link was closed (it
   could not be sent) is sent as soon as the link is back.
-* Battery: `warn` is published; `land` lands that drone and refuses its goals.
+* Battery: `warn` is published; `land` lands that drone and refuses its goals. Before take-off, the idle voltage
+  is checked against the drone's pre-flight levels (Crazyswarm2's `voltage_warning` / `voltage_critical`): below
+  the minimum the drone stays on the ground (landed, retired), below the warning level an event says so.
 * Mission complete: drones hover where they are (a running go_to is cut by one to the current pose) and take no
   more goals; land-all (sent by the launcher at the end) lands them.
 * Take-off again: a drone the arbiter landed (its planner was lost) takes off again where it is on the arbiter's
@@ -186,10 +188,29 @@ class FleetCore:
 
     # ------------------------------------------------------------------ events
     def on_connected(self, name: str, now: float) -> list[Command]:
-        """The link is up and the pose log runs: arm and take off."""
+        """The link is up and the pose log runs: arm and take off, unless the pre-flight check of the idle battery
+        refuses (below the drone's `preflight_min_v`: it stays on the ground, landed and retired)."""
         d = self.drones[name]
         d.last_sample_s = now
+        if self._preflight_refused(name, d, now):
+            d.fsm.state, d.retired = State.LANDED, True
+            return []
         return d.fsm.on_connected() + d.fsm.take_off(now)
+
+    def _preflight_refused(self, name: str, d: DroneSlot, now: float) -> bool:
+        """The pre-flight check of the idle voltage (the drone's first samples' `vbat`): an event below the warning
+        level; True below the minimum."""
+        entry = next((e for e in self.fleet.drones if e.name == name), None)
+        if entry is None or d.vbat_v is None:
+            return False
+        if entry.preflight_min_v is not None and d.vbat_v < entry.preflight_min_v:
+            self._event(now, name, f"take-off refused: idle battery {d.vbat_v:.2f} V below the pre-flight minimum "
+                                   f"{entry.preflight_min_v:.2f} V")
+            return True
+        if entry.preflight_warn_v is not None and d.vbat_v < entry.preflight_warn_v:
+            self._event(now, name, f"idle battery {d.vbat_v:.2f} V below the pre-flight warning level "
+                                   f"{entry.preflight_warn_v:.2f} V: taking off")
+        return False
 
     def in_the_air(self, name: str) -> bool:
         """Whether the drone's own estimate puts it in the air: at least half the flight height up (and above

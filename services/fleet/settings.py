@@ -21,7 +21,10 @@ class DroneEntry:
     """One Crazyflie of the fleet.
 
     Attributes:
-        battery_warn_v, battery_land_v: This drone's battery thresholds [V]; None: the fleet's (`Fleet`).
+        battery_warn_v, battery_land_v: This drone's in-flight battery thresholds [V]; None: the fleet's (`Fleet`).
+        preflight_warn_v, preflight_min_v: The pre-flight check of the idle voltage before take-off [V]: below
+            `preflight_warn_v` a warning, below `preflight_min_v` the drone does not take off (Crazyswarm2's
+            `voltage_warning` / `voltage_critical`); None: no check.
         firmware_params: Firmware parameters the bridge sets after connecting, `{"group.name": value}` (those
             the firmware's parameter TOC lacks are skipped and logged). Not to be mutated.
     """
@@ -33,6 +36,8 @@ class DroneEntry:
     battery_warn_v: float | None = None
     battery_land_v: float | None = None
     firmware_params: Mapping[str, ParamValue] = field(default_factory=dict, hash=False)
+    preflight_warn_v: float | None = None
+    preflight_min_v: float | None = None
 
 
 @dataclass(frozen=True)

@@ -87,7 +87,7 @@ def print_commands(s: UpSettings, planning_hosts: int = 1) -> int:
 
 def print_placement(s: UpSettings) -> int:
     """Where the map lies in the arena and where each drone should stand before take-off."""
-    from services.bridge_cf.fleet import load_fleet
+    from services.bridge_cf.fleet import read_fleet
     from services.bridge_cf.placement import arena_placement, centred_origin
     from services.launcher.team import start_poses
     from shared.world.config import WorldConfig
@@ -96,7 +96,8 @@ def print_placement(s: UpSettings) -> int:
     if not s.crazyflies:
         print("marvel up --placement: needs --crazyflies FILE", file=sys.stderr)
         return 2
-    fleet = load_fleet(s.crazyflies)
+    loaded = read_fleet(s.crazyflies)
+    fleet = loaded.fleet
     grid = load_one(s.map)
     ox, oy = centred_origin(grid, fleet.transform, WorldConfig().cell_size_m)
     print(f"# map {s.map}: transform.origin_m that centres it in the arena: [{ox:.3f}, {oy:.3f}]"
@@ -104,7 +105,15 @@ def print_placement(s: UpSettings) -> int:
     sim = UpSettings(agents=len(fleet.drones), map=s.map, fov_deg=s.fov_deg, range_m=s.range_m, seed=s.seed)
     names = [d.name for d in fleet.drones]
     poses = [(names[i], x, y, yaw) for i, (_n, x, y, yaw) in enumerate(start_poses(sim))]
+    placed = arena_placement(fleet.transform, poses)
+    if loaded.format == "crazyswarm2":  # in the keys its `robots:` entries have: Crazyswarm2's format has no yaw
+        print("# take-off positions of the benchmark's start state, arena frame, as robots.<name>.initial_position "
+              "of this file; Crazyswarm2's format has no yaw, so each drone flies from yaw 0 (facing arena +x): "
+              "stand it so (the benchmark's own yaw is in the comment)")
+        for name, x, y, yaw in placed:
+            print(f"{name}: {{initial_position: [{x:.3f}, {y:.3f}, 0.0]}}  # benchmark yaw {yaw:.1f} deg")
+        return 0
     print("# take-off poses of the benchmark's start state, arena frame (initial_position, initial_yaw_deg):")
-    for name, x, y, yaw in arena_placement(fleet.transform, poses):
+    for name, x, y, yaw in placed:
         print(f"{name}: {{initial_position: [{x:.3f}, {y:.3f}, 0.0], initial_yaw_deg: {yaw:.1f}}}")
     return 0
