@@ -135,7 +135,8 @@ def test_that_a_crazyswarm2_file_loads_its_enabled_robots_with_their_types_thres
 
 def test_that_the_idle_voltage_is_checked_before_take_off_against_crazyswarm2s_levels(tmp_path: Path) -> None:
     core = FleetCore(read_fleet(write(tmp_path, LAB)).fleet)
-    assert {n: (s.battery.warn_v, s.battery.land_v) for n, s in core.drones.items()} == dict.fromkeys(("cf1", "cf2", "cf4"), (3.5, 3.3))  # in flight: the fleet's thresholds
+    thresholds = {n: (s.battery.warn_v, s.battery.land_v) for n, s in core.drones.items()}
+    assert thresholds == dict.fromkeys(("cf1", "cf2", "cf4"), (3.5, 3.3))  # in flight: the fleet's
     # cf1 (mocap_marker: warning 3.8, critical 3.7) reads 3.65 V at rest, cf2 (lighthouse: 3.6 / 3.4) 3.5 V,
     # cf4 (mocap_marker) 4.1 V
     for name, vbat in (("cf1", 3.65), ("cf2", 3.5), ("cf4", 4.1)):
@@ -238,8 +239,8 @@ def test_that_crazyswarm2s_own_file_loads_and_with_a_marker_robot_added_lists_it
     plain = read_fleet(UPSTREAM)
     assert [d.name for d in plain.fleet.drones] == ["c23", "c24", "c25", "c26"]
     assert plain.format == "crazyswarm2"
-    text = UPSTREAM.read_text().replace("# Definition of the various robot types\nrobot_types:\n",
-                                        MARKER + "# Definition of the various robot types\nrobot_types:\n" + MARKER_TYPE)
+    types = "# Definition of the various robot types\nrobot_types:\n"
+    text = UPSTREAM.read_text().replace(types, MARKER + types + MARKER_TYPE)
     assert text.count("obstacle:") == 1 and text.count("connection: none") == 1
 
     loaded = read_fleet(write(tmp_path, text))
