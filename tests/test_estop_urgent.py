@@ -98,7 +98,8 @@ def test_that_an_urgent_handler_runs_on_arrival_and_what_it_declines_or_fails_on
         for reason in ("handled", "declined", "boom"):
             pub.publish(Streams.ESTOP, EStop(hdr=pub.stamp(), reason=reason))
         await_for(lambda: len(ran) == 3, 5, "three handler calls")
-        inbox = [i.msg.reason for i in rt.drain(1.0)]
+        inbox: list[str] = []  # the failed one reaches the inbox after its handler raised: wait for both
+        await_for(lambda: inbox.extend(i.msg.reason for i in rt.drain(0.05)) or len(inbox) >= 2, 5, "inbox items")
         # Assert: the handler ran off the main thread for each; the declined and the failed ones are in the inbox
         assert [r for _, r in ran] == ["handled", "declined", "boom"]
         assert all(name != threading.main_thread().name for name, _ in ran)
