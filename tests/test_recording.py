@@ -24,11 +24,8 @@ from shared.msgs.models import AgentState, Header
 
 
 def _validator(schema: dict) -> jsonschema.Draft202012Validator:
-    """A validator of msgpack-decoded messages: msgpack's bin type (bytes) is the schema's binary string."""
-    checker = jsonschema.Draft202012Validator.TYPE_CHECKER.redefine(
-        "string", lambda _c, v: isinstance(v, str | bytes))
-    cls = jsonschema.validators.extend(jsonschema.Draft202012Validator, type_checker=checker)
-    return cls(schema)
+    """A plain validator: the recorded schemas describe bytes fields as what the msgpack payloads carry."""
+    return jsonschema.Draft202012Validator(schema)
 
 
 @pytest.fixture(scope="module")

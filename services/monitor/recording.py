@@ -5,7 +5,8 @@ Layout of a `mission.mcap` (written by `Recorder`, read by `RecordingReader`):
 
 * one channel per key (`marvel/<mission>/agent/cf1/state`), message encoding `msgpack`, the bytes exactly as the
   recorder received them (valid or not), under the schema of the key's stream: the JSON schema that pydantic
-  generates from the stream's model (`jsonschema` encoding), so any MCAP tool sees what each channel holds;
+  generates from the stream's model (`jsonschema` encoding; bytes fields described as the msgpack bin values the
+  payloads carry, `BINARY_FIELD`), so any MCAP tool sees what each channel holds and the payloads validate;
 * `log_time` is the recorder's wall clock at receipt [ns] and `publish_time` its monotonic clock at receipt [ns]
   (the second keeps a replay's timing exact across a wall-clock step); the `marvel.recording` metadata record
   says so;
@@ -77,9 +78,28 @@ class Problem:
         return f"offset {self.offset}: {self.key or '?'}: {self.what}"
 
 
+BINARY_FIELD = {"contentMediaType": "application/octet-stream",
+                "description": "raw bytes: a MessagePack bin value in this channel's msgpack payload (JSON has no "
+                               "bytes type, so no JSON type is given)"}
+"""How a bytes field is described in a recorded schema: pydantic says `{"type": "string", "format": "binary"}`, which
+the payloads' msgpack bin values (bytes once decoded) would fail."""
+
+
 def model_schema(model: type[BaseModel]) -> bytes:
-    """The JSON schema of a message model, as an MCAP schema record holds it."""
-    return json.dumps(model.model_json_schema(mode="serialization"), sort_keys=True).encode()
+    """The JSON schema of a message model, as an MCAP schema record holds it: pydantic's, with each bytes field
+    described as what the msgpack payload carries (`BINARY_FIELD`), so the payloads validate against it."""
+    return json.dumps(_bytes_as_bin(model.model_json_schema(mode="serialization")), sort_keys=True).encode()
+
+
+def _bytes_as_bin(node: Any) -> Any:
+    """`node` with every `{"type": "string", "format": "binary"}` subschema replaced by `BINARY_FIELD`."""
+    if isinstance(node, dict):
+        if node.get("type") == "string" and node.get("format") == "binary":
+            return {**({"title": node["title"]} if "title" in node else {}), **BINARY_FIELD}
+        return {k: _bytes_as_bin(v) for k, v in node.items()}
+    if isinstance(node, list):
+        return [_bytes_as_bin(v) for v in node]
+    return node
 
 
 class _Output:
