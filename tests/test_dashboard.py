@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from helpers import client, spawn, start_up, stop
+from helpers import await_for, client, spawn, start_up, stop
 
 from services.bench.procs import group_pids
 from shared.bus.streams import Streams
@@ -459,3 +459,39 @@ def test_that_the_dashboard_shows_the_drones_moving_and_the_coverage_rising_and_
     assert "EMERGENCY STOP DELIVERED" in answer and "published EStop for mission dash" in answer, answer
     assert any(c.startswith("EStop from operator-dashboard") for c in mission.commands), mission.commands
     assert "emergency stop sent from the dashboard" in (mission.out / "latest" / "logs" / "dashboard.log").read_text()
+
+
+@pytest.mark.timeout(240)
+def test_that_a_replayed_mission_shows_its_map_and_drones_in_the_browser(browser: Any, tmp_path: Path) -> None:
+    """A recorded mission replayed into a fresh router: a dashboard that joins it draws the map (the replay answers
+    the map queries with the belief so far) and the drones, as for a live mission."""
+    (tmp_path / "rec").mkdir()
+    rec, _ep = start_up(tmp_path / "rec", "rp", 4, "generated:3", "--speed", "10", "--max-time", "12")
+    rec.wait(120)
+    mcap = tmp_path / "rec" / "latest" / "mission.mcap"
+    assert mcap.is_file()
+    listen = free_tcp_endpoint()
+    port = int(free_tcp_endpoint().rsplit(":", 1)[1])
+    replay = spawn("replay", str(mcap), "--listen", listen, "--mission", "past", "--speed", "0.25",
+                   log=tmp_path / "replay.log")
+    watcher = client(listen, "past")
+    deltas: list[int] = []
+    watcher.subscribe(Streams.MAP_DELTA, lambda d, _k: deltas.append(d.rev))
+    await_for(lambda: len(deltas) >= 10, 60, "replayed map deltas")  # the dashboard joins a replay under way
+    watcher.close()
+    dash = spawn("dashboard", "--connect", listen, "--mission", "past", "--port", str(port),
+                 log=tmp_path / "dash.log")
+    try:
+        ctx, page, errors = _open_dashboard(browser, _url_in(tmp_path / "dash.log", 60).group(1))
+        page.wait_for_function("() => window.marvelDash.map !== null", timeout=60_000)
+        known = page.evaluate("(() => { const b = atob(window.marvelDash.map.belief); let n = 0;"  # free or wall
+                              " for (let i = 0; i < b.length; i++) { const c = b.charCodeAt(i);"
+                              " if (c === 255 || c === 1) n++; } return n; })()")
+        size = page.evaluate("window.marvelDash.map.width * window.marvelDash.map.height")
+        drones = page.evaluate("Object.keys(window.marvelDash.drones).sort()")
+        print(f"replayed map: {known} of {size} cells known in the page, drones {drones}")
+        assert drones == ["cf1", "cf2", "cf3", "cf4"] and known > 1000, (known, drones)
+        assert not errors, errors
+        ctx.close()
+    finally:
+        stop([dash, replay])

@@ -109,6 +109,12 @@ def test_that_a_replay_at_4x_into_a_fresh_router_is_the_same_messages_in_order_i
         router.close()
     original = list(read_recording(mission_mcap))
     again = [r for r in read_recording(out) if r[2] != "marvel/again/heartbeat/monitor/main"]  # the recorder's own
+    # the recorder also keeps the map info it asked for (the replay answers the map queries as a map server does):
+    # one map info more than the original, where the two key sequences first part
+    keys = [k.replace("marvel/rec/", "marvel/again/") for _, _, k, _ in original]
+    at = next((i for i, r in enumerate(again) if i >= len(keys) or r[2] != keys[i]), None)
+    if len(again) == len(original) + 1 and at is not None and again[at][2] == "marvel/again/map/info":
+        del again[at]
     # Assert: the same messages (keys under the new mission id, bytes equal) in the same order
     assert len(again) == len(original)
     assert [k.replace("marvel/rec/", "marvel/again/") for _, _, k, _ in original] == [k for _, _, k, _ in again]

@@ -4,19 +4,28 @@ the monitor show a past mission as if it were live.
 Every message goes out on its recorded key (the mission part swapped for the target mission's id) with its
 recorded bytes, from one session at one priority with blocking congestion control, so subscribers get the
 messages in the recorded order. Timing follows the recorder's monotonic clock (`publish_time` of the MCAP file).
-The Foxglove views are not published (they are not the mission's messages).
+The Foxglove views are not published (they are not the mission's messages). Like the map server, the replay
+answers the map queries (`MAP_INFO`, `MAP_SNAPSHOT`) with the map as far as the replay has come (the recorded map
+info and the belief built from the recorded deltas), so a dashboard or monitor that joins shows the map at once.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.monitor.recording import Problem, RecordingReader
+from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import SwarmError
+from shared.msgs.cells import unpack_cells, unpack_values
+from shared.msgs.codec import decode
+from shared.msgs.models import Header, MapDelta, MapInfo, MapSnapshot
+from shared.world.config import WorldConfig
+from shared.world.replica import MapReplica
 
 
 @dataclass
@@ -29,6 +38,53 @@ class ReplayStats:
     late_s_max: float = 0.0
     """Largest delay of a message behind its scheduled time [s]."""
     problems: list[Problem] = field(default_factory=list)
+
+
+class ReplayedMap:
+    """The map as far as the replay has come: the recorded map info and the belief from the recorded deltas, for
+    the map queries a map server would answer (thread-safe: the queries come on Zenoh's threads)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.info: MapInfo | None = None
+        self.replica: MapReplica | None = None
+        self.epoch = 0
+        self.deltas = 0
+
+    def feed(self, key: str, payload: bytes) -> None:
+        """Take one replayed sample (only the map info and deltas matter here; a bad one is skipped)."""
+        if key.endswith("/map/info"):
+            info = decode(payload, MapInfo)
+            if info is not None:
+                with self.lock:
+                    if self.replica is None or (self.info is not None
+                                                and (info.height, info.width) != (self.info.height, self.info.width)):
+                        self.replica = MapReplica(info.height, info.width, WorldConfig(cell_size_m=info.cell_m))
+                    self.info = info
+        elif key.endswith("/map/delta"):
+            d = decode(payload, MapDelta)
+            with self.lock:
+                rep = self.replica
+                if d is None or rep is None:
+                    return
+                try:
+                    cells = unpack_cells(d.cells, rep.n_cells)
+                    rep.apply(cells, unpack_values(d.values, len(cells)),
+                              unpack_cells(d.passed, rep.n_cells) if d.passed else cells[:0])
+                except ValueError:
+                    return
+                rep.rev, self.epoch = max(rep.rev, d.rev), d.epoch
+                self.deltas += 1
+
+    def snapshot(self, hdr: Header) -> MapSnapshot | None:
+        """The belief so far (None before the map info)."""
+        with self.lock:
+            rep, info = self.replica, self.info
+            if rep is None or info is None:
+                return None
+            data, passes = rep.snapshot_bytes()
+            return MapSnapshot(hdr=hdr, rev=rep.rev, height=rep.height, width=rep.width, data=data, passes=passes,
+                               epoch=self.epoch, identity=info.identity)
 
 
 def retarget(key: str, mission: str) -> str:
@@ -52,6 +108,9 @@ def replay(path: str | Path, bus_settings: BusSettings, speed: float = 1.0,
     reader = RecordingReader(Path(path))
     stats = ReplayStats(problems=reader.problems)
     with Bus(bus_settings, "replay", "main") as bus:
+        shown = ReplayedMap()
+        bus.serve(Streams.MAP_INFO, lambda _p: shown.info)
+        bus.serve(Streams.MAP_SNAPSHOT, lambda _p: shown.snapshot(bus.stamp()))
         time.sleep(0.5)  # let the session's routes to the subscribers settle before the first message
         t0_rec: int | None = None
         t0 = clock()
@@ -68,6 +127,7 @@ def replay(path: str | Path, bus_settings: BusSettings, speed: float = 1.0,
             else:
                 stats.late_s_max = max(stats.late_s_max, -wait)
             bus.put_raw(retarget(s.key, bus_settings.mission), s.payload)
+            shown.feed(s.key, s.payload)
             stats.messages += 1
             last_rec = s.t_mono_ns
         stats.recorded_s = (last_rec - t0_rec) / 1e9 if t0_rec is not None else 0.0
