@@ -369,8 +369,11 @@ def test_that_a_killed_map_server_is_restarted_and_the_mission_completes(tmp_pat
     ev = {e["kind"]: e for e in report["events"] if e["who"] == "map-server"}
     assert set(ev) == {"exited", "restarted"}, report["events"]
     assert 0 < ev["exited"]["t_s"] <= ev["restarted"]["t_s"] < ev["exited"]["t_s"] + 3.0, ev
-    assert f"| {ev['exited']['t_s']:.1f} | exited | map-server | code -9 (SIGKILL); restarted" in md, md
-    assert f"| {ev['restarted']['t_s']:.1f} | restarted | map-server | restart 1 " in md, md
+    for kind, says in (("exited", "| exited | map-server | code -9 (SIGKILL); restarted"),
+                       ("restarted", "| restarted | map-server | restart 1 ")):
+        rows = [line for line in md.splitlines() if says in line]
+        # the table shows the time to a tenth (rounded from the unrounded time, the JSON keeps milliseconds)
+        assert len(rows) == 1 and abs(float(rows[0].split("|")[1]) - ev[kind]["t_s"]) <= 0.051, (rows, ev)
     assert "* restarts: map-server 1" in md and "| end | launcher | coverage |" in md, md
     assert resumed_s < 6.0, resumed_s
     log = (tmp_path / "latest" / "logs" / "map-server.log").read_text()
