@@ -295,7 +295,7 @@ class TeamWatch:
         return dict(self._judge(now)[1])
 
     def any_alive(self, now: float) -> bool:
-        """Whether some planner other than the watcher's own is alive."""
+        """Whether some planner is alive (`PeerWatch.alive`)."""
         return self._judge(now)[2]
 
     def _judge(self, now: float) -> tuple[float, dict[str, str], bool]:
@@ -304,7 +304,5 @@ class TeamWatch:
             gone = self.watch.lost(now, "planner/", self.me)
             lost = {p.removeprefix("planner/"): why for p, why in gone.items()
                     if not self.team or p.removeprefix("planner/") in self.team}
-            alive = any(n.startswith("planner/") and n != self.me and n not in gone
-                        and (p.token or p.heartbeat_s is not None) for n, p in self.watch.peers.items())
-            self._judged = (now, lost, alive)
+            self._judged = (now, lost, bool(self.watch.present(gone, "planner/")))
         return self._judged

@@ -224,7 +224,7 @@ def _timed_points(p0: tuple[float, float], p1: tuple[float, float], speed_m_s: f
     time span each is occupied: (points (K, 2) [m], from (K,) [s], until (K,) [s], the spacing [m]); the end point
     is held for ever."""
     length = math.hypot(p1[0] - p0[0], p1[1] - p0[1])
-    n = max(1, math.ceil(min(length / PATH_STEP_M, MAX_PATH_POINTS - 1)))
+    n = _steps(length)
     u = np.linspace(0.0, 1.0, n + 1)
     pts = np.stack((p0[0] + u * (p1[0] - p0[0]), p0[1] + u * (p1[1] - p0[1])), axis=1)
     t = u * length / speed_m_s
@@ -233,10 +233,16 @@ def _timed_points(p0: tuple[float, float], p1: tuple[float, float], speed_m_s: f
     return pts, t, until, length / n
 
 
+def _steps(length_m: float) -> int:
+    """Steps between the points `_timed_points` puts on a path this long: one per `PATH_STEP_M` or more, at most
+    `MAX_PATH_POINTS - 1`."""
+    return max(1, math.ceil(min(length_m / PATH_STEP_M, MAX_PATH_POINTS - 1)))
+
+
 def _spacing(p0: tuple[float, float], p1: tuple[float, float]) -> float:
     """The spacing of `_timed_points` along p0 -> p1 [m]."""
     length = math.hypot(p1[0] - p0[0], p1[1] - p0[1])
-    return length / max(1, math.ceil(min(length / PATH_STEP_M, MAX_PATH_POINTS - 1)))
+    return length / _steps(length)
 
 
 def _box_gap(a0: tuple[float, float], a1: tuple[float, float], b0: tuple[float, float],

@@ -99,6 +99,10 @@ class PeerWatch:
 
     def alive(self, now: float, among: str = "", me: str = "") -> list[str]:
         """Peers starting with `among` that are not lost (and hold a token or sent a heartbeat)."""
-        gone = self.lost(now, among, me)
+        return self.present(self.lost(now, among, me), among)
+
+    def present(self, gone: dict[str, str], among: str = "") -> list[str]:
+        """Peers starting with `among` that hold a token or sent a heartbeat, other than those in `gone` (a
+        judgement of `lost`)."""
         return sorted(n for n, p in self.peers.items() if n.startswith(among) and n not in gone
                       and (p.token or p.heartbeat_s is not None))

@@ -201,8 +201,7 @@ def _improve(start_cost: np.ndarray, between: np.ndarray, base: np.ndarray, tie_
                 grown = _two_opt(start_cost, between, a, [*tours[a][:pos], v, *tours[a][pos:]])
                 trial_lengths[a] = tour_length(start_cost, between, a, grown)
                 value = _value(flown, trial_lengths, tie_weight)
-                if value < current - 1e-6:
-                    tours = [list(t) for t in tours]
+                if value < current - 1e-6:  # (tours is this function's own list: replaced in place)
                     tours[worst], tours[a] = src, grown
                     lengths, current, moved = trial_lengths, value, True
                     break

@@ -34,7 +34,7 @@ class MoveGain:
         self.cells, _ = sub_poses(start_xy, end_xy, start_deg, start_deg, cfg.n_substeps)
         self.idx: list[np.ndarray] = []
         self.bearing: list[np.ndarray] = []
-        self._flat: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._flat: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         w, p = belief.padded_width, belief.pad
         if visible is None:
             def visible(c: tuple[int, int]) -> np.ndarray:
@@ -78,8 +78,7 @@ class MoveGain:
         n = len(self.idx)
         if n == 0 or headings.size == 0:
             return np.zeros(headings.size)
-        cells, sub, bearing = self._all_cells()
-        uniq, which = np.unique(cells, return_inverse=True)
+        uniq, which, sub, bearing = self._all_cells()
         d = wrap_deg(headings - self.start_deg)
         sub_heading = (self.start_deg + d[:, None] * np.arange(1, n + 1)[None, :] / n) % 360.0  # (H, sub-poses)
         inside = in_wedge(bearing[None, :], sub_heading[:, sub], self.cfg.fov_deg)  # (H, cells)
@@ -90,9 +89,11 @@ class MoveGain:
             hit &= ~claimed[uniq][None, :]
         return np.count_nonzero(hit, axis=1).astype(np.float64)
 
-    def _all_cells(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Every sub-pose's cells in one array: (flat index, sub-pose number, bearing [deg])."""
+    def _all_cells(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every sub-pose's cells in one array, worked out once per move: (the distinct flat indices, each cell's
+        place among them, its sub-pose number, its bearing [deg])."""
         if self._flat is None:
-            self._flat = (np.concatenate(self.idx), np.repeat(np.arange(len(self.idx)), [i.size for i in self.idx]),
+            uniq, which = np.unique(np.concatenate(self.idx), return_inverse=True)
+            self._flat = (uniq, which, np.repeat(np.arange(len(self.idx)), [i.size for i in self.idx]),
                           np.concatenate(self.bearing))
         return self._flat
