@@ -35,7 +35,7 @@ from shared.bus.recovery import GapTracker, RecoverySettings, SentHistory
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import ConfigError, SwarmError
-from shared.msgs.cells import pack_cells, pack_values, unpack_cells, unpack_values
+from shared.msgs.cells import pack_cells, pack_values, unpack_change
 from shared.msgs.codec import decode, encode
 from shared.msgs.identity import Resume, describe, new_run_id, resume_choice
 from shared.msgs.models import (
@@ -185,9 +185,7 @@ class MapServer:
         counted)."""
         r = self.replica
         try:
-            cells = unpack_cells(obs.cells, r.n_cells)
-            values = unpack_values(obs.values, int(cells.size))
-            passed = unpack_cells(obs.passed, r.n_cells)
+            cells, values, passed = unpack_change(obs.cells, obs.values, obs.passed, r.n_cells)
             with self.lock:
                 changed = r.apply(cells, values, passed)
                 if changed.size == 0 and passed.size == 0 and obs.arrival_goal_id < 0:

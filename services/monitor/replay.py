@@ -21,7 +21,7 @@ from services.monitor.recording import Problem, RecordingReader
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import SwarmError
-from shared.msgs.cells import unpack_cells, unpack_values
+from shared.msgs.cells import unpack_change
 from shared.msgs.codec import decode
 from shared.msgs.models import Header, MapDelta, MapInfo, MapSnapshot
 from shared.world.config import WorldConfig
@@ -68,9 +68,7 @@ class ReplayedMap:
                 if d is None or rep is None:
                     return
                 try:
-                    cells = unpack_cells(d.cells, rep.n_cells)
-                    rep.apply(cells, unpack_values(d.values, len(cells)),
-                              unpack_cells(d.passed, rep.n_cells) if d.passed else cells[:0])
+                    rep.apply(*unpack_change(d.cells, d.values, d.passed, rep.n_cells))
                 except ValueError:
                     return
                 rep.rev, self.epoch = max(rep.rev, d.rev), d.epoch

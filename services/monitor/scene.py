@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import BaseModel
 from scipy import sparse
 
-from shared.msgs.cells import unpack_cells, unpack_values
+from shared.msgs.cells import unpack_change
 from shared.msgs.codec import decode
 from shared.msgs.models import AgentState, Goal, MapDelta, MapInfo, MapSnapshot, Mission
 from shared.world.cells import UNKNOWN
@@ -132,10 +132,7 @@ class MissionScene:
         m = self.map
         assert m is not None
         try:
-            cells = unpack_cells(d.cells, m.n_cells)
-            values = unpack_values(d.values, len(cells))
-            passed = unpack_cells(d.passed, m.n_cells) if d.passed else np.zeros(0, dtype=np.int64)
-            changed = m.apply(cells, values, passed)
+            changed = m.apply(*unpack_change(d.cells, d.values, d.passed, m.n_cells))
         except ValueError:
             return  # a delta that does not fit this map: the picture skips it (the services count it)
         if changed.size:

@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from shared.bus.recovery import RecoverySettings
-from shared.msgs.cells import unpack_cells, unpack_values
+from shared.msgs.cells import unpack_change
 from shared.msgs.models import MapDelta, MapInfo, MapSnapshot
 from shared.world.config import WorldConfig
 from shared.world.replica import PlanningMap
@@ -132,8 +132,7 @@ class ReplicaSync:
 
     def _apply(self, d: MapDelta) -> None:
         m = self.map
-        cells = unpack_cells(d.cells, m.n_cells)
-        m.apply(cells, unpack_values(d.values, int(cells.size)), unpack_cells(d.passed, m.n_cells))
+        m.apply(*unpack_change(d.cells, d.values, d.passed, m.n_cells))
         m.rev = d.rev
         seen = self.arrivals.get(d.source)
         if seen is not None:

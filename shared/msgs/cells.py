@@ -75,6 +75,17 @@ def unpack_values(data: bytes, n: int) -> np.ndarray:
     return np.frombuffer(raw, dtype=np.uint8)
 
 
+
+def unpack_change(cells: bytes, values: bytes, passed: bytes, n_cells: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (cells, values, passed cells) of an observation's or a map delta's packed fields, for `MapReplica.apply`.
+
+    Raises:
+        ValueError: any of them does not fit a map of `n_cells` cells.
+    """
+    flat = unpack_cells(cells, n_cells)
+    return flat, unpack_values(values, int(flat.size)), unpack_cells(passed, n_cells)
+
 def _inflate(data: bytes, limit: int) -> tuple[bytes, bool]:
     """At most `limit` bytes of a zlib stream, and whether more was left (ValueError on a corrupt stream)."""
     d = zlib.decompressobj()
