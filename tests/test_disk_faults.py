@@ -105,6 +105,33 @@ def test_that_a_recorder_whose_disk_fills_stops_without_raising_keeps_a_readable
     assert len(disk.buf) <= room
 
 
+def test_that_a_chunk_ended_by_a_new_streams_schema_counts_only_the_messages_before_it(tmp_path: Path) -> None:
+    # A new stream's schema and channel records can end the chunk in progress before that stream's first message
+    # is in it; if the next chunk cannot be written, that message is not in the file and must not be counted.
+    goal_key = "marvel/t/agent/cf0/goal"
+    chunk_ended_there = 0
+    for first in range(110, 135):
+        whole = _FullDisk(10**9)
+        probe = Recorder(tmp_path / "probe.mcap", file=whole)  # type: ignore[arg-type]
+        for _ in range(first):
+            probe.write(1, 1, STATE_KEY.format(0), bytes(500))
+        before = len(whole.buf)
+        probe.write(2, 2, goal_key, bytes(10))
+        chunk_ended_there += len(whole.buf) != before
+        disk = _FullDisk(len(whole.buf) + 100)  # room for what is written so far, not for the next chunk
+        rec = Recorder(tmp_path / "a.mcap", file=disk)  # type: ignore[arg-type]
+        for _ in range(first):
+            rec.write(1, 1, STATE_KEY.format(0), bytes(500))
+        rec.write(2, 2, goal_key, bytes(10))
+        for _ in range(200):
+            rec.write(3, 3, STATE_KEY.format(0), bytes(500))
+        rec.close()
+        assert rec.failed == ENOSPC
+        assert _read(tmp_path, bytes(disk.buf)) == (rec.count, [], rec.count), first
+        assert rec.count + rec.dropped == first + 201
+    assert chunk_ended_there > 0  # the sweep did put a chunk's end on the new stream's records
+
+
 @pytest.mark.parametrize("short", [40, 200])
 def test_that_a_recorder_whose_summary_does_not_fit_keeps_every_message(tmp_path: Path, short: int) -> None:
     whole = _FullDisk(10**9)

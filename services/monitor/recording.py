@@ -177,6 +177,7 @@ class Recorder:
         """When it stopped, seconds after the recorder was opened."""
         self.closed = False
         self._saved = 0  # messages in the chunks written so far
+        self._flushed_at = 0  # the file's end at the last `_note_flush`
         self._out: _Output | None = None
         try:
             if file is None:
@@ -189,6 +190,7 @@ class Recorder:
                 "format": "1", "log_time": "recorder wall clock at receipt [ns]",
                 "publish_time": "recorder monotonic clock at receipt [ns]",
                 "raw_channels": f"message encoding {RAW_ENCODING}: the bytes as received, on their own key"})
+            self._flushed_at = self._out.good
         except OSError as e:
             self._fail(e)
 
@@ -219,7 +221,6 @@ class Recorder:
             if self.closed:
                 return
             assert self._out is not None
-            written = self._out.good
             try:
                 cid = self._channels.get(key)
                 if cid is None:
@@ -227,19 +228,25 @@ class Recorder:
                     sid = 0 if stream is None else self._schema(f"marvel.{stream.model.__name__}", "jsonschema",
                                                                    model_schema(stream.model))
                     cid = self._channel(key, RAW_ENCODING, sid)
+                    self._note_flush()  # a new channel can end the chunk before this message is in it
                 self.count += 1
                 self._add(cid, t_wall_ns, t_mono_ns, payload)
+                self._note_flush()
                 if self._views is not None:
                     for topic, (schema_name, schema), data in self._views.feed(key, payload, t_wall_ns):
                         vid = self._channel(topic, "json", self._schema(schema_name, "jsonschema", schema))
                         self._add(vid, t_wall_ns, t_mono_ns, data)
+                    self._note_flush()
             except OSError as e:
-                if self._out.good != written:  # the chunk went out, a later write (its index) failed
-                    self._saved = self.count
+                self._note_flush()  # the chunk went out and a later record (its index) failed: its messages count
                 self._fail(e)
-                return
-            if self._out.good != written:  # a chunk went to the file: every message so far is in it
-                self._saved = self.count
+
+    def _note_flush(self) -> None:
+        """After a writer call: if a chunk reached the file, every message counted so far is in it."""
+        assert self._out is not None
+        if self._out.good != self._flushed_at:
+            self._flushed_at = self._out.good
+            self._saved = self.count
 
     def _fail(self, e: OSError) -> None:
         """Stop writing after the write fault `e`: cut the file back to its last complete record, end it as a valid
@@ -306,14 +313,12 @@ class Recorder:
                 return
             self.closed = True
             assert self._out is not None
-            written = self._out.good
             try:
                 self._w.finish()
                 self._saved = self.count
                 self._out.f.close()
             except OSError as e:
-                if self._out.good != written:  # the last chunk went out (a later record failed): its messages too
-                    self._saved = self.count
+                self._note_flush()  # the last chunk went out (a later record failed): its messages too
                 self._fail(e)
 
 
