@@ -40,6 +40,35 @@ def test_that_the_view_matches_goals_to_intents_and_their_triggers() -> None:
     assert "cf1" in v.render(int(120e6))
 
 
+def _one_decision(v: object, shift_ms: float) -> None:
+    """The first test's arrival, intent and goal, received `shift_ms` after their stamps' clock says."""
+    st = AgentState(hdr=hdr("bridge-sim", 1, 100.0), agent="cf1", x_m=0, y_m=0, z_m=1, yaw_rad=0, at_goal=True,
+                    goal_id=0)
+    it = Intent(hdr=hdr("planner-cf1", 7, 110.0), agent="cf1", x_m=4, y_m=0, yaw_rad=0, trigger_t_mono_ns=int(100e6),
+                plan_ms=6.0)
+    g = Goal(hdr=hdr("arbiter-main", 1, 111.0), agent="cf1", goal_id=1, x_m=4, y_m=0, z_m=1, yaw_rad=0, intent_seq=7)
+    for key, msg, t_ms in (("state", st, 100.5), ("intent", it, 110.2), ("goal", g, 112.0)):
+        v.feed(f"{K}/agent/cf1/{key}", encode(msg), int((t_ms + shift_ms) * 1e6))  # type: ignore[attr-defined]
+
+
+def test_that_stamps_of_another_clock_give_the_loop_to_the_goals_stamp_not_a_clock_difference() -> None:
+    from services.monitor.view import MissionView
+
+    replayed = MissionView()  # a replay's token seen first, its messages delivered 40 ms "early" on this clock
+    replayed.set_alive(f"{K}/alive/replay/main/0123abcd", True)
+    _one_decision(replayed, -40.0)
+    skewed = MissionView()  # another host's clock, 3 hours apart, no token
+    _one_decision(skewed, 3 * 3600e3)
+    for v, why in ((replayed, "a replay"), (skewed, "stamps +10800 s off this clock")):
+        s = v.summary()
+        assert v.foreign_stamps == why and s["loop_ends_at"] == "goal stamped"
+        assert s["loop_total_ms_p50"] == 11.0 and s["loop_ms_p50"] == 5.0  # 111 - 100 ms, minus 6 ms planning
+        assert f"(to the goal's stamp: {why})" in v.render(int(120e6))
+    same = MissionView()  # the same clock: the loop ends where the goal is received here
+    _one_decision(same, 0.0)
+    assert same.foreign_stamps is None and same.summary()["loop_total_ms_p50"] == 12.0
+
+
 def test_that_the_view_takes_no_replayed_or_misplaced_state() -> None:
     from services.monitor.view import MissionView
     from shared.msgs.codec import encode

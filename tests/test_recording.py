@@ -5,6 +5,7 @@ message validated against the schema recorded with it; replayed at 4x into a fre
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import time
 from collections import Counter
@@ -18,6 +19,7 @@ from mcap.reader import make_reader
 
 from services.monitor.foxglove import MAP_TOPIC, SCENE_TOPIC
 from services.monitor.recording import RAW_ENCODING, Recorder, RecordingReader, read_recording
+from services.monitor.view import MissionView
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.msgs.codec import encode
 from shared.msgs.models import AgentState, Header
@@ -128,6 +130,17 @@ def test_that_a_replay_at_4x_into_a_fresh_router_is_the_same_messages_in_order_i
           f"(x{span / span_again:.2f}); worst offset {worst * 1e3:.0f} ms")
     assert abs(span_again - span / 4) <= 0.1 * span / 4
     assert worst <= 0.1 * span / 4
+    # Assert: the monitor on the replay gives the recorded mission's loop latency (from the recorded stamps), not
+    # the time between the recording and the replay
+    recorded = MissionView()
+    for smp in RecordingReader(mission_mcap).samples():
+        recorded.feed(smp.key, smp.payload, smp.t_mono_ns)
+    was = recorded.summary()["loop_ms_p50"]
+    line = [s for s in (tmp_path / "monitor.log").read_text().splitlines() if s.startswith("latency  state->goal")][-1]
+    seen = re.search(r"p50 ([0-9.]+) ", line)
+    print(f"recorded loop p50 {was:.1f} ms; the monitor on the replay: {line}")
+    assert "(to the goal's stamp: a replay)" in line and seen is not None
+    assert abs(float(seen.group(1)) - was) <= 5.0 + 0.2 * was
 
 
 def test_that_a_damaged_record_in_the_middle_is_reported_with_its_place_and_key_and_reading_goes_on(

@@ -7,6 +7,7 @@ messages in the recorded order. Timing follows the recorder's monotonic clock (`
 The Foxglove views are not published (they are not the mission's messages). Like the map server, the replay
 answers the map queries (`MAP_INFO`, `MAP_SNAPSHOT`) with the map as far as the replay has come (the recorded map
 info and the belief built from the recorded deltas), so a dashboard or monitor that joins shows the map at once.
+It holds a `replay` liveliness token, so a monitor measures the replayed latencies from the recorded stamps.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from services.monitor.recording import Problem, RecordingReader
+from services.monitor.view import REPLAY_ROLE
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings
 from shared.errors import SwarmError
@@ -105,7 +107,8 @@ def replay(path: str | Path, bus_settings: BusSettings, speed: float = 1.0,
         raise SwarmError(f"--speed must be positive, got {speed}")
     reader = RecordingReader(Path(path))
     stats = ReplayStats(problems=reader.problems)
-    with Bus(bus_settings, "replay", "main") as bus:
+    with Bus(bus_settings, REPLAY_ROLE, "main") as bus:
+        bus.claim(unique=False)  # viewers see a replay: its messages carry the recorded mission's stamps
         shown = ReplayedMap()
         bus.serve(Streams.MAP_INFO, lambda _p: shown.info)
         bus.serve(Streams.MAP_SNAPSHOT, lambda _p: shown.snapshot(bus.stamp()))

@@ -20,6 +20,12 @@ from shared.coord.liveness import HEARTBEAT_TIMEOUT_S
 from shared.msgs.codec import Rejections, decode
 from shared.msgs.models import AgentState, Goal, Heartbeat, Intent, LinkStats, MapDelta, Mission, Observation
 
+CLOCK_SKEW_S = 5.0
+"""A goal stamped further than this from the viewer's receipt time was not stamped on the viewer's clock [s]."""
+
+REPLAY_ROLE = "replay"
+"""Liveliness role of a replay (`marvel replay`): its messages carry the recorded mission's stamps."""
+
 LINK_RATES = ("telemetry_hz", "rx_hz", "tx_hz", "link_quality_pct", "uplink_rate_hz", "downlink_rate_hz")
 """The rate fields of `LinkStats` the view keeps per drone (one value per message; the radio ones only where set)."""
 
@@ -67,7 +73,7 @@ class MissionView:
     observation_bytes: list[int] = field(default_factory=list)
     plan_ms: list[float] = field(default_factory=list)
     loop_ms: list[float] = field(default_factory=list)
-    """state (arrival) -> approved goal received, minus planner compute [ms]."""
+    """state (arrival) -> approved goal received here (its stamp where `foreign_stamps`), minus planner compute [ms]."""
     loop_total_ms: list[float] = field(default_factory=list)
     arbiter_ms: list[float] = field(default_factory=list)
     """intent sent -> goal sent, on the arbiter [ms]."""
@@ -82,6 +88,9 @@ class MissionView:
     """Per drone, each of `LINK_RATES` as reported (one value per `LinkStats`)."""
     events: EventLog = field(default_factory=EventLog)
     """What happened, when (`services.monitor.events`): landings, lost links, e-stops, restarts, errors, ..."""
+    foreign_stamps: str | None = None
+    """Why the messages' stamps are not on this view's clock (a replay, another host's clock), None while they
+    are: then the loop ends at the goal's stamp instead of its receipt here, and the last hop is not measured."""
     last_ns: int | None = None
     """Receive time of the newest message [ns]."""
     _intents: dict[tuple[str, int], tuple[Intent, int]] = field(default_factory=dict)
@@ -134,12 +143,15 @@ class MissionView:
             row = self.agents[msg.agent]
             row.goal = msg
             row.holds += int(msg.hold)
+            if self.foreign_stamps is None and abs(t - msg.hdr.t_mono_ns) > CLOCK_SKEW_S * 1e9:
+                self.foreign_stamps = f"stamps {(t - msg.hdr.t_mono_ns) / 1e9:+.0f} s off this clock"
             match = self._intents.pop((f"planner-{msg.agent}"[:32], msg.intent_seq), None)
             if match is not None:
                 it, _ = match
                 self.arbiter_ms.append((msg.hdr.t_mono_ns - it.hdr.t_mono_ns) / 1e6)
                 if it.trigger_t_mono_ns > 0:
-                    total = (t - it.trigger_t_mono_ns) / 1e6
+                    end = t if self.foreign_stamps is None else msg.hdr.t_mono_ns
+                    total = (end - it.trigger_t_mono_ns) / 1e6
                     self.loop_total_ms.append(total)
                     self.loop_ms.append(max(0.0, total - it.plan_ms))
                     self._trace(it, msg, t)
@@ -169,12 +181,15 @@ class MissionView:
         h["planner_wait"].append((it.hdr.t_mono_ns - delta) / 1e6 - it.plan_ms)
         h["planning"].append(it.plan_ms)
         h["arbiter"].append((goal.hdr.t_mono_ns - it.hdr.t_mono_ns) / 1e6)
-        h["to_monitor"].append((t_recv - goal.hdr.t_mono_ns) / 1e6)
+        if self.foreign_stamps is None:
+            h["to_monitor"].append((t_recv - goal.hdr.t_mono_ns) / 1e6)
 
     def set_alive(self, token_key: str, alive: bool) -> None:
         """Record a liveliness change (`.../alive/<role>/<instance>/<zid>`)."""
         parts = token_key.split("/")
         self.alive["/".join(parts[3:5])] = alive
+        if alive and parts[3:4] == [REPLAY_ROLE] and self.foreign_stamps is None:
+            self.foreign_stamps = "a replay"
 
     def rate_hz(self, stream: str, now_ns: int, window_s: float = 5.0) -> float:
         """Messages per second of a stream over the last `window_s`."""
@@ -233,6 +248,7 @@ class MissionView:
             "plan_ms_p50": pct(self.plan_ms, 50), "plan_ms_p95": pct(self.plan_ms, 95),
             "loop_ms_p50": pct(self.loop_ms, 50), "loop_ms_p99": pct(self.loop_ms, 99),
             "loop_total_ms_p50": pct(self.loop_total_ms, 50), "loop_total_ms_p99": pct(self.loop_total_ms, 99),
+            "loop_ends_at": "goal received" if self.foreign_stamps is None else "goal stamped",
             "arbiter_ms_p99": pct(self.arbiter_ms, 99),
             "delta_bytes_median": pct(self.delta_bytes, 50), "delta_bytes_p95": pct(self.delta_bytes, 95),
             "n_deltas": len(self.delta_bytes), "n_observations": len(self.observation_bytes),
@@ -266,8 +282,9 @@ class MissionView:
         sm = self.summary()
         def f(v: object) -> str:
             return "-" if v is None else f"{v:.1f}"
+        clock = "" if self.foreign_stamps is None else f" (to the goal's stamp: {self.foreign_stamps})"
         lines.append(f"latency  state->goal (minus planning) p50 {f(sm['loop_ms_p50'])} p99 {f(sm['loop_ms_p99'])} ms"
-                     f"   planning p95 {f(sm['plan_ms_p95'])} ms   delta median {f(sm['delta_bytes_median'])} B")
+                     f"{clock}   planning p95 {f(sm['plan_ms_p95'])} ms   delta median {f(sm['delta_bytes_median'])} B")
         health = []
         for sender, (hb, t) in sorted(self.heartbeats.items()):
             age = (now - t) / 1e9
