@@ -1,5 +1,5 @@
 """The marvel-swarm processes, one sub-package per service (map server, planner, arbiter, bridges, sensor
-simulator, monitor, dashboard). They talk over Zenoh and import everything else from `shared`."""
+simulator, monitor, dashboard, live Foxglove view). They talk over Zenoh and import everything else from `shared`."""
 
 SERVICES: dict[str, str] = {
     "map-server": "services.map_server.service",
@@ -10,5 +10,6 @@ SERVICES: dict[str, str] = {
     "sensor-sim": "services.sensor_sim.service",
     "monitor": "services.monitor.service",
     "dashboard": "services.dashboard.server",
+    "foxglove": "services.monitor.foxglove_live",
 }
 """Service name -> module with `main(settings, bus_settings, stop)`, `add_arguments(parser)`, `settings_from(args)`."""

@@ -10,11 +10,12 @@
     marvel up       the whole swarm on this machine (the main job): Zenoh router + every service as a process,
                     live monitor, mission report
     marvel service  one service process (map-server, planner, arbiter, bridge-sim, bridge-crazyflie, sensor-sim,
-                    monitor)
+                    monitor, dashboard, foxglove)
     marvel virtual-cf  virtual Crazyflies over udp:// for `marvel up --bridge crazyflie` without hardware
     marvel router   a Zenoh router for a base station (services connect to it)
     marvel fleet    check a fleet file (ours or Crazyswarm2's crazyflies.yaml): its notes and radio plan
     marvel dashboard  the live web dashboard of a mission (map, drones, coverage, health, e-stop)
+    marvel foxglove a live, read-only view of a mission for the Foxglove or Lichtblick app (Foxglove WebSocket)
     marvel estop    emergency-stop every drone of a mission (or land them: --land)
     marvel replay   summarise a mission recording, or publish it back into Zenoh at any speed
     marvel recording  check a recording for damage, convert the first format to MCAP
@@ -383,6 +384,26 @@ def add_dashboard_arguments(p: argparse.ArgumentParser) -> None:
     add_arguments(p)
 
 
+def cmd_foxglove(args: argparse.Namespace) -> int:
+    """Serve the live Foxglove view of a mission (Foxglove's WebSocket protocol, read-only; from any host)."""
+    import logging
+
+    from services.monitor.foxglove_live import main as foxglove_main
+    from services.monitor.foxglove_live import settings_from
+
+    logging.basicConfig(level=os.environ.get("MARVEL_LOG", "INFO"),
+                        format="%(asctime)s foxglove %(levelname)s %(message)s")
+    return foxglove_main(settings_from(args), _bus_settings(args))
+
+
+def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of `marvel foxglove`."""
+    from services.monitor.foxglove_live import add_arguments
+
+    _add_bus_arguments(p)
+    add_arguments(p)
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     """Print the figures of a mission recording, or (with --connect/--listen) publish it into a mission."""
     from services.monitor.recording import RecordingReader
@@ -658,6 +679,8 @@ COMMANDS: dict[str, tuple[str, typing.Callable[[argparse.ArgumentParser], None],
                add_replay_arguments, cmd_replay),
     "dashboard": ("serve the live web dashboard of a mission (connects to its router)", add_dashboard_arguments,
                   cmd_dashboard),
+    "foxglove": ("serve a live view of a mission to the Foxglove or Lichtblick app (Foxglove WebSocket, read-only)",
+                 add_foxglove_arguments, cmd_foxglove),
     "recording": ("check a recording for damage, or convert the first format to MCAP", add_recording_arguments,
                   cmd_recording),
     "render": ("pictures of a run: a recording's GIF, final map and coverage, or episodes re-run as GIFs",

@@ -44,8 +44,8 @@ OVERRIDES: dict[type, dict[str, Any]] = {
     UpSettings: {"map": "generated:7", "planner": "nearest", "fov_deg": 90.0, "range_m": 12.5, "done_coverage": 0.95,
                  "max_error_share": 0.25, "bridge": "sim", "crazyflies": None, "bridge_instance": "radio-b",
                  "services": (), "connect": None, "endpoint": "tcp/127.0.0.1:7999", "security": None,
-                 "faults": "drop=0.05,seed=3", "dashboard_port": 8123, "host": "base-1", "run_id": "run-42",
-                 "mission": "m2", "resume": None, "planner_processes": None},
+                 "faults": "drop=0.05,seed=3", "dashboard_port": 8123, "foxglove_port": 8124, "host": "base-1",
+                 "run_id": "run-42", "mission": "m2", "resume": None, "planner_processes": None},
     MapServerSettings: {"map": "generated:7", "fov_deg": 90.0, "range_m": 12.5, "done_coverage": 0.95,
                         "team": ("cf1", "cf2")},
     SensorSettings: {"fov_deg": 90.0, "range_m": 12.5},
@@ -169,7 +169,7 @@ LAUNCHER_ONLY = {
 }
 """`UpSettings` fields the launcher itself uses (the run id and resume reach children as the launcher's own
 `run_id` argument and the snapshot it copies)."""
-DERIVED = {"agents", "seed", "crazyflies", "dashboard_port", "realtime", "planner_processes"}
+DERIVED = {"agents", "seed", "crazyflies", "dashboard_port", "foxglove_port", "realtime", "planner_processes"}
 """Fields a child gets through what the launcher works out from them (checked below one by one)."""
 
 
@@ -227,6 +227,7 @@ def test_that_every_forwarded_up_setting_reaches_the_child_that_uses_it() -> Non
         assert planner.team == team and planner.agent == a and planner.seed == s.seed + i
     assert children["map-server"][0].team == team
     assert children["dashboard"][0].port == s.dashboard_port
+    assert children["foxglove"][0].port == s.foxglove_port
     assert [d.agent for d in children["bridge-sim"][0].drones] == list(team)
     assert not any(parse("service", c.argv()[1:], c.service).realtime  # --no-realtime
                    for c in mission_children(s, "tcp/127.0.0.1:7447", "run-42"))

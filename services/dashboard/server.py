@@ -45,6 +45,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from services.dashboard.access import KEY_ENV, TOKEN_HEADER, WS_PROTOCOL, Guard, host_name, login_url, new_key
+from services.monitor.joining import join_map
 from services.monitor.scene import MissionScene
 from services.runtime import freeze_startup_objects
 from shared.bus.streams import Streams
@@ -154,18 +155,7 @@ class Dashboard:
 
     def sync_map(self) -> bool:
         """Ask the map server for the map and its current belief (once the map is known: True)."""
-        if self.scene.map is not None:
-            return True
-        info = self.bus.query(Streams.MAP_INFO, timeout_s=1.0)
-        if info is None:
-            return False
-        snap = self.bus.query(Streams.MAP_SNAPSHOT, timeout_s=2.0)
-        with self.lock:
-            self.scene.set_info(info)
-            if snap is not None:
-                self.scene.load_snapshot(snap)
-            self.scene.changed = []  # the pages get the whole map in their init
-        return True
+        return join_map(self.bus, self.scene, self.lock)  # the pages get the whole map in their init
 
     def command(self, what: str) -> dict[str, Any]:
         """Publish an e-stop (`estop`) or land-all (`land`), as `marvel estop [--land]` does; what was sent."""

@@ -22,6 +22,7 @@ from services.fleet.settings import Fleet
 from services.launcher.settings import UpSettings
 from services.launcher.team import start_poses
 from services.map_server.service import MapServerSettings
+from services.monitor.foxglove_live import FoxgloveSettings
 from services.planner.settings import PlannerSettings
 from services.priority import REALTIME_ROLES
 from services.sensor_sim.service import SensorSettings
@@ -97,6 +98,8 @@ def mission_children(settings: UpSettings, endpoint: str, run_id: str, snapshot:
     ]
     if settings.dashboard_port is not None:
         children.append(Child("dashboard", "dashboard", DashboardSettings(port=settings.dashboard_port), bus))
+    if settings.foxglove_port is not None:
+        children.append(Child("foxglove", "foxglove", FoxgloveSettings(port=settings.foxglove_port), bus))
     for group in settings.planner_groups(team):  # drone i's planner seed: seed + i, also within a group
         served = {"agent": group[0]} if len(group) == 1 else {"agents": group}
         children.append(Child(f"planner-{group[0]}", "planner", PlannerSettings(

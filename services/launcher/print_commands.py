@@ -58,7 +58,7 @@ def print_commands(s: UpSettings, planning_hosts: int = 1) -> int:
     run_id = s.run_id or new_run_id()
     # the mission's own settings, the same on every host; each host adds its name, services and endpoint
     mission = to_argv(replace(s, run_id=run_id), skip=("host", "services", "endpoint", "connect", "insecure",
-                                                       "dashboard_port"))
+                                                       "dashboard_port", "foxglove_port"))
     insecure = ["--insecure"] if is_exposed(ep) and not (s.security and ep.startswith("tls/")) else []
     if s.security:
         addr = ep.partition("/")[2].rpartition(":")[0]
@@ -82,6 +82,8 @@ def print_commands(s: UpSettings, planning_hosts: int = 1) -> int:
     print(f"# monitor (any machine):\nmarvel service monitor --connect {ep} --mission {s.mission}")
     print(f"# web dashboard (any machine; prints its URL there, http://127.0.0.1:8050/login?key=...):\n"
           f"marvel dashboard --connect {ep} --mission {s.mission}")
+    print(f"# live Foxglove view (any machine; Foxglove or Lichtblick: Open connection, ws://127.0.0.1:8765):\n"
+          f"marvel foxglove --connect {ep} --mission {s.mission}")
     return 0
 
 

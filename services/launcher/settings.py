@@ -34,7 +34,7 @@ and the bus session are paid once per process, not per drone. Measured on a 2-co
 of the commanded speed, 7 processes of 7 drones at 0.76, 13 processes of 3-4 drones at 0.45-0.53 (hundreds of
 orphan landings: the processes' heartbeats fell behind); at 16 drones one process had the lowest decision times."""
 
-SERVICE_NAMES = ("map-server", "sensor-sim", "arbiter", "bridge", "planners", "monitor", "dashboard")
+SERVICE_NAMES = ("map-server", "sensor-sim", "arbiter", "bridge", "planners", "monitor", "dashboard", "foxglove")
 """What `services` may name (also `planner-<agent>` for one planner process, named for its first drone)."""
 
 
@@ -120,6 +120,8 @@ class UpSettings:
         dashboard_nice: The dashboard runs this many nice steps below the launcher: it serves its page at a fixed
             pace, and at nice 0 it would outrank the planners (nice 5), whose wake-up is the tail of the decision
             loop.
+        foxglove_port: Serve the live Foxglove view (`services.monitor.foxglove_live`, Foxglove's WebSocket
+            protocol, read-only) on this loopback port; None: none.
     """
 
     agents: int = option(4, flag="--agents", help="team size")
@@ -175,7 +177,8 @@ class UpSettings:
                             "without TLS or authentication")
     services: tuple[str, ...] = option((), flag="--services", metavar="LIST",
                                        help="run only these services on this host, comma-separated: map-server, "
-                                       "sensor-sim, arbiter, bridge, planners, planner-<agent>, monitor, dashboard "
+                                       "sensor-sim, arbiter, bridge, planners, planner-<agent>, monitor, dashboard, "
+                                       "foxglove "
                                        "(default: all, with the router)")
     connect: str | None = option(None, flag="--connect", metavar="ENDPOINT",
                                  help="join the router at ENDPOINT (the base station's) instead of running one here")
@@ -195,6 +198,8 @@ class UpSettings:
                                         "loopback port (--dashboard: on a free one)")
     dashboard_nice: int = option(10, flag="--dashboard-nice", help="the dashboard runs this many nice steps below "
                                  "the launcher")
+    foxglove_port: int | None = option(None, flag="--foxglove-port", help="serve the live Foxglove view (Foxglove "
+                                       "WebSocket, read-only) on this loopback port")
 
     def __post_init__(self) -> None:
         """Check every value that needs no file: team size, sensor, planner spec, mission id, times.
@@ -251,6 +256,11 @@ class UpSettings:
         if self.dashboard_port is not None and self.security is not None:
             raise ConfigError("--dashboard with --security: run `marvel dashboard --security DIR` with an operator "
                               "credential instead")
+        if self.foxglove_port is not None and not 0 < self.foxglove_port < 65536:
+            raise ConfigError(f"Foxglove port must be within 1-65535, got {self.foxglove_port}")
+        if self.foxglove_port is not None and self.security is not None:
+            raise ConfigError("--foxglove-port with --security: run `marvel foxglove --security DIR --instance ID` "
+                              "with a monitor credential (monitor/ID) instead")
 
     @property
     def host_id(self) -> str:
