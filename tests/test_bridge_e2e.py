@@ -104,6 +104,10 @@ def test_that_a_dropped_link_is_lost_in_1_5_s_a_closed_one_reopened_a_low_batter
         assert any(e.kind == "go_to" and e.t_s > t_back for e in cf4.events())
         log = (m.run_dir / "logs" / "bridge-crazyflie.log").read_text()
         assert "cf2: lost" in log and "cf4: link reopened" in log
+        # what the bridge decided on its own is in the report's events too (its notes), not only in its log
+        notes = [(e["who"], e["detail"]) for e in rep["events"] if e["kind"] == "bridge"]
+        assert any(w == "cf4" and d.startswith("link reopened") for w, d in notes), notes
+        assert any(w == "cf3" and d.startswith("battery ") and d.endswith(" at 3.20 V") for w, d in notes), notes
         # every drone's link latency is in the report: cflib's pings, 10 Hz, answered within milliseconds here
         link = rep["link"]
         assert set(link) == set(NAMES) and link["cf4"]["reconnects"] == 1, link

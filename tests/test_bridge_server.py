@@ -236,3 +236,42 @@ def test_that_a_team_state_goes_out_at_its_rate_and_at_once_on_every_change() ->
     other = AgentState(hdr=Header(sender="bridge-sim", seq=9, t_mono_ns=9, t_wall_ns=9), agent="cf2", x_m=0.0,
                        y_m=0.0, z_m=1.0, yaw_rad=0.0)
     assert t.due(other, 0.76)  # each drone on its own clock
+
+
+def test_that_the_fleet_cores_own_decisions_go_out_as_notes_and_a_repeat_only_every_5_s() -> None:
+    from services.bridge.notes import REPEAT_S, NoteFilter
+
+    # Fixture: cf1 idles at 3.5 V under its warning level 3.8 V, cf2 at 3.5 V under its minimum 3.7 V
+    fleet = _fleet()
+    drones = tuple(replace(d, preflight_warn_v=3.8) if d.name == "cf1" else
+                   replace(d, preflight_min_v=3.7) if d.name == "cf2" else d for d in fleet.drones)
+    fleet = replace(fleet, drones=drones)
+    core = FleetCore(fleet)
+
+    class Batteries(FakeBackend):
+        def samples(self) -> list[PoseSample]:
+            return [PoseSample(n, *self.xy[n], z, 0.0, 3.5) for n, z in self.z.items()]
+
+    backend, rt = Batteries(fleet), FakeRuntime()
+    server = BridgeServer(backend, core, rt, LOG, ServerSettings(tick_hz=50.0, state_hz=20.0,  # type: ignore[arg-type]
+                                                                land_wait_s=1.0, first_sample_s=1.0))
+    t = threading.Thread(target=server.run, daemon=True)
+    t.start()
+    deadline = time.monotonic() + 5.0
+    while core.drones["cf1"].fsm.state != "flying" and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.2)
+    rt.stop.set()
+    t.join(5.0)
+    # Assert: both checks are notes on the drone's key, cf2 never armed, cf1 and cf3 flew
+    notes = [(parts["agent"], m.what) for s, m, parts in rt.bus.published if s == Streams.NOTE.name]
+    assert ("cf2", "take-off refused: idle battery 3.50 V below the pre-flight minimum 3.70 V") in notes, notes
+    assert ("cf1", "idle battery 3.50 V below the pre-flight warning level 3.80 V: taking off") in notes, notes
+    assert backend.sent["cf2"] == [] and CommandKind.TAKEOFF in backend.sent["cf1"] + backend.sent["cf3"]
+    # the filter: the same text for the same drone once per REPEAT_S; an event for every drone is no note
+    f = NoteFilter()
+    events = [(0.0, "cf1", "non-finite pose sample ignored"), (0.0, "cf2", "non-finite pose sample ignored"),
+              (0.0, "*", "emergency stop")]
+    assert f.due(events, 10.0) == [("cf1", events[0][2]), ("cf2", events[1][2])]
+    assert f.due(events[:1], 10.0 + REPEAT_S - 0.1) == [] and f.suppressed == 1
+    assert f.due(events[:1], 10.0 + REPEAT_S) == [("cf1", events[0][2])]

@@ -51,6 +51,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from services.bridge.notes import NoteFilter
 from services.fleet.core import FleetCore
 from services.fleet.fsm import Command, State
 from services.fleet.transform import ArenaTransform
@@ -58,7 +59,7 @@ from services.runtime import Received, Runtime
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus
 from shared.errors import SwarmError
-from shared.msgs.models import AgentState, EStop, Goal, Header, LandAll, LinkStats, Mission, goal_expired
+from shared.msgs.models import AgentState, DroneNote, EStop, Goal, Header, LandAll, LinkStats, Mission, goal_expired
 
 
 # ---------------------------------------------------------------------------------------------- back-end events
@@ -379,6 +380,7 @@ class BridgeServer:
         self._reported: dict[str, str] = {}
         self._next_pub = time.monotonic()
         self._team = TeamStateTimer()
+        self._notes = NoteFilter()
 
     def run(self) -> int:
         """Fly the back-end's drones until stopped; 0, or 2 after a `SwarmError` (logged). The links are closed
@@ -449,12 +451,17 @@ class BridgeServer:
             self._publish_due(wall, now)
 
     def _publish_due(self, wall: float, now: float) -> None:
-        """Publish every drone's state if the state period is up, and its team state where that is due (`TEAM_STATE`:
-        the teammates' planners read that one) [wall clock s; core clock s]."""
+        """Publish the fleet core's new notes, every drone's state if the state period is up, and its team state
+        where that is due (`TEAM_STATE`: the teammates' planners read that one) [wall clock s; core clock s]."""
+        core, bus = self.core, self.rt.bus
+        if core.n_events != self._notes.seen:
+            new = core.events_since(self._notes.seen)
+            self._notes.seen = core.n_events
+            for name, what in self._notes.due(new, wall):
+                bus.publish(Streams.NOTE, DroneNote(hdr=bus.stamp(), agent=name, what=what), agent=name)
         if wall < self._next_pub:
             return
         self._next_pub = wall + 1.0 / self.settings.state_hz
-        bus = self.rt.bus
         for n in self.core.names:
             st = self.core.state_of(n, now)
             if st is None:

@@ -14,7 +14,8 @@ fact, and `EventLog.events(t0_ns)` gives the time-ordered list. Each happening i
   standby planner was waiting and that standby then goes quiet is a `standby_takeover`;
 * a service's `Heartbeat.errors` rising: at most one event per `error_every_s` with the new count (the last
   count is always listed);
-* the mission's state (`Mission.state`) changing, and a radio link closing or reopening (`LinkStats.up`).
+* the mission's state (`Mission.state`) changing, and a radio link closing or reopening (`LinkStats.up`);
+* what a bridge decided about a drone on its own (`DroneNote`, kind `bridge`): each note once per drone and text.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from typing import Any
 from pydantic import BaseModel
 
 from shared.coord.liveness import HEARTBEAT_TIMEOUT_S
-from shared.msgs.models import AgentState, EStop, Goal, Heartbeat, LandAll, LinkStats, Mission, MissionEnd
+from shared.msgs.models import AgentState, DroneNote, EStop, Goal, Heartbeat, LandAll, LinkStats, Mission, MissionEnd
 
 EVENT_CAP = 10_000
 """Events kept by one log (a flapping link cannot fill the memory); later ones are only counted."""
@@ -104,6 +105,7 @@ class EventLog:
         """Planners that came back: the index of their `service_back` entry and the sender."""
         self._links: dict[str, bool] = {}
         self._mission_state: str | None = None
+        self._notes: set[tuple[str, str]] = set()
         self._ended = False
         self._checked_ns = 0
 
@@ -151,6 +153,9 @@ class EventLog:
             if msg.up != was:
                 self._add(t, "radio_up" if msg.up else "radio_down", msg.agent, f"reconnects {msg.reconnects}")
             self._links[msg.agent] = msg.up
+        elif isinstance(msg, DroneNote) and (msg.agent, msg.what) not in self._notes:
+            self._notes.add((msg.agent, msg.what))
+            self._add(t, "bridge", msg.agent, msg.what)
         self._check_silence(t)
 
     def _on_state(self, st: AgentState, t: int) -> None:

@@ -24,6 +24,7 @@ from pydantic import BaseModel
 from shared.errors import SwarmError
 from shared.msgs.models import (
     AgentState,
+    DroneNote,
     EStop,
     Goal,
     Heartbeat,
@@ -130,6 +131,9 @@ class Streams:
     LINK = Stream("link", "agent/{agent}/link", LinkStats, QoS("data", "drop"), writers=("bridge",), order="latest",
                   doc="radio link of a drone: ping round trips, packet rates, reopened links; bridge-crazyflie -> "
                   "monitors, 1 Hz per drone")
+    NOTE = Stream("note", "agent/{agent}/note", DroneNote, QoS("data", "block"), writers=("bridge",),
+                  doc="what a bridge decided about a drone on its own (pre-flight battery checks, telemetry "
+                  "timeouts, goals it stopped flying); bridge -> monitors and the mission report, as it happens")
     INTENT = Stream("intent", "agent/{agent}/intent", Intent, QoS("interactive_high", "block"),
                     writers=("planner",), scoped=("planner",), order="latest",
                     doc="the viewpoint a planner wants next; planner -> arbiter and teammates")

@@ -93,6 +93,16 @@ class LinkStats(_Msg):
     """Times the bridge has reopened this link after cflib closed it."""
 
 
+class DroneNote(_Msg):
+    """Something a drone's bridge decided about it on its own, in one line, as it happened (bridge): a pre-flight
+    battery check that warned or refused the take-off, a telemetry timeout, a goal it stopped flying."""
+
+    kind: Literal["drone_note_v1"] = "drone_note_v1"
+    hdr: Header
+    agent: AgentId
+    what: Annotated[str, Field(min_length=1, max_length=300)]
+
+
 class Intent(_Msg):
     """A planner's next viewpoint for its drone (planner -> arbiter)."""
 
@@ -327,8 +337,8 @@ class MissionEnd(_Msg):
 
 
 Message = Annotated[
-    AgentState | LinkStats | Intent | Goal | Observation | ObservationNack | MapDeltaNack | MapDelta | MapSnapshot
-    | MapInfo | Mission | Heartbeat | EStop | LandAll | MissionEnd,
+    AgentState | LinkStats | DroneNote | Intent | Goal | Observation | ObservationNack | MapDeltaNack | MapDelta
+    | MapSnapshot | MapInfo | Mission | Heartbeat | EStop | LandAll | MissionEnd,
     Field(discriminator="kind"),
 ]
 """Any message, tagged by `kind`."""
