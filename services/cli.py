@@ -318,14 +318,22 @@ def cmd_fleet(args: argparse.Namespace) -> int:
     from services.bridge_cf.fleet import read_fleet
     from services.bridge_cf.radio_plan import plan_radios
 
-    loaded = read_fleet(args.file)
+    loaded = read_fleet(args.file, args.mocap)
     version = f", fileversion {loaded.fileversion}" if loaded.fileversion is not None else ""
     drones = loaded.fleet.drones
     print(f"{args.file}: {'Crazyswarm2' if loaded.format == 'crazyswarm2' else 'marvel'} format{version}, "
           f"{len(drones)} drone{'s' if len(drones) != 1 else ''}: {', '.join(d.name for d in drones)}")
     for note in loaded.notes:
         print(f"{note.level}: {note.text}")
-    plan = plan_radios(drones)
+    mc = loaded.fleet.mocap
+    if mc is None:
+        print("motion capture: none (the drones estimate their poses themselves)")
+    else:
+        bodies = ", ".join(f"{d} <- {b}{' (position only)' if d in mc.position_only else ''}"
+                           for d, b in mc.bodies.items())
+        print(f"motion capture: {mc.system} at {mc.hostname}; external pose {mc.rate_hz:g} Hz per drone, lost after "
+              f"{mc.lost_s:g} s unseen, jumps over {mc.max_speed_m_s:g} m/s refused; bodies: {bodies or 'none'}")
+    plan = plan_radios(drones, mc)
     for line in plan.lines():
         print(line)
     return 1 if plan.errors else 0
@@ -572,6 +580,8 @@ def add_fleet_arguments(p: argparse.ArgumentParser) -> None:
     c = sub.add_parser("check", help="read a fleet file (ours or Crazyswarm2's crazyflies.yaml), print its notes "
                        "and radio plan (drones per radio, channels, rates); exit 1 on duplicate addresses")
     c.add_argument("file", help="fleet file")
+    c.add_argument("--mocap", default=None, metavar="FILE", help="Crazyswarm2's motion_capture.yaml for a Crazyswarm2 "
+                   "file (default: the one beside it, if any)")
 
 
 def add_virtual_cf_arguments(p: argparse.ArgumentParser) -> None:

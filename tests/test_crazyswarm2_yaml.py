@@ -156,9 +156,9 @@ def test_that_keys_crazyswarm2_defines_but_marvel_does_not_use_are_reported_one_
 
     assert [n.text for n in notes if n.level == "info" and n.text.startswith("ignored: ")] == [
         f"ignored: {key} (Crazyswarm2's, not used by marvel)" for key in (
-            "all.firmware_logging", "all.broadcasts", "robot_types.mocap_marker.motion_capture",
-            "robot_types.mocap_marker.big_quad", "robot_types.lighthouse.motion_capture",
-            "robot_types.lighthouse.big_quad")]
+            "all.firmware_logging", "all.broadcasts", "robot_types.mocap_marker.big_quad",
+            "robot_types.mocap_marker.motion_capture.tracking", "robot_types.lighthouse.big_quad",
+            "robot_types.lighthouse.motion_capture.tracking")]
     assert "disabled, not flown: cf3" in [n.text for n in notes]
     assert ("all.firmware_params.locSrv.extPosStdDev: '1e-3' is text in YAML 1.1; taken as the number 0.001"
             in [n.text for n in notes])
@@ -275,7 +275,7 @@ def test_that_every_robots_type_is_looked_up_a_disabled_ones_too(tmp_path: Path)
      "all.firmware_params.stabilizer: Input should be a mapping of parameter names to values, got 2"),
     (robots("u") + "marvel: {arena: {x_mn: 0}}\n", "marvel.arena.x_mn: unknown key (known keys: x_min, x_max,"),
     (robots("u") + "marvel: {crazyflies: {}}\n",
-     "marvel.crazyflies: unknown key (known keys: arena, transform, flight, link, battery, log_period_ms)"),
+     "marvel.crazyflies: unknown key (known keys: arena, transform, flight, link, battery, log_period_ms, mocap)"),
     (robots("u") + "marvel: {flight: {height_m: 1.8}, arena: {z_max: 1.5}}\n",
      "marvel.flight.height_m: Input should be at most arena.z_max (1.5), got 1.8"),
     (("robots:\n  C1: {enabled: true, uri: a, initial_position: [0, 0, 0], type: t}\n"
@@ -342,6 +342,7 @@ def test_that_fleet_check_prints_drones_per_radio_and_lists_virtual_ones(
     assert rc == 0
     assert capsys.readouterr().out.splitlines() == [
         f"{path}: Crazyswarm2 format, 4 drones: cf1, cf2, cf3, cf4",
+        "motion capture: none (the drones estimate their poses themselves)",
         "radio 0: channel 80, 2M, 2 drones",
         "  cf1: radio://0/80/2M/E7E7E7E701",
         "  cf3: radio://0/80/2M/E7E7E7E703",
@@ -523,3 +524,61 @@ def test_that_a_second_bridge_gets_its_own_instance(tmp_path: Path) -> None:
         ["service", "bridge-crazyflie", "--crazyflies", str(path), "--instance", "radio-b"])
     assert settings_from(args).instance == "radio-b" and BridgeCfSettings(str(path)).instance == "crazyflie"
 
+
+
+MOCAP_UPSTREAM = UPSTREAM.parent / "motion_capture.yaml"
+
+
+def test_that_crazyswarm2s_own_crazyflies_and_motion_capture_pair_gives_a_vicon_body_per_tracked_robot(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    rc = marvel(["fleet", "check", str(UPSTREAM)])
+    out = capsys.readouterr().out.splitlines()
+    assert rc == 0
+    assert f"info: motion capture read from {MOCAP_UPSTREAM} (beside the file)" in out
+    assert "info: ignored: motion_capture.ros__parameters.topics (Crazyswarm2's, not used by marvel)" in out
+    # every flown robot's type (C10X, mocap_deck... in the file) enables motion capture: one body each, named as
+    # the robot; the jump limit is the norm of the default dynamics' max_velocity [2, 2, 3] m/s
+    assert ("motion capture: vicon at 192.168.2.15; external pose 50 Hz per drone, lost after 0.5 s unseen, jumps "
+            "over 4.123 m/s refused; bodies: c23 <- C23, c24 <- C24, c25 <- C25, c26 <- C26") in out, out
+    mc = read_fleet(UPSTREAM).fleet.mocap
+    assert mc is not None and mc.firmware_params("c23") == {
+        "stabilizer.estimator": 2, "locSrv.extPosStdDev": 0.01, "locSrv.extQuatStdDev": 0.05}
+
+
+def test_that_a_single_marker_is_position_only_and_marvel_mocap_adds_our_settings_but_not_twice(
+        tmp_path: Path) -> None:
+    mocap = ("/motion_capture_tracking:\n  ros__parameters:\n    type: vrpn\n    hostname: 'localhost:3883'\n"
+             "    marker_configurations:\n      default_single_marker: {offset: [0, 0, 0], points: {p0: [0, 0, 0]}}\n"
+             "    dynamics_configurations:\n      default: {max_velocity: [1, 1, 1]}\n")
+    text = LAB + "marvel:\n  mocap: {rate_hz: 30, lost_s: 0.3, frame: {yaw_deg: 90, offset_m: [1, 0, 0]}}\n"
+    path, mc_path = write(tmp_path, text), write(tmp_path, mocap, "mc.yaml")
+    loaded = read_fleet(path, mc_path)
+    mc = loaded.fleet.mocap
+    assert mc is not None and (mc.system, mc.hostname, mc.rate_hz, mc.lost_s) == ("vrpn", "localhost:3883", 30, 0.3)
+    assert dict(mc.bodies) == {"cf1": "cf1", "cf2": "cf2", "cf4": "cf4"}  # every tracked type, cf3 disabled
+    assert mc.position_only == {"cf1", "cf4"}  # their type's marker has one point: no orientation
+    assert mc.max_speed_m_s == pytest.approx(3 ** 0.5, abs=1e-3) and mc.frame.yaw_deg == 90
+    assert "locSrv.extQuatStdDev" not in mc.firmware_params("cf1")
+    twice = LAB + "marvel:\n  mocap: {system: vicon, hostname: h}\n"
+    with pytest.raises(SwarmError, match=r"marvel.mocap.system: given by .*mc.yaml already"):
+        read_fleet(write(tmp_path, twice), mc_path)
+    no_file = read_fleet(write(tmp_path, LAB, "lab.yaml"))
+    assert no_file.fleet.mocap is None and any("no motion_capture.yaml was given" in n.text for n in no_file.notes)
+    with pytest.raises(SwarmError, match="no /motion_capture_tracking node"):
+        read_fleet(path, write(tmp_path, "other: {}\n", "bad.yaml"))
+
+
+def test_that_our_own_mocap_section_names_bodies_refuses_strangers_and_the_radio_plan_counts_the_poses(
+        tmp_path: Path) -> None:
+    drones = "".join(f"  cf{i}: {{uri: radio://0/80/2M/E7E7E7E70{i}}}\n" for i in range(1, 6))
+    text = ("fileversion: 1\nmocap: {system: optitrack, hostname: 10.0.0.5, rate_hz: 100, bodies: {cf2: CF-2}}\n"
+            f"crazyflies:\n{drones}")
+    fleet = read_fleet(write(tmp_path, text, "ours.yaml")).fleet
+    assert fleet.mocap is not None and fleet.mocap.bodies["cf2"] == "CF-2" and fleet.mocap.bodies["cf1"] == "cf1"
+    plan = plan_radios(fleet.drones, fleet.mocap)
+    assert any("500 external poses per second (5 drones x 100 Hz)" in w for w in plan.warnings), plan.warnings
+    strangers = text.replace("bodies: {cf2: CF-2}", "bodies: {cf9: X}")
+    with pytest.raises(SwarmError, match="mocap: cf9 not in crazyflies"):
+        read_fleet(write(tmp_path, strangers, "bad.yaml"))
+    with pytest.raises(SwarmError, match="its mocap section"):
+        read_fleet(write(tmp_path, text, "ours.yaml"), MOCAP_UPSTREAM)

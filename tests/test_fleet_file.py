@@ -82,7 +82,7 @@ def test_that_a_written_fleet_loads_back_to_its_values(tmp_path: Path) -> None:
     assert f.on_link_loss == "emergency_stop_watchdog" and f.telemetry_timeout_s == 0.5
     assert f.drones == (DroneEntry("cf1", "udp://127.0.0.1:1", (0.1, -0.2, 0.0), 90.0),
                         DroneEntry("cf7", "u2", (-0.3333, 0.5, 0.0), -12.35))
-    assert list(yaml.safe_load(text)) == list(FleetFile.model_fields)  # stable key order: the model's
+    assert list(yaml.safe_load(text)) == [k for k in FleetFile.model_fields if k != "mocap"]  # the model's order
 
 
 def test_that_the_defaults_are_written_when_nothing_is_given(tmp_path: Path) -> None:

@@ -94,7 +94,7 @@ class Cs2Battery(_Cs2):
 class Cs2RobotType(_Cs2):
     """One entry of `robot_types`."""
 
-    IGNORED: ClassVar[tuple[str, ...]] = ("motion_capture", "big_quad", "firmware_logging", "reference_frame")
+    IGNORED: ClassVar[tuple[str, ...]] = ("big_quad", "firmware_logging", "reference_frame")
     battery: Cs2Battery | None = None
     firmware_params: Any = None
     connection: Annotated[str, Strict()] = "crazyflie"
@@ -102,6 +102,17 @@ class Cs2RobotType(_Cs2):
     big_quad: Any = None
     firmware_logging: Any = None
     reference_frame: Any = None
+
+
+class Cs2MotionCapture(_Cs2):
+    """`robot_types.<type>.motion_capture`: whether the type's robots are tracked, and (for Crazyswarm2's own
+    marker tracking) their marker and dynamics configurations in `motion_capture.yaml`."""
+
+    IGNORED: ClassVar[tuple[str, ...]] = ("tracking",)
+    enabled: Annotated[bool, Strict()] = True
+    marker: Annotated[str, Strict()] | None = None
+    dynamics: Annotated[str, Strict()] | None = None
+    tracking: Any = None
 
 
 class Cs2Robot(_Cs2):
@@ -126,6 +137,21 @@ class Cs2All(_Cs2):
     firmware_logging: Any = None
     broadcasts: Any = None
     reference_frame: Any = None
+
+
+class Cs2MocapParams(_Cs2):
+    """The `ros__parameters` of Crazyswarm2's `motion_capture.yaml` (its `motion_capture_tracking` node)."""
+
+    IGNORED: ClassVar[tuple[str, ...]] = ("topics", "mode", "rigid_bodies", "interface_ip", "port")
+    type: Annotated[str, Strict()]
+    hostname: Annotated[str, Strict(), Field(min_length=1)]
+    marker_configurations: dict[str, Any] = Field(default_factory=dict)
+    dynamics_configurations: dict[str, Any] = Field(default_factory=dict)
+    topics: Any = None
+    mode: Any = None
+    rigid_bodies: Any = None
+    interface_ip: Any = None
+    port: Any = None
 
 
 class _Report:
@@ -258,18 +284,87 @@ def _mission(raw: object, where: str) -> dict[str, Any]:
     return raw
 
 
-def from_crazyswarm2(raw: dict[str, Any], where: str) -> LoadedFleet:
+def _mocap_params(raw: object, where: str, report: _Report) -> Cs2MocapParams:
+    """The node parameters of a parsed `motion_capture.yaml` (`/motion_capture_tracking: ros__parameters:`)."""
+    if not isinstance(raw, dict):
+        raise SwarmError(f"{where}: expected a mapping at the top level")
+    nodes = {k: v for k, v in raw.items() if str(k).strip("/") == "motion_capture_tracking"}
+    if len(nodes) != 1:
+        raise SwarmError(f"{where}: no /motion_capture_tracking node (keys: {', '.join(map(str, raw)) or 'none'})")
+    (node_key, node), = nodes.items()
+    params = node.get("ros__parameters") if isinstance(node, dict) else None
+    params = _section(Cs2MocapParams, params, where, f"{node_key}.ros__parameters")
+    report.keys_of(params, "motion_capture.ros__parameters")
+    return params
+
+
+def _marker_points(params: Cs2MocapParams | None, marker: str | None) -> int | None:
+    """The number of points of a marker configuration (None: not known)."""
+    if params is None or marker is None:
+        return None
+    conf = params.marker_configurations.get(marker)
+    points = conf.get("points") if isinstance(conf, dict) else None
+    return len(points) if isinstance(points, dict) else None
+
+
+def _max_speed(params: Cs2MocapParams | None, dynamics: set[str], where: str) -> float | None:
+    """The largest speed any of these dynamics configurations allows (the norm of its `max_velocity`) [m/s]."""
+    speeds = []
+    for name in sorted(dynamics):
+        conf = params.dynamics_configurations.get(name) if params is not None else None
+        v = conf.get("max_velocity") if isinstance(conf, dict) else None
+        if v is None:
+            continue
+        if not (isinstance(v, list) and len(v) == 3 and all(isinstance(x, int | float) and x > 0 for x in v)):
+            raise SwarmError(f"{where}: dynamics_configurations.{name}.max_velocity: three positive numbers, got "
+                             f"{v!r}")
+        speeds.append(math.hypot(*v))
+    return max(speeds) if speeds else None
+
+
+def _mocap_section(own: object, params: Cs2MocapParams | None, tracked: dict[str, tuple[str, Cs2MotionCapture]],
+                   where: str, mocap_where: str, report: _Report) -> dict[str, Any] | None:
+    """Our `mocap` section for the fleet: system and host from `motion_capture.yaml`, a rigid body per tracked
+    robot (named as the robot), position only where its marker configuration has fewer than 3 points, the
+    jump limit from its dynamics; the rest (rates, thresholds, frame) from `marvel.mocap`."""
+    section = dict(own) if isinstance(own, dict) else {}
+    if own is not None and not isinstance(own, dict):
+        raise SwarmError(f"{where}: marvel.mocap: Input should be a mapping, got {own!r}")
+    if params is None and not section:
+        if tracked:
+            report.info("robot types enable motion_capture, but no motion_capture.yaml was given (and marvel.mocap "
+                        "has no system): flown without motion capture")
+        return None
+    if params is not None:
+        for key in ("system", "hostname", "tracked", "bodies", "position_only"):
+            if key in section:
+                raise SwarmError(f"{where}: marvel.mocap.{key}: given by {mocap_where} already")
+        section["system"], section["hostname"] = params.type, params.hostname
+        section["tracked"] = list(tracked)
+        section["bodies"] = {drone: robot for drone, (robot, _) in tracked.items()}
+        section["position_only"] = [d for d, (_, mc) in tracked.items() if (_marker_points(params, mc.marker) or 3) < 3]
+        speed = _max_speed(params, {mc.dynamics for _, mc in tracked.values() if mc.dynamics}, mocap_where)
+        if speed is not None and "max_speed_m_s" not in section:
+            section["max_speed_m_s"] = round(speed, 3)
+    return section
+
+
+def from_crazyswarm2(raw: dict[str, Any], where: str, mocap_raw: object = None,
+                     mocap_where: str = "motion_capture.yaml") -> LoadedFleet:
     """The fleet of a parsed Crazyswarm2 `crazyflies.yaml` (see the module docstring for what is read).
 
     Args:
         raw: The parsed file (a mapping with `robots`).
         where: The file, for messages.
+        mocap_raw: The parsed `motion_capture.yaml` beside it (None: none).
+        mocap_where: That file, for messages.
 
     Raises:
         SwarmError: a value marvel uses is wrong, no robot is enabled, or a robot names a type `robot_types`
             lacks (one line: the file, the path, what is wrong).
     """
     report = _Report()
+    mocap_params = _mocap_params(mocap_raw, mocap_where, report) if mocap_raw is not None else None
     version = _fileversion(raw, where)
     if version is not None and version > NEWEST_FILEVERSION:
         report.notes.append(FleetNote("warning", f"fileversion {version} is newer than {NEWEST_FILEVERSION}, the "
@@ -297,6 +392,8 @@ def from_crazyswarm2(raw: dict[str, Any], where: str) -> LoadedFleet:
     extras: dict[str, tuple[str, dict[str, ParamValue]]] = {}  # drone -> (its type, its merged parameters)
     taken: dict[str, str] = {}
     radioless: list[str] = []
+    mocaps: dict[str, Cs2MotionCapture] = {}
+    tracked: dict[str, tuple[str, Cs2MotionCapture]] = {}  # drone -> (its robot's name, its type's mocap block)
     for name, entry in robots.items():
         path = f"robots.{name}"
         if not isinstance(entry, dict):
@@ -317,6 +414,9 @@ def from_crazyswarm2(raw: dict[str, Any], where: str) -> LoadedFleet:
             report.keys_of(kind, tpath)
             if kind.battery is not None:
                 report.keys_of(kind.battery, f"{tpath}.battery")
+            if kind.motion_capture is not None:
+                mocaps[type_name] = _section(Cs2MotionCapture, kind.motion_capture, where, f"{tpath}.motion_capture")
+                report.keys_of(mocaps[type_name], f"{tpath}.motion_capture")
             type_params[type_name] = firmware_params(kind.firmware_params, where, f"{tpath}.firmware_params", report)
             if kind.connection not in ("crazyflie", "none"):
                 report.unknown.append(f"{tpath}.connection: {kind.connection!r}")
@@ -335,6 +435,9 @@ def from_crazyswarm2(raw: dict[str, Any], where: str) -> LoadedFleet:
                   **firmware_params(robot.firmware_params, where, f"{path}.firmware_params", report)}
         drones[drone] = DroneSpec(uri=robot.uri, initial_position=robot.initial_position)
         extras[drone] = (robot.type, params)
+        mc = mocaps.get(robot.type)
+        if mc is not None and mc.enabled:
+            tracked[drone] = (str(name), mc)
     if disabled:
         report.info(f"disabled, not flown: {', '.join(disabled)}")
     if radioless:
@@ -345,8 +448,11 @@ def from_crazyswarm2(raw: dict[str, Any], where: str) -> LoadedFleet:
     if not drones:
         raise SwarmError(f"{where}: robots: no enabled Crazyflie (enabled: true, its type's connection crazyflie)")
 
-    spec = FleetFile.checked({"fileversion": 1, **_mission(raw.get("marvel"), where), "crazyflies": drones},
-                             where, "marvel.")
+    mission = _mission(raw.get("marvel"), where)
+    mocap = _mocap_section(mission.pop("mocap", None), mocap_params, tracked, where, mocap_where, report)
+    if mocap is not None:
+        mission["mocap"] = mocap
+    spec = FleetFile.checked({"fileversion": 1, **mission, "crazyflies": drones}, where, "marvel.")
     fleet = spec.to_fleet()
     entries = []
     for d in fleet.drones:

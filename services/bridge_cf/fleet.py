@@ -1,5 +1,5 @@
 """The fleet file (`deploy/crazyflies.yaml`, fileversion 1): radios, arena, map <-> arena transform, flight
-envelope, link-loss policy, battery thresholds.
+envelope, link-loss policy, battery thresholds, motion capture.
 
 One pydantic model, `FleetFile`, describes the file; it both reads it (`load_fleet`, into the typed `Fleet` the
 bridge flies) and writes it (`FleetFile.to_yaml`, used by `placement.fleet_yaml`), so a written file always loads.
@@ -12,7 +12,7 @@ unknown key, a wrong type or an out-of-range value is a `SwarmError` of one line
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Annotated, Any, Literal, Self
 
@@ -20,6 +20,7 @@ import yaml
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, Strict, ValidationError, model_validator
 
 from services.fleet.fsm import FlightSettings
+from services.fleet.mocap import MocapFrame, MocapSettings, MocapSystem
 from services.fleet.safety import Geofence
 from services.fleet.settings import DroneEntry, Fleet
 from services.fleet.transform import ArenaTransform
@@ -119,6 +120,42 @@ class BatterySpec(_Section):
         return self
 
 
+class MocapFrameSpec(_Section):
+    """`mocap.frame`: where the mocap frame lies in the arena; defaults are `MocapFrame`'s."""
+
+    yaw_deg: Finite = MocapFrame.yaw_deg
+    offset_m: tuple[Finite, Finite, Finite] = MocapFrame.offset_m
+
+
+class MocapSpec(_Section):
+    """`mocap`: the motion-capture system the bridge reads (see `MocapSettings`; defaults are its). The drones in
+    `tracked` (default: every drone) are tracked, each by a rigid body named as the drone unless `bodies` says
+    otherwise."""
+
+    system: MocapSystem
+    hostname: Annotated[str, Strict(), Field(min_length=1)]
+    tracked: tuple[str, ...] | None = None
+    bodies: dict[str, Annotated[str, Strict(), Field(min_length=1)]] = Field(default_factory=dict)
+    position_only: tuple[str, ...] = ()
+    rate_hz: Annotated[Finite, Field(gt=0, le=200)] = MocapSettings.rate_hz
+    lost_s: Positive = MocapSettings.lost_s
+    max_speed_m_s: Positive = MocapSettings.max_speed_m_s
+    system_lost_s: Positive = MocapSettings.system_lost_s
+    frame: MocapFrameSpec = Field(default_factory=MocapFrameSpec)
+    pos_std_m: Positive = MocapSettings.pos_std_m
+    quat_std_rad: Positive = MocapSettings.quat_std_rad
+
+    def settings(self, drones: tuple[str, ...]) -> MocapSettings:
+        """The typed settings for a fleet of these drones."""
+        tracked = drones if self.tracked is None else tuple(d for d in drones if d in self.tracked)
+        return MocapSettings(system=self.system, hostname=self.hostname,
+                             bodies={d: self.bodies.get(d, d) for d in tracked},
+                             position_only=frozenset(self.position_only), rate_hz=self.rate_hz, lost_s=self.lost_s,
+                             max_speed_m_s=self.max_speed_m_s, system_lost_s=self.system_lost_s,
+                             frame=MocapFrame(self.frame.yaw_deg, self.frame.offset_m), pos_std_m=self.pos_std_m,
+                             quat_std_rad=self.quat_std_rad)
+
+
 class DroneSpec(_Section):
     """One entry of `crazyflies`: the radio URI and the take-off pose [m, deg, arena frame]."""
 
@@ -141,7 +178,7 @@ def _some_drones(drones: dict[str, DroneSpec]) -> dict[str, DroneSpec]:
 
 
 DroneName = Annotated[str, Strict(), AfterValidator(_drone_name)]
-_SECTIONS = ("arena", "transform", "flight", "link", "battery", "crazyflies")
+_SECTIONS = ("arena", "transform", "flight", "link", "battery", "mocap", "crazyflies")
 
 
 class FleetFile(_Section):
@@ -157,6 +194,7 @@ class FleetFile(_Section):
     link: LinkSpec = Field(default_factory=LinkSpec)
     battery: BatterySpec = Field(default_factory=BatterySpec)
     log_period_ms: Annotated[int, Strict(), Field(ge=10, le=2550)] = Fleet.log_period_ms
+    mocap: MocapSpec | None = None
     crazyflies: Annotated[dict[DroneName, DroneSpec], AfterValidator(_some_drones)] = Field(
         default_factory=dict, validate_default=True)
 
@@ -173,6 +211,15 @@ class FleetFile(_Section):
         if self.flight.height_m > self.arena.z_max:
             raise ValueError(f"flight.height_m: Input should be at most arena.z_max ({self.arena.z_max:g}), "
                              f"got {self.flight.height_m:g}")
+        return self
+
+    @model_validator(mode="after")
+    def _mocap_of_its_drones(self) -> Self:
+        if self.mocap is not None:
+            named = (*(self.mocap.tracked or ()), *self.mocap.bodies, *self.mocap.position_only)
+            strangers = [d for d in named if d not in self.crazyflies]
+            if strangers:
+                raise ValueError(f"mocap: {', '.join(map(str, strangers))} not in crazyflies")
         return self
 
     @classmethod
@@ -205,17 +252,21 @@ class FleetFile(_Section):
         return cls.checked(read_yaml(p), str(p))
 
     def to_yaml(self) -> str:
-        """The file text (yaml.safe_dump): every field written, in the model's order."""
-        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False, default_flow_style=None, width=200)
+        """The file text (yaml.safe_dump): every field written, in the model's order (no `mocap` without one)."""
+        data = self.model_dump(mode="json")
+        if data.get("mocap") is None:
+            data.pop("mocap", None)
+        return yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=200)
 
     def to_fleet(self) -> Fleet:
         """The typed fleet the bridge flies."""
         drones = tuple(DroneEntry(name, d.uri, d.initial_position, d.initial_yaw_deg)
                        for name, d in self.crazyflies.items())
+        mocap = None if self.mocap is None else self.mocap.settings(tuple(self.crazyflies))
         return Fleet(drones=drones, geofence=self.arena.geofence(), transform=self.transform.arena_transform(),
                      flight=self.flight.settings(), battery_warn_v=self.battery.warn_v,
                      battery_land_v=self.battery.land_v, telemetry_timeout_s=self.link.telemetry_timeout_s,
-                     on_link_loss=self.link.on_loss, log_period_ms=self.log_period_ms)
+                     on_link_loss=self.link.on_loss, log_period_ms=self.log_period_ms, mocap=mocap)
 
 
 def _known_keys(loc: tuple[int | str, ...]) -> list[str]:
@@ -302,19 +353,34 @@ class LoadedFleet:
     notes: tuple[FleetNote, ...] = ()
 
 
-def read_fleet(path: str | Path) -> LoadedFleet:
+MOCAP_FILE = "motion_capture.yaml"
+"""Crazyswarm2's motion-capture file, read when it lies beside a Crazyswarm2 `crazyflies.yaml` (its config folder)."""
+
+
+def read_fleet(path: str | Path, mocap_path: str | Path | None = None) -> LoadedFleet:
     """Read a fleet file of either format: Crazyswarm2's `crazyflies.yaml` (it has `robots:`;
-    `services.bridge_cf.crazyswarm2`) or our own (fileversion 1, `crazyflies:`).
+    `services.bridge_cf.crazyswarm2`), with its `motion_capture.yaml` (`mocap_path`, or the one beside it), or our
+    own (fileversion 1, `crazyflies:`, motion capture in its `mocap` section).
 
     Raises:
-        SwarmError: an unreadable file, or an invalid field (the message names the file and the field path).
+        SwarmError: an unreadable file, an invalid field (the message names the file and the field path), or a
+            `mocap_path` with a fleet file of our own format.
     """
     p = Path(path)
     raw = read_yaml(p)
     if isinstance(raw, dict) and "robots" in raw:
         from services.bridge_cf.crazyswarm2 import from_crazyswarm2
 
-        return from_crazyswarm2(raw, str(p))
+        beside = p.parent / MOCAP_FILE
+        m = Path(mocap_path) if mocap_path is not None else beside if beside.is_file() else None
+        loaded = from_crazyswarm2(raw, str(p), None if m is None else read_yaml(m), str(m))
+        if m is not None and mocap_path is None:
+            loaded = replace(loaded, notes=(FleetNote("info", f"motion capture read from {m} (beside the file)"),
+                                            *loaded.notes))
+        return loaded
+    if mocap_path is not None:
+        raise SwarmError(f"{p}: a fleet file of our own format holds its motion capture in its mocap section; "
+                         f"{mocap_path} is for a Crazyswarm2 crazyflies.yaml")
     return LoadedFleet(FleetFile.checked(raw, str(p)).to_fleet(), "marvel", FILE_VERSION)
 
 

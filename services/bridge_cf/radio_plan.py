@@ -24,6 +24,7 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 from services.bridge_cf.fleet import LoadedFleet, read_fleet
+from services.fleet.mocap import MocapSettings
 from services.fleet.settings import DroneEntry
 from shared.errors import SwarmError
 
@@ -49,6 +50,12 @@ RADIO_CHANNELS = range(126)
 
 DATA_RATES = ("250K", "1M", "2M")
 """What cflib's radio driver understands. It reads any other text as 2M without a word, so this check refuses it."""
+
+MOCAP_PACKETS_PER_RADIO = 400
+"""More external-pose packets per second than this on one Crazyradio warns (drones on it x `mocap.rate_hz`; one
+packet per drone per pose, as cflib sends them). A budget set here, not measured on hardware: cflib's radio driver
+makes about 1,000 packet exchanges a second per dongle over USB, and the rest is for the commands and for polling
+the drones' telemetry, which rides on the acknowledgements."""
 
 DEFAULT_ADDRESS = "E7E7E7E7E7"
 """cflib's address for a URI that gives none."""
@@ -150,8 +157,9 @@ def _spacing(a: RadioLink, b: RadioLink) -> int:
     return CHANNEL_SPACING_2M if "2M" in (a.data_rate, b.data_rate) else CHANNEL_SPACING
 
 
-def plan_radios(drones: Sequence[DroneEntry]) -> RadioPlan:
-    """The radio plan of these drones (see `RadioPlan` for what it warns about and refuses)."""
+def plan_radios(drones: Sequence[DroneEntry], mocap: MocapSettings | None = None) -> RadioPlan:
+    """The radio plan of these drones, with their external poses where `mocap` tracks them (see `RadioPlan` for
+    what it warns about and refuses)."""
     plan = RadioPlan()
     seen_uri: dict[str, str] = {}
     seen_air: dict[tuple[int, str, str], RadioLink] = {}
@@ -182,6 +190,11 @@ def plan_radios(drones: Sequence[DroneEntry]) -> RadioPlan:
             plan.warnings.append(f"radio {radio} serves {len(links)} drones, more than {MAX_DRONES_PER_RADIO} "
                                  f"(Bitcraze: about 4-5 per Crazyradio at 2M with logging); give the others a "
                                  f"radio of their own")
+        tracked = [lk for lk in links if mocap is not None and lk.name in mocap.bodies]
+        if mocap is not None and len(tracked) * mocap.rate_hz > MOCAP_PACKETS_PER_RADIO:
+            plan.warnings.append(f"radio {radio} would send {len(tracked) * mocap.rate_hz:.0f} external poses per "
+                                 f"second ({len(tracked)} drones x {mocap.rate_hz:g} Hz), more than "
+                                 f"{MOCAP_PACKETS_PER_RADIO}: lower mocap.rate_hz or give drones another radio")
         modes = sorted({(lk.channel, lk.data_rate) for lk in links})
         if len(modes) > 1:
             plan.warnings.append(f"radio {radio} serves several channels or data rates "
@@ -209,7 +222,7 @@ def read_checked(path: str | Path) -> tuple[LoadedFleet, RadioPlan]:
         SwarmError: the file cannot be used, or its plan has errors (all of them, in one line).
     """
     loaded = read_fleet(path)
-    plan = plan_radios(loaded.fleet.drones)
+    plan = plan_radios(loaded.fleet.drones, loaded.fleet.mocap)
     if plan.errors:
         raise SwarmError(f"{path}: radio plan: " + "; ".join(plan.errors) + " (see `marvel fleet check FILE`)")
     return loaded, plan

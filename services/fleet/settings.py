@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from services.fleet.fsm import FlightSettings
+from services.fleet.mocap import MocapSettings
 from services.fleet.safety import BatteryWatch, Geofence
 from services.fleet.transform import ArenaTransform
 
@@ -50,6 +51,8 @@ class Fleet:
         on_link_loss: `hover`: a running high-level go_to completes and the drone hovers (firmware default);
             `emergency_stop_watchdog`: the bridge keeps refreshing the supervisor's e-stop watchdog, so a
             drone whose link drops stops its motors (fail-stop; it falls, so only over a net or low).
+        mocap: The motion-capture system the bridge reads and sends each drone's pose from; None: the drones
+            estimate their poses themselves (Lighthouse, Loco, flow deck).
     """
 
     drones: tuple[DroneEntry, ...]
@@ -61,6 +64,7 @@ class Fleet:
     telemetry_timeout_s: float = 1.0
     on_link_loss: Literal["hover", "emergency_stop_watchdog"] = "hover"
     log_period_ms: int = 50
+    mocap: MocapSettings | None = None
 
     def battery_thresholds(self, name: str | None = None) -> tuple[float, float]:
         """(warn_v, land_v) [V] of drone `name`: its own where its entry has them, else the fleet's (and the
