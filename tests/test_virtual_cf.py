@@ -695,3 +695,45 @@ def test_that_the_wire_formats_decode_with_cflibs_own_classes() -> None:
     assert struct.unpack("<Bd", ping[0][1:]) == (0, 12.5)
     assert legacy_estop == [] and fw.vehicle.state().locked
     assert fw.vehicle.events()[-1].data == {"source": "localization"}
+
+
+def test_that_a_mocap_drone_refuses_take_off_without_external_poses_drifts_without_them_and_holds_with_them() -> None:
+    v = VirtualCrazyflie(VirtualCfSettings(name="cf1", vehicle=VehicleSettings(
+        x_m=0.5, y_m=-0.5, external_pose=True, drift_m_s=0.2)))
+    with v, connected(v.uri) as scf:
+        cf = scf.cf
+        cf.supervisor.send_arming_request(True)
+        assert wait_until(lambda: v.state().armed, 2.0)
+        cf.high_level_commander.takeoff(0.5, 1.0)
+        assert wait_until(lambda: any(e.kind == "takeoff" for e in v.events()), 2.0)
+        refused = next(e for e in v.events() if e.kind == "takeoff")
+        # Test: cflib's own external-pose packets at 50 Hz, the body's true pose from the "mocap" (2 mm of noise)
+        stop, sent = threading.Event(), [0]
+
+        def mocap() -> None:
+            k = 0
+            while not stop.wait(0.02):
+                p = v.vehicle.true_pose()
+                k += 1
+                noise = 0.002 * math.sin(1.7 * k)
+                if k % 2:
+                    cf.extpos.send_extpose(p.x_m + noise, p.y_m, p.z_m, 0.0, 0.0, 0.0, 1.0)
+                else:
+                    cf.extpos.send_extpos(p.x_m, p.y_m - noise, p.z_m)
+                sent[0] += 1
+
+        feeder = threading.Thread(target=mocap, daemon=True)
+        feeder.start()
+        time.sleep(0.3)
+        took_off = cf.high_level_commander.takeoff(0.5, 1.0) is None and wait_until(lambda: v.state().flying, 2.0)
+        time.sleep(1.5)
+        held_err = v.vehicle.estimate_error_m()
+        stop.set()
+        feeder.join(1.0)
+        time.sleep(1.0)  # no external poses: the estimate drifts at 0.2 m/s
+        drifted_err = v.vehicle.estimate_error_m()
+    c = v.counters()
+    assert refused.data["accepted"] is False and refused.data["reason"] == "no position"
+    assert took_off and held_err < 0.01 and 0.1 < drifted_err < 0.3, (held_err, drifted_err)
+    assert c.extposes >= sent[0] - 2 and c.extposes > 80 and c.malformed == 0 and c.unknown == 0
+    assert v.vehicle.external_poses == c.extposes

@@ -19,7 +19,13 @@ degrees counter-clockwise, wrapped to [-180, 180)):
   drone drops to z = 0 (still armed, not locked). Other low-level setpoints are ignored;
 * battery: `vbat` drains linearly from `vbat_start_v` at `drain_v_per_s` (both settable at run time);
 * freeze (a fault switch): the motion clock stops, so the drone holds still; commands are still recorded and
-  start from where the drone is when it thaws.
+  start from where the drone is when it thaws;
+* external poses (with `external_pose`, a drone positioned by motion capture): the pose it flies and logs is its
+  estimate, and the body is where the estimate's error puts it (`true_pose`). Each external pose (`locSrv`
+  extpos / extpose) pulls the error toward that pose's own noise with gain `EXTPOSE_GAIN`, as a Kalman update
+  would; without one for `fresh_pose_s` the error grows at `drift_m_s` (seconds of the vehicle's clock, times
+  `speedup`) in a direction of its own, and a take-off is refused ("no position"). Without `external_pose` the
+  estimate is the truth (Lighthouse, LPS), as before.
 
 `speedup` divides every commanded duration (and multiplies the battery drain): a mission runs `speedup` times
 faster in wall time, while link timing (log periods, watchdog timeout) stays in wall-clock seconds.
@@ -53,6 +59,13 @@ class VehicleSettings:
     low_power_v: float = 3.2
     speedup: float = 1.0
     max_events: int = 20000
+    external_pose: bool = False
+    drift_m_s: float = 0.05
+    fresh_pose_s: float = 0.5
+
+
+EXTPOSE_GAIN = 0.3
+"""How far one external pose pulls the estimate toward it (a Kalman gain at a mocap's 50-100 Hz and its noise)."""
 
 
 @dataclass(frozen=True)
@@ -188,6 +201,12 @@ class Vehicle:
         self._drain_v_per_s = settings.drain_v_per_s
         self._events: deque[VehicleEvent] = deque(maxlen=settings.max_events)
         self._rejected = 0
+        self._err = (0.0, 0.0, 0.0)  # estimate - true [m]
+        self._err_t_s = now
+        heading = math.radians(37.0 + 101.0 * (settings.x_m + 3.0 * settings.y_m))  # a drift of its own
+        self._drift_dir = (math.cos(heading), math.sin(heading), 0.0)
+        self._ext_last_s: float | None = None
+        self._ext_count = 0
 
     # ------------------------------------------------------------------ time
     def _motion_time(self, now_s: float) -> float:
@@ -300,6 +319,8 @@ class Vehicle:
             self._update(now)
             data = {"height_m": height_m, "duration_s": duration_s, "yaw_deg": yaw_deg}
             reason = self._motion_refusal(group_mask) or ("flying" if self._flying else None)
+            if reason is None and self.settings.external_pose and not self._pose_fresh(now):
+                reason = "no position"
             if reason is None and not _finite(height_m, duration_s, 0.0 if yaw_deg is None else yaw_deg):
                 reason = "not finite"
             if reason:
@@ -381,6 +402,57 @@ class Vehicle:
         return None
 
     # ------------------------------------------------------------------ estimator, battery, faults
+    def _pose_fresh(self, now_s: float) -> bool:
+        return self._ext_last_s is not None and now_s - self._ext_last_s <= self.settings.fresh_pose_s
+
+    def _advance_error(self, now_s: float) -> None:
+        """Grow the estimate's error by the drift since the last call, where no fresh external pose holds it."""
+        dt = now_s - self._err_t_s
+        self._err_t_s = now_s
+        if self.settings.external_pose and dt > 0 and not self._pose_fresh(now_s):
+            step = self.settings.drift_m_s * self.settings.speedup * dt
+            self._err = tuple(e + step * d for e, d in zip(self._err, self._drift_dir, strict=True))  # type: ignore[assignment]
+
+    def external_pose(self, x_m: float, y_m: float, z_m: float,
+                      quat_xyzw: tuple[float, float, float, float] | None = None) -> bool:
+        """An external pose (motion capture) of the body [arena frame]: the estimate is pulled toward it. False
+        (refused and counted) for a value that is not finite, or without `external_pose`."""
+        with self._lock:
+            now = self._clock()
+            values = (x_m, y_m, z_m, *(quat_xyzw or ()))
+            if not self.settings.external_pose or not _finite(*values):
+                return self._refuse("extpose", now, "not finite" if self.settings.external_pose else "not used")
+            self._advance_error(now)
+            est = self._current(now)
+            true = (est.x_m - self._err[0], est.y_m - self._err[1], est.z_m - self._err[2])
+            noise = (x_m - true[0], y_m - true[1], z_m - true[2])
+            self._err = tuple((1 - EXTPOSE_GAIN) * e + EXTPOSE_GAIN * n  # type: ignore[assignment]
+                              for e, n in zip(self._err, noise, strict=True))
+            self._ext_last_s = now
+            self._ext_count += 1
+            return True
+
+    @property
+    def external_poses(self) -> int:
+        """External poses taken so far."""
+        return self._ext_count
+
+    def true_pose(self) -> Pose:
+        """Where the body is (its estimate less the estimate's error; the estimate itself without
+        `external_pose`). This is what a motion-capture system sees."""
+        with self._lock:
+            now = self._clock()
+            self._update(now)
+            self._advance_error(now)
+            p = self._current(now)
+            return Pose(p.x_m - self._err[0], p.y_m - self._err[1], max(0.0, p.z_m - self._err[2]), p.yaw_deg)
+
+    def estimate_error_m(self) -> float:
+        """The estimate's distance from the body now [m]."""
+        with self._lock:
+            self._advance_error(self._clock())
+            return math.hypot(*self._err)
+
     def reset_estimation(self) -> None:
         """`kalman.resetEstimation`: recorded only. The virtual drone stands for one with absolute positioning
         (mocap, Lighthouse, LPS), whose estimate re-converges to the true pose at once, so the pose is unchanged."""

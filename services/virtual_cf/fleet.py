@@ -69,7 +69,8 @@ class VirtualFleet:
 
 # ---------------------------------------------------------------------------------------------- fleet file
 def fleet_settings(path: str | Path, speedup: float = 1.0, drain_v_per_s: float = 0.0) -> list[VirtualCfSettings]:
-    """Settings for every `udp://HOST:PORT` crazyflie of a fleet file (radio ones are skipped).
+    """Settings for every `udp://HOST:PORT` crazyflie of a fleet file (radio ones are skipped); a drone the file's
+    motion capture tracks estimates its pose from the external poses it is sent (`VehicleSettings.external_pose`).
 
     Raises:
         SwarmError: an unreadable fleet file, or a udp uri without a port.
@@ -78,7 +79,9 @@ def fleet_settings(path: str | Path, speedup: float = 1.0, drain_v_per_s: float 
     from shared.errors import SwarmError
 
     out = []
-    for d in load_fleet(path).drones:
+    fleet = load_fleet(path)
+    tracked = set(fleet.mocap.bodies) if fleet.mocap is not None else set()
+    for d in fleet.drones:
         if not d.uri.startswith("udp://"):
             continue
         u = urlparse(d.uri)
@@ -87,5 +90,6 @@ def fleet_settings(path: str | Path, speedup: float = 1.0, drain_v_per_s: float 
         x, y, z = d.initial_xyz_m
         out.append(VirtualCfSettings(name=d.name, host=u.hostname or "127.0.0.1", port=u.port,
                                      vehicle=VehicleSettings(x_m=x, y_m=y, z_m=z, yaw_deg=d.initial_yaw_deg,
-                                                             speedup=speedup, drain_v_per_s=drain_v_per_s)))
+                                                             speedup=speedup, drain_v_per_s=drain_v_per_s,
+                                                             external_pose=d.name in tracked)))
     return out

@@ -23,7 +23,9 @@ Services (formats checked against cflib 0.1.34):
 * SETPOINT_HL (8): SET_GROUP_MASK, TAKEOFF(_2), LAND(_2), STOP, GO_TO(_2); yaw in radians, durations in seconds.
 * SUPERVISOR (9): ch 1 ARM_SYSTEM (reply 0x81, success, is_armed), RECOVER_SYSTEM, EMERGENCY_STOP,
   EMERGENCY_STOP_WATCHDOG; ch 0 GET_STATE_BITFIELD (reply 0x8C + uint16 little-endian).
-* LOCALIZATION (6): ch 1 legacy EMERGENCY_STOP (3) / EMERGENCY_STOP_WATCHDOG (4); everything else ignored.
+* LOCALIZATION (6): ch 0 external position (3 floats, cflib's `send_extpos`); ch 1 EXT_POSE (8: position and
+  quaternion, `send_extpose`), legacy EMERGENCY_STOP (3) / EMERGENCY_STOP_WATCHDOG (4); everything else ignored.
+  External poses go to the vehicle's estimator (`Vehicle.external_pose`) and are counted (`extposes`).
 * COMMANDER (3) / COMMANDER_GENERIC (7): a zero-thrust RPYT setpoint (cflib's `close_link` sends one) or a
   generic STOP setpoint stops the motors (`Vehicle.cut_motors`); other setpoints and CONSOLE (0) are ignored.
 """
@@ -46,6 +48,8 @@ FIRMWARE_VERSION = "2025.02+virtual"
 MAX_PAYLOAD = 30
 RESERVED_BITS = 0x0C
 NULL_HEADER = 0xFF
+EXT_POSE = 8
+"""The localization generic channel's external-pose packet type (cflib's `Localization.EXT_POSE`)."""
 SOURCE_MAGIC = b"Bitcraze Crazyflie"
 
 # errno values as the firmware sends them (cflib decodes them with Python's errno, equal on Linux)
@@ -287,7 +291,8 @@ class Counters:
         rx: datagrams handled; tx: datagrams produced (replies and log data).
         malformed: bad length or undecodable values; unknown: port/channel/command not implemented.
         invalid: well-formed but naming something absent (TOC index, param id, log block, memory).
-        ignored: recognised and deliberately ignored (low-level setpoints, console, extpos).
+        ignored: recognised and deliberately ignored (low-level setpoints, console).
+        extposes: external positions and poses received (motion capture, `locSrv`).
         rejected: commands the vehicle refused (HL before arming, after an e-stop, ...).
         errors: unexpected exceptions while handling (a bug; the packet is dropped, the server lives on).
         dropped_rx / dropped_tx: datagrams discarded by the drop-link fault (filled in by the server).
@@ -303,6 +308,7 @@ class Counters:
     errors: int = 0
     dropped_rx: int = 0
     dropped_tx: int = 0
+    extposes: int = 0
 
 
 @dataclass
@@ -364,7 +370,7 @@ class CrtpFirmware:
             (Port.PARAM, 2): self._param_write, (Port.PARAM, 3): self._param_misc,
             (Port.SETPOINT_HL, 0): self._hl,
             (Port.SUPERVISOR, 0): self._supervisor_info, (Port.SUPERVISOR, 1): self._supervisor_command,
-            (Port.LOCALIZATION, 0): self._ignore, (Port.LOCALIZATION, 1): self._localization_generic,
+            (Port.LOCALIZATION, 0): self._extpos, (Port.LOCALIZATION, 1): self._localization_generic,
         }
         for ch in range(4):
             for port in (Port.CONSOLE, Port.COMMANDER, Port.COMMANDER_GENERIC):
@@ -742,9 +748,20 @@ class CrtpFirmware:
             return []
         raise UnknownPacket(f"supervisor command {cmd}")
 
+    def _extpos(self, payload: bytes) -> list[bytes]:
+        x, y, z = struct.unpack_from("<3f", payload)
+        self._n["extposes"] += 1
+        self.vehicle.external_pose(x, y, z)
+        return []
+
     def _localization_generic(self, payload: bytes) -> list[bytes]:
         if not payload:
             raise MalformedPacket("empty localization packet")
+        if payload[0] == EXT_POSE:
+            x, y, z, qx, qy, qz, qw = struct.unpack_from("<7f", payload, 1)
+            self._n["extposes"] += 1
+            self.vehicle.external_pose(x, y, z, (qx, qy, qz, qw))
+            return []
         if payload[0] == 3:  # legacy EMERGENCY_STOP
             self.vehicle.emergency_stop("localization")
             return []
