@@ -18,8 +18,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import yaml
+
 from services.launcher.team import virtual_fleet_text
 from services.virtual_cf.fleet import VirtualFleet, fleet_settings
+from services.virtual_mocap.server import Pose, VirtualMocap
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.msgs.models import AgentState, EStop, Mission
@@ -109,6 +112,10 @@ class RadioMission:
     fleet_path: Path
     bus: Bus | None = None
     watch: RadioWatch = field(default_factory=RadioWatch)
+    mocap: VirtualMocap | None = None
+    """The virtual motion capture the drones are positioned by (`start_radio_mission(mocap=True)`)."""
+    mocap_source: MocapOfFleet | None = None
+    """What that motion capture sees (its `cut` hides drones)."""
 
     @property
     def run_dir(self) -> Path:
@@ -149,24 +156,66 @@ class RadioMission:
         except subprocess.TimeoutExpired:
             os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait(5)
+        if self.mocap is not None:
+            self.mocap.stop()
         self.fleet.stop()
         return self.proc.returncode
 
 
+class MocapOfFleet:
+    """The virtual fleet as a motion-capture system sees it: each drone's true pose (`Vehicle.true_pose`) with
+    gaussian noise of `noise_m` per axis, its heading as a quaternion; drones in `cut` are not seen."""
+
+    def __init__(self, fleet: VirtualFleet, noise_m: float = 0.001, seed: int = 0) -> None:
+        import random
+
+        self.fleet, self.noise_m, self.rng = fleet, noise_m, random.Random(seed)
+        self.cut: set[str] = set()
+
+    def poses(self) -> dict[str, Pose]:
+        import math
+
+        out = {}
+        for v in self.fleet.vehicles:
+            if v.name in self.cut:
+                continue
+            p = v.vehicle.true_pose()
+            g = self.rng.gauss
+            h = math.radians(p.yaw_deg) / 2
+            out[v.name] = ((p.x_m + g(0, self.noise_m), p.y_m + g(0, self.noise_m), p.z_m + g(0, self.noise_m)),
+                           (0.0, 0.0, math.sin(h), math.cos(h)))
+        return out
+
+
 def start_radio_mission(out: Path, map_spec: str = "generated:0", agents: int = 4, mission: str = "radio",
                         flight: dict[str, float] | None = None, link: dict[str, object] | None = None,
-                        extra: tuple[str, ...] = (), new_session: bool = True) -> RadioMission:
+                        extra: tuple[str, ...] = (), new_session: bool = True, mocap: bool = False,
+                        mocap_hz: float = 100.0) -> RadioMission:
     """Start the virtual fleet (drones at the benchmark's start poses) and `marvel up --bridge crazyflie` (in a
-    session of its own, or with `new_session=False` in this process's session: one scheduling group with it)."""
+    session of its own, or with `new_session=False` in this process's session: one scheduling group with it).
+    With `mocap`, the drones are positioned by a virtual VRPN motion capture of their true poses at `mocap_hz`
+    (`MocapOfFleet`; the fleet file's `mocap` section names it), which the bridge reads with the real client."""
     out.mkdir(parents=True, exist_ok=True)
     uris = [f"udp://127.0.0.1:{p}" for p in free_udp_ports(agents)]
     path = out / "crazyflies.yaml"
-    from services.bridge_cf.fleet import LinkSpec
+    from services.bridge_cf.fleet import FleetFile, LinkSpec, MocapSpec
     from services.fleet.fsm import FlightSettings
 
-    path.write_text(virtual_fleet_text(map_spec, agents, flight=FlightSettings(**(flight or FAST_FLIGHT)),
-                                       link=LinkSpec.model_validate(link) if link else None, uris=uris))
+    text = virtual_fleet_text(map_spec, agents, flight=FlightSettings(**(flight or FAST_FLIGHT)),
+                              link=LinkSpec.model_validate(link) if link else None, uris=uris)
+    source: MocapOfFleet | None = None
+    server: VirtualMocap | None = None
+    if mocap:
+        spec = FleetFile.checked(yaml.safe_load(text), "virtual fleet")
+        holder: list[MocapOfFleet] = []
+        server = VirtualMocap(tuple(spec.crazyflies), lambda: holder[0].poses() if holder else {}, rate_hz=mocap_hz)
+        text = spec.model_copy(update={"mocap": MocapSpec(system="vrpn", hostname=server.address)}).to_yaml()
+    path.write_text(text)
     fleet = VirtualFleet(fleet_settings(path)).start()
+    if server is not None:
+        source = MocapOfFleet(fleet)
+        holder.append(source)
+        server.start()
     ep = free_tcp_endpoint()
     log = (out / "up.log").open("wb")
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--bridge", "crazyflie", "--crazyflies",
@@ -174,4 +223,4 @@ def start_radio_mission(out: Path, map_spec: str = "generated:0", agents: int = 
                              "--out", str(out), *extra], stdout=log, stderr=subprocess.STDOUT,
                             start_new_session=new_session, process_group=None if new_session else 0)
     log.close()
-    return RadioMission(out, fleet, proc, ep, mission, path)
+    return RadioMission(out, fleet, proc, ep, mission, path, mocap=server, mocap_source=source)

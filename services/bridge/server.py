@@ -98,7 +98,22 @@ class ReopenFailed:
     why: str
 
 
-BACKEND_EVENTS = (PoseSample, LinkLost, LinkBack, ReopenFailed)
+@dataclass(frozen=True)
+class MocapLost:
+    """The motion capture lost a drone's body (unseen too long), or the whole system is gone (`name` "*")."""
+
+    name: str
+    why: str
+
+
+@dataclass(frozen=True)
+class MocapJump:
+    """The motion capture refused a pose of a drone's body as a jump it cannot have made."""
+
+    name: str
+
+
+BACKEND_EVENTS = (PoseSample, LinkLost, LinkBack, ReopenFailed, MocapLost, MocapJump)
 """The back-end's own inbox items (the only ones the landing before close still handles)."""
 
 
@@ -308,6 +323,15 @@ def _handle(core: FleetCore, backend: Backend, item: Received[object], clock: Cl
         case LinkBack(name=name):
             backend.execute(name, core.on_link_back(name, now))
             log.warning("%s: link reopened (%d so far)", name, core.drones[name].reconnects)
+        case MocapLost(name="*") as gone:
+            log.error("motion capture gone: %s: landing every drone", gone.why)
+            for n in core.names:
+                backend.execute(n, core.on_mocap_lost(n, gone.why, now))
+        case MocapLost() as lost_body:
+            log.error("%s: motion capture lost: %s: landing", lost_body.name, lost_body.why)
+            backend.execute(lost_body.name, core.on_mocap_lost(lost_body.name, lost_body.why, now))
+        case MocapJump(name=name):
+            core.on_mocap_jump(name, now)
         case ReopenFailed() as failed:
             core.on_reconnect_failed(failed.name, failed.why, now)
             log.info("%s: reopening the link failed: %s", failed.name, failed.why)

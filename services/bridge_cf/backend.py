@@ -31,7 +31,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 from services.bridge.server import LinkBack, LinkLost, MonotonicClock, PoseSample, ReopenFailed
@@ -44,9 +45,13 @@ from shared.errors import SwarmError
 from shared.msgs.models import Header, LinkStats
 
 if TYPE_CHECKING:
+    from services.bridge_cf.mocap import MocapFeed
     from services.bridge_cf.service import BridgeCfSettings
 
 log = logging.getLogger("marvel.bridge-cf")
+
+MOCAP_SETTLE_S = 0.5
+"""External poses a tracked drone gets after its estimator reset before it may take off [s]."""
 
 
 def _short(msg: str) -> str:
@@ -179,14 +184,17 @@ def _connect_all(links: dict[str, CfLink], fleet: Fleet, settings: BridgeCfSetti
 
 def _prepare(core: FleetCore, links: dict[str, CfLink], fleet: Fleet, settings: BridgeCfSettings) -> None:
     """Firmware parameters and the estimator reset, on the drones on the ground only: a drone already in the air
-    (this bridge restarted mid-mission) keeps its estimator and settings, or its position would jump."""
+    (this bridge restarted mid-mission) keeps its estimator and settings, or its position would jump. A tracked
+    drone gets the motion capture's parameters first (the Kalman estimator, the trust in external poses); the
+    fleet file's own win over them."""
     entries = {d.name: d for d in fleet.drones}
     for n, lk in links.items():
         if core.in_the_air(n):
             log.warning("%s: already in the air (its own estimate): resumed there, no reset, no take-off", n)
             lk.drone.prepare(reset_estimator=False)
             continue
-        _set_firmware_params(lk, entries[lk.name].firmware_params)  # before the estimator reset
+        mocap = fleet.mocap.firmware_params(n) if fleet.mocap is not None else {}
+        _set_firmware_params(lk, {**mocap, **entries[lk.name].firmware_params})  # before the estimator reset
         lk.drone.prepare(settings.reset_estimator)
 
 
@@ -197,25 +205,42 @@ class CfBackend:
         links: Every drone's link, made but not opened (the runtime's inbox is theirs to post into).
         fleet: The fleet file's contents.
         settings: The radio bridge's settings (connect and reopen timeouts, the estimator reset).
+        post: The runtime's inbox, for the motion capture's faults (needed with a fleet that has `mocap`).
     """
 
-    def __init__(self, links: dict[str, CfLink], fleet: Fleet, settings: BridgeCfSettings) -> None:
+    def __init__(self, links: dict[str, CfLink], fleet: Fleet, settings: BridgeCfSettings,
+                 post: Callable[[object], None] | None = None) -> None:
         self.links, self.fleet, self.settings = links, fleet, settings
         self.clock = MonotonicClock()
+        self.feed: MocapFeed | None = None
+        if fleet.mocap is not None:
+            from services.bridge_cf.mocap import MocapFeed
+
+            senders = {n: lk.cf.extpos for n, lk in links.items() if n in fleet.mocap.bodies}
+            self.feed = MocapFeed(replace(fleet.mocap, bodies={n: b for n, b in fleet.mocap.bodies.items()
+                                                               if n in links}), senders, post or (lambda _m: None))
 
     def connect(self) -> None:
-        """Open every link in parallel and start the pose logs (`SwarmError` naming the drones that failed)."""
+        """Open every link in parallel and start the pose logs (`SwarmError` naming the drones that failed); then
+        the motion capture's feed, if the fleet has one."""
         t0 = time.monotonic()
         _connect_all(self.links, self.fleet, self.settings)
         log.info("connected %d drones in %.2f s", len(self.links), time.monotonic() - t0)
+        if self.feed is not None:
+            self.feed.start()
 
     def start(self, core: FleetCore) -> None:
         """Parameters and estimator reset on the ground, then each drone started by its first estimate: on the
-        ground it arms and takes off, in the air it is resumed there (`FleetCore.start`)."""
+        ground it arms and takes off, in the air it is resumed there (`FleetCore.start`). A tracked drone takes
+        off only with recent external poses (the feed is given `MOCAP_SETTLE_S` after the reset for them)."""
         _prepare(core, self.links, self.fleet, self.settings)
+        if self.feed is not None:
+            time.sleep(MOCAP_SETTLE_S)  # the estimator converges on the external poses after its reset
+            self.feed.wait_ready(MOCAP_SETTLE_S)
         now = self.clock()
         for n in core.names:
-            self.execute(n, core.start(n, now))
+            why = self.feed.not_ready(n) if self.feed is not None and not core.in_the_air(n) else None
+            self.execute(n, core.on_mocap_lost(n, why, now) if why else core.start(n, now))
 
     def samples(self) -> list[PoseSample]:
         """None read on demand: the pose log posts every sample into the inbox."""
@@ -240,7 +265,12 @@ class CfBackend:
         return self.links[name].stats(hdr, reconnects)
 
     def close(self) -> None:
-        """Close every link, in parallel, waiting at most 3 s for each."""
+        """Stop the motion capture's feed (its counts logged), then close every link, in parallel, waiting at most
+        3 s for each."""
+        if self.feed is not None:
+            self.feed.stop()
+            for n, (sent, jumps) in self.feed.counts().items():
+                log.info("%s: %d external poses sent, %d jumps refused", n, sent, jumps)
         closers = [threading.Thread(target=lk.close, daemon=True) for lk in self.links.values()]
         for t in closers:
             t.start()

@@ -142,7 +142,7 @@ def main(settings: BridgeCfSettings, bus_settings: BusSettings, stop: threading.
         cflib.crtp.init_drivers()
         Path(settings.cache_dir).mkdir(parents=True, exist_ok=True)
         links = {n: CfLink(n, uris[n], rt, settings.cache_dir) for n in core.names}
-        server = BridgeServer(CfBackend(links, fleet, settings), core, rt, log, ServerSettings(
+        server = BridgeServer(CfBackend(links, fleet, settings, rt.post), core, rt, log, ServerSettings(
             tick_hz=settings.tick_hz, state_hz=settings.state_hz, link_hz=settings.link_hz,
             first_sample_s=settings.first_estimate_s, land_wait_s=fleet.flight.land_s + LAND_WAIT_EXTRA_S))
         return server.run()

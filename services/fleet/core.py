@@ -144,6 +144,8 @@ class DroneSlot:
     """Last pose in the map frame (x_m, y_m, z_m, yaw_rad)."""
     last_watchdog_s: float = -1e9
     refused: int = 0
+    mocap_jumps: int = 0
+    """Poses of its body the motion capture refused as jumps."""
     ground: tuple[float, float] | None = None
     """(since when, at what height [m]) the estimate has stayed low and still (None: in the air or moving)."""
 
@@ -329,6 +331,26 @@ class FleetCore:
             self._event(now, name, f"link lost: {reason}")
         if closed and d.fsm.state == State.LOST and not d.reopening and d.reopen_at is None:
             d.reopen_at = now + self.backoff.delay_s(d.reopen_failures)
+
+    def on_mocap_lost(self, name: str, why: str, now: float) -> list[Command]:
+        """The motion capture lost the drone's body (or the whole system is gone): its estimate will drift, so it
+        lands where it is now and is retired (its goals are refused from then on)."""
+        d = self.drones.get(name)
+        if d is None or d.fsm.state in (State.ESTOP, State.LANDING, State.LANDED):
+            if d is not None:
+                d.retired = True
+            return []
+        d.retired = True
+        airborne = d.fsm.state in (State.TAKEOFF, State.FLYING)
+        self._event(now, name, f"motion capture lost ({why}): {'landing' if airborne else 'not taking off'}")
+        return d.fsm.land(now)
+
+    def on_mocap_jump(self, name: str, now: float) -> None:
+        """A pose of the drone's body further than it can have flown was refused (counted; the drone flies on)."""
+        d = self.drones.get(name)
+        if d is not None:
+            d.mocap_jumps += 1
+            self._event(now, name, "motion capture: a pose jump refused")
 
     def reconnects_due(self, now: float) -> list[str]:
         """The drones whose closed link is to be reopened now; each attempt ends in `on_link_back` or

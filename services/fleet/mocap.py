@@ -81,6 +81,9 @@ class MocapSettings:
         return params
 
 
+FIRST_POSE_S = 2.0
+"""A body's first pose may take this long after the mocap client connected before its drone counts as lost [s]."""
+
 BodyVerdict = Literal["ok", "jump"]
 
 
@@ -108,3 +111,69 @@ class BodyTrack:
     def unseen_s(self, now_s: float) -> float:
         """Seconds since the last accepted pose (infinite before the first)."""
         return math.inf if self.last_s is None else now_s - self.last_s
+
+
+@dataclass(frozen=True)
+class FrameOut:
+    """What one mocap frame decides: the external poses to send now (drone, arena position, arena quaternion or
+    None for position only), the drones whose pose jumped (refused), and the drones lost or back since."""
+
+    send: list[tuple[str, tuple[float, float, float], Quat | None]]
+    jumped: list[str]
+    lost: list[str]
+
+
+class MocapWatch:
+    """The pure decisions of the bridge's motion capture over every tracked drone (times come in, in seconds of
+    any monotonic clock): which poses to send at `rate_hz`, which jumps to refuse, which bodies are lost (unseen
+    for `lost_s`, once each), and whether the system is gone (no frame with any body for `system_lost_s`)."""
+
+    def __init__(self, settings: MocapSettings, now_s: float) -> None:
+        self.settings = settings
+        self.tracks = {d: BodyTrack() for d in settings.bodies}
+        self.lost: set[str] = set()
+        self.sent = dict.fromkeys(settings.bodies, 0)
+        self._next_send = dict.fromkeys(settings.bodies, 0.0)
+        self._drone_of = {body: d for d, body in settings.bodies.items()}
+        self._started_s = now_s
+        self.last_frame_s: float | None = None
+        self.down = False
+
+    def frame(self, bodies: Mapping[str, tuple[tuple[float, float, float], Quat]], now_s: float) -> FrameOut:
+        """One frame of the mocap (its rigid bodies by name, in the mocap frame) at `now_s`."""
+        s = self.settings
+        send: list[tuple[str, tuple[float, float, float], Quat | None]] = []
+        jumped: list[str] = []
+        if bodies:
+            self.last_frame_s = now_s
+        for body, (xyz, quat) in bodies.items():
+            drone = self._drone_of.get(body)
+            if drone is None or drone in self.lost or not all(map(math.isfinite, (*xyz, *quat))):
+                continue
+            pos, q = s.frame.to_arena(xyz, quat)
+            if self.tracks[drone].offer(pos, now_s, s.max_speed_m_s) == "jump":
+                jumped.append(drone)
+                continue
+            if now_s >= self._next_send[drone]:
+                self._next_send[drone] = max(self._next_send[drone] + 1.0 / s.rate_hz, now_s)
+                self.sent[drone] += 1
+                send.append((drone, pos, None if drone in s.position_only else q))
+        return FrameOut(send, jumped, self.check(now_s))
+
+    def check(self, now_s: float) -> list[str]:
+        """The drones lost now (their body unseen for `lost_s` since its last pose, or never seen `FIRST_POSE_S`
+        after the start; each once); also marks the system `down` when no frame had any body for
+        `system_lost_s` (never: for `FIRST_POSE_S`)."""
+        s = self.settings
+        out = []
+        for drone, track in self.tracks.items():
+            never = track.last_s is None
+            unseen = now_s - (self._started_s if never else track.last_s)  # type: ignore[operator]
+            if drone not in self.lost and unseen > (max(s.lost_s, FIRST_POSE_S) if never else s.lost_s):
+                self.lost.add(drone)
+                out.append(drone)
+        if self.last_frame_s is None:
+            self.down = now_s - self._started_s > max(s.system_lost_s, FIRST_POSE_S)
+        else:
+            self.down = now_s - self.last_frame_s > s.system_lost_s
+        return out
