@@ -29,9 +29,9 @@ SHARED_VAL = _shared_val()
 
 SYSTEM_FILES = frozenset({
     "test_bridge_e2e.py", "test_cli.py", "test_cli_settings.py", "test_dashboard.py", "test_disk_faults.py",
-    "test_estop_urgent.py", "test_failover.py", "test_faults.py", "test_multihost.py", "test_operator_safety.py",
-    "test_recording.py", "test_security.py", "test_services.py", "test_static_checks.py", "test_train.py",
-    "test_trainer_idle.py", "test_virtual_cf.py",
+    "test_estop_urgent.py", "test_failover.py", "test_faults.py", "test_foxglove_live.py", "test_mocap_mission.py",
+    "test_multihost.py", "test_operator_safety.py", "test_recording.py", "test_security.py", "test_services.py",
+    "test_static_checks.py", "test_train.py", "test_trainer_idle.py", "test_virtual_cf.py",
 })
 """Files whose tests start processes, network namespaces, browsers or training runs: the `system` tier. Every other
 test is `unit` unless it is marked `system` itself (a slow test in a unit file)."""
@@ -124,3 +124,19 @@ def pytest_collection_finish(session: pytest.Session) -> None:
 def pytest_sessionfinish(session: pytest.Session) -> None:
     for check in BACKGROUND.values():
         check.end()
+
+
+@pytest.fixture(scope="session")
+def mission_mcap(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 4-drone mission of about 12 s (at 10x) on generated:3, recorded by `marvel up` (mission id `rec`): one
+    recording for the recording, replay and dashboard tests."""
+    import json
+
+    from helpers import start_up
+
+    tmp = tmp_path_factory.mktemp("rec")
+    proc, _ep = start_up(tmp, "rec", 4, "generated:3", "--speed", "10", "--max-time", "12")
+    proc.wait(120)
+    report = json.loads((tmp / "latest" / "report.json").read_text())
+    assert report["end_reason"] == "time_limit", (tmp / "up.log").read_text()[-2000:]  # (exit code 1)
+    return tmp / "latest" / "mission.mcap"

@@ -462,14 +462,11 @@ def test_that_the_dashboard_shows_the_drones_moving_and_the_coverage_rising_and_
 
 
 @pytest.mark.timeout(240)
-def test_that_a_replayed_mission_shows_its_map_and_drones_in_the_browser(browser: Any, tmp_path: Path) -> None:
+def test_that_a_replayed_mission_shows_its_map_and_drones_in_the_browser(browser: Any, tmp_path: Path,
+                                                                       mission_mcap: Path) -> None:
     """A recorded mission replayed into a fresh router: a dashboard that joins it draws the map (the replay answers
     the map queries with the belief so far) and the drones, as for a live mission."""
-    (tmp_path / "rec").mkdir()
-    rec, _ep = start_up(tmp_path / "rec", "rp", 4, "generated:3", "--speed", "10", "--max-time", "12")
-    rec.wait(120)
-    mcap = tmp_path / "rec" / "latest" / "mission.mcap"
-    assert mcap.is_file()
+    mcap = mission_mcap
     listen = free_tcp_endpoint()
     port = int(free_tcp_endpoint().rsplit(":", 1)[1])
     replay = spawn("replay", str(mcap), "--listen", listen, "--mission", "past", "--speed", "0.25",

@@ -14,7 +14,7 @@ from pathlib import Path
 import jsonschema
 import msgpack
 import pytest
-from helpers import client, spawn, start_up, stop
+from helpers import client, spawn, stop
 from mcap.reader import make_reader
 
 from services.monitor.foxglove import MAP_TOPIC, SCENE_TOPIC
@@ -28,17 +28,6 @@ from shared.msgs.models import AgentState, Header
 def _validator(schema: dict) -> jsonschema.Draft202012Validator:
     """A plain validator: the recorded schemas describe bytes fields as what the msgpack payloads carry."""
     return jsonschema.Draft202012Validator(schema)
-
-
-@pytest.fixture(scope="module")
-def mission_mcap(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A 4-drone mission of about 12 s (at 10x) recorded by `marvel up`."""
-    tmp = tmp_path_factory.mktemp("rec")
-    proc, _ep = start_up(tmp, "rec", 4, "generated:3", "--speed", "10", "--max-time", "12")
-    proc.wait(120)
-    report = json.loads((tmp / "latest" / "report.json").read_text())
-    assert report["end_reason"] == "time_limit", (tmp / "up.log").read_text()[-2000:]  # (exit code 1)
-    return tmp / "latest" / "mission.mcap"
 
 
 def test_that_the_mcap_library_reads_the_recording_and_every_message_fits_its_recorded_schema(
