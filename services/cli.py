@@ -372,44 +372,47 @@ def cmd_estop(args: argparse.Namespace) -> int:
         return run_estop(bus, args.land, args.reason, args.timeout, extra_drones=args.drone or ())
 
 
-def cmd_dashboard(args: argparse.Namespace) -> int:
-    """Serve the live dashboard of a mission (the `dashboard` service, from any host)."""
+def _run_viewer(args: argparse.Namespace, name: str) -> int:
+    """A viewer service (`dashboard`, `foxglove`) as a command of its own, on any host: its module's `main`."""
+    import importlib
     import logging
 
-    from services.dashboard.server import main as dashboard_main
-    from services.dashboard.server import settings_from
+    from services import SERVICES
 
     logging.basicConfig(level=os.environ.get("MARVEL_LOG", "INFO"),
-                        format="%(asctime)s dashboard %(levelname)s %(message)s")
-    return dashboard_main(settings_from(args), _bus_settings(args))
+                        format=f"%(asctime)s {name} %(levelname)s %(message)s")
+    mod = importlib.import_module(SERVICES[name])
+    return int(mod.main(mod.settings_from(args), _bus_settings(args)))
+
+
+def _add_viewer_arguments(p: argparse.ArgumentParser, name: str) -> None:
+    """The bus options, then the viewer service's own."""
+    import importlib
+
+    from services import SERVICES
+
+    _add_bus_arguments(p)
+    importlib.import_module(SERVICES[name]).add_arguments(p)
+
+
+def cmd_dashboard(args: argparse.Namespace) -> int:
+    """Serve the live dashboard of a mission (the `dashboard` service, from any host)."""
+    return _run_viewer(args, "dashboard")
 
 
 def add_dashboard_arguments(p: argparse.ArgumentParser) -> None:
     """Options of `marvel dashboard`."""
-    from services.dashboard.server import add_arguments
-
-    _add_bus_arguments(p)
-    add_arguments(p)
+    _add_viewer_arguments(p, "dashboard")
 
 
 def cmd_foxglove(args: argparse.Namespace) -> int:
     """Serve the live Foxglove view of a mission (Foxglove's WebSocket protocol, read-only; from any host)."""
-    import logging
-
-    from services.monitor.foxglove_live import main as foxglove_main
-    from services.monitor.foxglove_live import settings_from
-
-    logging.basicConfig(level=os.environ.get("MARVEL_LOG", "INFO"),
-                        format="%(asctime)s foxglove %(levelname)s %(message)s")
-    return foxglove_main(settings_from(args), _bus_settings(args))
+    return _run_viewer(args, "foxglove")
 
 
 def add_foxglove_arguments(p: argparse.ArgumentParser) -> None:
     """Options of `marvel foxglove`."""
-    from services.monitor.foxglove_live import add_arguments
-
-    _add_bus_arguments(p)
-    add_arguments(p)
+    _add_viewer_arguments(p, "foxglove")
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
