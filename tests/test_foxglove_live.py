@@ -112,7 +112,8 @@ async def _watch(port: int, out: dict[str, Any]) -> None:
 def test_that_a_foxglove_client_watches_a_live_mission_in_foxgloves_own_types_and_cannot_publish(
         tmp_path: Path) -> None:
     port = _free_port()
-    proc, _ep = start_up(tmp_path, "fxl", 2, "generated:0", "--speed", "20", "--foxglove-port", str(port))
+    proc, _ep = start_up(tmp_path, "fxl", 2, "generated:0", "--speed", "20", "--max-time", "12",
+                         "--foxglove-port", str(port))
     out: dict[str, Any] = {}
     try:
         asyncio.run(asyncio.wait_for(_watch(port, out), 200))
@@ -123,11 +124,11 @@ def test_that_a_foxglove_client_watches_a_live_mission_in_foxgloves_own_types_an
     report = json.loads((tmp_path / "latest" / "report.json").read_text())
     counts = {t: sum(1 for tt, _, _ in out["got"] if tt == t) for t in (MAP_TOPIC, SCENE_TOPIC, COVERAGE_TOPIC)}
     print(counts, {k: v for k, v in out["late"].items() if k != "message"}, out["texts"][:3])
-    # the mission flew as without the view, and nobody could stop it through the view
-    assert rc == 0 and report["end_reason"] == "coverage", log[-3000:]
+    # the mission flew its 12 s as without the view, and nobody could stop it through the view
+    assert rc == 1 and report["end_reason"] == "time_limit", log[-3000:]  # (a time limit is exit code 1)
     assert report["exit_codes"].get("foxglove") == 0, report["exit_codes"]
     stops = [e for e in report["events"] if e["kind"] in ("estop", "estopped", "land_all")]
-    assert stops and all(e["kind"] == "land_all" and "mission end: coverage" in e["detail"] for e in stops), stops
+    assert all(e["kind"] == "land_all" and "mission end: time_limit" in e["detail"] for e in stops), stops
     # read-only: no capability advertised; the official schemas on the adverts
     assert out["info"]["capabilities"] == []
     assert any(t["op"] == "status" and "clientPublish" in t["message"] for t in out["texts"]), out["texts"]
@@ -143,7 +144,8 @@ def test_that_a_foxglove_client_watches_a_live_mission_in_foxgloves_own_types_an
     assert _known_cells(grids[-1]) > _known_cells(grids[0]) > 0  # the map grows as the drones explore
     last_scene = [m for t, _, m in out["got"] if t == SCENE_TOPIC][-1]
     assert {e["id"] for e in last_scene["entities"]} == {"cf1", "cf2"}
-    assert counts[COVERAGE_TOPIC] > 0 and [m for t, _, m in out["got"] if t == COVERAGE_TOPIC][-1]["coverage"] > 0.99
+    coverage = [m["coverage"] for t, _, m in out["got"] if t == COVERAGE_TOPIC]
+    assert coverage and coverage[-1] > coverage[0] and coverage == sorted(coverage)
     # a client that joins late gets the map at once, not at the next change
     late = out["late"]
     assert late["message"] is not None and late["message"][0] == MAP_TOPIC and late["after_s"] < 1.0

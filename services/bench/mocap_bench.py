@@ -21,6 +21,7 @@ import tempfile
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -74,19 +75,20 @@ def run(agents: int, hogs: int, seconds: float, work: Path, map_spec: str) -> di
     lat: dict[str, list[float]] = {v.name: [] for v in m.fleet.vehicles}
     unmatched = [0]
     recording = threading.Event()
-    for v in m.fleet.vehicles:
-        original = v.vehicle.external_pose
-
-        def taken(x: float, y: float, z: float, q: object = None, *, name: str = v.name, orig: Any = original) -> bool:
+    def stamping(name: str, orig: Callable[..., bool]) -> Callable[..., bool]:
+        def taken(x_m: float, y_m: float, z_m: float, quat_xyzw: tuple[float, float, float, float] | None = None,
+                  ) -> bool:
             if recording.is_set():
-                t = clock.when(name, (x, y, z))
+                t = clock.when(name, (x_m, y_m, z_m))
                 if t is None:
                     unmatched[0] += 1
                 else:
                     lat[name].append((time.monotonic() - t) * 1e3)
-            return bool(orig(x, y, z, q))
+            return orig(x_m, y_m, z_m, quat_xyzw)
+        return taken
 
-        v.vehicle.external_pose = taken  # type: ignore[method-assign]
+    for v in m.fleet.vehicles:
+        v.vehicle.external_pose = stamping(v.name, v.vehicle.external_pose)  # type: ignore[method-assign]
     try:
         m.connect()
         with busy_loops(hogs, separate=True) as load:
