@@ -340,7 +340,8 @@ def cmd_fleet(args: argparse.Namespace) -> int:
 
 
 def cmd_virtual_cf(args: argparse.Namespace) -> int:
-    """Serve virtual Crazyflies over udp:// (writing their fleet file first with --write)."""
+    """Serve virtual Crazyflies over udp:// (writing their fleet file first with --write), and with --mocap a
+    virtual VRPN motion capture of their bodies, which positions them."""
     from services.virtual_cf.server import main as serve
 
     path = args.crazyflies
@@ -350,6 +351,14 @@ def cmd_virtual_cf(args: argparse.Namespace) -> int:
 
         flight = FlightSettings(speed_m_s=args.speed_m_s) if args.speed_m_s else None
         text = virtual_fleet_text(args.map, args.agents, base_port=args.base_port, seed=args.seed, flight=flight)
+        if args.mocap:
+            import yaml
+
+            from services.bridge_cf.fleet import FleetFile, MocapSpec
+
+            spec = FleetFile.checked(yaml.safe_load(text), "virtual fleet")
+            mocap = MocapSpec(system="vrpn", hostname=f"127.0.0.1:{args.mocap_port}")
+            text = spec.model_copy(update={"mocap": mocap}).to_yaml()
         Path(args.write).parent.mkdir(parents=True, exist_ok=True)
         Path(args.write).write_text(text)
         print(f"wrote {args.write}: marvel up --bridge crazyflie --crazyflies {args.write} --map {args.map}",
@@ -359,7 +368,24 @@ def cmd_virtual_cf(args: argparse.Namespace) -> int:
         print("marvel virtual-cf: needs --crazyflies FILE or --write FILE", file=sys.stderr)
         return 2
     extra = ["--control-port", str(args.control_port)] if args.control_port is not None else []
-    return serve(["--crazyflies", str(path), "--speedup", f"{args.speedup:g}", *extra])
+    return serve(["--crazyflies", str(path), "--speedup", f"{args.speedup:g}", *extra],
+                 with_fleet=_virtual_mocap(Path(path)) if args.mocap else None)
+
+
+def _virtual_mocap(path: Path) -> typing.Callable[[typing.Any], typing.Callable[[], None]]:
+    """What `marvel virtual-cf --mocap` starts beside the fleet: a VRPN mocap of its bodies at the fleet file's
+    `mocap.hostname` (the file must have a vrpn mocap)."""
+    def start(fleet: typing.Any) -> typing.Callable[[], None]:
+        from services.bridge_cf.fleet import load_fleet
+        from services.virtual_mocap.fleet import serve_fleet_mocap
+
+        mc = load_fleet(path).mocap
+        if mc is None or mc.system != "vrpn":
+            raise SwarmError(f"{path}: --mocap needs a mocap section with system vrpn (--write --mocap writes one)")
+        server = serve_fleet_mocap(fleet, mc.hostname)
+        print(f"virtual-mocap vrpn {server.address}: {', '.join(server.bodies)}", flush=True)
+        return server.stop
+    return start
 
 
 def cmd_estop(args: argparse.Namespace) -> int:
@@ -599,6 +625,9 @@ def add_virtual_cf_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speedup", type=float, default=1.0,
                    help="virtual drones fly commanded durations X times faster")
     p.add_argument("--control-port", type=int, default=None, help="UDP port for JSON fault switches and queries")
+    p.add_argument("--mocap", action="store_true", help="position the drones by a virtual VRPN motion capture of "
+                   "their bodies, at the fleet file's mocap.hostname (with --write: a mocap section is written)")
+    p.add_argument("--mocap-port", type=int, default=3883, help="with --write --mocap: the virtual mocap's port")
 
 
 def _add_realtime_argument(p: argparse.ArgumentParser) -> None:

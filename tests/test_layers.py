@@ -22,7 +22,8 @@ LAYERS: list[set[str]] = [
     {"services.bridge"},  # the bridge server both bridges run over their back-ends
     {"services.arbiter", "services.bridge_cf", "services.bridge_sim", "services.map_server", "services.monitor",
      "services.planner", "services.sensor_sim", "services.trainer"},
-    {"services.virtual_cf", "services.virtual_mocap", "services.dashboard"},  # the dashboard: the monitor's scene
+    {"services.virtual_cf", "services.dashboard"},  # the dashboard draws with the monitor's scene
+    {"services.virtual_mocap"},  # a mocap of the virtual Crazyflies' bodies
     {"services.launcher", "services.security_cli", "services.estop"},  # marvel up; marvel security; marvel estop
     {"services.bench"},
     {"services"},  # its __init__: the table of service modules

@@ -5,6 +5,7 @@ real `motioncapture` client, `marvel up --bridge crazyflie` as real processes; o
 from __future__ import annotations
 
 import json
+import re
 import threading
 import time
 from pathlib import Path
@@ -75,6 +76,8 @@ def test_that_mocap_positioned_drones_explore_to_99_percent_and_a_body_cut_for_2
         assert rep["final_modes"]["cf2"] == "landed" and m.watch.first("cf2", "landing", t_cut) is not None
         bridge_log = (m.run_dir / "logs" / "bridge-crazyflie.log").read_text()
         assert "cf2: motion capture lost: body cf2 unseen for 0.5 s: landing" in bridge_log
+        counts = re.findall(r"(cf\d): (\d+) external poses sent, (\d+) jumps refused", bridge_log)
+        assert sorted(n for n, _, _ in counts) == list(NAMES) and all(j == "0" for _, _, j in counts), counts
         assert (m.mocap.counters.clients, m.mocap.counters.connected_back) == (1, 1)  # one client, the whole mission
     finally:
         stop.set()

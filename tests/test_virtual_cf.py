@@ -737,3 +737,47 @@ def test_that_a_mocap_drone_refuses_take_off_without_external_poses_drifts_witho
     assert took_off and held_err < 0.01 and 0.1 < drifted_err < 0.3, (held_err, drifted_err)
     assert c.extposes >= sent[0] - 2 and c.extposes > 80 and c.malformed == 0 and c.unknown == 0
     assert v.vehicle.external_poses == c.extposes
+
+
+def test_that_virtual_cf_mocap_writes_a_vrpn_mocap_fleet_and_serves_the_bodies_to_the_real_mocap_client(
+        tmp_path: Path) -> None:
+    import motioncapture
+
+    from services.bridge_cf.fleet import load_fleet
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        mocap_port = s.getsockname()[1]
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.bind(("127.0.0.1", 0))
+    base = udp.getsockname()[1]
+    udp.close()
+    fleet = tmp_path / "vcf.yaml"
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "virtual-cf", "--write", str(fleet), "--agents",
+                             "2", "--base-port", str(base), "--mocap", "--mocap-port", str(mocap_port)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        lines = [proc.stdout.readline().strip() for _ in range(4)]
+        mc = motioncapture.connect("vrpn", {"hostname": f"127.0.0.1:{mocap_port}"})
+        seen: dict[str, list[float]] = {}
+        deadline = time.monotonic() + 5.0
+        while len(seen) < 2 and time.monotonic() < deadline:
+            mc.waitForNextFrame()
+            seen.update({n: [float(v) for v in rb.position] for n, rb in mc.rigidBodies.items()})
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    f = load_fleet(fleet)
+    assert f.mocap is not None and (f.mocap.system, f.mocap.hostname) == ("vrpn", f"127.0.0.1:{mocap_port}")
+    assert f"virtual-mocap vrpn 127.0.0.1:{mocap_port}: cf1, cf2" in lines and code == 0, lines
+    for d in f.drones:  # each body where its drone stands (1 mm of noise)
+        assert seen[d.name] == pytest.approx(list(d.initial_xyz_m), abs=0.006), (d.name, seen)
+    plain = tmp_path / "plain.yaml"
+    plain.write_text(f"fileversion: 1\ncrazyflies:\n  cf1: {{uri: 'udp://127.0.0.1:{base}'}}\n")
+    refused = subprocess.run([sys.executable, "-m", "services.cli", "virtual-cf", "--crazyflies", str(plain),
+                              "--mocap"], cwd=REPO, capture_output=True, text=True, timeout=30, check=False)
+    assert refused.returncode == 2 and "--mocap needs a mocap section with system vrpn" in refused.stderr

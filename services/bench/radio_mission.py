@@ -22,7 +22,8 @@ import yaml
 
 from services.launcher.team import virtual_fleet_text
 from services.virtual_cf.fleet import VirtualFleet, fleet_settings
-from services.virtual_mocap.server import Pose, VirtualMocap
+from services.virtual_mocap.fleet import MocapOfFleet
+from services.virtual_mocap.server import VirtualMocap
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
 from shared.msgs.models import AgentState, EStop, Mission
@@ -160,31 +161,6 @@ class RadioMission:
             self.mocap.stop()
         self.fleet.stop()
         return self.proc.returncode
-
-
-class MocapOfFleet:
-    """The virtual fleet as a motion-capture system sees it: each drone's true pose (`Vehicle.true_pose`) with
-    gaussian noise of `noise_m` per axis, its heading as a quaternion; drones in `cut` are not seen."""
-
-    def __init__(self, fleet: VirtualFleet, noise_m: float = 0.001, seed: int = 0) -> None:
-        import random
-
-        self.fleet, self.noise_m, self.rng = fleet, noise_m, random.Random(seed)
-        self.cut: set[str] = set()
-
-    def poses(self) -> dict[str, Pose]:
-        import math
-
-        out = {}
-        for v in self.fleet.vehicles:
-            if v.name in self.cut:
-                continue
-            p = v.vehicle.true_pose()
-            g = self.rng.gauss
-            h = math.radians(p.yaw_deg) / 2
-            out[v.name] = ((p.x_m + g(0, self.noise_m), p.y_m + g(0, self.noise_m), p.z_m + g(0, self.noise_m)),
-                           (0.0, 0.0, math.sin(h), math.cos(h)))
-        return out
 
 
 def start_radio_mission(out: Path, map_spec: str = "generated:0", agents: int = 4, mission: str = "radio",

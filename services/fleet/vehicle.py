@@ -23,8 +23,8 @@ degrees counter-clockwise, wrapped to [-180, 180)):
 * external poses (with `external_pose`, a drone positioned by motion capture): the pose it flies and logs is its
   estimate, and the body is where the estimate's error puts it (`true_pose`). Each external pose (`locSrv`
   extpos / extpose) pulls the error toward that pose's own noise with gain `EXTPOSE_GAIN`, as a Kalman update
-  would; without one for `fresh_pose_s` the error grows at `drift_m_s` (seconds of the vehicle's clock, times
-  `speedup`) in a direction of its own, and a take-off is refused ("no position"). Without `external_pose` the
+  would; without one for `fresh_pose_s` the error grows in flight at `drift_m_s` (seconds of the vehicle's clock,
+  times `speedup`) in a direction of its own, and a take-off is refused ("no position"). Without `external_pose` the
   estimate is the truth (Lighthouse, LPS), as before.
 
 `speedup` divides every commanded duration (and multiplies the battery drain): a mission runs `speedup` times
@@ -406,10 +406,11 @@ class Vehicle:
         return self._ext_last_s is not None and now_s - self._ext_last_s <= self.settings.fresh_pose_s
 
     def _advance_error(self, now_s: float) -> None:
-        """Grow the estimate's error by the drift since the last call, where no fresh external pose holds it."""
+        """Grow the estimate's error by the drift since the last call, in flight where no fresh external pose holds
+        it (on the ground the body cannot follow a drifting estimate, and its error is what it was)."""
         dt = now_s - self._err_t_s
         self._err_t_s = now_s
-        if self.settings.external_pose and dt > 0 and not self._pose_fresh(now_s):
+        if self.settings.external_pose and self._flying and dt > 0 and not self._pose_fresh(now_s):
             step = self.settings.drift_m_s * self.settings.speedup * dt
             self._err = tuple(e + step * d for e, d in zip(self._err, self._drift_dir, strict=True))  # type: ignore[assignment]
 

@@ -14,6 +14,7 @@ import argparse
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -31,8 +32,11 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run the fleet until SIGINT/SIGTERM; 0 on a clean stop, 2 on a bad fleet file or a taken port."""
+def main(argv: list[str] | None = None,
+         with_fleet: Callable[[VirtualFleet], Callable[[], None]] | None = None) -> int:
+    """Run the fleet until SIGINT/SIGTERM; 0 on a clean stop, 2 on a bad fleet file or a taken port. `with_fleet`
+    starts something beside the started fleet (the virtual mocap of its bodies) and returns how to stop it; a
+    `SwarmError` it raises is a bad start (2)."""
     from shared.errors import SwarmError
 
     args = _parser().parse_args(argv)
@@ -53,8 +57,15 @@ def main(argv: list[str] | None = None) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
     ctl: ControlServer | None = None
+    beside: Callable[[], None] | None = None
     try:
         fleet.start()
+        if with_fleet is not None:
+            try:
+                beside = with_fleet(fleet)
+            except SwarmError as e:
+                print(f"virtual-cf: {e}", file=sys.stderr)
+                return 2
         if args.control_port is not None:
             ctl = ControlServer(fleet, port=args.control_port).start()
         for v in fleet:
@@ -71,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if ctl is not None:
             ctl.stop()
+        if beside is not None:
+            beside()
         fleet.stop()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
