@@ -350,15 +350,8 @@ def cmd_virtual_cf(args: argparse.Namespace) -> int:
         from services.launcher.team import virtual_fleet_text
 
         flight = FlightSettings(speed_m_s=args.speed_m_s) if args.speed_m_s else None
-        text = virtual_fleet_text(args.map, args.agents, base_port=args.base_port, seed=args.seed, flight=flight)
-        if args.mocap:
-            import yaml
-
-            from services.bridge_cf.fleet import FleetFile, MocapSpec
-
-            spec = FleetFile.checked(yaml.safe_load(text), "virtual fleet")
-            mocap = MocapSpec(system="vrpn", hostname=f"127.0.0.1:{args.mocap_port}")
-            text = spec.model_copy(update={"mocap": mocap}).to_yaml()
+        text = virtual_fleet_text(args.map, args.agents, base_port=args.base_port, seed=args.seed, flight=flight,
+                                  mocap_hostname=f"127.0.0.1:{args.mocap_port}" if args.mocap else None)
         Path(args.write).parent.mkdir(parents=True, exist_ok=True)
         Path(args.write).write_text(text)
         print(f"wrote {args.write}: marvel up --bridge crazyflie --crazyflies {args.write} --map {args.map}",
@@ -382,7 +375,7 @@ def _virtual_mocap(path: Path) -> typing.Callable[[typing.Any], typing.Callable[
         mc = load_fleet(path).mocap
         if mc is None or mc.system != "vrpn":
             raise SwarmError(f"{path}: --mocap needs a mocap section with system vrpn (--write --mocap writes one)")
-        server = serve_fleet_mocap(fleet, mc.hostname)
+        server, _seen = serve_fleet_mocap(fleet, mc.hostname)
         print(f"virtual-mocap vrpn {server.address}: {', '.join(server.bodies)}", flush=True)
         return server.stop
     return start

@@ -18,11 +18,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
 from services.launcher.team import virtual_fleet_text
 from services.virtual_cf.fleet import VirtualFleet, fleet_settings
-from services.virtual_mocap.fleet import MocapOfFleet
+from services.virtual_mocap.fleet import MocapOfFleet, serve_fleet_mocap
 from services.virtual_mocap.server import VirtualMocap
 from shared.bus.streams import Streams
 from shared.bus.zenoh_bus import Bus, BusSettings, free_tcp_endpoint
@@ -31,6 +29,13 @@ from shared.msgs.models import AgentState, EStop, Mission
 FAST_FLIGHT = {"speed_m_s": 1.0, "yaw_rate_deg_s": 360.0, "takeoff_s": 1.0, "land_s": 1.0, "min_goto_s": 0.1}
 """Flight envelope of the test missions: faster than a first real flight (0.3 m/s) so a mission takes seconds; the
 radio timings measured (link loss, e-stop) do not depend on it."""
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free a moment ago (the virtual mocap's, TCP and UDP)."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
 
 
 def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
@@ -174,24 +179,15 @@ def start_radio_mission(out: Path, map_spec: str = "generated:0", agents: int = 
     out.mkdir(parents=True, exist_ok=True)
     uris = [f"udp://127.0.0.1:{p}" for p in free_udp_ports(agents)]
     path = out / "crazyflies.yaml"
-    from services.bridge_cf.fleet import FleetFile, LinkSpec, MocapSpec
+    from services.bridge_cf.fleet import LinkSpec
     from services.fleet.fsm import FlightSettings
 
-    text = virtual_fleet_text(map_spec, agents, flight=FlightSettings(**(flight or FAST_FLIGHT)),
-                              link=LinkSpec.model_validate(link) if link else None, uris=uris)
-    source: MocapOfFleet | None = None
-    server: VirtualMocap | None = None
-    if mocap:
-        spec = FleetFile.checked(yaml.safe_load(text), "virtual fleet")
-        holder: list[MocapOfFleet] = []
-        server = VirtualMocap(tuple(spec.crazyflies), lambda: holder[0].poses() if holder else {}, rate_hz=mocap_hz)
-        text = spec.model_copy(update={"mocap": MocapSpec(system="vrpn", hostname=server.address)}).to_yaml()
-    path.write_text(text)
+    hostname = f"127.0.0.1:{free_tcp_port()}" if mocap else None
+    path.write_text(virtual_fleet_text(map_spec, agents, flight=FlightSettings(**(flight or FAST_FLIGHT)),
+                                       link=LinkSpec.model_validate(link) if link else None, uris=uris,
+                                       mocap_hostname=hostname))
     fleet = VirtualFleet(fleet_settings(path)).start()
-    if server is not None:
-        source = MocapOfFleet(fleet)
-        holder.append(source)
-        server.start()
+    server, source = serve_fleet_mocap(fleet, hostname, mocap_hz) if hostname is not None else (None, None)
     ep = free_tcp_endpoint()
     log = (out / "up.log").open("wb")
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--bridge", "crazyflie", "--crazyflies",

@@ -271,6 +271,9 @@ class CfBackend:
             self.feed.stop()
             for n, (sent, jumps) in self.feed.counts().items():
                 log.info("%s: %d external poses sent, %d jumps refused", n, sent, jumps)
+            if self.feed.send_errors:
+                log.warning("motion capture: %d external poses could not be sent (links closing)",
+                            self.feed.send_errors)
         closers = [threading.Thread(target=lk.close, daemon=True) for lk in self.links.values()]
         for t in closers:
             t.start()

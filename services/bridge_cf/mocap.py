@@ -66,8 +66,8 @@ class MocapFeed:
         self._lock = threading.Lock()
         self.watch: MocapWatch | None = None
         self.connected = threading.Event()
-        self.frames = 0
         self.send_errors = 0
+        """External poses cflib could not send (a link it was closing)."""
         self._down_said = False
         self._threads: list[threading.Thread] = []
 
@@ -111,7 +111,6 @@ class MocapFeed:
                 continue
             with self._lock:
                 out = watch.frame(bodies, self.clock())
-                self.frames += 1
             for drone, (x, y, z), q in out.send:
                 try:
                     if q is None:

@@ -13,6 +13,7 @@ from services.bridge_cf.fleet import (
     FleetFile,
     FlightSpec,
     LinkSpec,
+    MocapSpec,
     TransformSpec,
 )
 from services.fleet.fsm import FlightSettings
@@ -85,7 +86,7 @@ def map_fence(fleet: Fleet, grid: GridMap, cell_m: float) -> tuple[float, float,
 
 def fleet_yaml(poses_arena: list[tuple[str, float, float, float]], uris: list[str], transform: ArenaTransform,
                flight: FlightSettings | None = None, link: LinkSpec | None = None,
-               arena: Geofence | None = None) -> str:
+               arena: Geofence | None = None, mocap: MocapSpec | None = None) -> str:
     """A fleet file (fileversion 1) for drones at arena poses (name, x_m, y_m, yaw_deg) with the given URIs.
 
     Written from the `FleetFile` model (the fleet file's defaults where `flight`, `link` or `arena` is None), so
@@ -101,5 +102,5 @@ def fleet_yaml(poses_arena: list[tuple[str, float, float, float]], uris: list[st
                        origin_m=(round(transform.origin_m[0], 4), round(transform.origin_m[1], 4)))
     spec = FleetFile.checked({"fileversion": FILE_VERSION, "arena": ArenaSpec.from_geofence(arena or Geofence()),
                               "transform": tr, "flight": FlightSpec.from_settings(flight or FlightSettings()),
-                              "link": link or LinkSpec(), "crazyflies": drones}, "fleet_yaml")
+                              "link": link or LinkSpec(), "mocap": mocap, "crazyflies": drones}, "fleet_yaml")
     return spec.to_yaml()

@@ -15,7 +15,6 @@ from typing import Literal
 
 MocapSystem = Literal["vicon", "optitrack", "optitrack_closed_source", "qualisys", "nokov", "vrpn", "motionanalysis"]
 """The systems of the `motioncapture` client (libmotioncapture), named as Crazyswarm2's `motion_capture.yaml` does."""
-MOCAP_SYSTEMS: tuple[str, ...] = MocapSystem.__args__  # type: ignore[attr-defined]
 
 Quat = tuple[float, float, float, float]
 """A unit quaternion (x, y, z, w)."""
@@ -49,7 +48,7 @@ class MocapSettings:
         bodies: Drone name -> its rigid body's name in the mocap system (drones not listed fly without mocap).
         position_only: Drones whose body has no usable orientation (a single marker): position only is sent.
         rate_hz: External poses sent to each drone per second (the Kalman filter's input rate).
-        lost_s: A body not seen this long makes its drone `lost` (the link-loss policy, then a landing) [s].
+        lost_s: A body not seen this long: its drone lands where it is and stays down (`FleetCore.on_mocap_lost`) [s].
         max_speed_m_s: A pose further from the last one than this speed (over the time between them) allows is
             a jump the drone cannot have made: refused and counted [m/s].
         system_lost_s: No frame at all for this long: the mocap system is gone, every drone lands [s].

@@ -5,7 +5,7 @@ placed at those poses.
 
 from __future__ import annotations
 
-from services.bridge_cf.fleet import LinkSpec
+from services.bridge_cf.fleet import LinkSpec, MocapSpec
 from services.bridge_cf.placement import arena_placement, centred_origin, fleet_start_poses, fleet_yaml
 from services.fleet.fsm import FlightSettings
 from services.fleet.safety import Geofence
@@ -41,13 +41,15 @@ VIRTUAL_ARENA = Geofence(z_max=1.5)
 def virtual_fleet_text(map_spec: str, agents: int, base_port: int = 19850, seed: int = 0,
                        flight: FlightSettings | None = None, link: LinkSpec | None = None,
                        scale: float = ArenaTransform.scale, uris: list[str] | None = None,
-                       arena: Geofence = VIRTUAL_ARENA) -> str:
+                       arena: Geofence = VIRTUAL_ARENA, mocap_hostname: str | None = None) -> str:
     """A fleet file for `agents` virtual Crazyflies on `udp://127.0.0.1:base_port+i` (or `uris`): the map centred
     in `arena`, each drone at the benchmark's start pose for `seed`, so `--bridge crazyflie` starts like
-    `--bridge sim`. `flight` and `link` default to the fleet file's defaults."""
+    `--bridge sim`. `flight` and `link` default to the fleet file's defaults. With `mocap_hostname`, the drones are
+    positioned by a VRPN mocap there (the virtual one: `marvel virtual-cf --mocap`)."""
     grid = load_one(map_spec)
     cell = WorldConfig().cell_size_m
     tr = ArenaTransform(scale, centred_origin(grid, ArenaTransform(scale), cell))
     poses = start_poses(UpSettings(agents=agents, map=map_spec, seed=seed))
     uris = uris or [f"udp://127.0.0.1:{base_port + i}" for i in range(agents)]
-    return fleet_yaml(arena_placement(tr, poses), uris, tr, flight, link, arena)
+    mocap = None if mocap_hostname is None else MocapSpec(system="vrpn", hostname=mocap_hostname)
+    return fleet_yaml(arena_placement(tr, poses), uris, tr, flight, link, arena, mocap)

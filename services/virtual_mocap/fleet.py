@@ -33,8 +33,10 @@ class MocapOfFleet:
         return out
 
 
-def serve_fleet_mocap(fleet: VirtualFleet, hostname: str, rate_hz: float = 100.0) -> VirtualMocap:
-    """A started VRPN mocap of the fleet's bodies on `hostname` (`host:port`, as a fleet file's `mocap.hostname`).
+def serve_fleet_mocap(fleet: VirtualFleet, hostname: str, rate_hz: float = 100.0
+                      ) -> tuple[VirtualMocap, MocapOfFleet]:
+    """A started VRPN mocap of the fleet's bodies on `hostname` (`host:port`, as a fleet file's `mocap.hostname`),
+    and what it sees (its `cut` hides drones).
 
     Raises:
         SwarmError: not `host:port`, or the port is taken.
@@ -48,4 +50,4 @@ def serve_fleet_mocap(fleet: VirtualFleet, hostname: str, rate_hz: float = 100.0
                               rate_hz=rate_hz)
     except OSError as e:
         raise SwarmError(f"cannot serve the virtual mocap on {hostname}: {e.strerror or e}") from e
-    return server.start()
+    return server.start(), source
